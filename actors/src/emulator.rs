@@ -1,0 +1,7 @@
+//! Environments: the [`env::Env`] trait every backend implements, the synchronous episode
+//! loop ([`episode`]), and the backends themselves (SimWorld, the embedded simulated phone,
+//! in [`sim`]).
+
+pub mod env;
+pub mod episode;
+pub mod sim;

@@ -1,0 +1,105 @@
+//! The synchronous episode loop: reset, then observe -> act -> step until the agent declares
+//! the episode over or the step budget runs out, then judge the final state against the
+//! initial one. The actor layer runs the same loop one step per message; this form drives
+//! tests, tools and the plain-threads baseline of the rollout benchmark.
+
+use std::time::Instant;
+
+use thiserror::Error;
+
+use crate::action::Action;
+use crate::emulator::env::{EmulatorError, Env, TaskJudge};
+use crate::inference::policy::{Policy, PolicyError};
+use crate::observation::Observation;
+use crate::task::{StateProbe, TaskInstance};
+use crate::trajectory::{EpisodeRecord, Outcome, Step};
+
+#[derive(Debug, Error)]
+pub enum EpisodeError {
+    #[error("environment: {0}")]
+    Env(#[from] EmulatorError),
+    #[error("policy: {0}")]
+    Policy(#[from] PolicyError),
+}
+
+/// Called after every step with the step, the observation it was chosen on and the probe after
+/// it (for recording screenshots, tracking sub-goals).
+pub trait StepHook {
+    fn on_step(&mut self, step: &Step, obs: &Observation, after: &StateProbe);
+}
+
+impl StepHook for () {
+    fn on_step(&mut self, _: &Step, _: &Observation, _: &StateProbe) {}
+}
+
+/// Plays one episode of `task` with `policy` on `env`.
+pub fn run_episode<E: Env + TaskJudge + ?Sized>(
+    env: &mut E,
+    policy: &mut dyn Policy,
+    task: &TaskInstance,
+    replica: u32,
+    hook: &mut dyn StepHook,
+) -> Result<EpisodeRecord, EpisodeError> {
+    let started = Instant::now();
+    let mut obs = env.reset(task)?;
+    let before = env.probe()?;
+    policy.begin(task)?;
+    let mut steps = Vec::new();
+    let mut last = None;
+    let mut after = before.clone();
+    for index in 0..task.step_budget {
+        let action = policy.act(&obs)?;
+        let outcome = env.step(&action)?;
+        let step = Step {
+            index,
+            action: action.clone(),
+            output: None,
+            format_ok: true,
+            effective: outcome.effective,
+            time_ms: obs.time_ms,
+            elapsed_ms: outcome.elapsed_ms,
+            policy_version: 0,
+            screenshot: None,
+        };
+        after = env.probe()?;
+        hook.on_step(&step, &obs, &after);
+        steps.push(step);
+        last = Some(action);
+        if outcome.done {
+            break;
+        }
+        obs = env.observe()?;
+    }
+    let (completed, answer) = match &last {
+        Some(Action::Complete { answer }) => (true, answer.clone()),
+        _ => (false, None),
+    };
+    let verdict = env.judge(task, &before, &after, answer.as_deref())?;
+    let outcome = match &last {
+        Some(Action::Complete { .. }) if verdict.passed() => Outcome::Success,
+        Some(a) if a.is_terminal() => Outcome::Failure,
+        _ => Outcome::BudgetExhausted,
+    };
+    // Success counts only when the agent itself declared the episode finished.
+    let score = if completed { verdict.score } else { 0.0 };
+    Ok(EpisodeRecord {
+        episode_id: format!("{}#{}/{}", task.template, task.index, replica),
+        task: task.clone(),
+        replica,
+        policy: policy.name().to_string(),
+        steps,
+        outcome,
+        score,
+        reward: if outcome == Outcome::Success {
+            1.0
+        } else {
+            0.0
+        },
+        answer,
+        completed,
+        parts: verdict.parts,
+        subgoals: Vec::new(),
+        error: None,
+        wall_ms: started.elapsed().as_millis() as u64,
+    })
+}

@@ -1,0 +1,1474 @@
+//! The SimWorld screen painter: rasterises a screen's display list ([`DrawCmd`]s) into an RGBA
+//! image, the screenshot an agent sees after every simulated step.
+//!
+//! Rendering is deterministic (the same display list always gives byte-identical pixels) and
+//! fast: all per-pixel work happens inside tiny-skia, which the workspace compiles optimised even
+//! in debug builds. Text uses the embedded DejaVu Sans fonts, parsed once per process; each
+//! glyph is rasterised once by fontdue into a small pixmap of its colour (coverage as alpha),
+//! cached per painter, and composited at a whole-pixel position.
+
+use std::collections::HashMap;
+use std::f32::consts::{FRAC_PI_2, PI, TAU};
+use std::sync::OnceLock;
+
+use tiny_skia::{
+    FillRule, IntSize, LineCap, LineJoin, Mask, MaskType, Paint, Path, PathBuilder, Pixmap,
+    PixmapMut, PixmapPaint, Rect, Shader, Stroke, Transform,
+};
+
+/// An opaque sRGB colour.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Color(pub u8, pub u8, pub u8);
+
+impl Color {
+    fn to_skia(self) -> tiny_skia::Color {
+        tiny_skia::Color::from_rgba8(self.0, self.1, self.2, 255)
+    }
+}
+
+/// A rectangle in pixel coordinates (f32, top-left origin).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RectF {
+    /// Left edge.
+    pub x: f32,
+    /// Top edge.
+    pub y: f32,
+    /// Width.
+    pub w: f32,
+    /// Height.
+    pub h: f32,
+}
+
+impl RectF {
+    fn to_skia(self) -> Option<Rect> {
+        Rect::from_xywh(self.x, self.y, self.w, self.h)
+    }
+}
+
+/// The vector icons a screen can show; each is drawn from a few strokes and fills on a 24-unit
+/// grid scaled into the icon's rectangle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[allow(missing_docs)]
+pub enum Icon {
+    Back,
+    Plus,
+    Search,
+    Trash,
+    Gear,
+    Check,
+    Close,
+    Menu,
+    More,
+    Send,
+    Edit,
+    Folder,
+    File,
+    Clock,
+    Alarm,
+    Timer,
+    Stopwatch,
+    Calendar,
+    Person,
+    Message,
+    Note,
+    Wallet,
+    Wifi,
+    Bluetooth,
+    Sun,
+    Moon,
+    Bell,
+    Lock,
+    Share,
+    ChevronRight,
+    Home,
+    Grid,
+    Battery,
+    Signal,
+    Star,
+}
+
+impl Icon {
+    /// Every icon, in declaration order.
+    pub const ALL: [Icon; 35] = [
+        Icon::Back,
+        Icon::Plus,
+        Icon::Search,
+        Icon::Trash,
+        Icon::Gear,
+        Icon::Check,
+        Icon::Close,
+        Icon::Menu,
+        Icon::More,
+        Icon::Send,
+        Icon::Edit,
+        Icon::Folder,
+        Icon::File,
+        Icon::Clock,
+        Icon::Alarm,
+        Icon::Timer,
+        Icon::Stopwatch,
+        Icon::Calendar,
+        Icon::Person,
+        Icon::Message,
+        Icon::Note,
+        Icon::Wallet,
+        Icon::Wifi,
+        Icon::Bluetooth,
+        Icon::Sun,
+        Icon::Moon,
+        Icon::Bell,
+        Icon::Lock,
+        Icon::Share,
+        Icon::ChevronRight,
+        Icon::Home,
+        Icon::Grid,
+        Icon::Battery,
+        Icon::Signal,
+        Icon::Star,
+    ];
+}
+
+/// One drawing command of a screen's display list.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DrawCmd {
+    /// Filled rectangle, optionally with rounded corners (radius in px, 0 = square).
+    Fill {
+        /// Area to fill.
+        rect: RectF,
+        /// Fill colour.
+        color: Color,
+        /// Corner radius in px, clamped to half the shorter side.
+        radius: f32,
+    },
+    /// Rectangle outline of the given stroke width, drawn inside `rect`.
+    Stroke {
+        /// Outer edge of the outline.
+        rect: RectF,
+        /// Stroke colour.
+        color: Color,
+        /// Outer corner radius in px.
+        radius: f32,
+        /// Stroke width in px.
+        width: f32,
+    },
+    /// Filled circle.
+    Circle {
+        /// Centre x.
+        cx: f32,
+        /// Centre y.
+        cy: f32,
+        /// Radius.
+        r: f32,
+        /// Fill colour.
+        color: Color,
+    },
+    /// One line of text. (x, y) is the TOP-LEFT of the line box; the line box height is
+    /// `Painter::line_height(size)`; every inked pixel of the glyphs falls inside
+    /// [x, x + measure(text)] x [y, y + line_height(size)]. If `max_width` is Some(w) and the
+    /// text is wider, it is truncated with a trailing "…" so it fits in w.
+    Text {
+        /// Left edge of the line box.
+        x: f32,
+        /// Top edge of the line box.
+        y: f32,
+        /// Font size in px (em size).
+        size: f32,
+        /// Text colour.
+        color: Color,
+        /// Use the bold face.
+        bold: bool,
+        /// The text; control characters are ignored.
+        text: String,
+        /// Truncate with "…" to fit this width.
+        max_width: Option<f32>,
+    },
+    /// A simple vector icon drawn inside `rect` (centred, square, as large as fits).
+    Icon {
+        /// Area the icon is fitted into.
+        rect: RectF,
+        /// Which icon.
+        icon: Icon,
+        /// Ink colour.
+        color: Color,
+    },
+}
+
+/// Font sizes are quantised to this many steps per pixel, so measuring and drawing agree and
+/// the glyph cache stays small.
+const SIZE_STEPS: f32 = 4.0;
+/// Largest font size honoured, in px; larger sizes are clamped.
+const MAX_FONT_PX: f32 = 512.0;
+/// The glyph cache is dropped wholesale when it grows past this many entries.
+const GLYPH_CACHE_LIMIT: usize = 8192;
+/// Upper bound on the bytes of line coverage masks a painter keeps (both generations).
+const LINE_CACHE_BYTES: usize = 16 << 20;
+/// The character appended to truncated text.
+const ELLIPSIS: char = '…';
+
+struct Fonts {
+    regular: fontdue::Font,
+    bold: fontdue::Font,
+}
+
+static REGULAR_TTF: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/assets/fonts/DejaVuSans.ttf"
+));
+static BOLD_TTF: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/assets/fonts/DejaVuSans-Bold.ttf"
+));
+
+fn fonts() -> &'static Fonts {
+    static FONTS: OnceLock<Fonts> = OnceLock::new();
+    FONTS.get_or_init(|| {
+        let parse = |bytes: &'static [u8]| {
+            fontdue::Font::from_bytes(bytes, fontdue::FontSettings::default())
+                .expect("the embedded DejaVu fonts are valid TrueType files")
+        };
+        Fonts {
+            regular: parse(REGULAR_TTF),
+            bold: parse(BOLD_TTF),
+        }
+    })
+}
+
+impl Fonts {
+    fn face(&self, bold: bool) -> &fontdue::Font {
+        if bold {
+            &self.bold
+        } else {
+            &self.regular
+        }
+    }
+}
+
+/// A font size snapped to the quantisation grid; `0` means "draw nothing".
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct SizeQ(u16);
+
+impl SizeQ {
+    fn new(size: f32) -> SizeQ {
+        // `as` saturates and maps NaN to 0, so any input gives a valid step count.
+        SizeQ((size.min(MAX_FONT_PX) * SIZE_STEPS).round() as u16)
+    }
+
+    fn px(self) -> f32 {
+        f32::from(self.0) / SIZE_STEPS
+    }
+}
+
+/// Calls `visit(ch, pen_x)` for every drawable character, with the pen offset from the line's
+/// start, and returns the line's total advance. Measuring and drawing both go through here.
+fn lay_out(text: &str, size: SizeQ, bold: bool, mut visit: impl FnMut(char, f32)) -> f32 {
+    if size.0 == 0 {
+        return 0.0;
+    }
+    let font = fonts().face(bold);
+    let px = size.px();
+    let mut pen = 0.0_f32;
+    let mut prev: Option<char> = None;
+    for ch in text.chars().filter(|c| !c.is_control()) {
+        if let Some(p) = prev {
+            // Kerning never pulls a glyph back past its predecessor's origin, which keeps
+            // `measure` monotone under appending.
+            let kern = font.horizontal_kern(p, ch, px).unwrap_or(0.0);
+            pen = (pen + kern).max(0.0);
+        }
+        visit(ch, pen);
+        pen += font.metrics(ch, px).advance_width.max(0.0);
+        prev = Some(ch);
+    }
+    pen
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+struct GlyphKey {
+    ch: char,
+    size: SizeQ,
+    bold: bool,
+}
+
+/// A rasterised glyph: a pixmap whose alpha is the glyph's coverage, plus its offset from the
+/// pen position on the baseline.
+struct Glyph {
+    pixmap: Pixmap,
+    left: i32,
+    top: i32,
+}
+
+fn rasterize_glyph(key: GlyphKey) -> Option<Glyph> {
+    let (metrics, coverage) = fonts().face(key.bold).rasterize(key.ch, key.size.px());
+    let (w, h) = (
+        u32::try_from(metrics.width).ok()?,
+        u32::try_from(metrics.height).ok()?,
+    );
+    let mask = Mask::from_vec(coverage, IntSize::from_wh(w, h)?)?;
+    let mut pixmap = Pixmap::new(w, h)?;
+    // Painting through the coverage mask turns it into a pixmap without a per-pixel loop here.
+    pixmap.fill_rect(
+        Rect::from_xywh(0.0, 0.0, w as f32, h as f32)?,
+        &solid(Color(0, 0, 0)),
+        Transform::identity(),
+        Some(&mask),
+    );
+    Some(Glyph {
+        pixmap,
+        left: metrics.xmin,
+        top: -(metrics.ymin + i32::try_from(h).ok()?),
+    })
+}
+
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+struct LineKey {
+    text: String,
+    size: SizeQ,
+    bold: bool,
+}
+
+/// The coverage of a whole laid-out line, colour-independent: `mask` spans the union of the
+/// glyph bitmaps, offset by (`left`, `top`) from the line's origin pixel on the baseline.
+struct LineInk {
+    mask: Mask,
+    left: i32,
+    top: i32,
+    advance: f32,
+}
+
+impl LineInk {
+    fn bytes(&self) -> usize {
+        self.mask.data().len()
+    }
+}
+
+/// Lays out and composites a line's glyphs into one coverage mask. Runs once per distinct
+/// line; the compositing uses tiny-skia's (slow, high-precision) pattern pipeline, which is
+/// why lines rather than glyphs are what each frame draws.
+fn build_line(glyphs: &mut HashMap<GlyphKey, Option<Glyph>>, key: &LineKey) -> Option<LineInk> {
+    let mut placed = Vec::new();
+    let advance = lay_out(&key.text, key.size, key.bold, |ch, pen| {
+        placed.push((ch, pen.round() as i32));
+    });
+    let mut bounds: Option<(i32, i32, i32, i32)> = None;
+    for &(ch, pen) in &placed {
+        let gk = GlyphKey {
+            ch,
+            size: key.size,
+            bold: key.bold,
+        };
+        let Some(g) = glyphs.entry(gk).or_insert_with(|| rasterize_glyph(gk)) else {
+            continue;
+        };
+        let (l, t) = (pen + g.left, g.top);
+        let (r, b) = (l + g.pixmap.width() as i32, t + g.pixmap.height() as i32);
+        bounds = Some(match bounds {
+            None => (l, t, r, b),
+            Some((l0, t0, r0, b0)) => (l0.min(l), t0.min(t), r0.max(r), b0.max(b)),
+        });
+    }
+    let (left, top, right, bottom) = bounds?;
+    let mut canvas = Pixmap::new(
+        u32::try_from(right - left).ok()?,
+        u32::try_from(bottom - top).ok()?,
+    )?;
+    for (ch, pen) in placed {
+        let gk = GlyphKey {
+            ch,
+            size: key.size,
+            bold: key.bold,
+        };
+        if let Some(Some(g)) = glyphs.get(&gk) {
+            canvas.draw_pixmap(
+                pen + g.left - left,
+                g.top - top,
+                g.pixmap.as_ref(),
+                &PixmapPaint::default(),
+                Transform::identity(),
+                None,
+            );
+        }
+    }
+    Some(LineInk {
+        mask: Mask::from_pixmap(canvas.as_ref(), MaskType::Alpha),
+        left,
+        top,
+        advance,
+    })
+}
+
+/// A two-generation cache: entries not used since the last rollover are dropped at the next
+/// one, so a working set that fits stays cached and memory stays bounded.
+struct LineCache {
+    current: HashMap<LineKey, Option<LineInk>>,
+    previous: HashMap<LineKey, Option<LineInk>>,
+    current_bytes: usize,
+}
+
+impl LineCache {
+    fn new() -> LineCache {
+        LineCache {
+            current: HashMap::new(),
+            previous: HashMap::new(),
+            current_bytes: 0,
+        }
+    }
+
+    fn get_or_build(
+        &mut self,
+        key: LineKey,
+        build: impl FnOnce(&LineKey) -> Option<LineInk>,
+    ) -> Option<&LineInk> {
+        if !self.current.contains_key(&key) {
+            let ink = match self.previous.remove(&key) {
+                Some(ink) => ink,
+                None => build(&key),
+            };
+            let bytes = ink.as_ref().map_or(0, LineInk::bytes);
+            if self.current_bytes + bytes > LINE_CACHE_BYTES / 2 {
+                self.previous = std::mem::take(&mut self.current);
+                self.current_bytes = 0;
+            }
+            self.current_bytes += bytes;
+            self.current.insert(key.clone(), ink);
+        }
+        self.current.get(&key).and_then(Option::as_ref)
+    }
+}
+
+/// Rasterises display lists. Holds the glyph and line caches (colour-independent coverage,
+/// at most a few tens of MiB), so keep one per worker and reuse it; the caches only change
+/// speed, never pixels.
+pub struct Painter {
+    glyphs: HashMap<GlyphKey, Option<Glyph>>,
+    lines: LineCache,
+}
+
+impl Default for Painter {
+    fn default() -> Self {
+        Painter::new()
+    }
+}
+
+impl Painter {
+    /// A painter with empty caches; the fonts are parsed once per process, on the first call.
+    pub fn new() -> Painter {
+        fonts();
+        Painter {
+            glyphs: HashMap::new(),
+            lines: LineCache::new(),
+        }
+    }
+
+    /// Height of a text line box at this font size, in px.
+    pub fn line_height(&self, size: f32) -> f32 {
+        let size = SizeQ::new(size);
+        if size.0 == 0 {
+            return 0.0;
+        }
+        fonts()
+            .regular
+            .horizontal_line_metrics(size.px())
+            .map(|m| m.ascent - m.descent + m.line_gap)
+            .unwrap_or(size.px() * 1.2)
+    }
+
+    fn ascent(size: SizeQ) -> f32 {
+        fonts()
+            .regular
+            .horizontal_line_metrics(size.px())
+            .map(|m| m.ascent)
+            .unwrap_or(size.px())
+    }
+
+    /// Advance width of `text` in px, kerned exactly as it is drawn.
+    pub fn measure(&self, text: &str, size: f32, bold: bool) -> f32 {
+        lay_out(text, SizeQ::new(size), bold, |_, _| {})
+    }
+
+    /// The text as it will actually be drawn given `max_width`: unchanged if it fits, else the
+    /// longest prefix (trailing spaces dropped) followed by "…" that fits, or "" if not even
+    /// "…" fits.
+    pub fn fit(&self, text: &str, size: f32, bold: bool, max_width: Option<f32>) -> String {
+        let Some(max) = max_width else {
+            return text.to_owned();
+        };
+        if self.measure(text, size, bold) <= max {
+            return text.to_owned();
+        }
+        // `ends[n]` is the byte length of the first `n` chars.
+        let ends: Vec<usize> = text
+            .char_indices()
+            .map(|(i, _)| i)
+            .chain([text.len()])
+            .collect();
+        let candidate = |n: usize| {
+            let mut s = text[..ends[n]].trim_end().to_owned();
+            s.push(ELLIPSIS);
+            s
+        };
+        let fits = |n: usize| self.measure(&candidate(n), size, bold) <= max;
+        if !fits(0) {
+            return String::new();
+        }
+        // Binary search for the longest fitting prefix; `lo` always fits, `hi` never is taken
+        // unchecked. The full text is known not to fit, so at most `len - 1` chars are kept.
+        let (mut lo, mut hi) = (0, ends.len().saturating_sub(2));
+        while lo < hi {
+            let mid = (lo + hi).div_ceil(2);
+            if fits(mid) {
+                lo = mid;
+            } else {
+                hi = mid - 1;
+            }
+        }
+        candidate(lo)
+    }
+
+    /// Rasterise: fill the background, draw `cmds` in order (later over earlier), return RGBA8.
+    ///
+    /// A zero-sized (or too large for tiny-skia) canvas yields a plain background image.
+    pub fn render(
+        &mut self,
+        width: u32,
+        height: u32,
+        background: Color,
+        cmds: &[DrawCmd],
+    ) -> image::RgbaImage {
+        let Some(mut pixmap) = Pixmap::new(width, height) else {
+            let Color(r, g, b) = background;
+            return image::RgbaImage::from_pixel(width, height, image::Rgba([r, g, b, 255]));
+        };
+        pixmap.fill(background.to_skia());
+        for cmd in cmds {
+            self.draw(&mut pixmap, cmd);
+        }
+        if self.glyphs.len() > GLYPH_CACHE_LIMIT {
+            self.glyphs.clear();
+        }
+        // Every pixel is opaque (opaque background, opaque colours, source-over), so the
+        // premultiplied buffer already is straight RGBA.
+        image::RgbaImage::from_raw(width, height, pixmap.take())
+            .expect("a tiny-skia pixmap holds exactly width * height * 4 bytes")
+    }
+
+    fn draw(&mut self, pixmap: &mut Pixmap, cmd: &DrawCmd) {
+        match cmd {
+            DrawCmd::Fill {
+                rect,
+                color,
+                radius,
+            } => {
+                let paint = solid(*color);
+                if *radius > 0.0 {
+                    if let Some(path) = rounded_rect(*rect, *radius) {
+                        pixmap.fill_path(
+                            &path,
+                            &paint,
+                            FillRule::Winding,
+                            Transform::identity(),
+                            None,
+                        );
+                    }
+                } else if let Some(r) = rect.to_skia() {
+                    pixmap.fill_rect(r, &paint, Transform::identity(), None);
+                }
+            }
+            DrawCmd::Stroke {
+                rect,
+                color,
+                radius,
+                width,
+            } => draw_outline(pixmap, *rect, *color, *radius, *width),
+            DrawCmd::Circle { cx, cy, r, color } => {
+                if let Some(path) = PathBuilder::from_circle(*cx, *cy, *r) {
+                    pixmap.fill_path(
+                        &path,
+                        &solid(*color),
+                        FillRule::Winding,
+                        Transform::identity(),
+                        None,
+                    );
+                }
+            }
+            DrawCmd::Text {
+                x,
+                y,
+                size,
+                color,
+                bold,
+                text,
+                max_width,
+            } => {
+                let fitted = self.fit(text, *size, *bold, *max_width);
+                self.draw_text(pixmap, *x, *y, *size, *color, *bold, fitted);
+            }
+            DrawCmd::Icon { rect, icon, color } => draw_icon(pixmap, *rect, *icon, *color),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn draw_text(
+        &mut self,
+        pixmap: &mut Pixmap,
+        x: f32,
+        y: f32,
+        size: f32,
+        color: Color,
+        bold: bool,
+        text: String,
+    ) {
+        if !(x.is_finite() && y.is_finite()) {
+            return;
+        }
+        let size = SizeQ::new(size);
+        let line_height = self.line_height(size.px());
+        let key = LineKey { text, size, bold };
+        let glyphs = &mut self.glyphs;
+        let Some(ink) = self.lines.get_or_build(key, |k| build_line(glyphs, k)) else {
+            return;
+        };
+        let (canvas_w, canvas_h) = (pixmap.width() as i32, pixmap.height() as i32);
+        let (origin_x, baseline) = (x.round() as i32, (y + Self::ascent(size)).round() as i32);
+        let (ink_x, ink_y) = (
+            origin_x.saturating_add(ink.left),
+            baseline.saturating_add(ink.top),
+        );
+        // The drawn area: the ink, clipped to the line box (the contract `measure` and
+        // `line_height` promise to layout code) and to the canvas.
+        let x0 = ink_x.max(x.floor() as i32).max(0);
+        let y0 = ink_y.max(y.floor() as i32).max(0);
+        let x1 = ink_x
+            .saturating_add(ink.mask.width() as i32)
+            .min((x + ink.advance).ceil() as i32)
+            .min(canvas_w);
+        let y1 = ink_y
+            .saturating_add(ink.mask.height() as i32)
+            .min((y + line_height).ceil() as i32)
+            .min(canvas_h);
+        if x0 >= x1 || y0 >= y1 {
+            return;
+        }
+        // tiny-skia wants a mask the size of the target, so paint into the band of whole
+        // canvas rows the line covers (contiguous in memory) through a band-sized copy of the
+        // line's coverage: a few row copies here, the per-pixel blend in tiny-skia's fast path.
+        let (w, band_h, ink_w) = (
+            canvas_w as usize,
+            (y1 - y0) as usize,
+            ink.mask.width() as usize,
+        );
+        let span = (x1 - x0) as usize;
+        let mut band = vec![0u8; w * band_h];
+        let src = ink.mask.data();
+        for row in 0..band_h {
+            let s = (row + (y0 - ink_y) as usize) * ink_w + (x0 - ink_x) as usize;
+            let d = row * w + x0 as usize;
+            band[d..d + span].copy_from_slice(&src[s..s + span]);
+        }
+        let Some(band_mask) =
+            IntSize::from_wh(w as u32, band_h as u32).and_then(|size| Mask::from_vec(band, size))
+        else {
+            return;
+        };
+        let rows = y0 as usize * w * 4..y1 as usize * w * 4;
+        let Some(mut target) =
+            PixmapMut::from_bytes(&mut pixmap.data_mut()[rows], w as u32, band_h as u32)
+        else {
+            return;
+        };
+        if let Some(area) = Rect::from_ltrb(x0 as f32, 0.0, x1 as f32, band_h as f32) {
+            let paint = Paint {
+                anti_alias: false,
+                ..solid(color)
+            };
+            target.fill_rect(area, &paint, Transform::identity(), Some(&band_mask));
+        }
+    }
+}
+
+fn solid(color: Color) -> Paint<'static> {
+    Paint {
+        shader: Shader::SolidColor(color.to_skia()),
+        anti_alias: true,
+        ..Paint::default()
+    }
+}
+
+fn draw_outline(pixmap: &mut Pixmap, rect: RectF, color: Color, radius: f32, width: f32) {
+    if width.is_nan() || width <= 0.0 {
+        return;
+    }
+    let half = width / 2.0;
+    let inner = RectF {
+        x: rect.x + half,
+        y: rect.y + half,
+        w: rect.w - width,
+        h: rect.h - width,
+    };
+    let paint = solid(color);
+    if inner.w <= 0.0 || inner.h <= 0.0 {
+        // The outline is wider than the box: it covers all of it.
+        if let Some(r) = rect.to_skia() {
+            pixmap.fill_rect(r, &paint, Transform::identity(), None);
+        }
+        return;
+    }
+    let path = if radius > 0.0 {
+        rounded_rect(inner, (radius - half).max(0.0))
+    } else {
+        inner.to_skia().map(PathBuilder::from_rect)
+    };
+    if let Some(path) = path {
+        let stroke = Stroke {
+            width,
+            ..Stroke::default()
+        };
+        pixmap.stroke_path(&path, &paint, &stroke, Transform::identity(), None);
+    }
+}
+
+/// A rectangle with circular corners of `radius` (clamped to half the shorter side).
+fn rounded_rect(rect: RectF, radius: f32) -> Option<Path> {
+    let r = radius.min(rect.w / 2.0).min(rect.h / 2.0);
+    if r.is_nan() || r <= 0.0 {
+        return rect.to_skia().map(PathBuilder::from_rect);
+    }
+    let (l, t, rt, b) = (rect.x, rect.y, rect.x + rect.w, rect.y + rect.h);
+    let mut pb = PathBuilder::new();
+    pb.move_to(l + r, t);
+    pb.line_to(rt - r, t);
+    arc(&mut pb, rt - r, t + r, r, -FRAC_PI_2, FRAC_PI_2);
+    pb.line_to(rt, b - r);
+    arc(&mut pb, rt - r, b - r, r, 0.0, FRAC_PI_2);
+    pb.line_to(l + r, b);
+    arc(&mut pb, l + r, b - r, r, FRAC_PI_2, FRAC_PI_2);
+    pb.line_to(l, t + r);
+    arc(&mut pb, l + r, t + r, r, PI, FRAC_PI_2);
+    pb.close();
+    pb.finish()
+}
+
+/// Appends a circular arc (centre, radius, start angle, signed sweep; y points down, so positive
+/// sweeps turn clockwise on screen) as cubic segments of at most 90 degrees. The builder's
+/// current point is assumed to be the arc's start, or the arc starts a new contour.
+fn arc(pb: &mut PathBuilder, cx: f32, cy: f32, r: f32, start: f32, sweep: f32) {
+    let at = |a: f32| (cx + r * a.cos(), cy + r * a.sin());
+    if pb.is_empty() || pb.last_point().is_none() {
+        let (x, y) = at(start);
+        pb.move_to(x, y);
+    }
+    let segments = (sweep.abs() / FRAC_PI_2).ceil().max(1.0);
+    let step = sweep / segments;
+    let k = 4.0 / 3.0 * (step / 4.0).tan() * r;
+    let mut a0 = start;
+    for _ in 0..segments as u32 {
+        let a1 = a0 + step;
+        let (x0, y0) = at(a0);
+        let (x3, y3) = at(a1);
+        pb.cubic_to(
+            x0 - k * a0.sin(),
+            y0 + k * a0.cos(),
+            x3 + k * a1.sin(),
+            y3 - k * a1.cos(),
+            x3,
+            y3,
+        );
+        a0 = a1;
+    }
+}
+
+/// How an icon part is painted.
+#[derive(Clone, Copy)]
+enum Ink {
+    Stroke,
+    Fill,
+    FillEvenOdd,
+}
+
+/// An icon under construction on the 24-unit grid: a list of paths and how to paint each.
+#[derive(Default)]
+struct Sketch {
+    parts: Vec<(Path, Ink)>,
+}
+
+type Pt = (f32, f32);
+
+impl Sketch {
+    fn push(&mut self, pb: PathBuilder, ink: Ink) {
+        if let Some(path) = pb.finish() {
+            self.parts.push((path, ink));
+        }
+    }
+
+    fn poly(pts: &[Pt], closed: bool) -> PathBuilder {
+        let mut pb = PathBuilder::new();
+        for (i, &(x, y)) in pts.iter().enumerate() {
+            if i == 0 {
+                pb.move_to(x, y);
+            } else {
+                pb.line_to(x, y);
+            }
+        }
+        if closed {
+            pb.close();
+        }
+        pb
+    }
+
+    /// An open stroked polyline.
+    fn line(&mut self, pts: &[Pt]) -> &mut Self {
+        self.push(Self::poly(pts, false), Ink::Stroke);
+        self
+    }
+
+    /// A closed stroked polygon.
+    fn outline(&mut self, pts: &[Pt]) -> &mut Self {
+        self.push(Self::poly(pts, true), Ink::Stroke);
+        self
+    }
+
+    /// A filled polygon.
+    fn solid(&mut self, pts: &[Pt]) -> &mut Self {
+        self.push(Self::poly(pts, true), Ink::Fill);
+        self
+    }
+
+    fn ring(&mut self, cx: f32, cy: f32, r: f32) -> &mut Self {
+        let mut pb = PathBuilder::new();
+        pb.push_circle(cx, cy, r);
+        self.push(pb, Ink::Stroke);
+        self
+    }
+
+    fn dot(&mut self, cx: f32, cy: f32, r: f32) -> &mut Self {
+        let mut pb = PathBuilder::new();
+        pb.push_circle(cx, cy, r);
+        self.push(pb, Ink::Fill);
+        self
+    }
+
+    fn arc(&mut self, cx: f32, cy: f32, r: f32, start: f32, sweep: f32) -> &mut Self {
+        let mut pb = PathBuilder::new();
+        arc(&mut pb, cx, cy, r, start, sweep);
+        self.push(pb, Ink::Stroke);
+        self
+    }
+
+    fn rounded(&mut self, rect: RectF, r: f32, ink: Ink) -> &mut Self {
+        if let Some(path) = rounded_rect(rect, r) {
+            self.parts.push((path, ink));
+        }
+        self
+    }
+}
+
+fn rf(x: f32, y: f32, w: f32, h: f32) -> RectF {
+    RectF { x, y, w, h }
+}
+
+/// Points alternating between two radii around a centre, starting straight up.
+fn star_points(cx: f32, cy: f32, outer: f32, inner: f32, points: u32) -> Vec<Pt> {
+    (0..points * 2)
+        .map(|i| {
+            let a = -FRAC_PI_2 + i as f32 * PI / points as f32;
+            let r = if i % 2 == 0 { outer } else { inner };
+            (cx + r * a.cos(), cy + r * a.sin())
+        })
+        .collect()
+}
+
+/// The signed sweep from angle `from` to angle `to` that passes through (or avoids) `via`.
+fn sweep_between(from: f32, to: f32, via: f32, through: bool) -> f32 {
+    let ccw = (to - from).rem_euclid(TAU);
+    let contains = (via - from).rem_euclid(TAU) < ccw;
+    if contains == through {
+        ccw
+    } else {
+        ccw - TAU
+    }
+}
+
+/// A crescent: the part of the disc (12, 12.5, r 9) outside the disc (17, 7.5, r 7).
+fn moon(s: &mut Sketch) {
+    let (ax, ay, ra) = (12.0_f32, 12.5_f32, 9.0_f32);
+    let (bx, by, rb) = (17.0_f32, 7.5_f32, 7.0_f32);
+    let (dx, dy) = (bx - ax, by - ay);
+    let d = dx.hypot(dy);
+    let along = (ra * ra - rb * rb + d * d) / (2.0 * d);
+    let half = (ra * ra - along * along).max(0.0).sqrt();
+    let (px, py) = (ax + along * dx / d, ay + along * dy / d);
+    let (i1, i2) = (
+        (px - half * dy / d, py + half * dx / d),
+        (px + half * dy / d, py - half * dx / d),
+    );
+    let toward_b = dy.atan2(dx);
+    let a1 = (i1.1 - ay).atan2(i1.0 - ax);
+    let a2 = (i2.1 - ay).atan2(i2.0 - ax);
+    let b2 = (i2.1 - by).atan2(i2.0 - bx);
+    let b1 = (i1.1 - by).atan2(i1.0 - bx);
+    let mut pb = PathBuilder::new();
+    pb.move_to(i1.0, i1.1);
+    arc(
+        &mut pb,
+        ax,
+        ay,
+        ra,
+        a1,
+        sweep_between(a1, a2, toward_b, false),
+    );
+    arc(
+        &mut pb,
+        bx,
+        by,
+        rb,
+        b2,
+        sweep_between(b2, b1, toward_b + PI, true),
+    );
+    pb.close();
+    s.push(pb, Ink::Fill);
+}
+
+fn sketch(icon: Icon) -> Sketch {
+    let mut s = Sketch::default();
+    match icon {
+        Icon::Back => {
+            s.line(&[(20.0, 12.0), (4.5, 12.0)])
+                .line(&[(11.0, 5.0), (4.0, 12.0), (11.0, 19.0)]);
+        }
+        Icon::Plus => {
+            s.line(&[(12.0, 4.5), (12.0, 19.5)])
+                .line(&[(4.5, 12.0), (19.5, 12.0)]);
+        }
+        Icon::Search => {
+            s.ring(10.0, 10.0, 6.0).line(&[(14.5, 14.5), (20.0, 20.0)]);
+        }
+        Icon::Trash => {
+            s.line(&[(4.0, 6.0), (20.0, 6.0)])
+                .line(&[(9.0, 6.0), (9.0, 3.5), (15.0, 3.5), (15.0, 6.0)])
+                .line(&[(6.0, 6.0), (7.0, 20.5), (17.0, 20.5), (18.0, 6.0)])
+                .line(&[(10.0, 10.0), (10.0, 16.5)])
+                .line(&[(14.0, 10.0), (14.0, 16.5)]);
+        }
+        Icon::Gear => {
+            let teeth = 8;
+            let mut pts = Vec::new();
+            for i in 0..teeth {
+                let c = i as f32 * TAU / teeth as f32;
+                let w = PI / teeth as f32 * 0.5;
+                for (a, r) in [
+                    (c - w * 1.5, 7.5),
+                    (c - w, 10.5),
+                    (c + w, 10.5),
+                    (c + w * 1.5, 7.5),
+                ] {
+                    pts.push((12.0 + r * f32::cos(a), 12.0 + r * f32::sin(a)));
+                }
+            }
+            let mut pb = Sketch::poly(&pts, true);
+            pb.push_circle(12.0, 12.0, 3.5);
+            s.push(pb, Ink::FillEvenOdd);
+        }
+        Icon::Check => {
+            s.line(&[(4.5, 12.5), (9.5, 17.5), (19.5, 7.0)]);
+        }
+        Icon::Close => {
+            s.line(&[(6.0, 6.0), (18.0, 18.0)])
+                .line(&[(18.0, 6.0), (6.0, 18.0)]);
+        }
+        Icon::Menu => {
+            for y in [6.0, 12.0, 18.0] {
+                s.line(&[(4.0, y), (20.0, y)]);
+            }
+        }
+        Icon::More => {
+            for y in [5.0, 12.0, 19.0] {
+                s.dot(12.0, y, 2.0);
+            }
+        }
+        Icon::Send => {
+            s.solid(&[(3.0, 3.5), (21.5, 12.0), (3.0, 20.5), (5.5, 12.0)]);
+        }
+        Icon::Edit => {
+            s.outline(&[
+                (4.0, 20.0),
+                (4.5, 15.5),
+                (15.5, 4.5),
+                (19.5, 8.5),
+                (8.5, 19.5),
+            ])
+            .line(&[(13.0, 7.0), (17.0, 11.0)]);
+        }
+        Icon::Folder => {
+            s.outline(&[
+                (3.0, 5.5),
+                (9.5, 5.5),
+                (11.5, 8.0),
+                (21.0, 8.0),
+                (21.0, 19.0),
+                (3.0, 19.0),
+            ]);
+        }
+        Icon::File => {
+            s.outline(&[
+                (6.0, 3.0),
+                (14.0, 3.0),
+                (19.0, 8.0),
+                (19.0, 21.0),
+                (6.0, 21.0),
+            ])
+            .line(&[(14.0, 3.0), (14.0, 8.0), (19.0, 8.0)]);
+        }
+        Icon::Clock => {
+            s.ring(12.0, 12.0, 9.0)
+                .line(&[(12.0, 7.0), (12.0, 12.0), (15.5, 14.0)]);
+        }
+        Icon::Alarm => {
+            s.ring(12.0, 13.0, 7.5)
+                .line(&[(12.0, 9.5), (12.0, 13.0), (14.5, 14.5)])
+                .line(&[(3.0, 6.0), (6.0, 3.0)])
+                .line(&[(18.0, 3.0), (21.0, 6.0)])
+                .line(&[(7.0, 19.5), (5.0, 21.5)])
+                .line(&[(17.0, 19.5), (19.0, 21.5)]);
+        }
+        Icon::Timer => {
+            s.line(&[(5.5, 3.0), (18.5, 3.0)])
+                .line(&[(5.5, 21.0), (18.5, 21.0)])
+                .outline(&[
+                    (7.5, 3.0),
+                    (16.5, 3.0),
+                    (12.5, 12.0),
+                    (16.5, 21.0),
+                    (7.5, 21.0),
+                    (11.5, 12.0),
+                ])
+                .solid(&[(9.0, 20.0), (15.0, 20.0), (12.0, 16.0)]);
+        }
+        Icon::Stopwatch => {
+            s.ring(12.0, 14.0, 8.0)
+                .line(&[(9.5, 2.5), (14.5, 2.5)])
+                .line(&[(12.0, 2.5), (12.0, 6.0)])
+                .line(&[(12.0, 14.0), (12.0, 9.5)])
+                .line(&[(18.0, 6.5), (19.5, 5.0)]);
+        }
+        Icon::Calendar => {
+            s.rounded(rf(3.5, 5.0, 17.0, 16.0), 2.0, Ink::Stroke)
+                .line(&[(3.5, 10.0), (20.5, 10.0)])
+                .line(&[(8.0, 2.5), (8.0, 7.0)])
+                .line(&[(16.0, 2.5), (16.0, 7.0)])
+                .rounded(rf(13.5, 13.5, 4.0, 4.0), 0.5, Ink::Fill);
+        }
+        Icon::Person => {
+            s.ring(12.0, 7.5, 4.0);
+            let mut pb = PathBuilder::new();
+            pb.move_to(4.0, 21.0);
+            pb.cubic_to(4.0, 14.0, 20.0, 14.0, 20.0, 21.0);
+            s.push(pb, Ink::Stroke);
+        }
+        Icon::Message => {
+            s.outline(&[
+                (3.0, 4.0),
+                (21.0, 4.0),
+                (21.0, 17.0),
+                (10.0, 17.0),
+                (5.5, 21.0),
+                (5.5, 17.0),
+                (3.0, 17.0),
+            ])
+            .line(&[(7.5, 9.0), (16.5, 9.0)])
+            .line(&[(7.5, 12.5), (13.5, 12.5)]);
+        }
+        Icon::Note => {
+            s.rounded(rf(5.0, 3.0, 14.0, 18.0), 1.5, Ink::Stroke)
+                .line(&[(8.5, 8.0), (15.5, 8.0)])
+                .line(&[(8.5, 12.0), (15.5, 12.0)])
+                .line(&[(8.5, 16.0), (12.5, 16.0)]);
+        }
+        Icon::Wallet => {
+            s.rounded(rf(3.0, 6.5, 18.0, 13.5), 2.0, Ink::Stroke)
+                .line(&[(5.0, 6.5), (16.0, 3.0), (17.0, 6.5)])
+                .line(&[(21.0, 10.5), (16.0, 10.5), (16.0, 15.5), (21.0, 15.5)])
+                .dot(18.0, 13.0, 1.0);
+        }
+        Icon::Wifi => {
+            for r in [4.5, 9.0, 13.5] {
+                s.arc(12.0, 20.0, r, -PI * 0.75, PI * 0.5);
+            }
+            s.dot(12.0, 20.0, 1.5);
+        }
+        Icon::Bluetooth => {
+            s.line(&[
+                (6.5, 7.0),
+                (17.0, 16.5),
+                (12.0, 21.5),
+                (12.0, 2.5),
+                (17.0, 7.5),
+                (6.5, 17.0),
+            ]);
+        }
+        Icon::Sun => {
+            s.ring(12.0, 12.0, 4.0);
+            for i in 0..8 {
+                let a = i as f32 * TAU / 8.0;
+                let (c, sn) = (a.cos(), a.sin());
+                s.line(&[
+                    (12.0 + 7.0 * c, 12.0 + 7.0 * sn),
+                    (12.0 + 9.5 * c, 12.0 + 9.5 * sn),
+                ]);
+            }
+        }
+        Icon::Moon => moon(&mut s),
+        Icon::Bell => {
+            let mut pb = PathBuilder::new();
+            pb.move_to(6.0, 17.0);
+            pb.line_to(6.0, 11.0);
+            pb.cubic_to(6.0, 7.0, 8.5, 4.5, 12.0, 4.5);
+            pb.cubic_to(15.5, 4.5, 18.0, 7.0, 18.0, 11.0);
+            pb.line_to(18.0, 17.0);
+            s.push(pb, Ink::Stroke);
+            s.line(&[(4.0, 17.0), (20.0, 17.0)])
+                .line(&[(12.0, 2.5), (12.0, 4.5)])
+                .dot(12.0, 20.5, 2.0);
+        }
+        Icon::Lock => {
+            s.rounded(rf(5.0, 11.0, 14.0, 10.0), 1.5, Ink::Stroke);
+            let mut pb = PathBuilder::new();
+            pb.move_to(8.0, 11.0);
+            pb.line_to(8.0, 8.0);
+            arc(&mut pb, 12.0, 8.0, 4.0, PI, PI);
+            pb.line_to(16.0, 11.0);
+            s.push(pb, Ink::Stroke);
+            s.dot(12.0, 16.0, 1.5);
+        }
+        Icon::Share => {
+            s.line(&[(18.0, 5.0), (6.0, 12.0), (18.0, 19.0)])
+                .dot(18.0, 5.0, 2.8)
+                .dot(6.0, 12.0, 2.8)
+                .dot(18.0, 19.0, 2.8);
+        }
+        Icon::ChevronRight => {
+            s.line(&[(9.0, 5.0), (16.0, 12.0), (9.0, 19.0)]);
+        }
+        Icon::Home => {
+            s.line(&[(3.0, 12.0), (12.0, 4.0), (21.0, 12.0)])
+                .line(&[(6.0, 10.0), (6.0, 20.0), (18.0, 20.0), (18.0, 10.0)])
+                .line(&[(10.0, 20.0), (10.0, 15.0), (14.0, 15.0), (14.0, 20.0)]);
+        }
+        Icon::Grid => {
+            for (x, y) in [(3.5, 3.5), (13.5, 3.5), (3.5, 13.5), (13.5, 13.5)] {
+                s.rounded(rf(x, y, 7.0, 7.0), 1.5, Ink::Fill);
+            }
+        }
+        Icon::Battery => {
+            s.rounded(rf(2.5, 7.0, 17.0, 10.0), 1.5, Ink::Stroke)
+                .rounded(rf(20.0, 10.0, 2.0, 4.0), 0.5, Ink::Fill)
+                .rounded(rf(5.0, 9.5, 9.0, 5.0), 0.5, Ink::Fill);
+        }
+        Icon::Signal => {
+            for (i, h) in [4.0, 8.0, 12.5, 17.0].into_iter().enumerate() {
+                let x = 3.0 + 5.0 * i as f32;
+                s.rounded(rf(x, 21.0 - h, 3.2, h), 0.5, Ink::Fill);
+            }
+        }
+        Icon::Star => {
+            s.solid(&star_points(12.0, 12.5, 10.0, 4.2, 5));
+        }
+    }
+    s
+}
+
+fn draw_icon(pixmap: &mut Pixmap, rect: RectF, icon: Icon, color: Color) {
+    let side = rect.w.min(rect.h);
+    if side.is_nan() || side <= 0.0 {
+        return;
+    }
+    let scale = side / 24.0;
+    let transform = Transform::from_row(
+        scale,
+        0.0,
+        0.0,
+        scale,
+        rect.x + (rect.w - side) / 2.0,
+        rect.y + (rect.h - side) / 2.0,
+    );
+    let paint = solid(color);
+    let stroke = Stroke {
+        width: 2.0,
+        line_cap: LineCap::Round,
+        line_join: LineJoin::Round,
+        ..Stroke::default()
+    };
+    for (path, ink) in &sketch(icon).parts {
+        match ink {
+            Ink::Stroke => pixmap.stroke_path(path, &paint, &stroke, transform, None),
+            Ink::Fill => pixmap.fill_path(path, &paint, FillRule::Winding, transform, None),
+            Ink::FillEvenOdd => pixmap.fill_path(path, &paint, FillRule::EvenOdd, transform, None),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BG: Color = Color(250, 250, 250);
+    const INK: Color = Color(20, 30, 40);
+
+    fn rect(x: f32, y: f32, w: f32, h: f32) -> RectF {
+        RectF { x, y, w, h }
+    }
+
+    fn text(x: f32, y: f32, size: f32, bold: bool, s: &str) -> DrawCmd {
+        DrawCmd::Text {
+            x,
+            y,
+            size,
+            color: INK,
+            bold,
+            text: s.to_owned(),
+            max_width: None,
+        }
+    }
+
+    fn bg_pixel() -> image::Rgba<u8> {
+        image::Rgba([BG.0, BG.1, BG.2, 255])
+    }
+
+    fn screen(p: &Painter) -> Vec<DrawCmd> {
+        let mut cmds = vec![DrawCmd::Fill {
+            rect: rect(0.0, 0.0, 360.0, 40.0),
+            color: Color(230, 224, 236),
+            radius: 0.0,
+        }];
+        for i in 0..6 {
+            let y = 50.0 + i as f32 * 60.0;
+            cmds.push(DrawCmd::Fill {
+                rect: rect(8.0, y, 344.0, 52.0),
+                color: Color(255, 255, 255),
+                radius: 12.0,
+            });
+            cmds.push(DrawCmd::Icon {
+                rect: rect(16.0, y + 12.0, 28.0, 28.0),
+                icon: Icon::ALL[i * 5],
+                color: Color(79, 55, 139),
+            });
+            cmds.push(DrawCmd::Text {
+                x: 56.3,
+                y: y + 4.6,
+                size: 18.0,
+                color: INK,
+                bold: i % 2 == 0,
+                text: format!("Row {i}: a fairly long label that will not fit"),
+                max_width: Some(280.0),
+            });
+            cmds.push(text(
+                56.0,
+                y + 6.0 + p.line_height(18.0),
+                13.0,
+                false,
+                "detail",
+            ));
+        }
+        cmds.push(DrawCmd::Circle {
+            cx: 320.0,
+            cy: 420.0,
+            r: 24.5,
+            color: Color(103, 80, 164),
+        });
+        cmds.push(DrawCmd::Stroke {
+            rect: rect(4.0, 4.0, 100.0, 30.0),
+            color: INK,
+            radius: 8.0,
+            width: 2.0,
+        });
+        cmds
+    }
+
+    #[test]
+    fn painter_is_send() {
+        fn assert_send<T: Send>() {}
+        assert_send::<Painter>();
+    }
+
+    #[test]
+    fn same_display_list_gives_identical_pixels() {
+        let mut warm = Painter::new();
+        let cmds = screen(&warm);
+        let first = warm.render(360, 460, BG, &cmds);
+        let second = warm.render(360, 460, BG, &cmds);
+        let fresh = Painter::new().render(360, 460, BG, &cmds);
+        assert_eq!(first.as_raw(), second.as_raw());
+        assert_eq!(
+            first.as_raw(),
+            fresh.as_raw(),
+            "cache state must not change pixels"
+        );
+        assert!(first.pixels().all(|px| px.0[3] == 255), "output is opaque");
+    }
+
+    #[test]
+    fn text_inks_only_inside_its_line_box() {
+        let mut p = Painter::new();
+        let cases = [
+            (10.0, 12.0, 20.0, false, "Hello, World"),
+            (7.3, 5.6, 17.5, true, "Ågjpq|()[]{}…"),
+            (3.5, 9.5, 31.0, false, "fjord ÿ Ñ ½ WAVE"),
+            (0.0, 0.0, 11.0, true, "j_/\\@%"),
+        ];
+        for (x, y, size, bold, s) in cases {
+            let img = p.render(400, 80, BG, &[text(x, y, size, bold, s)]);
+            let (x1, y1) = (x + p.measure(s, size, bold), y + p.line_height(size));
+            let mut inside = 0;
+            for (px, py, pixel) in img.enumerate_pixels() {
+                if *pixel == bg_pixel() {
+                    continue;
+                }
+                let (fx, fy) = (px as f32, py as f32);
+                assert!(
+                    fx + 1.0 > x && fx < x1 && fy + 1.0 > y && fy < y1,
+                    "{s:?}: pixel ({px}, {py}) outside [{x}, {x1}] x [{y}, {y1}]"
+                );
+                inside += 1;
+            }
+            assert!(
+                inside > 20 * s.chars().count() / 2,
+                "{s:?}: only {inside} pixels"
+            );
+        }
+    }
+
+    #[test]
+    fn text_partly_off_canvas_does_not_panic() {
+        let mut p = Painter::new();
+        let cmds = [
+            text(-30.0, -10.0, 24.0, false, "clipped at the top-left"),
+            text(300.0, 90.0, 24.0, true, "clipped at the bottom-right"),
+            text(f32::NAN, 10.0, 24.0, false, "nan"),
+            text(1e30, -1e30, 1e9, false, "huge"),
+            text(10.0, 10.0, -3.0, false, "negative size"),
+        ];
+        p.render(320, 100, BG, &cmds);
+        assert_eq!(p.render(0, 0, BG, &cmds).dimensions(), (0, 0));
+    }
+
+    #[test]
+    fn fit_truncates_long_text_with_an_ellipsis() {
+        let p = Painter::new();
+        let long = "The quick brown fox jumps over the lazy dog";
+        let fitted = p.fit(long, 20.0, false, Some(150.0));
+        assert!(fitted.ends_with('…'), "{fitted:?}");
+        assert!(p.measure(&fitted, 20.0, false) <= 150.0);
+        let kept = fitted.trim_end_matches('…');
+        assert!(long.starts_with(kept) && !kept.is_empty());
+        // The longest such prefix was kept: one more char would not fit.
+        let next: String = long.chars().take(kept.chars().count() + 1).collect();
+        assert!(p.measure(&format!("{}…", next.trim_end()), 20.0, false) > 150.0);
+
+        assert_eq!(p.fit("short", 20.0, false, Some(150.0)), "short");
+        assert_eq!(p.fit(long, 20.0, false, None), long);
+        assert_eq!(p.fit(long, 20.0, true, Some(1.0)), "");
+        assert_eq!(p.fit("", 20.0, true, Some(f32::NAN)), "");
+    }
+
+    #[test]
+    fn rounded_fill_has_soft_corners_and_a_solid_centre() {
+        let mut p = Painter::new();
+        let fill = Color(200, 40, 40);
+        let img = p.render(
+            100,
+            100,
+            BG,
+            &[DrawCmd::Fill {
+                rect: rect(10.0, 10.0, 80.0, 60.0),
+                color: fill,
+                radius: 16.0,
+            }],
+        );
+        let solid_px = image::Rgba([fill.0, fill.1, fill.2, 255]);
+        assert_eq!(*img.get_pixel(50, 40), solid_px);
+        assert_eq!(*img.get_pixel(50, 10), solid_px, "straight edges are crisp");
+        assert_eq!(*img.get_pixel(10, 10), bg_pixel(), "the corner is cut");
+        let partial = (10..30)
+            .flat_map(|y| (10..30).map(move |x| (x, y)))
+            .filter(|&(x, y)| {
+                let px = *img.get_pixel(x, y);
+                px != solid_px && px != bg_pixel()
+            })
+            .count();
+        assert!(
+            partial >= 10,
+            "antialiased corner, got {partial} partial pixels"
+        );
+    }
+
+    #[test]
+    fn stroke_outlines_without_filling() {
+        let mut p = Painter::new();
+        let img = p.render(
+            60,
+            60,
+            BG,
+            &[DrawCmd::Stroke {
+                rect: rect(10.0, 10.0, 40.0, 40.0),
+                color: INK,
+                radius: 0.0,
+                width: 4.0,
+            }],
+        );
+        assert_eq!(*img.get_pixel(30, 30), bg_pixel());
+        assert_eq!(
+            *img.get_pixel(30, 11),
+            image::Rgba([INK.0, INK.1, INK.2, 255])
+        );
+        assert_eq!(
+            *img.get_pixel(30, 9),
+            bg_pixel(),
+            "the stroke stays inside its rect"
+        );
+    }
+
+    #[test]
+    fn every_icon_is_distinct_and_inked() {
+        let mut p = Painter::new();
+        let images: Vec<(Icon, Vec<u8>)> = Icon::ALL
+            .iter()
+            .map(|&icon| {
+                let img = p.render(
+                    48,
+                    48,
+                    BG,
+                    &[DrawCmd::Icon {
+                        rect: rect(0.0, 0.0, 48.0, 48.0),
+                        icon,
+                        color: INK,
+                    }],
+                );
+                let inked = img.pixels().filter(|px| **px != bg_pixel()).count();
+                assert!(inked > 40, "{icon:?} inks only {inked} pixels");
+                (icon, img.into_raw())
+            })
+            .collect();
+        for (i, (a, pa)) in images.iter().enumerate() {
+            for (b, pb) in &images[i + 1..] {
+                let differing = pa.chunks(4).zip(pb.chunks(4)).filter(|(x, y)| x != y);
+                assert!(differing.count() > 30, "{a:?} and {b:?} look alike");
+            }
+        }
+    }
+
+    #[test]
+    fn measure_is_monotone_under_appending() {
+        let p = Painter::new();
+        for s in ["AVAVA To. Ty, LT\"", "Wi-Fi & Bluetooth · 12:45", "ffi…  x"] {
+            for bold in [false, true] {
+                let mut prev = 0.0;
+                for end in s.char_indices().map(|(i, c)| i + c.len_utf8()) {
+                    let w = p.measure(&s[..end], 19.0, bold);
+                    assert!(w >= prev, "{:?} shrank: {w} < {prev}", &s[..end]);
+                    prev = w;
+                }
+            }
+        }
+        assert_eq!(p.measure("", 20.0, false), 0.0);
+        assert!(p.measure("W", 20.0, true) > p.measure("i", 20.0, true));
+        assert!(p.line_height(24.0) > p.line_height(12.0));
+    }
+}

@@ -1,0 +1,5 @@
+//! Task templates: calendar.
+
+use crate::emulator::sim::tasks::Template;
+
+pub const TEMPLATES: &[Template] = &[];

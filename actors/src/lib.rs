@@ -1,0 +1,26 @@
+//! `sega-actors`: the SE-GA system as a library.
+//!
+//! SE-GA (self-evolving GUI agents) collects trajectories on Android apps, keeps a three-tier
+//! memory at test time (TTME) and improves its policy from what it collected (MASE: SFT, then
+//! GRPO with hindsight goal-shifting). This crate holds the shared vocabulary every part speaks
+//! ([`action`], [`observation`], [`trajectory`], [`task`]), the environments ([`emulator`]:
+//! the `Env` trait and SimWorld, the embedded simulated phone) and, as the project grows, one
+//! room per actor of the supervision tree:
+//!
+//! ```text
+//! RolloutSupervisor ── restarts children with backoff, counts restarts by cause
+//!  ├─ Dispatcher     episode queue: task instances x G replicas; in-flight ledger
+//!  ├─ EnvWorker xN   owns one Env (emulator, device or SimWorld); runs the episode loop
+//!  ├─ Inference      owns the policy; batches requests from all callers
+//!  ├─ Memory         semantic and experiential tiers and their indexes
+//!  ├─ Verifier       success checks, hindsight goal-shifting, reflective summaries
+//!  ├─ Recorder       appends episodes to the run directory, fsyncs, acknowledges
+//!  └─ Learner        SFT and GRPO (groups of 16); checkpoints; publishes new weights
+//! ```
+
+pub mod action;
+pub mod emulator;
+pub mod inference;
+pub mod observation;
+pub mod task;
+pub mod trajectory;

@@ -1,0 +1,3 @@
+//! Integration tests of `sega-actors`.
+
+mod sim;

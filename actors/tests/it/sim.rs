@@ -1,0 +1,206 @@
+//! SimWorld end to end: the oracle solves every template, the random floor does not, checks
+//! and sub-goals are honest, rendering is deterministic and matches the UI tree.
+
+use std::collections::BTreeMap;
+
+use sega_actors::action::Action;
+use sega_actors::emulator::env::{Env, TaskJudge};
+use sega_actors::emulator::episode::{run_episode, StepHook};
+use sega_actors::emulator::sim::apps::Realism;
+use sega_actors::emulator::sim::tasks;
+use sega_actors::emulator::sim::{SimConfig, SimWorld};
+use sega_actors::inference::policy::{OraclePolicy, Policy, RandomPolicy};
+use sega_actors::observation::Observation;
+use sega_actors::task::{StateProbe, TaskInstance};
+use sega_actors::trajectory::{Outcome, Step};
+
+/// Instances per template in the oracle test (>= 400 in all across the suite).
+fn per_template() -> u32 {
+    let n = tasks::all().len() as u32;
+    400_u32.div_ceil(n.max(1)).max(1)
+}
+
+fn filters() -> Vec<String> {
+    std::env::var("SIM_TASKS")
+        .map(|s| s.split(',').map(str::to_string).collect())
+        .unwrap_or_default()
+}
+
+/// Records the first step at which each sub-goal held.
+struct SubgoalHook<'a> {
+    before: Option<StateProbe>,
+    goals: &'a [tasks::SubGoal],
+    reached: BTreeMap<String, u32>,
+}
+
+impl StepHook for SubgoalHook<'_> {
+    fn on_step(&mut self, step: &Step, _obs: &Observation, after: &StateProbe) {
+        let Some(before) = &self.before else { return };
+        for g in self.goals {
+            if !self.reached.contains_key(&g.name) && (g.check)(before, after) {
+                self.reached.insert(g.name.clone(), step.index);
+            }
+        }
+    }
+}
+
+fn oracle_run(
+    world: &mut SimWorld,
+    task: &TaskInstance,
+) -> (
+    sega_actors::trajectory::EpisodeRecord,
+    Vec<String>,
+    Option<String>,
+) {
+    let (_, sim) = SimWorld::build_world(world.config(), task).unwrap();
+    // The initial probe, for sub-goal checks.
+    world.reset(task).unwrap();
+    let before = world.probe().unwrap();
+    for g in &sim.subgoals {
+        assert!(
+            !(g.check)(&before, &before),
+            "{} instance {}: sub-goal {} holds on the initial state",
+            task.template,
+            task.index,
+            g.name
+        );
+    }
+    let mut hook = SubgoalHook {
+        before: Some(before),
+        goals: &sim.subgoals,
+        reached: BTreeMap::new(),
+    };
+    let mut oracle = OraclePolicy::new();
+    let rec = run_episode(world, &mut oracle, task, 0, &mut hook).unwrap();
+    let missing = sim
+        .subgoals
+        .iter()
+        .filter(|g| !hook.reached.contains_key(&g.name))
+        .map(|g| g.name.clone())
+        .collect();
+    (rec, missing, oracle.failure().map(str::to_string))
+}
+
+#[test]
+fn oracle_solves_every_template() {
+    let suite = tasks::suite(2026, per_template(), &filters());
+    assert!(
+        filters().len() > 0 || suite.len() >= 400,
+        "{} instances",
+        suite.len()
+    );
+    let mut world = SimWorld::new(SimConfig::default());
+    let mut failures = Vec::new();
+    for task in &suite {
+        let (rec, missing, why) = oracle_run(&mut world, task);
+        if rec.outcome != Outcome::Success || !missing.is_empty() {
+            failures.push(format!(
+                "{}#{} ({:?}, {} steps of {}, parts {:?}, sub-goals missed {:?}, oracle: {:?}): {}\n   actions: {}",
+                task.template,
+                task.index,
+                rec.outcome,
+                rec.steps.len(),
+                task.step_budget,
+                rec.parts,
+                missing,
+                why,
+                task.instruction,
+                rec.steps.iter().map(|s| s.action.describe()).collect::<Vec<_>>().join(" "),
+            ));
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} of {} failed:\n{}",
+        failures.len(),
+        suite.len(),
+        failures.join("\n")
+    );
+}
+
+#[test]
+fn random_policy_is_the_floor() {
+    let suite = tasks::suite(99, 10, &filters());
+    let mut world = SimWorld::new(SimConfig::default());
+    let mut random = RandomPolicy::new(5);
+    let mut successes = 0;
+    for task in &suite {
+        let rec = run_episode(&mut world, &mut random, task, 0, &mut ()).unwrap();
+        if rec.outcome == Outcome::Success {
+            successes += 1;
+        }
+    }
+    let rate = successes as f64 / suite.len() as f64;
+    assert!(
+        rate < 0.02,
+        "random succeeded on {successes} of {}",
+        suite.len()
+    );
+}
+
+#[test]
+fn no_check_passes_on_the_initial_state() {
+    let suite = tasks::suite(4242, 5, &filters());
+    let mut world = SimWorld::new(SimConfig::default());
+    for task in &suite {
+        world.reset(task).unwrap();
+        let p = world.probe().unwrap();
+        for answer in [None, Some(""), Some("0")] {
+            let v = world.judge(task, &p, &p, answer).unwrap();
+            assert!(
+                !v.passed(),
+                "{}#{} passes on its initial state with answer {answer:?}",
+                task.template,
+                task.index
+            );
+        }
+    }
+}
+
+#[test]
+fn same_seed_same_pixels() {
+    let suite = tasks::suite(11, 1, &filters());
+    for task in suite.iter().step_by(7).take(6) {
+        let mut shots = Vec::new();
+        for _ in 0..2 {
+            let mut world = SimWorld::new(SimConfig::default());
+            let mut oracle = OraclePolicy::new();
+            let mut obs = world.reset(task).unwrap();
+            oracle.begin(task).unwrap();
+            let mut run = vec![obs.screenshot.as_raw().clone()];
+            for _ in 0..6 {
+                let a = oracle.act(&obs).unwrap();
+                if world.step(&a).unwrap().done {
+                    break;
+                }
+                obs = world.observe().unwrap();
+                run.push(obs.screenshot.as_raw().clone());
+            }
+            shots.push(run);
+        }
+        assert_eq!(shots[0], shots[1], "{}", task.template);
+    }
+    // A different seed of the same template looks different (jitter, content).
+    let a = tasks::instance(tasks::all()[0], 1, 0);
+    let b = tasks::instance(tasks::all()[0], 1, 1);
+    let mut w = SimWorld::new(SimConfig::default());
+    let sa = w.reset(&a).unwrap().screenshot;
+    let sb = w.reset(&b).unwrap().screenshot;
+    assert_ne!(sa.as_raw(), sb.as_raw());
+}
+
+#[test]
+fn tame_realism_is_available() {
+    let task = tasks::suite(3, 1, &filters()).remove(0);
+    let mut world = SimWorld::new(SimConfig {
+        realism: Realism::none(),
+        ..SimConfig::default()
+    });
+    let mut oracle = OraclePolicy::new();
+    let rec = run_episode(&mut world, &mut oracle, &task, 0, &mut ()).unwrap();
+    assert_eq!(rec.outcome, Outcome::Success);
+    assert!(
+        rec.steps.iter().all(|s| s.action != Action::Wait),
+        "no waits on a tame phone"
+    );
+}
