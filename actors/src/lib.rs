@@ -19,6 +19,7 @@
 //! ```
 
 pub mod action;
+pub mod baseline;
 pub mod emulator;
 pub mod inference;
 pub mod observation;

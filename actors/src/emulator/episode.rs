@@ -22,14 +22,18 @@ pub enum EpisodeError {
     Policy(#[from] PolicyError),
 }
 
-/// Called after every step with the step, the observation it was chosen on and the probe after
-/// it (for recording screenshots, tracking sub-goals).
+/// Called as an episode runs (for recording screenshots, tracking sub-goals).
 pub trait StepHook {
-    fn on_step(&mut self, step: &Step, obs: &Observation, after: &StateProbe);
+    /// A new episode starts.
+    fn begin(&mut self, _episode_id: &str) {}
+
+    /// After every step, with the step (the hook may fill `screenshot`), the observation it was
+    /// chosen on, and the probe after it.
+    fn on_step(&mut self, step: &mut Step, obs: &Observation, after: &StateProbe);
 }
 
 impl StepHook for () {
-    fn on_step(&mut self, _: &Step, _: &Observation, _: &StateProbe) {}
+    fn on_step(&mut self, _: &mut Step, _: &Observation, _: &StateProbe) {}
 }
 
 /// Plays one episode of `task` with `policy` on `env`.
@@ -41,6 +45,8 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
     hook: &mut dyn StepHook,
 ) -> Result<EpisodeRecord, EpisodeError> {
     let started = Instant::now();
+    let episode_id = format!("{}#{}/{}", task.template, task.index, replica);
+    hook.begin(&episode_id);
     let mut obs = env.reset(task)?;
     let before = env.probe()?;
     policy.begin(task)?;
@@ -50,7 +56,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
     for index in 0..task.step_budget {
         let action = policy.act(&obs)?;
         let outcome = env.step(&action)?;
-        let step = Step {
+        let mut step = Step {
             index,
             action: action.clone(),
             output: None,
@@ -62,7 +68,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
             screenshot: None,
         };
         after = env.probe()?;
-        hook.on_step(&step, &obs, &after);
+        hook.on_step(&mut step, &obs, &after);
         steps.push(step);
         last = Some(action);
         if outcome.done {
@@ -83,7 +89,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
     // Success counts only when the agent itself declared the episode finished.
     let score = if completed { verdict.score } else { 0.0 };
     Ok(EpisodeRecord {
-        episode_id: format!("{}#{}/{}", task.template, task.index, replica),
+        episode_id,
         task: task.clone(),
         replica,
         policy: policy.name().to_string(),

@@ -275,8 +275,9 @@ impl SimWorld {
     }
 }
 
-impl Env for SimWorld {
-    fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
+impl SimWorld {
+    /// Resets to a task without rendering the first screen (for tree-only drivers).
+    pub fn reset_without_render(&mut self, task: &TaskInstance) -> Result<(), EmulatorError> {
         let (world, sim) = SimWorld::build_world(&self.cfg, task)?;
         self.episode = Some(Episode {
             task: task.clone(),
@@ -286,6 +287,13 @@ impl Env for SimWorld {
             done: false,
         });
         self.screen = None;
+        Ok(())
+    }
+}
+
+impl Env for SimWorld {
+    fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
+        self.reset_without_render(task)?;
         self.observe()
     }
 

@@ -34,7 +34,7 @@ struct SubgoalHook<'a> {
 }
 
 impl StepHook for SubgoalHook<'_> {
-    fn on_step(&mut self, step: &Step, _obs: &Observation, after: &StateProbe) {
+    fn on_step(&mut self, step: &mut Step, _obs: &Observation, after: &StateProbe) {
         let Some(before) = &self.before else { return };
         for g in self.goals {
             if !self.reached.contains_key(&g.name) && (g.check)(before, after) {
@@ -203,4 +203,101 @@ fn tame_realism_is_available() {
         rec.steps.iter().all(|s| s.action != Action::Wait),
         "no waits on a tame phone"
     );
+}
+
+/// Every clickable element lies on screen, and its text (or icon) is drawn inside its bounds:
+/// removing that draw command changes pixels there.
+#[test]
+fn ui_tree_matches_what_is_drawn() {
+    use sega_actors::emulator::sim::render::{DrawCmd, Painter};
+    let suite = tasks::suite(77, 1, &filters());
+    let cfg = SimConfig::default();
+    let mut painter = Painter::new();
+    let mut checked = 0;
+    for task in &suite {
+        let mut world = SimWorld::new(cfg.clone());
+        let mut oracle = OraclePolicy::new();
+        let mut obs = world.reset(task).unwrap();
+        oracle.begin(task).unwrap();
+        for step in 0..task.step_budget {
+            if step % 2 == 0 {
+                let screen = world.screen().unwrap();
+                let full = painter.render(cfg.width, cfg.height, screen.background, &screen.cmds);
+                assert_eq!(
+                    full.as_raw(),
+                    obs.screenshot.as_raw(),
+                    "observation is the rendered screen"
+                );
+                for w in screen.widgets.iter().filter(|w| w.element.clickable) {
+                    let e = &w.element;
+                    let b = e.bounds;
+                    assert!(
+                        b.left >= 0
+                            && b.top >= 0
+                            && b.right <= cfg.width as i32
+                            && b.bottom <= cfg.height as i32
+                            && !b.is_empty(),
+                        "{}: {:?} {:?} off screen",
+                        task.template,
+                        e.label(),
+                        b
+                    );
+                    let inside = |x: f32, y: f32| b.contains(x as i32, y as i32);
+                    let label = if e.text.is_empty() {
+                        &e.content_desc
+                    } else {
+                        &e.text
+                    };
+                    let idx = screen.cmds.iter().rposition(|c| match c {
+                        DrawCmd::Text { x, y, text, .. } => text == label && inside(*x, *y),
+                        DrawCmd::Icon { rect, .. } | DrawCmd::Fill { rect, .. } => {
+                            e.text.is_empty() && inside(rect.x, rect.y)
+                        }
+                        DrawCmd::Circle { cx, cy, .. } => e.text.is_empty() && inside(*cx, *cy),
+                        _ => false,
+                    });
+                    let Some(idx) = idx else {
+                        panic!(
+                            "{} step {step}: clickable {:?} ({}) has no text or icon drawn in {:?}",
+                            task.template, label, e.resource_id, b
+                        );
+                    };
+                    let mut without = screen.cmds.clone();
+                    without.remove(idx);
+                    let img = painter.render(cfg.width, cfg.height, screen.background, &without);
+                    // Compare row by row (slice equality is a memcmp, fast in debug builds too).
+                    let mut diff_in = 0;
+                    let stride = cfg.width as usize * 4;
+                    let rows = full
+                        .as_raw()
+                        .chunks(stride)
+                        .zip(img.as_raw().chunks(stride));
+                    for (y, (ra, rb)) in rows.enumerate() {
+                        if ra == rb {
+                            continue;
+                        }
+                        for (x, (pa, pb)) in ra.chunks(4).zip(rb.chunks(4)).enumerate() {
+                            if pa != pb {
+                                assert!(
+                                    b.contains(x as i32, y as i32),
+                                    "{}: {:?} draws outside its bounds",
+                                    task.template,
+                                    label
+                                );
+                                diff_in += 1;
+                            }
+                        }
+                    }
+                    assert!(diff_in > 0, "{}: {:?} is not visible", task.template, label);
+                    checked += 1;
+                }
+            }
+            let a = oracle.act(&obs).unwrap();
+            if world.step(&a).unwrap().done {
+                break;
+            }
+            obs = world.observe().unwrap();
+        }
+    }
+    assert!(checked > 50, "checked {checked} elements");
 }

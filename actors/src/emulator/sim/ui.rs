@@ -910,21 +910,20 @@ impl<'a> ScreenBuilder<'a> {
             self.m.px(32.0) + lh + track_h,
         );
         let mid = tb.top + track_h / 2;
-        let filled = tb.left + (tb.width() as f32 * f32::from(value) / 100.0).round() as i32;
+        // The track is inset by the thumb's radius so the thumb stays inside the bounds.
+        let r = self.m.px(30.0);
+        let (left, right) = (tb.left + r, tb.right - r);
+        let filled =
+            left + ((right - left) as f32 * f32::from(value.min(100)) / 100.0).round() as i32;
         let mut cmds = vec![
             cmd,
             DrawCmd::Fill {
-                rect: rectf(Bounds::new(tb.left, mid - 6, tb.right, mid + 6)),
+                rect: rectf(Bounds::new(left, mid - 6, right, mid + 6)),
                 color: t.divider,
                 radius: 6.0,
             },
             DrawCmd::Fill {
-                rect: rectf(Bounds::new(
-                    tb.left,
-                    mid - 6,
-                    filled.max(tb.left + 1),
-                    mid + 6,
-                )),
+                rect: rectf(Bounds::new(left, mid - 6, filled.max(left + 1), mid + 6)),
                 color: t.primary,
                 radius: 6.0,
             },
@@ -932,12 +931,12 @@ impl<'a> ScreenBuilder<'a> {
         cmds.push(DrawCmd::Circle {
             cx: filled as f32,
             cy: mid as f32,
-            r: self.m.px(30.0) as f32,
+            r: r as f32,
             color: t.primary,
         });
         let mut e = element("android.widget.SeekBar", &self.package, id, tb);
-        e.content_desc = label.to_string();
-        e.text = format!("{value}");
+        // Android's SeekBar has no text; its value is in the accessibility label.
+        e.content_desc = format!("{label} {value}%");
         e.clickable = true;
         self.rows.push(Row {
             height: h,

@@ -1,0 +1,34 @@
+//! One module per subcommand; `dispatch` routes the parsed command line.
+
+mod rollout;
+mod sim;
+
+use sega_actors::emulator::sim::apps::Realism;
+use sega_actors::emulator::sim::SimConfig;
+
+use crate::cli::{Cli, Command, RealismKind, SimArgs};
+
+pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Rollout(args) => rollout::run(args),
+        Command::Sim { command } => sim::run(command),
+    }
+}
+
+/// The SimWorld configuration the flags describe.
+pub fn sim_config(args: &SimArgs) -> anyhow::Result<SimConfig> {
+    anyhow::ensure!(
+        (240..=4096).contains(&args.width) && (320..=8192).contains(&args.height),
+        "screen size {}x{} is out of range (width 240-4096, height 320-8192)",
+        args.width,
+        args.height
+    );
+    Ok(SimConfig {
+        width: args.width,
+        height: args.height,
+        realism: match args.realism {
+            RealismKind::Default => Realism::default(),
+            RealismKind::None => Realism::none(),
+        },
+    })
+}

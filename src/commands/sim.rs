@@ -1,0 +1,89 @@
+//! `segactl sim tasks|show`.
+
+use anyhow::Context;
+use sega_actors::emulator::env::Env;
+use sega_actors::emulator::sim::{tasks, SimWorld};
+use sega_actors::inference::policy::{OraclePolicy, Policy};
+
+use crate::cli::SimCommand;
+
+pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
+    match cmd {
+        SimCommand::Tasks { json } => list(json),
+        SimCommand::Show {
+            task,
+            seed,
+            index,
+            steps,
+            out,
+            tree,
+            sim,
+        } => {
+            let template = tasks::find(&task).with_context(|| {
+                format!("unknown task template {task:?}; `segactl sim tasks` lists them")
+            })?;
+            let instance = tasks::instance(template, seed, index);
+            let mut world = SimWorld::new(super::sim_config(&sim)?);
+            let mut obs = world.reset(&instance)?;
+            let mut oracle = OraclePolicy::new();
+            oracle.begin(&instance)?;
+            for _ in 0..steps {
+                let action = oracle.act(&obs)?;
+                println!("oracle: {}", action.describe());
+                if world.step(&action)?.done {
+                    break;
+                }
+                obs = world.observe()?;
+            }
+            obs.screenshot
+                .save(&out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "task: {} (seed {}, budget {} steps)",
+                instance.template, instance.seed, instance.step_budget
+            );
+            println!("instruction: {}", instance.instruction);
+            println!("wrote {} ({}x{})", out.display(), obs.width(), obs.height());
+            if tree {
+                print!("{}", obs.describe_ui());
+            }
+            Ok(())
+        }
+    }
+}
+
+fn list(json: bool) -> anyhow::Result<()> {
+    let all = tasks::all();
+    if json {
+        for t in &all {
+            let inst = tasks::instance(t, 0, 0);
+            println!(
+                "{}",
+                serde_json::json!({
+                    "template": t.name,
+                    "family": t.family,
+                    "kinds": t.kinds,
+                    "complexity": inst.complexity,
+                    "step_budget": inst.step_budget,
+                    "apps": inst.apps,
+                    "example": inst.instruction,
+                })
+            );
+        }
+        return Ok(());
+    }
+    println!(
+        "{:<32} {:<10} {:>4}  example instruction",
+        "template", "family", "cx"
+    );
+    for t in &all {
+        let inst = tasks::instance(t, 0, 0);
+        println!(
+            "{:<32} {:<10} {:>4}  {}",
+            t.name, t.family, inst.complexity, inst.instruction
+        );
+    }
+    let cross = all.iter().filter(|t| t.family == "cross_app").count();
+    println!("\n{} templates ({} cross-app)", all.len(), cross);
+    Ok(())
+}

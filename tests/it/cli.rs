@@ -1,0 +1,168 @@
+//! `segactl sim` and `segactl rollout` as a user runs them.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn segactl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args(args)
+        .output()
+        .expect("running segactl")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("segactl-it-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+#[test]
+fn sim_tasks_lists_the_suite() {
+    let o = segactl(&["sim", "tasks", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(lines.len() >= 40, "{} templates", lines.len());
+    assert!(lines
+        .iter()
+        .all(|t| t["example"].as_str().is_some_and(|s| !s.is_empty())));
+}
+
+#[test]
+fn sim_show_writes_a_screenshot() {
+    let dir = scratch("show");
+    let out = dir.join("shot.png");
+    let o = segactl(&[
+        "sim",
+        "show",
+        "--task",
+        "settings.wifi",
+        "--seed",
+        "3",
+        "--steps",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--tree",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let img = image::open(&out).unwrap();
+    assert_eq!((img.width(), img.height()), (1080, 2400));
+    assert!(stdout(&o).contains("instruction:"));
+    let o = segactl(&["sim", "show", "--task", "nope.nothing"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("unknown task template"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn rollout_records_every_episode() {
+    let dir = scratch("rollout");
+    let o = segactl(&[
+        "rollout",
+        "--workers",
+        "3",
+        "--per-template",
+        "2",
+        "--tasks",
+        "settings.wifi,settings.dnd",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        "t1",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let run = dir.join("t1");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["episodes_planned"], 4);
+    let text = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let recs: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(recs.len(), 4);
+    let mut ids: Vec<&str> = recs
+        .iter()
+        .map(|r| r["episode_id"].as_str().unwrap())
+        .collect();
+    ids.sort();
+    ids.dedup();
+    assert_eq!(ids.len(), 4, "no duplicates");
+    for r in &recs {
+        assert_eq!(r["outcome"], "success", "{r}");
+        for s in r["steps"].as_array().unwrap() {
+            let shot = run.join(s["screenshot"].as_str().unwrap());
+            assert!(shot.exists(), "{}", shot.display());
+        }
+    }
+    assert!(stdout(&o).contains("100.0%"), "{}", stdout(&o));
+    // The same run id again refuses to overwrite.
+    let o = segactl(&[
+        "rollout",
+        "--per-template",
+        "1",
+        "--tasks",
+        "settings.wifi",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        "t1",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("already holds episodes"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn rollout_bad_input_is_a_clear_error() {
+    let o = segactl(&["rollout", "--workers", "zero"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("invalid value"), "{}", stderr(&o));
+    let o = segactl(&["rollout", "--tasks", "nope.", "--quiet"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("no task template matches"),
+        "{}",
+        stderr(&o)
+    );
+    // An output directory that cannot be created (a file is in the way).
+    let dir = scratch("unwritable");
+    let file = dir.join("plain-file");
+    std::fs::write(&file, b"x").unwrap();
+    let o = segactl(&[
+        "rollout",
+        "--tasks",
+        "settings.wifi",
+        "--per-template",
+        "1",
+        "--out",
+        file.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("cannot use output directory"),
+        "{}",
+        stderr(&o)
+    );
+}
