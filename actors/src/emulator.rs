@@ -2,6 +2,8 @@
 //! loop ([`episode`]), and the backends themselves (SimWorld, the embedded simulated phone,
 //! in [`sim`]).
 
+pub mod chaos;
 pub mod env;
 pub mod episode;
 pub mod sim;
+pub mod worker;

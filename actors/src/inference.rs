@@ -1,5 +1,7 @@
-//! Inference: the policies that choose actions. For now the named scripted policies (the
-//! oracle and the uniform random floor); the batching Inference actor and the candle model
-//! arrive with their own issue.
+//! Inference: the policies that choose actions ([`policy`]: the named scripted policies, the
+//! oracle and the uniform random floor) and the batching Inference actor that hosts them
+//! ([`actor`], [`batcher`]). The candle model arrives with its own issue.
 
+pub mod actor;
+pub mod batcher;
 pub mod policy;

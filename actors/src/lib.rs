@@ -20,8 +20,14 @@
 
 pub mod action;
 pub mod baseline;
+pub mod dispatcher;
 pub mod emulator;
 pub mod inference;
 pub mod observation;
+pub mod recorder;
+pub mod rollout;
+pub mod supervisor;
 pub mod task;
+pub mod telemetry;
 pub mod trajectory;
+pub mod verifier;

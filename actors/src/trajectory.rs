@@ -73,6 +73,24 @@ impl Outcome {
     }
 }
 
+/// An instruction and the steps taken towards it: an episode's trajectory, or a prefix of it
+/// relabelled with the sub-goal it reached (hindsight goal-shifting).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    pub instruction: String,
+    pub steps: Vec<Step>,
+}
+
+impl Trajectory {
+    /// The first `n` steps under another instruction.
+    pub fn relabelled_prefix(&self, n: usize, instruction: &str) -> Trajectory {
+        Trajectory {
+            instruction: instruction.to_string(),
+            steps: self.steps.iter().take(n).cloned().collect(),
+        }
+    }
+}
+
 /// A finished episode, as recorded.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
@@ -104,6 +122,16 @@ pub struct EpisodeRecord {
     /// Wall-clock duration of the episode.
     #[serde(default)]
     pub wall_ms: u64,
+}
+
+impl EpisodeRecord {
+    /// The episode's trajectory under its own instruction.
+    pub fn trajectory(&self) -> Trajectory {
+        Trajectory {
+            instruction: self.task.instruction.clone(),
+            steps: self.steps.clone(),
+        }
+    }
 }
 
 /// Errors reading or writing a run directory.
@@ -318,6 +346,15 @@ mod tests {
         let err = read_episodes(&path).unwrap_err().to_string();
         assert!(err.contains("line 1"), "{err}");
         fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn relabelled_prefix() {
+        let t = record("a#0/0").trajectory();
+        let p = t.relabelled_prefix(0, "Open Settings.");
+        assert_eq!(p.instruction, "Open Settings.");
+        assert!(p.steps.is_empty());
+        assert_eq!(t.relabelled_prefix(5, "x").steps.len(), 1);
     }
 
     #[test]

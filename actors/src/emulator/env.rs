@@ -84,3 +84,25 @@ pub trait TaskJudge {
         answer: Option<&str>,
     ) -> Result<Verdict, EmulatorError>;
 }
+
+impl<E: Env + ?Sized> Env for Box<E> {
+    fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
+        (**self).reset(task)
+    }
+
+    fn observe(&mut self) -> Result<Observation, EmulatorError> {
+        (**self).observe()
+    }
+
+    fn step(&mut self, action: &Action) -> Result<StepOutcome, EmulatorError> {
+        (**self).step(action)
+    }
+
+    fn probe(&mut self) -> Result<StateProbe, EmulatorError> {
+        (**self).probe()
+    }
+
+    fn close(&mut self) -> Result<(), EmulatorError> {
+        (**self).close()
+    }
+}

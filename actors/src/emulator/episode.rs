@@ -11,7 +11,7 @@ use crate::action::Action;
 use crate::emulator::env::{EmulatorError, Env, TaskJudge};
 use crate::inference::policy::{Policy, PolicyError};
 use crate::observation::Observation;
-use crate::task::{StateProbe, TaskInstance};
+use crate::task::{StateProbe, TaskInstance, Verdict};
 use crate::trajectory::{EpisodeRecord, Outcome, Step};
 
 #[derive(Debug, Error)]
@@ -76,36 +76,64 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
         }
         obs = env.observe()?;
     }
-    let (completed, answer) = match &last {
-        Some(Action::Complete { answer }) => (true, answer.clone()),
-        _ => (false, None),
+    let answer = match &last {
+        Some(Action::Complete { answer }) => answer.clone(),
+        _ => None,
     };
     let verdict = env.judge(task, &before, &after, answer.as_deref())?;
-    let outcome = match &last {
-        Some(Action::Complete { .. }) if verdict.passed() => Outcome::Success,
-        Some(a) if a.is_terminal() => Outcome::Failure,
-        _ => Outcome::BudgetExhausted,
-    };
-    // Success counts only when the agent itself declared the episode finished.
-    let score = if completed { verdict.score } else { 0.0 };
+    let c = conclude(last.as_ref(), verdict);
     Ok(EpisodeRecord {
         episode_id,
         task: task.clone(),
         replica,
         policy: policy.name().to_string(),
         steps,
+        outcome: c.outcome,
+        score: c.score,
+        reward: c.reward,
+        answer: c.answer,
+        completed: c.completed,
+        parts: c.parts,
+        subgoals: Vec::new(),
+        error: None,
+        wall_ms: started.elapsed().as_millis() as u64,
+    })
+}
+
+/// How an episode ends, from its last action and the check's verdict.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Conclusion {
+    pub outcome: Outcome,
+    pub score: f32,
+    pub reward: f32,
+    pub completed: bool,
+    pub answer: Option<String>,
+    pub parts: Vec<(String, bool)>,
+}
+
+/// Success counts only when the agent itself declared the episode finished (`complete`) and
+/// the check passed; `impossible` or a wrong `complete` is a failure; no declaration before
+/// the budget ran out is `budget_exhausted`.
+pub fn conclude(last: Option<&Action>, verdict: Verdict) -> Conclusion {
+    let (completed, answer) = match last {
+        Some(Action::Complete { answer }) => (true, answer.clone()),
+        _ => (false, None),
+    };
+    let outcome = match last {
+        Some(Action::Complete { .. }) if verdict.passed() => Outcome::Success,
+        Some(a) if a.is_terminal() => Outcome::Failure,
+        _ => Outcome::BudgetExhausted,
+    };
+    Conclusion {
         outcome,
-        score,
+        score: if completed { verdict.score } else { 0.0 },
         reward: if outcome == Outcome::Success {
             1.0
         } else {
             0.0
         },
-        answer,
         completed,
+        answer,
         parts: verdict.parts,
-        subgoals: Vec::new(),
-        error: None,
-        wall_ms: started.elapsed().as_millis() as u64,
-    })
+    }
 }

@@ -1,0 +1,192 @@
+//! The Dispatcher actor: a thin shell over the [`Ledger`]. The ledger lives behind a mutex the
+//! supervisor owns, so a restarted dispatcher continues with the same queue and ledger.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+
+use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
+
+use crate::dispatcher::ledger::{Assignment, FailAction, Ledger, LedgerStats};
+use crate::recorder::RecorderMessage;
+use crate::rollout::Peers;
+use crate::supervisor::SupervisorMessage;
+use crate::telemetry;
+use crate::trajectory::{EpisodeRecord, Outcome};
+
+/// What an idle worker gets.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Work {
+    Episode(Box<Assignment>),
+    /// Nothing queued now, but episodes are in flight and may come back: ask again soon.
+    Wait,
+    /// Everything is recorded.
+    Finished,
+}
+
+pub enum DispatcherMessage {
+    /// An idle worker asks for work.
+    Next {
+        worker: usize,
+        reply: RpcReplyPort<Work>,
+    },
+    /// An episode is recorded.
+    Completed {
+        episode_id: String,
+    },
+    /// A worker died; what it held is retried on a fresh env.
+    WorkerLost {
+        worker: usize,
+        cause: &'static str,
+    },
+    Stats {
+        reply: RpcReplyPort<LedgerStats>,
+    },
+}
+
+pub struct DispatcherArgs {
+    pub ledger: Arc<Mutex<Ledger>>,
+    pub peers: Peers,
+    pub policy: &'static str,
+}
+
+pub struct DispatcherActor;
+
+pub struct DispatcherState {
+    ledger: Arc<Mutex<Ledger>>,
+    peers: Peers,
+    policy: &'static str,
+    finished_sent: bool,
+}
+
+impl DispatcherState {
+    fn ledger(&self) -> MutexGuard<'_, Ledger> {
+        self.ledger
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    fn publish(&self, stats: LedgerStats) {
+        metrics::gauge!(telemetry::QUEUE_DEPTH).set(stats.queued as f64);
+        metrics::gauge!(telemetry::IN_FLIGHT).set(stats.in_flight as f64);
+    }
+
+    fn check_finished(&mut self) {
+        if !self.finished_sent && self.ledger().finished() {
+            self.finished_sent = true;
+            if let Some(s) = self.peers.get().supervisor {
+                let _ = s.cast(SupervisorMessage::Finished);
+            }
+        }
+    }
+}
+
+/// The record of an episode given up after too many failed attempts.
+fn error_record(a: &Assignment, policy: &str, cause: &str) -> EpisodeRecord {
+    EpisodeRecord {
+        episode_id: a.episode_id.clone(),
+        task: (*a.task).clone(),
+        replica: a.replica,
+        policy: policy.to_string(),
+        steps: Vec::new(),
+        outcome: Outcome::Error,
+        score: 0.0,
+        reward: 0.0,
+        answer: None,
+        completed: false,
+        parts: Vec::new(),
+        subgoals: Vec::new(),
+        error: Some(format!(
+            "given up after {} failed attempts (last cause: {cause})",
+            a.attempt.max(1)
+        )),
+        wall_ms: 0,
+    }
+}
+
+impl Actor for DispatcherActor {
+    type Msg = DispatcherMessage;
+    type State = DispatcherState;
+    type Arguments = DispatcherArgs;
+
+    async fn pre_start(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        args: DispatcherArgs,
+    ) -> Result<DispatcherState, ActorProcessingErr> {
+        Ok(DispatcherState {
+            ledger: args.ledger,
+            peers: args.peers,
+            policy: args.policy,
+            finished_sent: false,
+        })
+    }
+
+    async fn handle(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        message: DispatcherMessage,
+        state: &mut DispatcherState,
+    ) -> Result<(), ActorProcessingErr> {
+        match message {
+            DispatcherMessage::Next { worker, reply } => {
+                let (work, stats) = {
+                    let mut l = state.ledger();
+                    let work = match l.next(worker) {
+                        Some(a) => Work::Episode(Box::new(a)),
+                        None if l.finished() => Work::Finished,
+                        None => Work::Wait,
+                    };
+                    (work, l.stats())
+                };
+                if let (Err(_), Work::Episode(a)) = (reply.send(work.clone()), &work) {
+                    // The worker gave up waiting: the assignment goes back to the queue.
+                    let _ = state.ledger().fail(&a.episode_id);
+                }
+                state.publish(stats);
+            }
+            DispatcherMessage::Completed { episode_id } => {
+                let stats = {
+                    let mut l = state.ledger();
+                    l.complete(&episode_id);
+                    l.stats()
+                };
+                state.publish(stats);
+                state.check_finished();
+            }
+            DispatcherMessage::WorkerLost { worker, cause } => {
+                let held = state.ledger().held_by(worker);
+                for id in held {
+                    let action = state.ledger().fail(&id);
+                    match action {
+                        FailAction::Retry { .. } => {
+                            metrics::counter!(telemetry::RETRIES, "cause" => cause).increment(1);
+                        }
+                        FailAction::GroupRequeued { generation } => {
+                            tracing::warn!("{id}: group requeued whole as generation {generation}");
+                            metrics::counter!(telemetry::GROUP_REQUEUES).increment(1);
+                        }
+                        FailAction::GiveUp { episodes } => {
+                            let recorder = state.peers.get().recorder;
+                            for a in episodes {
+                                tracing::error!("{}: given up ({cause})", a.episode_id);
+                                let record = error_record(&a, state.policy, cause);
+                                if let Some(r) = &recorder {
+                                    let _ = r.cast(RecorderMessage::AppendUnacked {
+                                        record: Box::new(record),
+                                    });
+                                }
+                            }
+                        }
+                        FailAction::Unknown => {}
+                    }
+                }
+                let stats = state.ledger().stats();
+                state.publish(stats);
+                state.check_finished();
+            }
+            DispatcherMessage::Stats { reply } => {
+                let _ = reply.send(state.ledger().stats());
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,211 @@
+//! The Recorder: persists episodes. Screenshots arrive step by step and are encoded as PNG on
+//! the blocking pool while the episode runs; the episode's line is appended to
+//! `episodes.jsonl` and fsynced only after its screenshots are on disk, then acknowledged. The
+//! recorder keeps the set of recorded episode ids (read back from the log on start), so a
+//! second report of the same episode — a retry after a worker died past its recording — is
+//! refused: each episode is recorded exactly once.
+
+use std::collections::{BTreeSet, HashMap};
+use std::io::BufWriter;
+use std::path::PathBuf;
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::ImageEncoder;
+use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
+use thiserror::Error;
+use tokio::task::JoinHandle;
+
+use crate::observation::Screenshot;
+use crate::telemetry;
+use crate::trajectory::{
+    append_episode, read_episodes, EpisodeRecord, Outcome, RunDir, RunDirError,
+};
+
+#[derive(Debug, Error)]
+pub enum RecorderError {
+    #[error("recording {episode}: {source}")]
+    Write {
+        episode: String,
+        source: RunDirError,
+    },
+    #[error("recording {episode}: the writer task failed: {detail}")]
+    Task { episode: String, detail: String },
+}
+
+/// How an append ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Appended {
+    Recorded,
+    /// Already in the log: refused.
+    Duplicate,
+}
+
+pub enum RecorderMessage {
+    /// One step's screenshot (written to `shots/<episode>/<step>.png`).
+    Shot {
+        episode_id: String,
+        step: u32,
+        image: Screenshot,
+    },
+    /// Persist an episode (after its screenshots), then acknowledge.
+    Append {
+        record: Box<EpisodeRecord>,
+        reply: RpcReplyPort<Result<Appended, RecorderError>>,
+    },
+    /// Persist without an acknowledgement (the dispatcher's given-up episodes).
+    AppendUnacked { record: Box<EpisodeRecord> },
+    /// Answered once everything sent before it is persisted.
+    Flush { reply: RpcReplyPort<()> },
+}
+
+pub struct RecorderArgs {
+    pub run: RunDir,
+    pub screenshots: bool,
+}
+
+pub struct RecorderActor;
+
+pub struct RecorderState {
+    run: RunDir,
+    screenshots: bool,
+    recorded: BTreeSet<String>,
+    pending: HashMap<String, Vec<JoinHandle<()>>>,
+    /// Episodes recorded by this incarnation, and how many succeeded (the success ratio).
+    finished: u64,
+    successes: u64,
+}
+
+/// Writes a screenshot as PNG with fast compression (recording must keep up with the envs).
+pub fn write_png(path: &std::path::Path, image: &image::RgbaImage) -> std::io::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let file = std::fs::File::create(path)?;
+    let enc =
+        PngEncoder::new_with_quality(BufWriter::new(file), CompressionType::Fast, FilterType::Sub);
+    enc.write_image(
+        image.as_raw(),
+        image.width(),
+        image.height(),
+        image::ExtendedColorType::Rgba8,
+    )
+    .map_err(std::io::Error::other)
+}
+
+impl RecorderActor {
+    async fn append(
+        &self,
+        state: &mut RecorderState,
+        record: Box<EpisodeRecord>,
+    ) -> Result<Appended, RecorderError> {
+        let episode = record.episode_id.clone();
+        for h in state.pending.remove(&episode).unwrap_or_default() {
+            let _ = h.await;
+        }
+        if state.recorded.contains(&episode) {
+            metrics::counter!(telemetry::DUPLICATES).increment(1);
+            tracing::warn!("{episode}: already recorded, duplicate refused");
+            return Ok(Appended::Duplicate);
+        }
+        let path = state.run.episodes();
+        let outcome = record.outcome;
+        let rec = record;
+        let id = episode.clone();
+        let result = tokio::task::spawn_blocking(move || append_episode(&path, &rec))
+            .await
+            .map_err(|e| RecorderError::Task {
+                episode: id,
+                detail: e.to_string(),
+            })?;
+        result.map_err(|source| RecorderError::Write {
+            episode: episode.clone(),
+            source,
+        })?;
+        state.recorded.insert(episode);
+        state.finished += 1;
+        if outcome == Outcome::Success {
+            state.successes += 1;
+        }
+        metrics::counter!(telemetry::RECORDED).increment(1);
+        metrics::counter!(telemetry::EPISODES, "outcome" => outcome.as_str()).increment(1);
+        metrics::gauge!(telemetry::SUCCESS_RATE)
+            .set(state.successes as f64 / state.finished.max(1) as f64);
+        Ok(Appended::Recorded)
+    }
+}
+
+impl Actor for RecorderActor {
+    type Msg = RecorderMessage;
+    type State = RecorderState;
+    type Arguments = RecorderArgs;
+
+    async fn pre_start(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        args: RecorderArgs,
+    ) -> Result<RecorderState, ActorProcessingErr> {
+        args.run.create()?;
+        // Torn tails were truncated before the tree started; a restarted recorder re-reads.
+        let log = read_episodes(&args.run.episodes())?;
+        Ok(RecorderState {
+            recorded: log.records.into_iter().map(|r| r.episode_id).collect(),
+            run: args.run,
+            screenshots: args.screenshots,
+            pending: HashMap::new(),
+            finished: 0,
+            successes: 0,
+        })
+    }
+
+    async fn handle(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        message: RecorderMessage,
+        state: &mut RecorderState,
+    ) -> Result<(), ActorProcessingErr> {
+        match message {
+            RecorderMessage::Shot {
+                episode_id,
+                step,
+                image,
+            } => {
+                if !state.screenshots || state.recorded.contains(&episode_id) {
+                    return Ok(());
+                }
+                let path: PathBuf = state
+                    .run
+                    .root
+                    .join(RunDir::shot_relative(&episode_id, step));
+                let h = tokio::task::spawn_blocking(move || {
+                    if let Err(e) = write_png(&path, &image) {
+                        tracing::warn!("cannot write {}: {e}", path.display());
+                    }
+                });
+                state.pending.entry(episode_id).or_default().push(h);
+            }
+            RecorderMessage::Append { record, reply } => {
+                let r = self.append(state, record).await;
+                let failed = r.is_err();
+                if let Err(e) = &r {
+                    tracing::error!("{e}");
+                }
+                let _ = reply.send(r);
+                if failed {
+                    // A recorder that cannot write is broken: let the supervisor restart it.
+                    return Err("the recorder cannot write the episode log".into());
+                }
+            }
+            RecorderMessage::AppendUnacked { record } => {
+                self.append(state, record).await?;
+            }
+            RecorderMessage::Flush { reply } => {
+                let pending: Vec<_> = state.pending.drain().flat_map(|(_, v)| v).collect();
+                for h in pending {
+                    let _ = h.await;
+                }
+                let _ = reply.send(());
+            }
+        }
+        Ok(())
+    }
+}

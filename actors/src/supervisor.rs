@@ -1,0 +1,427 @@
+//! The RolloutSupervisor: the root of the actor tree. It spawns the Recorder, Verifier,
+//! Inference, Dispatcher and N EnvWorkers linked to itself, and restarts whichever fails —
+//! with exponential backoff, counting restarts by actor and cause. A worker that keeps failing
+//! (no episode recorded between failures) is retired with a clear log line and the run goes on
+//! with the rest. ractor ships no restart policy: this is ours, in one place.
+
+use std::collections::{BTreeSet, HashMap};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use ractor::{
+    Actor, ActorCell, ActorId, ActorProcessingErr, ActorRef, RpcReplyPort, SupervisionEvent,
+};
+
+use crate::dispatcher::actor::{DispatcherActor, DispatcherArgs, DispatcherMessage};
+use crate::dispatcher::ledger::Ledger;
+use crate::emulator::worker::{EnvWorkerActor, EnvWorkerArgs, EnvWorkerMessage, WorkerFailure};
+use crate::inference::actor::{InferenceActor, InferenceArgs};
+use crate::recorder::{RecorderActor, RecorderArgs, RecorderMessage};
+use crate::rollout::{Peers, RolloutConfig, RolloutOutcome};
+use crate::telemetry;
+use crate::trajectory::RunDir;
+use crate::verifier::{VerifierActor, VerifierArgs};
+
+/// The supervised children.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Child {
+    Worker(usize),
+    Inference,
+    Verifier,
+    Recorder,
+    Dispatcher,
+}
+
+impl Child {
+    pub fn label(self) -> &'static str {
+        match self {
+            Child::Worker(_) => "worker",
+            Child::Inference => "inference",
+            Child::Verifier => "verifier",
+            Child::Recorder => "recorder",
+            Child::Dispatcher => "dispatcher",
+        }
+    }
+}
+
+/// The supervisor's messages.
+pub enum SupervisorMessage {
+    /// Bring a child back after its backoff.
+    Respawn(Child),
+    /// A worker recorded an episode: its failure streak ends.
+    EpisodeRecorded { slot: usize },
+    /// The dispatcher has every episode recorded.
+    Finished,
+    /// Answered when the run ends.
+    WaitFinished {
+        reply: RpcReplyPort<Result<RolloutOutcome, String>>,
+    },
+    /// Restart counts so far, by (actor, cause).
+    Restarts {
+        reply: RpcReplyPort<Vec<(String, String, u64)>>,
+    },
+}
+
+pub struct SupervisorArgs {
+    pub cfg: Arc<RolloutConfig>,
+    pub peers: Peers,
+    pub already_done: BTreeSet<String>,
+}
+
+pub struct RolloutSupervisor;
+
+pub struct SupervisorState {
+    cfg: Arc<RolloutConfig>,
+    peers: Peers,
+    ledger: Arc<Mutex<Ledger>>,
+    children: HashMap<ActorId, Child>,
+    incarnations: HashMap<Child, u32>,
+    /// Consecutive failures per child since its last success.
+    streak: HashMap<Child, u32>,
+    retired: BTreeSet<usize>,
+    restarts: HashMap<(String, String), u64>,
+    waiters: Vec<RpcReplyPort<Result<RolloutOutcome, String>>>,
+    ended: Option<Result<RolloutOutcome, String>>,
+    recorded: usize,
+}
+
+/// The restart backoff after `failures` consecutive failures.
+pub fn backoff(base: Duration, max: Duration, failures: u32) -> Duration {
+    let factor = 1u32 << failures.saturating_sub(1).min(16);
+    (base * factor).min(max)
+}
+
+/// Why a child failed, as a metric label.
+pub fn cause_of(err: &ActorProcessingErr) -> &'static str {
+    match err.downcast_ref::<WorkerFailure>() {
+        Some(f) => f.cause(),
+        None => "panic",
+    }
+}
+
+impl RolloutSupervisor {
+    async fn spawn(
+        &self,
+        myself: &ActorRef<SupervisorMessage>,
+        state: &mut SupervisorState,
+        child: Child,
+    ) -> Result<(), ActorProcessingErr> {
+        let incarnation = {
+            let n = state.incarnations.entry(child).or_insert(0);
+            *n += 1;
+            *n
+        };
+        let cfg = &state.cfg;
+        let sup = myself.get_cell();
+        let cell: ActorCell = match child {
+            Child::Recorder => {
+                let (r, _) = Actor::spawn_linked(
+                    None,
+                    RecorderActor,
+                    RecorderArgs {
+                        run: RunDir::new(&cfg.run_dir),
+                        screenshots: cfg.screenshots,
+                    },
+                    sup,
+                )
+                .await?;
+                state.peers.update(|p| p.recorder = Some(r.clone()));
+                r.get_cell()
+            }
+            Child::Verifier => {
+                let (r, _) = Actor::spawn_linked(
+                    None,
+                    VerifierActor,
+                    VerifierArgs {
+                        judge: cfg.env.judge(),
+                    },
+                    sup,
+                )
+                .await?;
+                state.peers.update(|p| p.verifier = Some(r.clone()));
+                r.get_cell()
+            }
+            Child::Inference => {
+                let (r, _) = Actor::spawn_linked(
+                    None,
+                    InferenceActor,
+                    InferenceArgs {
+                        policy: cfg.policy.clone(),
+                        batch: cfg.batch.clone(),
+                        version: 0,
+                    },
+                    sup,
+                )
+                .await?;
+                state.peers.update(|p| p.inference = Some(r.clone()));
+                r.get_cell()
+            }
+            Child::Dispatcher => {
+                let (r, _) = Actor::spawn_linked(
+                    None,
+                    DispatcherActor,
+                    DispatcherArgs {
+                        ledger: state.ledger.clone(),
+                        peers: state.peers.clone(),
+                        policy: cfg.policy.name(),
+                    },
+                    sup,
+                )
+                .await?;
+                state.peers.update(|p| p.dispatcher = Some(r.clone()));
+                r.get_cell()
+            }
+            Child::Worker(slot) => {
+                let (r, _) = Actor::spawn_linked(
+                    None,
+                    EnvWorkerActor,
+                    EnvWorkerArgs {
+                        slot,
+                        incarnation,
+                        env: cfg.env.clone(),
+                        peers: state.peers.clone(),
+                        timeouts: cfg.timeouts.clone(),
+                        screenshots: cfg.screenshots,
+                        policy: cfg.policy.name(),
+                    },
+                    sup,
+                )
+                .await?;
+                r.cast(EnvWorkerMessage::Pull)?;
+                r.get_cell()
+            }
+        };
+        state.children.insert(cell.get_id(), child);
+        self.report_workers(state);
+        Ok(())
+    }
+
+    fn report_workers(&self, state: &SupervisorState) {
+        let alive = state
+            .children
+            .values()
+            .filter(|c| matches!(c, Child::Worker(_)))
+            .count();
+        metrics::gauge!(telemetry::WORKERS).set(alive as f64);
+        metrics::gauge!(telemetry::RETIRED).set(state.retired.len() as f64);
+    }
+
+    fn end(
+        &self,
+        myself: &ActorRef<SupervisorMessage>,
+        state: &mut SupervisorState,
+        result: Result<RolloutOutcome, String>,
+    ) {
+        if state.ended.is_some() {
+            return;
+        }
+        match &result {
+            Ok(_) => tracing::info!("rollout finished"),
+            Err(e) => tracing::error!("rollout aborted: {e}"),
+        }
+        state.ended = Some(result.clone());
+        for w in state.waiters.drain(..) {
+            let _ = w.send(result.clone());
+        }
+        myself.stop_children(None);
+        myself.stop(None);
+    }
+
+    fn outcome(&self, state: &SupervisorState) -> RolloutOutcome {
+        RolloutOutcome {
+            recorded: state.recorded,
+            restarts: state.restarts.values().sum(),
+            retired_workers: state.retired.len(),
+        }
+    }
+}
+
+impl Actor for RolloutSupervisor {
+    type Msg = SupervisorMessage;
+    type State = SupervisorState;
+    type Arguments = SupervisorArgs;
+
+    async fn pre_start(
+        &self,
+        myself: ActorRef<Self::Msg>,
+        args: SupervisorArgs,
+    ) -> Result<SupervisorState, ActorProcessingErr> {
+        telemetry::describe();
+        args.peers.update(|p| p.supervisor = Some(myself.clone()));
+        let ledger = Ledger::new(
+            args.cfg.tasks.clone(),
+            args.cfg.group_size,
+            args.cfg.restart.max_attempts,
+            &args.already_done,
+        );
+        let mut state = SupervisorState {
+            recorded: args.already_done.len(),
+            cfg: args.cfg,
+            peers: args.peers,
+            ledger: Arc::new(Mutex::new(ledger)),
+            children: HashMap::new(),
+            incarnations: HashMap::new(),
+            streak: HashMap::new(),
+            retired: BTreeSet::new(),
+            restarts: HashMap::new(),
+            waiters: Vec::new(),
+            ended: None,
+        };
+        for child in [
+            Child::Recorder,
+            Child::Verifier,
+            Child::Inference,
+            Child::Dispatcher,
+        ] {
+            self.spawn(&myself, &mut state, child).await?;
+        }
+        for slot in 0..state.cfg.workers.max(1) {
+            self.spawn(&myself, &mut state, Child::Worker(slot)).await?;
+        }
+        Ok(state)
+    }
+
+    async fn post_start(
+        &self,
+        myself: ActorRef<Self::Msg>,
+        state: &mut SupervisorState,
+    ) -> Result<(), ActorProcessingErr> {
+        // A resumed run may have nothing left to do.
+        if state.ledger.lock().map(|l| l.finished()).unwrap_or(false) {
+            myself.cast(SupervisorMessage::Finished)?;
+        }
+        Ok(())
+    }
+
+    async fn handle(
+        &self,
+        myself: ActorRef<Self::Msg>,
+        message: SupervisorMessage,
+        state: &mut SupervisorState,
+    ) -> Result<(), ActorProcessingErr> {
+        match message {
+            SupervisorMessage::Respawn(child) => {
+                if state.ended.is_none() {
+                    if let Err(e) = self.spawn(&myself, state, child).await {
+                        tracing::error!("restarting {child:?} failed: {e}");
+                        myself.send_after(state.cfg.restart.max_backoff, move || {
+                            SupervisorMessage::Respawn(child)
+                        });
+                    }
+                }
+            }
+            SupervisorMessage::EpisodeRecorded { slot } => {
+                state.recorded += 1;
+                state.streak.remove(&Child::Worker(slot));
+            }
+            SupervisorMessage::Finished => {
+                // Everything sent to the recorder before this point is persisted first.
+                if let Some(r) = state.peers.get().recorder {
+                    let _ = r
+                        .call(
+                            |reply| RecorderMessage::Flush { reply },
+                            Some(state.cfg.timeouts.record),
+                        )
+                        .await;
+                }
+                let outcome = self.outcome(state);
+                self.end(&myself, state, Ok(outcome));
+            }
+            SupervisorMessage::WaitFinished { reply } => match &state.ended {
+                Some(r) => {
+                    let _ = reply.send(r.clone());
+                }
+                None => state.waiters.push(reply),
+            },
+            SupervisorMessage::Restarts { reply } => {
+                let mut v: Vec<(String, String, u64)> = state
+                    .restarts
+                    .iter()
+                    .map(|((a, c), n)| (a.clone(), c.clone(), *n))
+                    .collect();
+                v.sort();
+                let _ = reply.send(v);
+            }
+        }
+        Ok(())
+    }
+
+    async fn handle_supervisor_evt(
+        &self,
+        myself: ActorRef<Self::Msg>,
+        event: SupervisionEvent,
+        state: &mut SupervisorState,
+    ) -> Result<(), ActorProcessingErr> {
+        let (cell, cause, detail) = match event {
+            SupervisionEvent::ActorFailed(cell, err) => {
+                let cause = cause_of(&err);
+                (cell, cause, err.to_string())
+            }
+            SupervisionEvent::ActorTerminated(cell, _, reason) => {
+                (cell, "stopped", reason.unwrap_or_default())
+            }
+            _ => return Ok(()),
+        };
+        let Some(child) = state.children.remove(&cell.get_id()) else {
+            return Ok(());
+        };
+        self.report_workers(state);
+        if state.ended.is_some() {
+            return Ok(());
+        }
+        *state
+            .restarts
+            .entry((child.label().to_string(), cause.to_string()))
+            .or_default() += 1;
+        metrics::counter!(telemetry::RESTARTS, "actor" => child.label(), "cause" => cause)
+            .increment(1);
+        let streak = {
+            let s = state.streak.entry(child).or_insert(0);
+            *s += 1;
+            *s
+        };
+        if let Child::Worker(slot) = child {
+            // Whatever the worker held goes back to the queue for a fresh env.
+            if let Some(d) = state.peers.get().dispatcher {
+                let _ = d.cast(DispatcherMessage::WorkerLost {
+                    worker: slot,
+                    cause,
+                });
+            }
+            if streak >= state.cfg.restart.retire_after {
+                tracing::error!(
+                    "worker {slot} retired after {streak} consecutive failures (last: {cause}: {detail}); the run goes on with the other workers"
+                );
+                state.retired.insert(slot);
+                self.report_workers(state);
+                if state.retired.len() >= state.cfg.workers.max(1) {
+                    self.end(&myself, state, Err("every worker was retired".into()));
+                }
+                return Ok(());
+            }
+        }
+        let delay = backoff(
+            state.cfg.restart.backoff,
+            state.cfg.restart.max_backoff,
+            streak,
+        );
+        tracing::warn!("{child:?} failed ({cause}: {detail}); restarting in {delay:?}");
+        myself.send_after(delay, move || SupervisorMessage::Respawn(child));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backoff_doubles_and_caps() {
+        let b = Duration::from_millis(50);
+        let m = Duration::from_secs(2);
+        assert_eq!(backoff(b, m, 1), b);
+        assert_eq!(backoff(b, m, 2), b * 2);
+        assert_eq!(backoff(b, m, 4), b * 8);
+        assert_eq!(backoff(b, m, 40), m);
+    }
+}

@@ -1,0 +1,119 @@
+//! Every metric segactl emits: name, unit and help text, in one place.
+//!
+//! Names follow `sega_<subsystem>_<quantity>_<unit>`. The library emits through the `metrics`
+//! facade; the binary installs the Prometheus exporter and calls [`describe`] once. Labels are
+//! low-cardinality (an outcome, a phase, an actor kind, a cause), never an episode id.
+
+use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
+
+/// Episodes finished, by `outcome` (success, failure, budget_exhausted, error).
+pub const EPISODES: &str = "sega_rollout_episodes_total";
+/// Environment steps taken.
+pub const STEPS: &str = "sega_rollout_steps_total";
+/// Fraction of finished episodes that succeeded, over the run so far.
+pub const SUCCESS_RATE: &str = "sega_rollout_success_ratio";
+/// Latency of one step's phases, by `phase` (env, retrieval, inference, verify, record).
+pub const STEP_LATENCY: &str = "sega_rollout_step_phase_seconds";
+/// Episodes waiting in the dispatcher's queue.
+pub const QUEUE_DEPTH: &str = "sega_dispatcher_queue_depth";
+/// Episodes assigned to a worker and not yet recorded.
+pub const IN_FLIGHT: &str = "sega_dispatcher_in_flight";
+/// Assignments retried on a fresh environment after a failure, by `cause`.
+pub const RETRIES: &str = "sega_dispatcher_retries_total";
+/// Whole GRPO groups requeued because a member kept failing.
+pub const GROUP_REQUEUES: &str = "sega_dispatcher_group_requeues_total";
+/// Actor restarts, by `actor` (worker, inference, verifier, recorder, dispatcher) and `cause`
+/// (panic, hang, env_error, inference, stopped).
+pub const RESTARTS: &str = "sega_supervisor_restarts_total";
+/// Workers retired after failing too often.
+pub const RETIRED: &str = "sega_supervisor_retired_workers";
+/// Workers alive now.
+pub const WORKERS: &str = "sega_supervisor_workers";
+/// Requests per inference batch.
+pub const BATCH_SIZE: &str = "sega_inference_batch_size";
+/// Time a request waited in the batcher before its batch ran.
+pub const BATCH_WAIT: &str = "sega_inference_queue_wait_seconds";
+/// The policy version the inference actor serves.
+pub const POLICY_VERSION: &str = "sega_inference_policy_version";
+/// Policy versions between the data a step was produced with and the newest policy.
+pub const STALENESS: &str = "sega_rollout_policy_staleness";
+/// Episodes persisted by the recorder.
+pub const RECORDED: &str = "sega_recorder_episodes_total";
+/// Duplicate episode reports the recorder refused (exactly-once at work).
+pub const DUPLICATES: &str = "sega_recorder_duplicates_total";
+/// Faults injected by `--chaos`, by `kind` (panic, hang, slow, error).
+pub const CHAOS: &str = "sega_chaos_faults_total";
+
+/// The step phases of [`STEP_LATENCY`].
+pub const PHASES: [&str; 5] = ["env", "retrieval", "inference", "verify", "record"];
+
+/// Registers every metric's unit and help text with the installed recorder.
+pub fn describe() {
+    describe_counter!(EPISODES, Unit::Count, "Episodes finished, by outcome.");
+    describe_counter!(STEPS, Unit::Count, "Environment steps taken.");
+    describe_gauge!(
+        SUCCESS_RATE,
+        "Fraction of finished episodes that succeeded, over the run so far."
+    );
+    describe_histogram!(
+        STEP_LATENCY,
+        Unit::Seconds,
+        "Latency of one step's phases: env, retrieval, inference, verify, record."
+    );
+    describe_gauge!(
+        QUEUE_DEPTH,
+        Unit::Count,
+        "Episodes waiting in the dispatcher's queue."
+    );
+    describe_gauge!(
+        IN_FLIGHT,
+        Unit::Count,
+        "Episodes assigned and not yet recorded."
+    );
+    describe_counter!(
+        RETRIES,
+        Unit::Count,
+        "Assignments retried on a fresh environment, by cause."
+    );
+    describe_counter!(
+        GROUP_REQUEUES,
+        Unit::Count,
+        "GRPO groups requeued whole because a member kept failing."
+    );
+    describe_counter!(RESTARTS, Unit::Count, "Actor restarts, by actor and cause.");
+    describe_gauge!(
+        RETIRED,
+        Unit::Count,
+        "Workers retired after failing too often."
+    );
+    describe_gauge!(WORKERS, Unit::Count, "Environment workers alive.");
+    describe_histogram!(BATCH_SIZE, Unit::Count, "Requests per inference batch.");
+    describe_histogram!(
+        BATCH_WAIT,
+        Unit::Seconds,
+        "Time a request waited in the batcher before its batch ran."
+    );
+    describe_gauge!(
+        POLICY_VERSION,
+        "The policy version the inference actor serves."
+    );
+    describe_histogram!(
+        STALENESS,
+        "Policy versions between a step's data and the newest policy."
+    );
+    describe_counter!(RECORDED, Unit::Count, "Episodes persisted by the recorder.");
+    describe_counter!(
+        DUPLICATES,
+        Unit::Count,
+        "Duplicate episode reports refused by the recorder."
+    );
+    describe_counter!(CHAOS, Unit::Count, "Faults injected by --chaos, by kind.");
+}
+
+/// Histogram buckets for the Prometheus exporter: latency in seconds.
+pub const LATENCY_BUCKETS: &[f64] = &[
+    0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+];
+
+/// Histogram buckets for batch sizes.
+pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0];
