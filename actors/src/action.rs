@@ -608,7 +608,8 @@ mod tests {
         }
         let err = Action::from_json(r#"{"type": "click", "x": 0.5}"#).unwrap_err();
         assert!(err.to_string().contains("missing field `y`"), "{err}");
-        let err = Action::from_json(r#"{"type": "wait", "extra": 1}"#).unwrap_err();
+        let err =
+            Action::from_json(r#"{"type": "click", "x": 0.5, "y": 0.5, "z": 1}"#).unwrap_err();
         assert!(err.to_string().contains("unknown field"), "{err}");
     }
 

@@ -25,7 +25,7 @@ pub struct Assignment {
 pub enum Report {
     Done(Box<EpisodeRecord>),
     Failed {
-        assignment: Assignment,
+        assignment: Box<Assignment>,
         error: EpisodeError,
     },
 }
@@ -68,7 +68,7 @@ pub fn run<F: WorkerFactory + 'static>(
                     ) {
                         Ok(rec) => Report::Done(Box::new(rec)),
                         Err(error) => Report::Failed {
-                            assignment: a.clone(),
+                            assignment: Box::new(a.clone()),
                             error,
                         },
                     };

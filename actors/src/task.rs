@@ -167,7 +167,8 @@ pub fn fuzzy_eq(a: &str, b: &str) -> bool {
 /// numbers with a small tolerance, everything else fuzzily.
 pub fn answer_matches(given: &str, expected: &str) -> bool {
     let items = |s: &str| -> Vec<String> {
-        s.split(',')
+        split_items(s)
+            .into_iter()
             .map(|p| p.trim().trim_end_matches('.').to_string())
             .filter(|p| !p.is_empty())
             .collect()
@@ -188,6 +189,29 @@ pub fn answer_matches(given: &str, expected: &str) -> bool {
     true
 }
 
+/// Splits an answer on commas, except thousands separators (`1,250.50` is one number).
+fn split_items(s: &str) -> Vec<&str> {
+    let b = s.as_bytes();
+    let mut out = Vec::new();
+    let mut start = 0;
+    for (i, &c) in b.iter().enumerate() {
+        if c != b',' {
+            continue;
+        }
+        let thousands = i > 0
+            && b[i - 1].is_ascii_digit()
+            && b.len() >= i + 4
+            && b[i + 1..i + 4].iter().all(u8::is_ascii_digit)
+            && b.get(i + 4).is_none_or(|n| !n.is_ascii_digit());
+        if !thousands {
+            out.push(&s[start..i]);
+            start = i + 1;
+        }
+    }
+    out.push(&s[start..]);
+    out
+}
+
 fn item_matches(given: &str, expected: &str) -> bool {
     let num = |s: &str| {
         s.trim_start_matches(['$', '€', '£'])
@@ -196,7 +220,8 @@ fn item_matches(given: &str, expected: &str) -> bool {
             .ok()
     };
     match (num(given), num(expected)) {
-        (Some(g), Some(e)) => (g - e).abs() <= 1e-2 * e.abs().max(1.0),
+        // Half a cent absolute, or 0.01% relative for large numbers.
+        (Some(g), Some(e)) => (g - e).abs() <= 5e-3_f64.max(1e-4 * e.abs()),
         _ => fuzzy_eq(given, expected),
     }
 }
@@ -240,6 +265,10 @@ mod tests {
         assert!(answer_matches("42", "42.0"));
         assert!(answer_matches("$1,250.50", "1250.5"));
         assert!(answer_matches("Dentist, Gym", "gym, dentist"));
+        assert!(
+            answer_matches("3,5", "5, 3"),
+            "digits around a comma that is no separator"
+        );
         assert!(!answer_matches("Dentist", "Dentist, Gym"));
         assert!(!answer_matches("41", "42"));
     }

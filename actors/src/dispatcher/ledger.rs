@@ -267,12 +267,23 @@ impl Ledger {
 
     /// Every group finished (recorded, or given up).
     pub fn finished(&self) -> bool {
-        self.queue.is_empty()
+        self.live_queued() == 0
             && self.in_flight.is_empty()
             && self
                 .groups
                 .iter()
                 .all(|g| g.abandoned || g.done.len() as u32 == g.size)
+    }
+
+    /// Queued members of live generations (stale entries are skipped by [`Ledger::next`]).
+    fn live_queued(&self) -> usize {
+        self.queue
+            .iter()
+            .filter(|q| {
+                let g = &self.groups[q.group];
+                !g.abandoned && q.generation == g.generation
+            })
+            .count()
     }
 
     pub fn stats(&self) -> LedgerStats {
@@ -288,14 +299,7 @@ impl Ledger {
             .filter(|(_, a)| self.groups[a.group].abandoned)
             .count();
         LedgerStats {
-            queued: self
-                .queue
-                .iter()
-                .filter(|q| {
-                    let g = &self.groups[q.group];
-                    !g.abandoned && q.generation == g.generation
-                })
-                .count(),
+            queued: self.live_queued(),
             in_flight: self.in_flight.len(),
             done: self.done.len(),
             total: self.done.len() + remaining + abandoned_running,

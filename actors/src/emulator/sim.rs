@@ -121,7 +121,7 @@ impl SimWorld {
             jitter,
             home_apps,
             realism: cfg.realism.clone(),
-            rng: ChaCha8Rng::seed_from_u64(splitmix64(instance.seed ^ 0x5e77_1e)),
+            rng: ChaCha8Rng::seed_from_u64(splitmix64(instance.seed ^ 0x005e_771e)),
         };
         Ok((world, sim))
     }

@@ -85,7 +85,7 @@ fn oracle_run(
 fn oracle_solves_every_template() {
     let suite = tasks::suite(2026, per_template(), &filters());
     assert!(
-        filters().len() > 0 || suite.len() >= 400,
+        !filters().is_empty() || suite.len() >= 400,
         "{} instances",
         suite.len()
     );

@@ -115,6 +115,8 @@ fn push(screen: &mut Screen, e: UiElement, on_click: Option<Ev>) {
     });
 }
 
+/// A text command at (x, y) and the bounds of what it draws.
+#[allow(clippy::too_many_arguments)]
 fn text(
     painter: &Painter,
     x: f32,
@@ -307,6 +309,16 @@ fn keyboard_overlay(painter: &Painter, m: &Metrics, theme: &Theme, screen: &mut 
     });
 }
 
+/// A dialog's title, message, buttons (label, resource id, event), options (label, event,
+/// selected) and package.
+type DialogParts<'a> = (
+    String,
+    Option<String>,
+    Vec<(String, String, Ev)>,
+    Vec<(String, Ev, bool)>,
+    &'a str,
+);
+
 fn dialog_overlay(
     dialog: &Dialog,
     world: &World,
@@ -319,13 +331,7 @@ fn dialog_overlay(
     screen
         .widgets
         .retain(|w| w.element.package == SYSTEM_PACKAGE && !w.element.clickable);
-    let (title, message, buttons, options, package): (
-        String,
-        Option<String>,
-        Vec<(String, String, Ev)>,
-        Vec<(String, Ev, bool)>,
-        &str,
-    ) = match dialog {
+    let (title, message, buttons, options, package): DialogParts<'_> = match dialog {
         Dialog::Permission(app) => (
             format!(
                 "Allow {} to access {}?",

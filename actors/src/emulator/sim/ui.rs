@@ -297,6 +297,7 @@ impl<'a> ScreenBuilder<'a> {
 
     /// A text command whose line box starts at (x, y), clipped to `max_w`; returns the bounds
     /// of what is drawn.
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn text_cmd(
         &self,
         x: i32,
