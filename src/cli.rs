@@ -25,7 +25,8 @@ pub enum Command {
 }
 
 /// Which policy chooses actions.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum PolicyKind {
     /// The SimWorld oracle: a scripted expert that reads the UI tree (the ceiling, and the
     /// source of demonstrations).
@@ -35,7 +36,8 @@ pub enum PolicyKind {
 }
 
 /// How much realism SimWorld adds (settle delays, pop-ups, jitter, permission prompts).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum RealismKind {
     /// Screens that settle late, random pop-ups, layout jitter, permission prompts.
     Default,
@@ -57,40 +59,79 @@ pub struct SimArgs {
     pub realism: RealismKind,
 }
 
-#[derive(Debug, Args)]
+/// `segactl rollout` flags. Each overrides the same key of `--config FILE.toml` (and of a
+/// resumed run's manifest), which overrides the defaults shown.
+#[derive(Debug, Args, Default)]
 pub struct RolloutArgs {
-    /// Number of environment workers (one SimWorld device each).
-    #[arg(long, short = 'w', default_value_t = 8, env = "SEGACTL_WORKERS")]
-    pub workers: usize,
-    /// The policy. Until a trained checkpoint ships with the project the default is the oracle.
-    #[arg(long, value_enum, default_value_t = PolicyKind::Oracle)]
-    pub policy: PolicyKind,
-    /// Task instances per template.
-    #[arg(long, default_value_t = 2)]
-    pub per_template: u32,
-    /// Replicas of each task instance (a GRPO group is 16).
-    #[arg(long, default_value_t = 1)]
-    pub group_size: u32,
-    /// Only templates whose name starts with one of these (comma-separated, e.g. `contacts.,settings.wifi`).
+    /// A TOML file with any of the keys below (snake_case, e.g. `workers = 8`).
+    #[arg(long, env = "SEGACTL_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Continue the run in this directory after a crash or kill: episodes already recorded are
+    /// not played again; its manifest supplies the settings.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Environment workers, one SimWorld device each [default: 8].
+    #[arg(long, short = 'w', env = "SEGACTL_WORKERS")]
+    pub workers: Option<usize>,
+    /// The policy [default: oracle, until a trained checkpoint ships with the project].
+    #[arg(long, value_enum)]
+    pub policy: Option<PolicyKind>,
+    /// Task instances per template [default: 2].
+    #[arg(long)]
+    pub per_template: Option<u32>,
+    /// Replicas of each task instance; a GRPO group is 16 [default: 1].
+    #[arg(long)]
+    pub group_size: Option<u32>,
+    /// Only templates whose name starts with one of these, comma-separated
+    /// (`contacts.,settings.wifi`) [default: all].
     #[arg(long, value_delimiter = ',')]
-    pub tasks: Vec<String>,
-    /// Suite seed: task instances derive their seeds from it.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Where run directories are created.
-    #[arg(long, default_value = "runs")]
-    pub out: PathBuf,
-    /// The run's name (default: a timestamp).
+    pub tasks: Option<Vec<String>>,
+    /// Suite seed: task instances derive their seeds from it [default: 0].
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Where run directories are created [default: runs].
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// The run's name [default: run-<unix time>].
     #[arg(long)]
     pub run_id: Option<String>,
     /// Do not save a screenshot per step.
     #[arg(long)]
     pub no_screenshots: bool,
-    /// No progress bar (logs only).
+    /// Serve Prometheus metrics here (`off` to disable) [default: 127.0.0.1:9464].
+    #[arg(long, env = "SEGACTL_METRICS_ADDR")]
+    pub metrics_addr: Option<String>,
+    /// Inject seeded faults: a rate for every kind (`0.1`) or per kind
+    /// (`panic=0.1,hang=0.1,slow=0.1,error=0.1,seed=7`), per episode [default: none].
+    #[arg(long)]
+    pub chaos: Option<String>,
+    /// A step taking longer than this counts as a hung worker [default: 30000].
+    #[arg(long)]
+    pub step_timeout_ms: Option<u64>,
+    /// How long a chaos hang lasts [default: 60000].
+    #[arg(long)]
+    pub chaos_hang_ms: Option<u64>,
+    /// Extra simulated device latency per step, like a slow emulator [default: 0].
+    #[arg(long)]
+    pub step_delay_ms: Option<u64>,
+    /// Largest inference batch [default: 16].
+    #[arg(long)]
+    pub max_batch: Option<usize>,
+    /// Longest wait for a batch to fill, ms [default: 2].
+    #[arg(long)]
+    pub max_wait_ms: Option<u64>,
+    /// Screen width in pixels [default: 1080].
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Screen height in pixels [default: 2400].
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// SimWorld realism [default: default].
+    #[arg(long, value_enum)]
+    pub realism: Option<RealismKind>,
+    /// No progress bar (logs and the summary only).
     #[arg(long)]
     pub quiet: bool,
-    #[command(flatten)]
-    pub sim: SimArgs,
 }
 
 #[derive(Debug, Subcommand)]

@@ -13,8 +13,7 @@ use std::time::Duration;
 use ractor::{Actor, ActorRef};
 use thiserror::Error;
 
-use crate::dispatcher::actor::DispatcherMessage;
-use crate::dispatcher::ledger::LedgerStats;
+use crate::dispatcher::actor::{DispatcherMessage, Progress};
 use crate::emulator::chaos::{ChaosConfig, ChaosEnv};
 use crate::emulator::env::{EmulatorError, Env, TaskJudge};
 use crate::emulator::sim::{SimConfig, SimWorld};
@@ -266,8 +265,8 @@ pub struct RolloutHandle {
 }
 
 impl RolloutHandle {
-    /// Dispatcher counts, if the dispatcher answers.
-    pub async fn stats(&self) -> Option<LedgerStats> {
+    /// Progress, if the dispatcher answers.
+    pub async fn progress(&self) -> Option<Progress> {
         let d = self.peers.get().dispatcher?;
         d.call(
             |reply| DispatcherMessage::Stats { reply },
@@ -296,8 +295,11 @@ impl RolloutHandle {
 /// How a finished rollout ended.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RolloutOutcome {
+    /// Episodes in the log (a resumed run's earlier ones included).
     pub recorded: usize,
     pub restarts: u64,
+    /// Restarts by (actor, cause).
+    pub restarts_by: Vec<(String, String, u64)>,
     pub retired_workers: usize,
 }
 

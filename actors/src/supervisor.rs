@@ -228,9 +228,16 @@ impl RolloutSupervisor {
     }
 
     fn outcome(&self, state: &SupervisorState) -> RolloutOutcome {
+        let mut by: Vec<(String, String, u64)> = state
+            .restarts
+            .iter()
+            .map(|((a, c), n)| (a.clone(), c.clone(), *n))
+            .collect();
+        by.sort();
         RolloutOutcome {
             recorded: state.recorded,
             restarts: state.restarts.values().sum(),
+            restarts_by: by,
             retired_workers: state.retired.len(),
         }
     }

@@ -1,224 +1,393 @@
-//! `segactl rollout`: plays task instances on SimWorld with a policy and records every episode
-//! in a run directory (`manifest.json`, `episodes.jsonl` appended and fsynced per episode,
-//! `shots/<episode>/<step>.png`).
-//!
-//! This runs on the plain-threads runner (`sega_actors::baseline`) until the supervised actor
-//! runtime lands: each worker thread owns one SimWorld device and one policy.
+//! `segactl rollout`: collect episodes on SimWorld with the supervised actor runtime, record
+//! them in a run directory, serve Prometheus metrics while it runs, and resume after a kill.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use sega_actors::baseline::{self, Assignment, Report, WorkerFactory};
-use sega_actors::emulator::episode::StepHook;
-use sega_actors::emulator::sim::{tasks, SimConfig, SimWorld};
-use sega_actors::inference::policy::{OraclePolicy, Policy, RandomPolicy};
-use sega_actors::observation::Observation;
-use sega_actors::task::StateProbe;
-use sega_actors::trajectory::{append_episode, Outcome, RunDir, Step};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder};
+use sega_actors::emulator::chaos::ChaosConfig;
+use sega_actors::emulator::sim::apps::Realism;
+use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::rollout::{
+    self, BatchConfig, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
+};
+use sega_actors::telemetry;
+use sega_actors::trajectory::{read_episodes, Outcome, RunDir};
+use serde::{Deserialize, Serialize};
 
-use crate::cli::{PolicyKind, RolloutArgs};
+use crate::cli::{PolicyKind, RealismKind, RolloutArgs};
 
-struct Factory {
-    cfg: SimConfig,
-    policy: PolicyKind,
-    seed: u64,
-    shots: Option<PathBuf>,
+/// Every rollout setting, resolved: defaults < config file (or a resumed run's manifest) <
+/// flags. Also what the manifest records.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Settings {
+    pub workers: usize,
+    pub policy: PolicyKind,
+    pub per_template: u32,
+    pub group_size: u32,
+    pub tasks: Vec<String>,
+    pub seed: u64,
+    pub out: PathBuf,
+    pub run_id: Option<String>,
+    pub screenshots: bool,
+    pub metrics_addr: String,
+    pub chaos: String,
+    pub step_timeout_ms: u64,
+    pub chaos_hang_ms: u64,
+    pub step_delay_ms: u64,
+    pub max_batch: usize,
+    pub max_wait_ms: u64,
+    pub width: u32,
+    pub height: u32,
+    pub realism: RealismKind,
 }
 
-/// Saves each step's screenshot under the run directory.
-struct ShotHook {
-    root: PathBuf,
-    episode: String,
+impl Default for Settings {
+    fn default() -> Settings {
+        Settings {
+            workers: 8,
+            policy: PolicyKind::Oracle,
+            per_template: 2,
+            group_size: 1,
+            tasks: Vec::new(),
+            seed: 0,
+            out: PathBuf::from("runs"),
+            run_id: None,
+            screenshots: true,
+            metrics_addr: "127.0.0.1:9464".into(),
+            chaos: String::new(),
+            step_timeout_ms: 30_000,
+            chaos_hang_ms: 60_000,
+            step_delay_ms: 0,
+            max_batch: 16,
+            max_wait_ms: 2,
+            width: 1080,
+            height: 2400,
+            realism: RealismKind::Default,
+        }
+    }
 }
 
-impl StepHook for ShotHook {
-    fn begin(&mut self, episode_id: &str) {
-        self.episode = episode_id.to_string();
+impl Settings {
+    fn apply(&mut self, a: &RolloutArgs) {
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = &a.$f { self.$f = v.clone(); } )* };
+        }
+        set!(
+            workers,
+            policy,
+            per_template,
+            group_size,
+            tasks,
+            seed,
+            out,
+            metrics_addr,
+            chaos,
+            step_timeout_ms,
+            chaos_hang_ms,
+            step_delay_ms,
+            max_batch,
+            max_wait_ms,
+            width,
+            height,
+            realism
+        );
+        if a.run_id.is_some() {
+            self.run_id = a.run_id.clone();
+        }
+        if a.no_screenshots {
+            self.screenshots = false;
+        }
     }
 
-    fn on_step(&mut self, step: &mut Step, obs: &Observation, _after: &StateProbe) {
-        let rel = RunDir::shot_relative(&self.episode, step.index);
-        let path = self.root.join(&rel);
-        if let Some(dir) = path.parent() {
-            if let Err(e) = std::fs::create_dir_all(dir) {
-                tracing::warn!("cannot create {}: {e}", dir.display());
-                return;
-            }
-        }
-        match obs.screenshot.save(&path) {
-            Ok(()) => step.screenshot = Some(rel),
-            Err(e) => tracing::warn!("cannot write {}: {e}", path.display()),
-        }
+    fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.workers >= 1, "workers must be at least 1");
+        anyhow::ensure!(self.group_size >= 1, "group_size must be at least 1");
+        anyhow::ensure!(self.per_template >= 1, "per_template must be at least 1");
+        anyhow::ensure!(self.max_batch >= 1, "max_batch must be at least 1");
+        anyhow::ensure!(self.step_timeout_ms >= 10, "step_timeout_ms must be at least 10");
+        Ok(())
     }
 }
 
-impl WorkerFactory for Factory {
-    type Env = SimWorld;
+fn load_toml(path: &Path) -> anyhow::Result<Settings> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read config file {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("config file {} is invalid", path.display()))
+}
 
-    fn env(&self, _worker: usize) -> SimWorld {
-        SimWorld::new(self.cfg.clone())
-    }
+fn load_manifest(dir: &Path) -> anyhow::Result<Settings> {
+    let path = RunDir::new(dir).manifest();
+    let bytes = std::fs::read(&path)
+        .with_context(|| format!("cannot resume: no readable manifest at {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_slice(&bytes)
+        .with_context(|| format!("cannot resume: {} is not JSON", path.display()))?;
+    serde_json::from_value(v["settings"].clone())
+        .with_context(|| format!("cannot resume: {} has no valid settings", path.display()))
+}
 
-    fn policy(&self, worker: usize) -> Box<dyn Policy> {
-        match self.policy {
-            PolicyKind::Oracle => Box::new(OraclePolicy::new()),
-            PolicyKind::Random => Box::new(RandomPolicy::new(self.seed ^ worker as u64)),
-        }
+fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> {
+    if addr == "off" {
+        return Ok(None);
     }
-
-    fn hook(&self, _worker: usize) -> Box<dyn StepHook + Send> {
-        match &self.shots {
-            Some(root) => Box::new(ShotHook {
-                root: root.clone(),
-                episode: String::new(),
-            }),
-            None => Box::new(()),
-        }
-    }
+    let addr: SocketAddr = addr
+        .parse()
+        .with_context(|| format!("--metrics-addr {addr:?} is not host:port (or `off`)"))?;
+    PrometheusBuilder::new()
+        .with_http_listener(addr)
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::STEP_LATENCY.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::BATCH_WAIT.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::BATCH_SIZE.into()),
+            telemetry::BATCH_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::STALENESS.into()),
+            &[0.0, 1.0, 2.0, 4.0, 8.0],
+        )?
+        .install()
+        .with_context(|| format!("cannot serve metrics on {addr}"))?;
+    telemetry::describe();
+    Ok(Some(addr))
 }
 
 pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
-    anyhow::ensure!(args.group_size >= 1, "--group-size must be at least 1");
-    let cfg = super::sim_config(&args.sim)?;
-    let suite = tasks::suite(args.seed, args.per_template, &args.tasks);
+    let mut settings = match (&args.resume, &args.config) {
+        (Some(dir), _) => load_manifest(dir)?,
+        (None, Some(file)) => load_toml(file)?,
+        (None, None) => Settings::default(),
+    };
+    if args.resume.is_some() {
+        // A resumed run keeps its tasks, seeds and environment; only how it runs may change.
+        let keep = settings.clone();
+        settings.apply(&args);
+        settings.tasks = keep.tasks;
+        settings.seed = keep.seed;
+        settings.per_template = keep.per_template;
+        settings.group_size = keep.group_size;
+        settings.policy = keep.policy;
+        settings.width = keep.width;
+        settings.height = keep.height;
+        settings.realism = keep.realism;
+    } else {
+        settings.apply(&args);
+    }
+    settings.validate()?;
+    let chaos: ChaosConfig = if settings.chaos.is_empty() {
+        ChaosConfig::default()
+    } else {
+        let mut c: ChaosConfig = settings
+            .chaos
+            .parse()
+            .map_err(|e: String| anyhow::anyhow!("--chaos: {e}"))?;
+        c.hang_for = Duration::from_millis(settings.chaos_hang_ms);
+        c
+    };
+    let sim = super::sim_config(&crate::cli::SimArgs {
+        width: settings.width,
+        height: settings.height,
+        realism: settings.realism,
+    })?;
+    let suite = tasks::suite(settings.seed, settings.per_template, &settings.tasks);
     anyhow::ensure!(
         !suite.is_empty(),
         "no task template matches {:?}; `segactl sim tasks` lists them",
-        args.tasks
+        settings.tasks
     );
-    let run_id = args.run_id.clone().unwrap_or_else(|| {
-        let secs = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map_or(0, |d| d.as_secs());
-        format!("run-{secs}")
-    });
-    let run = RunDir::new(args.out.join(&run_id));
-    anyhow::ensure!(
-        !run.episodes().exists(),
-        "run directory {} already holds episodes; pick another --run-id",
-        run.root.display()
-    );
-    run.create()
-        .with_context(|| format!("cannot use output directory {}", args.out.display()))?;
-    let assignments: Vec<Assignment> = suite
-        .iter()
-        .flat_map(|t| {
-            (0..args.group_size).map(move |replica| Assignment {
-                task: t.clone(),
-                replica,
-            })
-        })
-        .collect();
-    let manifest = serde_json::json!({
-        "run_id": run_id,
-        "segactl_version": env!("CARGO_PKG_VERSION"),
-        "runner": "threads",
-        "env": "simworld",
-        "policy": match args.policy { PolicyKind::Oracle => "oracle", PolicyKind::Random => "random" },
-        "policy_version": 0,
-        "workers": args.workers,
-        "suite_seed": args.seed,
-        "per_template": args.per_template,
-        "group_size": args.group_size,
-        "tasks": args.tasks,
-        "episodes_planned": assignments.len(),
-        "sim": {
-            "width": cfg.width,
-            "height": cfg.height,
-            "realism": format!("{:?}", args.sim.realism).to_lowercase(),
-        },
-    });
-    std::fs::write(run.manifest(), serde_json::to_vec_pretty(&manifest)?)
-        .with_context(|| format!("writing {}", run.manifest().display()))?;
-    if args.policy == PolicyKind::Oracle {
+
+    let run_dir = match &args.resume {
+        Some(dir) => dir.clone(),
+        None => {
+            let id = settings.run_id.clone().unwrap_or_else(|| {
+                let secs = SystemTime::now()
+                    .duration_since(UNIX_EPOCH)
+                    .map_or(0, |d| d.as_secs());
+                format!("run-{secs}")
+            });
+            settings.run_id = Some(id.clone());
+            settings.out.join(id)
+        }
+    };
+    let run = RunDir::new(&run_dir);
+    if args.resume.is_none() {
+        anyhow::ensure!(
+            !run.episodes().exists(),
+            "run directory {} already holds episodes; pick another --run-id or --resume it",
+            run.root.display()
+        );
+        run.create()
+            .with_context(|| format!("cannot use output directory {}", settings.out.display()))?;
+        let manifest = serde_json::json!({
+            "run_id": settings.run_id,
+            "segactl_version": env!("CARGO_PKG_VERSION"),
+            "runner": "actors",
+            "env": "simworld",
+            "policy": settings.policy,
+            "policy_version": 0,
+            "episodes_planned": suite.len() * settings.group_size as usize,
+            "settings": settings,
+        });
+        std::fs::write(run.manifest(), serde_json::to_vec_pretty(&manifest)?)
+            .with_context(|| format!("writing {}", run.manifest().display()))?;
+    }
+    if settings.policy == PolicyKind::Oracle {
         eprintln!("policy: oracle (the scripted SimWorld expert; no trained checkpoint ships yet)");
     }
 
-    let total = assignments.len() as u64;
-    let bar = if args.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(total)
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let metrics_addr = runtime.block_on(async { install_metrics(&settings.metrics_addr) })?;
+    if let Some(a) = metrics_addr {
+        eprintln!("metrics: http://{a}/metrics");
+    }
+    let cfg = RolloutConfig {
+        run_dir: run_dir.clone(),
+        tasks: suite,
+        group_size: settings.group_size,
+        workers: settings.workers,
+        screenshots: settings.screenshots,
+        env: Arc::new(SimFactory {
+            sim: SimConfig {
+                realism: match settings.realism {
+                    RealismKind::Default => Realism::default(),
+                    RealismKind::None => Realism::none(),
+                },
+                ..sim
+            },
+            chaos,
+            step_delay: Duration::from_millis(settings.step_delay_ms),
+        }),
+        policy: Arc::new(match settings.policy {
+            PolicyKind::Oracle => ScriptedPolicy::Oracle,
+            PolicyKind::Random => ScriptedPolicy::Random {
+                seed: settings.seed,
+            },
+        }),
+        timeouts: Timeouts {
+            step: Duration::from_millis(settings.step_timeout_ms),
+            ..Timeouts::default()
+        },
+        restart: RestartPolicy::default(),
+        batch: BatchConfig {
+            max_batch: settings.max_batch,
+            max_wait: Duration::from_millis(settings.max_wait_ms),
+        },
     };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} episodes  {per_sec}  {msg}  [{elapsed_precise}]",
-        )
-        .expect("a valid progress template"),
-    );
-    let factory = Arc::new(Factory {
-        cfg,
-        policy: args.policy,
-        seed: args.seed,
-        shots: (!args.no_screenshots).then(|| run.root.clone()),
-    });
+    let quiet = args.quiet;
     let started = Instant::now();
-    let rx = baseline::run(factory, assignments, args.workers);
-    let mut by_outcome: BTreeMap<&'static str, u64> = BTreeMap::new();
-    let mut by_family: BTreeMap<String, (u64, u64)> = BTreeMap::new();
-    let (mut done, mut successes, mut steps, mut errors) = (0u64, 0u64, 0u64, 0u64);
-    for report in rx {
-        match report {
-            Report::Done(rec) => {
-                append_episode(&run.episodes(), &rec)?;
-                done += 1;
-                steps += rec.steps.len() as u64;
-                *by_outcome.entry(rec.outcome.as_str()).or_default() += 1;
-                let fam = by_family.entry(rec.task.family.clone()).or_default();
-                fam.1 += 1;
-                if rec.outcome == Outcome::Success {
-                    successes += 1;
-                    fam.0 += 1;
-                }
-            }
-            Report::Failed { assignment, error } => {
-                errors += 1;
-                tracing::error!(
-                    "episode {}#{}/{} failed: {error}",
-                    assignment.task.template,
-                    assignment.task.index,
-                    assignment.replica
-                );
-            }
+    let result = runtime.block_on(async move {
+        let handle = rollout::start(cfg).await?;
+        if handle.torn_tail {
+            eprintln!("resume: discarded a torn last line of episodes.jsonl");
         }
-        bar.inc(1);
-        bar.set_message(format!(
-            "success {:.1}%",
-            100.0 * successes as f64 / done.max(1) as f64
-        ));
-    }
-    bar.finish_and_clear();
-    let secs = started.elapsed().as_secs_f64();
-    println!("run {} -> {}", run_id, run.root.display());
-    println!(
-        "{done} episodes, {steps} steps in {secs:.1} s ({:.1} episodes/s, {:.1} steps/s), {errors} errors",
-        done as f64 / secs.max(1e-9),
-        steps as f64 / secs.max(1e-9)
-    );
-    println!(
-        "\n{:<12} {:>9} {:>9} {:>8}",
-        "family", "episodes", "success", "rate"
-    );
-    for (fam, (ok, n)) in &by_family {
-        println!(
-            "{fam:<12} {n:>9} {ok:>9} {:>7.1}%",
-            100.0 * *ok as f64 / (*n).max(1) as f64
+        if handle.resumed > 0 {
+            eprintln!("resume: {} episodes already recorded", handle.resumed);
+        }
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(0)
+        };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} episodes  {msg}  [{elapsed_precise}]",
+            )
+            .expect("a valid progress template"),
         );
+        let waiter = {
+            let sup = handle.supervisor.clone();
+            tokio::spawn(async move {
+                sup.call(
+                    |reply| sega_actors::supervisor::SupervisorMessage::WaitFinished { reply },
+                    None,
+                )
+                .await
+            })
+        };
+        while !waiter.is_finished() {
+            if let Some(p) = handle.progress().await {
+                bar.set_length(p.ledger.total as u64);
+                bar.set_position(p.ledger.done as u64);
+                let secs = started.elapsed().as_secs_f64().max(1e-3);
+                bar.set_message(format!(
+                    "{:.1} episodes/s  success {:.1}%  in flight {}",
+                    p.recorded as f64 / secs,
+                    100.0 * p.successes as f64 / p.recorded.max(1) as f64,
+                    p.ledger.in_flight
+                ));
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        bar.finish_and_clear();
+        let outcome = waiter
+            .await
+            .map_err(|e| anyhow::anyhow!("waiting for the rollout: {e}"))?
+            .map_err(|e| anyhow::anyhow!("the rollout supervisor is gone: {e}"))?;
+        let _ = handle.join.await;
+        match outcome {
+            ractor::rpc::CallResult::Success(r) => r.map_err(|e| anyhow::anyhow!(e)),
+            other => Err(anyhow::anyhow!("the rollout ended without an answer: {other:?}")),
+        }
+    });
+    // Hung env threads (a chaos hang, a stuck device) must not hold the process.
+    runtime.shutdown_timeout(Duration::from_millis(500));
+    let outcome = result?;
+    summarize(&run, started.elapsed().as_secs_f64(), &outcome)
+}
+
+fn summarize(
+    run: &RunDir,
+    secs: f64,
+    outcome: &sega_actors::rollout::RolloutOutcome,
+) -> anyhow::Result<()> {
+    let log = read_episodes(&run.episodes())?;
+    let mut by_family: BTreeMap<&str, (u64, u64)> = BTreeMap::new();
+    let mut by_outcome: BTreeMap<&str, u64> = BTreeMap::new();
+    let mut steps = 0u64;
+    for r in &log.records {
+        let f = by_family.entry(r.task.family.as_str()).or_default();
+        f.1 += 1;
+        if r.outcome == Outcome::Success {
+            f.0 += 1;
+        }
+        *by_outcome.entry(r.outcome.as_str()).or_default() += 1;
+        steps += r.steps.len() as u64;
     }
+    let n = log.records.len() as u64;
+    let ok: u64 = by_family.values().map(|v| v.0).sum();
+    println!("run -> {}", run.root.display());
     println!(
-        "{:<12} {:>9} {:>9} {:>7.1}%",
-        "all",
-        done,
-        successes,
-        100.0 * successes as f64 / done.max(1) as f64
+        "{n} episodes recorded, {steps} steps; this session {secs:.1} s; {} restarts, {} workers retired",
+        outcome.restarts, outcome.retired_workers
     );
+    println!("\n{:<12} {:>9} {:>9} {:>8}", "family", "episodes", "success", "rate");
+    for (fam, (s, t)) in &by_family {
+        println!("{fam:<12} {t:>9} {s:>9} {:>7.1}%", 100.0 * *s as f64 / (*t).max(1) as f64);
+    }
+    println!("{:<12} {n:>9} {ok:>9} {:>7.1}%", "all", 100.0 * ok as f64 / n.max(1) as f64);
     let outcomes: Vec<String> = by_outcome.iter().map(|(k, v)| format!("{k} {v}")).collect();
     println!("outcomes: {}", outcomes.join(", "));
-    anyhow::ensure!(errors == 0, "{errors} episodes failed (see the log)");
+    if !outcome.restarts_by.is_empty() {
+        let r: Vec<String> = outcome
+            .restarts_by
+            .iter()
+            .map(|(a, c, n)| format!("{a}/{c} {n}"))
+            .collect();
+        println!("restarts: {}", r.join(", "));
+    }
     Ok(())
 }

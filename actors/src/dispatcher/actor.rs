@@ -29,17 +29,23 @@ pub enum DispatcherMessage {
         reply: RpcReplyPort<Work>,
     },
     /// An episode is recorded.
-    Completed {
-        episode_id: String,
-    },
+    Completed { episode_id: String, success: bool },
     /// A worker died; what it held is retried on a fresh env.
     WorkerLost {
         worker: usize,
         cause: &'static str,
     },
-    Stats {
-        reply: RpcReplyPort<LedgerStats>,
-    },
+    Stats { reply: RpcReplyPort<Progress> },
+}
+
+/// Progress of the run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Progress {
+    pub ledger: LedgerStats,
+    /// Successful episodes recorded by this run (not counting a resumed run's earlier ones).
+    pub successes: u64,
+    /// Episodes recorded by this run.
+    pub recorded: u64,
 }
 
 pub struct DispatcherArgs {
@@ -55,6 +61,8 @@ pub struct DispatcherState {
     peers: Peers,
     policy: &'static str,
     finished_sent: bool,
+    successes: u64,
+    recorded: u64,
 }
 
 impl DispatcherState {
@@ -117,6 +125,8 @@ impl Actor for DispatcherActor {
             peers: args.peers,
             policy: args.policy,
             finished_sent: false,
+            successes: 0,
+            recorded: 0,
         })
     }
 
@@ -143,12 +153,18 @@ impl Actor for DispatcherActor {
                 }
                 state.publish(stats);
             }
-            DispatcherMessage::Completed { episode_id } => {
-                let stats = {
+            DispatcherMessage::Completed {
+                episode_id,
+                success,
+            } => {
+                let (fresh, stats) = {
                     let mut l = state.ledger();
-                    l.complete(&episode_id);
-                    l.stats()
+                    (l.complete(&episode_id), l.stats())
                 };
+                if fresh {
+                    state.recorded += 1;
+                    state.successes += u64::from(success);
+                }
                 state.publish(stats);
                 state.check_finished();
             }
@@ -184,7 +200,11 @@ impl Actor for DispatcherActor {
                 state.check_finished();
             }
             DispatcherMessage::Stats { reply } => {
-                let _ = reply.send(state.ledger().stats());
+                let _ = reply.send(Progress {
+                    ledger: state.ledger().stats(),
+                    successes: state.successes,
+                    recorded: state.recorded,
+                });
             }
         }
         Ok(())

@@ -267,6 +267,7 @@ impl EnvWorkerActor {
         record.wall_ms = started.elapsed().as_millis() as u64;
         let t0 = Instant::now();
         let recorder = peers.recorder.clone().ok_or_else(|| missing("recorder"))?;
+        let success = record.outcome == Outcome::Success;
         peer_err(
             "recorder",
             recorder
@@ -284,6 +285,7 @@ impl EnvWorkerActor {
         if let Some(d) = &peers.dispatcher {
             let _ = d.cast(DispatcherMessage::Completed {
                 episode_id: a.episode_id.clone(),
+                success,
             });
         }
         if let Some(s) = &peers.supervisor {
