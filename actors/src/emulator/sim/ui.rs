@@ -544,6 +544,69 @@ impl<'a> ScreenBuilder<'a> {
         });
     }
 
+    /// A list row ([`Item`]) with a switch at its right end that is a widget of its own
+    /// (`switch_id`, checked when `on`, firing `ev`; its text is the row's title), as an alarm
+    /// list has: tapping the row opens it, tapping the switch toggles it.
+    pub fn item_switch(&mut self, item: Item<'_>, switch_id: &str, on: bool, ev: Ev) {
+        let t = self.theme;
+        let title = item.title.to_string();
+        self.item(Item {
+            trailing: None,
+            ..item
+        });
+        let side = self.side();
+        let (sw, sh) = (self.m.px(132.0), self.m.px(72.0));
+        let sx = self.m.width - side - sw;
+        let knob = sh - self.m.px(16.0);
+        let gap = self.m.px(24.0);
+        let pad = self.m.px(8.0);
+        let package = self.package.clone();
+        let Some(row) = self.rows.last_mut() else {
+            return;
+        };
+        let h = row.height;
+        let sy = (h - sh) / 2;
+        // Keep the row's text clear of the switch.
+        for c in &mut row.cmds {
+            if let DrawCmd::Text {
+                x,
+                max_width: Some(w),
+                ..
+            } = c
+            {
+                *w = w.min((sx - gap) as f32 - *x);
+            }
+        }
+        row.cmds.push(DrawCmd::Fill {
+            rect: rectf(Bounds::from_xywh(sx, sy, sw, sh)),
+            color: if on { t.primary } else { t.divider },
+            radius: sh as f32 / 2.0,
+        });
+        let kx = if on { sx + sw - knob - pad } else { sx + pad };
+        row.cmds.push(DrawCmd::Circle {
+            cx: (kx + knob / 2) as f32,
+            cy: (sy + sh / 2) as f32,
+            r: knob as f32 / 2.0,
+            color: Color(255, 255, 255),
+        });
+        let b = Bounds::new(
+            sx - gap,
+            sy - gap,
+            (sx + sw + gap).min(self.m.width),
+            sy + sh + gap,
+        );
+        let mut e = element("android.widget.Switch", &package, switch_id, b);
+        e.text = title;
+        e.clickable = true;
+        e.checkable = true;
+        e.checked = on;
+        row.widgets.push(Widget {
+            element: e,
+            on_click: Some(Handler::Ev(ev)),
+            on_long_press: None,
+        });
+    }
+
     /// A settings-style row with a switch at its right.
     pub fn toggle(&mut self, id: &str, title: &str, subtitle: Option<&str>, on: bool, ev: Ev) {
         let t = self.theme;
