@@ -111,7 +111,10 @@ impl Settings {
         anyhow::ensure!(self.group_size >= 1, "group_size must be at least 1");
         anyhow::ensure!(self.per_template >= 1, "per_template must be at least 1");
         anyhow::ensure!(self.max_batch >= 1, "max_batch must be at least 1");
-        anyhow::ensure!(self.step_timeout_ms >= 10, "step_timeout_ms must be at least 10");
+        anyhow::ensure!(
+            self.step_timeout_ms >= 10,
+            "step_timeout_ms must be at least 10"
+        );
         Ok(())
     }
 }
@@ -340,7 +343,9 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         let _ = handle.join.await;
         match outcome {
             ractor::rpc::CallResult::Success(r) => r.map_err(|e| anyhow::anyhow!(e)),
-            other => Err(anyhow::anyhow!("the rollout ended without an answer: {other:?}")),
+            other => Err(anyhow::anyhow!(
+                "the rollout ended without an answer: {other:?}"
+            )),
         }
     });
     // Hung env threads (a chaos hang, a stuck device) must not hold the process.
@@ -374,11 +379,21 @@ fn summarize(
         "{n} episodes recorded, {steps} steps; this session {secs:.1} s; {} restarts, {} workers retired",
         outcome.restarts, outcome.retired_workers
     );
-    println!("\n{:<12} {:>9} {:>9} {:>8}", "family", "episodes", "success", "rate");
+    println!(
+        "\n{:<12} {:>9} {:>9} {:>8}",
+        "family", "episodes", "success", "rate"
+    );
     for (fam, (s, t)) in &by_family {
-        println!("{fam:<12} {t:>9} {s:>9} {:>7.1}%", 100.0 * *s as f64 / (*t).max(1) as f64);
+        println!(
+            "{fam:<12} {t:>9} {s:>9} {:>7.1}%",
+            100.0 * *s as f64 / (*t).max(1) as f64
+        );
     }
-    println!("{:<12} {n:>9} {ok:>9} {:>7.1}%", "all", 100.0 * ok as f64 / n.max(1) as f64);
+    println!(
+        "{:<12} {n:>9} {ok:>9} {:>7.1}%",
+        "all",
+        100.0 * ok as f64 / n.max(1) as f64
+    );
     let outcomes: Vec<String> = by_outcome.iter().map(|(k, v)| format!("{k} {v}")).collect();
     println!("outcomes: {}", outcomes.join(", "));
     if !outcome.restarts_by.is_empty() {

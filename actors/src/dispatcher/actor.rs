@@ -29,13 +29,18 @@ pub enum DispatcherMessage {
         reply: RpcReplyPort<Work>,
     },
     /// An episode is recorded.
-    Completed { episode_id: String, success: bool },
+    Completed {
+        episode_id: String,
+        success: bool,
+    },
     /// A worker died; what it held is retried on a fresh env.
     WorkerLost {
         worker: usize,
         cause: &'static str,
     },
-    Stats { reply: RpcReplyPort<Progress> },
+    Stats {
+        reply: RpcReplyPort<Progress>,
+    },
 }
 
 /// Progress of the run.
