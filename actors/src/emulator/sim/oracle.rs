@@ -7,7 +7,7 @@
 //! screen settles, dismisses pop-ups, grants permission prompts, hides the keyboard when it
 //! covers a target, and scrolls lists (down, then up) to find what it needs.
 
-use crate::action::{Action, ScrollDirection};
+use crate::action::{Action, Point, ScrollDirection};
 use crate::observation::{Observation, UiElement};
 
 use super::apps::App;
@@ -94,6 +94,35 @@ pub fn answer(a: &str) -> PlanStep {
     PlanStep::Complete(Some(a.to_string()))
 }
 
+/// A point inside `target` that no other clickable element drawn after it covers (a floating
+/// button over a row's end, a switch inside a row), in normalised coordinates of a `w` x `h`
+/// screen: the centre when it is free, else the first free point of a 5x3 grid. `None` when it
+/// is covered everywhere.
+fn visible_point(tree: &[UiElement], target: &UiElement, w: u32, h: u32) -> Option<Point> {
+    let idx = tree.iter().position(|e| std::ptr::eq(e, target))?;
+    let covers: Vec<_> = tree[idx + 1..]
+        .iter()
+        .filter(|e| {
+            (e.clickable || e.long_clickable) && e.bounds.intersect(&target.bounds).is_some()
+        })
+        .map(|e| e.bounds)
+        .collect();
+    let b = target.bounds;
+    let mut candidates = vec![b.center()];
+    for fy in [0.5, 0.3, 0.7] {
+        for fx in [0.5, 0.3, 0.15, 0.7, 0.85] {
+            candidates.push((
+                b.left + (b.width() as f32 * fx) as i32,
+                b.top + (b.height() as f32 * fy) as i32,
+            ));
+        }
+    }
+    candidates
+        .into_iter()
+        .find(|(x, y)| !covers.iter().any(|c| c.contains(*x, *y)))
+        .map(|(x, y)| Point::from_pixels(x as f32 + 0.5, y as f32 + 0.5, w, h))
+}
+
 #[derive(Clone, Debug, Default)]
 struct Search {
     direction: Option<ScrollDirection>,
@@ -126,7 +155,7 @@ impl Oracle {
         let tree = obs.elements();
         let (w, h) = (obs.width(), obs.height());
         let click = |e: &UiElement| {
-            let p = e.bounds.center_point(w, h);
+            let p = visible_point(tree, e, w, h).unwrap_or_else(|| e.bounds.center_point(w, h));
             Action::click(p.x, p.y)
         };
         // The system interrupts first: a loading screen, a permission prompt, a pop-up.
@@ -190,7 +219,8 @@ impl Oracle {
             PlanStep::LongPress(sel) => match find(&sel, |e| e.long_clickable) {
                 Some(e) => {
                     self.advance();
-                    let p = e.bounds.center_point(w, h);
+                    let p =
+                        visible_point(tree, e, w, h).unwrap_or_else(|| e.bounds.center_point(w, h));
                     Action::LongPress { x: p.x, y: p.y }
                 }
                 None => self.search(tree, &sel),
