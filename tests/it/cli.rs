@@ -138,7 +138,14 @@ fn rollout_bad_input_is_a_clear_error() {
     let o = segactl(&["rollout", "--workers", "zero"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("invalid value"), "{}", stderr(&o));
-    let o = segactl(&["rollout", "--tasks", "nope.", "--quiet"]);
+    let o = segactl(&[
+        "rollout",
+        "--tasks",
+        "nope.",
+        "--quiet",
+        "--metrics-addr",
+        "off",
+    ]);
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("no task template matches"),
@@ -165,4 +172,45 @@ fn rollout_bad_input_is_a_clear_error() {
         "{}",
         stderr(&o)
     );
+}
+
+#[test]
+fn rollout_config_file_is_validated() {
+    let dir = scratch("config");
+    let good = dir.join("good.toml");
+    std::fs::write(
+        &good,
+        format!(
+            "workers = 2\nper_template = 1\ntasks = [\"settings.dnd\"]\nmetrics_addr = \"off\"\nscreenshots = false\nout = {:?}\nrun_id = \"c1\"\n",
+            dir.to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    let o = segactl(&["rollout", "--config", good.to_str().unwrap(), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("1 episodes recorded"), "{}", stdout(&o));
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("c1/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["settings"]["workers"], 2);
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "workrs = 3\n").unwrap();
+    let o = segactl(&["rollout", "--config", bad.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = stderr(&o);
+    assert!(
+        err.contains("is invalid") && err.contains("unknown field"),
+        "{err}"
+    );
+    let o = segactl(&[
+        "rollout",
+        "--config",
+        dir.join("missing.toml").to_str().unwrap(),
+    ]);
+    assert!(
+        stderr(&o).contains("cannot read config file"),
+        "{}",
+        stderr(&o)
+    );
+    let o = segactl(&["rollout", "--chaos", "boom=1", "--metrics-addr", "off"]);
+    assert!(stderr(&o).contains("unknown chaos kind"), "{}", stderr(&o));
 }

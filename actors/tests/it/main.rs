@@ -1,3 +1,4 @@
 //! Integration tests of `sega-actors`.
 
+mod rollout;
 mod sim;

@@ -1,0 +1,130 @@
+//! The actor runtime under injected faults: every episode recorded exactly once, restarts
+//! counted by cause in the metrics.
+
+use std::collections::BTreeSet;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
+use sega_actors::emulator::chaos::ChaosConfig;
+use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::rollout::{
+    self, BatchConfig, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
+};
+use sega_actors::telemetry;
+use sega_actors::trajectory::{read_episodes, Outcome};
+
+fn snapshotter() -> &'static Snapshotter {
+    static SNAP: OnceLock<Snapshotter> = OnceLock::new();
+    SNAP.get_or_init(|| {
+        let recorder = DebuggingRecorder::new();
+        let snap = recorder.snapshotter();
+        recorder
+            .install()
+            .expect("the test binary installs one recorder");
+        snap
+    })
+}
+
+fn scratch(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("sega-rollout-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn faults_are_restarts_not_lost_episodes() {
+    let snap = snapshotter();
+    let mut suite = tasks::suite(31, 4, &[]);
+    suite.truncate(200);
+    assert_eq!(suite.len(), 200);
+    let dir = scratch("chaos");
+    let chaos = ChaosConfig {
+        hang_for: Duration::from_secs(3),
+        slow_for: Duration::from_millis(100),
+        ..ChaosConfig::uniform(0.1, 7)
+    };
+    let cfg = RolloutConfig {
+        run_dir: dir.clone(),
+        tasks: suite.clone(),
+        group_size: 1,
+        workers: 8,
+        screenshots: true,
+        env: Arc::new(SimFactory {
+            sim: SimConfig {
+                width: 360,
+                height: 800,
+                ..SimConfig::default()
+            },
+            chaos,
+            step_delay: Duration::ZERO,
+        }),
+        policy: Arc::new(ScriptedPolicy::Oracle),
+        timeouts: Timeouts {
+            step: Duration::from_millis(800),
+            ..Timeouts::default()
+        },
+        restart: RestartPolicy {
+            max_attempts: 6,
+            retire_after: 12,
+            ..RestartPolicy::default()
+        },
+        batch: BatchConfig::default(),
+    };
+    let handle = rollout::start(cfg).await.unwrap();
+    let outcome = tokio::time::timeout(Duration::from_secs(300), handle.wait())
+        .await
+        .expect("the rollout finishes")
+        .unwrap();
+
+    let log = read_episodes(&dir.join("episodes.jsonl")).unwrap();
+    assert!(!log.torn_tail);
+    assert_eq!(log.records.len(), 200, "exactly one record per episode");
+    let ids: BTreeSet<_> = log.records.iter().map(|r| r.episode_id.clone()).collect();
+    assert_eq!(ids.len(), 200, "no duplicates");
+    let expected: BTreeSet<_> = suite
+        .iter()
+        .map(|t| format!("{}#{}/0", t.template, t.index))
+        .collect();
+    assert_eq!(ids, expected);
+    for r in &log.records {
+        match r.outcome {
+            Outcome::Success => {
+                for s in &r.steps {
+                    let shot = dir.join(s.screenshot.as_deref().unwrap());
+                    assert!(shot.exists(), "{}", shot.display());
+                }
+            }
+            Outcome::Error => assert!(r.error.as_deref().unwrap_or("").contains("given up")),
+            other => panic!("{}: the oracle ended with {other:?}", r.episode_id),
+        }
+    }
+    let successes = log
+        .records
+        .iter()
+        .filter(|r| r.outcome == Outcome::Success)
+        .count();
+    assert!(successes >= 195, "{successes} successes");
+
+    // Restarts are visible in the metrics, by cause.
+    assert!(outcome.restarts > 0);
+    let mut causes = BTreeSet::new();
+    let mut total = 0;
+    for (key, _, _, value) in snap.snapshot().into_vec() {
+        if key.key().name() == telemetry::RESTARTS {
+            if let DebugValue::Counter(n) = value {
+                total += n;
+                for l in key.key().labels() {
+                    if l.key() == "cause" {
+                        causes.insert(l.value().to_string());
+                    }
+                }
+            }
+        }
+    }
+    assert_eq!(total, outcome.restarts, "metrics agree with the supervisor");
+    for cause in ["panic", "hang", "env_error"] {
+        assert!(causes.contains(cause), "no {cause} restarts in {causes:?}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
