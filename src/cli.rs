@@ -17,6 +17,11 @@ pub struct Cli {
 pub enum Command {
     /// Collect episodes: play task instances with a policy and record them in a run directory.
     Rollout(RolloutArgs),
+    /// Benchmarks that measure against a baseline in the same run.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
     /// SimWorld tools: list the task suite, render a screen.
     Sim {
         #[command(subcommand)]
@@ -165,4 +170,32 @@ pub enum SimCommand {
         #[command(flatten)]
         sim: SimArgs,
     },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// The actor runtime against plain threads (same envs and policy), latency hiding with a
+    /// simulated slow device, and the inference batch sizes.
+    Rollout(BenchArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Workers (and plain threads for the baseline).
+    #[arg(long, default_value_t = 8)]
+    pub workers: usize,
+    /// Episodes for the efficiency comparison.
+    #[arg(long, default_value_t = 160)]
+    pub episodes: usize,
+    /// Episodes for the latency-hiding comparison (the 1-worker run plays 1/workers of them).
+    #[arg(long, default_value_t = 48)]
+    pub latency_episodes: usize,
+    /// Simulated device latency per step for the latency-hiding comparison, ms.
+    #[arg(long, default_value_t = 200)]
+    pub delay_ms: u64,
+    /// Suite seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub sim: SimArgs,
 }

@@ -1,17 +1,21 @@
 //! One module per subcommand; `dispatch` routes the parsed command line.
 
+mod bench;
 mod rollout;
 mod sim;
 
 use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::SimConfig;
 
-use crate::cli::{Cli, Command, RealismKind, SimArgs};
+use crate::cli::{BenchCommand, Cli, Command, RealismKind, SimArgs};
 
 pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Rollout(args) => rollout::run(args),
         Command::Sim { command } => sim::run(command),
+        Command::Bench {
+            command: BenchCommand::Rollout(args),
+        } => bench::rollout(args),
     }
 }
 

@@ -8,10 +8,14 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{mpsc, Arc};
 use std::thread;
 
-use crate::emulator::env::{Env, TaskJudge};
+use crate::action::Action;
+use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
 use crate::emulator::episode::{run_episode, EpisodeError, StepHook};
 use crate::inference::policy::Policy;
+use crate::observation::Observation;
+use crate::rollout::{EnvFactory, PolicyFactory};
 use crate::task::TaskInstance;
+use crate::task::{StateProbe, Verdict};
 use crate::trajectory::EpisodeRecord;
 
 /// One unit of work: a task instance and its replica index within its group.
@@ -81,4 +85,68 @@ pub fn run<F: WorkerFactory + 'static>(
             .expect("spawning a worker thread");
     }
     rx
+}
+
+/// An environment and a judge as one (what the plain-threads runner plays on).
+pub struct Judged {
+    pub env: Box<dyn Env>,
+    pub judge: Box<dyn TaskJudge + Send>,
+}
+
+impl Env for Judged {
+    fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
+        self.env.reset(task)
+    }
+    fn observe(&mut self) -> Result<Observation, EmulatorError> {
+        self.env.observe()
+    }
+    fn step(&mut self, action: &Action) -> Result<StepOutcome, EmulatorError> {
+        self.env.step(action)
+    }
+    fn probe(&mut self) -> Result<StateProbe, EmulatorError> {
+        self.env.probe()
+    }
+    fn close(&mut self) -> Result<(), EmulatorError> {
+        self.env.close()
+    }
+}
+
+impl TaskJudge for Judged {
+    fn judge(
+        &self,
+        task: &TaskInstance,
+        before: &StateProbe,
+        after: &StateProbe,
+        answer: Option<&str>,
+    ) -> Result<Verdict, EmulatorError> {
+        self.judge.judge(task, before, after, answer)
+    }
+}
+
+/// The same environments and policies the actor runtime uses, for the plain-threads runner.
+pub struct Factories {
+    pub env: Arc<dyn EnvFactory>,
+    pub policy: Arc<dyn PolicyFactory>,
+}
+
+impl WorkerFactory for Factories {
+    type Env = Judged;
+
+    fn env(&self, worker: usize) -> Judged {
+        Judged {
+            env: self
+                .env
+                .env(worker, 0)
+                .expect("SimWorld environments are built in memory"),
+            judge: self.env.judge(),
+        }
+    }
+
+    fn policy(&self, worker: usize) -> Box<dyn Policy> {
+        self.policy.create(worker as u64)
+    }
+
+    fn hook(&self, _worker: usize) -> Box<dyn StepHook + Send> {
+        Box::new(())
+    }
 }

@@ -1,0 +1,217 @@
+//! `segactl bench rollout`: the actor runtime measured against baselines in the same run.
+//!
+//! (a) orchestration efficiency: steps/s of the actor runtime with N workers over N plain
+//!     threads driving the same environments and policy;
+//! (b) latency hiding: with a simulated per-step device latency (an emulator is slow), N
+//!     workers against 1 worker;
+//! (c) the inference batch-size distribution with N workers.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
+use sega_actors::baseline::{self, Assignment, Factories, Report};
+use sega_actors::emulator::chaos::ChaosConfig;
+use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::rollout::{
+    self, BatchConfig, EnvFactory, PolicyFactory, RestartPolicy, RolloutConfig, ScriptedPolicy,
+    SimFactory, Timeouts,
+};
+use sega_actors::task::TaskInstance;
+use sega_actors::telemetry;
+use sega_actors::trajectory::read_episodes;
+
+use crate::cli::BenchArgs;
+
+struct Measured {
+    steps: u64,
+    secs: f64,
+}
+
+impl Measured {
+    fn rate(&self) -> f64 {
+        self.steps as f64 / self.secs.max(1e-9)
+    }
+}
+
+fn env(sim: &SimConfig, delay_ms: u64) -> Arc<dyn EnvFactory> {
+    Arc::new(SimFactory {
+        sim: sim.clone(),
+        chaos: ChaosConfig::default(),
+        step_delay: Duration::from_millis(delay_ms),
+    })
+}
+
+fn threads(
+    env: Arc<dyn EnvFactory>,
+    policy: Arc<dyn PolicyFactory>,
+    tasks: &[TaskInstance],
+    workers: usize,
+) -> anyhow::Result<Measured> {
+    let assignments = tasks
+        .iter()
+        .map(|t| Assignment {
+            task: t.clone(),
+            replica: 0,
+        })
+        .collect();
+    let started = Instant::now();
+    let rx = baseline::run(Arc::new(Factories { env, policy }), assignments, workers);
+    let mut steps = 0;
+    for report in rx {
+        match report {
+            Report::Done(rec) => steps += rec.steps.len() as u64,
+            Report::Failed { error, .. } => anyhow::bail!("baseline episode failed: {error}"),
+        }
+    }
+    Ok(Measured {
+        steps,
+        secs: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn actors(
+    rt: &tokio::runtime::Runtime,
+    env: Arc<dyn EnvFactory>,
+    policy: Arc<dyn PolicyFactory>,
+    tasks: &[TaskInstance],
+    workers: usize,
+) -> anyhow::Result<Measured> {
+    let dir = std::env::temp_dir().join(format!(
+        "segactl-bench-{}-{}",
+        std::process::id(),
+        Instant::now().elapsed().as_nanos()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = RolloutConfig {
+        run_dir: dir.clone(),
+        tasks: tasks.to_vec(),
+        group_size: 1,
+        workers,
+        screenshots: false,
+        env,
+        policy,
+        timeouts: Timeouts::default(),
+        restart: RestartPolicy::default(),
+        batch: BatchConfig::default(),
+    };
+    let started = Instant::now();
+    rt.block_on(async {
+        let handle = rollout::start(cfg).await?;
+        handle.wait().await
+    })?;
+    let secs = started.elapsed().as_secs_f64();
+    let log = read_episodes(&dir.join("episodes.jsonl"))?;
+    let steps = log.records.iter().map(|r| r.steps.len() as u64).sum();
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(Measured { steps, secs })
+}
+
+fn batch_sizes(snap: &Snapshotter) -> BTreeMap<u64, u64> {
+    let mut out = BTreeMap::new();
+    for (key, _, _, value) in snap.snapshot().into_vec() {
+        if key.key().name() == telemetry::BATCH_SIZE {
+            if let DebugValue::Histogram(values) = value {
+                for v in values {
+                    *out.entry(v.into_inner() as u64).or_default() += 1;
+                }
+            }
+        }
+    }
+    out
+}
+
+pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
+    let recorder = DebuggingRecorder::new();
+    let snap = recorder.snapshotter();
+    recorder
+        .install()
+        .context("installing the in-process metrics recorder")?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let sim = super::sim_config(&args.sim)?;
+    let policy: Arc<dyn PolicyFactory> = Arc::new(ScriptedPolicy::Oracle);
+    // Round-robin over templates, so any prefix mixes every app and episode length.
+    let mut suite = tasks::suite(args.seed, 8, &[]);
+    suite.sort_by(|a, b| (a.index, &a.template).cmp(&(b.index, &b.template)));
+    let n = args.episodes.min(suite.len());
+    suite.truncate(n);
+    let w = args.workers;
+    println!(
+        "segactl bench rollout: SimWorld {}x{}, oracle policy, {} workers, {} episodes",
+        sim.width, sim.height, w, n
+    );
+
+    println!(
+        "\n(a) orchestration efficiency: actor runtime vs plain threads, same envs and policy"
+    );
+    // Warm up fonts and caches so neither side pays for them.
+    threads(env(&sim, 0), policy.clone(), &suite[..w.min(n)], w)?;
+    let base = threads(env(&sim, 0), policy.clone(), &suite, w)?;
+    let act = actors(&rt, env(&sim, 0), policy.clone(), &suite, w)?;
+    let ratio = act.rate() / base.rate();
+    println!(
+        "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
+        base.steps,
+        base.secs,
+        base.rate()
+    );
+    println!(
+        "    actor runtime    : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
+        act.steps,
+        act.secs,
+        act.rate()
+    );
+    println!("    ratio            : {ratio:.3} (target >= 0.9)");
+    let sizes = batch_sizes(&snap);
+
+    println!(
+        "\n(b) latency hiding: {} ms simulated device latency per step",
+        args.delay_ms
+    );
+    let small = args.latency_episodes.min(n);
+    let one = actors(
+        &rt,
+        env(&sim, args.delay_ms),
+        policy.clone(),
+        &suite[..small.div_ceil(w).max(2)],
+        1,
+    )?;
+    let many = actors(
+        &rt,
+        env(&sim, args.delay_ms),
+        policy.clone(),
+        &suite[..small],
+        w,
+    )?;
+    let speedup = many.rate() / one.rate();
+    println!(
+        "    1 worker         : {:>6} steps in {:>6.2} s = {:>7.2} steps/s",
+        one.steps,
+        one.secs,
+        one.rate()
+    );
+    println!(
+        "    {w} workers        : {:>6} steps in {:>6.2} s = {:>7.2} steps/s",
+        many.steps,
+        many.secs,
+        many.rate()
+    );
+    println!("    speed-up         : {speedup:.2}x (target >= 7x with 8 workers)");
+
+    println!("\n(c) inference batch sizes with {w} workers (run (a)):");
+    let total: u64 = sizes.values().sum();
+    let mean = sizes.iter().map(|(s, c)| s * c).sum::<u64>() as f64 / total.max(1) as f64;
+    for (size, count) in &sizes {
+        println!(
+            "    batch {size:>2}: {count:>6} batches ({:>5.1}%)",
+            100.0 * *count as f64 / total.max(1) as f64
+        );
+    }
+    println!("    mean batch size {mean:.2} over {total} batches");
+    rt.shutdown_timeout(Duration::from_secs(1));
+    Ok(())
+}
