@@ -8,6 +8,7 @@
 use std::collections::{BTreeSet, HashMap};
 use std::io::BufWriter;
 use std::path::PathBuf;
+use std::sync::{Arc, Mutex, OnceLock};
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::ImageEncoder;
@@ -65,6 +66,18 @@ pub struct RecorderArgs {
 
 pub struct RecorderActor;
 
+/// One lock per episode log in the process. A killed recorder's last append may still be
+/// finishing on the blocking pool; its successor reads the log under the same lock, so it sees
+/// that episode and refuses the retry's duplicate.
+fn log_lock(path: &std::path::Path) -> Arc<Mutex<()>> {
+    static LOCKS: OnceLock<Mutex<HashMap<PathBuf, Arc<Mutex<()>>>>> = OnceLock::new();
+    let mut map = LOCKS
+        .get_or_init(Default::default)
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    map.entry(path.to_path_buf()).or_default().clone()
+}
+
 pub struct RecorderState {
     run: RunDir,
     screenshots: bool,
@@ -111,12 +124,18 @@ impl RecorderActor {
         let outcome = record.outcome;
         let rec = record;
         let id = episode.clone();
-        let result = tokio::task::spawn_blocking(move || append_episode(&path, &rec))
-            .await
-            .map_err(|e| RecorderError::Task {
-                episode: id,
-                detail: e.to_string(),
-            })?;
+        let lock = log_lock(&path);
+        let result = tokio::task::spawn_blocking(move || {
+            let _held = lock
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            append_episode(&path, &rec)
+        })
+        .await
+        .map_err(|e| RecorderError::Task {
+            episode: id,
+            detail: e.to_string(),
+        })?;
         result.map_err(|source| RecorderError::Write {
             episode: episode.clone(),
             source,
@@ -146,7 +165,15 @@ impl Actor for RecorderActor {
     ) -> Result<RecorderState, ActorProcessingErr> {
         args.run.create()?;
         // Torn tails were truncated before the tree started; a restarted recorder re-reads.
-        let log = read_episodes(&args.run.episodes())?;
+        let path = args.run.episodes();
+        let lock = log_lock(&path);
+        let log = tokio::task::spawn_blocking(move || {
+            let _held = lock
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            read_episodes(&path)
+        })
+        .await??;
         Ok(RecorderState {
             recorded: log.records.into_iter().map(|r| r.episode_id).collect(),
             run: args.run,

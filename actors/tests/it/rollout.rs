@@ -128,3 +128,83 @@ async fn faults_are_restarts_not_lost_episodes() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Killing the inference, verifier and recorder actors mid-run restarts them; the run finishes
+/// with every episode recorded once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn singleton_actors_are_restarted() {
+    let _ = snapshotter();
+    let suite = tasks::suite(5, 1, &[]);
+    let n = suite.len();
+    let dir = scratch("singletons");
+    let cfg = RolloutConfig {
+        run_dir: dir.clone(),
+        tasks: suite,
+        group_size: 1,
+        workers: 4,
+        screenshots: false,
+        env: Arc::new(SimFactory {
+            sim: SimConfig {
+                width: 360,
+                height: 800,
+                ..SimConfig::default()
+            },
+            chaos: ChaosConfig::default(),
+            step_delay: Duration::from_millis(5),
+        }),
+        policy: Arc::new(ScriptedPolicy::Oracle),
+        timeouts: Timeouts {
+            inference: Duration::from_secs(2),
+            verify: Duration::from_secs(2),
+            record: Duration::from_secs(2),
+            ..Timeouts::default()
+        },
+        restart: RestartPolicy::default(),
+        batch: BatchConfig::default(),
+    };
+    let handle = rollout::start(cfg).await.unwrap();
+    let peers = handle.peers.clone();
+    let episodes = dir.join("episodes.jsonl");
+    let count = || {
+        read_episodes(&episodes)
+            .map(|l| l.records.len())
+            .unwrap_or(0)
+    };
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    for (i, kill) in ["inference", "verifier", "recorder"]
+        .into_iter()
+        .enumerate()
+    {
+        while count() < 5 * (i + 1) {
+            assert!(std::time::Instant::now() < deadline, "no progress");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let p = peers.get();
+        match kill {
+            "inference" => p.inference.unwrap().kill(),
+            "verifier" => p.verifier.unwrap().kill(),
+            _ => p.recorder.unwrap().kill(),
+        }
+    }
+    let outcome = tokio::time::timeout(Duration::from_secs(300), handle.wait())
+        .await
+        .expect("the rollout finishes")
+        .unwrap();
+    let log = read_episodes(&episodes).unwrap();
+    let ids: BTreeSet<_> = log.records.iter().map(|r| r.episode_id.clone()).collect();
+    assert_eq!(log.records.len(), n);
+    assert_eq!(ids.len(), n);
+    let restarted: BTreeSet<_> = outcome
+        .restarts_by
+        .iter()
+        .map(|(actor, _, _)| actor.as_str())
+        .collect();
+    for actor in ["inference", "verifier", "recorder"] {
+        assert!(
+            restarted.contains(actor),
+            "{actor} not restarted: {:?}",
+            outcome.restarts_by
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
