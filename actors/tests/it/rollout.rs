@@ -122,7 +122,11 @@ async fn faults_are_restarts_not_lost_episodes() {
             }
         }
     }
-    assert_eq!(total, outcome.restarts, "metrics agree with the supervisor");
+    // Other tests in this binary share the recorder, so the metric counts at least these.
+    assert!(
+        total >= outcome.restarts,
+        "metrics count the supervisor's restarts"
+    );
     for cause in ["panic", "hang", "env_error"] {
         assert!(causes.contains(cause), "no {cause} restarts in {causes:?}");
     }

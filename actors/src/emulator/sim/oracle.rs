@@ -23,6 +23,8 @@ pub enum Sel {
     Desc(String),
     /// By resource id and exact text (rows of a list share their id).
     IdText(String, String),
+    /// By resource id and exact content description (icons and switches of list rows).
+    IdDesc(String, String),
 }
 
 impl Sel {
@@ -48,6 +50,7 @@ impl Sel {
             Sel::Text(t) => e.text == *t,
             Sel::Desc(d) => e.content_desc == *d,
             Sel::IdText(id, t) => e.short_id() == id && e.text == *t,
+            Sel::IdDesc(id, d) => e.short_id() == id && e.content_desc == *d,
         }
     }
 }

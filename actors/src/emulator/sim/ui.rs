@@ -597,7 +597,8 @@ impl<'a> ScreenBuilder<'a> {
             sy + sh + gap,
         );
         let mut e = element("android.widget.Switch", &package, switch_id, b);
-        e.text = title;
+        // A bare switch draws no text: its label is the accessibility description.
+        e.content_desc = title;
         e.clickable = true;
         e.checkable = true;
         e.checked = on;

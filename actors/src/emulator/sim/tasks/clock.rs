@@ -322,7 +322,7 @@ fn alarm_disable(rng: &mut ChaCha8Rng, data: &mut PhoneData) -> SimTask {
         ],
         plan: vec![
             PlanStep::Open(App::Clock),
-            tap_row("alarm_switch", &hhmm),
+            PlanStep::Tap(Sel::IdDesc("alarm_switch".into(), hhmm.clone())),
             complete(),
         ],
     }
