@@ -1,3 +1,4 @@
 //! End-to-end tests that drive the real `segactl` binary.
 
 mod cli;
+mod prometheus;

@@ -1,0 +1,447 @@
+//! The Grafana dashboard (`dashboards/segactl.json`) against the real thing: every panel
+//! expression must be valid PromQL (`promtool check rules`) and return data from a real
+//! Prometheus scraping a real `segactl rollout --chaos`. Skipped, saying so, where Prometheus
+//! is not installed; CI installs it.
+
+use std::collections::BTreeSet;
+use std::fmt::Write as _;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use sega_actors::telemetry;
+use serde_json::Value;
+
+const DASHBOARD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/segactl.json");
+const SCRAPE_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/prometheus.yml");
+/// What Grafana's `$__rate_interval` becomes here: several 1 s scrapes.
+const RATE_INTERVAL: &str = "30s";
+/// How long Prometheus may take to scrape the rollout once.
+const UP_DEADLINE: Duration = Duration::from_secs(30);
+/// How long every expression may take to return data once scraping works.
+const DATA_DEADLINE: Duration = Duration::from_secs(60);
+/// Metrics a chaos rollout may well never emit; the dashboard wraps them in `or vector(0)`.
+const RARE: [&str; 2] = [telemetry::DUPLICATES, telemetry::GROUP_REQUEUES];
+
+/// One query of one panel.
+struct Target {
+    panel: String,
+    rule: String,
+    expr: String,
+}
+
+fn dashboard() -> Value {
+    let text = std::fs::read_to_string(DASHBOARD).expect("reading dashboards/segactl.json");
+    serde_json::from_str(&text).expect("dashboards/segactl.json is JSON")
+}
+
+/// Every panel, rows' nested panels included.
+fn panels(dash: &Value) -> Vec<&Value> {
+    fn walk<'a>(list: &'a Value, out: &mut Vec<&'a Value>) {
+        for p in list.as_array().into_iter().flatten() {
+            out.push(p);
+            walk(&p["panels"], out);
+        }
+    }
+    let mut out = Vec::new();
+    walk(&dash["panels"], &mut out);
+    out
+}
+
+/// A dashboard expression as Prometheus evaluates it: Grafana's variables filled in.
+fn promql(expr: &str) -> String {
+    expr.replace("$__rate_interval", RATE_INTERVAL)
+        .replace("${instance}", ".+")
+        .replace("$instance", ".+")
+}
+
+fn targets(dash: &Value) -> Vec<Target> {
+    let mut out = Vec::new();
+    for p in panels(dash) {
+        for t in p["targets"].as_array().into_iter().flatten() {
+            let expr = t["expr"].as_str().expect("every target has an expr");
+            out.push(Target {
+                panel: p["title"].as_str().unwrap_or("?").to_owned(),
+                rule: format!(
+                    "segactl_dashboard:panel_{}_{}",
+                    p["id"],
+                    t["refId"].as_str().unwrap_or("A")
+                ),
+                expr: promql(expr),
+            });
+        }
+    }
+    out
+}
+
+/// The `sega_*` metric names an expression reads.
+fn metric_names(expr: &str) -> BTreeSet<String> {
+    let mut names = BTreeSet::new();
+    let mut rest = expr;
+    while let Some(i) = rest.find("sega_") {
+        let tail = &rest[i..];
+        let end = tail
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .unwrap_or(tail.len());
+        names.insert(tail[..end].to_owned());
+        rest = &tail[end..];
+    }
+    names
+}
+
+/// The metric a Prometheus series name belongs to (a histogram's `_bucket` is its histogram).
+fn base_metric(series: &str) -> &str {
+    ["_bucket", "_sum", "_count"]
+        .iter()
+        .find_map(|s| series.strip_suffix(s))
+        .unwrap_or(series)
+}
+
+const DECLARED: [&str; 18] = [
+    telemetry::EPISODES,
+    telemetry::STEPS,
+    telemetry::SUCCESS_RATE,
+    telemetry::STEP_LATENCY,
+    telemetry::QUEUE_DEPTH,
+    telemetry::IN_FLIGHT,
+    telemetry::RETRIES,
+    telemetry::GROUP_REQUEUES,
+    telemetry::RESTARTS,
+    telemetry::RETIRED,
+    telemetry::WORKERS,
+    telemetry::BATCH_SIZE,
+    telemetry::BATCH_WAIT,
+    telemetry::POLICY_VERSION,
+    telemetry::STALENESS,
+    telemetry::RECORDED,
+    telemetry::DUPLICATES,
+    telemetry::CHAOS,
+];
+
+#[test]
+fn dashboard_is_importable_and_reads_declared_metrics() {
+    let dash = dashboard();
+    assert_eq!(dash["title"], "segactl rollout");
+    assert!(dash["uid"].as_str().is_some_and(|u| !u.is_empty()));
+    assert!(dash["schemaVersion"].as_u64().is_some_and(|v| v >= 36));
+    let vars = dash["templating"]["list"].as_array().expect("templating");
+    assert!(
+        vars.iter().any(|v| v["name"] == "DS_PROMETHEUS"
+            && v["type"] == "datasource"
+            && v["query"] == "prometheus"),
+        "a DS_PROMETHEUS datasource variable lets any Prometheus be chosen"
+    );
+    let mut ids = BTreeSet::new();
+    for p in panels(&dash) {
+        let title = p["title"].as_str().unwrap_or("?");
+        assert!(ids.insert(p["id"].as_u64().expect("numeric id")), "{title}");
+        let g = &p["gridPos"];
+        let (x, w) = (g["x"].as_u64().unwrap(), g["w"].as_u64().unwrap());
+        assert!(x + w <= 24 && g["h"].as_u64().unwrap() > 0, "{title}");
+        if p["type"] == "row" {
+            continue;
+        }
+        assert_eq!(p["datasource"]["uid"], "${DS_PROMETHEUS}", "{title}");
+        let targets = p["targets"].as_array().expect("targets");
+        assert!(!targets.is_empty(), "{title} has no query");
+        for t in targets {
+            assert_eq!(t["datasource"]["uid"], "${DS_PROMETHEUS}", "{title}");
+        }
+    }
+    let read: BTreeSet<String> = targets(&dash)
+        .iter()
+        .flat_map(|t| metric_names(&t.expr))
+        .collect();
+    for name in &read {
+        assert!(
+            DECLARED.contains(&base_metric(name)),
+            "the dashboard reads {name}, which telemetry.rs does not declare"
+        );
+    }
+    for name in DECLARED {
+        assert!(
+            read.iter().any(|r| base_metric(r) == name),
+            "no panel shows {name}"
+        );
+    }
+}
+
+#[test]
+fn dashboard_queries_return_data_from_a_live_rollout() {
+    if !installed("prometheus") || !installed("promtool") {
+        // Straight to stderr, past the test harness's capture, so a plain `cargo test` shows it.
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIPPED: prometheus not installed (CI installs it)"
+        );
+        return;
+    }
+    let started = Instant::now();
+    let dir = std::env::temp_dir().join(format!("segactl-it-{}-prometheus", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let dash = dashboard();
+    let targets = targets(&dash);
+
+    // Every expression is valid PromQL.
+    let mut rules = String::from("groups:\n  - name: segactl_dashboard\n    rules:\n");
+    for t in &targets {
+        // A JSON string is a valid YAML double-quoted scalar.
+        let expr = serde_json::to_string(&t.expr).unwrap();
+        writeln!(rules, "      - record: {}\n        expr: {expr}", t.rule).unwrap();
+    }
+    let rules_path = dir.join("dashboard.rules.yml");
+    std::fs::write(&rules_path, rules).unwrap();
+    promtool(&["check", "rules", rules_path.to_str().unwrap()]);
+    promtool(&["check", "config", SCRAPE_CONFIG]);
+
+    // A rollout with chaos, sized to outlast the checks (killed once they pass).
+    let metrics = free_addr();
+    let mut children = Children::new(&dir);
+    children.spawn(
+        "segactl",
+        Command::new(env!("CARGO_BIN_EXE_segactl")).args([
+            "rollout",
+            "--quiet",
+            "--workers",
+            "4",
+            "--per-template",
+            "4",
+            "--no-screenshots",
+            "--chaos",
+            "0.1",
+            "--step-timeout-ms",
+            "1000",
+            "--chaos-hang-ms",
+            "4000",
+            "--step-delay-ms",
+            "30",
+            "--metrics-addr",
+            &metrics.to_string(),
+            "--out",
+            dir.join("runs").to_str().unwrap(),
+            "--run-id",
+            "prom",
+        ]),
+    );
+
+    // A Prometheus scraping it every second.
+    let web = free_addr();
+    let config = dir.join("prometheus.yml");
+    std::fs::write(
+        &config,
+        format!(
+            "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nscrape_configs:\n  \
+             - job_name: segactl\n    static_configs:\n      - targets: [\"{metrics}\"]\n"
+        ),
+    )
+    .unwrap();
+    children.spawn(
+        "prometheus",
+        Command::new("prometheus").args([
+            &format!("--config.file={}", config.display()),
+            &format!("--storage.tsdb.path={}", dir.join("tsdb").display()),
+            &format!("--web.listen-address={web}"),
+        ]),
+    );
+
+    let deadline = Instant::now() + UP_DEADLINE;
+    loop {
+        if let Some(exited) = children.exited() {
+            panic!("{exited} before Prometheus scraped it{}", children.logs());
+        }
+        let up = query(web, "up{job=\"segactl\"}").unwrap_or_default();
+        if up.iter().any(|s| s["value"][1] == "1") {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "Prometheus did not scrape the rollout within {UP_DEADLINE:?}; up = {up:?}{}",
+            children.logs()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let scraping = started.elapsed();
+
+    // Every expression returns data, and every metric a chaos run emits is there by name
+    // (a fallback `or vector(0)` must not hide a misspelt one).
+    let mut pending: Vec<(String, String)> = targets
+        .iter()
+        .map(|t| (t.panel.clone(), t.expr.clone()))
+        .collect();
+    let names: BTreeSet<String> = targets.iter().flat_map(|t| metric_names(&t.expr)).collect();
+    for name in names {
+        if !RARE.contains(&base_metric(&name)) {
+            pending.push((format!("series {name}"), name));
+        }
+    }
+    let deadline = Instant::now() + DATA_DEADLINE;
+    let mut last_error = String::new();
+    let mut exited = None;
+    while !pending.is_empty() && Instant::now() < deadline && exited.is_none() {
+        exited = children.exited();
+        pending.retain(|(_, expr)| match query(web, expr) {
+            Ok(result) => result.is_empty(),
+            Err(e) => {
+                last_error = e;
+                true
+            }
+        });
+        if !pending.is_empty() {
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    }
+    assert!(
+        pending.is_empty(),
+        "no data {} for:\n{}\nlast error: {last_error}{}",
+        exited.map_or(format!("within {DATA_DEADLINE:?}"), |e| format!("when {e}")),
+        pending
+            .iter()
+            .map(|(what, expr)| format!("  {what}: {expr}"))
+            .collect::<Vec<_>>()
+            .join("\n"),
+        children.logs()
+    );
+    drop(children);
+    let _ = std::fs::remove_dir_all(&dir);
+    println!(
+        "{} dashboard expressions returned data: scraping after {:.1} s, all data after {:.1} s",
+        targets.len(),
+        scraping.as_secs_f64(),
+        started.elapsed().as_secs_f64()
+    );
+}
+
+fn installed(tool: &str) -> bool {
+    Command::new(tool)
+        .arg("--version")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+fn promtool(args: &[&str]) {
+    let o = Command::new("promtool")
+        .args(args)
+        .output()
+        .expect("running promtool");
+    assert!(
+        o.status.success(),
+        "promtool {}:\n{}{}",
+        args.join(" "),
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// A loopback address nothing listens on (the kernel's pick; released for the child to bind).
+fn free_addr() -> SocketAddr {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("binding a free loopback port")
+}
+
+/// The children this test started, killed when it ends however it ends.
+struct Children {
+    dir: PathBuf,
+    running: Vec<(&'static str, Child)>,
+}
+
+impl Children {
+    fn new(dir: &Path) -> Children {
+        Children {
+            dir: dir.to_owned(),
+            running: Vec::new(),
+        }
+    }
+
+    fn log(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.log"))
+    }
+
+    fn spawn(&mut self, name: &'static str, cmd: &mut Command) {
+        let log = std::fs::File::create(self.log(name)).unwrap();
+        let child = cmd
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log)
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting {name}: {e}"));
+        self.running.push((name, child));
+    }
+
+    /// Which child has exited, if one has: its series go stale, so checks must end.
+    fn exited(&mut self) -> Option<String> {
+        self.running.iter_mut().find_map(|(name, child)| {
+            let status = child.try_wait().ok()??;
+            Some(format!("{name} exited ({status})"))
+        })
+    }
+
+    /// The tail of every child's output, for a failure message.
+    fn logs(&self) -> String {
+        let mut out = String::new();
+        for (name, _) in &self.running {
+            let text = std::fs::read_to_string(self.log(name)).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            let tail = lines[lines.len().saturating_sub(20)..].join("\n");
+            write!(out, "\n--- {name} (last lines) ---\n{tail}").unwrap();
+        }
+        out
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        for (_, child) in &mut self.running {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
+/// Evaluates `expr` now through Prometheus's HTTP API; the result's series.
+fn query(web: SocketAddr, expr: &str) -> Result<Vec<Value>, String> {
+    let (status, body) = http_get(web, &format!("/api/v1/query?query={}", url_encode(expr)))
+        .map_err(|e| format!("GET /api/v1/query: {e}"))?;
+    let v: Value = serde_json::from_str(&body)
+        .map_err(|e| format!("HTTP {status}, not JSON ({e}): {body}"))?;
+    if v["status"] != "success" {
+        return Err(format!("{expr}: HTTP {status}: {body}"));
+    }
+    match &v["data"]["result"] {
+        Value::Array(series) => Ok(series.clone()),
+        // A scalar or string result is one value.
+        other => Ok(vec![other.clone()]),
+    }
+}
+
+/// A minimal HTTP/1.0 GET: the server closes the connection after the body.
+fn http_get(addr: SocketAddr, target: &str) -> std::io::Result<(u16, String)> {
+    let mut stream = TcpStream::connect_timeout(&addr, Duration::from_secs(2))?;
+    stream.set_read_timeout(Some(Duration::from_secs(10)))?;
+    write!(stream, "GET {target} HTTP/1.0\r\nHost: {addr}\r\n\r\n")?;
+    let mut response = String::new();
+    stream.read_to_string(&mut response)?;
+    let (head, body) = response.split_once("\r\n\r\n").unwrap_or((&response, ""));
+    let status = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    Ok((status, body.to_owned()))
+}
+
+fn url_encode(s: &str) -> String {
+    s.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => {
+                (b as char).to_string()
+            }
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
