@@ -1,4 +1,5 @@
 //! End-to-end tests that drive the real `segactl` binary.
 
 mod cli;
+mod prometheus;
 mod resume;
