@@ -16,7 +16,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Collect episodes: play task instances with a policy and record them in a run directory.
-    Rollout(RolloutArgs),
+    Rollout(Box<RolloutArgs>),
     /// Benchmarks that measure against a baseline in the same run.
     Bench {
         #[command(subcommand)]

@@ -11,7 +11,7 @@ use crate::cli::{BenchCommand, Cli, Command, RealismKind, SimArgs};
 
 pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Rollout(args) => rollout::run(args),
+        Command::Rollout(args) => rollout::run(*args),
         Command::Sim { command } => sim::run(command),
         Command::Bench {
             command: BenchCommand::Rollout(args),
