@@ -13,7 +13,13 @@ fn main() {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+    // A panicking actor is restarted by its supervisor: log one line, not a backtrace.
+    std::panic::set_hook(Box::new(|info| {
+        let thread = std::thread::current();
+        tracing::error!("panic in {}: {info}", thread.name().unwrap_or("a thread"));
+    }));
     if let Err(err) = commands::dispatch(cli) {
         eprintln!("error: {err:#}");
         std::process::exit(1);
