@@ -12,6 +12,22 @@
 //! below; AndroidWorld and AndroidControl use this). The finger moves the opposite way: a
 //! swipe's start and end points (GUIOdyssey, `adb shell input swipe`) come from
 //! [`ScrollDirection::finger_swipe`] and go back through [`ScrollDirection::from_finger`].
+//!
+//! ```
+//! use sega_actors::action::{Action, Point, ScrollDirection};
+//!
+//! let a = Action::from_answer_json(r#"{"action": "click", "value": "Apply", "position": [0.3, 0.66]}"#)?;
+//! assert_eq!(a, Action::click(0.3, 0.66));
+//! assert_eq!(Point::new(0.3, 0.66).to_pixels(1080, 2400), (324, 1584));
+//!
+//! // Scrolling down reveals what is below: the finger moves up.
+//! let (from, to) = ScrollDirection::Down.finger_swipe(Point::new(0.5, 0.5), 0.4);
+//! assert!(from.y > to.y);
+//!
+//! let err = Action::from_answer_json(r#"{"action": "click", "position": [1.5, 0.2]}"#).unwrap_err();
+//! assert!(err.to_string().contains("outside [0, 1]"));
+//! # Ok::<(), sega_actors::action::ActionError>(())
+//! ```
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;

@@ -165,6 +165,13 @@ pub fn fuzzy_eq(a: &str, b: &str) -> bool {
 /// Matches an agent's answer against the expected one the way AndroidWorld's information
 /// retrieval tasks do: both are split on commas and matched item by item (order-insensitive),
 /// numbers with a small tolerance, everything else fuzzily.
+///
+/// ```
+/// use sega_actors::task::answer_matches;
+/// assert!(answer_matches("Gym, dentist appointment", "Dentist appointment, Gym"));
+/// assert!(answer_matches("$1,250.50", "1250.5"));
+/// assert!(!answer_matches("41", "42"));
+/// ```
 pub fn answer_matches(given: &str, expected: &str) -> bool {
     let items = |s: &str| -> Vec<String> {
         split_items(s)
