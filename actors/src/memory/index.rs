@@ -1274,7 +1274,14 @@ mod tests {
     fn recall_on_random_data_across_segments() {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let data: Vec<Vec<f32>> = (0..20_000).map(|_| random_unit(&mut rng, DIM)).collect();
-        let index = TieredIndex::new(small_cfg(4096)).expect("index");
+        // Uniform noise in 384 dimensions has no structure for the graph to follow: it needs a
+        // much wider search than embeddings do (ef 64 gives ~0.78 here).
+        let cfg = IndexConfig {
+            ef_search: 256,
+            overfetch: 4,
+            ..small_cfg(4096)
+        };
+        let index = TieredIndex::new(cfg).expect("index");
         fill(&index, &data);
         let stats = index.stats();
         assert_eq!(stats.len, 20_000);
