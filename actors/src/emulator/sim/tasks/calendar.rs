@@ -83,7 +83,7 @@ fn calendar_open() -> SubGoal {
 }
 
 /// How an instruction names a day: "today", "tomorrow", or "on October 17".
-fn on_day(d: Date) -> String {
+pub(crate) fn on_day(d: Date) -> String {
     match d.to_days() - TODAY.to_days() {
         0 => "today".into(),
         1 => "tomorrow".into(),
@@ -91,11 +91,11 @@ fn on_day(d: Date) -> String {
     }
 }
 
-fn day_key(d: Date) -> String {
+pub(crate) fn day_key(d: Date) -> String {
     Route::Calendar(Page::Day(d)).key()
 }
 
-fn day_shown(d: Date) -> SubGoal {
+pub(crate) fn day_shown(d: Date) -> SubGoal {
     SubGoal::new(
         "day_shown",
         format!("Show {} in the calendar's day view.", d.spoken()),
@@ -104,13 +104,19 @@ fn day_shown(d: Date) -> SubGoal {
 }
 
 /// Plan steps that move the day view from today to `d`.
-fn go_to(d: Date) -> Vec<PlanStep> {
+pub(crate) fn go_to(d: Date) -> Vec<PlanStep> {
     let diff = d.to_days() - TODAY.to_days();
     let id = if diff < 0 { "prev_day" } else { "next_day" };
     (0..diff.unsigned_abs()).map(|_| tap(id)).collect()
 }
 
-fn add_event(data: &mut PhoneData, title: &str, date: Date, start: Time, dur: u32) -> u32 {
+pub(crate) fn add_event(
+    data: &mut PhoneData,
+    title: &str,
+    date: Date,
+    start: Time,
+    dur: u32,
+) -> u32 {
     let id = data.fresh_id();
     data.events.push(Event {
         id,
@@ -123,15 +129,15 @@ fn add_event(data: &mut PhoneData, title: &str, date: Date, start: Time, dur: u3
     id
 }
 
-fn random_start(rng: &mut ChaCha8Rng) -> Time {
+pub(crate) fn random_start(rng: &mut ChaCha8Rng) -> Time {
     Time::new(rng.random_range(8..=19), 15 * rng.random_range(0..4u8))
 }
 
-fn random_duration(rng: &mut ChaCha8Rng) -> u32 {
+pub(crate) fn random_duration(rng: &mut ChaCha8Rng) -> u32 {
     *[30u32, 45, 60, 90].choose(rng).unwrap_or(&60)
 }
 
-fn by_id(events: &[Event]) -> Vec<Event> {
+pub(crate) fn by_id(events: &[Event]) -> Vec<Event> {
     let mut v = events.to_vec();
     v.sort_by_key(|e| e.id);
     v

@@ -61,7 +61,7 @@ fn taken(data: &PhoneData) -> Vec<(String, String)> {
 }
 
 /// A number no contact or conversation has.
-fn fresh_phone(rng: &mut ChaCha8Rng, data: &PhoneData) -> String {
+pub(crate) fn fresh_phone(rng: &mut ChaCha8Rng, data: &PhoneData) -> String {
     loop {
         let n = phone_number(rng);
         let norm = normalize_phone(&n);
@@ -78,7 +78,7 @@ fn fresh_phone(rng: &mut ChaCha8Rng, data: &PhoneData) -> String {
 }
 
 /// The same number written the way people write it in a message: `(415) 555-0134`, …
-fn spoken_phone(rng: &mut ChaCha8Rng, phone: &str) -> String {
+pub(crate) fn spoken_phone(rng: &mut ChaCha8Rng, phone: &str) -> String {
     let d = normalize_phone(phone);
     if d.len() != 10 {
         return phone.to_string();

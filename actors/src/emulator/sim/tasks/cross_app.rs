@@ -15,19 +15,23 @@ use rand::seq::{IndexedRandom, SliceRandom};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::emulator::sim::apps::calendar::{Page as CalendarPage, DEFAULT_DURATION, DEFAULT_START};
+use crate::emulator::sim::apps::calendar::{DEFAULT_DURATION, DEFAULT_START};
 use crate::emulator::sim::apps::clock::alarm_form_key;
 use crate::emulator::sim::apps::notes::{BODY_FIELD, TITLE_FIELD};
-use crate::emulator::sim::apps::{App, Route};
+use crate::emulator::sim::apps::App;
 use crate::emulator::sim::content::{
-    fresh_name, phone_number, pick, EVENT_TITLES, EXPENSE_CATEGORIES, FILE_EXTS, FILE_STEMS,
-    LAST_NAMES, MESSAGE_TEXTS,
+    fresh_name, pick, EVENT_TITLES, EXPENSE_CATEGORIES, FILE_EXTS, FILE_STEMS, LAST_NAMES,
+    MESSAGE_TEXTS,
 };
 use crate::emulator::sim::oracle::{complete, tap, tap_row, type_into, PlanStep, Sel};
 use crate::emulator::sim::state::{
     format_cents, normalize_phone, parse_cents, Alarm, Contact, Date, Event, Expense, File,
     Message, Note, PhoneData, Settings, Thread, Time, TODAY,
 };
+use crate::emulator::sim::tasks::calendar::{
+    add_event, by_id as events_by_id, day_shown, go_to, on_day, random_duration, random_start,
+};
+use crate::emulator::sim::tasks::contacts::{fresh_phone, spoken_phone};
 use crate::emulator::sim::tasks::messages::{
     others_intact as threads_intact, sent, thread_of, INCOMING_TEXTS,
 };
@@ -250,38 +254,6 @@ fn pick_contact(rng: &mut ChaCha8Rng, data: &PhoneData, not: &[u32]) -> Contact 
     match unique.choose(rng) {
         Some(c) => (*c).clone(),
         None => data.contacts[rng.random_range(0..data.contacts.len())].clone(),
-    }
-}
-
-/// A number no contact or conversation has.
-fn fresh_phone(rng: &mut ChaCha8Rng, data: &PhoneData) -> String {
-    loop {
-        let n = phone_number(rng);
-        let norm = normalize_phone(&n);
-        let used = data
-            .contacts
-            .iter()
-            .map(|c| &c.phone)
-            .chain(data.threads.iter().map(|t| &t.number))
-            .any(|p| normalize_phone(p) == norm);
-        if !used {
-            return n;
-        }
-    }
-}
-
-/// The same number written another way: `(415) 555-0134`, `+1 415 555 0134`, …
-fn spoken_phone(rng: &mut ChaCha8Rng, phone: &str) -> String {
-    let d = normalize_phone(phone);
-    if d.len() != 10 {
-        return phone.to_string();
-    }
-    let (a, b, c) = (&d[..3], &d[3..6], &d[6..]);
-    match rng.random_range(0..4) {
-        0 => format!("{a}-{b}-{c}"),
-        1 => format!("({a}) {b}-{c}"),
-        2 => format!("+1 {a} {b} {c}"),
-        _ => d.clone(),
     }
 }
 
@@ -538,61 +510,6 @@ fn twelve_hour(t: Time) -> String {
 }
 
 // Calendar.
-
-/// How an instruction names a day: "today", "tomorrow", or "on October 17".
-fn on_day(d: Date) -> String {
-    match d.to_days() - TODAY.to_days() {
-        0 => "today".into(),
-        1 => "tomorrow".into(),
-        _ => format!("on {}", d.spoken()),
-    }
-}
-
-fn day_key(d: Date) -> String {
-    Route::Calendar(CalendarPage::Day(d)).key()
-}
-
-fn day_shown(d: Date) -> SubGoal {
-    SubGoal::new(
-        "day_shown",
-        format!("Show {} in the calendar's day view.", d.spoken()),
-        move |_, a| a.screen == day_key(d),
-    )
-}
-
-/// Plan steps that move the day view from today to `d`.
-fn go_to(d: Date) -> Vec<PlanStep> {
-    let diff = d.to_days() - TODAY.to_days();
-    let id = if diff < 0 { "prev_day" } else { "next_day" };
-    (0..diff.unsigned_abs()).map(|_| tap(id)).collect()
-}
-
-fn add_event(data: &mut PhoneData, title: &str, date: Date, start: Time, dur: u32) -> u32 {
-    let id = data.fresh_id();
-    data.events.push(Event {
-        id,
-        title: title.to_string(),
-        date,
-        start,
-        duration_min: dur,
-        description: String::new(),
-    });
-    id
-}
-
-fn random_start(rng: &mut ChaCha8Rng) -> Time {
-    Time::new(rng.random_range(8..=19), 15 * rng.random_range(0..4u8))
-}
-
-fn random_duration(rng: &mut ChaCha8Rng) -> u32 {
-    *[30u32, 45, 60, 90].choose(rng).unwrap_or(&60)
-}
-
-fn events_by_id(events: &[Event]) -> Vec<Event> {
-    let mut v = events.to_vec();
-    v.sort_by_key(|e| e.id);
-    v
-}
 
 /// Events added since `before`.
 fn events_added<'a>(b: &StateProbe, a: &'a StateProbe) -> Vec<&'a Event> {
