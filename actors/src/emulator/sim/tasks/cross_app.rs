@@ -32,6 +32,7 @@ use crate::emulator::sim::tasks::calendar::{
     add_event, by_id as events_by_id, day_shown, go_to, on_day, random_duration, random_start,
 };
 use crate::emulator::sim::tasks::contacts::{fresh_phone, spoken_phone};
+use crate::emulator::sim::tasks::expenses::{keys as expense_keys, minus};
 use crate::emulator::sim::tasks::messages::{
     others_intact as threads_intact, sent, thread_of, INCOMING_TEXTS,
 };
@@ -616,39 +617,6 @@ fn alarm_time_free(data: &PhoneData, t: Time) -> bool {
 }
 
 // Expenses.
-
-/// A row as checks compare it.
-type Key = (String, u64, String, String);
-
-fn key(e: &Expense) -> Key {
-    (
-        e.name.clone(),
-        e.amount_cents,
-        e.category.clone(),
-        e.note.clone(),
-    )
-}
-
-fn expense_keys(d: &PhoneData) -> Vec<Key> {
-    let mut k: Vec<Key> = d.expenses.iter().map(key).collect();
-    k.sort();
-    k
-}
-
-/// Multiset difference `a - b`.
-fn minus(a: &[Key], b: &[Key]) -> Vec<Key> {
-    let mut rest = b.to_vec();
-    let mut out = Vec::new();
-    for k in a {
-        match rest.iter().position(|r| r == k) {
-            Some(i) => {
-                rest.swap_remove(i);
-            }
-            None => out.push(k.clone()),
-        }
-    }
-    out
-}
 
 fn push_expense(data: &mut PhoneData, name: &str, cents: u64, category: &str) {
     let id = data.fresh_id();

@@ -113,7 +113,7 @@ const NOTES: &[&str] = &[
 ];
 
 /// A row as checks compare it.
-type Key = (String, u64, String, String);
+pub(crate) type Key = (String, u64, String, String);
 
 fn key(e: &Expense) -> Key {
     (
@@ -124,14 +124,14 @@ fn key(e: &Expense) -> Key {
     )
 }
 
-fn keys(d: &PhoneData) -> Vec<Key> {
+pub(crate) fn keys(d: &PhoneData) -> Vec<Key> {
     let mut k: Vec<Key> = d.expenses.iter().map(key).collect();
     k.sort();
     k
 }
 
 /// Multiset difference `a - b`.
-fn minus(a: &[Key], b: &[Key]) -> Vec<Key> {
+pub(crate) fn minus(a: &[Key], b: &[Key]) -> Vec<Key> {
     let mut rest = b.to_vec();
     let mut out = Vec::new();
     for k in a {
