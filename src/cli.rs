@@ -27,6 +27,11 @@ pub enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// TTME memory directories: stats, export, import, rebuild.
+    Memory {
+        #[command(subcommand)]
+        command: MemoryCommand,
+    },
 }
 
 /// Which policy chooses actions.
@@ -134,6 +139,8 @@ pub struct RolloutArgs {
     /// SimWorld realism [default: default].
     #[arg(long, value_enum)]
     pub realism: Option<RealismKind>,
+    #[command(flatten)]
+    pub memory: MemoryFlags,
     /// No progress bar (logs and the summary only).
     #[arg(long)]
     pub quiet: bool,
@@ -198,4 +205,69 @@ pub struct BenchArgs {
     pub seed: u64,
     #[command(flatten)]
     pub sim: SimArgs,
+}
+
+/// TTME settings of a rollout (paper §4.1; defaults are the released SE-GA code's).
+#[derive(Debug, Default, Args)]
+pub struct MemoryFlags {
+    /// Memory directory, shared by runs so experience accumulates; `off` runs without memory
+    /// [default: <out>/memory].
+    #[arg(long)]
+    pub memory: Option<String>,
+    /// φ: a sentence-embedding model directory (all-MiniLM-L6-v2 layout: config.json,
+    /// model.safetensors, tokenizer.json); without it, weight-free hashed n-grams.
+    #[arg(long, env = "SEGA_TEXT_ENCODER")]
+    pub text_encoder: Option<PathBuf>,
+    /// H: transitions in the episodic window [default: 10].
+    #[arg(long)]
+    pub memory_horizon: Option<usize>,
+    /// K: rules and experiences retrieved per step [default: 3].
+    #[arg(long)]
+    pub memory_k: Option<usize>,
+    /// λ of the experiential score (text vs screen similarity) [default: 0.7].
+    #[arg(long)]
+    pub memory_lambda: Option<f32>,
+    /// Experiential retrieval: top-k, mixed, mixed:SHARE or success-only [default: top-k].
+    #[arg(long)]
+    pub memory_strategy: Option<String>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum MemoryCommand {
+    /// Counts per tier, encoders, what was discarded on open.
+    Stats {
+        dir: PathBuf,
+        #[arg(long, env = "SEGA_TEXT_ENCODER")]
+        text_encoder: Option<PathBuf>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write entries (with their vectors) as JSONL, to stdout or --out.
+    Export {
+        dir: PathBuf,
+        #[arg(long, env = "SEGA_TEXT_ENCODER")]
+        text_encoder: Option<PathBuf>,
+        /// semantic, experiential or all.
+        #[arg(long, default_value = "all")]
+        tier: String,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Add entries from a JSONL file (as export writes them; rules may omit their vector, or
+    /// be a rules TOML file). Validates every line before writing any.
+    Import {
+        dir: PathBuf,
+        file: PathBuf,
+        #[arg(long, env = "SEGA_TEXT_ENCODER")]
+        text_encoder: Option<PathBuf>,
+    },
+    /// Re-embed every text key with the given text encoder (e.g. after switching from hashed
+    /// n-grams to MiniLM) into a fresh directory, then swap it in; the old one is kept as
+    /// DIR.before-rebuild.
+    Rebuild {
+        dir: PathBuf,
+        #[arg(long, env = "SEGA_TEXT_ENCODER")]
+        text_encoder: Option<PathBuf>,
+    },
 }

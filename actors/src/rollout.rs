@@ -208,6 +208,16 @@ pub struct RolloutConfig {
     pub timeouts: Timeouts,
     pub restart: RestartPolicy,
     pub batch: BatchConfig,
+    /// TTME's long-term memory; `None` runs without memory contexts.
+    pub memory: Option<MemorySetup>,
+}
+
+/// The Memory actor's configuration and encoders (loaded once, shared across restarts).
+#[derive(Clone)]
+pub struct MemorySetup {
+    pub cfg: crate::memory::bank::MemoryConfig,
+    pub text: Arc<dyn crate::memory::encoders::TextEncoder>,
+    pub image: Arc<dyn crate::memory::encoders::ImageEncoder>,
 }
 
 /// Live references to the singleton actors, updated by the supervisor on restart.
@@ -223,6 +233,7 @@ pub struct PeerRefs {
     pub inference: Option<ActorRef<InferenceMessage>>,
     pub verifier: Option<ActorRef<VerifierMessage>>,
     pub recorder: Option<ActorRef<RecorderMessage>>,
+    pub memory: Option<ActorRef<crate::memory::actor::MemoryMessage>>,
 }
 
 impl Peers {

@@ -16,6 +16,7 @@ use crate::dispatcher::actor::{DispatcherActor, DispatcherArgs, DispatcherMessag
 use crate::dispatcher::ledger::Ledger;
 use crate::emulator::worker::{EnvWorkerActor, EnvWorkerArgs, EnvWorkerMessage, WorkerFailure};
 use crate::inference::actor::{InferenceActor, InferenceArgs};
+use crate::memory::actor::{MemoryActor, MemoryArgs};
 use crate::recorder::{RecorderActor, RecorderArgs, RecorderMessage};
 use crate::rollout::{Peers, RolloutConfig, RolloutOutcome};
 use crate::telemetry;
@@ -30,6 +31,7 @@ pub enum Child {
     Verifier,
     Recorder,
     Dispatcher,
+    Memory,
 }
 
 impl Child {
@@ -40,6 +42,7 @@ impl Child {
             Child::Verifier => "verifier",
             Child::Recorder => "recorder",
             Child::Dispatcher => "dispatcher",
+            Child::Memory => "memory",
         }
     }
 }
@@ -156,6 +159,24 @@ impl RolloutSupervisor {
                 state.peers.update(|p| p.inference = Some(r.clone()));
                 r.get_cell()
             }
+            Child::Memory => {
+                let Some(m) = &cfg.memory else {
+                    return Ok(());
+                };
+                let (r, _) = Actor::spawn_linked(
+                    None,
+                    MemoryActor,
+                    MemoryArgs {
+                        cfg: m.cfg.clone(),
+                        text: m.text.clone(),
+                        image: m.image.clone(),
+                    },
+                    sup,
+                )
+                .await?;
+                state.peers.update(|p| p.memory = Some(r.clone()));
+                r.get_cell()
+            }
             Child::Dispatcher => {
                 let (r, _) = Actor::spawn_linked(
                     None,
@@ -183,6 +204,7 @@ impl RolloutSupervisor {
                         timeouts: cfg.timeouts.clone(),
                         screenshots: cfg.screenshots,
                         policy: cfg.policy.name(),
+                        horizon: cfg.memory.as_ref().map(|m| m.cfg.horizon),
                     },
                     sup,
                 )
@@ -278,6 +300,7 @@ impl Actor for RolloutSupervisor {
             Child::Recorder,
             Child::Verifier,
             Child::Inference,
+            Child::Memory,
             Child::Dispatcher,
         ] {
             self.spawn(&myself, &mut state, child).await?;

@@ -44,6 +44,15 @@ pub const DUPLICATES: &str = "sega_recorder_duplicates_total";
 /// Faults injected by `--chaos`, by `kind` (panic, hang, slow, error).
 pub const CHAOS: &str = "sega_chaos_faults_total";
 
+/// Memory entries held, by `tier` (semantic, experiential_success, experiential_failure).
+pub const MEMORY_ENTRIES: &str = "sega_memory_entries";
+/// Memory operation latency on the memory thread, by `op` (retrieve, remember).
+pub const MEMORY_LATENCY: &str = "sega_memory_op_seconds";
+/// Requests per memory batch.
+pub const MEMORY_BATCH: &str = "sega_memory_batch_size";
+/// Memory operations that failed, by `kind`.
+pub const MEMORY_ERRORS: &str = "sega_memory_errors_total";
+
 /// The step phases of [`STEP_LATENCY`].
 pub const PHASES: [&str; 5] = ["env", "retrieval", "inference", "verify", "record"];
 
@@ -108,6 +117,18 @@ pub fn describe() {
         "Duplicate episode reports refused by the recorder."
     );
     describe_counter!(CHAOS, Unit::Count, "Faults injected by --chaos, by kind.");
+    describe_gauge!(MEMORY_ENTRIES, Unit::Count, "Memory entries held, by tier.");
+    describe_histogram!(
+        MEMORY_LATENCY,
+        Unit::Seconds,
+        "Memory operation latency on the memory thread, by op (retrieve, remember)."
+    );
+    describe_histogram!(MEMORY_BATCH, Unit::Count, "Requests per memory batch.");
+    describe_counter!(
+        MEMORY_ERRORS,
+        Unit::Count,
+        "Memory operations that failed, by kind."
+    );
 }
 
 /// Histogram buckets for the Prometheus exporter: latency in seconds.

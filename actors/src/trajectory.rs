@@ -42,6 +42,22 @@ pub struct Step {
     /// The observation's screenshot, relative to the run directory, when recorded.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub screenshot: Option<String>,
+    /// The label of the element the action touched, when the UI tree names one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<String>,
+    /// A short summary of the screen the action was chosen on (app › title).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub screen: Option<String>,
+    /// The memories the step's prompt held (ids in the memory directory).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory: Option<StepMemory>,
+}
+
+/// Which long-term memories a step saw: ids of semantic and experiential entries.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct StepMemory {
+    pub semantic: Vec<u64>,
+    pub experiential: Vec<u64>,
 }
 
 fn yes() -> bool {
@@ -309,6 +325,9 @@ mod tests {
                 elapsed_ms: 1000,
                 policy_version: 0,
                 screenshot: Some(RunDir::shot_relative(id, 0)),
+                target: None,
+                screen: None,
+                memory: None,
             }],
             outcome: Outcome::Success,
             score: 1.0,

@@ -13,6 +13,8 @@ use crate::task::StateProbe;
 use crate::telemetry;
 use crate::trajectory::EpisodeRecord;
 
+pub mod summary;
+
 #[derive(Debug, Error)]
 pub enum VerifierError {
     #[error("verifying {episode}: {source}")]

@@ -86,6 +86,7 @@ fn actors(
     ));
     let _ = std::fs::remove_dir_all(&dir);
     let cfg = RolloutConfig {
+        memory: None,
         run_dir: dir.clone(),
         tasks: tasks.to_vec(),
         group_size: 1,

@@ -46,6 +46,7 @@ pub struct Settings {
     pub width: u32,
     pub height: u32,
     pub realism: RealismKind,
+    pub memory: super::memory::MemorySettings,
 }
 
 impl Default for Settings {
@@ -70,6 +71,7 @@ impl Default for Settings {
             width: 1080,
             height: 2400,
             realism: RealismKind::Default,
+            memory: Default::default(),
         }
     }
 }
@@ -104,6 +106,7 @@ impl Settings {
         if a.no_screenshots {
             self.screenshots = false;
         }
+        self.memory.apply(&a.memory);
     }
 
     fn validate(&self) -> anyhow::Result<()> {
@@ -154,6 +157,14 @@ fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> {
         )?
         .set_buckets_for_metric(
             Matcher::Full(telemetry::BATCH_SIZE.into()),
+            telemetry::BATCH_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::MEMORY_LATENCY.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::MEMORY_BATCH.into()),
             telemetry::BATCH_BUCKETS,
         )?
         .set_buckets_for_metric(
@@ -249,6 +260,26 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         eprintln!("policy: oracle (the scripted SimWorld expert; no trained checkpoint ships yet)");
     }
 
+    let memory = settings.memory.setup(&settings.out)?;
+    match &memory {
+        None => eprintln!("memory: off"),
+        Some(m) => eprintln!(
+            "memory: {} (φ {}{}, ψ {}; H {}, K {}, λ {}, {})",
+            m.cfg.dir.display(),
+            m.text.name(),
+            if settings.memory.text_encoder.is_none() {
+                " — the weight-free fallback; --text-encoder DIR loads MiniLM"
+            } else {
+                ""
+            },
+            m.image.name(),
+            m.cfg.horizon,
+            m.cfg.semantic_k,
+            m.cfg.lambda,
+            settings.memory.strategy
+        ),
+    }
+
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -289,6 +320,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             max_batch: settings.max_batch,
             max_wait: Duration::from_millis(settings.max_wait_ms),
         },
+        memory,
     };
     let quiet = args.quiet;
     let started = Instant::now();

@@ -66,6 +66,9 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
             elapsed_ms: outcome.elapsed_ms,
             policy_version: 0,
             screenshot: None,
+            target: crate::memory::episodic::target_label(&obs, &action),
+            screen: Some(crate::memory::episodic::describe_screen(&obs)),
+            memory: None,
         };
         after = env.probe()?;
         hook.on_step(&mut step, &obs, &after);

@@ -18,14 +18,18 @@ use crate::dispatcher::actor::{DispatcherMessage, Work};
 use crate::dispatcher::ledger::Assignment;
 use crate::emulator::env::{EmulatorError, Env, StepOutcome};
 use crate::inference::actor::InferenceMessage;
+use crate::memory::actor::{MemoryMessage, Retrieval};
+use crate::memory::encoders::MemoryError;
+use crate::memory::episodic::{describe_screen, target_label, EpisodicWindow};
+use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::recorder::RecorderMessage;
 use crate::rollout::{EnvFactory, Peers, Timeouts};
 use crate::supervisor::SupervisorMessage;
 use crate::task::StateProbe;
 use crate::telemetry;
-use crate::trajectory::{EpisodeRecord, Outcome, RunDir, Step};
-use crate::verifier::VerifierMessage;
+use crate::trajectory::{EpisodeRecord, Outcome, RunDir, Step, StepMemory};
+use crate::verifier::{summary, VerifierMessage};
 
 /// Why a worker failed (its supervisor restarts it and labels the restart with [`cause`]).
 ///
@@ -69,6 +73,8 @@ pub struct EnvWorkerArgs {
     pub timeouts: Timeouts,
     pub screenshots: bool,
     pub policy: &'static str,
+    /// H of the episodic window when the rollout has a memory.
+    pub horizon: Option<usize>,
 }
 
 pub struct EnvWorkerActor;
@@ -80,6 +86,45 @@ pub struct EnvWorkerState {
     timeouts: Timeouts,
     screenshots: bool,
     policy: &'static str,
+    horizon: Option<usize>,
+}
+
+/// Attempts of a memory request before the step fails (the Memory actor may be restarting).
+const MEMORY_ATTEMPTS: u32 = 4;
+
+/// Asks the Memory actor (whichever incarnation is current) with retries and backoff, so a
+/// memory restart delays the step instead of failing the episode.
+async fn ask_memory<T: Send + 'static>(
+    peers: &Peers,
+    timeout: Duration,
+    msg: impl Fn(ractor::RpcReplyPort<Result<T, MemoryError>>) -> MemoryMessage,
+) -> Result<T, WorkerFailure> {
+    let mut last = String::from("not running");
+    for attempt in 0..MEMORY_ATTEMPTS {
+        if attempt > 0 {
+            tokio::time::sleep(Duration::from_millis(50 << (2 * attempt))).await;
+        }
+        let Some(memory) = peers.get().memory else {
+            continue;
+        };
+        match memory.call(&msg, Some(timeout)).await {
+            Ok(CallResult::Success(Ok(t))) => return Ok(t),
+            Ok(CallResult::Success(Err(e))) => {
+                metrics::counter!(telemetry::MEMORY_ERRORS, "kind" => e.kind()).increment(1);
+                return Err(WorkerFailure::Peer {
+                    peer: "memory",
+                    detail: e.to_string(),
+                });
+            }
+            Ok(CallResult::Timeout) => last = "timed out".into(),
+            Ok(CallResult::SenderError) => last = "dropped the request".into(),
+            Err(e) => last = e.to_string(),
+        }
+    }
+    Err(WorkerFailure::Peer {
+        peer: "memory",
+        detail: last,
+    })
 }
 
 /// Runs `f` on the env on the blocking pool, with a timeout.
@@ -166,7 +211,38 @@ impl EnvWorkerActor {
         phase("env", t0);
         let mut after = before.clone();
         let mut steps = Vec::new();
+        let mut window = state.horizon.map(EpisodicWindow::new);
+        // Σ ψ(o_t) over the episode: k^task of the experience it leaves.
+        let mut screen_sum: Vec<f32> = Vec::new();
         for index in 0..task.step_budget {
+            let mut context = None;
+            let mut step_memory = None;
+            if let Some(window) = &window {
+                let t0 = Instant::now();
+                let (instruction, shot) = (task.instruction.clone(), obs.screenshot.clone());
+                let r: Retrieval =
+                    ask_memory(&state.peers, t.inference, |reply| MemoryMessage::Retrieve {
+                        instruction: instruction.clone(),
+                        screenshot: shot.clone(),
+                        reply,
+                    })
+                    .await?;
+                phase("retrieval", t0);
+                if screen_sum.is_empty() {
+                    screen_sum = vec![0.0; r.screen_key.len()];
+                }
+                for (s, v) in screen_sum.iter_mut().zip(r.screen_key.iter()) {
+                    *s += v;
+                }
+                step_memory = Some(StepMemory {
+                    semantic: crate::memory::bank::ids(&r.context.semantic),
+                    experiential: crate::memory::bank::ids(&r.context.experiential),
+                });
+                context = Some(Arc::new(StepContext {
+                    episodic: window.context(),
+                    memory: r.context,
+                }));
+            }
             let t0 = Instant::now();
             let decision = peer_err(
                 "inference",
@@ -176,6 +252,7 @@ impl EnvWorkerActor {
                             episode: session.clone(),
                             task: task.clone(),
                             obs: obs.clone(),
+                            context: context.clone(),
                             reply,
                         },
                         Some(t.inference),
@@ -220,10 +297,18 @@ impl EnvWorkerActor {
                 elapsed_ms: outcome.elapsed_ms,
                 policy_version: decision.version,
                 screenshot,
+                target: target_label(&obs, &decision.action),
+                screen: Some(describe_screen(&obs)),
+                memory: step_memory,
             });
             after = probe;
             match next {
-                Some(n) if !outcome.done => obs = n,
+                Some(n) if !outcome.done => {
+                    if let Some(w) = &mut window {
+                        w.push(&obs, &decision.action, &n);
+                    }
+                    obs = n
+                }
                 _ => break,
             }
         }
@@ -268,6 +353,18 @@ impl EnvWorkerActor {
         let t0 = Instant::now();
         let recorder = peers.recorder.clone().ok_or_else(|| missing("recorder"))?;
         let success = record.outcome == Outcome::Success;
+        let lesson = window.is_some().then(|| {
+            let norm = screen_sum.iter().map(|x| x * x).sum::<f32>().sqrt();
+            let key = if norm > 0.0 {
+                screen_sum.iter().map(|x| x / norm).collect()
+            } else {
+                screen_sum.clone()
+            };
+            (
+                summary::experience(&record, key),
+                summary::navigation_rule(&record),
+            )
+        });
         peer_err(
             "recorder",
             recorder
@@ -282,6 +379,20 @@ impl EnvWorkerActor {
             detail: e.to_string(),
         })?;
         phase("record", t0);
+        if let Some((experience, rule)) = lesson {
+            // After the recorder's ack: memory never holds an episode the log lacks. A worker
+            // lost between the two loses this experience only; a retried message adds nothing
+            // twice (the Memory actor skips episodes it holds).
+            let remembered = ask_memory(&state.peers, t.record, |reply| MemoryMessage::Remember {
+                experiences: vec![experience.clone()],
+                rules: rule.clone().into_iter().collect(),
+                reply,
+            })
+            .await;
+            if let Err(e) = remembered {
+                tracing::warn!("{}: recorded, but not remembered: {e}", a.episode_id);
+            }
+        }
         if let Some(d) = &peers.dispatcher {
             let _ = d.cast(DispatcherMessage::Completed {
                 episode_id: a.episode_id.clone(),
@@ -313,6 +424,7 @@ impl Actor for EnvWorkerActor {
             timeouts: args.timeouts,
             screenshots: args.screenshots,
             policy: args.policy,
+            horizon: args.horizon,
         })
     }
 

@@ -15,6 +15,7 @@ use thiserror::Error;
 use crate::action::Action;
 use crate::inference::batcher::next_batch;
 use crate::inference::policy::Policy;
+use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::rollout::{BatchConfig, PolicyFactory};
 use crate::task::TaskInstance;
@@ -47,6 +48,8 @@ pub enum InferenceMessage {
         episode: String,
         task: Arc<TaskInstance>,
         obs: Observation,
+        /// TTME's contexts for this step (scripted policies do not read them).
+        context: Option<Arc<StepContext>>,
         reply: RpcReplyPort<Result<Decision, InferenceError>>,
     },
     /// The episode is over: drop its session.
@@ -200,6 +203,7 @@ impl Actor for InferenceActor {
                 episode,
                 task,
                 obs,
+                context: _,
                 reply,
             } => Request::Generate {
                 episode,

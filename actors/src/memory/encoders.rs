@@ -81,6 +81,14 @@ pub enum MemoryError {
         path: PathBuf,
         reason: String,
     },
+    #[error("{}: {detail}", path.display())]
+    Corrupt { path: PathBuf, detail: String },
+    #[error("memory index: {0}")]
+    Index(#[from] crate::memory::index::IndexError),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("the memory actor is gone")]
+    Closed,
 }
 
 impl MemoryError {
@@ -94,12 +102,16 @@ impl MemoryError {
             MemoryError::Tokenizer { .. } => "tokenizer",
             MemoryError::Model { .. } => "model",
             MemoryError::Unsupported { .. } => "unsupported",
+            MemoryError::Corrupt { .. } => "corrupt",
+            MemoryError::Index(_) => "index",
+            MemoryError::Invalid(_) => "invalid",
+            MemoryError::Closed => "closed",
         }
     }
 }
 
 /// Reads and parses a JSON config file, naming the file on failure.
-pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
+pub fn read_json<T: serde::de::DeserializeOwned>(
     op: &'static str,
     path: &Path,
 ) -> Result<T, MemoryError> {
@@ -112,7 +124,7 @@ pub(crate) fn read_json<T: serde::de::DeserializeOwned>(
 }
 
 /// Reads a text file, telling a missing file apart from an unreadable one.
-pub(crate) fn read_text(op: &'static str, path: &Path) -> Result<String, MemoryError> {
+pub fn read_text(op: &'static str, path: &Path) -> Result<String, MemoryError> {
     std::fs::read_to_string(path).map_err(|source| {
         if source.kind() == std::io::ErrorKind::NotFound {
             MemoryError::MissingFile {

@@ -45,6 +45,7 @@ async fn faults_are_restarts_not_lost_episodes() {
         ..ChaosConfig::uniform(0.1, 7)
     };
     let cfg = RolloutConfig {
+        memory: None,
         run_dir: dir.clone(),
         tasks: suite.clone(),
         group_size: 1,
@@ -142,6 +143,7 @@ async fn singleton_actors_are_restarted() {
     let n = suite.len();
     let dir = scratch("singletons");
     let cfg = RolloutConfig {
+        memory: None,
         run_dir: dir.clone(),
         tasks: suite,
         group_size: 1,

@@ -1,0 +1,240 @@
+//! The Memory actor: owns a [`MemoryBank`] on a thread of its own (embedding and index work
+//! never run on the async executor) and batches what arrives: every request waiting when the
+//! thread wakes is served together — one φ batch for the new instructions, one ψ batch for the
+//! screenshots, one fsync for the new experiences and rules.
+//!
+//! A restart reopens the directory: the old thread finishes the batch it holds and releases the
+//! directory lock, the new one takes it and reads the logs back (see [`crate::memory::store`]).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, Sender};
+use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
+
+use crate::inference::batcher::next_batch;
+use crate::memory::bank::{MemoryBank, MemoryConfig, MemoryStats};
+use crate::memory::encoders::{ImageEncoder, MemoryError, TextEncoder};
+use crate::memory::experiential::ExperienceDraft;
+use crate::memory::semantic::RuleDraft;
+use crate::memory::MemoryContext;
+use crate::observation::Screenshot;
+use crate::telemetry;
+
+/// Requests served in one batch at most.
+const MAX_BATCH: usize = 64;
+/// How long the thread waits for more requests after the first.
+const MAX_WAIT: Duration = Duration::from_micros(500);
+
+/// What a step gets back.
+#[derive(Clone, Debug)]
+pub struct Retrieval {
+    pub context: MemoryContext,
+    /// ψ(o_t): the worker pools these into the experience's k^task.
+    pub screen_key: Arc<[f32]>,
+}
+
+/// What was added by a `Remember`.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Remembered {
+    pub experiences: Vec<u64>,
+    pub rules: Vec<u64>,
+}
+
+pub enum MemoryMessage {
+    /// C^sem and C^exp for one step of an episode.
+    Retrieve {
+        instruction: String,
+        screenshot: Screenshot,
+        reply: RpcReplyPort<Result<Retrieval, MemoryError>>,
+    },
+    /// New experiences and rules (answered once they are durable). An experience whose episode
+    /// is already held is skipped, so a retried message adds nothing twice.
+    Remember {
+        experiences: Vec<ExperienceDraft>,
+        rules: Vec<RuleDraft>,
+        reply: RpcReplyPort<Result<Remembered, MemoryError>>,
+    },
+    Stats {
+        reply: RpcReplyPort<MemoryStats>,
+    },
+}
+
+pub struct MemoryArgs {
+    pub cfg: MemoryConfig,
+    pub text: Arc<dyn TextEncoder>,
+    pub image: Arc<dyn ImageEncoder>,
+}
+
+pub struct MemoryActor;
+
+pub struct MemoryState {
+    tx: Sender<MemoryMessage>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+fn serve(rx: Receiver<MemoryMessage>, mut bank: MemoryBank) {
+    publish(&bank.stats());
+    while let Some(batch) = next_batch(&rx, MAX_BATCH, MAX_WAIT) {
+        let mut retrieve = Vec::new();
+        let mut changed = false;
+        for msg in batch {
+            match msg {
+                MemoryMessage::Retrieve {
+                    instruction,
+                    screenshot,
+                    reply,
+                } => retrieve.push((instruction, screenshot, reply)),
+                MemoryMessage::Remember {
+                    experiences,
+                    rules,
+                    reply,
+                } => {
+                    let t0 = Instant::now();
+                    let r = remember(&mut bank, experiences, rules);
+                    metrics::histogram!(telemetry::MEMORY_LATENCY, "op" => "remember")
+                        .record(t0.elapsed().as_secs_f64());
+                    if let Err(e) = &r {
+                        metrics::counter!(telemetry::MEMORY_ERRORS, "kind" => e.kind())
+                            .increment(1);
+                    }
+                    changed = true;
+                    let _ = reply.send(r);
+                }
+                MemoryMessage::Stats { reply } => {
+                    let _ = reply.send(bank.stats());
+                }
+            }
+        }
+        if !retrieve.is_empty() {
+            serve_retrievals(&mut bank, retrieve);
+        }
+        if changed {
+            publish(&bank.stats());
+        }
+    }
+}
+
+type Pending = (
+    String,
+    Screenshot,
+    RpcReplyPort<Result<Retrieval, MemoryError>>,
+);
+
+fn serve_retrievals(bank: &mut MemoryBank, reqs: Vec<Pending>) {
+    let t0 = Instant::now();
+    metrics::histogram!(telemetry::MEMORY_BATCH).record(reqs.len() as f64);
+    let texts: Vec<&str> = reqs.iter().map(|(q, _, _)| q.as_str()).collect();
+    let images: Vec<&image::RgbaImage> = reqs.iter().map(|(_, s, _)| s.as_ref()).collect();
+    let embedded = bank
+        .embed_queries(&texts)
+        .and_then(|q| bank.embed_screens(&images).map(|v| (q, v)));
+    let per = t0.elapsed().as_secs_f64() / reqs.len() as f64;
+    match embedded {
+        Err(e) => {
+            metrics::counter!(telemetry::MEMORY_ERRORS, "kind" => e.kind()).increment(1);
+            let msg = e.to_string();
+            for (_, _, reply) in reqs {
+                let _ = reply.send(Err(MemoryError::Invalid(format!(
+                    "embedding failed: {msg}"
+                ))));
+            }
+        }
+        Ok((qs, vs)) => {
+            for ((_, _, reply), (q, v)) in reqs.into_iter().zip(qs.into_iter().zip(vs)) {
+                let t1 = Instant::now();
+                let r = bank.retrieve_embedded(&q, &v).map(|context| Retrieval {
+                    context,
+                    screen_key: v.into(),
+                });
+                metrics::histogram!(telemetry::MEMORY_LATENCY, "op" => "retrieve")
+                    .record(per + t1.elapsed().as_secs_f64());
+                let _ = reply.send(r);
+            }
+        }
+    }
+}
+
+fn remember(
+    bank: &mut MemoryBank,
+    experiences: Vec<ExperienceDraft>,
+    rules: Vec<RuleDraft>,
+) -> Result<Remembered, MemoryError> {
+    let experiences: Vec<ExperienceDraft> = experiences
+        .into_iter()
+        .filter(|d| !bank.experiential().holds_episode(&d.episode_id))
+        .collect();
+    Ok(Remembered {
+        experiences: bank.remember(experiences)?,
+        rules: bank.learn(rules)?,
+    })
+}
+
+fn publish(s: &MemoryStats) {
+    metrics::gauge!(telemetry::MEMORY_ENTRIES, "tier" => "semantic").set(s.semantic as f64);
+    metrics::gauge!(telemetry::MEMORY_ENTRIES, "tier" => "experiential_success")
+        .set(s.successes as f64);
+    metrics::gauge!(telemetry::MEMORY_ENTRIES, "tier" => "experiential_failure")
+        .set(s.failures as f64);
+}
+
+impl Actor for MemoryActor {
+    type Msg = MemoryMessage;
+    type State = MemoryState;
+    type Arguments = MemoryArgs;
+
+    async fn pre_start(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        args: MemoryArgs,
+    ) -> Result<MemoryState, ActorProcessingErr> {
+        let dir = args.cfg.dir.clone();
+        let t0 = Instant::now();
+        let bank =
+            tokio::task::spawn_blocking(move || MemoryBank::open(args.cfg, args.text, args.image))
+                .await??;
+        let s = bank.stats();
+        tracing::info!(
+            "memory {}: {} rules, {} experiences ({} successes) loaded in {:.0} ms",
+            dir.display(),
+            s.semantic,
+            s.experiential,
+            s.successes,
+            t0.elapsed().as_secs_f64() * 1e3
+        );
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let thread = std::thread::Builder::new()
+            .name("memory".into())
+            .spawn(move || serve(rx, bank))?;
+        Ok(MemoryState {
+            tx,
+            thread: Some(thread),
+        })
+    }
+
+    async fn post_stop(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        state: &mut MemoryState,
+    ) -> Result<(), ActorProcessingErr> {
+        // Closing the channel ends the thread once it has served what it holds.
+        let (dead, _) = crossbeam_channel::bounded(0);
+        state.tx = dead;
+        if let Some(t) = state.thread.take() {
+            let _ = tokio::task::spawn_blocking(move || t.join()).await;
+        }
+        Ok(())
+    }
+
+    async fn handle(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        message: MemoryMessage,
+        state: &mut MemoryState,
+    ) -> Result<(), ActorProcessingErr> {
+        if state.tx.send(message).is_err() {
+            return Err("the memory thread is gone".into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,419 @@
+//! The long-term memory as one synchronous object: the semantic and experiential tiers, the
+//! encoders φ and ψ, and the memory directory they persist in. The Memory actor owns one; the
+//! `segactl memory` commands open one directly.
+//!
+//! Directory layout: `memory.json` (encoder names and dimensions, λ₀ of the stored layout),
+//! `semantic.{jsonl,vec}`, `experiential.{jsonl,vec}` (see [`crate::memory::store`]). The
+//! indexes are rebuilt from the vectors on open: inserts land in the hot segment and the index's
+//! background thread builds the graphs, so opening never waits for HNSW construction.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use image::RgbaImage;
+use serde::{Deserialize, Serialize};
+
+use crate::memory::encoders::{ImageEncoder, MemoryError, TextEncoder};
+use crate::memory::experiential::{ExperienceDraft, ExperientialTier, Strategy};
+use crate::memory::index::{HybridLayout, IndexConfig};
+use crate::memory::semantic::{parse_rules, RuleDraft, SemanticTier, SIMWORLD_RULES};
+use crate::memory::{MemoryContext, Retrieved};
+
+const MANIFEST: &str = "memory.json";
+const MANIFEST_VERSION: u32 = 1;
+/// Query embeddings of instructions kept (an episode asks with the same instruction each step).
+const QUERY_CACHE: usize = 4096;
+
+/// How the memory retrieves; defaults are the released SE-GA code's (H 10, K 3, λ 0.7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MemoryConfig {
+    /// The memory directory.
+    pub dir: PathBuf,
+    /// H: transitions in the episodic window.
+    pub horizon: usize,
+    /// K for C^sem.
+    pub semantic_k: usize,
+    /// K for C^exp.
+    pub experiential_k: usize,
+    /// λ of S^exp.
+    pub lambda: f32,
+    pub strategy: Strategy,
+    /// Seed rules (TOML); `None` seeds the shipped SimWorld rules. Seeding happens once, into
+    /// an empty semantic tier.
+    pub rules: Option<PathBuf>,
+    /// Add a navigation rule distilled from each successful episode.
+    pub learn_rules: bool,
+    /// Store failed episodes too (the top-k and mixed strategies use them).
+    pub keep_failures: bool,
+    pub index: IndexConfig,
+}
+
+impl Default for MemoryConfig {
+    fn default() -> MemoryConfig {
+        MemoryConfig {
+            dir: PathBuf::from("memory"),
+            horizon: 10,
+            semantic_k: 3,
+            experiential_k: 3,
+            lambda: 0.7,
+            strategy: Strategy::TopK,
+            rules: None,
+            learn_rules: true,
+            keep_failures: true,
+            index: IndexConfig {
+                seal_at: 4096,
+                ..IndexConfig::default()
+            },
+        }
+    }
+}
+
+impl MemoryConfig {
+    pub fn validate(&self) -> Result<(), MemoryError> {
+        let bad = |m: String| Err(MemoryError::Invalid(m));
+        if !(0.0..=1.0).contains(&self.lambda) {
+            return bad(format!("lambda must be in [0, 1], got {}", self.lambda));
+        }
+        if let Strategy::Mixed { success_share } = self.strategy {
+            if !(0.0..=1.0).contains(&success_share) {
+                return bad(format!(
+                    "mixed strategy share must be in [0, 1], got {success_share}"
+                ));
+            }
+        }
+        self.index.validate().map_err(MemoryError::Index)
+    }
+}
+
+/// `memory.json`: which encoders wrote the vectors.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub version: u32,
+    pub text_encoder: String,
+    pub text_dim: usize,
+    pub image_encoder: String,
+    pub image_dim: usize,
+    /// λ₀ the experiential vectors are laid out with in the index.
+    pub layout_lambda: f32,
+}
+
+/// Reads a memory directory's manifest.
+pub fn read_manifest(dir: &Path) -> Result<Manifest, MemoryError> {
+    crate::memory::encoders::read_json("reading the memory manifest", &dir.join(MANIFEST))
+}
+
+/// Counts for `segactl memory stats` and the gauges.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct MemoryStats {
+    pub dir: PathBuf,
+    pub text_encoder: String,
+    pub image_encoder: String,
+    pub semantic: usize,
+    pub semantic_seeded: usize,
+    pub semantic_learned: usize,
+    pub experiential: usize,
+    pub successes: usize,
+    pub failures: usize,
+    /// Torn records dropped from the logs when this memory was opened.
+    pub discarded_on_open: usize,
+}
+
+/// The semantic and experiential memories with their encoders.
+pub struct MemoryBank {
+    cfg: MemoryConfig,
+    text: Arc<dyn TextEncoder>,
+    image: Arc<dyn ImageEncoder>,
+    semantic: SemanticTier,
+    experiential: ExperientialTier,
+    query_cache: HashMap<String, Arc<[f32]>>,
+    discarded: usize,
+    /// Held for the bank's lifetime: one writer per directory.
+    _lock: std::fs::File,
+}
+
+/// How long `open` waits for a previous owner (a Memory actor being replaced) to let go.
+const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(15);
+
+fn lock_dir(dir: &Path) -> Result<std::fs::File, MemoryError> {
+    let path = dir.join("LOCK");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(|source| MemoryError::Io {
+            op: "opening the memory lock",
+            path: path.clone(),
+            source,
+        })?;
+    let deadline = std::time::Instant::now() + LOCK_WAIT;
+    loop {
+        match file.try_lock() {
+            Ok(()) => return Ok(file),
+            Err(std::fs::TryLockError::WouldBlock) if std::time::Instant::now() < deadline => {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(MemoryError::Invalid(format!(
+                    "{} is in use by another segactl process (its LOCK is held)",
+                    dir.display()
+                )))
+            }
+            Err(std::fs::TryLockError::Error(source)) => {
+                return Err(MemoryError::Io {
+                    op: "locking the memory directory",
+                    path,
+                    source,
+                })
+            }
+        }
+    }
+}
+
+impl MemoryBank {
+    /// Opens (or creates) the memory in `cfg.dir`. A directory written with other encoders is
+    /// refused: their vectors are not comparable.
+    pub fn open(
+        cfg: MemoryConfig,
+        text: Arc<dyn TextEncoder>,
+        image: Arc<dyn ImageEncoder>,
+    ) -> Result<MemoryBank, MemoryError> {
+        cfg.validate()?;
+        let dir = cfg.dir.clone();
+        std::fs::create_dir_all(&dir).map_err(|source| MemoryError::Io {
+            op: "creating the memory directory",
+            path: dir.clone(),
+            source,
+        })?;
+        let lock = lock_dir(&dir)?;
+        let manifest = Self::manifest(&cfg, text.as_ref(), image.as_ref())?;
+        let layout = HybridLayout::new(text.dim(), image.dim(), manifest.layout_lambda)
+            .map_err(MemoryError::Index)?;
+        let (semantic, d1) = SemanticTier::open(&dir, text.dim(), &cfg.index)?;
+        let (experiential, d2) = ExperientialTier::open(&dir, layout, &cfg.index)?;
+        let mut bank = MemoryBank {
+            cfg,
+            text,
+            image,
+            semantic,
+            experiential,
+            query_cache: HashMap::new(),
+            discarded: d1 + d2,
+            _lock: lock,
+        };
+        if bank.semantic.is_empty() {
+            let rules = match &bank.cfg.rules {
+                None => parse_rules("simworld-rules.toml", SIMWORLD_RULES)?,
+                Some(path) => {
+                    let text = crate::memory::encoders::read_text("reading seed rules", path)?;
+                    parse_rules(&path.display().to_string(), &text)?
+                }
+            };
+            bank.learn(rules)?;
+        }
+        Ok(bank)
+    }
+
+    fn manifest(
+        cfg: &MemoryConfig,
+        text: &dyn TextEncoder,
+        image: &dyn ImageEncoder,
+    ) -> Result<Manifest, MemoryError> {
+        let path = cfg.dir.join(MANIFEST);
+        let ours = Manifest {
+            version: MANIFEST_VERSION,
+            text_encoder: text.name().to_string(),
+            text_dim: text.dim(),
+            image_encoder: image.name().to_string(),
+            image_dim: image.dim(),
+            // λ₀ must lie strictly inside (0, 1) for the layout.
+            layout_lambda: cfg.lambda.clamp(0.05, 0.95),
+        };
+        if !path.exists() {
+            let json = serde_json::to_vec_pretty(&ours).expect("a manifest serialises");
+            let tmp = path.with_extension("json.tmp");
+            std::fs::write(&tmp, json)
+                .and_then(|_| std::fs::rename(&tmp, &path))
+                .map_err(|source| MemoryError::Io {
+                    op: "writing the memory manifest",
+                    path: path.clone(),
+                    source,
+                })?;
+            return Ok(ours);
+        }
+        let stored: Manifest =
+            crate::memory::encoders::read_json("reading the memory manifest", &path)?;
+        if stored.version != MANIFEST_VERSION {
+            return Err(MemoryError::Corrupt {
+                path,
+                detail: format!(
+                    "manifest version {} (this segactl reads {MANIFEST_VERSION})",
+                    stored.version
+                ),
+            });
+        }
+        if (stored.text_encoder.as_str(), stored.text_dim)
+            != (ours.text_encoder.as_str(), ours.text_dim)
+            || (stored.image_encoder.as_str(), stored.image_dim)
+                != (ours.image_encoder.as_str(), ours.image_dim)
+        {
+            return Err(MemoryError::Invalid(format!(
+                "{} was built with text encoder {} ({}-d) and image encoder {} ({}-d), but this run uses {} ({}-d) and {} ({}-d); vectors of different encoders cannot be compared — use the same encoders, or `segactl memory export` and re-import the rules",
+                cfg.dir.display(),
+                stored.text_encoder, stored.text_dim, stored.image_encoder, stored.image_dim,
+                ours.text_encoder, ours.text_dim, ours.image_encoder, ours.image_dim,
+            )));
+        }
+        Ok(stored)
+    }
+
+    pub fn config(&self) -> &MemoryConfig {
+        &self.cfg
+    }
+
+    pub fn semantic(&self) -> &SemanticTier {
+        &self.semantic
+    }
+
+    pub fn experiential(&self) -> &ExperientialTier {
+        &self.experiential
+    }
+
+    pub fn text_encoder(&self) -> &dyn TextEncoder {
+        self.text.as_ref()
+    }
+
+    pub fn image_encoder(&self) -> &dyn ImageEncoder {
+        self.image.as_ref()
+    }
+
+    /// φ(Q) for instructions, cached (each step of an episode asks with the same one).
+    pub fn embed_queries(&mut self, instructions: &[&str]) -> Result<Vec<Arc<[f32]>>, MemoryError> {
+        let missing: Vec<&str> = instructions
+            .iter()
+            .copied()
+            .filter(|q| !self.query_cache.contains_key(*q))
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        if !missing.is_empty() {
+            if self.query_cache.len() + missing.len() > QUERY_CACHE {
+                self.query_cache.clear();
+            }
+            let vecs = self.text.encode_batch(&missing)?;
+            for (q, v) in missing.into_iter().zip(vecs) {
+                self.query_cache.insert(q.to_string(), v.into());
+            }
+        }
+        Ok(instructions
+            .iter()
+            .map(|q| self.query_cache[*q].clone())
+            .collect())
+    }
+
+    /// ψ of screenshots, batched.
+    pub fn embed_screens(&self, images: &[&RgbaImage]) -> Result<Vec<Vec<f32>>, MemoryError> {
+        self.image.encode_batch(images)
+    }
+
+    /// C^sem and C^exp for embedded queries φ(Q), ψ(o_t).
+    pub fn retrieve_embedded(
+        &self,
+        q_text: &[f32],
+        q_image: &[f32],
+    ) -> Result<MemoryContext, MemoryError> {
+        let semantic = self.semantic.top_k(q_text, self.cfg.semantic_k)?;
+        let experiential = self.experiential.top_k(
+            q_text,
+            q_image,
+            self.cfg.lambda,
+            self.cfg.experiential_k,
+            self.cfg.strategy,
+        )?;
+        Ok(MemoryContext {
+            semantic,
+            experiential,
+        })
+    }
+
+    /// C^sem and C^exp for an instruction and the current screenshot; also returns ψ(o_t).
+    pub fn retrieve(
+        &mut self,
+        instruction: &str,
+        screenshot: &RgbaImage,
+    ) -> Result<(MemoryContext, Vec<f32>), MemoryError> {
+        let q = self.embed_queries(&[instruction])?.remove(0);
+        let v = self.embed_screens(&[screenshot])?.remove(0);
+        Ok((self.retrieve_embedded(&q, &v)?, v))
+    }
+
+    /// Adds experiences (k^intent = φ(instruction) computed here). Failures are dropped unless
+    /// `keep_failures`.
+    pub fn remember(&mut self, drafts: Vec<ExperienceDraft>) -> Result<Vec<u64>, MemoryError> {
+        let drafts: Vec<ExperienceDraft> = drafts
+            .into_iter()
+            .filter(|d| d.success || self.cfg.keep_failures)
+            .collect();
+        if drafts.is_empty() {
+            return Ok(Vec::new());
+        }
+        let texts: Vec<&str> = drafts.iter().map(|d| d.instruction.as_str()).collect();
+        let keys: Vec<Vec<f32>> = self
+            .embed_queries(&texts)?
+            .into_iter()
+            .map(|k| k.to_vec())
+            .collect();
+        self.experiential
+            .add(drafts.into_iter().zip(keys).collect())
+    }
+
+    /// Adds rules (k^sem = φ(when or text)); texts already held are skipped.
+    pub fn learn(&mut self, rules: Vec<RuleDraft>) -> Result<Vec<u64>, MemoryError> {
+        let rules: Vec<RuleDraft> = rules
+            .into_iter()
+            .filter(|r| !self.semantic.contains(&r.text))
+            .collect();
+        if rules.is_empty() {
+            return Ok(Vec::new());
+        }
+        let texts: Vec<&str> = rules.iter().map(RuleDraft::key_text).collect();
+        let keys = self.text.encode_batch(&texts)?;
+        self.semantic.add(rules.into_iter().zip(keys).collect())
+    }
+
+    pub fn stats(&self) -> MemoryStats {
+        use crate::memory::semantic::RuleSource;
+        let entries = self.semantic.entries();
+        let successes = self.experiential.successes();
+        MemoryStats {
+            dir: self.cfg.dir.clone(),
+            text_encoder: self.text.name().to_string(),
+            image_encoder: self.image.name().to_string(),
+            semantic: entries.len(),
+            semantic_seeded: entries
+                .iter()
+                .filter(|e| matches!(e.source, RuleSource::Seed { .. }))
+                .count(),
+            semantic_learned: entries
+                .iter()
+                .filter(|e| matches!(e.source, RuleSource::Learned { .. }))
+                .count(),
+            experiential: self.experiential.len(),
+            successes,
+            failures: self.experiential.len() - successes,
+            discarded_on_open: self.discarded,
+        }
+    }
+}
+
+/// Whether `dir` holds a memory (its manifest).
+pub fn is_memory_dir(dir: &Path) -> bool {
+    dir.join(MANIFEST).is_file()
+}
+
+/// Retrieved entries' ids, for recording which memories a step saw.
+pub fn ids(items: &[Retrieved]) -> Vec<u64> {
+    items.iter().map(|r| r.id).collect()
+}

@@ -1,0 +1,290 @@
+//! What a finished episode leaves in long-term memory: the reflective summary g(τ) of its
+//! experience, and — for a success — a navigation rule for the semantic tier.
+//!
+//! The paper has the agent write g(τ). Until a model policy is loaded these summaries are
+//! *rule-based reflections*, built from what the episode recorded: the outcome, the path as
+//! element labels and screens (never raw coordinates, which jitter between instances), the
+//! parts of the check that failed, and actions that changed nothing. They are deterministic,
+//! so the same episode always yields the same memory.
+
+use crate::action::Action;
+use crate::memory::experiential::ExperienceDraft;
+use crate::memory::semantic::{RuleDraft, RuleSource};
+use crate::trajectory::{EpisodeRecord, Outcome, Step};
+
+/// Steps a summary spells out; longer paths keep their first and last steps.
+const PATH_STEPS: usize = 10;
+
+/// One step as a summary names it: `tap 'Battery'`, `type "Bob"`, `scroll down`.
+pub fn step_phrase(step: &Step) -> String {
+    let on = |verb: &str| match &step.target {
+        Some(t) => format!("{verb} '{t}'"),
+        None => format!("{verb} at {}", step.action.describe()),
+    };
+    match &step.action {
+        Action::Click { .. } => on("tap"),
+        Action::LongPress { .. } => on("long-press"),
+        Action::Scroll { direction, .. } => format!("scroll {}", direction.as_str()),
+        Action::OpenApp { app } => format!("open {app}"),
+        Action::InputText { text } => format!("type {text:?}"),
+        Action::NavigateHome => "go home".into(),
+        Action::NavigateBack => "go back".into(),
+        Action::Wait => "wait".into(),
+        Action::Complete { answer: Some(a) } => format!("answer {a:?}"),
+        Action::Complete { answer: None } => "finish".into(),
+        Action::Impossible => "declare it impossible".into(),
+    }
+}
+
+fn path(steps: &[Step]) -> String {
+    let phrases: Vec<String> = steps.iter().map(step_phrase).collect();
+    if phrases.len() <= PATH_STEPS {
+        return phrases.join(" → ");
+    }
+    let head = &phrases[..PATH_STEPS / 2];
+    let tail = &phrases[phrases.len() - PATH_STEPS / 2..];
+    format!(
+        "{} → … ({} steps) … → {}",
+        head.join(" → "),
+        phrases.len() - PATH_STEPS,
+        tail.join(" → ")
+    )
+}
+
+/// g(τ) for a judged episode.
+pub fn reflect(record: &EpisodeRecord) -> String {
+    let n = record.steps.len();
+    let instruction = &record.task.instruction;
+    let ineffective = record.steps.iter().filter(|s| !s.effective).count();
+    match record.outcome {
+        Outcome::Success => format!(
+            "Succeeded at \"{instruction}\" in {n} step{}: {}.",
+            if n == 1 { "" } else { "s" },
+            path(&record.steps)
+        ),
+        outcome => {
+            let mut s = format!(
+                "Failed at \"{instruction}\" after {n} step{} ({}): {}.",
+                if n == 1 { "" } else { "s" },
+                match outcome {
+                    Outcome::BudgetExhausted => "ran out of steps",
+                    Outcome::Error => "an error ended it",
+                    _ => "the goal was not met",
+                },
+                path(&record.steps)
+            );
+            let missed: Vec<&str> = record
+                .parts
+                .iter()
+                .filter(|(_, ok)| !ok)
+                .map(|(name, _)| name.as_str())
+                .collect();
+            if !missed.is_empty() {
+                s.push_str(&format!(" Not achieved: {}.", missed.join(", ")));
+            }
+            if ineffective > 0 {
+                s.push_str(&format!(
+                    " {ineffective} action{} changed nothing — check for a covering dialog or keyboard, or scroll to the target instead of repeating.",
+                    if ineffective == 1 { "" } else { "s" }
+                ));
+            }
+            if !record.completed && outcome != Outcome::Error {
+                s.push_str(" The episode was never declared finished.");
+            }
+            s
+        }
+    }
+}
+
+/// The experience to remember, with k^task already pooled by the worker.
+pub fn experience(record: &EpisodeRecord, task_key: Vec<f32>) -> ExperienceDraft {
+    ExperienceDraft {
+        episode_id: record.episode_id.clone(),
+        template: record.task.template.clone(),
+        instruction: record.task.instruction.clone(),
+        success: record.outcome == Outcome::Success,
+        score: record.score,
+        summary: reflect(record),
+        trajectory: record
+            .steps
+            .iter()
+            .map(|s| match &s.target {
+                Some(t) => format!("{} on '{t}'", s.action.describe()),
+                None => s.action.describe(),
+            })
+            .collect(),
+        policy: record.policy.clone(),
+        task_key,
+    }
+}
+
+/// A navigation rule from a successful episode: the screens it passed through and the labels
+/// that led from one to the next. `None` for a failure, or when no step moved between named
+/// screens (nothing general to learn). Its key is the episode's instruction (φ(Q_hist)).
+pub fn navigation_rule(record: &EpisodeRecord) -> Option<RuleDraft> {
+    if record.outcome != Outcome::Success {
+        return None;
+    }
+    let mut hops = Vec::new();
+    for pair in record.steps.windows(2) {
+        let (a, b) = (&pair[0], &pair[1]);
+        let (Some(from), Some(to), Some(label)) = (&a.screen, &b.screen, &a.target) else {
+            continue;
+        };
+        if from != to && matches!(a.action, Action::Click { .. } | Action::LongPress { .. }) {
+            hops.push(format!("on {from} tap '{label}' to reach {to}"));
+        }
+    }
+    if hops.is_empty() {
+        return None;
+    }
+    hops.dedup();
+    Some(RuleDraft {
+        text: format!("Navigation: {}.", hops.join("; then ")),
+        when: Some(record.task.instruction.clone()),
+        source: RuleSource::Learned {
+            episode: record.episode_id.clone(),
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::task::TaskInstance;
+
+    fn step(
+        index: u32,
+        action: Action,
+        target: Option<&str>,
+        screen: &str,
+        effective: bool,
+    ) -> Step {
+        Step {
+            index,
+            action,
+            output: None,
+            format_ok: true,
+            effective,
+            time_ms: 0,
+            elapsed_ms: 0,
+            policy_version: 0,
+            screenshot: None,
+            target: target.map(str::to_string),
+            screen: Some(screen.to_string()),
+            memory: None,
+        }
+    }
+
+    fn record(outcome: Outcome, steps: Vec<Step>) -> EpisodeRecord {
+        EpisodeRecord {
+            episode_id: "settings.battery_saver#0/0".into(),
+            task: TaskInstance {
+                template: "settings.battery_saver".into(),
+                index: 0,
+                seed: 1,
+                instruction: "Turn on battery saver".into(),
+                complexity: 1,
+                step_budget: 10,
+                family: "settings".into(),
+                kinds: vec![],
+                apps: vec!["Settings".into()],
+                params: serde_json::json!({}),
+            },
+            replica: 0,
+            policy: "oracle".into(),
+            steps,
+            outcome,
+            score: if outcome == Outcome::Success {
+                1.0
+            } else {
+                0.0
+            },
+            reward: 0.0,
+            answer: None,
+            completed: outcome == Outcome::Success,
+            parts: vec![("battery_saver_on".into(), outcome == Outcome::Success)],
+            subgoals: vec![],
+            error: None,
+            wall_ms: 0,
+        }
+    }
+
+    fn battery_steps() -> Vec<Step> {
+        vec![
+            step(
+                0,
+                Action::OpenApp {
+                    app: "Settings".into(),
+                },
+                None,
+                "Launcher",
+                true,
+            ),
+            step(
+                1,
+                Action::click(0.5, 0.4),
+                Some("Battery"),
+                "Settings",
+                true,
+            ),
+            step(
+                2,
+                Action::click(0.5, 0.3),
+                Some("Battery saver"),
+                "Settings › Battery",
+                true,
+            ),
+            step(
+                3,
+                Action::Complete { answer: None },
+                None,
+                "Settings › Battery",
+                true,
+            ),
+        ]
+    }
+
+    #[test]
+    fn a_success_is_summarised_by_labels() {
+        let r = record(Outcome::Success, battery_steps());
+        assert_eq!(
+            reflect(&r),
+            "Succeeded at \"Turn on battery saver\" in 4 steps: open Settings → tap 'Battery' → tap 'Battery saver' → finish."
+        );
+        let rule = navigation_rule(&r).unwrap();
+        assert_eq!(
+            rule.text,
+            "Navigation: on Settings tap 'Battery' to reach Settings › Battery."
+        );
+        assert_eq!(rule.when.as_deref(), Some("Turn on battery saver"));
+    }
+
+    #[test]
+    fn a_failure_says_what_was_missed() {
+        let mut steps = battery_steps();
+        steps.truncate(2);
+        steps[1].effective = false;
+        let r = record(Outcome::BudgetExhausted, steps);
+        let s = reflect(&r);
+        assert!(
+            s.starts_with("Failed at \"Turn on battery saver\" after 2 steps (ran out of steps)"),
+            "{s}"
+        );
+        assert!(s.contains("Not achieved: battery_saver_on."), "{s}");
+        assert!(s.contains("1 action changed nothing"), "{s}");
+        assert!(s.contains("never declared finished"), "{s}");
+        assert!(navigation_rule(&r).is_none());
+    }
+
+    #[test]
+    fn long_paths_are_elided() {
+        let steps: Vec<Step> = (0..25)
+            .map(|i| step(i, Action::Wait, None, "Clock", true))
+            .collect();
+        let r = record(Outcome::Success, steps);
+        let s = reflect(&r);
+        assert!(s.contains("… (15 steps) …"), "{s}");
+        assert_eq!(s.matches("wait").count(), 10);
+    }
+}
