@@ -1,4 +1,5 @@
 //! Integration tests of `sega-actors`.
 
+mod memory;
 mod rollout;
 mod sim;
