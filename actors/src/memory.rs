@@ -1,15 +1,15 @@
 //! The memory room: TTME's three tiers (paper §4.1), their encoders, indexes and the Memory
 //! actor.
 //!
-//! - [`episodic`]: the sliding window C^epi of the running episode (kept by its worker).
-//! - [`semantic`]: rules ⟨φ(Q_hist), d⟩, top-K by cosine → C^sem.
-//! - [`experiential`]: experiences ⟨τ, g(τ), φ(instruction), ψ(screens)⟩, top-K by the hybrid
+//! - [`episodic`] — the sliding window C^epi of the running episode (kept by its worker).
+//! - [`semantic`] — rules ⟨φ(Q_hist), d⟩, top-K by cosine → C^sem.
+//! - [`experiential`] — experiences ⟨τ, g(τ), φ(instruction), ψ(screens)⟩, top-K by the hybrid
 //!   score λ·cos(φ(Q), k_intent) + (1−λ)·cos(ψ(o_t), k_task) under a retrieval strategy → C^exp.
-//! - [`encoders`]: φ (MiniLM through candle's BERT, or a weight-free hashed n-gram fallback)
+//! - [`encoders`] — φ (MiniLM through candle's BERT, or a weight-free hashed n-gram fallback)
 //!   and ψ (a weight-free screenshot descriptor, or a CLIP/SigLIP vision tower).
-//! - [`index`]: the tiered vector index (hot exact segment, sealed HNSW segments, exact
-//!   re-ranking); [`store`]: the durable logs; [`bank`]: all of it as one object over a
-//!   directory; [`actor`]: the Memory actor that owns a bank and runs its work off the executor.
+//! - [`index`] — the tiered vector index (hot exact segment, sealed HNSW segments, exact
+//!   re-ranking); [`store`] — the durable logs; [`bank`]: all of it as one object over a
+//!   directory; [`actor`] — the Memory actor that owns a bank and runs its work off the executor.
 
 pub mod actor;
 pub mod bank;

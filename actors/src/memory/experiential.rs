@@ -62,22 +62,17 @@ pub struct ExperienceDraft {
 }
 
 /// Which experiences C^exp draws from.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "kebab-case")]
 pub enum Strategy {
     /// The K best by S^exp, successes and failures alike (the paper's default).
+    #[default]
     TopK,
     /// round(share·K) best successes and the rest best failures; a side with too few entries
     /// is filled from the other.
     Mixed { success_share: f32 },
     /// The K best successes.
     SuccessOnly,
-}
-
-impl Default for Strategy {
-    fn default() -> Strategy {
-        Strategy::TopK
-    }
 }
 
 impl std::str::FromStr for Strategy {

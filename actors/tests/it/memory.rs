@@ -44,6 +44,7 @@ impl TextEncoder for Table {
     fn dim(&self) -> usize {
         self.dim
     }
+    #[allow(clippy::result_large_err)] // the trait's error type
     fn encode_batch(&self, texts: &[&str]) -> Result<Vec<Vec<f32>>, MemoryError> {
         texts
             .iter()

@@ -38,7 +38,7 @@ impl Date {
     }
 
     fn is_leap(year: u16) -> bool {
-        (year % 4 == 0 && year % 100 != 0) || year % 400 == 0
+        (year.is_multiple_of(4) && !year.is_multiple_of(100)) || year.is_multiple_of(400)
     }
 
     pub fn days_in_month(year: u16, month: u8) -> u8 {

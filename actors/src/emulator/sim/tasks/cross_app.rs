@@ -501,7 +501,11 @@ fn times_in(text: &str) -> Vec<Time> {
 
 /// `7:30 pm`, `8 pm`, `12:15 pm`.
 fn twelve_hour(t: Time) -> String {
-    let h = if t.hour % 12 == 0 { 12 } else { t.hour % 12 };
+    let h = if t.hour.is_multiple_of(12) {
+        12
+    } else {
+        t.hour % 12
+    };
     let ampm = if t.hour < 12 { "am" } else { "pm" };
     if t.minute == 0 {
         format!("{h} {ampm}")
