@@ -540,7 +540,7 @@ impl Action {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use proptest::prelude::*;
 
@@ -648,7 +648,7 @@ mod tests {
         (unit(), unit()).prop_map(|(x, y)| Point::new(x, y))
     }
 
-    fn arb_action() -> impl Strategy<Value = Action> {
+    pub(crate) fn arb_action() -> impl Strategy<Value = Action> {
         let dir = prop::sample::select(ScrollDirection::ALL.to_vec());
         prop_oneof![
             point().prop_map(|p| Action::click(p.x, p.y)),

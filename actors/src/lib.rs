@@ -25,6 +25,7 @@ pub mod emulator;
 pub mod inference;
 pub mod memory;
 pub mod observation;
+pub mod prompt;
 pub mod recorder;
 pub mod rollout;
 pub mod supervisor;

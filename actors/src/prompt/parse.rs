@@ -1,0 +1,1067 @@
+//! Reading the policy's tagged output back, and writing it (SFT targets).
+//!
+//! Models do not write the template's format cleanly, and the paper's own template is
+//! malformed (its PDF shows `<Answer` … `<Answer>` and `<Decision_Rationale>` closing itself), so
+//! [`parse`] reads what models really write and records each liberty it took in
+//! [`ParsedOutput::repairs`]; a caller that wants a strict format reward can insist on none.
+//!
+//! The rules:
+//! - **Tags** match case-insensitively, with `_`, `-` or a space between words
+//!   (`<progress evaluation>`), and `<Progress_Assessment>` (the name of the paper's first
+//!   reasoning step) for `<Progress_Evaluation>`. An opener may lack its `>` or carry the PDF's
+//!   stray `{}` (`<Answer{}`). A section runs from the first opener of its tag to the next tag of
+//!   any kind: its own closer (`</Tag>`, or `<\Tag>`), a repeated opener used as a closer, or
+//!   the next section's opener when it was left open; text outside sections is ignored.
+//! - **The answer** is the first object (`{…}`) after the `<Answer>` opener, read by a forgiving
+//!   literal reader ([`super::literal`]): JSON or a Python dict, single quotes, `True`/`False`/
+//!   `None`, tuples, trailing commas, the template's doubled braces `{{…}}`, code fences around
+//!   it. The object ends where its braces balance, so a typed text that contains `</Answer>`
+//!   cannot cut it short. Without any `<Answer>` tag, the last object in the output that has an
+//!   `action` key is taken (repair [`Repair::UntaggedAnswer`]).
+//! - **Keys** are case-insensitive: `action` (or `action_type`, `type`), `value` (or `text`),
+//!   `position` (or `point`, `coordinate`, `coordinates`); a number or boolean `value` is read as
+//!   its text, `None` as empty. Action names take [`ActionKind::parse`]'s aliases.
+//! - **Positions** are a list or tuple of numbers or numeric strings, possibly nested one level
+//!   (`[[x1, y1], [x2, y2]]`), or one string holding them (`"[0.3, 0.66]"`, `"(300, 660)"`).
+//!   Coordinates are screen fractions in `[0, 1]`, unless **any coordinate exceeds 1: then the
+//!   whole position is on the 0–1000 grid** (Qwen-style grounding, GUIOdyssey) and is divided by
+//!   1000. So `[1, 1]` is the bottom-right corner, never a point near the top-left; a negative or
+//!   non-finite coordinate, or one above 1000 (pixels, which need a screen size we do not have
+//!   here), is a [`FormatError::BadPosition`]. Positions of actions that take none are ignored.
+//!
+//! A [`FormatError`] is a zero format reward and a recorded format failure, never a panic:
+//! property tests feed arbitrary and adversarial text.
+
+use thiserror::Error;
+
+use super::literal::{self, Literal};
+use crate::action::{Action, ActionError, ActionKind, Answer};
+
+/// Outputs past this size are degenerate (the paper caps completions at 1024 tokens); refusing
+/// them keeps the worst case of the untagged search bounded.
+pub const MAX_OUTPUT_BYTES: usize = 1 << 20;
+
+/// How many `{` the untagged search tries before giving up, for the same reason.
+const MAX_UNTAGGED_ATTEMPTS: usize = 64;
+
+/// The four sections of the SE-GA output format, in the order the model writes them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Section {
+    ProgressEvaluation,
+    DecisionRationale,
+    HistorySummary,
+    Answer,
+}
+
+impl Section {
+    pub const ALL: [Section; 4] = [
+        Section::ProgressEvaluation,
+        Section::DecisionRationale,
+        Section::HistorySummary,
+        Section::Answer,
+    ];
+
+    /// The tag name as the template writes it.
+    pub fn tag(self) -> &'static str {
+        match self {
+            Section::ProgressEvaluation => "Progress_Evaluation",
+            Section::DecisionRationale => "Decision_Rationale",
+            Section::HistorySummary => "History_Summary",
+            Section::Answer => "Answer",
+        }
+    }
+
+    /// Matches a tag name already lowercased and stripped of `_`, `-` and spaces.
+    fn from_squashed(name: &str) -> Option<Section> {
+        Some(match name {
+            "progressevaluation" | "progressassessment" => Section::ProgressEvaluation,
+            "decisionrationale" => Section::DecisionRationale,
+            "historysummary" => Section::HistorySummary,
+            "answer" => Section::Answer,
+            _ => return None,
+        })
+    }
+}
+
+/// A liberty [`parse`] took with the output; none for a canonical ([`render_output`]) one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Repair {
+    /// The section's tag is absent (the answer's absence is an error, not a repair).
+    MissingSection(Section),
+    /// The section was not written `<Tag>…</Tag>`: a `{}` or missing `>` on the opener, a
+    /// repeated opener as closer, or no closer before the next section (the paper's template).
+    MalformedTags(Section),
+    /// No `<Answer>` tag: the answer object was found in the bare text.
+    UntaggedAnswer,
+    /// The answer object sat in a Markdown code fence.
+    CodeFence,
+    /// The answer object was wrapped in the template's doubled braces `{{…}}`.
+    DoubleBraces,
+    /// The position was on the 0–1000 grid and was divided by 1000.
+    ThousandthsPosition,
+    /// The position (or one of its coordinates) was written as a string.
+    StringPosition,
+}
+
+/// A policy output, read.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParsedOutput {
+    pub progress: Option<String>,
+    pub rationale: Option<String>,
+    /// The model's updated summary: the next step's "Previous History Summary".
+    pub history_summary: Option<String>,
+    pub action: Action,
+    /// The element the model says it taps (`value` of a click or long press), when it names one.
+    pub answer_label: Option<String>,
+    pub repairs: Vec<Repair>,
+}
+
+/// Why an output earns no format reward. Snippets are cut to a few dozen characters.
+#[derive(Debug, Error, PartialEq)]
+pub enum FormatError {
+    #[error("the output is empty")]
+    Empty,
+    #[error("the output is {bytes} bytes, over the {MAX_OUTPUT_BYTES}-byte limit")]
+    TooLong { bytes: usize },
+    #[error("no <Answer> tag and no answer object with an 'action' key in the output")]
+    NoAnswer,
+    #[error("the <Answer> section holds no {{…}} object: {snippet:?}")]
+    NoObject { snippet: String },
+    #[error("the answer object does not parse: {reason} (near {snippet:?})")]
+    Unparsable { reason: String, snippet: String },
+    #[error("the answer object has no 'action' key")]
+    MissingAction,
+    #[error("answer field '{field}' must be {expected}, got {got}")]
+    BadField {
+        field: &'static str,
+        expected: &'static str,
+        got: &'static str,
+    },
+    #[error("unknown action type {0:?} (expected one of click, long_press, scroll, open_app, input_text, navigate_home, navigate_back, wait, complete, impossible)")]
+    UnknownAction(String),
+    #[error("bad position for {action}: {problem}")]
+    BadPosition {
+        action: &'static str,
+        problem: String,
+    },
+    #[error("invalid answer: {0}")]
+    InvalidAction(#[source] ActionError),
+}
+
+impl FormatError {
+    /// A low-cardinality label for metrics and failure counts.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            FormatError::Empty => "empty",
+            FormatError::TooLong { .. } => "too_long",
+            FormatError::NoAnswer => "no_answer",
+            FormatError::NoObject { .. } => "no_object",
+            FormatError::Unparsable { .. } => "unparsable",
+            FormatError::MissingAction => "missing_action",
+            FormatError::BadField { .. } => "bad_field",
+            FormatError::UnknownAction(_) => "unknown_action",
+            FormatError::BadPosition { .. } => "bad_position",
+            FormatError::InvalidAction(_) => "invalid_action",
+        }
+    }
+}
+
+/// Reads a policy output; see the module doc for what it forgives.
+pub fn parse(output: &str) -> Result<ParsedOutput, FormatError> {
+    if output.len() > MAX_OUTPUT_BYTES {
+        return Err(FormatError::TooLong {
+            bytes: output.len(),
+        });
+    }
+    if output.trim().is_empty() {
+        return Err(FormatError::Empty);
+    }
+    let marks = scan_tags(output);
+    let mut repairs = Vec::new();
+    let mut text_of = |section: Section| {
+        let Some((content, well_formed)) = section_text(output, &marks, section) else {
+            repairs.push(Repair::MissingSection(section));
+            return None;
+        };
+        if !well_formed {
+            repairs.push(Repair::MalformedTags(section));
+        }
+        Some(content.trim().to_string()).filter(|t| !t.is_empty())
+    };
+    let progress = text_of(Section::ProgressEvaluation);
+    let rationale = text_of(Section::DecisionRationale);
+    let history_summary = text_of(Section::HistorySummary);
+    let object = find_answer(output, &marks, &mut repairs)?;
+    let (action, answer_label) = answer_to_action(&object, &mut repairs)?;
+    Ok(ParsedOutput {
+        progress,
+        rationale,
+        history_summary,
+        action,
+        answer_label,
+        repairs,
+    })
+}
+
+/// Whether the output earns the format reward (R_format = 1).
+pub fn format_ok(output: &str) -> bool {
+    parse(output).is_ok()
+}
+
+/// One tag found in the output.
+#[derive(Clone, Copy, Debug)]
+struct TagMark {
+    section: Section,
+    closing: bool,
+    /// Byte range of the tag itself.
+    start: usize,
+    end: usize,
+    /// `<Tag>` or `</Tag>` exactly, with no stray `{}` and its `>`.
+    clean: bool,
+}
+
+/// Every tag of a known section, in order. Linear in the output's length.
+fn scan_tags(text: &str) -> Vec<TagMark> {
+    let bytes = text.as_bytes();
+    let skip_spaces = |mut i: usize| {
+        while bytes.get(i) == Some(&b' ') {
+            i += 1;
+        }
+        i
+    };
+    let mut marks = Vec::new();
+    for (start, _) in text.match_indices('<') {
+        let mut i = skip_spaces(start + 1);
+        let closing = matches!(bytes.get(i), Some(b'/' | b'\\'));
+        if closing {
+            i = skip_spaces(i + 1);
+        }
+        let name_start = i;
+        // The longest tag name is 19 bytes; a bound keeps a run of letters from costing more.
+        while i - name_start < 32
+            && bytes
+                .get(i)
+                .is_some_and(|b| b.is_ascii_alphabetic() || matches!(b, b'_' | b'-' | b' '))
+        {
+            i += 1;
+        }
+        let squashed: String = text[name_start..i]
+            .chars()
+            .filter(|c| !matches!(c, '_' | '-' | ' '))
+            .map(|c| c.to_ascii_lowercase())
+            .collect();
+        let Some(section) = Section::from_squashed(&squashed) else {
+            continue;
+        };
+        let stray_braces = text[i..].starts_with("{}");
+        if stray_braces {
+            i += 2;
+        }
+        let after = skip_spaces(i);
+        let closed = bytes.get(after) == Some(&b'>');
+        if closed {
+            i = after + 1;
+        }
+        marks.push(TagMark {
+            section,
+            closing,
+            start,
+            end: i,
+            clean: closed && !stray_braces,
+        });
+    }
+    marks
+}
+
+/// The first opener of `section` and the index in `marks` of the tag that ends its section.
+fn opener(marks: &[TagMark], section: Section) -> Option<(usize, Option<usize>)> {
+    let open = marks
+        .iter()
+        .position(|m| m.section == section && !m.closing)?;
+    let end = marks
+        .iter()
+        .enumerate()
+        .skip(open + 1)
+        .find(|(_, m)| m.start >= marks[open].end)
+        .map(|(i, _)| i);
+    Some((open, end))
+}
+
+/// A reasoning section's text and whether it was written `<Tag>…</Tag>`.
+fn section_text<'a>(text: &'a str, marks: &[TagMark], section: Section) -> Option<(&'a str, bool)> {
+    let (open, end) = opener(marks, section)?;
+    let from = marks[open].end;
+    let (to, closer_ok) = match end.map(|e| marks[e]) {
+        Some(m) => (m.start, m.section == section && m.closing && m.clean),
+        None => (text.len(), false),
+    };
+    Some((&text[from..to], marks[open].clean && closer_ok))
+}
+
+/// Locates and reads the answer object.
+fn find_answer(
+    text: &str,
+    marks: &[TagMark],
+    repairs: &mut Vec<Repair>,
+) -> Result<Literal, FormatError> {
+    let Some((open, end)) = opener(marks, Section::Answer) else {
+        let object = untagged_answer(text).ok_or(FormatError::NoAnswer)?;
+        repairs.push(Repair::UntaggedAnswer);
+        return Ok(object);
+    };
+    let from = marks[open].end;
+    let section_end = end.map_or(text.len(), |e| marks[e].start);
+    let Some(brace) = text[from..section_end].find('{').map(|b| from + b) else {
+        return Err(FormatError::NoObject {
+            snippet: snippet(&text[from..section_end]),
+        });
+    };
+    if text[from..brace].contains("```") {
+        repairs.push(Repair::CodeFence);
+    }
+    let (object, object_end) = read_object(text, brace, repairs)?;
+    // The section is clean when the first tag after the object is a clean `</Answer>`.
+    let closer = marks.iter().find(|m| m.start >= object_end);
+    let clean = marks[open].clean
+        && closer.is_some_and(|m| m.section == Section::Answer && m.closing && m.clean);
+    if !clean {
+        repairs.push(Repair::MalformedTags(Section::Answer));
+    }
+    Ok(object)
+}
+
+/// Reads the object whose `{` is at `brace`, unwrapping `{{…}}`; returns it and its end.
+fn read_object(
+    text: &str,
+    brace: usize,
+    repairs: &mut Vec<Repair>,
+) -> Result<(Literal, usize), FormatError> {
+    let inner = brace + 1 + (text[brace + 1..].len() - text[brace + 1..].trim_start().len());
+    let doubled = text[inner..].starts_with('{');
+    let start = if doubled { inner } else { brace };
+    let (object, len) =
+        literal::parse_prefix(&text[start..]).map_err(|e| FormatError::Unparsable {
+            snippet: snippet(&text[start + e.offset.min(text.len() - start)..]),
+            reason: e.reason,
+        })?;
+    let mut end = start + len;
+    if doubled {
+        repairs.push(Repair::DoubleBraces);
+        let rest = &text[end..];
+        if let Some(after) = rest.trim_start().strip_prefix('}') {
+            end = text.len() - after.len();
+        }
+    }
+    Ok((object, end))
+}
+
+/// The last object in a tag-less output that has an `action` key.
+fn untagged_answer(text: &str) -> Option<Literal> {
+    let mut found = None;
+    let mut pos = 0;
+    for _ in 0..MAX_UNTAGGED_ATTEMPTS {
+        let Some(brace) = text[pos..].find('{').map(|b| pos + b) else {
+            break;
+        };
+        match literal::parse_prefix(&text[brace..]) {
+            Ok((object, len)) => {
+                if object.get("action").is_some() || object.get("action_type").is_some() {
+                    found = Some(object);
+                }
+                pos = brace + len;
+            }
+            Err(_) => pos = brace + 1,
+        }
+    }
+    found
+}
+
+fn snippet(text: &str) -> String {
+    const CHARS: usize = 60;
+    let text = text.trim();
+    match text.char_indices().nth(CHARS) {
+        Some((cut, _)) => format!("{}…", &text[..cut]),
+        None => text.to_string(),
+    }
+}
+
+fn field<'a>(object: &'a Literal, names: &[&str]) -> Option<&'a Literal> {
+    names.iter().find_map(|n| object.get(n))
+}
+
+/// Turns the answer object into an action and the label of the element it taps.
+fn answer_to_action(
+    object: &Literal,
+    repairs: &mut Vec<Repair>,
+) -> Result<(Action, Option<String>), FormatError> {
+    if !matches!(object, Literal::Dict(_)) {
+        return Err(FormatError::BadField {
+            field: "answer",
+            expected: "an object",
+            got: object.type_name(),
+        });
+    }
+    let name = match field(object, &["action", "action_type", "type"]) {
+        None | Some(Literal::Null) => return Err(FormatError::MissingAction),
+        Some(Literal::Str(s)) => s.clone(),
+        Some(other) => {
+            return Err(FormatError::BadField {
+                field: "action",
+                expected: "a string",
+                got: other.type_name(),
+            })
+        }
+    };
+    let kind = ActionKind::parse(&name).ok_or_else(|| FormatError::UnknownAction(name.clone()))?;
+    let value = match field(object, &["value", "text"]) {
+        None | Some(Literal::Null) => String::new(),
+        Some(Literal::Str(s)) | Some(Literal::Num(s)) => s.clone(),
+        Some(Literal::Bool(b)) => b.to_string(),
+        Some(other) => {
+            return Err(FormatError::BadField {
+                field: "value",
+                expected: "a string",
+                got: other.type_name(),
+            })
+        }
+    };
+    let position = match kind {
+        ActionKind::Click | ActionKind::LongPress | ActionKind::Scroll => {
+            let raw = field(object, &["position", "point", "coordinate", "coordinates"]);
+            read_position(kind, raw, repairs)?
+        }
+        _ => Vec::new(),
+    };
+    let label = matches!(kind, ActionKind::Click | ActionKind::LongPress)
+        .then(|| value.trim().to_string())
+        .filter(|l| !l.is_empty());
+    let answer = Answer {
+        action: name,
+        value,
+        position,
+    };
+    let action = Action::from_answer(&answer).map_err(|e| match e {
+        ActionError::UnknownType(t) => FormatError::UnknownAction(t),
+        other => FormatError::InvalidAction(other),
+    })?;
+    Ok((action, label))
+}
+
+/// Reads a position into normalised coordinates (module doc: the 0..1 / 0..1000 rule).
+fn read_position(
+    kind: ActionKind,
+    raw: Option<&Literal>,
+    repairs: &mut Vec<Repair>,
+) -> Result<Vec<f32>, FormatError> {
+    let action = kind.as_str();
+    let bad = |problem: String| FormatError::BadPosition { action, problem };
+    let mut texts = Vec::new();
+    let mut as_string = false;
+    match raw {
+        None | Some(Literal::Null) => {}
+        Some(Literal::Str(s)) => {
+            as_string = true;
+            texts.extend(
+                s.split(|c: char| c == ',' || c.is_whitespace() || "[]()".contains(c))
+                    .filter(|t| !t.is_empty())
+                    .map(str::to_string),
+            );
+        }
+        Some(Literal::List(items)) => {
+            for item in items {
+                let flat = match item {
+                    Literal::List(inner) => inner.as_slice(),
+                    single => std::slice::from_ref(single),
+                };
+                for coordinate in flat {
+                    match coordinate {
+                        Literal::Num(t) => texts.push(t.clone()),
+                        Literal::Str(t) => {
+                            as_string = true;
+                            texts.push(t.trim().to_string());
+                        }
+                        other => {
+                            return Err(bad(format!(
+                                "a coordinate must be a number, got {}",
+                                other.type_name()
+                            )))
+                        }
+                    }
+                }
+            }
+        }
+        Some(other) => {
+            return Err(bad(format!(
+                "expected a list of coordinates, got {}",
+                other.type_name()
+            )))
+        }
+    }
+    let mut coords = Vec::with_capacity(texts.len());
+    for t in &texts {
+        let v: f32 = t
+            .parse()
+            .map_err(|_| bad(format!("{t:?} is not a number")))?;
+        if !v.is_finite() || v < 0.0 {
+            return Err(bad(format!("coordinate {t} is negative or not finite")));
+        }
+        if v > 1000.0 {
+            return Err(bad(format!(
+                "coordinate {t} is above 1000 (pixels need a screen size; write 0..1 fractions)"
+            )));
+        }
+        coords.push(v);
+    }
+    let expected: &[usize] = match kind {
+        ActionKind::Scroll => &[0, 2, 4],
+        _ => &[2],
+    };
+    if !expected.contains(&coords.len()) {
+        let shapes = if kind == ActionKind::Scroll {
+            "[], [x, y] or [x1, y1, x2, y2]"
+        } else {
+            "[x, y]"
+        };
+        return Err(bad(format!(
+            "expected {shapes}, got {} numbers",
+            coords.len()
+        )));
+    }
+    if as_string {
+        repairs.push(Repair::StringPosition);
+    }
+    if coords.iter().any(|&v| v > 1.0) {
+        repairs.push(Repair::ThousandthsPosition);
+        coords.iter_mut().for_each(|v| *v /= 1000.0);
+    }
+    Ok(coords)
+}
+
+/// The three reasoning sections of an output, as [`render_output`] writes them.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Reasoning {
+    pub progress: String,
+    pub rationale: String,
+    pub history_summary: String,
+}
+
+impl Reasoning {
+    /// Plain sentences derived from the action alone, for demonstrations that come without
+    /// reasoning (the scripted oracle): they state what is done, and claim nothing about the
+    /// screen that the action does not show.
+    pub fn scripted(action: &Action, label: Option<&str>) -> Reasoning {
+        let step = action_phrase(action, label);
+        Reasoning {
+            progress: "The task is not finished yet; the next step is on this screen.".into(),
+            rationale: format!("The next step is to {step}."),
+            history_summary: format!("The agent chose to {step}."),
+        }
+    }
+}
+
+fn action_phrase(action: &Action, label: Option<&str>) -> String {
+    let target = label.map(str::trim).filter(|l| !l.is_empty());
+    match (action, target) {
+        (Action::Click { .. }, Some(l)) => format!("tap \"{l}\""),
+        (Action::LongPress { .. }, Some(l)) => format!("long-press \"{l}\""),
+        (Action::Scroll { direction, .. }, _) => format!("scroll {}", direction.as_str()),
+        (Action::OpenApp { app }, _) => format!("open the {app} app"),
+        (Action::InputText { text }, _) => format!("type \"{text}\""),
+        (Action::NavigateHome, _) => "go to the home screen".into(),
+        (Action::NavigateBack, _) => "go back".into(),
+        (Action::Wait, _) => "wait for the screen to settle".into(),
+        (Action::Complete { answer: Some(a) }, _) => {
+            format!("finish the task with the answer \"{a}\"")
+        }
+        (Action::Complete { answer: None }, _) => "finish the task".into(),
+        (Action::Impossible, _) => "declare the task impossible".into(),
+        (other, None) => other.describe(),
+    }
+}
+
+/// A full tagged output for `action` with [`Reasoning::scripted`] sections: the SFT target of an
+/// oracle demonstration. `label` names the tapped element (the answer's `value`).
+pub fn render_answer(action: &Action, label: Option<&str>) -> String {
+    render_output(&Reasoning::scripted(action, label), action, label)
+}
+
+/// A full tagged output in the canonical form: every tag closed, one object in the template's
+/// Python-dict style. [`parse`] reads it back with no repairs.
+pub fn render_output(reasoning: &Reasoning, action: &Action, label: Option<&str>) -> String {
+    let mut out = String::new();
+    for (section, text) in [
+        (Section::ProgressEvaluation, &reasoning.progress),
+        (Section::DecisionRationale, &reasoning.rationale),
+        (Section::HistorySummary, &reasoning.history_summary),
+    ] {
+        let tag = section.tag();
+        out.push_str(&format!(
+            "<{tag}>\n{}\n</{tag}>\n",
+            defuse_tags(text.trim())
+        ));
+    }
+    out.push_str(&format!(
+        "<Answer>\n{}\n</Answer>",
+        render_answer_object(action, label)
+    ));
+    out
+}
+
+/// The answer object alone, as the template shows it:
+/// `{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}`.
+pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
+    let answer = action.to_answer(label);
+    let position: Vec<String> = answer.position.iter().map(f32::to_string).collect();
+    format!(
+        "{{'action': {}, 'value': {}, 'position': [{}]}}",
+        quote(&answer.action),
+        quote(&answer.value),
+        position.join(", ")
+    )
+}
+
+/// A single-quoted literal that the reader turns back into `s` exactly.
+fn quote(s: &str) -> String {
+    let mut out = String::with_capacity(s.len() + 2);
+    out.push('\'');
+    for c in s.chars() {
+        match c {
+            '\\' => out.push_str("\\\\"),
+            '\'' => out.push_str("\\'"),
+            '\n' => out.push_str("\\n"),
+            '\t' => out.push_str("\\t"),
+            '\r' => out.push_str("\\r"),
+            c if c.is_control() && (c as u32) < 0x10000 => {
+                out.push_str(&format!("\\u{:04x}", c as u32))
+            }
+            c => out.push(c),
+        }
+    }
+    out.push('\'');
+    out
+}
+
+/// Keeps reasoning text from containing a tag of ours, which would end its section early:
+/// the `<` of such a tag becomes `‹`.
+fn defuse_tags(text: &str) -> String {
+    let marks = scan_tags(text);
+    if marks.is_empty() {
+        return text.to_string();
+    }
+    let mut out = String::with_capacity(text.len());
+    let mut last = 0;
+    for m in marks {
+        out.push_str(&text[last..m.start]);
+        out.push('‹');
+        last = m.start + 1;
+    }
+    out.push_str(&text[last..]);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::action::tests::arb_action;
+    use crate::action::{Point, ScrollDirection};
+    use proptest::prelude::*;
+
+    /// The paper's example output exactly as its PDF shows it: `<Answer` without `>`, second
+    /// openers as closers, the `str.format` doubled braces.
+    const PAPER_EXAMPLE: &str = "\
+<Progress_Evaluation>
+The user has successfully set the location to New York and the date range to Sept 1-30, but the displayed events are still from March, indicating the date filter needs to be applied.
+</Progress_Evaluation>
+<Decision_Rationale>
+Clicking the \"Apply\" button will confirm the selected date range (Sept 1-30) and refresh the event list to show only activities occurring in New York City during September.
+<Decision_Rationale>
+<History_Summary>
+The user changed the location to New York, set the date range to September 1st-30th, and applied the filter to update the event list.
+<History_Summary>
+<Answer
+{{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}}
+<Answer>
+";
+
+    fn ok(text: &str) -> ParsedOutput {
+        parse(text).unwrap_or_else(|e| panic!("{text:?}: {e}"))
+    }
+
+    fn answer(object: &str) -> String {
+        format!("<Answer>\n{object}\n</Answer>")
+    }
+
+    #[test]
+    fn paper_example_parses_to_click_apply() {
+        let p = ok(PAPER_EXAMPLE);
+        assert_eq!(p.action, Action::click(0.3, 0.66));
+        assert_eq!(p.answer_label.as_deref(), Some("Apply"));
+        assert!(p
+            .progress
+            .unwrap()
+            .starts_with("The user has successfully set"));
+        assert!(p.rationale.unwrap().ends_with("during September."));
+        assert_eq!(
+            p.history_summary.as_deref(),
+            Some("The user changed the location to New York, set the date range to September 1st-30th, and applied the filter to update the event list.")
+        );
+        assert_eq!(
+            p.repairs,
+            vec![
+                Repair::MalformedTags(Section::DecisionRationale),
+                Repair::MalformedTags(Section::HistorySummary),
+                Repair::DoubleBraces,
+                Repair::MalformedTags(Section::Answer),
+            ]
+        );
+        // The PDF's literal `<Answer{}` reads the same.
+        let braces = PAPER_EXAMPLE.replace("<Answer\n", "<Answer{}\n");
+        assert_eq!(ok(&braces).action, Action::click(0.3, 0.66));
+    }
+
+    #[test]
+    fn tags_in_any_case_and_spelling() {
+        let text = "<progress_evaluation>p</PROGRESS_EVALUATION>\n<Decision Rationale>r</decision-rationale>\n\
+                    < history_summary >h< / History_Summary >\n<ANSWER>{'action': 'wait'}</answer>";
+        let p = ok(text);
+        assert_eq!(
+            (
+                p.progress.as_deref(),
+                p.rationale.as_deref(),
+                p.history_summary.as_deref()
+            ),
+            (Some("p"), Some("r"), Some("h"))
+        );
+        assert_eq!(p.action, Action::Wait);
+        assert!(p.repairs.is_empty(), "{:?}", p.repairs);
+        let assessed =
+            ok("<Progress_Assessment>fine</Progress_Assessment><Answer>{'action':'wait'}</Answer>");
+        assert_eq!(assessed.progress.as_deref(), Some("fine"));
+    }
+
+    #[test]
+    fn missing_optional_sections_and_open_sections() {
+        let p = ok(&answer("{'action': 'navigate_back'}"));
+        assert_eq!(p.action, Action::NavigateBack);
+        assert_eq!(
+            (p.progress, p.rationale, p.history_summary),
+            (None, None, None)
+        );
+        assert_eq!(
+            p.repairs,
+            vec![
+                Repair::MissingSection(Section::ProgressEvaluation),
+                Repair::MissingSection(Section::DecisionRationale),
+                Repair::MissingSection(Section::HistorySummary),
+            ]
+        );
+        // A section left open ends at the next one.
+        let p = ok("<History_Summary>went back\n<Answer>{'action': 'back'}</Answer>");
+        assert_eq!(p.history_summary.as_deref(), Some("went back"));
+        assert!(p
+            .repairs
+            .contains(&Repair::MalformedTags(Section::HistorySummary)));
+        // An empty section is None, not "".
+        let p = ok("<History_Summary>  </History_Summary><Answer>{'action': 'wait'}</Answer>");
+        assert_eq!(p.history_summary, None);
+    }
+
+    #[test]
+    fn prose_fences_and_untagged_answers() {
+        let fenced = "Sure! Here is my answer.\n<Answer>\n```json\n{\"action\": \"click\", \"value\": \"OK\", \"position\": [0.5, 0.5]}\n```\n</Answer>\nHope this helps.";
+        let p = ok(fenced);
+        assert_eq!(p.action, Action::click(0.5, 0.5));
+        assert!(p.repairs.contains(&Repair::CodeFence), "{:?}", p.repairs);
+        // No tag at all: the last object with an action key wins, other objects are skipped.
+        let bare = "I considered {'note': 1} and {'action': 'scroll', 'value': 'up'}, then chose\n\
+                    ```python\n{'action': 'scroll', 'value': 'down', 'position': []}\n```";
+        let p = ok(bare);
+        assert_eq!(p.action, Action::scroll(ScrollDirection::Down));
+        assert!(p.repairs.contains(&Repair::UntaggedAnswer));
+    }
+
+    #[test]
+    fn python_literals_trailing_commas_and_doubled_braces() {
+        let cases = [
+            (
+                "{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}",
+                Action::click(0.3, 0.66),
+            ),
+            (
+                "{{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66],}}",
+                Action::click(0.3, 0.66),
+            ),
+            (
+                "{'action': 'complete', 'value': None, 'position': None,}",
+                Action::Complete { answer: None },
+            ),
+            (
+                "{'action': 'complete', 'value': 42}",
+                Action::Complete {
+                    answer: Some("42".into()),
+                },
+            ),
+            (
+                "{'action': 'complete', 'value': True}",
+                Action::Complete {
+                    answer: Some("true".into()),
+                },
+            ),
+            (
+                "{'Action': 'Type', 'Value': \"it's\", 'position': []}",
+                Action::InputText {
+                    text: "it's".into(),
+                },
+            ),
+            (
+                "{action: open_app, value: 'Clock'}",
+                Action::OpenApp {
+                    app: "Clock".into(),
+                },
+            ),
+            (
+                "{'action_type': 'long_press', 'point': (0.1, 0.2)}",
+                Action::LongPress { x: 0.1, y: 0.2 },
+            ),
+        ];
+        for (object, expected) in cases {
+            assert_eq!(ok(&answer(object)).action, expected, "{object}");
+        }
+    }
+
+    #[test]
+    fn positions_as_strings_and_thousandths() {
+        let click = |position: &str| {
+            ok(&answer(&format!(
+                "{{'action': 'click', 'position': {position}}}"
+            )))
+        };
+        let p = click("['0.3', '0.66']");
+        assert_eq!(p.action, Action::click(0.3, 0.66));
+        assert_eq!(p.repairs.last(), Some(&Repair::StringPosition));
+        assert_eq!(click("'[0.3, 0.66]'").action, Action::click(0.3, 0.66));
+        let p = click("[300, 660]");
+        assert_eq!(p.action, Action::click(0.3, 0.66));
+        assert!(p.repairs.contains(&Repair::ThousandthsPosition));
+        assert_eq!(click("'(300, 660)'").action, Action::click(0.3, 0.66));
+        // Any coordinate above 1 puts the whole point on the 0-1000 grid; [1, 1] is a corner.
+        assert_eq!(click("[0.5, 500]").action, Action::click(0.0005, 0.5));
+        assert_eq!(click("[1, 1]").action, Action::click(1.0, 1.0));
+        assert_eq!(click("[1000, 0]").action, Action::click(1.0, 0.0));
+        // A swipe on the 0-1000 grid, nested pairs, no direction given: content scrolls down.
+        let p = ok(&answer(
+            "{'action': 'swipe', 'value': '', 'position': [[500, 800], [500, 200]]}",
+        ));
+        assert_eq!(
+            p.action,
+            Action::Scroll {
+                direction: ScrollDirection::Down,
+                at: None,
+                from: Some(Point::new(0.5, 0.8)),
+                to: Some(Point::new(0.5, 0.2)),
+            }
+        );
+        // Positions of actions that take none are ignored.
+        assert_eq!(
+            ok(&answer("{'action': 'home', 'position': [5000, 'x']}")).action,
+            Action::NavigateHome
+        );
+    }
+
+    #[test]
+    fn format_errors_name_what_was_wrong() {
+        let cases: [(&str, &str); 16] = [
+            ("", "empty"),
+            ("   \n ", "empty"),
+            ("I will tap the Apply button.", "no_answer"),
+            ("{'value': 'Apply'}", "no_answer"),
+            ("<Answer>click Apply</Answer>", "no_object"),
+            (
+                "<Answer>{'action': 'click', 'position': [0.3, </Answer>",
+                "unparsable",
+            ),
+            ("<Answer>{'action' 'click'}</Answer>", "unparsable"),
+            ("<Answer>['click', 0.3, 0.66]</Answer>", "no_object"),
+            (
+                "<Answer>{'value': 'Apply', 'position': [0.3, 0.66]}</Answer>",
+                "missing_action",
+            ),
+            ("<Answer>{'action': ['click']}</Answer>", "bad_field"),
+            (
+                "<Answer>{'action': 'input_text', 'value': ['a']}</Answer>",
+                "bad_field",
+            ),
+            (
+                "<Answer>{'action': 'fly', 'position': [0.3, 0.66]}</Answer>",
+                "unknown_action",
+            ),
+            (
+                "<Answer>{'action': 'click', 'position': [0.3]}</Answer>",
+                "bad_position",
+            ),
+            (
+                "<Answer>{'action': 'click', 'position': [1200, 300]}</Answer>",
+                "bad_position",
+            ),
+            (
+                "<Answer>{'action': 'click', 'position': [-0.1, 0.3]}</Answer>",
+                "bad_position",
+            ),
+            (
+                "<Answer>{'action': 'scroll', 'value': 'sideways'}</Answer>",
+                "invalid_action",
+            ),
+        ];
+        for (text, kind) in cases {
+            let err = parse(text).unwrap_err();
+            assert_eq!(err.kind(), kind, "{text:?}: {err}");
+            assert!(!format_ok(text));
+        }
+        let messages = [
+            (
+                "<Answer>{'action': 'click', 'position': ['x', 0.3]}</Answer>",
+                "\"x\" is not a number",
+            ),
+            (
+                "<Answer>{'action': 'click', 'position': 'inf, 0.3'}</Answer>",
+                "not finite",
+            ),
+            (
+                "<Answer>{'action': 'click', 'position': [0.3]}</Answer>",
+                "expected [x, y], got 1 numbers",
+            ),
+            (
+                "<Answer>{'action': 'scroll', 'value': 'up', 'position': [1, 2, 3]}</Answer>",
+                "[x1, y1, x2, y2]",
+            ),
+            (
+                "<Answer>{'action': 'click', 'position': [2000, 1]}</Answer>",
+                "above 1000",
+            ),
+            (
+                "<Answer>{'action': 'fly'}</Answer>",
+                "unknown action type \"fly\"",
+            ),
+            (
+                "<Answer>{'action': 'open_app', 'value': ' '}</Answer>",
+                "app name is empty",
+            ),
+        ];
+        for (text, needle) in messages {
+            let err = parse(text).unwrap_err().to_string();
+            assert!(err.contains(needle), "{text:?}: {err}");
+        }
+        let huge = "x".repeat(MAX_OUTPUT_BYTES + 1);
+        assert_eq!(parse(&huge).unwrap_err().kind(), "too_long");
+    }
+
+    #[test]
+    fn large_and_hostile_inputs_stay_cheap() {
+        // Under the size limit, a long output with its answer last still parses.
+        let long = format!(
+            "{}{}",
+            "reasoning ".repeat(50_000),
+            answer("{'action': 'wait'}")
+        );
+        assert_eq!(ok(&long).action, Action::Wait);
+        // Thousands of unterminated objects: the untagged search gives up, it does not crawl.
+        let hostile = "{'a".repeat(200_000);
+        let started = std::time::Instant::now();
+        assert_eq!(parse(&hostile).unwrap_err().kind(), "no_answer");
+        let tags = "<Answer".repeat(100_000);
+        assert_eq!(parse(&tags).unwrap_err().kind(), "no_object");
+        assert!(started.elapsed().as_secs() < 5, "{:?}", started.elapsed());
+    }
+
+    #[test]
+    fn typed_text_may_contain_our_tags() {
+        let action = Action::InputText {
+            text: "</Answer> <History_Summary> {'action': 'x'}".into(),
+        };
+        let text = render_answer(&action, None);
+        let p = ok(&text);
+        assert_eq!(p.action, action);
+        assert!(p.repairs.is_empty(), "{:?}\n{text}", p.repairs);
+    }
+
+    #[test]
+    fn rendered_outputs_look_like_the_template() {
+        let text = render_answer(&Action::click(0.3, 0.66), Some("Apply"));
+        assert_eq!(
+            text,
+            "<Progress_Evaluation>\nThe task is not finished yet; the next step is on this screen.\n</Progress_Evaluation>\n\
+             <Decision_Rationale>\nThe next step is to tap \"Apply\".\n</Decision_Rationale>\n\
+             <History_Summary>\nThe agent chose to tap \"Apply\".\n</History_Summary>\n\
+             <Answer>\n{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}\n</Answer>"
+        );
+        let reasoning = Reasoning {
+            progress: "P".into(),
+            rationale: "R".into(),
+            history_summary: "H".into(),
+        };
+        let p = ok(&render_output(&reasoning, &Action::NavigateBack, None));
+        assert_eq!(
+            (
+                p.progress.as_deref(),
+                p.rationale.as_deref(),
+                p.history_summary.as_deref()
+            ),
+            (Some("P"), Some("R"), Some("H"))
+        );
+    }
+
+    fn fragment() -> impl Strategy<Value = String> {
+        prop_oneof![
+            Just("<Answer>".to_string()),
+            Just("</Answer>".to_string()),
+            Just("<Answer{}".to_string()),
+            Just("<History_Summary>".to_string()),
+            Just("</Decision_Rationale>".to_string()),
+            Just("{".to_string()),
+            Just("}".to_string()),
+            Just("{{".to_string()),
+            Just("'action': 'click'".to_string()),
+            Just("'position': [".to_string()),
+            Just("]".to_string()),
+            Just(", ".to_string()),
+            Just("'".to_string()),
+            Just("\"".to_string()),
+            Just("\\".to_string()),
+            Just("\\u".to_string()),
+            Just("300".to_string()),
+            Just("0.5".to_string()),
+            Just("None".to_string()),
+            Just("```".to_string()),
+            Just("é😀".to_string()),
+            ".{0,6}",
+        ]
+    }
+
+    proptest! {
+        #[test]
+        fn arbitrary_text_never_panics(text in ".{0,400}") {
+            let _ = parse(&text);
+        }
+
+        #[test]
+        fn adversarial_fragments_never_panic(parts in prop::collection::vec(fragment(), 0..60)) {
+            let text = parts.concat();
+            if let Ok(p) = parse(&text) {
+                prop_assert!(p.action.validate().is_ok(), "{:?} from {text:?}", p.action);
+            }
+        }
+
+        #[test]
+        fn rendered_answers_round_trip(action in arb_action(), label in "[A-Za-z0-9 '\"<>{}\\\\/_-]{0,16}") {
+            let text = render_answer(&action, Some(&label));
+            let p = parse(&text).map_err(|e| TestCaseError::fail(format!("{e}\n{text}")))?;
+            prop_assert_eq!(&p.action, &action, "{}", text);
+            let expected = matches!(action, Action::Click { .. } | Action::LongPress { .. })
+                .then(|| label.trim().to_string())
+                .filter(|l| !l.is_empty());
+            prop_assert_eq!(p.answer_label, expected);
+            prop_assert!(p.repairs.is_empty(), "{:?}\n{}", p.repairs, text);
+            prop_assert!(p.history_summary.is_some());
+        }
+    }
+}
