@@ -205,7 +205,8 @@ const PLACEHOLDERS: [(&str, bool); 6] = [
 /// A validated prompt template: a system and a user part with `{placeholder}` slots
 /// (`instruction`, `semantic`, `experiential`, `episodic`, `history_summary`, `action_space`).
 /// Braces around anything else (the answer object `{'action': …}`) are plain text.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "TemplateFile")]
 pub struct PromptTemplate {
     system: String,
     user: String,
@@ -236,6 +237,14 @@ pub enum TemplateError {
     UnknownPlaceholder { part: &'static str, name: String },
     #[error("prompt template: no {{{name}}} placeholder in either part, so that context would never reach the model")]
     MissingPlaceholder { name: &'static str },
+}
+
+impl TryFrom<TemplateFile> for PromptTemplate {
+    type Error = TemplateError;
+
+    fn try_from(file: TemplateFile) -> Result<PromptTemplate, TemplateError> {
+        PromptTemplate::new(file.system, file.user)
+    }
 }
 
 impl Default for PromptTemplate {
@@ -269,18 +278,17 @@ impl PromptTemplate {
         Ok(PromptTemplate { system, user })
     }
 
-    /// Reads `{"system": "…", "user": "…"}` from a JSON file.
+    /// Reads `{"system": "…", "user": "…"}` from a JSON file (a template embedded in other
+    /// serde configuration is checked the same way on deserialisation).
     pub fn load(path: &Path) -> Result<PromptTemplate, TemplateError> {
         let text = std::fs::read_to_string(path).map_err(|source| TemplateError::Io {
             path: path.to_path_buf(),
             source,
         })?;
-        let file: TemplateFile =
-            serde_json::from_str(&text).map_err(|source| TemplateError::Json {
-                path: path.to_path_buf(),
-                source,
-            })?;
-        PromptTemplate::new(file.system, file.user)
+        serde_json::from_str(&text).map_err(|source| TemplateError::Json {
+            path: path.to_path_buf(),
+            source,
+        })
     }
 
     pub fn system(&self) -> &str {
@@ -612,6 +620,17 @@ mod tests {
         let err = PromptTemplate::load(&typo).unwrap_err().to_string();
         assert!(
             err.contains("typo.json") && err.contains("unknown field `usr`"),
+            "{err}"
+        );
+        let dropped = dir.join("dropped.json");
+        std::fs::write(
+            &dropped,
+            r#"{"system": "{action_space}", "user": "{instruction}"}"#,
+        )
+        .unwrap();
+        let err = PromptTemplate::load(&dropped).unwrap_err().to_string();
+        assert!(
+            err.contains("dropped.json") && err.contains("no {semantic} placeholder"),
             "{err}"
         );
         let missing = dir.join("missing.json");

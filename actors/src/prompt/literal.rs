@@ -204,22 +204,38 @@ impl<'a> Reader<'a> {
     }
 
     /// A quoted string with JSON and Python escapes; an unknown escape keeps its backslash, as
-    /// Python does.
+    /// Python does. A quote that is not followed by what may follow a string (`,` `:` `}` `]`
+    /// `)` or the end) is text, not the end: models write `'Don't allow'` unescaped, and a
+    /// well-formed literal never has anything else after a closing quote.
     fn string(&mut self, quote: char) -> Result<String, LiteralError> {
         let start = self.pos;
         self.bump();
         let mut out = String::new();
+        let quote_byte = u8::try_from(quote).expect("quotes are ASCII");
         loop {
-            let Some(c) = self.bump() else {
+            // Copy the plain run up to the next quote or backslash in one go: strings are most
+            // of an answer, and hostile input may hold a very long one.
+            let rest = self.rest();
+            let Some(run) = rest.bytes().position(|b| b == quote_byte || b == b'\\') else {
                 self.pos = start;
                 return self.fail(format!("string not closed: expected {quote:?}"));
             };
-            match c {
-                c if c == quote => return Ok(out),
-                '\\' => self.escape(&mut out)?,
-                c => out.push(c),
+            out.push_str(&rest[..run]);
+            self.pos += run;
+            match self.bump() {
+                Some('\\') => self.escape(&mut out)?,
+                _ if self.ends_string() => return Ok(out),
+                _ => out.push(quote),
             }
         }
+    }
+
+    fn ends_string(&self) -> bool {
+        self.rest()
+            .trim_start()
+            .chars()
+            .next()
+            .is_none_or(|c| matches!(c, ',' | ':' | '}' | ']' | ')'))
     }
 
     fn escape(&mut self, out: &mut String) -> Result<(), LiteralError> {
@@ -379,6 +395,15 @@ mod tests {
     }
 
     #[test]
+    fn unescaped_inner_quotes_are_text() {
+        let v = read("{'value': 'Don't allow', 'b': \"Tap \"OK\" now\", 'c': 'users'', 'd': 1}");
+        assert_eq!(v.get("value"), Some(&s("Don't allow")));
+        assert_eq!(v.get("b"), Some(&s("Tap \"OK\" now")));
+        assert_eq!(v.get("c"), Some(&s("users'")));
+        assert_eq!(v.get("d"), Some(&n("1")));
+    }
+
+    #[test]
     fn stops_after_one_value() {
         let text = "{'a': 1}\n</Answer> and prose {";
         let (v, end) = parse_prefix(text).unwrap();
@@ -390,7 +415,7 @@ mod tests {
     fn malformed_literals_say_where() {
         let cases = [
             ("{'a': 1", "object not closed"),
-            ("{'a' 1}", "expected ':'"),
+            ("{a 1}", "expected ':'"),
             ("{'a': 1 'b': 2}", "expected ',' or '}'"),
             ("['x', 'y'", "list not closed"),
             ("{'a': 'unterminated}", "string not closed"),

@@ -16,8 +16,8 @@
 //!   literal reader ([`super::literal`]): JSON or a Python dict, single quotes, `True`/`False`/
 //!   `None`, tuples, trailing commas, the template's doubled braces `{{…}}`, code fences around
 //!   it. The object ends where its braces balance, so a typed text that contains `</Answer>`
-//!   cannot cut it short. Without any `<Answer>` tag, the last object in the output that has an
-//!   `action` key is taken (repair [`Repair::UntaggedAnswer`]).
+//!   cannot cut it short. Without any `<Answer>` tag, the last object with an `action` key in the
+//!   output's final 16 KiB is taken (repair [`Repair::UntaggedAnswer`]).
 //! - **Keys** are case-insensitive: `action` (or `action_type`, `type`), `value` (or `text`),
 //!   `position` (or `point`, `coordinate`, `coordinates`); a number or boolean `value` is read as
 //!   its text, `None` as empty. Action names take [`ActionKind::parse`]'s aliases.
@@ -37,12 +37,14 @@ use thiserror::Error;
 use super::literal::{self, Literal};
 use crate::action::{Action, ActionError, ActionKind, Answer};
 
-/// Outputs past this size are degenerate (the paper caps completions at 1024 tokens); refusing
-/// them keeps the worst case of the untagged search bounded.
-pub const MAX_OUTPUT_BYTES: usize = 1 << 20;
+/// Outputs past this size are degenerate (the paper caps completions at 1024 tokens, a few KiB);
+/// refusing them keeps the worst case of the untagged search bounded.
+pub const MAX_OUTPUT_BYTES: usize = 256 << 10;
 
-/// How many `{` the untagged search tries before giving up, for the same reason.
-const MAX_UNTAGGED_ATTEMPTS: usize = 64;
+/// The untagged search looks this far back from the end of the output (an answer comes last)
+/// and tries at most this many `{`, so hostile text costs it at most a few hundred KiB of reading.
+const UNTAGGED_WINDOW_BYTES: usize = 16 << 10;
+const MAX_UNTAGGED_ATTEMPTS: usize = 32;
 
 /// The four sections of the SE-GA output format, in the order the model writes them.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -358,7 +360,10 @@ fn read_object(
 /// The last object in a tag-less output that has an `action` key.
 fn untagged_answer(text: &str) -> Option<Literal> {
     let mut found = None;
-    let mut pos = 0;
+    let mut pos = text.len().saturating_sub(UNTAGGED_WINDOW_BYTES);
+    while !text.is_char_boundary(pos) {
+        pos += 1;
+    }
     for _ in 0..MAX_UNTAGGED_ATTEMPTS {
         let Some(brace) = text[pos..].find('{').map(|b| pos + b) else {
             break;
@@ -684,7 +689,7 @@ The user changed the location to New York, set the date range to September 1st-3
 ";
 
     fn ok(text: &str) -> ParsedOutput {
-        parse(text).unwrap_or_else(|e| panic!("{text:?}: {e}"))
+        parse(text).unwrap_or_else(|e| panic!("{:?}: {e}", snippet(text)))
     }
 
     fn answer(object: &str) -> String {
@@ -960,15 +965,21 @@ The user changed the location to New York, set the date range to September 1st-3
         // Under the size limit, a long output with its answer last still parses.
         let long = format!(
             "{}{}",
-            "reasoning ".repeat(50_000),
+            "reasoning ".repeat(MAX_OUTPUT_BYTES / 10 - 10),
             answer("{'action': 'wait'}")
         );
         assert_eq!(ok(&long).action, Action::Wait);
+        let bare = format!("{}{}", "more prose ".repeat(20_000), "{'action': 'wait'}");
+        let p = ok(&bare);
+        assert_eq!(
+            (p.action, p.repairs.last()),
+            (Action::Wait, Some(&Repair::UntaggedAnswer))
+        );
         // Thousands of unterminated objects: the untagged search gives up, it does not crawl.
-        let hostile = "{'a".repeat(200_000);
+        let hostile = "{'a".repeat(MAX_OUTPUT_BYTES / 3);
         let started = std::time::Instant::now();
         assert_eq!(parse(&hostile).unwrap_err().kind(), "no_answer");
-        let tags = "<Answer".repeat(100_000);
+        let tags = "<Answer".repeat(MAX_OUTPUT_BYTES / 7);
         assert_eq!(parse(&tags).unwrap_err().kind(), "no_object");
         assert!(started.elapsed().as_secs() < 5, "{:?}", started.elapsed());
     }
