@@ -41,18 +41,18 @@
 //! [`PromptTemplate`] holds both parts with `{placeholder}` slots; the default is the text above,
 //! and [`PromptTemplate::load`] reads a replacement from a JSON file, checked before use.
 
+mod answer;
 mod literal;
 pub mod parse;
+pub mod render;
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use parse::{
-    format_ok, parse, render_answer, render_answer_object, render_output, FormatError,
-    ParsedOutput, Reasoning, Repair, Section,
-};
+pub use parse::{format_ok, parse, FormatError, ParsedOutput, Repair, Section};
+pub use render::{render_answer, render_answer_object, render_output, Reasoning};
 
 /// One rendered transition m_k = ⟨o_k, a_k, o_{k+1}⟩ of the episodic window.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

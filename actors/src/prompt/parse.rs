@@ -1,4 +1,4 @@
-//! Reading the policy's tagged output back, and writing it (SFT targets).
+//! Reading the policy's tagged output back.
 //!
 //! Models do not write the template's format cleanly, and the paper's own template is
 //! malformed (its PDF shows `<Answer` … `<Answer>` and `<Decision_Rationale>` closing itself), so
@@ -34,8 +34,9 @@
 
 use thiserror::Error;
 
+use super::answer::answer_to_action;
 use super::literal::{self, Literal};
-use crate::action::{Action, ActionError, ActionKind, Answer};
+use crate::action::{Action, ActionError};
 
 /// Outputs past this size are degenerate (the paper caps completions at 1024 tokens, a few KiB);
 /// refusing them keeps the worst case of the untagged search bounded.
@@ -85,7 +86,8 @@ impl Section {
     }
 }
 
-/// A liberty [`parse`] took with the output; none for a canonical ([`render_output`]) one.
+/// A liberty [`parse`] took with the output; none for a canonical
+/// ([`render_output`](super::render_output)) one.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Repair {
     /// The section's tag is absent (the answer's absence is an error, not a repair).
@@ -212,18 +214,18 @@ pub fn format_ok(output: &str) -> bool {
 
 /// One tag found in the output.
 #[derive(Clone, Copy, Debug)]
-struct TagMark {
+pub(super) struct TagMark {
     section: Section,
     closing: bool,
     /// Byte range of the tag itself.
-    start: usize,
+    pub(super) start: usize,
     end: usize,
     /// `<Tag>` or `</Tag>` exactly, with no stray `{}` and its `>`.
     clean: bool,
 }
 
 /// Every tag of a known section, in order. Linear in the output's length.
-fn scan_tags(text: &str) -> Vec<TagMark> {
+pub(super) fn scan_tags(text: &str) -> Vec<TagMark> {
     let bytes = text.as_bytes();
     let skip_spaces = |mut i: usize| {
         while bytes.get(i) == Some(&b' ') {
@@ -390,285 +392,10 @@ fn snippet(text: &str) -> String {
     }
 }
 
-fn field<'a>(object: &'a Literal, names: &[&str]) -> Option<&'a Literal> {
-    names.iter().find_map(|n| object.get(n))
-}
-
-/// Turns the answer object into an action and the label of the element it taps.
-fn answer_to_action(
-    object: &Literal,
-    repairs: &mut Vec<Repair>,
-) -> Result<(Action, Option<String>), FormatError> {
-    if !matches!(object, Literal::Dict(_)) {
-        return Err(FormatError::BadField {
-            field: "answer",
-            expected: "an object",
-            got: object.type_name(),
-        });
-    }
-    let name = match field(object, &["action", "action_type", "type"]) {
-        None | Some(Literal::Null) => return Err(FormatError::MissingAction),
-        Some(Literal::Str(s)) => s.clone(),
-        Some(other) => {
-            return Err(FormatError::BadField {
-                field: "action",
-                expected: "a string",
-                got: other.type_name(),
-            })
-        }
-    };
-    let kind = ActionKind::parse(&name).ok_or_else(|| FormatError::UnknownAction(name.clone()))?;
-    let value = match field(object, &["value", "text"]) {
-        None | Some(Literal::Null) => String::new(),
-        Some(Literal::Str(s)) | Some(Literal::Num(s)) => s.clone(),
-        Some(Literal::Bool(b)) => b.to_string(),
-        Some(other) => {
-            return Err(FormatError::BadField {
-                field: "value",
-                expected: "a string",
-                got: other.type_name(),
-            })
-        }
-    };
-    let position = match kind {
-        ActionKind::Click | ActionKind::LongPress | ActionKind::Scroll => {
-            let raw = field(object, &["position", "point", "coordinate", "coordinates"]);
-            read_position(kind, raw, repairs)?
-        }
-        _ => Vec::new(),
-    };
-    let label = matches!(kind, ActionKind::Click | ActionKind::LongPress)
-        .then(|| value.trim().to_string())
-        .filter(|l| !l.is_empty());
-    let answer = Answer {
-        action: name,
-        value,
-        position,
-    };
-    let action = Action::from_answer(&answer).map_err(|e| match e {
-        ActionError::UnknownType(t) => FormatError::UnknownAction(t),
-        other => FormatError::InvalidAction(other),
-    })?;
-    Ok((action, label))
-}
-
-/// Reads a position into normalised coordinates (module doc: the 0..1 / 0..1000 rule).
-fn read_position(
-    kind: ActionKind,
-    raw: Option<&Literal>,
-    repairs: &mut Vec<Repair>,
-) -> Result<Vec<f32>, FormatError> {
-    let action = kind.as_str();
-    let bad = |problem: String| FormatError::BadPosition { action, problem };
-    let mut texts = Vec::new();
-    let mut as_string = false;
-    match raw {
-        None | Some(Literal::Null) => {}
-        Some(Literal::Str(s)) => {
-            as_string = true;
-            texts.extend(
-                s.split(|c: char| c == ',' || c.is_whitespace() || "[]()".contains(c))
-                    .filter(|t| !t.is_empty())
-                    .map(str::to_string),
-            );
-        }
-        Some(Literal::List(items)) => {
-            for item in items {
-                let flat = match item {
-                    Literal::List(inner) => inner.as_slice(),
-                    single => std::slice::from_ref(single),
-                };
-                for coordinate in flat {
-                    match coordinate {
-                        Literal::Num(t) => texts.push(t.clone()),
-                        Literal::Str(t) => {
-                            as_string = true;
-                            texts.push(t.trim().to_string());
-                        }
-                        other => {
-                            return Err(bad(format!(
-                                "a coordinate must be a number, got {}",
-                                other.type_name()
-                            )))
-                        }
-                    }
-                }
-            }
-        }
-        Some(other) => {
-            return Err(bad(format!(
-                "expected a list of coordinates, got {}",
-                other.type_name()
-            )))
-        }
-    }
-    let mut coords = Vec::with_capacity(texts.len());
-    for t in &texts {
-        let v: f32 = t
-            .parse()
-            .map_err(|_| bad(format!("{t:?} is not a number")))?;
-        if !v.is_finite() || v < 0.0 {
-            return Err(bad(format!("coordinate {t} is negative or not finite")));
-        }
-        if v > 1000.0 {
-            return Err(bad(format!(
-                "coordinate {t} is above 1000 (pixels need a screen size; write 0..1 fractions)"
-            )));
-        }
-        coords.push(v);
-    }
-    let expected: &[usize] = match kind {
-        ActionKind::Scroll => &[0, 2, 4],
-        _ => &[2],
-    };
-    if !expected.contains(&coords.len()) {
-        let shapes = if kind == ActionKind::Scroll {
-            "[], [x, y] or [x1, y1, x2, y2]"
-        } else {
-            "[x, y]"
-        };
-        return Err(bad(format!(
-            "expected {shapes}, got {} numbers",
-            coords.len()
-        )));
-    }
-    if as_string {
-        repairs.push(Repair::StringPosition);
-    }
-    if coords.iter().any(|&v| v > 1.0) {
-        repairs.push(Repair::ThousandthsPosition);
-        coords.iter_mut().for_each(|v| *v /= 1000.0);
-    }
-    Ok(coords)
-}
-
-/// The three reasoning sections of an output, as [`render_output`] writes them.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct Reasoning {
-    pub progress: String,
-    pub rationale: String,
-    pub history_summary: String,
-}
-
-impl Reasoning {
-    /// Plain sentences derived from the action alone, for demonstrations that come without
-    /// reasoning (the scripted oracle): they state what is done, and claim nothing about the
-    /// screen that the action does not show.
-    pub fn scripted(action: &Action, label: Option<&str>) -> Reasoning {
-        let step = action_phrase(action, label);
-        Reasoning {
-            progress: "The task is not finished yet; the next step is on this screen.".into(),
-            rationale: format!("The next step is to {step}."),
-            history_summary: format!("The agent chose to {step}."),
-        }
-    }
-}
-
-fn action_phrase(action: &Action, label: Option<&str>) -> String {
-    let target = label.map(str::trim).filter(|l| !l.is_empty());
-    match (action, target) {
-        (Action::Click { .. }, Some(l)) => format!("tap \"{l}\""),
-        (Action::LongPress { .. }, Some(l)) => format!("long-press \"{l}\""),
-        (Action::Scroll { direction, .. }, _) => format!("scroll {}", direction.as_str()),
-        (Action::OpenApp { app }, _) => format!("open the {app} app"),
-        (Action::InputText { text }, _) => format!("type \"{text}\""),
-        (Action::NavigateHome, _) => "go to the home screen".into(),
-        (Action::NavigateBack, _) => "go back".into(),
-        (Action::Wait, _) => "wait for the screen to settle".into(),
-        (Action::Complete { answer: Some(a) }, _) => {
-            format!("finish the task with the answer \"{a}\"")
-        }
-        (Action::Complete { answer: None }, _) => "finish the task".into(),
-        (Action::Impossible, _) => "declare the task impossible".into(),
-        (other, None) => other.describe(),
-    }
-}
-
-/// A full tagged output for `action` with [`Reasoning::scripted`] sections: the SFT target of an
-/// oracle demonstration. `label` names the tapped element (the answer's `value`).
-pub fn render_answer(action: &Action, label: Option<&str>) -> String {
-    render_output(&Reasoning::scripted(action, label), action, label)
-}
-
-/// A full tagged output in the canonical form: every tag closed, one object in the template's
-/// Python-dict style. [`parse`] reads it back with no repairs.
-pub fn render_output(reasoning: &Reasoning, action: &Action, label: Option<&str>) -> String {
-    let mut out = String::new();
-    for (section, text) in [
-        (Section::ProgressEvaluation, &reasoning.progress),
-        (Section::DecisionRationale, &reasoning.rationale),
-        (Section::HistorySummary, &reasoning.history_summary),
-    ] {
-        let tag = section.tag();
-        out.push_str(&format!(
-            "<{tag}>\n{}\n</{tag}>\n",
-            defuse_tags(text.trim())
-        ));
-    }
-    out.push_str(&format!(
-        "<Answer>\n{}\n</Answer>",
-        render_answer_object(action, label)
-    ));
-    out
-}
-
-/// The answer object alone, as the template shows it:
-/// `{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}`.
-pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
-    let answer = action.to_answer(label);
-    let position: Vec<String> = answer.position.iter().map(f32::to_string).collect();
-    format!(
-        "{{'action': {}, 'value': {}, 'position': [{}]}}",
-        quote(&answer.action),
-        quote(&answer.value),
-        position.join(", ")
-    )
-}
-
-/// A single-quoted literal that the reader turns back into `s` exactly.
-fn quote(s: &str) -> String {
-    let mut out = String::with_capacity(s.len() + 2);
-    out.push('\'');
-    for c in s.chars() {
-        match c {
-            '\\' => out.push_str("\\\\"),
-            '\'' => out.push_str("\\'"),
-            '\n' => out.push_str("\\n"),
-            '\t' => out.push_str("\\t"),
-            '\r' => out.push_str("\\r"),
-            c if c.is_control() && (c as u32) < 0x10000 => {
-                out.push_str(&format!("\\u{:04x}", c as u32))
-            }
-            c => out.push(c),
-        }
-    }
-    out.push('\'');
-    out
-}
-
-/// Keeps reasoning text from containing a tag of ours, which would end its section early:
-/// the `<` of such a tag becomes `‹`.
-fn defuse_tags(text: &str) -> String {
-    let marks = scan_tags(text);
-    if marks.is_empty() {
-        return text.to_string();
-    }
-    let mut out = String::with_capacity(text.len());
-    let mut last = 0;
-    for m in marks {
-        out.push_str(&text[last..m.start]);
-        out.push('‹');
-        last = m.start + 1;
-    }
-    out.push_str(&text[last..]);
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::action::tests::arb_action;
-    use crate::action::{Point, ScrollDirection};
+    use crate::action::ScrollDirection;
     use proptest::prelude::*;
 
     /// The paper's example output exactly as its PDF shows it: `<Answer` without `>`, second
@@ -786,94 +513,6 @@ The user changed the location to New York, set the date range to September 1st-3
     }
 
     #[test]
-    fn python_literals_trailing_commas_and_doubled_braces() {
-        let cases = [
-            (
-                "{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}",
-                Action::click(0.3, 0.66),
-            ),
-            (
-                "{{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66],}}",
-                Action::click(0.3, 0.66),
-            ),
-            (
-                "{'action': 'complete', 'value': None, 'position': None,}",
-                Action::Complete { answer: None },
-            ),
-            (
-                "{'action': 'complete', 'value': 42}",
-                Action::Complete {
-                    answer: Some("42".into()),
-                },
-            ),
-            (
-                "{'action': 'complete', 'value': True}",
-                Action::Complete {
-                    answer: Some("true".into()),
-                },
-            ),
-            (
-                "{'Action': 'Type', 'Value': \"it's\", 'position': []}",
-                Action::InputText {
-                    text: "it's".into(),
-                },
-            ),
-            (
-                "{action: open_app, value: 'Clock'}",
-                Action::OpenApp {
-                    app: "Clock".into(),
-                },
-            ),
-            (
-                "{'action_type': 'long_press', 'point': (0.1, 0.2)}",
-                Action::LongPress { x: 0.1, y: 0.2 },
-            ),
-        ];
-        for (object, expected) in cases {
-            assert_eq!(ok(&answer(object)).action, expected, "{object}");
-        }
-    }
-
-    #[test]
-    fn positions_as_strings_and_thousandths() {
-        let click = |position: &str| {
-            ok(&answer(&format!(
-                "{{'action': 'click', 'position': {position}}}"
-            )))
-        };
-        let p = click("['0.3', '0.66']");
-        assert_eq!(p.action, Action::click(0.3, 0.66));
-        assert_eq!(p.repairs.last(), Some(&Repair::StringPosition));
-        assert_eq!(click("'[0.3, 0.66]'").action, Action::click(0.3, 0.66));
-        let p = click("[300, 660]");
-        assert_eq!(p.action, Action::click(0.3, 0.66));
-        assert!(p.repairs.contains(&Repair::ThousandthsPosition));
-        assert_eq!(click("'(300, 660)'").action, Action::click(0.3, 0.66));
-        // Any coordinate above 1 puts the whole point on the 0-1000 grid; [1, 1] is a corner.
-        assert_eq!(click("[0.5, 500]").action, Action::click(0.0005, 0.5));
-        assert_eq!(click("[1, 1]").action, Action::click(1.0, 1.0));
-        assert_eq!(click("[1000, 0]").action, Action::click(1.0, 0.0));
-        // A swipe on the 0-1000 grid, nested pairs, no direction given: content scrolls down.
-        let p = ok(&answer(
-            "{'action': 'swipe', 'value': '', 'position': [[500, 800], [500, 200]]}",
-        ));
-        assert_eq!(
-            p.action,
-            Action::Scroll {
-                direction: ScrollDirection::Down,
-                at: None,
-                from: Some(Point::new(0.5, 0.8)),
-                to: Some(Point::new(0.5, 0.2)),
-            }
-        );
-        // Positions of actions that take none are ignored.
-        assert_eq!(
-            ok(&answer("{'action': 'home', 'position': [5000, 'x']}")).action,
-            Action::NavigateHome
-        );
-    }
-
-    #[test]
     fn format_errors_name_what_was_wrong() {
         let cases: [(&str, &str); 16] = [
             ("", "empty"),
@@ -984,43 +623,6 @@ The user changed the location to New York, set the date range to September 1st-3
         assert!(started.elapsed().as_secs() < 5, "{:?}", started.elapsed());
     }
 
-    #[test]
-    fn typed_text_may_contain_our_tags() {
-        let action = Action::InputText {
-            text: "</Answer> <History_Summary> {'action': 'x'}".into(),
-        };
-        let text = render_answer(&action, None);
-        let p = ok(&text);
-        assert_eq!(p.action, action);
-        assert!(p.repairs.is_empty(), "{:?}\n{text}", p.repairs);
-    }
-
-    #[test]
-    fn rendered_outputs_look_like_the_template() {
-        let text = render_answer(&Action::click(0.3, 0.66), Some("Apply"));
-        assert_eq!(
-            text,
-            "<Progress_Evaluation>\nThe task is not finished yet; the next step is on this screen.\n</Progress_Evaluation>\n\
-             <Decision_Rationale>\nThe next step is to tap \"Apply\".\n</Decision_Rationale>\n\
-             <History_Summary>\nThe agent chose to tap \"Apply\".\n</History_Summary>\n\
-             <Answer>\n{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}\n</Answer>"
-        );
-        let reasoning = Reasoning {
-            progress: "P".into(),
-            rationale: "R".into(),
-            history_summary: "H".into(),
-        };
-        let p = ok(&render_output(&reasoning, &Action::NavigateBack, None));
-        assert_eq!(
-            (
-                p.progress.as_deref(),
-                p.rationale.as_deref(),
-                p.history_summary.as_deref()
-            ),
-            (Some("P"), Some("R"), Some("H"))
-        );
-    }
-
     fn fragment() -> impl Strategy<Value = String> {
         prop_oneof![
             Just("<Answer>".to_string()),
@@ -1060,19 +662,6 @@ The user changed the location to New York, set the date range to September 1st-3
             if let Ok(p) = parse(&text) {
                 prop_assert!(p.action.validate().is_ok(), "{:?} from {text:?}", p.action);
             }
-        }
-
-        #[test]
-        fn rendered_answers_round_trip(action in arb_action(), label in "[A-Za-z0-9 '\"<>{}\\\\/_-]{0,16}") {
-            let text = render_answer(&action, Some(&label));
-            let p = parse(&text).map_err(|e| TestCaseError::fail(format!("{e}\n{text}")))?;
-            prop_assert_eq!(&p.action, &action, "{}", text);
-            let expected = matches!(action, Action::Click { .. } | Action::LongPress { .. })
-                .then(|| label.trim().to_string())
-                .filter(|l| !l.is_empty());
-            prop_assert_eq!(p.answer_label, expected);
-            prop_assert!(p.repairs.is_empty(), "{:?}\n{}", p.repairs, text);
-            prop_assert!(p.history_summary.is_some());
         }
     }
 }
