@@ -13,14 +13,15 @@
 //!   any kind: its own closer (`</Tag>`, or `<\Tag>`), a repeated opener used as a closer, or
 //!   the next section's opener when it was left open; text outside sections is ignored.
 //! - **The answer** is the first object (`{…}`) after the `<Answer>` opener, read by a forgiving
-//!   literal reader ([`super::literal`]): JSON or a Python dict, single quotes, `True`/`False`/
-//!   `None`, tuples, trailing commas, the template's doubled braces `{{…}}`, code fences around
-//!   it. The object ends where its braces balance, so a typed text that contains `</Answer>`
-//!   cannot cut it short. Without any `<Answer>` tag, the last object with an `action` key in the
+//!   literal reader (the crate-private `prompt::literal`): JSON or a Python dict, single quotes,
+//!   unescaped apostrophes inside them (`'Don't'`), `True`/`False`/`None`, tuples, trailing
+//!   commas, the template's doubled braces `{{…}}`, code fences around it. The object ends where
+//!   its braces balance, so a typed text that contains `</Answer>` cannot cut it short. Without any `<Answer>` tag, the last object with an `action` key in the
 //!   output's final 16 KiB is taken (repair [`Repair::UntaggedAnswer`]).
 //! - **Keys** are case-insensitive: `action` (or `action_type`, `type`), `value` (or `text`),
 //!   `position` (or `point`, `coordinate`, `coordinates`); a number or boolean `value` is read as
-//!   its text, `None` as empty. Action names take [`ActionKind::parse`]'s aliases.
+//!   its text, `None` as empty. Action names take
+//!   [`ActionKind::parse`](crate::action::ActionKind::parse)'s aliases.
 //! - **Positions** are a list or tuple of numbers or numeric strings, possibly nested one level
 //!   (`[[x1, y1], [x2, y2]]`), or one string holding them (`"[0.3, 0.66]"`, `"(300, 660)"`).
 //!   Coordinates are screen fractions in `[0, 1]`, unless **any coordinate exceeds 1: then the

@@ -56,7 +56,7 @@ pub fn render_answer(action: &Action, label: Option<&str>) -> String {
 }
 
 /// A full tagged output in the canonical form: every tag closed, one object in the template's
-/// Python-dict style. [`parse`] reads it back with no repairs.
+/// Python-dict style. [`parse`](super::parse()) reads it back with no repairs.
 pub fn render_output(reasoning: &Reasoning, action: &Action, label: Option<&str>) -> String {
     let mut out = String::new();
     for (section, text) in [
