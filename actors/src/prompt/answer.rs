@@ -47,7 +47,9 @@ pub(super) fn answer_to_action(
     };
     let position = match kind {
         ActionKind::Click | ActionKind::LongPress | ActionKind::Scroll => {
-            let raw = field(object, &["position", "point", "coordinate", "coordinates"]);
+            // AndroidWorld-style answers put the point's `x` and `y` beside the action.
+            let raw = field(object, &["position", "point", "coordinate", "coordinates"])
+                .or_else(|| object.get("x").map(|_| object));
             read_position(kind, raw, repairs)?
         }
         _ => Vec::new(),
@@ -110,6 +112,10 @@ fn read_position(
                 }
             }
         }
+        Some(point @ Literal::Dict(_)) => match (point.get("x"), point.get("y")) {
+            (Some(Literal::Num(x)), Some(Literal::Num(y))) => texts.extend([x.clone(), y.clone()]),
+            _ => return Err(bad("an object position needs numeric 'x' and 'y'".into())),
+        },
         Some(other) => {
             return Err(bad(format!(
                 "expected a list of coordinates, got {}",
@@ -251,6 +257,15 @@ mod tests {
                 to: Some(Point::new(0.5, 0.2)),
             }
         );
+        // Points as objects, or as x and y beside the action.
+        assert_eq!(
+            click("{'x': 0.3, 'y': 0.66}").action,
+            Action::click(0.3, 0.66)
+        );
+        let beside = ok(&answer("{'action_type': 'click', 'x': 300, 'y': 660}"));
+        assert_eq!(beside.action, Action::click(0.3, 0.66));
+        let err = parse(&answer("{'action': 'click', 'position': {'x': 0.3}}")).unwrap_err();
+        assert!(err.to_string().contains("numeric 'x' and 'y'"), "{err}");
         // Positions of actions that take none are ignored.
         assert_eq!(
             ok(&answer("{'action': 'home', 'position': [5000, 'x']}")).action,

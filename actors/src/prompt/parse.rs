@@ -23,7 +23,8 @@
 //!   its text, `None` as empty. Action names take
 //!   [`ActionKind::parse`](crate::action::ActionKind::parse)'s aliases.
 //! - **Positions** are a list or tuple of numbers or numeric strings, possibly nested one level
-//!   (`[[x1, y1], [x2, y2]]`), or one string holding them (`"[0.3, 0.66]"`, `"(300, 660)"`).
+//!   (`[[x1, y1], [x2, y2]]`), one string holding them (`"[0.3, 0.66]"`, `"(300, 660)"`), an
+//!   object `{'x': …, 'y': …}`, or `x` and `y` keys beside `action` (AndroidWorld's style).
 //!   Coordinates are screen fractions in `[0, 1]`, unless **any coordinate exceeds 1: then the
 //!   whole position is on the 0–1000 grid** (Qwen-style grounding, GUIOdyssey) and is divided by
 //!   1000. So `[1, 1]` is the bottom-right corner, never a point near the top-left; a negative or

@@ -17,14 +17,28 @@ pub struct Reasoning {
 
 impl Reasoning {
     /// Plain sentences derived from the action alone, for demonstrations that come without
-    /// reasoning (the scripted oracle): they state what is done, and claim nothing about the
-    /// screen that the action does not show.
-    pub fn scripted(action: &Action, label: Option<&str>) -> Reasoning {
+    /// reasoning (the scripted oracle): they state what is done and claim nothing about the
+    /// screen that the action does not show. The history summary extends `previous_summary`
+    /// (the previous step's), as the template asks the model to do.
+    pub fn scripted(
+        previous_summary: Option<&str>,
+        action: &Action,
+        label: Option<&str>,
+    ) -> Reasoning {
         let step = action_phrase(action, label);
+        let progress = match action {
+            Action::Complete { .. } => "The goal of the task is reached on this screen.",
+            Action::Impossible => "The task cannot be completed from here.",
+            _ => "The task is not finished yet; the next step is on this screen.",
+        };
+        let history_summary = match previous_summary.map(str::trim).filter(|p| !p.is_empty()) {
+            Some(previous) => format!("{previous} Then the agent chose to {step}."),
+            None => format!("The agent chose to {step}."),
+        };
         Reasoning {
-            progress: "The task is not finished yet; the next step is on this screen.".into(),
+            progress: progress.into(),
             rationale: format!("The next step is to {step}."),
-            history_summary: format!("The agent chose to {step}."),
+            history_summary,
         }
     }
 }
@@ -33,7 +47,9 @@ fn action_phrase(action: &Action, label: Option<&str>) -> String {
     let target = label.map(str::trim).filter(|l| !l.is_empty());
     match (action, target) {
         (Action::Click { .. }, Some(l)) => format!("tap \"{l}\""),
+        (Action::Click { x, y }, None) => format!("tap at ({x:.3}, {y:.3})"),
         (Action::LongPress { .. }, Some(l)) => format!("long-press \"{l}\""),
+        (Action::LongPress { x, y }, None) => format!("long-press at ({x:.3}, {y:.3})"),
         (Action::Scroll { direction, .. }, _) => format!("scroll {}", direction.as_str()),
         (Action::OpenApp { app }, _) => format!("open the {app} app"),
         (Action::InputText { text }, _) => format!("type \"{text}\""),
@@ -45,14 +61,14 @@ fn action_phrase(action: &Action, label: Option<&str>) -> String {
         }
         (Action::Complete { answer: None }, _) => "finish the task".into(),
         (Action::Impossible, _) => "declare the task impossible".into(),
-        (other, None) => other.describe(),
     }
 }
 
-/// A full tagged output for `action` with [`Reasoning::scripted`] sections: the SFT target of an
-/// oracle demonstration. `label` names the tapped element (the answer's `value`).
+/// A full tagged output for `action` with [`Reasoning::scripted`] sections (no previous
+/// summary): an SFT target for a demonstration step. `label` names the tapped element (the
+/// answer's `value`). Use [`render_output`] to carry the episode's history summary forward.
 pub fn render_answer(action: &Action, label: Option<&str>) -> String {
-    render_output(&Reasoning::scripted(action, label), action, label)
+    render_output(&Reasoning::scripted(None, action, label), action, label)
 }
 
 /// A full tagged output in the canonical form: every tag closed, one object in the template's
@@ -160,6 +176,24 @@ mod tests {
              <Decision_Rationale>\nThe next step is to tap \"Apply\".\n</Decision_Rationale>\n\
              <History_Summary>\nThe agent chose to tap \"Apply\".\n</History_Summary>\n\
              <Answer>\n{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}\n</Answer>"
+        );
+        let scripted = Reasoning::scripted(
+            Some("The agent opened Clock."),
+            &Action::Complete { answer: None },
+            None,
+        );
+        assert_eq!(
+            scripted.history_summary,
+            "The agent opened Clock. Then the agent chose to finish the task."
+        );
+        assert_eq!(
+            scripted.progress,
+            "The goal of the task is reached on this screen."
+        );
+        let unlabelled = render_answer(&Action::LongPress { x: 0.25, y: 0.5 }, None);
+        assert!(
+            unlabelled.contains("long-press at (0.250, 0.500)"),
+            "{unlabelled}"
         );
         let reasoning = Reasoning {
             progress: "P".into(),
