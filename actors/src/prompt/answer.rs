@@ -33,7 +33,7 @@ pub(super) fn answer_to_action(
         }
     };
     let kind = ActionKind::parse(&name).ok_or_else(|| FormatError::UnknownAction(name.clone()))?;
-    let value = match field(object, &["value", "text"]) {
+    let value = match field(object, &["value", "text", "direction", "app_name"]) {
         None | Some(Literal::Null) => String::new(),
         Some(Literal::Str(s)) | Some(Literal::Num(s)) => s.clone(),
         Some(Literal::Bool(b)) => b.to_string(),
@@ -214,6 +214,16 @@ mod tests {
                 Action::OpenApp {
                     app: "Clock".into(),
                 },
+            ),
+            (
+                r#"{"action_type": "open_app", "app_name": "Clock"}"#,
+                Action::OpenApp {
+                    app: "Clock".into(),
+                },
+            ),
+            (
+                r#"{"action_type": "scroll", "direction": "down"}"#,
+                Action::scroll(ScrollDirection::Down),
             ),
             (
                 "{'action_type': 'long_press', 'point': (0.1, 0.2)}",

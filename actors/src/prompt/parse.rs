@@ -18,10 +18,10 @@
 //!   commas, the template's doubled braces `{{…}}`, code fences around it. The object ends where
 //!   its braces balance, so a typed text that contains `</Answer>` cannot cut it short. Without any `<Answer>` tag, the last object with an `action` key in the
 //!   output's final 16 KiB is taken (repair [`Repair::UntaggedAnswer`]).
-//! - **Keys** are case-insensitive: `action` (or `action_type`, `type`), `value` (or `text`),
-//!   `position` (or `point`, `coordinate`, `coordinates`); a number or boolean `value` is read as
-//!   its text, `None` as empty. Action names take
-//!   [`ActionKind::parse`](crate::action::ActionKind::parse)'s aliases.
+//! - **Keys** are case-insensitive: `action` (or `action_type`, `type`), `value` (or
+//!   AndroidWorld's `text`, `direction`, `app_name`), `position` (or `point`, `coordinate`,
+//!   `coordinates`); a number or boolean `value` is read as its text, `None` as empty. Action
+//!   names take [`ActionKind::parse`](crate::action::ActionKind::parse)'s aliases.
 //! - **Positions** are a list or tuple of numbers or numeric strings, possibly nested one level
 //!   (`[[x1, y1], [x2, y2]]`), one string holding them (`"[0.3, 0.66]"`, `"(300, 660)"`), an
 //!   object `{'x': …, 'y': …}`, or `x` and `y` keys beside `action` (AndroidWorld's style).
