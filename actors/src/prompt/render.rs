@@ -43,21 +43,23 @@ impl Reasoning {
     }
 }
 
+/// What the action does, in words; texts are quoted and escaped (`"it's 5\n"`) so a reasoning
+/// section stays one line.
 fn action_phrase(action: &Action, label: Option<&str>) -> String {
     let target = label.map(str::trim).filter(|l| !l.is_empty());
     match (action, target) {
-        (Action::Click { .. }, Some(l)) => format!("tap \"{l}\""),
+        (Action::Click { .. }, Some(l)) => format!("tap {l:?}"),
         (Action::Click { x, y }, None) => format!("tap at ({x:.3}, {y:.3})"),
-        (Action::LongPress { .. }, Some(l)) => format!("long-press \"{l}\""),
+        (Action::LongPress { .. }, Some(l)) => format!("long-press {l:?}"),
         (Action::LongPress { x, y }, None) => format!("long-press at ({x:.3}, {y:.3})"),
         (Action::Scroll { direction, .. }, _) => format!("scroll {}", direction.as_str()),
         (Action::OpenApp { app }, _) => format!("open the {app} app"),
-        (Action::InputText { text }, _) => format!("type \"{text}\""),
+        (Action::InputText { text }, _) => format!("type {text:?}"),
         (Action::NavigateHome, _) => "go to the home screen".into(),
         (Action::NavigateBack, _) => "go back".into(),
         (Action::Wait, _) => "wait for the screen to settle".into(),
         (Action::Complete { answer: Some(a) }, _) => {
-            format!("finish the task with the answer \"{a}\"")
+            format!("finish the task with the answer {a:?}")
         }
         (Action::Complete { answer: None }, _) => "finish the task".into(),
         (Action::Impossible, _) => "declare the task impossible".into(),
