@@ -54,22 +54,13 @@ use thiserror::Error;
 pub use parse::{format_ok, parse, FormatError, ParsedOutput, Repair, Section};
 pub use render::{render_answer, render_answer_object, render_output, Reasoning};
 
-/// One rendered transition m_k = ⟨o_k, a_k, o_{k+1}⟩ of the episodic window.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct EpisodicTransition {
-    /// k, counted from 1 as in the paper.
-    pub step: u32,
-    /// A text summary of o_k.
-    pub before: String,
-    /// a_k as [`Action::describe`](crate::action::Action::describe) writes it.
-    pub action: String,
-    /// The label of the element a_k tapped, when known.
-    pub target: Option<String>,
-    /// A text summary of o_{k+1}.
-    pub after: String,
-}
+/// One rendered transition m_k = ⟨o_k, a_k, o_{k+1}⟩ of the episodic window (the worker's
+/// [`EpisodicWindow`](crate::memory::episodic::EpisodicWindow) produces them).
+pub use crate::memory::episodic::Transition as EpisodicTransition;
 
 /// Everything the user part of a step's prompt is built from.
+///
+/// [`PromptContext::for_step`] fills it from what TTME gives a step.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct PromptContext {
     /// The task instruction Q.
@@ -82,6 +73,34 @@ pub struct PromptContext {
     pub semantic: Vec<String>,
     /// C_exp: reflective summaries g(τ_i), best first.
     pub experiential: Vec<String>,
+}
+
+impl PromptContext {
+    /// The context of one step: the instruction, the model's last history summary, and
+    /// C^epi / C^sem / C^exp as the worker and the Memory actor gave them.
+    pub fn for_step(
+        instruction: &str,
+        history_summary: Option<String>,
+        step: &crate::memory::StepContext,
+    ) -> PromptContext {
+        PromptContext {
+            instruction: instruction.to_string(),
+            history_summary,
+            episodic: step.episodic.clone(),
+            semantic: step
+                .memory
+                .semantic
+                .iter()
+                .map(|r| r.text.clone())
+                .collect(),
+            experiential: step
+                .memory
+                .experiential
+                .iter()
+                .map(|r| r.text.clone())
+                .collect(),
+        }
+    }
 }
 
 /// A prompt ready for the chat template: a system turn and a user turn.

@@ -606,3 +606,36 @@ async fn a_rollout_survives_its_memory_being_killed() {
     assert!(bank.stats().semantic_learned > 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// What a step retrieves is what its prompt shows, in the template's places.
+#[test]
+fn a_steps_prompt_holds_its_retrieved_memories() {
+    let dir = scratch("prompt");
+    let mut bank =
+        MemoryBank::open(config(&dir, 2, Strategy::TopK), table(), Arc::new(Colour)).unwrap();
+    bank.remember(three_experiences()).unwrap();
+    let (memory, _) = bank.retrieve("A", &shot(255, 0, 0)).unwrap();
+    let mut window = EpisodicWindow::new(10);
+    window.push(
+        &obs("com.android.settings"),
+        &Action::NavigateBack,
+        &obs("com.android.launcher"),
+    );
+    let step = sega_actors::memory::StepContext {
+        episodic: window.context(),
+        memory,
+    };
+    let ctx = sega_actors::prompt::PromptContext::for_step("A", None, &step);
+    let p = sega_actors::prompt::build(&ctx);
+    let at = |needle: &str| {
+        p.user
+            .find(needle)
+            .unwrap_or_else(|| panic!("{needle:?} missing from:\n{}", p.user))
+    };
+    let (rule, exp, epi) = (at("rule about A"), at("summary of e0"), at("navigate_back"));
+    assert!(rule < exp && exp < epi, "C_sem, then C_exp, then C_epi");
+    assert!(
+        at("rule about B") > rule,
+        "the second rule follows the best"
+    );
+}
