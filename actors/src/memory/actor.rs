@@ -21,6 +21,8 @@ use crate::memory::MemoryContext;
 use crate::observation::Screenshot;
 use crate::telemetry;
 
+/// New entries between two index dumps.
+const CHECKPOINT_EVERY: usize = 20_000;
 /// Requests served in one batch at most.
 const MAX_BATCH: usize = 64;
 /// How long the thread waits for more requests after the first.
@@ -111,7 +113,23 @@ fn serve(rx: Receiver<MemoryMessage>, mut bank: MemoryBank) {
         }
         if changed {
             publish(&bank.stats());
+            if bank.since_checkpoint() >= CHECKPOINT_EVERY {
+                checkpoint(&mut bank);
+            }
         }
+    }
+    // The channel closed (a stop, or the actor died and dropped its sender).
+    if bank.since_checkpoint() > 0 {
+        checkpoint(&mut bank);
+    }
+}
+
+fn checkpoint(bank: &mut MemoryBank) {
+    if let Err(e) = bank.checkpoint() {
+        tracing::warn!(
+            "memory {}: could not dump the indexes ({e}); they will be rebuilt on the next open",
+            bank.config().dir.display()
+        );
     }
 }
 

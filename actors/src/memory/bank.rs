@@ -129,6 +129,7 @@ pub struct MemoryBank {
     experiential: ExperientialTier,
     query_cache: HashMap<String, Arc<[f32]>>,
     discarded: usize,
+    since_checkpoint: usize,
     /// Held for the bank's lifetime: one writer per directory.
     _lock: std::fs::File,
 }
@@ -193,6 +194,8 @@ impl MemoryBank {
             .map_err(MemoryError::Index)?;
         let (semantic, d1) = SemanticTier::open(&dir, text.dim(), &cfg.index)?;
         let (experiential, d2) = ExperientialTier::open(&dir, layout, &cfg.index)?;
+        let (semantic_reindexed, experiential_reindexed) =
+            (semantic.reindexed(), experiential.reindexed());
         let mut bank = MemoryBank {
             cfg,
             text,
@@ -201,6 +204,7 @@ impl MemoryBank {
             experiential,
             query_cache: HashMap::new(),
             discarded: d1 + d2,
+            since_checkpoint: semantic_reindexed + experiential_reindexed,
             _lock: lock,
         };
         if bank.semantic.is_empty() {
@@ -365,8 +369,11 @@ impl MemoryBank {
             .into_iter()
             .map(|k| k.to_vec())
             .collect();
-        self.experiential
-            .add(drafts.into_iter().zip(keys).collect())
+        let ids = self
+            .experiential
+            .add(drafts.into_iter().zip(keys).collect())?;
+        self.since_checkpoint += ids.len();
+        Ok(ids)
     }
 
     /// Adds rules (k^sem = φ(when or text)); texts already held are skipped.
@@ -380,7 +387,29 @@ impl MemoryBank {
         }
         let texts: Vec<&str> = rules.iter().map(RuleDraft::key_text).collect();
         let keys = self.text.encode_batch(&texts)?;
-        self.semantic.add(rules.into_iter().zip(keys).collect())
+        let ids = self.semantic.add(rules.into_iter().zip(keys).collect())?;
+        self.since_checkpoint += ids.len();
+        Ok(ids)
+    }
+
+    /// Dumps the indexes (so the next open loads graphs instead of rebuilding them). Entries
+    /// are durable without it; this only saves rebuild time.
+    pub fn checkpoint(&mut self) -> Result<(), MemoryError> {
+        let t0 = std::time::Instant::now();
+        self.semantic.checkpoint(&self.cfg.dir)?;
+        self.experiential.checkpoint(&self.cfg.dir)?;
+        self.since_checkpoint = 0;
+        tracing::debug!(
+            "memory {}: indexes dumped in {:.0} ms",
+            self.cfg.dir.display(),
+            t0.elapsed().as_secs_f64() * 1e3
+        );
+        Ok(())
+    }
+
+    /// Entries added since the last checkpoint.
+    pub fn since_checkpoint(&self) -> usize {
+        self.since_checkpoint
     }
 
     pub fn stats(&self) -> MemoryStats {

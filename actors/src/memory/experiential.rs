@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::memory::encoders::MemoryError;
 use crate::memory::index::{HybridLayout, IndexConfig, IndexError, TieredIndex};
-use crate::memory::store::{Entry, TierLog};
+use crate::memory::store::{dumps, Entry, TierLog};
 use crate::memory::Retrieved;
 
 /// One stored experience.
@@ -113,6 +113,7 @@ pub struct ExperientialTier {
     successes: TieredIndex,
     failures: TieredIndex,
     episodes: HashSet<String>,
+    reindexed: usize,
 }
 
 impl ExperientialTier {
@@ -129,8 +130,19 @@ impl ExperientialTier {
             dim,
             ..index.clone()
         };
-        let successes = TieredIndex::new(cfg.clone()).map_err(MemoryError::Index)?;
-        let failures = TieredIndex::new(cfg).map_err(MemoryError::Index)?;
+        let n = opened.entries.len() as u64;
+        let loaded = (
+            dumps::load(dir, "experiential-success", &cfg, n),
+            dumps::load(dir, "experiential-failure", &cfg, n),
+        );
+        let (successes, failures, covered) = match loaded {
+            (Some((s, a)), Some((f, b))) if a == b => (s, f, a),
+            _ => (
+                TieredIndex::new(cfg.clone()).map_err(MemoryError::Index)?,
+                TieredIndex::new(cfg).map_err(MemoryError::Index)?,
+                0,
+            ),
+        };
         let mut tier = ExperientialTier {
             log: opened.log,
             entries: Vec::new(),
@@ -138,13 +150,16 @@ impl ExperientialTier {
             successes,
             failures,
             episodes: HashSet::new(),
+            reindexed: (n - covered) as usize,
         };
         for (e, raw) in opened
             .entries
             .into_iter()
             .zip(opened.vectors.chunks_exact(dim))
         {
-            tier.index(&e, raw)?;
+            if e.id >= covered {
+                tier.index(&e, raw)?;
+            }
             tier.episodes.insert(e.episode_id.clone());
             tier.entries.push(e);
         }
@@ -183,6 +198,18 @@ impl ExperientialTier {
 
     pub fn entries(&self) -> &[ExperienceEntry] {
         &self.entries
+    }
+
+    /// Entries indexed from their vectors on open (not covered by an index dump).
+    pub fn reindexed(&self) -> usize {
+        self.reindexed
+    }
+
+    /// Dumps both indexes into `dir` (see [`dumps`]).
+    pub fn checkpoint(&self, dir: &Path) -> Result<(), MemoryError> {
+        let n = self.entries.len() as u64;
+        dumps::save(dir, "experiential-success", &self.successes, n)?;
+        dumps::save(dir, "experiential-failure", &self.failures, n)
     }
 
     /// Whether an experience of this episode is held.

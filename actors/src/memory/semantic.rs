@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::memory::encoders::MemoryError;
 use crate::memory::index::{IndexConfig, TieredIndex};
-use crate::memory::store::{Entry, TierLog};
+use crate::memory::store::{dumps, Entry, TierLog};
 use crate::memory::Retrieved;
 
 /// The SimWorld seed rules shipped with segactl.
@@ -124,6 +124,7 @@ pub struct SemanticTier {
     entries: Vec<SemanticEntry>,
     index: TieredIndex,
     texts: HashSet<String>,
+    reindexed: usize,
 }
 
 impl SemanticTier {
@@ -135,9 +136,21 @@ impl SemanticTier {
             dim,
             ..index.clone()
         };
-        let idx = TieredIndex::new(cfg).map_err(MemoryError::Index)?;
-        for (e, v) in opened.entries.iter().zip(opened.vectors.chunks_exact(dim)) {
-            idx.insert(e.id, v).map_err(MemoryError::Index)?;
+        let n = opened.entries.len() as u64;
+        let (idx, covered) = match dumps::load(dir, "semantic", &cfg, n) {
+            Some(found) => found,
+            None => (TieredIndex::new(cfg).map_err(MemoryError::Index)?, 0),
+        };
+        for (e, v) in opened
+            .entries
+            .iter()
+            .zip(opened.vectors.chunks_exact(dim))
+            .skip(covered as usize)
+        {
+            match idx.insert(e.id, v) {
+                Ok(()) | Err(crate::memory::index::IndexError::Degenerate { .. }) => {}
+                Err(err) => return Err(MemoryError::Index(err)),
+            }
         }
         let texts = opened.entries.iter().map(|e| e.text.clone()).collect();
         Ok((
@@ -146,6 +159,7 @@ impl SemanticTier {
                 entries: opened.entries,
                 index: idx,
                 texts,
+                reindexed: (n - covered) as usize,
             },
             opened.discarded,
         ))
@@ -161,6 +175,16 @@ impl SemanticTier {
 
     pub fn entries(&self) -> &[SemanticEntry] {
         &self.entries
+    }
+
+    /// Entries indexed from their vectors on open (not covered by an index dump).
+    pub fn reindexed(&self) -> usize {
+        self.reindexed
+    }
+
+    /// Dumps the index into `dir` (see [`dumps`]).
+    pub fn checkpoint(&self, dir: &Path) -> Result<(), MemoryError> {
+        dumps::save(dir, "semantic", &self.index, self.entries.len() as u64)
     }
 
     /// Whether a rule with this text is held.

@@ -519,3 +519,106 @@ mod tests {
         assert!(err.to_string().contains("4-dimensional"), "{err}");
     }
 }
+
+/// Index dumps: `<dir>/index/<name>/` holds a [`TieredIndex::dump`] and `covers.json`, the
+/// number of tier entries it was taken over. They are a cache of what the logs hold: a missing,
+/// stale or corrupt dump is rebuilt from the vectors (with a log line), never trusted.
+pub mod dumps {
+    use std::path::{Path, PathBuf};
+
+    use serde::{Deserialize, Serialize};
+
+    use crate::memory::encoders::MemoryError;
+    use crate::memory::index::{IndexConfig, TieredIndex};
+
+    #[derive(Serialize, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Covers {
+        /// Entries of the tier (ids `0..covers`) the dump was taken after.
+        covers: u64,
+        /// Vectors in the dumped index.
+        len: usize,
+    }
+
+    fn path(dir: &Path, name: &str) -> PathBuf {
+        dir.join("index").join(name)
+    }
+
+    /// Loads `<dir>/index/<name>` if it is usable for a tier of `entries` entries; returns the
+    /// index and the entries it covers (the caller inserts the rest).
+    pub fn load(
+        dir: &Path,
+        name: &str,
+        cfg: &IndexConfig,
+        entries: u64,
+    ) -> Option<(TieredIndex, u64)> {
+        let at = path(dir, name);
+        if !at.exists() {
+            return None;
+        }
+        let attempt = || -> Result<(TieredIndex, u64), String> {
+            let bytes = std::fs::read(at.join("covers.json")).map_err(|e| e.to_string())?;
+            let c: Covers = serde_json::from_slice(&bytes).map_err(|e| e.to_string())?;
+            if c.covers > entries {
+                return Err(format!(
+                    "it covers {} entries but the log holds {entries}",
+                    c.covers
+                ));
+            }
+            let index = TieredIndex::load(&at, cfg.clone()).map_err(|e| e.to_string())?;
+            let len = index.stats().len;
+            if len != c.len {
+                return Err(format!("{len} vectors where {} were dumped", c.len));
+            }
+            Ok((index, c.covers))
+        };
+        match attempt() {
+            Ok(found) => Some(found),
+            Err(why) => {
+                tracing::warn!(
+                    "memory index {} is unusable ({why}); rebuilding it from the stored vectors",
+                    at.display()
+                );
+                None
+            }
+        }
+    }
+
+    /// Dumps `index` as covering the first `covers` entries: written beside the old dump and
+    /// swapped in, so a crash mid-dump leaves the old one or none.
+    pub fn save(
+        dir: &Path,
+        name: &str,
+        index: &TieredIndex,
+        covers: u64,
+    ) -> Result<(), MemoryError> {
+        let at = path(dir, name);
+        let tmp = at.with_extension("tmp");
+        let io = |op: &'static str, p: &Path| {
+            let p = p.to_path_buf();
+            move |source| MemoryError::Io {
+                op,
+                path: p,
+                source,
+            }
+        };
+        if tmp.exists() {
+            std::fs::remove_dir_all(&tmp).map_err(io("clearing a stale index dump", &tmp))?;
+        }
+        index.dump(&tmp)?;
+        let c = Covers {
+            covers,
+            len: index.stats().len,
+        };
+        std::fs::write(
+            tmp.join("covers.json"),
+            serde_json::to_vec(&c).expect("covers serialise"),
+        )
+        .map_err(io("writing an index dump", &tmp))?;
+        if at.exists() {
+            std::fs::remove_dir_all(&at).map_err(io("replacing an index dump", &at))?;
+        }
+        std::fs::rename(&tmp, &at).map_err(io("replacing an index dump", &at))?;
+        Ok(())
+    }
+}

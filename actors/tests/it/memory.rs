@@ -639,3 +639,41 @@ fn a_steps_prompt_holds_its_retrieved_memories() {
         "the second rule follows the best"
     );
 }
+
+/// Index dumps are a cache: a good one is loaded (nothing re-indexed), a corrupt or stale one
+/// is rebuilt from the vectors, and the answers never change.
+#[test]
+fn index_dumps_load_and_bad_ones_are_rebuilt() {
+    let dir = scratch("dumps");
+    let open =
+        || MemoryBank::open(config(&dir, 3, Strategy::TopK), table(), Arc::new(Colour)).unwrap();
+    let mut bank = open();
+    bank.remember(three_experiences()).unwrap();
+    let (want, _) = bank.retrieve("B", &shot(0, 255, 0)).unwrap();
+    bank.checkpoint().unwrap();
+    drop(bank);
+
+    let mut bank = open();
+    assert_eq!(bank.experiential().reindexed(), 0, "the dump was loaded");
+    assert_eq!(bank.semantic().reindexed(), 0);
+    assert_eq!(bank.retrieve("B", &shot(0, 255, 0)).unwrap().0, want);
+    // New entries after the dump are indexed from the log on top of it.
+    bank.remember(vec![draft("e3", "A", true, [0.0, 0.0, 1.0])])
+        .unwrap();
+    drop(bank);
+    let mut bank = open();
+    assert_eq!(bank.experiential().reindexed(), 1);
+    assert_eq!(bank.experiential().len(), 4);
+    let (got, _) = bank.retrieve("B", &shot(0, 255, 0)).unwrap();
+    assert_eq!(got.semantic, want.semantic);
+    bank.checkpoint().unwrap();
+    drop(bank);
+
+    // A corrupt dump: rebuilt, same answers.
+    std::fs::write(dir.join("index/experiential-success/covers.json"), b"{oops").unwrap();
+    let mut bank = open();
+    assert_eq!(bank.experiential().reindexed(), 4);
+    let again = bank.retrieve("B", &shot(0, 255, 0)).unwrap().0;
+    assert_eq!(again, got);
+    assert_eq!(again.experiential.len(), 3);
+}
