@@ -205,6 +205,10 @@ impl RolloutSupervisor {
                         screenshots: cfg.screenshots,
                         policy: cfg.policy.name(),
                         horizon: cfg.memory.as_ref().map(|m| m.cfg.horizon),
+                        run_id: cfg
+                            .run_dir
+                            .file_name()
+                            .map_or_else(|| "run".into(), |n| n.to_string_lossy().into()),
                     },
                     sup,
                 )

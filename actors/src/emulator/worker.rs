@@ -75,6 +75,8 @@ pub struct EnvWorkerArgs {
     pub policy: &'static str,
     /// H of the episodic window when the rollout has a memory.
     pub horizon: Option<usize>,
+    /// Qualifies episode ids in the memory, which outlives runs (`<run>/<episode>`).
+    pub run_id: Arc<str>,
 }
 
 pub struct EnvWorkerActor;
@@ -87,6 +89,7 @@ pub struct EnvWorkerState {
     screenshots: bool,
     policy: &'static str,
     horizon: Option<usize>,
+    run_id: Arc<str>,
 }
 
 /// Attempts of a memory request before the step fails (the Memory actor may be restarting).
@@ -360,10 +363,15 @@ impl EnvWorkerActor {
             } else {
                 screen_sum.clone()
             };
-            (
-                summary::experience(&record, key),
-                summary::navigation_rule(&record),
-            )
+            let mut experience = summary::experience(&record, key);
+            experience.episode_id = format!("{}/{}", state.run_id, record.episode_id);
+            let mut rule = summary::navigation_rule(&record);
+            if let Some(crate::memory::semantic::RuleSource::Learned { episode }) =
+                rule.as_mut().map(|r| &mut r.source)
+            {
+                *episode = experience.episode_id.clone();
+            }
+            (experience, rule)
         });
         peer_err(
             "recorder",
@@ -425,6 +433,7 @@ impl Actor for EnvWorkerActor {
             screenshots: args.screenshots,
             policy: args.policy,
             horizon: args.horizon,
+            run_id: args.run_id,
         })
     }
 

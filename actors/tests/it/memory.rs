@@ -602,6 +602,7 @@ async fn a_rollout_survives_its_memory_being_killed() {
         .iter()
         .map(|e| e.episode_id.clone())
         .collect();
+    let ids: BTreeSet<_> = ids.iter().map(|id| format!("run/{id}")).collect();
     assert_eq!(held, ids, "one experience per recorded episode");
     assert!(bank.stats().semantic_learned > 0);
     let _ = std::fs::remove_dir_all(&dir);
