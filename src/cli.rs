@@ -203,6 +203,9 @@ pub struct BenchArgs {
     /// Suite seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// φ for the memory-overhead comparison (MiniLM directory); hashed n-grams without it.
+    #[arg(long, env = "SEGA_TEXT_ENCODER")]
+    pub text_encoder: Option<PathBuf>,
     #[command(flatten)]
     pub sim: SimArgs,
 }

@@ -4,7 +4,10 @@
 //!     threads driving the same environments and policy;
 //! (b) latency hiding: with a simulated per-step device latency (an emulator is slow), N
 //!     workers against 1 worker;
-//! (c) the inference batch-size distribution with N workers.
+//! (c) the inference batch-size distribution with N workers;
+//! (d) TTME's cost: the actor runtime with a memory (retrieval at every step, experiences and
+//!     rules remembered after every episode) against the same run without one, and the
+//!     retrieval latency on the memory thread.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -15,9 +18,10 @@ use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
 use sega_actors::baseline::{self, Assignment, Factories, Report};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::memory::bank::MemoryConfig;
 use sega_actors::rollout::{
-    self, BatchConfig, EnvFactory, PolicyFactory, RestartPolicy, RolloutConfig, ScriptedPolicy,
-    SimFactory, Timeouts,
+    self, BatchConfig, EnvFactory, MemorySetup, PolicyFactory, RestartPolicy, RolloutConfig,
+    ScriptedPolicy, SimFactory, Timeouts,
 };
 use sega_actors::task::TaskInstance;
 use sega_actors::telemetry;
@@ -78,6 +82,7 @@ fn actors(
     policy: Arc<dyn PolicyFactory>,
     tasks: &[TaskInstance],
     workers: usize,
+    memory: Option<MemorySetup>,
 ) -> anyhow::Result<Measured> {
     let dir = std::env::temp_dir().join(format!(
         "segactl-bench-{}-{}",
@@ -86,7 +91,7 @@ fn actors(
     ));
     let _ = std::fs::remove_dir_all(&dir);
     let cfg = RolloutConfig {
-        memory: None,
+        memory,
         run_dir: dir.clone(),
         tasks: tasks.to_vec(),
         group_size: 1,
@@ -124,6 +129,19 @@ fn batch_sizes(snap: &Snapshotter) -> BTreeMap<u64, u64> {
     out
 }
 
+fn memory_latencies(snap: &Snapshotter, op: &str) -> Vec<f64> {
+    let mut out = Vec::new();
+    for (key, _, _, value) in snap.snapshot().into_vec() {
+        let k = key.key();
+        if k.name() == telemetry::MEMORY_LATENCY && k.labels().any(|l| l.value() == op) {
+            if let DebugValue::Histogram(values) = value {
+                out.extend(values.into_iter().map(|v| v.into_inner()));
+            }
+        }
+    }
+    out
+}
+
 pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
     let recorder = DebuggingRecorder::new();
     let snap = recorder.snapshotter();
@@ -152,7 +170,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
     // Warm up fonts and caches so neither side pays for them.
     threads(env(&sim, 0), policy.clone(), &suite[..w.min(n)], w)?;
     let base = threads(env(&sim, 0), policy.clone(), &suite, w)?;
-    let act = actors(&rt, env(&sim, 0), policy.clone(), &suite, w)?;
+    let act = actors(&rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
     let ratio = act.rate() / base.rate();
     println!(
         "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
@@ -180,6 +198,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         policy.clone(),
         &suite[..small.div_ceil(w).max(2)],
         1,
+        None,
     )?;
     let many = actors(
         &rt,
@@ -187,6 +206,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         policy.clone(),
         &suite[..small],
         w,
+        None,
     )?;
     let speedup = many.rate() / one.rate();
     println!(
@@ -213,6 +233,52 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         );
     }
     println!("    mean batch size {mean:.2} over {total} batches");
+
+    let memdir = std::env::temp_dir().join(format!("segactl-bench-memory-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&memdir);
+    let setup = MemorySetup {
+        cfg: MemoryConfig {
+            dir: memdir.clone(),
+            ..MemoryConfig::default()
+        },
+        text: super::memory::text_encoder(args.text_encoder.as_deref())?,
+        image: super::memory::image_encoder(),
+    };
+    println!(
+        "\n(d) TTME cost: {w} workers with a memory (φ {}, ψ {}) vs without, same episodes",
+        setup.text.name(),
+        setup.image.name()
+    );
+    let without = actors(&rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
+    let with = actors(&rt, env(&sim, 0), policy.clone(), &suite, w, Some(setup))?;
+    let _ = std::fs::remove_dir_all(&memdir);
+    println!(
+        "    without memory   : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
+        without.steps,
+        without.secs,
+        without.rate()
+    );
+    println!(
+        "    with memory      : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
+        with.steps,
+        with.secs,
+        with.rate()
+    );
+    println!(
+        "    ratio            : {:.3} of the memory-less throughput",
+        with.rate() / without.rate()
+    );
+    let mut retrieve = memory_latencies(&snap, "retrieve");
+    retrieve.sort_by(f64::total_cmp);
+    if !retrieve.is_empty() {
+        let q = |p: f64| retrieve[((retrieve.len() - 1) as f64 * p).round() as usize] * 1e3;
+        println!(
+            "    retrieval on the memory thread: p50 {:.2} ms, p99 {:.2} ms over {} steps",
+            q(0.5),
+            q(0.99),
+            retrieve.len()
+        );
+    }
     rt.shutdown_timeout(Duration::from_secs(1));
     Ok(())
 }
