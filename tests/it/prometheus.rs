@@ -99,8 +99,12 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 18] = [
+const DECLARED: [&str; 22] = [
     telemetry::EPISODES,
+    telemetry::MEMORY_ENTRIES,
+    telemetry::MEMORY_LATENCY,
+    telemetry::MEMORY_BATCH,
+    telemetry::MEMORY_ERRORS,
     telemetry::STEPS,
     telemetry::SUCCESS_RATE,
     telemetry::STEP_LATENCY,

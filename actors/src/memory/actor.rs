@@ -76,6 +76,11 @@ pub struct MemoryState {
 }
 
 fn serve(rx: Receiver<MemoryMessage>, mut bank: MemoryBank) {
+    // Counters start at zero for the kinds a running memory can hit, so a dashboard shows 0
+    // rather than no data.
+    for kind in ["io", "corrupt", "index", "invalid"] {
+        metrics::counter!(telemetry::MEMORY_ERRORS, "kind" => kind).increment(0);
+    }
     publish(&bank.stats());
     while let Some(batch) = next_batch(&rx, MAX_BATCH, MAX_WAIT) {
         let mut retrieve = Vec::new();
