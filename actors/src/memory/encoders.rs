@@ -10,11 +10,13 @@
 
 pub mod image;
 pub mod text;
+pub mod vision;
 
 use std::path::{Path, PathBuf};
 
-pub use self::image::{ClipVisionEncoder, ScreenDescriptorEncoder};
+pub use self::image::ScreenDescriptorEncoder;
 pub use self::text::{HashedNgramEncoder, MiniLmEncoder};
+pub use self::vision::ClipVisionEncoder;
 
 /// φ: embeds instructions and queries.
 pub trait TextEncoder: Send + Sync {
