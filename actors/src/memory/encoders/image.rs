@@ -19,12 +19,22 @@ const COLOUR_BINS: usize = 64;
 const EDGE_BINS: usize = 8;
 const EDGE_CELLS_W: usize = 3;
 const EDGE_CELLS_H: usize = 4;
-/// Every n-th pixel of every n-th row is read: text strokes need not be seen, layout must.
-const SAMPLE_STRIDE: u32 = 2;
+/// Samples per grid cell and axis the pixel stride aims for: text strokes need not be seen,
+/// layout must.
+const SAMPLES_PER_CELL: usize = 6;
+
+/// Every n-th pixel of every n-th row is read, n chosen from the resolution so each grid cell
+/// still gets about `SAMPLES_PER_CELL`² samples (n = 5 at 1080 x 2400, 1 on small screens).
+fn sample_stride(w: usize, h: usize) -> usize {
+    (w / (GRID_W * SAMPLES_PER_CELL))
+        .min(h / (GRID_H * SAMPLES_PER_CELL))
+        .max(1)
+}
 
 /// The weight-free screenshot embedding, deterministic and resolution-independent.
 ///
-/// A screenshot is averaged onto a 36 x 80 grid (sampling every second pixel), from which three
+/// A screenshot is averaged onto a 36 x 80 grid (sampling every n-th pixel, n from the
+/// resolution: 5 at 1080 x 2400), from which three
 /// blocks are built and concatenated:
 /// 1. layout and colour: a 9 x 20 RGB thumbnail (540 values), each channel mean-centred;
 /// 2. palette: a 64-bin (4 x 4 x 4) colour histogram of the sampled pixels, square-rooted
@@ -55,22 +65,26 @@ impl ScreenDescriptorEncoder {
     /// One screenshot's descriptor.
     pub fn encode(&self, img: &RgbaImage) -> Vec<f32> {
         let (w, h) = img.dimensions();
+        let (w, h) = (w as usize, h as usize);
+        let stride = sample_stride(w, h);
         let mut sums = vec![[0.0f32; 3]; GRID_W * GRID_H];
         let mut counts = vec![0u32; GRID_W * GRID_H];
         let mut colour = [0.0f32; COLOUR_BINS];
-        for y in (0..h).step_by(SAMPLE_STRIDE as usize) {
-            let gy = (y as usize * GRID_H) / h as usize;
-            for x in (0..w).step_by(SAMPLE_STRIDE as usize) {
-                let gx = (x as usize * GRID_W) / w as usize;
-                let p = img.get_pixel(x, y).0;
-                let cell = gy * GRID_W + gx;
-                for (sum, &v) in sums[cell].iter_mut().zip(&p[..3]) {
-                    *sum += f32::from(v);
-                }
-                counts[cell] += 1;
-                let bin = usize::from(p[0] >> 6) * 16
-                    + usize::from(p[1] >> 6) * 4
-                    + usize::from(p[2] >> 6);
+        // The grid column of every sampled x, computed once per image rather than per pixel.
+        let columns: Vec<usize> = (0..w).step_by(stride).map(|x| x * GRID_W / w).collect();
+        let raw = img.as_raw();
+        for y in (0..h).step_by(stride) {
+            let row = &raw[y * w * 4..(y + 1) * w * 4];
+            let base = (y * GRID_H / h) * GRID_W;
+            for (k, &gx) in columns.iter().enumerate() {
+                let i = k * stride * 4;
+                let (r, g, b) = (row[i], row[i + 1], row[i + 2]);
+                let cell = &mut sums[base + gx];
+                cell[0] += f32::from(r);
+                cell[1] += f32::from(g);
+                cell[2] += f32::from(b);
+                counts[base + gx] += 1;
+                let bin = usize::from(r >> 6) * 16 + usize::from(g >> 6) * 4 + usize::from(b >> 6);
                 colour[bin] += 1.0;
             }
         }
@@ -165,7 +179,7 @@ impl ImageEncoder for ScreenDescriptorEncoder {
     }
 
     fn name(&self) -> &str {
-        "screen-descriptor-v1"
+        "screen-descriptor-v2"
     }
 }
 
