@@ -385,8 +385,14 @@ impl MemoryBank {
         if rules.is_empty() {
             return Ok(Vec::new());
         }
-        let texts: Vec<&str> = rules.iter().map(RuleDraft::key_text).collect();
-        let keys = self.text.encode_batch(&texts)?;
+        let texts: Vec<String> = rules.iter().map(|r| r.key_text().to_string()).collect();
+        let texts: Vec<&str> = texts.iter().map(String::as_str).collect();
+        // Learned rules are keyed by their episode's instruction: already in the query cache.
+        let keys: Vec<Vec<f32>> = self
+            .embed_queries(&texts)?
+            .into_iter()
+            .map(|k| k.to_vec())
+            .collect();
         let ids = self.semantic.add(rules.into_iter().zip(keys).collect())?;
         self.since_checkpoint += ids.len();
         Ok(ids)
