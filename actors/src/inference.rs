@@ -1,7 +1,8 @@
 //! Inference: the policies that choose actions ([`policy`]: the named scripted policies, the
 //! oracle and the uniform random floor) and the batching Inference actor that hosts them
-//! ([`actor`], [`batcher`]). The candle model arrives with its own issue.
+//! ([`actor`], [`batcher`]). [`model`] is the candle Qwen2.5-VL.
 
 pub mod actor;
 pub mod batcher;
+pub mod model;
 pub mod policy;

@@ -1,4 +1,5 @@
 //! Integration tests of `sega-actors`.
 
+mod model;
 mod rollout;
 mod sim;

@@ -1,0 +1,193 @@
+//! The Qwen2-VL chat template, the expansion of each image into its vision tokens, and the 3D
+//! rotary positions (`get_rope_index`): text tokens advance all three sections together, an
+//! image's tokens take (start, start + row, start + column), and text after an image resumes
+//! one past the largest position used.
+
+use std::path::Path;
+
+use tokenizers::Tokenizer;
+
+use super::config::Config;
+use super::processor::PreparedImage;
+use super::text::Positions;
+use super::vision::Grid;
+use super::ModelError;
+
+const ENCODE: &str = "tokenize chat prompt";
+
+/// The system prompt the template inserts when the chat has none.
+pub const DEFAULT_SYSTEM: &str = "You are a helpful assistant.";
+pub const IMAGE_PAD: &str = "<|image_pad|>";
+
+/// One piece of a message.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Content {
+    Text(String),
+    /// An image placeholder; the pixels travel separately, in order.
+    Image,
+}
+
+/// A chat message.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Message {
+    pub role: String,
+    pub content: Vec<Content>,
+}
+
+impl Message {
+    pub fn text(role: &str, text: &str) -> Message {
+        Message {
+            role: role.into(),
+            content: vec![Content::Text(text.into())],
+        }
+    }
+}
+
+/// Renders `messages` as the published Qwen2-VL / Qwen2.5-VL template does (a default system
+/// message when the first is not one; the assistant header when `add_generation_prompt`).
+pub fn render(messages: &[Message], add_generation_prompt: bool) -> String {
+    let mut s = String::new();
+    for (i, m) in messages.iter().enumerate() {
+        if i == 0 && m.role != "system" {
+            s.push_str("<|im_start|>system\n");
+            s.push_str(DEFAULT_SYSTEM);
+            s.push_str("<|im_end|>\n");
+        }
+        s.push_str("<|im_start|>");
+        s.push_str(&m.role);
+        s.push('\n');
+        for c in &m.content {
+            match c {
+                Content::Text(t) => s.push_str(t),
+                Content::Image => {
+                    s.push_str("<|vision_start|>");
+                    s.push_str(IMAGE_PAD);
+                    s.push_str("<|vision_end|>");
+                }
+            }
+        }
+        s.push_str("<|im_end|>\n");
+    }
+    if add_generation_prompt {
+        s.push_str("<|im_start|>assistant\n");
+    }
+    s
+}
+
+/// Token ids of a rendered prompt, each `<|image_pad|>` expanded to its image's token count
+/// (as the HF processor does before tokenizing).
+pub fn encode(
+    tokenizer: &Tokenizer,
+    text: &str,
+    images: &[PreparedImage],
+    merge_size: usize,
+) -> Result<Vec<u32>, ModelError> {
+    let pads = text.matches(IMAGE_PAD).count();
+    if pads != images.len() {
+        return Err(ModelError::Input {
+            op: ENCODE,
+            detail: format!(
+                "the prompt has {pads} image placeholders for {} images",
+                images.len()
+            ),
+        });
+    }
+    let mut expanded = String::with_capacity(text.len());
+    let mut rest = text;
+    for img in images {
+        let at = rest.find(IMAGE_PAD).expect("counted above");
+        expanded.push_str(&rest[..at]);
+        for _ in 0..img.tokens(merge_size) {
+            expanded.push_str(IMAGE_PAD);
+        }
+        rest = &rest[at + IMAGE_PAD.len()..];
+    }
+    expanded.push_str(rest);
+    let enc = tokenizer
+        .encode(expanded.as_str(), true)
+        .map_err(|e| ModelError::Tokenizer {
+            op: ENCODE,
+            path: Path::new("tokenizer.json").to_path_buf(),
+            detail: e.to_string(),
+        })?;
+    Ok(enc.get_ids().to_vec())
+}
+
+/// The prompt's rotary positions and the next free position (where generation continues).
+pub fn rope_positions(
+    cfg: &Config,
+    ids: &[u32],
+    grids: &[Grid],
+) -> Result<(Positions, u32), ModelError> {
+    let m = cfg.vision.spatial_merge_size;
+    let mut t = Vec::with_capacity(ids.len());
+    let mut h = Vec::with_capacity(ids.len());
+    let mut w = Vec::with_capacity(ids.len());
+    let mut next: u32 = 0;
+    let mut grids = grids.iter();
+    let mut i = 0;
+    while i < ids.len() {
+        if ids[i] != cfg.image_token_id {
+            t.push(next);
+            h.push(next);
+            w.push(next);
+            next += 1;
+            i += 1;
+            continue;
+        }
+        let &[gt, gh, gw] = grids.next().ok_or_else(|| ModelError::Input {
+            op: ENCODE,
+            detail: "more image-token runs in the prompt than images".into(),
+        })?;
+        let (lh, lw) = (gh / m, gw / m);
+        let n = gt * lh * lw;
+        if ids.len() < i + n || ids[i..i + n].iter().any(|&id| id != cfg.image_token_id) {
+            return Err(ModelError::Input {
+                op: ENCODE,
+                detail: format!(
+                    "an image of grid {:?} needs {n} consecutive image tokens at {i}",
+                    [gt, gh, gw]
+                ),
+            });
+        }
+        let mut top = next;
+        for ft in 0..gt {
+            for y in 0..lh {
+                for x in 0..lw {
+                    let (pt, py, px) = (next + ft as u32, next + y as u32, next + x as u32);
+                    t.push(pt);
+                    h.push(py);
+                    w.push(px);
+                    top = top.max(pt).max(py).max(px);
+                }
+            }
+        }
+        next = top + 1;
+        i += n;
+    }
+    if grids.next().is_some() {
+        return Err(ModelError::Input {
+            op: ENCODE,
+            detail: "more images than image-token runs in the prompt".into(),
+        });
+    }
+    Ok((Positions([t, h, w]), next))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn render_adds_the_default_system_prompt_and_vision_tokens() {
+        let msgs = [Message {
+            role: "user".into(),
+            content: vec![Content::Image, Content::Text("Hi".into())],
+        }];
+        assert_eq!(
+            render(&msgs, true),
+            "<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n<|im_start|>user\n\
+             <|vision_start|><|image_pad|><|vision_end|>Hi<|im_end|>\n<|im_start|>assistant\n"
+        );
+    }
+}

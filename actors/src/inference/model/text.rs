@@ -1,0 +1,397 @@
+//! The Qwen2 decoder of Qwen2.5-VL with multimodal rotary positions (M-RoPE), over a packed
+//! batch: the tokens of several sequences are concatenated into one (tokens, hidden) tensor, so
+//! every linear layer runs once for the whole batch, and attention runs per sequence against
+//! that sequence's own KV cache. One forward can hold prefills of different lengths and
+//! single-token decode steps at once, which is what continuous batching needs.
+
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::{embedding, linear_b, linear_no_bias, Activation, Embedding, Linear, VarBuilder};
+
+use super::config::TextConfig;
+use super::{Kernels, RmsNorm};
+
+/// One sequence's keys and values, per layer: (kv_heads, tokens, head_dim).
+#[derive(Clone, Debug, Default)]
+pub struct KvCache {
+    layers: Vec<Option<(Tensor, Tensor)>>,
+    tokens: usize,
+}
+
+impl KvCache {
+    pub fn new(layers: usize) -> KvCache {
+        KvCache {
+            layers: vec![None; layers],
+            tokens: 0,
+        }
+    }
+
+    /// Tokens already cached.
+    pub fn len(&self) -> usize {
+        self.tokens
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tokens == 0
+    }
+
+    fn append(
+        &mut self,
+        layer: usize,
+        k: &Tensor,
+        v: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let kv = match &self.layers[layer] {
+            None => (k.clone(), v.clone()),
+            Some((pk, pv)) => (Tensor::cat(&[pk, k], 1)?, Tensor::cat(&[pv, v], 1)?),
+        };
+        self.layers[layer] = Some(kv.clone());
+        Ok(kv)
+    }
+}
+
+/// The rotary positions of one sequence's new tokens: temporal, height and width, each as long
+/// as the tokens (text tokens carry the same value in all three).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Positions(pub [Vec<u32>; 3]);
+
+impl Positions {
+    /// Text positions `start..start + len` in all three sections.
+    pub fn text(start: u32, len: usize) -> Positions {
+        let p: Vec<u32> = (start..start + len as u32).collect();
+        Positions([p.clone(), p.clone(), p])
+    }
+
+    pub fn len(&self) -> usize {
+        self.0[0].len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0[0].is_empty()
+    }
+}
+
+/// The M-RoPE frequencies: which section each of the head_dim / 2 frequencies reads.
+pub struct MRope {
+    inv_freq: Vec<f32>,
+    section_of: Vec<usize>,
+}
+
+impl MRope {
+    pub fn new(cfg: &TextConfig) -> MRope {
+        let dim = cfg.head_dim();
+        let inv_freq = (0..dim / 2)
+            .map(|i| 1.0 / (cfg.rope_theta as f32).powf((2 * i) as f32 / dim as f32))
+            .collect();
+        let mut section_of = Vec::with_capacity(dim / 2);
+        for (s, &n) in cfg.mrope_section.iter().enumerate() {
+            section_of.extend(std::iter::repeat_n(s, n));
+        }
+        MRope {
+            inv_freq,
+            section_of,
+        }
+    }
+
+    /// cos and sin, (tokens, head_dim / 2).
+    pub fn cos_sin(
+        &self,
+        pos: &Positions,
+        device: &Device,
+        dtype: DType,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let n = pos.len();
+        let half = self.inv_freq.len();
+        let mut cos = Vec::with_capacity(n * half);
+        let mut sin = Vec::with_capacity(n * half);
+        for t in 0..n {
+            for (f, &s) in self.inv_freq.iter().zip(&self.section_of) {
+                let angle = pos.0[s][t] as f32 * f;
+                cos.push(angle.cos());
+                sin.push(angle.sin());
+            }
+        }
+        Ok((
+            Tensor::from_vec(cos, (n, half), device)?.to_dtype(dtype)?,
+            Tensor::from_vec(sin, (n, half), device)?.to_dtype(dtype)?,
+        ))
+    }
+}
+
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+    act: Activation,
+}
+
+impl Mlp {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> candle_core::Result<Mlp> {
+        let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
+        Ok(Mlp {
+            gate_proj: linear_no_bias(h, i, vb.pp("gate_proj"))?,
+            up_proj: linear_no_bias(h, i, vb.pp("up_proj"))?,
+            down_proj: linear_no_bias(i, h, vb.pp("down_proj"))?,
+            act: cfg.hidden_act,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let gate = self.gate_proj.forward(x)?.apply(&self.act)?;
+        self.down_proj.forward(&(gate * self.up_proj.forward(x)?)?)
+    }
+}
+
+/// A packed sequence inside one forward: its token count and rotary tables.
+pub struct Segment {
+    pub len: usize,
+    pub cos: Tensor,
+    pub sin: Tensor,
+}
+
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> candle_core::Result<Attention> {
+        let hd = cfg.head_dim();
+        let (h, nh, nkv) = (
+            cfg.hidden_size,
+            cfg.num_attention_heads,
+            cfg.num_key_value_heads,
+        );
+        Ok(Attention {
+            q_proj: linear_b(h, nh * hd, true, vb.pp("q_proj"))?,
+            k_proj: linear_b(h, nkv * hd, true, vb.pp("k_proj"))?,
+            v_proj: linear_b(h, nkv * hd, true, vb.pp("v_proj"))?,
+            o_proj: linear_no_bias(nh * hd, h, vb.pp("o_proj"))?,
+            heads: nh,
+            kv_heads: nkv,
+            head_dim: hd,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        segments: &[Segment],
+        caches: &mut [&mut KvCache],
+        layer: usize,
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        let q = self.q_proj.forward(x)?;
+        let k = self.k_proj.forward(x)?;
+        let v = self.v_proj.forward(x)?;
+        let rep = self.heads / self.kv_heads;
+        let scale = (self.head_dim as f64).powf(-0.5);
+        let mut outs = Vec::with_capacity(segments.len());
+        let mut start = 0;
+        for (seg, cache) in segments.iter().zip(caches.iter_mut()) {
+            let l = seg.len;
+            // (l, heads*hd) -> (1, heads, l, hd)
+            let heads = |t: &Tensor, n: usize| -> candle_core::Result<Tensor> {
+                t.narrow(0, start, l)?
+                    .reshape((l, n, self.head_dim))?
+                    .transpose(0, 1)?
+                    .unsqueeze(0)?
+                    .contiguous()
+            };
+            let qs = kernels.rope(&heads(&q, self.heads)?, &seg.cos, &seg.sin)?;
+            let ks = kernels.rope(&heads(&k, self.kv_heads)?, &seg.cos, &seg.sin)?;
+            let vs = heads(&v, self.kv_heads)?;
+            let past = cache.tokens;
+            let (ks, vs) = cache.append(layer, &ks.squeeze(0)?, &vs.squeeze(0)?)?;
+            let total = past + l;
+            let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
+                // (kv, total, hd) -> (1, heads, total, hd), each kv head serving `rep` heads.
+                t.unsqueeze(1)?
+                    .expand((self.kv_heads, rep, total, self.head_dim))?
+                    .reshape((1, self.heads, total, self.head_dim))
+            };
+            let (ks, vs) = (repeat(&ks)?, repeat(&vs)?);
+            let mut scores = (qs.matmul(&ks.t()?)? * scale)?;
+            if l > 1 {
+                scores =
+                    scores.broadcast_add(&causal_mask(l, past, x.device(), scores.dtype())?)?;
+            }
+            let out = kernels.softmax(&scores)?.matmul(&vs)?; // (1, heads, l, hd)
+            outs.push(
+                out.squeeze(0)?
+                    .transpose(0, 1)?
+                    .reshape((l, self.heads * self.head_dim))?,
+            );
+            start += l;
+        }
+        let out = Tensor::cat(&outs, 0)?;
+        self.o_proj.forward(&out)
+    }
+}
+
+/// (l, past + l): query i (at absolute position past + i) sees keys 0..=past + i.
+fn causal_mask(
+    l: usize,
+    past: usize,
+    device: &Device,
+    dtype: DType,
+) -> candle_core::Result<Tensor> {
+    let total = past + l;
+    let mask: Vec<f32> = (0..l)
+        .flat_map(|i| {
+            (0..total).map(move |j| {
+                if j <= past + i {
+                    0.0
+                } else {
+                    f32::NEG_INFINITY
+                }
+            })
+        })
+        .collect();
+    Tensor::from_vec(mask, (l, total), device)?.to_dtype(dtype)
+}
+
+struct DecoderLayer {
+    self_attn: Attention,
+    mlp: Mlp,
+    input_layernorm: RmsNorm,
+    post_attention_layernorm: RmsNorm,
+}
+
+impl DecoderLayer {
+    fn new(cfg: &TextConfig, vb: VarBuilder) -> candle_core::Result<DecoderLayer> {
+        Ok(DecoderLayer {
+            self_attn: Attention::new(cfg, vb.pp("self_attn"))?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            input_layernorm: RmsNorm::new(
+                cfg.hidden_size,
+                cfg.rms_norm_eps,
+                vb.pp("input_layernorm"),
+            )?,
+            post_attention_layernorm: RmsNorm::new(
+                cfg.hidden_size,
+                cfg.rms_norm_eps,
+                vb.pp("post_attention_layernorm"),
+            )?,
+        })
+    }
+}
+
+/// The decoder: embeddings, layers, final norm and the LM head.
+pub struct TextModel {
+    embed_tokens: Embedding,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Linear,
+    rope: MRope,
+    device: Device,
+    dtype: DType,
+}
+
+impl TextModel {
+    /// `vb` is the decoder's root (`model` or `model.language_model`), `head` the LM head's.
+    pub fn new(
+        cfg: &TextConfig,
+        tie: bool,
+        vb: VarBuilder,
+        head: VarBuilder,
+    ) -> candle_core::Result<TextModel> {
+        let embed_tokens = embedding(cfg.vocab_size, cfg.hidden_size, vb.pp("embed_tokens"))?;
+        let lm_head = if tie {
+            Linear::new(embed_tokens.embeddings().clone(), None)
+        } else {
+            linear_no_bias(cfg.hidden_size, cfg.vocab_size, head)?
+        };
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}"))))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(TextModel {
+            embed_tokens,
+            layers,
+            norm: RmsNorm::new(cfg.hidden_size, cfg.rms_norm_eps, vb.pp("norm"))?,
+            lm_head,
+            rope: MRope::new(cfg),
+            device: vb.device().clone(),
+            dtype: vb.dtype(),
+        })
+    }
+
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// Token embeddings, (tokens, hidden).
+    pub fn embed(&self, ids: &[u32]) -> candle_core::Result<Tensor> {
+        let ids = Tensor::new(ids, &self.device)?;
+        self.embed_tokens.forward(&ids)
+    }
+
+    /// Rotary tables for a sequence's new tokens.
+    pub fn segment(&self, pos: &Positions) -> candle_core::Result<Segment> {
+        let (cos, sin) = self.rope.cos_sin(pos, &self.device, self.dtype)?;
+        Ok(Segment {
+            len: pos.len(),
+            cos,
+            sin,
+        })
+    }
+
+    /// Final hidden states, (tokens, hidden), for the packed `embeds` of `segments`; each
+    /// segment's keys and values are appended to its cache.
+    pub fn forward(
+        &self,
+        embeds: &Tensor,
+        segments: &[Segment],
+        caches: &mut [&mut KvCache],
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        if segments.len() != caches.len() {
+            candle_core::bail!("{} segments but {} caches", segments.len(), caches.len());
+        }
+        let mut x = embeds.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            let h = layer.input_layernorm.forward(&x, kernels)?;
+            x = (x + layer.self_attn.forward(&h, segments, caches, i, kernels)?)?;
+            let h = layer.post_attention_layernorm.forward(&x, kernels)?;
+            x = (&x + layer.mlp.forward(&h)?)?;
+        }
+        for (seg, cache) in segments.iter().zip(caches.iter_mut()) {
+            cache.tokens += seg.len;
+        }
+        self.norm.forward(&x, kernels)
+    }
+
+    /// Logits over the vocabulary, (rows, vocab), in f32.
+    pub fn logits(&self, hidden: &Tensor) -> candle_core::Result<Tensor> {
+        self.lm_head.forward(hidden)?.to_dtype(DType::F32)
+    }
+
+    /// The last row of each segment, as (segments, hidden).
+    pub fn last_rows(hidden: &Tensor, segments: &[Segment]) -> candle_core::Result<Tensor> {
+        let mut idx = Vec::with_capacity(segments.len());
+        let mut end = 0u32;
+        for s in segments {
+            end += s.len as u32;
+            idx.push(end - 1);
+        }
+        let idx = Tensor::new(idx.as_slice(), hidden.device())?;
+        hidden.index_select(&idx, 0)
+    }
+}
+
+/// Log-softmax over the last dimension, in f32 (differentiable).
+pub fn log_softmax(logits: &Tensor) -> candle_core::Result<Tensor> {
+    candle_nn::ops::log_softmax(logits, D::Minus1)
+}

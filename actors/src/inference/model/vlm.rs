@@ -1,0 +1,152 @@
+//! Qwen2.5-VL: the vision tower's image tokens spliced into the decoder's embeddings at the
+//! `<|image_pad|>` positions, then the decoder over a packed batch.
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarBuilder;
+
+use super::chat::rope_positions;
+use super::config::Config;
+use super::processor::PreparedImage;
+use super::text::{KvCache, Positions, TextModel};
+use super::vision::VisionModel;
+use super::{Kernels, ModelError};
+
+const FORWARD: &str = "Qwen2.5-VL forward";
+
+/// Where a checkpoint keeps its parts: the published layout (`model.*`, `visual.*`) or the
+/// one transformers 4.52+ uses in memory (`model.language_model.*`, `model.visual.*`).
+fn prefixes(vb: &VarBuilder) -> (&'static str, &'static str) {
+    if vb.contains_tensor("model.language_model.embed_tokens.weight") {
+        ("model.language_model", "model.visual")
+    } else {
+        ("model", "visual")
+    }
+}
+
+/// The whole model.
+pub struct Qwen25Vl {
+    pub config: Config,
+    vision: VisionModel,
+    text: TextModel,
+}
+
+/// One sequence's prompt, ready for prefill.
+pub struct Prompt {
+    pub ids: Vec<u32>,
+    pub images: Vec<PreparedImage>,
+}
+
+impl Qwen25Vl {
+    pub fn new(config: &Config, vb: VarBuilder) -> Result<Qwen25Vl, ModelError> {
+        let (text_prefix, vision_prefix) = prefixes(&vb);
+        let build = ModelError::candle("build Qwen2.5-VL from weights");
+        let vision = VisionModel::new(&config.vision, vb.pp(vision_prefix));
+        let vision = vision.map_err(build)?;
+        let text = TextModel::new(
+            &config.text,
+            config.tie_word_embeddings,
+            vb.pp(text_prefix),
+            vb.pp("lm_head"),
+        )
+        .map_err(ModelError::candle("build Qwen2.5-VL from weights"))?;
+        Ok(Qwen25Vl {
+            config: config.clone(),
+            vision,
+            text,
+        })
+    }
+
+    pub fn text(&self) -> &TextModel {
+        &self.text
+    }
+
+    pub fn device(&self) -> &Device {
+        self.text.device()
+    }
+
+    /// A fresh, empty cache for one sequence.
+    pub fn new_cache(&self) -> KvCache {
+        KvCache::new(self.text.num_layers())
+    }
+
+    /// The prompt's embeddings, (tokens, hidden), with image tokens replaced by the tower's
+    /// output, and its rotary positions and next free position.
+    pub fn embed_prompt(
+        &self,
+        prompt: &Prompt,
+        kernels: Kernels,
+    ) -> Result<(Tensor, Positions, u32), ModelError> {
+        let grids: Vec<_> = prompt.images.iter().map(|i| i.grid).collect();
+        let (pos, next) = rope_positions(&self.config, &prompt.ids, &grids)?;
+        let err = ModelError::candle(FORWARD);
+        let text = self.text.embed(&prompt.ids).map_err(err)?;
+        if prompt.images.is_empty() {
+            return Ok((text, pos, next));
+        }
+        let pixels = Tensor::cat(
+            &prompt.images.iter().map(|i| &i.pixels).collect::<Vec<_>>(),
+            0,
+        )
+        .map_err(ModelError::candle(FORWARD))?;
+        let vis = self
+            .vision
+            .forward(&pixels, &grids, kernels)
+            .map_err(ModelError::candle(FORWARD))?;
+        // Row i of the result: text row i, or the k-th vision row for the k-th image token.
+        let n = prompt.ids.len() as u32;
+        let mut k = 0u32;
+        let index: Vec<u32> = prompt
+            .ids
+            .iter()
+            .enumerate()
+            .map(|(i, &id)| {
+                if id == self.config.image_token_id {
+                    k += 1;
+                    n + k - 1
+                } else {
+                    i as u32
+                }
+            })
+            .collect();
+        let rows = vis.dim(0).map_err(ModelError::candle(FORWARD))?;
+        if k as usize != rows {
+            return Err(ModelError::Input {
+                op: FORWARD,
+                detail: format!("{k} image tokens in the prompt but the images give {rows}"),
+            });
+        }
+        let index =
+            Tensor::new(index.as_slice(), self.device()).map_err(ModelError::candle(FORWARD))?;
+        let all = Tensor::cat(
+            &[
+                &text,
+                &vis.to_dtype(text.dtype())
+                    .map_err(ModelError::candle(FORWARD))?,
+            ],
+            0,
+        )
+        .and_then(|t| t.index_select(&index, 0))
+        .map_err(ModelError::candle(FORWARD))?;
+        Ok((all, pos, next))
+    }
+
+    /// Logits at every position of one prompt, (tokens, vocab), from a fresh cache.
+    pub fn forward_logits(&self, prompt: &Prompt, kernels: Kernels) -> Result<Tensor, ModelError> {
+        let (embeds, pos, _) = self.embed_prompt(prompt, kernels)?;
+        let err = ModelError::candle(FORWARD);
+        let seg = self.text.segment(&pos).map_err(err)?;
+        let mut cache = self.new_cache();
+        let hidden = self
+            .text
+            .forward(
+                &embeds,
+                std::slice::from_ref(&seg),
+                &mut [&mut cache],
+                kernels,
+            )
+            .map_err(ModelError::candle(FORWARD))?;
+        self.text
+            .logits(&hidden)
+            .map_err(ModelError::candle(FORWARD))
+    }
+}

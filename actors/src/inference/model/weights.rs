@@ -1,0 +1,138 @@
+//! Loading a Hugging Face checkpoint directory: `config.json` (either layout), the weights
+//! (`model.safetensors`, or the shards that `model.safetensors.index.json` names, memory
+//! mapped), `tokenizer.json` through the tokenizers crate, and the image processor settings.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
+use tokenizers::Tokenizer;
+
+use super::config::Config;
+use super::processor::ImageProcessor;
+use super::vlm::Qwen25Vl;
+use super::ModelError;
+
+const LOAD: &str = "load Qwen2.5-VL checkpoint";
+
+/// A loaded checkpoint: the model and what turns chats and images into its inputs.
+pub struct Checkpoint {
+    pub model: Qwen25Vl,
+    pub tokenizer: Tokenizer,
+    pub processor: ImageProcessor,
+    pub dir: PathBuf,
+}
+
+/// The dtype a device runs best: f32 on the CPU, bf16 on CUDA.
+pub fn default_dtype(device: &Device) -> DType {
+    if device.is_cuda() {
+        DType::BF16
+    } else {
+        DType::F32
+    }
+}
+
+/// The safetensors files of a checkpoint, in a stable order.
+pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
+    let index = dir.join("model.safetensors.index.json");
+    if index.is_file() {
+        let text = std::fs::read_to_string(&index).map_err(|source| ModelError::Io {
+            op: LOAD,
+            path: index.clone(),
+            source,
+        })?;
+        let err = |detail: String| ModelError::Config {
+            op: LOAD,
+            path: index.clone(),
+            detail,
+        };
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+        let map = v
+            .get("weight_map")
+            .and_then(|m| m.as_object())
+            .ok_or_else(|| err("missing field `weight_map` (an object)".into()))?;
+        let mut files = BTreeSet::new();
+        for (tensor, file) in map {
+            let file = file
+                .as_str()
+                .ok_or_else(|| err(format!("`weight_map.{tensor}` is not a file name")))?;
+            if file.contains('/') || file.contains('\\') || file == ".." {
+                return Err(err(format!(
+                    "`weight_map.{tensor}` names {file:?} outside the directory"
+                )));
+            }
+            files.insert(file.to_string());
+        }
+        let files: Vec<PathBuf> = files.into_iter().map(|f| dir.join(f)).collect();
+        for f in &files {
+            if !f.is_file() {
+                return Err(ModelError::MissingFile {
+                    op: LOAD,
+                    path: f.clone(),
+                });
+            }
+        }
+        return Ok(files);
+    }
+    let single = dir.join("model.safetensors");
+    if single.is_file() {
+        Ok(vec![single])
+    } else {
+        Err(ModelError::MissingFile {
+            op: LOAD,
+            path: single,
+        })
+    }
+}
+
+/// Memory-maps the checkpoint's weights.
+pub fn var_builder(
+    dir: &Path,
+    dtype: DType,
+    device: &Device,
+) -> Result<VarBuilder<'static>, ModelError> {
+    let files = weight_files(dir)?;
+    // SAFETY: the files are mapped read-only; a checkpoint is not modified while loaded.
+    unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }
+        .map_err(ModelError::candle(LOAD))
+}
+
+/// Loads a tokenizer.json.
+pub fn load_tokenizer(path: &Path) -> Result<Tokenizer, ModelError> {
+    if !path.is_file() {
+        return Err(ModelError::MissingFile {
+            op: LOAD,
+            path: path.to_path_buf(),
+        });
+    }
+    Tokenizer::from_file(path).map_err(|e| ModelError::Tokenizer {
+        op: LOAD,
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })
+}
+
+impl Checkpoint {
+    /// Loads everything from a checkpoint directory.
+    pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Checkpoint, ModelError> {
+        let cfg_path = dir.join("config.json");
+        if !cfg_path.is_file() {
+            return Err(ModelError::MissingFile {
+                op: LOAD,
+                path: cfg_path,
+            });
+        }
+        let config = Config::from_file(&cfg_path)?;
+        let vb = var_builder(dir, dtype, device)?;
+        let model = Qwen25Vl::new(&config, vb)?;
+        let tokenizer = load_tokenizer(&dir.join("tokenizer.json"))?;
+        let processor = ImageProcessor::from_dir(dir)?;
+        Ok(Checkpoint {
+            model,
+            tokenizer,
+            processor,
+            dir: dir.to_path_buf(),
+        })
+    }
+}
