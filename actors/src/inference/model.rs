@@ -9,13 +9,17 @@
 //! - [`processor`]: smart resize, CLIP normalisation, patchify; [`chat`]: the chat template,
 //!   vision-token expansion and the 3D rotary positions.
 //! - [`vlm`]: the two joined, loaded from a checkpoint directory ([`weights`]).
+//! - [`generate`]: batched generation, one KV cache per sequence, sequences joining and
+//!   leaving between steps; [`sampling`]: seeded temperature / top-k / top-p.
 //!
 //! Every forward takes [`Kernels`]: the fused candle kernels are fast but have no backward
 //! (candle 0.11.1 cuts the graph silently), so training runs the differentiable ops.
 
 pub mod chat;
 pub mod config;
+pub mod generate;
 pub mod processor;
+pub mod sampling;
 pub mod text;
 pub mod vision;
 pub mod vlm;

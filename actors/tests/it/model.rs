@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use sega_actors::inference::model::chat::{self, Content, Message};
+use sega_actors::inference::model::generate::{generate, Batch, FinishReason, GenerationRequest};
 use sega_actors::inference::model::processor::PreparedImage;
+use sega_actors::inference::model::sampling::SamplingParams;
 use sega_actors::inference::model::vlm::Prompt;
 use sega_actors::inference::model::weights::Checkpoint;
 use sega_actors::inference::model::Kernels;
@@ -185,5 +187,201 @@ fn logits_match_the_reference_at_every_position() {
             );
             assert!(d < 1e-4, "{case} {kernels:?}: logits differ by {d}");
         }
+    }
+}
+
+fn request(prompt: Prompt, sampling: SamplingParams, max_new_tokens: usize) -> GenerationRequest {
+    GenerationRequest {
+        prompt,
+        sampling,
+        max_new_tokens,
+        stop_tokens: vec![],
+        stop_strings: vec![],
+    }
+}
+
+fn sampled(seed: u64) -> SamplingParams {
+    SamplingParams {
+        temperature: 0.9,
+        top_p: 0.95,
+        top_k: 50,
+        seed,
+    }
+}
+
+#[test]
+fn greedy_generation_matches_the_reference() {
+    let ck = load_tiny();
+    let r = reference();
+    let n = r.json["greedy_new_tokens"].as_u64().unwrap() as usize;
+    for case in ["image", "text"] {
+        let out = generate(
+            &ck.model,
+            None,
+            vec![request(
+                fixture_prompt(&ck, case),
+                SamplingParams::greedy(),
+                n,
+            )],
+        )
+        .unwrap();
+        assert_eq!(out[0].tokens, ids(&r.json[case]["greedy"]), "{case}");
+        assert_eq!(out[0].finish, FinishReason::Length);
+    }
+}
+
+/// Prompts of different lengths, with and without images.
+fn mixed_prompts(ck: &Checkpoint) -> Vec<Prompt> {
+    let merge = ck.model.config.vision.spatial_merge_size;
+    let mut prompts = vec![fixture_prompt(ck, "image"), fixture_prompt(ck, "text")];
+    for (i, words) in [
+        "Open Settings.",
+        "Type hello, then press send and wait for the reply.",
+    ]
+    .iter()
+    .enumerate()
+    {
+        let mut content = vec![Content::Text((*words).into())];
+        let mut images = vec![];
+        if i == 1 {
+            content.insert(0, Content::Image);
+            images.push(
+                ck.processor
+                    .preprocess(&screen("screen-resized.png"), &Device::Cpu)
+                    .unwrap(),
+            );
+        }
+        let text = chat::render(
+            &[Message {
+                role: "user".into(),
+                content,
+            }],
+            true,
+        );
+        let ids = chat::encode(&ck.tokenizer, &text, &images, merge).unwrap();
+        prompts.push(Prompt { ids, images });
+    }
+    prompts
+}
+
+#[test]
+fn batched_generation_gives_the_same_tokens_as_one_by_one() {
+    let ck = load_tiny();
+    let prompts = mixed_prompts(&ck);
+    let lens: Vec<usize> = prompts.iter().map(|p| p.ids.len()).collect();
+    assert!(
+        lens.windows(2).any(|w| w[0] != w[1]),
+        "prompt lengths {lens:?}"
+    );
+    let budgets = [12, 5, 9, 16];
+    let requests = || {
+        prompts
+            .iter()
+            .zip(budgets)
+            .enumerate()
+            .map(|(i, (p, n))| request(p.clone(), sampled(100 + i as u64), n))
+            .collect::<Vec<_>>()
+    };
+    let batched = generate(&ck.model, None, requests()).unwrap();
+    for (i, req) in requests().into_iter().enumerate() {
+        let alone = generate(&ck.model, None, vec![req]).unwrap().remove(0);
+        assert_eq!(batched[i].tokens, alone.tokens, "sequence {i}");
+        assert_eq!(batched[i].tokens.len(), budgets[i]);
+        for (a, b) in batched[i].logprobs.iter().zip(&alone.logprobs) {
+            assert!((a - b).abs() < 1e-4, "sequence {i}: log-probs {a} vs {b}");
+        }
+        assert!(alone.logprobs.iter().all(|&lp| lp <= 0.0 && lp.is_finite()));
+    }
+}
+
+#[test]
+fn sequences_finish_independently() {
+    let ck = load_tiny();
+    let prompts = mixed_prompts(&ck);
+    // What the first sequence would say greedily, to choose a stop token and a stop string.
+    let free = generate(
+        &ck.model,
+        None,
+        vec![request(prompts[0].clone(), SamplingParams::greedy(), 8)],
+    )
+    .unwrap()
+    .remove(0);
+    let stop_token = free.tokens[3];
+    let first_stop = free.tokens.iter().position(|&t| t == stop_token).unwrap();
+    let mut by_token = request(prompts[0].clone(), SamplingParams::greedy(), 8);
+    by_token.stop_tokens = vec![stop_token];
+    let mut by_string = request(prompts[0].clone(), SamplingParams::greedy(), 8);
+    let said = ck.tokenizer.decode(&free.tokens[..3], false).unwrap();
+    let stop_string = said
+        .chars()
+        .rev()
+        .take(2)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect::<String>();
+    by_string.stop_strings = vec![stop_string.clone()];
+    let by_length = request(prompts[1].clone(), SamplingParams::greedy(), 2);
+    let zero = request(prompts[2].clone(), SamplingParams::greedy(), 0);
+    let out = generate(
+        &ck.model,
+        Some(&ck.tokenizer),
+        vec![by_token, by_string, by_length, zero],
+    )
+    .unwrap();
+    assert_eq!(out[0].finish, FinishReason::StopToken(stop_token));
+    assert_eq!(out[0].tokens, free.tokens[..=first_stop].to_vec());
+    assert_eq!(out[1].finish, FinishReason::StopString(stop_string.clone()));
+    let text = ck.tokenizer.decode(&out[1].tokens, false).unwrap();
+    assert!(
+        text.contains(&stop_string) && out[1].tokens.len() <= 3,
+        "{text:?}"
+    );
+    assert_eq!(
+        (out[2].tokens.len(), &out[2].finish),
+        (2, &FinishReason::Length)
+    );
+    assert_eq!(
+        (out[3].tokens.len(), &out[3].finish),
+        (0, &FinishReason::Length)
+    );
+}
+
+#[test]
+fn sequences_joining_a_running_batch_generate_as_if_alone() {
+    let ck = load_tiny();
+    let prompts = mixed_prompts(&ck);
+    let mut batch = Batch::new();
+    let mut done = std::collections::HashMap::new();
+    batch.add(
+        &ck.model,
+        0usize,
+        request(prompts[0].clone(), sampled(1), 10),
+    );
+    for step in 0..40 {
+        // Newcomers join between decode steps of the others.
+        if step == 2 || step == 5 {
+            let i = if step == 2 { 1 } else { 2 };
+            batch.add(
+                &ck.model,
+                i,
+                request(prompts[i].clone(), sampled(1 + i as u64), 6),
+            );
+        }
+        for (k, g) in batch.step(&ck.model, None).unwrap() {
+            done.insert(k, g);
+        }
+        if batch.is_empty() && step > 5 {
+            break;
+        }
+    }
+    for (i, n) in [(0usize, 10usize), (1, 6), (2, 6)] {
+        let alone = generate(
+            &ck.model,
+            None,
+            vec![request(prompts[i].clone(), sampled(1 + i as u64), n)],
+        )
+        .unwrap();
+        assert_eq!(done[&i].tokens, alone[0].tokens, "sequence {i}");
     }
 }

@@ -31,6 +31,7 @@ pub struct Qwen25Vl {
 }
 
 /// One sequence's prompt, ready for prefill.
+#[derive(Clone, Debug)]
 pub struct Prompt {
     pub ids: Vec<u32>,
     pub images: Vec<PreparedImage>,

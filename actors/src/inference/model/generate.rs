@@ -1,0 +1,246 @@
+//! Batched generation with a KV cache per sequence. A [`Batch`] is stepped one iteration at a
+//! time: sequences that have just joined are prefilled and running ones decode one token, all
+//! in a single packed forward; a sequence leaves as soon as it meets its own end (a stop token,
+//! a stop string, or its token budget). Adding sequences between steps is iteration-level
+//! continuous batching; filling a batch once and stepping it empty is static batching.
+
+use tokenizers::Tokenizer;
+
+use super::sampling::{Sampler, SamplingParams};
+use super::text::{KvCache, Positions, Segment, TextModel};
+use super::vlm::{Prompt, Qwen25Vl};
+use super::{Kernels, ModelError};
+
+const STEP: &str = "generation step";
+
+/// What one sequence asks for.
+pub struct GenerationRequest {
+    pub prompt: Prompt,
+    pub sampling: SamplingParams,
+    pub max_new_tokens: usize,
+    /// Tokens that end the sequence (kept as its last token); usually the config's EOS ids.
+    pub stop_tokens: Vec<u32>,
+    /// Text that ends the sequence once the decoded completion contains it.
+    pub stop_strings: Vec<String>,
+}
+
+/// Why a sequence ended.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum FinishReason {
+    StopToken(u32),
+    StopString(String),
+    Length,
+}
+
+/// A finished sequence: its new tokens, each token's log-probability under the model, and why
+/// it ended.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Generation {
+    pub tokens: Vec<u32>,
+    pub logprobs: Vec<f32>,
+    pub finish: FinishReason,
+}
+
+struct Running<K> {
+    key: K,
+    request: GenerationRequest,
+    cache: KvCache,
+    sampler: Sampler,
+    /// Position of the next token to feed; set by the prefill.
+    next_position: u32,
+    tokens: Vec<u32>,
+    logprobs: Vec<f32>,
+    prefilled: bool,
+}
+
+/// The sequences being generated; `K` is the caller's key for each.
+pub struct Batch<K> {
+    running: Vec<Running<K>>,
+}
+
+impl<K> Default for Batch<K> {
+    fn default() -> Self {
+        Batch {
+            running: Vec::new(),
+        }
+    }
+}
+
+impl<K> Batch<K> {
+    pub fn new() -> Batch<K> {
+        Batch::default()
+    }
+
+    /// Joins a sequence; it is prefilled at the next step.
+    pub fn add(&mut self, model: &Qwen25Vl, key: K, request: GenerationRequest) {
+        let sampler = Sampler::new(request.sampling.clone());
+        self.running.push(Running {
+            key,
+            request,
+            cache: model.new_cache(),
+            sampler,
+            next_position: 0,
+            tokens: Vec::new(),
+            logprobs: Vec::new(),
+            prefilled: false,
+        });
+    }
+
+    pub fn len(&self) -> usize {
+        self.running.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.running.is_empty()
+    }
+
+    /// Tokens the next step will feed (prompts of joining sequences, one per running one).
+    pub fn pending_tokens(&self) -> usize {
+        self.running
+            .iter()
+            .map(|r| {
+                if r.prefilled {
+                    1
+                } else {
+                    r.request.prompt.ids.len()
+                }
+            })
+            .sum()
+    }
+
+    /// One iteration over every sequence; returns those that finished, in batch order.
+    /// `tokenizer` decodes completions for stop strings (needed only when some are set).
+    pub fn step(
+        &mut self,
+        model: &Qwen25Vl,
+        tokenizer: Option<&Tokenizer>,
+    ) -> Result<Vec<(K, Generation)>, ModelError> {
+        let mut done = Vec::new();
+        // A zero budget finishes before any compute.
+        let mut i = 0;
+        while i < self.running.len() {
+            if self.running[i].request.max_new_tokens == 0 {
+                let r = self.running.remove(i);
+                done.push((r.key, finish(r.tokens, r.logprobs, FinishReason::Length)));
+            } else {
+                i += 1;
+            }
+        }
+        if self.running.is_empty() {
+            return Ok(done);
+        }
+        let text = model.text();
+        let err = ModelError::candle(STEP);
+        let mut embeds = Vec::with_capacity(self.running.len());
+        let mut segments: Vec<Segment> = Vec::with_capacity(self.running.len());
+        for r in &mut self.running {
+            if r.prefilled {
+                let last = *r
+                    .tokens
+                    .last()
+                    .expect("a prefilled sequence has sampled a token");
+                embeds.push(text.embed(&[last]).map_err(ModelError::candle(STEP))?);
+                segments.push(
+                    text.segment(&Positions::text(r.next_position, 1))
+                        .map_err(ModelError::candle(STEP))?,
+                );
+                r.next_position += 1;
+            } else {
+                let (e, pos, next) = model.embed_prompt(&r.request.prompt, Kernels::Fused)?;
+                embeds.push(e);
+                segments.push(text.segment(&pos).map_err(ModelError::candle(STEP))?);
+                r.next_position = next;
+                r.prefilled = true;
+            }
+        }
+        let packed = candle_core::Tensor::cat(&embeds, 0).map_err(err)?;
+        let mut caches: Vec<&mut KvCache> = self.running.iter_mut().map(|r| &mut r.cache).collect();
+        let hidden = text
+            .forward(&packed, &segments, &mut caches, Kernels::Fused)
+            .and_then(|h| TextModel::last_rows(&h, &segments))
+            .and_then(|h| text.logits(&h))
+            .and_then(|l| l.to_vec2::<f32>())
+            .map_err(ModelError::candle(STEP))?;
+        let mut finished = vec![None; self.running.len()];
+        for ((r, row), slot) in self.running.iter_mut().zip(&hidden).zip(&mut finished) {
+            let (token, lp) = r.sampler.sample(row);
+            r.tokens.push(token);
+            r.logprobs.push(lp);
+            *slot = end_of(r, token, tokenizer)?;
+        }
+        let mut kept = Vec::with_capacity(self.running.len());
+        for (r, why) in std::mem::take(&mut self.running).into_iter().zip(finished) {
+            match why {
+                Some(why) => done.push((r.key, finish(r.tokens, r.logprobs, why))),
+                None => kept.push(r),
+            }
+        }
+        self.running = kept;
+        Ok(done)
+    }
+}
+
+fn finish(tokens: Vec<u32>, logprobs: Vec<f32>, finish: FinishReason) -> Generation {
+    Generation {
+        tokens,
+        logprobs,
+        finish,
+    }
+}
+
+fn end_of<K>(
+    r: &Running<K>,
+    token: u32,
+    tokenizer: Option<&Tokenizer>,
+) -> Result<Option<FinishReason>, ModelError> {
+    if r.request.stop_tokens.contains(&token) {
+        return Ok(Some(FinishReason::StopToken(token)));
+    }
+    if !r.request.stop_strings.is_empty() {
+        let tokenizer = tokenizer.ok_or_else(|| ModelError::Input {
+            op: STEP,
+            detail: "stop strings need a tokenizer to decode the completion".into(),
+        })?;
+        let text = tokenizer
+            .decode(&r.tokens, false)
+            .map_err(|e| ModelError::Input {
+                op: STEP,
+                detail: format!("decoding the completion: {e}"),
+            })?;
+        if let Some(s) = r
+            .request
+            .stop_strings
+            .iter()
+            .find(|s| text.contains(s.as_str()))
+        {
+            return Ok(Some(FinishReason::StopString(s.clone())));
+        }
+    }
+    if r.tokens.len() >= r.request.max_new_tokens {
+        return Ok(Some(FinishReason::Length));
+    }
+    Ok(None)
+}
+
+/// Generates every request in one static batch; results in request order.
+pub fn generate(
+    model: &Qwen25Vl,
+    tokenizer: Option<&Tokenizer>,
+    requests: Vec<GenerationRequest>,
+) -> Result<Vec<Generation>, ModelError> {
+    let n = requests.len();
+    let mut batch = Batch::new();
+    for (i, r) in requests.into_iter().enumerate() {
+        batch.add(model, i, r);
+    }
+    let mut out: Vec<Option<Generation>> = vec![None; n];
+    while !batch.is_empty() {
+        for (i, g) in batch.step(model, tokenizer)? {
+            out[i] = Some(g);
+        }
+    }
+    Ok(out
+        .into_iter()
+        .map(|g| g.expect("every sequence finishes"))
+        .collect())
+}
