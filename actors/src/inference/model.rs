@@ -11,6 +11,8 @@
 //! - [`vlm`]: the two joined, loaded from a checkpoint directory ([`weights`]).
 //! - [`generate`]: batched generation, one KV cache per sequence, sequences joining and
 //!   leaving between steps; [`sampling`]: seeded temperature / top-k / top-p.
+//! - [`lora`]: adapters on every linear layer, in the PEFT file layout; [`train`]: the
+//!   differentiable forward that scores completions for SFT and GRPO.
 //!
 //! Every forward takes [`Kernels`]: the fused candle kernels are fast but have no backward
 //! (candle 0.11.1 cuts the graph silently), so training runs the differentiable ops.
@@ -18,9 +20,11 @@
 pub mod chat;
 pub mod config;
 pub mod generate;
+pub mod lora;
 pub mod processor;
 pub mod sampling;
 pub mod text;
+pub mod train;
 pub mod vision;
 pub mod vlm;
 pub mod weights;

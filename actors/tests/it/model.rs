@@ -2,6 +2,8 @@
 //! (`scripts/make_qwen25vl_fixture.py`, HF transformers) holds a tiny random checkpoint, the
 //! processor's ids and pixels, and the reference logits.
 
+mod train;
+
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -190,7 +192,11 @@ fn logits_match_the_reference_at_every_position() {
     }
 }
 
-fn request(prompt: Prompt, sampling: SamplingParams, max_new_tokens: usize) -> GenerationRequest {
+pub fn request(
+    prompt: Prompt,
+    sampling: SamplingParams,
+    max_new_tokens: usize,
+) -> GenerationRequest {
     GenerationRequest {
         prompt,
         sampling,

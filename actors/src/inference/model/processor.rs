@@ -21,7 +21,7 @@ const LOAD: &str = "load image processor config";
 
 /// CLIP's normalisation constants (OPENAI_CLIP_MEAN / STD).
 pub const CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
-pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_1];
+pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_6, 0.275_777_1];
 
 /// The processor's settings (`preprocessor_config.json`, or the `image_processor` object of
 /// transformers 5's `processor_config.json`).

@@ -5,9 +5,10 @@
 //! single-token decode steps at once, which is what continuous batching needs.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{embedding, linear_b, linear_no_bias, Activation, Embedding, Linear, VarBuilder};
+use candle_nn::{embedding, linear_no_bias, Activation, Embedding, Linear, VarBuilder};
 
 use super::config::TextConfig;
+use super::lora::Proj;
 use super::{Kernels, RmsNorm};
 
 /// One sequence's keys and values, per layer: (kv_heads, tokens, head_dim).
@@ -118,9 +119,9 @@ impl MRope {
 }
 
 struct Mlp {
-    gate_proj: Linear,
-    up_proj: Linear,
-    down_proj: Linear,
+    gate_proj: Proj,
+    up_proj: Proj,
+    down_proj: Proj,
     act: Activation,
 }
 
@@ -128,9 +129,9 @@ impl Mlp {
     fn new(cfg: &TextConfig, vb: VarBuilder) -> candle_core::Result<Mlp> {
         let (h, i) = (cfg.hidden_size, cfg.intermediate_size);
         Ok(Mlp {
-            gate_proj: linear_no_bias(h, i, vb.pp("gate_proj"))?,
-            up_proj: linear_no_bias(h, i, vb.pp("up_proj"))?,
-            down_proj: linear_no_bias(i, h, vb.pp("down_proj"))?,
+            gate_proj: Proj::new(h, i, false, vb.pp("gate_proj"))?,
+            up_proj: Proj::new(h, i, false, vb.pp("up_proj"))?,
+            down_proj: Proj::new(i, h, false, vb.pp("down_proj"))?,
             act: cfg.hidden_act,
         })
     }
@@ -149,10 +150,10 @@ pub struct Segment {
 }
 
 struct Attention {
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
-    o_proj: Linear,
+    q_proj: Proj,
+    k_proj: Proj,
+    v_proj: Proj,
+    o_proj: Proj,
     heads: usize,
     kv_heads: usize,
     head_dim: usize,
@@ -167,10 +168,10 @@ impl Attention {
             cfg.num_key_value_heads,
         );
         Ok(Attention {
-            q_proj: linear_b(h, nh * hd, true, vb.pp("q_proj"))?,
-            k_proj: linear_b(h, nkv * hd, true, vb.pp("k_proj"))?,
-            v_proj: linear_b(h, nkv * hd, true, vb.pp("v_proj"))?,
-            o_proj: linear_no_bias(nh * hd, h, vb.pp("o_proj"))?,
+            q_proj: Proj::new(h, nh * hd, true, vb.pp("q_proj"))?,
+            k_proj: Proj::new(h, nkv * hd, true, vb.pp("k_proj"))?,
+            v_proj: Proj::new(h, nkv * hd, true, vb.pp("v_proj"))?,
+            o_proj: Proj::new(nh * hd, h, false, vb.pp("o_proj"))?,
             heads: nh,
             kv_heads: nkv,
             head_dim: hd,
@@ -320,6 +321,43 @@ impl TextModel {
         })
     }
 
+    /// Every adaptable linear layer (all but the LM head).
+    pub fn projs(&self) -> Vec<&Proj> {
+        self.layers
+            .iter()
+            .flat_map(|l| {
+                let (a, m) = (&l.self_attn, &l.mlp);
+                [
+                    &a.q_proj,
+                    &a.k_proj,
+                    &a.v_proj,
+                    &a.o_proj,
+                    &m.gate_proj,
+                    &m.up_proj,
+                    &m.down_proj,
+                ]
+            })
+            .collect()
+    }
+
+    pub fn projs_mut(&mut self) -> Vec<&mut Proj> {
+        self.layers
+            .iter_mut()
+            .flat_map(|l| {
+                let (a, m) = (&mut l.self_attn, &mut l.mlp);
+                [
+                    &mut a.q_proj,
+                    &mut a.k_proj,
+                    &mut a.v_proj,
+                    &mut a.o_proj,
+                    &mut m.gate_proj,
+                    &mut m.up_proj,
+                    &mut m.down_proj,
+                ]
+            })
+            .collect()
+    }
+
     pub fn num_layers(&self) -> usize {
         self.layers.len()
     }
@@ -373,9 +411,14 @@ impl TextModel {
         self.norm.forward(&x, kernels)
     }
 
-    /// Logits over the vocabulary, (rows, vocab), in f32.
+    /// Logits over the vocabulary, (rows, vocab), in f32 (f64 models keep f64, for gradient
+    /// checks).
     pub fn logits(&self, hidden: &Tensor) -> candle_core::Result<Tensor> {
-        self.lm_head.forward(hidden)?.to_dtype(DType::F32)
+        let logits = self.lm_head.forward(hidden)?;
+        match logits.dtype() {
+            DType::F64 => Ok(logits),
+            _ => logits.to_dtype(DType::F32),
+        }
     }
 
     /// The last row of each segment, as (segments, hidden).

@@ -6,27 +6,43 @@
 //! window (so a window is a contiguous run), and restores the order after the merger.
 
 use candle_core::{DType, Device, IndexOp, Module, Tensor};
-use candle_nn::{linear, linear_b, Activation, Linear, VarBuilder};
+use candle_nn::{linear, Activation, Linear, VarBuilder};
 
 use super::config::VisionConfig;
+use super::lora::Proj;
 use super::{Kernels, RmsNorm};
 
 /// An image's patch grid: temporal, height and width patches.
 pub type Grid = [usize; 3];
 
 struct VisionMlp {
-    gate_proj: Linear,
-    up_proj: Linear,
-    down_proj: Linear,
+    gate_proj: Proj,
+    up_proj: Proj,
+    down_proj: Proj,
     act: Activation,
 }
 
 impl VisionMlp {
     fn new(cfg: &VisionConfig, vb: VarBuilder) -> candle_core::Result<VisionMlp> {
         Ok(VisionMlp {
-            gate_proj: linear(cfg.hidden_size, cfg.intermediate_size, vb.pp("gate_proj"))?,
-            up_proj: linear(cfg.hidden_size, cfg.intermediate_size, vb.pp("up_proj"))?,
-            down_proj: linear(cfg.intermediate_size, cfg.hidden_size, vb.pp("down_proj"))?,
+            gate_proj: Proj::new(
+                cfg.hidden_size,
+                cfg.intermediate_size,
+                true,
+                vb.pp("gate_proj"),
+            )?,
+            up_proj: Proj::new(
+                cfg.hidden_size,
+                cfg.intermediate_size,
+                true,
+                vb.pp("up_proj"),
+            )?,
+            down_proj: Proj::new(
+                cfg.intermediate_size,
+                cfg.hidden_size,
+                true,
+                vb.pp("down_proj"),
+            )?,
             act: cfg.hidden_act,
         })
     }
@@ -38,8 +54,8 @@ impl VisionMlp {
 }
 
 struct VisionAttention {
-    qkv: Linear,
-    proj: Linear,
+    qkv: Proj,
+    proj: Proj,
     heads: usize,
     head_dim: usize,
 }
@@ -47,8 +63,8 @@ struct VisionAttention {
 impl VisionAttention {
     fn new(cfg: &VisionConfig, vb: VarBuilder) -> candle_core::Result<VisionAttention> {
         Ok(VisionAttention {
-            qkv: linear_b(cfg.hidden_size, cfg.hidden_size * 3, true, vb.pp("qkv"))?,
-            proj: linear(cfg.hidden_size, cfg.hidden_size, vb.pp("proj"))?,
+            qkv: Proj::new(cfg.hidden_size, cfg.hidden_size * 3, true, vb.pp("qkv"))?,
+            proj: Proj::new(cfg.hidden_size, cfg.hidden_size, true, vb.pp("proj"))?,
             heads: cfg.num_heads,
             head_dim: cfg.head_dim(),
         })
@@ -186,6 +202,37 @@ impl VisionModel {
             device: vb.device().clone(),
             dtype: vb.dtype(),
         })
+    }
+
+    /// Every adaptable linear layer of the blocks.
+    pub fn projs(&self) -> Vec<&Proj> {
+        self.blocks
+            .iter()
+            .flat_map(|b| {
+                [
+                    &b.attn.qkv,
+                    &b.attn.proj,
+                    &b.mlp.gate_proj,
+                    &b.mlp.up_proj,
+                    &b.mlp.down_proj,
+                ]
+            })
+            .collect()
+    }
+
+    pub fn projs_mut(&mut self) -> Vec<&mut Proj> {
+        self.blocks
+            .iter_mut()
+            .flat_map(|b| {
+                [
+                    &mut b.attn.qkv,
+                    &mut b.attn.proj,
+                    &mut b.mlp.gate_proj,
+                    &mut b.mlp.up_proj,
+                    &mut b.mlp.down_proj,
+                ]
+            })
+            .collect()
     }
 
     /// Image tokens after merging, one row per merged 2x2 block, for all images in order:

@@ -6,6 +6,7 @@ use candle_nn::VarBuilder;
 
 use super::chat::rope_positions;
 use super::config::Config;
+use super::lora::{merge_all, LoraAdapters, LoraConfig, Proj};
 use super::processor::PreparedImage;
 use super::text::{KvCache, Positions, TextModel};
 use super::vision::VisionModel;
@@ -55,6 +56,41 @@ impl Qwen25Vl {
             vision,
             text,
         })
+    }
+
+    /// Every adaptable linear layer: the vision blocks' then the decoder's.
+    pub fn projs(&self) -> Vec<&Proj> {
+        let mut p = self.vision.projs();
+        p.extend(self.text.projs());
+        p
+    }
+
+    fn projs_mut(&mut self) -> Vec<&mut Proj> {
+        let mut p = self.vision.projs_mut();
+        p.extend(self.text.projs_mut());
+        p
+    }
+
+    /// Fresh LoRA adapters for this model (B zero: the output is unchanged until trained).
+    pub fn init_lora(&self, config: LoraConfig, seed: u64) -> Result<LoraAdapters, ModelError> {
+        let dtype = self.text.dtype();
+        LoraAdapters::init(config, &self.projs(), seed, self.device(), dtype)
+    }
+
+    /// Loads a PEFT adapter directory saved for this model.
+    pub fn load_lora(&self, dir: &std::path::Path) -> Result<LoraAdapters, ModelError> {
+        LoraAdapters::load(dir, &self.projs(), self.device(), self.text.dtype())
+    }
+
+    /// Routes the matching layers through `adapters` (sharing their tensors: training updates
+    /// show without re-attaching).
+    pub fn attach_lora(&mut self, adapters: &LoraAdapters) -> Result<(), ModelError> {
+        adapters.attach(self.projs_mut())
+    }
+
+    /// Folds attached adapters into the base weights, for inference at base speed.
+    pub fn merge_lora(&mut self) -> Result<(), ModelError> {
+        merge_all(self.projs_mut())
     }
 
     pub fn text(&self) -> &TextModel {

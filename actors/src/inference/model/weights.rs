@@ -6,7 +6,7 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device};
-use candle_nn::VarBuilder;
+use candle_nn::{VarBuilder, VarMap};
 use tokenizers::Tokenizer;
 
 use super::config::Config;
@@ -96,6 +96,38 @@ pub fn var_builder(
     // SAFETY: the files are mapped read-only; a checkpoint is not modified while loaded.
     unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }
         .map_err(ModelError::candle(LOAD))
+}
+
+/// Builds the model from trainable copies of every checkpoint weight (full fine-tuning, and
+/// the gradient checks): the returned `VarMap` holds one `Var` per tensor the model uses.
+pub fn trainable(
+    dir: &Path,
+    config: &Config,
+    dtype: DType,
+    device: &Device,
+) -> Result<(Qwen25Vl, VarMap), ModelError> {
+    let files = weight_files(dir)?;
+    // SAFETY: as in `var_builder`.
+    let st = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files) }
+        .map_err(ModelError::candle(LOAD))?;
+    let varmap = VarMap::new();
+    // Building from an empty VarMap creates a Var per tensor the layers ask for; each then
+    // takes the checkpoint's values.
+    let model = Qwen25Vl::new(config, VarBuilder::from_varmap(&varmap, dtype, device))?;
+    {
+        let data = varmap
+            .data()
+            .lock()
+            .expect("a fresh varmap's lock is not poisoned");
+        for (name, var) in data.iter() {
+            let t = st
+                .load(name, device)
+                .and_then(|t| t.to_dtype(dtype))
+                .map_err(ModelError::candle(LOAD))?;
+            var.set(&t).map_err(ModelError::candle(LOAD))?;
+        }
+    }
+    Ok((model, varmap))
 }
 
 /// Loads a tokenizer.json.
