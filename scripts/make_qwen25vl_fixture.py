@@ -23,7 +23,17 @@ import numpy as np
 import torch
 from PIL import Image
 from safetensors.torch import save_file
-from tokenizers import AddedToken, Regex, Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+from tokenizers import (
+    AddedToken,
+    Regex,
+    Tokenizer,
+    decoders,
+    models,
+    normalizers,
+    pre_tokenizers,
+    processors,
+    trainers,
+)
 from transformers import (
     PreTrainedTokenizerFast,
     Qwen2_5_VLConfig,
@@ -208,16 +218,23 @@ def qwen2_vocab_ids(image_processor, messages, image) -> dict | None:
                 tok, rank = line.split()
                 ranks[base64.b64decode(tok)] = int(rank)
     n = len(ranks)
-    # Qwen2's added tokens after the 151,643 BPE ranks, in order.
+    # Qwen2.5-VL's added tokens after the 151,643 BPE ranks, in id order (the tool-call and
+    # fill-in-the-middle tags are not special).
     added = [
-        "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>",
-        "<|object_ref_end|>", "<|box_start|>", "<|box_end|>", "<|quad_start|>", "<|quad_end|>",
-        "<|vision_start|>", "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>",
+        ("<|endoftext|>", True), ("<|im_start|>", True), ("<|im_end|>", True),
+        ("<|object_ref_start|>", True), ("<|object_ref_end|>", True), ("<|box_start|>", True),
+        ("<|box_end|>", True), ("<|quad_start|>", True), ("<|quad_end|>", True),
+        ("<|vision_start|>", True), ("<|vision_end|>", True), ("<|vision_pad|>", True),
+        ("<|image_pad|>", True), ("<|video_pad|>", True), ("<tool_call>", False),
+        ("</tool_call>", False), ("<|fim_prefix|>", False), ("<|fim_middle|>", False),
+        ("<|fim_suffix|>", False), ("<|fim_pad|>", False), ("<|repo_name|>", False),
+        ("<|file_sep|>", False),
     ]
     conv = TikTokenConverter(vocab_file=path, pattern=QWEN2_PATTERN)
     conv.load_tiktoken_bpe = lambda _url: ranks
     tok = conv.converted()
-    tok.add_special_tokens([AddedToken(t, normalized=False, special=True) for t in added])
+    tok.normalizer = normalizers.NFC()
+    tok.add_tokens([AddedToken(t, normalized=False, special=s) for t, s in added])
     assert tok.token_to_id("<|endoftext|>") == n
     fast = PreTrainedTokenizerFast(tokenizer_object=tok)
     processor = Qwen2_5_VLProcessor(
@@ -230,7 +247,7 @@ def qwen2_vocab_ids(image_processor, messages, image) -> dict | None:
     enc = processor(text=[text], images=[image], return_tensors="pt")
     return {
         "bpe_ranks": n,
-        "added_tokens": added,
+        "added_tokens": [t for t, _ in added],
         "text": text,
         "input_ids": enc["input_ids"][0].tolist(),
         "hello_world": tok.encode("Hello, world!").ids,

@@ -3,6 +3,7 @@
 //! processor's ids and pixels, and the reference logits.
 
 mod train;
+mod vocab;
 
 use std::path::{Path, PathBuf};
 
@@ -40,7 +41,7 @@ fn reference() -> Reference {
 }
 
 /// The fixture's chats as our message type.
-fn messages(json: &Value) -> Vec<Message> {
+pub fn messages(json: &Value) -> Vec<Message> {
     json.as_array()
         .unwrap()
         .iter()
