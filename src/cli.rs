@@ -27,6 +27,11 @@ pub enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// The policy model: create sega-tiny, inspect a checkpoint.
+    Model {
+        #[command(subcommand)]
+        command: crate::commands::model::ModelCommand,
+    },
 }
 
 /// Which policy chooses actions.

@@ -18,6 +18,20 @@ const ENCODE: &str = "tokenize chat prompt";
 /// The system prompt the template inserts when the chat has none.
 pub const DEFAULT_SYSTEM: &str = "You are a helpful assistant.";
 pub const IMAGE_PAD: &str = "<|image_pad|>";
+/// The chat's special tokens, as the Qwen2 tokenizers define them.
+pub const SPECIAL_TOKENS: &[&str] = &[
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
+];
+
+/// The published Qwen2-VL / Qwen2.5-VL template in Jinja, written beside checkpoints we create
+/// so HF tools render chats as [`render`] does.
+pub const CHAT_TEMPLATE_JINJA: &str = "{% set image_count = namespace(value=0) %}{% set video_count = namespace(value=0) %}{% for message in messages %}{% if loop.first and message['role'] != 'system' %}<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n{% endif %}<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}{{ message['content'] }}<|im_end|>\n{% else %}{% for content in message['content'] %}{% if content['type'] == 'image' or 'image' in content or 'image_url' in content %}{% set image_count.value = image_count.value + 1 %}{% if add_vision_id %}Picture {{ image_count.value }}: {% endif %}<|vision_start|><|image_pad|><|vision_end|>{% elif content['type'] == 'video' or 'video' in content %}{% set video_count.value = video_count.value + 1 %}{% if add_vision_id %}Video {{ video_count.value }}: {% endif %}<|vision_start|><|video_pad|><|vision_end|>{% elif 'text' in content %}{{ content['text'] }}{% endif %}{% endfor %}<|im_end|>\n{% endif %}{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}";
 
 /// One piece of a message.
 #[derive(Clone, Debug, PartialEq)]
@@ -177,6 +191,12 @@ pub fn rope_positions(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_jinja_template_is_the_fixtures() {
+        let saved = include_str!("../../../tests/fixtures/qwen25vl-tiny/model/chat_template.jinja");
+        assert_eq!(saved, CHAT_TEMPLATE_JINJA);
+    }
 
     #[test]
     fn render_adds_the_default_system_prompt_and_vision_tokens() {
