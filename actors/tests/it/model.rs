@@ -2,6 +2,7 @@
 //! (`scripts/make_qwen25vl_fixture.py`, HF transformers) holds a tiny random checkpoint, the
 //! processor's ids and pixels, and the reference logits.
 
+mod serve;
 mod tiny;
 mod train;
 mod vocab;
@@ -208,7 +209,7 @@ pub fn request(
     }
 }
 
-fn sampled(seed: u64) -> SamplingParams {
+pub fn sampled(seed: u64) -> SamplingParams {
     SamplingParams {
         temperature: 0.9,
         top_p: 0.95,

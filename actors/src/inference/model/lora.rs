@@ -185,6 +185,11 @@ impl Proj {
         (inp, out)
     }
 
+    /// Drops the adapter.
+    pub fn detach(&mut self) {
+        self.adapter = None;
+    }
+
     /// Folds the adapter into the base weight: W + scale * B A.
     fn merge(&mut self) -> candle_core::Result<()> {
         if let Some(ad) = self.adapter.take() {

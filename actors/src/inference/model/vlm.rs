@@ -88,6 +88,14 @@ impl Qwen25Vl {
         adapters.attach(self.projs_mut())
     }
 
+    /// Back to the bare base model (a no-op on merged adapters, which are part of the base).
+    pub fn detach_lora(&mut self) -> Result<(), ModelError> {
+        for p in self.projs_mut() {
+            p.detach();
+        }
+        Ok(())
+    }
+
     /// Folds attached adapters into the base weights, for inference at base speed.
     pub fn merge_lora(&mut self) -> Result<(), ModelError> {
         merge_all(self.projs_mut())

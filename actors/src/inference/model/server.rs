@@ -1,0 +1,336 @@
+//! The model's own thread: requests arrive on a crossbeam channel from any caller (workers,
+//! the learner), are batched, and each answer goes back on its own channel with the policy
+//! version that produced it.
+//!
+//! Two schedules share one admission rule ([`admissions`]): *dynamic* batching forms a batch
+//! (up to `max_batch`, waiting at most `max_wait` for it to fill) and runs it until every
+//! sequence has finished; *continuous* batching admits queued sequences into the running batch
+//! between decode steps whenever a slot is free. `UpdateWeights` is a barrier in the queue:
+//! requests sent before it finish under the old weights, then the adapter is swapped and the
+//! requests sent after it (never dropped) run under the new version.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
+use tokenizers::Tokenizer;
+
+use super::generate::{Batch, Generation, GenerationRequest};
+use super::vlm::Qwen25Vl;
+use super::weights::Checkpoint;
+use super::ModelError;
+
+/// How the server forms batches.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scheduling {
+    Dynamic,
+    Continuous,
+}
+
+#[derive(Clone, Debug)]
+pub struct ServeConfig {
+    pub max_batch: usize,
+    /// How long the first queued request waits for company before an idle batch starts.
+    pub max_wait: Duration,
+    pub scheduling: Scheduling,
+}
+
+/// Sequences to admit now, given those running and queued; `draining` while a weight update
+/// waits for the running ones to finish.
+pub fn admissions(cfg: &ServeConfig, running: usize, queued: usize, draining: bool) -> usize {
+    let max = cfg.max_batch.max(1);
+    if draining {
+        return 0;
+    }
+    match cfg.scheduling {
+        Scheduling::Continuous => queued.min(max.saturating_sub(running)),
+        Scheduling::Dynamic if running == 0 => queued.min(max),
+        Scheduling::Dynamic => 0,
+    }
+}
+
+/// A finished generation and the policy version that produced all of it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Completion {
+    pub generation: Generation,
+    pub version: u64,
+}
+
+type Reply<T> = Sender<Result<T, ModelError>>;
+
+enum ServeRequest {
+    Generate {
+        request: GenerationRequest,
+        reply: Reply<Completion>,
+    },
+    UpdateWeights {
+        version: u64,
+        adapter: Option<PathBuf>,
+        reply: Reply<u64>,
+    },
+}
+
+/// A handle to the model thread; dropping every handle ends the thread once it has answered
+/// what it holds.
+#[derive(Clone)]
+pub struct ModelServer {
+    tx: Sender<ServeRequest>,
+}
+
+impl ModelServer {
+    /// Starts the thread that owns `checkpoint`.
+    pub fn spawn(
+        checkpoint: Checkpoint,
+        cfg: ServeConfig,
+        version: u64,
+    ) -> std::io::Result<(ModelServer, std::thread::JoinHandle<()>)> {
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let thread = std::thread::Builder::new()
+            .name("model".into())
+            .spawn(move || serve(rx, checkpoint, cfg, version))?;
+        Ok((ModelServer { tx }, thread))
+    }
+
+    /// Queues a generation; the answer arrives on the returned channel.
+    pub fn generate(&self, request: GenerationRequest) -> Receiver<Result<Completion, ModelError>> {
+        let (reply, rx) = crossbeam_channel::bounded(1);
+        // A closed server drops the reply sender: the caller's recv reports it.
+        let _ = self.tx.send(ServeRequest::Generate { request, reply });
+        rx
+    }
+
+    /// Swaps in the PEFT adapter in `adapter` (or the bare base model for `None`) as `version`.
+    pub fn update_weights(
+        &self,
+        version: u64,
+        adapter: Option<PathBuf>,
+    ) -> Receiver<Result<u64, ModelError>> {
+        let (reply, rx) = crossbeam_channel::bounded(1);
+        let _ = self.tx.send(ServeRequest::UpdateWeights {
+            version,
+            adapter,
+            reply,
+        });
+        rx
+    }
+}
+
+/// What waits, in arrival order: an update is a barrier, served once every request queued
+/// before it has finished.
+enum Queued {
+    Generate {
+        at: Instant,
+        request: GenerationRequest,
+        reply: Reply<Completion>,
+    },
+    Update {
+        version: u64,
+        adapter: Option<PathBuf>,
+        reply: Reply<u64>,
+    },
+}
+
+fn enqueue(m: ServeRequest, queue: &mut VecDeque<Queued>) {
+    queue.push_back(match m {
+        ServeRequest::Generate { request, reply } => Queued::Generate {
+            at: Instant::now(),
+            request,
+            reply,
+        },
+        ServeRequest::UpdateWeights {
+            version,
+            adapter,
+            reply,
+        } => Queued::Update {
+            version,
+            adapter,
+            reply,
+        },
+    });
+}
+
+/// Generation requests ahead of the first update.
+fn before_barrier(queue: &VecDeque<Queued>) -> usize {
+    queue
+        .iter()
+        .take_while(|q| matches!(q, Queued::Generate { .. }))
+        .count()
+}
+
+fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut version: u64) {
+    let mut queue: VecDeque<Queued> = VecDeque::new();
+    let mut replies: HashMap<u64, Reply<Completion>> = HashMap::new();
+    let mut batch: Batch<u64> = Batch::new();
+    let mut next_key = 0u64;
+    let mut open = true;
+    metrics::gauge!(crate::telemetry::POLICY_VERSION).set(version as f64);
+    loop {
+        if batch.is_empty() && queue.is_empty() {
+            match rx.recv() {
+                Ok(m) => enqueue(m, &mut queue),
+                Err(_) => return,
+            }
+        }
+        while let Ok(m) = rx.try_recv() {
+            enqueue(m, &mut queue);
+        }
+        // An idle batch waits (up to max_wait after its oldest request) for company.
+        if batch.is_empty() && open {
+            if let Some(Queued::Generate { at, .. }) = queue.front() {
+                let deadline = *at + cfg.max_wait;
+                while before_barrier(&queue) == queue.len() && queue.len() < cfg.max_batch.max(1) {
+                    match rx.recv_deadline(deadline) {
+                        Ok(m) => enqueue(m, &mut queue),
+                        Err(RecvTimeoutError::Timeout) => break,
+                        Err(RecvTimeoutError::Disconnected) => {
+                            open = false;
+                            break;
+                        }
+                    }
+                }
+            }
+        }
+        if batch.is_empty() {
+            while let Some(Queued::Update { .. }) = queue.front() {
+                let Some(Queued::Update {
+                    version: v,
+                    adapter,
+                    reply,
+                }) = queue.pop_front()
+                else {
+                    unreachable!("the front was just matched as an update")
+                };
+                let result = swap_adapter(&mut ck.model, adapter.as_deref()).map(|()| {
+                    version = v;
+                    metrics::gauge!(crate::telemetry::POLICY_VERSION).set(version as f64);
+                    version
+                });
+                let _ = reply.send(result);
+            }
+        }
+        let draining = matches!(queue.front(), Some(Queued::Update { .. }));
+        for _ in 0..admissions(&cfg, batch.len(), before_barrier(&queue), draining) {
+            let Some(Queued::Generate { request, reply, .. }) = queue.pop_front() else {
+                unreachable!("admissions never exceed the requests before the barrier")
+            };
+            replies.insert(next_key, reply);
+            batch.add(&ck.model, next_key, request);
+            next_key += 1;
+        }
+        if batch.is_empty() {
+            continue;
+        }
+        match batch.step(&ck.model, Some(&ck.tokenizer)) {
+            Ok(done) => {
+                for (key, generation) in done {
+                    if let Some(reply) = replies.remove(&key) {
+                        let _ = reply.send(Ok(Completion {
+                            generation,
+                            version,
+                        }));
+                    }
+                }
+            }
+            Err(e) => {
+                // The step failed for everyone in it: answer them all, keep serving.
+                let detail = e.to_string();
+                batch = Batch::new();
+                for (_, reply) in replies.drain() {
+                    let _ = reply.send(Err(ModelError::Input {
+                        op: "generation step",
+                        detail: detail.clone(),
+                    }));
+                }
+            }
+        }
+    }
+}
+
+fn swap_adapter(model: &mut Qwen25Vl, adapter: Option<&std::path::Path>) -> Result<(), ModelError> {
+    match adapter {
+        Some(dir) => {
+            let adapters = model.load_lora(dir)?;
+            model.attach_lora(&adapters)
+        }
+        None => model.detach_lora(),
+    }
+}
+
+/// Runs `requests` to completion on this thread under `cfg`'s schedule, all queued at once:
+/// the offline twin of the server loop (benchmarks, batch scoring). Returns the generations in
+/// request order and the number of forward steps taken.
+pub fn run_offline(
+    model: &Qwen25Vl,
+    tokenizer: Option<&Tokenizer>,
+    requests: Vec<GenerationRequest>,
+    cfg: &ServeConfig,
+) -> Result<(Vec<Generation>, usize), ModelError> {
+    let n = requests.len();
+    let mut queue: VecDeque<(usize, GenerationRequest)> =
+        requests.into_iter().enumerate().collect();
+    let mut out: Vec<Option<Generation>> = vec![None; n];
+    let mut batch = Batch::new();
+    let mut steps = 0;
+    while !queue.is_empty() || !batch.is_empty() {
+        for _ in 0..admissions(cfg, batch.len(), queue.len(), false) {
+            let (i, r) = queue
+                .pop_front()
+                .expect("admissions never exceed the queue");
+            batch.add(model, i, r);
+        }
+        for (i, g) in batch.step(model, tokenizer)? {
+            out[i] = Some(g);
+        }
+        steps += 1;
+    }
+    Ok((
+        out.into_iter()
+            .map(|g| g.expect("every sequence finishes"))
+            .collect(),
+        steps,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(scheduling: Scheduling) -> ServeConfig {
+        ServeConfig {
+            max_batch: 4,
+            max_wait: Duration::from_millis(5),
+            scheduling,
+        }
+    }
+
+    #[test]
+    fn continuous_fills_free_slots_dynamic_waits_for_an_empty_batch() {
+        let c = cfg(Scheduling::Continuous);
+        assert_eq!(admissions(&c, 0, 10, false), 4);
+        assert_eq!(admissions(&c, 3, 10, false), 1);
+        assert_eq!(admissions(&c, 4, 10, false), 0);
+        assert_eq!(admissions(&c, 1, 2, false), 2);
+        let d = cfg(Scheduling::Dynamic);
+        assert_eq!(admissions(&d, 0, 10, false), 4);
+        assert_eq!(admissions(&d, 1, 10, false), 0);
+        assert_eq!(admissions(&d, 0, 3, false), 3);
+        // A pending weight update admits nothing.
+        assert_eq!(admissions(&c, 0, 10, true), 0);
+        assert_eq!(admissions(&d, 0, 10, true), 0);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn admissions_never_overfill_or_overdraw(running in 0usize..20, queued in 0usize..40, max in 1usize..17, cont: bool) {
+            let c = ServeConfig {
+                max_batch: max,
+                max_wait: Duration::ZERO,
+                scheduling: if cont { Scheduling::Continuous } else { Scheduling::Dynamic },
+            };
+            let a = admissions(&c, running.min(max), queued, false);
+            proptest::prop_assert!(a <= queued);
+            proptest::prop_assert!(running.min(max) + a <= max);
+        }
+    }
+}
