@@ -150,6 +150,9 @@ pub struct Proj {
     /// Checkpoint path of the module (`model.layers.0.self_attn.q_proj`).
     path: String,
     adapter: Option<Adapter>,
+    /// The base weight transposed, contiguous and detached, for inference: candle's CPU matmul
+    /// against a transposed view is much slower for batches of rows (DEPENDENCIES.md).
+    inference_wt: Option<Tensor>,
 }
 
 impl Proj {
@@ -165,6 +168,7 @@ impl Proj {
             base,
             path,
             adapter: None,
+            inference_wt: None,
         })
     }
 
@@ -173,6 +177,7 @@ impl Proj {
             base,
             path,
             adapter: None,
+            inference_wt: None,
         }
     }
 
@@ -183,6 +188,13 @@ impl Proj {
     fn dims(&self) -> (usize, usize) {
         let (out, inp) = self.base.weight().dims2().expect("linear weights are 2D");
         (inp, out)
+    }
+
+    /// Keeps a transposed copy of the base weight for fast batched inference. The copy does
+    /// not follow later changes to a trainable base weight: only for serving.
+    pub fn prepare_inference(&mut self) -> candle_core::Result<()> {
+        self.inference_wt = Some(self.base.weight().detach().t()?.contiguous()?);
+        Ok(())
     }
 
     /// Drops the adapter.
@@ -196,6 +208,9 @@ impl Proj {
             let delta = (ad.b.matmul(&ad.a)? * ad.scale)?;
             let w = (self.base.weight() + delta.to_dtype(self.base.weight().dtype())?)?;
             self.base = Linear::new(w, self.base.bias().cloned());
+            if self.inference_wt.is_some() {
+                self.prepare_inference()?;
+            }
         }
         Ok(())
     }
@@ -203,7 +218,16 @@ impl Proj {
 
 impl Module for Proj {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let y = self.base.forward(x)?;
+        let y = match (&self.inference_wt, x.rank()) {
+            (Some(wt), 2) => {
+                let y = x.matmul(wt)?;
+                match self.base.bias() {
+                    Some(b) => y.broadcast_add(b)?,
+                    None => y,
+                }
+            }
+            _ => self.base.forward(x)?,
+        };
         let Some(ad) = &self.adapter else {
             return Ok(y);
         };

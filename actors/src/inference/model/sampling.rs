@@ -61,10 +61,14 @@ impl Sampler {
             .map(|(i, &l)| (i, ((l - max) / t).exp()))
             .collect();
         // Most likely first; ties broken by token id so the order is total.
-        probs.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        if self.params.top_k > 0 {
-            probs.truncate(self.params.top_k);
+        let order = |a: &(usize, f32), b: &(usize, f32)| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0));
+        let k = self.params.top_k;
+        if k > 0 && k < probs.len() {
+            // Only the top k need sorting: a partial selection first (vocabularies are large).
+            probs.select_nth_unstable_by(k - 1, order);
+            probs.truncate(k);
         }
+        probs.sort_by(order);
         let total: f32 = probs.iter().map(|p| p.1).sum();
         if self.params.top_p < 1.0 {
             let mut acc = 0.0;

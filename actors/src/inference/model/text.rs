@@ -5,7 +5,7 @@
 //! single-token decode steps at once, which is what continuous batching needs.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{embedding, linear_no_bias, Activation, Embedding, Linear, VarBuilder};
+use candle_nn::{embedding, Activation, Embedding, Linear, VarBuilder};
 
 use super::config::TextConfig;
 use super::lora::Proj;
@@ -287,7 +287,7 @@ pub struct TextModel {
     embed_tokens: Embedding,
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
-    lm_head: Linear,
+    lm_head: Proj,
     rope: MRope,
     device: Device,
     dtype: DType,
@@ -303,9 +303,12 @@ impl TextModel {
     ) -> candle_core::Result<TextModel> {
         let embed_tokens = embedding(cfg.vocab_size, cfg.hidden_size, vb.pp("embed_tokens"))?;
         let lm_head = if tie {
-            Linear::new(embed_tokens.embeddings().clone(), None)
+            Proj::from_linear(
+                Linear::new(embed_tokens.embeddings().clone(), None),
+                head.prefix(),
+            )
         } else {
-            linear_no_bias(cfg.hidden_size, cfg.vocab_size, head)?
+            Proj::new(cfg.hidden_size, cfg.vocab_size, false, head)?
         };
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}"))))
@@ -356,6 +359,14 @@ impl TextModel {
                 ]
             })
             .collect()
+    }
+
+    /// Transposed weight copies for fast batched inference (see [`Proj::prepare_inference`]).
+    pub fn prepare_inference(&mut self) -> candle_core::Result<()> {
+        for p in self.projs_mut() {
+            p.prepare_inference()?;
+        }
+        self.lm_head.prepare_inference()
     }
 
     pub fn num_layers(&self) -> usize {

@@ -235,6 +235,13 @@ impl VisionModel {
             .collect()
     }
 
+    pub fn prepare_inference(&mut self) -> candle_core::Result<()> {
+        for p in self.projs_mut() {
+            p.prepare_inference()?;
+        }
+        Ok(())
+    }
+
     /// Image tokens after merging, one row per merged 2x2 block, for all images in order:
     /// `pixels` is (patches, patch_dim) as the processor emits them for `grids`.
     pub fn forward(

@@ -88,6 +88,16 @@ impl Qwen25Vl {
         adapters.attach(self.projs_mut())
     }
 
+    /// Serving mode: transposed weight copies that make batched decode fast on the CPU. Only
+    /// for models whose base weights no longer change (not a model built from trainable Vars).
+    pub fn prepare_inference(&mut self) -> Result<(), ModelError> {
+        let err = ModelError::candle("prepare model for inference");
+        self.vision
+            .prepare_inference()
+            .map_err(ModelError::candle("prepare model for inference"))?;
+        self.text.prepare_inference().map_err(err)
+    }
+
     /// Back to the bare base model (a no-op on merged adapters, which are part of the base).
     pub fn detach_lora(&mut self) -> Result<(), ModelError> {
         for p in self.projs_mut() {

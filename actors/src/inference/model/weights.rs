@@ -146,7 +146,7 @@ pub fn load_tokenizer(path: &Path) -> Result<Tokenizer, ModelError> {
 }
 
 impl Checkpoint {
-    /// Loads everything from a checkpoint directory.
+    /// Loads everything from a checkpoint directory, ready for serving.
     pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Checkpoint, ModelError> {
         let cfg_path = dir.join("config.json");
         if !cfg_path.is_file() {
@@ -157,7 +157,9 @@ impl Checkpoint {
         }
         let config = Config::from_file(&cfg_path)?;
         let vb = var_builder(dir, dtype, device)?;
-        let model = Qwen25Vl::new(&config, vb)?;
+        let mut model = Qwen25Vl::new(&config, vb)?;
+        // Memory-mapped weights never change: serve from transposed copies.
+        model.prepare_inference()?;
         let tokenizer = load_tokenizer(&dir.join("tokenizer.json"))?;
         let processor = ImageProcessor::from_dir(dir)?;
         Ok(Checkpoint {
