@@ -394,3 +394,64 @@ fn sequences_joining_a_running_batch_generate_as_if_alone() {
         assert_eq!(done[&i].tokens, alone[0].tokens, "sequence {i}");
     }
 }
+
+#[test]
+fn checkpoints_in_the_in_memory_key_layout_and_bad_directories() {
+    // transformers >= 4.52 names parts model.language_model.* and model.visual.*.
+    let src = fixture_dir().join("model");
+    let dir = std::env::temp_dir().join(format!("sega-layout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut all = std::collections::HashMap::new();
+    for f in sega_actors::inference::model::weights::weight_files(&src).unwrap() {
+        for (k, t) in candle_core::safetensors::load(&f, &Device::Cpu).unwrap() {
+            let k = if let Some(rest) = k.strip_prefix("visual.") {
+                format!("model.visual.{rest}")
+            } else if let Some(rest) = k.strip_prefix("model.") {
+                format!("model.language_model.{rest}")
+            } else {
+                k
+            };
+            all.insert(k, t);
+        }
+    }
+    candle_core::safetensors::save(&all, dir.join("model.safetensors")).unwrap();
+    for f in ["config.json", "tokenizer.json", "processor_config.json"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+    let want = &reference().tensors["image.logits"];
+    let got = ck
+        .model
+        .forward_logits(&fixture_prompt(&ck, "image"), Kernels::Fused)
+        .unwrap();
+    assert!(max_abs_diff(&got, want) < 1e-4);
+
+    // Bad input names the file.
+    std::fs::remove_file(dir.join("tokenizer.json")).unwrap();
+    let e = Checkpoint::load(&dir, &Device::Cpu, DType::F32)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("tokenizer.json"), "{e}");
+    std::fs::write(
+        dir.join("model.safetensors.index.json"),
+        r#"{"weight_map": {"a": "gone.safetensors"}}"#,
+    )
+    .unwrap();
+    let e = Checkpoint::load(&dir, &Device::Cpu, DType::F32)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("gone.safetensors"), "{e}");
+    std::fs::write(
+        dir.join("model.safetensors.index.json"),
+        r#"{"weight_map": {"a": "../x"}}"#,
+    )
+    .unwrap();
+    let e = Checkpoint::load(&dir, &Device::Cpu, DType::F32)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("outside the directory"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
