@@ -90,6 +90,15 @@ impl ModelError {
     }
 }
 
+/// Reads a text file, naming it in the error.
+pub(crate) fn read_text(op: &'static str, path: &std::path::Path) -> Result<String, ModelError> {
+    std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+        op,
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
 /// Which kernels a forward uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Kernels {

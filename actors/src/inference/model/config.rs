@@ -87,11 +87,7 @@ pub struct Config {
 impl Config {
     /// Reads and validates a `config.json`.
     pub fn from_file(path: &Path) -> Result<Config, ModelError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
-            op: PARSE,
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = super::read_text(PARSE, path)?;
         Config::from_json_str(&text, path)
     }
 

@@ -411,11 +411,7 @@ impl LoraAdapters {
         dtype: DType,
     ) -> Result<LoraAdapters, ModelError> {
         let cfg_path = dir.join("adapter_config.json");
-        let text = std::fs::read_to_string(&cfg_path).map_err(|source| ModelError::Io {
-            op: LOAD,
-            path: cfg_path.clone(),
-            source,
-        })?;
+        let text = super::read_text(LOAD, &cfg_path)?;
         let cfg_err = |detail: String| ModelError::Config {
             op: LOAD,
             path: cfg_path.clone(),

@@ -73,11 +73,7 @@ impl ImageProcessor {
             if !path.is_file() {
                 continue;
             }
-            let text = std::fs::read_to_string(&path).map_err(|source| ModelError::Io {
-                op: LOAD,
-                path: path.clone(),
-                source,
-            })?;
+            let text = super::read_text(LOAD, &path)?;
             let err = |detail: String| ModelError::Config {
                 op: LOAD,
                 path: path.clone(),

@@ -64,11 +64,7 @@ fn byte_to_char() -> [char; 256] {
 
 /// Parses a tiktoken file: one `base64(token) rank` per line.
 pub fn read_ranks(path: &Path) -> Result<Vec<(Vec<u8>, u32)>, ModelError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
-        op: CONVERT,
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = super::read_text(CONVERT, path)?;
     let err = |line: usize, detail: String| ModelError::Config {
         op: CONVERT,
         path: path.to_path_buf(),

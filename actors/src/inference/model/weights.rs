@@ -37,11 +37,7 @@ pub fn default_dtype(device: &Device) -> DType {
 pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
     let index = dir.join("model.safetensors.index.json");
     if index.is_file() {
-        let text = std::fs::read_to_string(&index).map_err(|source| ModelError::Io {
-            op: LOAD,
-            path: index.clone(),
-            source,
-        })?;
+        let text = super::read_text(LOAD, &index)?;
         let err = |detail: String| ModelError::Config {
             op: LOAD,
             path: index.clone(),

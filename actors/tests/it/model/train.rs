@@ -12,7 +12,7 @@ use sega_actors::inference::model::train::{completion_logprobs, Scored};
 use sega_actors::inference::model::weights::trainable;
 use sega_actors::inference::model::Kernels;
 
-use super::{fixture_dir, fixture_prompt, load_tiny, request};
+use super::{fixture_dir, fixture_prompt, load_tiny, max_abs_diff, request};
 
 fn batch(ck: &sega_actors::inference::model::weights::Checkpoint) -> Vec<Scored> {
     vec![
@@ -176,19 +176,6 @@ fn prompt_logits(
         .unwrap()
 }
 
-fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
-
 #[test]
 fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
     let ck = load_tiny();
@@ -219,7 +206,7 @@ fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
     assert_eq!(adapters.modules.len(), 24);
     model.attach_lora(&adapters).unwrap();
     assert_eq!(
-        max_diff(&prompt_logits(&model, &ck), &before),
+        max_abs_diff(&prompt_logits(&model, &ck), &before),
         0.0,
         "zero-initialised B changes logits"
     );
@@ -269,7 +256,7 @@ fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
     }
     let trained = prompt_logits(&model, &ck);
     assert!(
-        max_diff(&trained, &before) > 1e-4,
+        max_abs_diff(&trained, &before) > 1e-4,
         "the step changed nothing"
     );
 
@@ -299,7 +286,7 @@ fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
     fresh.model.attach_lora(&loaded).unwrap();
     let reloaded = prompt_logits(&fresh.model, &ck);
     assert!(
-        max_diff(&reloaded, &trained) < 1e-6,
+        max_abs_diff(&reloaded, &trained) < 1e-6,
         "reloaded adapter differs"
     );
 
@@ -307,9 +294,9 @@ fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
     fresh.model.merge_lora().unwrap();
     let merged = prompt_logits(&fresh.model, &ck);
     assert!(
-        max_diff(&merged, &trained) < 1e-4,
+        max_abs_diff(&merged, &trained) < 1e-4,
         "merged differs by {}",
-        max_diff(&merged, &trained)
+        max_abs_diff(&merged, &trained)
     );
 
     // A damaged adapter is refused with the tensor named.
