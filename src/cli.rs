@@ -32,6 +32,11 @@ pub enum Command {
         #[command(subcommand)]
         command: MemoryCommand,
     },
+    /// The policy model: create sega-tiny, inspect a checkpoint.
+    Model {
+        #[command(subcommand)]
+        command: crate::commands::model::ModelCommand,
+    },
 }
 
 /// Which policy chooses actions.

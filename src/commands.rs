@@ -2,6 +2,7 @@
 
 mod bench;
 mod memory;
+pub(crate) mod model;
 mod rollout;
 mod sim;
 
@@ -15,6 +16,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Rollout(args) => rollout::run(*args),
         Command::Sim { command } => sim::run(command),
         Command::Memory { command } => memory::run(command),
+        Command::Model { command } => model::run(command),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

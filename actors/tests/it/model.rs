@@ -1,0 +1,457 @@
+//! The candle Qwen2.5-VL against the reference implementation: the committed fixture
+//! (`scripts/make_qwen25vl_fixture.py`, HF transformers) holds a tiny random checkpoint, the
+//! processor's ids and pixels, and the reference logits.
+
+mod serve;
+mod tiny;
+mod train;
+mod vocab;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use sega_actors::inference::model::chat::{self, Content, Message};
+use sega_actors::inference::model::generate::{generate, Batch, FinishReason, GenerationRequest};
+use sega_actors::inference::model::processor::PreparedImage;
+use sega_actors::inference::model::sampling::SamplingParams;
+use sega_actors::inference::model::vlm::Prompt;
+use sega_actors::inference::model::weights::Checkpoint;
+use sega_actors::inference::model::Kernels;
+use serde_json::Value;
+
+pub fn fixture_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen25vl-tiny")
+}
+
+pub fn load_tiny() -> Checkpoint {
+    Checkpoint::load(&fixture_dir().join("model"), &Device::Cpu, DType::F32)
+        .expect("fixture checkpoint loads")
+}
+
+struct Reference {
+    json: Value,
+    tensors: std::collections::HashMap<String, Tensor>,
+}
+
+fn reference() -> Reference {
+    let dir = fixture_dir();
+    let json = serde_json::from_str(&std::fs::read_to_string(dir.join("reference.json")).unwrap())
+        .unwrap();
+    let tensors =
+        candle_core::safetensors::load(dir.join("reference.safetensors"), &Device::Cpu).unwrap();
+    Reference { json, tensors }
+}
+
+/// The fixture's chats as our message type.
+pub fn messages(json: &Value) -> Vec<Message> {
+    json.as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            let content = match &m["content"] {
+                Value::String(s) => vec![Content::Text(s.clone())],
+                Value::Array(parts) => parts
+                    .iter()
+                    .map(|p| match p["type"].as_str().unwrap() {
+                        "image" => Content::Image,
+                        _ => Content::Text(p["text"].as_str().unwrap().to_string()),
+                    })
+                    .collect(),
+                other => panic!("content {other}"),
+            };
+            Message {
+                role: m["role"].as_str().unwrap().to_string(),
+                content,
+            }
+        })
+        .collect()
+}
+
+fn ids(v: &Value) -> Vec<u32> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap() as u32)
+        .collect()
+}
+
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+pub fn screen(name: &str) -> image::RgbImage {
+    image::open(fixture_dir().join(name)).unwrap().to_rgb8()
+}
+
+/// The fixture's prompt for `case` ("image" or "text"), built by our template and processor.
+pub fn fixture_prompt(ck: &Checkpoint, case: &str) -> Prompt {
+    let r = reference();
+    let text = chat::render(&messages(&r.json["chats"][case]), true);
+    let images: Vec<PreparedImage> = if case == "image" {
+        vec![ck
+            .processor
+            .preprocess(&screen("screen.png"), &Device::Cpu)
+            .unwrap()]
+    } else {
+        vec![]
+    };
+    let ids = chat::encode(
+        &ck.tokenizer,
+        &text,
+        &images,
+        ck.model.config.vision.spatial_merge_size,
+    )
+    .unwrap();
+    Prompt { ids, images }
+}
+
+#[test]
+fn chat_template_and_processor_match_the_reference() {
+    let ck = load_tiny();
+    let r = reference();
+    for case in ["image", "text"] {
+        let rec = &r.json[case];
+        let text = chat::render(&messages(&r.json["chats"][case]), true);
+        assert_eq!(
+            text,
+            rec["text"].as_str().unwrap(),
+            "{case}: rendered template"
+        );
+        let prompt = fixture_prompt(&ck, case);
+        assert_eq!(prompt.ids, ids(&rec["input_ids"]), "{case}: token ids");
+    }
+    let prompt = fixture_prompt(&ck, "image");
+    let img = &prompt.images[0];
+    let grid: Vec<usize> = ids(&r.json["image"]["image_grid_thw"])
+        .iter()
+        .map(|&x| x as usize)
+        .collect();
+    assert_eq!(img.grid.to_vec(), grid);
+    let d = max_abs_diff(&img.pixels, &r.tensors["image.pixel_values"]);
+    assert!(d < 1e-5, "pixel values differ by {d}");
+}
+
+#[test]
+fn resized_pixels_stay_within_a_grey_level_of_the_reference() {
+    let ck = load_tiny();
+    let r = reference();
+    let img = ck
+        .processor
+        .preprocess(&screen("screen-resized.png"), &Device::Cpu)
+        .unwrap();
+    let grid: Vec<usize> = ids(&r.json["resized"]["image_grid_thw"])
+        .iter()
+        .map(|&x| x as usize)
+        .collect();
+    assert_eq!(img.grid.to_vec(), grid);
+    let want = &r.tensors["resized.pixel_values"];
+    let diff = (&img.pixels - want).unwrap().abs().unwrap();
+    let mean = diff.mean_all().unwrap().to_scalar::<f32>().unwrap();
+    let max = diff
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    // One grey level after normalisation is 1/255/std ~ 0.015.
+    assert!(mean < 0.01, "mean difference {mean}");
+    assert!(max < 0.2, "max difference {max}");
+}
+
+#[test]
+fn logits_match_the_reference_at_every_position() {
+    let ck = load_tiny();
+    let r = reference();
+    for case in ["image", "text"] {
+        let prompt = fixture_prompt(&ck, case);
+        let want = &r.tensors[&format!("{case}.logits")];
+        for kernels in [Kernels::Fused, Kernels::Differentiable] {
+            let got = ck.model.forward_logits(&prompt, kernels).unwrap();
+            let d = max_abs_diff(&got, want);
+            eprintln!(
+                "{case} {kernels:?}: max logit difference {d:e} (logit std {:.3})",
+                want.flatten_all()
+                    .unwrap()
+                    .var(0)
+                    .unwrap()
+                    .sqrt()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            );
+            assert!(d < 1e-4, "{case} {kernels:?}: logits differ by {d}");
+        }
+    }
+}
+
+pub fn request(
+    prompt: Prompt,
+    sampling: SamplingParams,
+    max_new_tokens: usize,
+) -> GenerationRequest {
+    GenerationRequest {
+        prompt,
+        sampling,
+        max_new_tokens,
+        stop_tokens: vec![],
+        stop_strings: vec![],
+    }
+}
+
+pub fn sampled(seed: u64) -> SamplingParams {
+    SamplingParams {
+        temperature: 0.9,
+        top_p: 0.95,
+        top_k: 50,
+        seed,
+    }
+}
+
+#[test]
+fn greedy_generation_matches_the_reference() {
+    let ck = load_tiny();
+    let r = reference();
+    let n = r.json["greedy_new_tokens"].as_u64().unwrap() as usize;
+    for case in ["image", "text"] {
+        let out = generate(
+            &ck.model,
+            None,
+            vec![request(
+                fixture_prompt(&ck, case),
+                SamplingParams::greedy(),
+                n,
+            )],
+        )
+        .unwrap();
+        assert_eq!(out[0].tokens, ids(&r.json[case]["greedy"]), "{case}");
+        assert_eq!(out[0].finish, FinishReason::Length);
+    }
+}
+
+/// Prompts of different lengths, with and without images.
+fn mixed_prompts(ck: &Checkpoint) -> Vec<Prompt> {
+    let merge = ck.model.config.vision.spatial_merge_size;
+    let mut prompts = vec![fixture_prompt(ck, "image"), fixture_prompt(ck, "text")];
+    for (i, words) in [
+        "Open Settings.",
+        "Type hello, then press send and wait for the reply.",
+    ]
+    .iter()
+    .enumerate()
+    {
+        let mut content = vec![Content::Text((*words).into())];
+        let mut images = vec![];
+        if i == 1 {
+            content.insert(0, Content::Image);
+            images.push(
+                ck.processor
+                    .preprocess(&screen("screen-resized.png"), &Device::Cpu)
+                    .unwrap(),
+            );
+        }
+        let text = chat::render(
+            &[Message {
+                role: "user".into(),
+                content,
+            }],
+            true,
+        );
+        let ids = chat::encode(&ck.tokenizer, &text, &images, merge).unwrap();
+        prompts.push(Prompt { ids, images });
+    }
+    prompts
+}
+
+#[test]
+fn batched_generation_gives_the_same_tokens_as_one_by_one() {
+    let ck = load_tiny();
+    let prompts = mixed_prompts(&ck);
+    let lens: Vec<usize> = prompts.iter().map(|p| p.ids.len()).collect();
+    assert!(
+        lens.windows(2).any(|w| w[0] != w[1]),
+        "prompt lengths {lens:?}"
+    );
+    let budgets = [12, 5, 9, 16];
+    let requests = || {
+        prompts
+            .iter()
+            .zip(budgets)
+            .enumerate()
+            .map(|(i, (p, n))| request(p.clone(), sampled(100 + i as u64), n))
+            .collect::<Vec<_>>()
+    };
+    let batched = generate(&ck.model, None, requests()).unwrap();
+    for (i, req) in requests().into_iter().enumerate() {
+        let alone = generate(&ck.model, None, vec![req]).unwrap().remove(0);
+        assert_eq!(batched[i].tokens, alone.tokens, "sequence {i}");
+        assert_eq!(batched[i].tokens.len(), budgets[i]);
+        for (a, b) in batched[i].logprobs.iter().zip(&alone.logprobs) {
+            assert!((a - b).abs() < 1e-4, "sequence {i}: log-probs {a} vs {b}");
+        }
+        assert!(alone.logprobs.iter().all(|&lp| lp <= 0.0 && lp.is_finite()));
+    }
+}
+
+#[test]
+fn sequences_finish_independently() {
+    let ck = load_tiny();
+    let prompts = mixed_prompts(&ck);
+    // What the first sequence would say greedily, to choose a stop token and a stop string.
+    let free = generate(
+        &ck.model,
+        None,
+        vec![request(prompts[0].clone(), SamplingParams::greedy(), 8)],
+    )
+    .unwrap()
+    .remove(0);
+    let stop_token = free.tokens[3];
+    let first_stop = free.tokens.iter().position(|&t| t == stop_token).unwrap();
+    let mut by_token = request(prompts[0].clone(), SamplingParams::greedy(), 8);
+    by_token.stop_tokens = vec![stop_token];
+    let mut by_string = request(prompts[0].clone(), SamplingParams::greedy(), 8);
+    let said = ck.tokenizer.decode(&free.tokens[..3], false).unwrap();
+    let stop_string = said
+        .chars()
+        .rev()
+        .take(2)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect::<String>();
+    by_string.stop_strings = vec![stop_string.clone()];
+    let by_length = request(prompts[1].clone(), SamplingParams::greedy(), 2);
+    let zero = request(prompts[2].clone(), SamplingParams::greedy(), 0);
+    let out = generate(
+        &ck.model,
+        Some(&ck.tokenizer),
+        vec![by_token, by_string, by_length, zero],
+    )
+    .unwrap();
+    assert_eq!(out[0].finish, FinishReason::StopToken(stop_token));
+    assert_eq!(out[0].tokens, free.tokens[..=first_stop].to_vec());
+    assert_eq!(out[1].finish, FinishReason::StopString(stop_string.clone()));
+    let text = ck.tokenizer.decode(&out[1].tokens, false).unwrap();
+    assert!(
+        text.contains(&stop_string) && out[1].tokens.len() <= 3,
+        "{text:?}"
+    );
+    assert_eq!(
+        (out[2].tokens.len(), &out[2].finish),
+        (2, &FinishReason::Length)
+    );
+    assert_eq!(
+        (out[3].tokens.len(), &out[3].finish),
+        (0, &FinishReason::Length)
+    );
+}
+
+#[test]
+fn sequences_joining_a_running_batch_generate_as_if_alone() {
+    let ck = load_tiny();
+    let prompts = mixed_prompts(&ck);
+    let mut batch = Batch::new();
+    let mut done = std::collections::HashMap::new();
+    batch.add(
+        &ck.model,
+        0usize,
+        request(prompts[0].clone(), sampled(1), 10),
+    );
+    for step in 0..40 {
+        // Newcomers join between decode steps of the others.
+        if step == 2 || step == 5 {
+            let i = if step == 2 { 1 } else { 2 };
+            batch.add(
+                &ck.model,
+                i,
+                request(prompts[i].clone(), sampled(1 + i as u64), 6),
+            );
+        }
+        for (k, g) in batch.step(&ck.model, None).unwrap() {
+            done.insert(k, g);
+        }
+        if batch.is_empty() && step > 5 {
+            break;
+        }
+    }
+    for (i, n) in [(0usize, 10usize), (1, 6), (2, 6)] {
+        let alone = generate(
+            &ck.model,
+            None,
+            vec![request(prompts[i].clone(), sampled(1 + i as u64), n)],
+        )
+        .unwrap();
+        assert_eq!(done[&i].tokens, alone[0].tokens, "sequence {i}");
+    }
+}
+
+#[test]
+fn checkpoints_in_the_in_memory_key_layout_and_bad_directories() {
+    // transformers >= 4.52 names parts model.language_model.* and model.visual.*.
+    let src = fixture_dir().join("model");
+    let dir = std::env::temp_dir().join(format!("sega-layout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut all = std::collections::HashMap::new();
+    for f in sega_actors::inference::model::weights::weight_files(&src).unwrap() {
+        for (k, t) in candle_core::safetensors::load(&f, &Device::Cpu).unwrap() {
+            let k = if let Some(rest) = k.strip_prefix("visual.") {
+                format!("model.visual.{rest}")
+            } else if let Some(rest) = k.strip_prefix("model.") {
+                format!("model.language_model.{rest}")
+            } else {
+                k
+            };
+            all.insert(k, t);
+        }
+    }
+    candle_core::safetensors::save(&all, dir.join("model.safetensors")).unwrap();
+    for f in ["config.json", "tokenizer.json", "processor_config.json"] {
+        std::fs::copy(src.join(f), dir.join(f)).unwrap();
+    }
+    let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+    let want = &reference().tensors["image.logits"];
+    let got = ck
+        .model
+        .forward_logits(&fixture_prompt(&ck, "image"), Kernels::Fused)
+        .unwrap();
+    assert!(max_abs_diff(&got, want) < 1e-4);
+
+    // Bad input names the file.
+    std::fs::remove_file(dir.join("tokenizer.json")).unwrap();
+    let e = Checkpoint::load(&dir, &Device::Cpu, DType::F32)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("tokenizer.json"), "{e}");
+    std::fs::write(
+        dir.join("model.safetensors.index.json"),
+        r#"{"weight_map": {"a": "gone.safetensors"}}"#,
+    )
+    .unwrap();
+    let e = Checkpoint::load(&dir, &Device::Cpu, DType::F32)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("gone.safetensors"), "{e}");
+    std::fs::write(
+        dir.join("model.safetensors.index.json"),
+        r#"{"weight_map": {"a": "../x"}}"#,
+    )
+    .unwrap();
+    let e = Checkpoint::load(&dir, &Device::Cpu, DType::F32)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("outside the directory"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
