@@ -1,0 +1,361 @@
+//! Tests of the tiered index: recall against exact search, concurrency, persistence, hybrid.
+
+use std::fs;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering as AtomicOrdering};
+use std::sync::Arc;
+
+use super::persist::Checksum;
+use super::*;
+use proptest::prelude::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::collections::HashSet;
+use std::time::{Duration, Instant};
+
+const DIM: usize = 384;
+
+fn random_unit(rng: &mut ChaCha8Rng, dim: usize) -> Vec<f32> {
+    let v: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    normalized(&v).expect("a random vector is not zero")
+}
+
+/// Points near a 16-dimensional subspace in 64 clusters: closer to real embeddings.
+fn clustered(rng: &mut ChaCha8Rng, n: usize) -> Vec<Vec<f32>> {
+    let basis: Vec<Vec<f32>> = (0..16).map(|_| random_unit(rng, DIM)).collect();
+    let centres: Vec<Vec<f32>> = (0..64)
+        .map(|_| (0..16).map(|_| rng.random_range(-1.0f32..1.0)).collect())
+        .collect();
+    (0..n)
+        .map(|_| {
+            let c = &centres[rng.random_range(0..centres.len())];
+            let mut v = vec![0f32; DIM];
+            for (coef, b) in c.iter().zip(&basis) {
+                let coef = coef + rng.random_range(-0.3f32..0.3);
+                v.iter_mut().zip(b).for_each(|(x, y)| *x += coef * y);
+            }
+            v.iter_mut()
+                .for_each(|x| *x += rng.random_range(-0.02f32..0.02));
+            v
+        })
+        .collect()
+}
+
+fn small_cfg(seal_at: usize) -> IndexConfig {
+    IndexConfig {
+        dim: DIM,
+        seal_at,
+        merge_fanout: 0,
+        ..IndexConfig::default()
+    }
+}
+
+fn recall(index: &TieredIndex, queries: &[Vec<f32>], k: usize) -> f64 {
+    let mut found = 0;
+    for q in queries {
+        let truth: HashSet<u64> = index
+            .search_exact(q, k)
+            .expect("exact")
+            .iter()
+            .map(|h| h.id)
+            .collect();
+        found += index
+            .search(q, k)
+            .expect("search")
+            .iter()
+            .filter(|h| truth.contains(&h.id))
+            .count();
+    }
+    found as f64 / (queries.len() * k) as f64
+}
+
+fn fill(index: &TieredIndex, data: &[Vec<f32>]) {
+    for (i, v) in data.iter().enumerate() {
+        index.insert(i as u64, v).expect("insert");
+    }
+    index.wait_idle();
+}
+
+#[test]
+fn recall_on_random_data_across_segments() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let data: Vec<Vec<f32>> = (0..20_000).map(|_| random_unit(&mut rng, DIM)).collect();
+    // Uniform noise in 384 dimensions has no structure for the graph to follow: it needs a
+    // much wider search than embeddings do (ef 64 gives ~0.78 here).
+    let cfg = IndexConfig {
+        ef_search: 256,
+        overfetch: 4,
+        ..small_cfg(4096)
+    };
+    let index = TieredIndex::new(cfg).expect("index");
+    fill(&index, &data);
+    let stats = index.stats();
+    assert_eq!(stats.len, 20_000);
+    assert_eq!(stats.indexed_segments, 4, "{stats:?}");
+    assert_eq!(stats.hot, 20_000 - 4 * 4096);
+    let queries: Vec<Vec<f32>> = (0..50).map(|_| random_unit(&mut rng, DIM)).collect();
+    let r = recall(&index, &queries, 10);
+    assert!(r >= 0.95, "recall@10 on random data {r}");
+}
+
+#[test]
+fn recall_on_clustered_data_with_merges() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let data = clustered(&mut rng, 20_000);
+    let cfg = IndexConfig {
+        merge_fanout: 2,
+        max_segment_len: 8192,
+        ..small_cfg(2048)
+    };
+    let index = TieredIndex::new(cfg).expect("index");
+    fill(&index, &data);
+    let stats = index.stats();
+    assert_eq!(stats.len, 20_000);
+    assert_eq!(stats.frozen_segments, 0);
+    assert!(
+        stats.segment_lens.iter().filter(|l| **l == 8192).count() == 2,
+        "merged into two 8192-entry segments: {stats:?}"
+    );
+    let queries: Vec<Vec<f32>> = clustered(&mut rng, 50);
+    let r = recall(&index, &queries, 10);
+    assert!(r >= 0.95, "recall@10 on clustered data {r}");
+}
+
+#[test]
+fn frozen_segments_are_searched_exactly_before_their_graph_exists() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let data: Vec<Vec<f32>> = (0..300).map(|_| random_unit(&mut rng, DIM)).collect();
+    let index = TieredIndex::new(small_cfg(100)).expect("index");
+    for (i, v) in data.iter().enumerate() {
+        index.insert(i as u64, v).expect("insert");
+        let hits = index.search(v, 1).expect("search");
+        assert_eq!(hits[0].id, i as u64);
+    }
+}
+
+#[test]
+fn concurrent_inserts_and_searches() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let data: Arc<Vec<Vec<f32>>> =
+        Arc::new((0..4000).map(|_| random_unit(&mut rng, DIM)).collect());
+    let index = Arc::new(TieredIndex::new(small_cfg(500)).expect("index"));
+    let writers: Vec<_> = (0..2)
+        .map(|w| {
+            let (index, data) = (Arc::clone(&index), Arc::clone(&data));
+            std::thread::spawn(move || {
+                for i in (w..data.len()).step_by(2) {
+                    index.insert(i as u64, &data[i]).expect("insert");
+                }
+            })
+        })
+        .collect();
+    let readers: Vec<_> = (0..2)
+        .map(|r| {
+            let (index, data) = (Arc::clone(&index), Arc::clone(&data));
+            std::thread::spawn(move || {
+                for i in 0..200 {
+                    let q = &data[(i * 17 + r) % data.len()];
+                    let hits = index.search(q, 5).expect("search");
+                    assert!(hits.len() <= 5);
+                    assert!(hits.windows(2).all(|w| w[0].score >= w[1].score));
+                }
+            })
+        })
+        .collect();
+    for t in writers.into_iter().chain(readers) {
+        t.join().expect("thread");
+    }
+    index.wait_idle();
+    assert_eq!(index.stats().len, 4000);
+    for (i, v) in data.iter().enumerate().step_by(97) {
+        assert_eq!(index.search(v, 1).expect("search")[0].id, i as u64);
+    }
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let dir = std::env::temp_dir().join(format!(
+        "sega-index-{name}-{}-{}",
+        std::process::id(),
+        NEXT.fetch_add(1, AtomicOrdering::Relaxed)
+    ));
+    let _ = fs::remove_dir_all(&dir);
+    dir
+}
+
+fn populated(n: usize, seal_at: usize) -> (TieredIndex, Vec<Vec<f32>>) {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let data: Vec<Vec<f32>> = (0..n).map(|_| random_unit(&mut rng, DIM)).collect();
+    let index = TieredIndex::new(small_cfg(seal_at)).expect("index");
+    fill(&index, &data);
+    (index, data)
+}
+
+#[test]
+fn dump_and_load_round_trip() {
+    let dir = temp_dir("roundtrip");
+    let (index, data) = populated(2500, 1000);
+    index.dump(&dir).expect("dump");
+    let loaded = TieredIndex::load(&dir, index.config().clone()).expect("load");
+    assert_eq!(loaded.stats(), index.stats());
+    for v in data.iter().step_by(50) {
+        assert_eq!(
+            loaded.search(v, 5).expect("search"),
+            index.search(v, 5).expect("search")
+        );
+    }
+    let _ = fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn corrupt_graph_is_rebuilt_and_corrupt_vectors_are_refused() {
+    let dir = temp_dir("corrupt");
+    let (index, data) = populated(2500, 1000);
+    index.dump(&dir).expect("dump");
+    let graph = dir.join("segment-0.hnsw.graph");
+    let mut bytes = fs::read(&graph).expect("graph file");
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    fs::write(&graph, bytes).expect("corrupt graph");
+    fs::remove_file(dir.join("segment-1.hnsw.data")).expect("remove graph data");
+
+    let loaded = TieredIndex::load(&dir, index.config().clone()).expect("load");
+    loaded.wait_idle();
+    let stats = loaded.stats();
+    assert_eq!(stats.indexed_segments, 2, "graphs rebuilt: {stats:?}");
+    for (i, v) in data.iter().enumerate().step_by(50) {
+        assert_eq!(loaded.search(v, 1).expect("search")[0].id, i as u64);
+    }
+    drop(loaded);
+
+    let vectors = dir.join("segment-0.vec");
+    let mut bytes = fs::read(&vectors).expect("vector file");
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x01;
+    fs::write(&vectors, &bytes).expect("corrupt vectors");
+    let err = TieredIndex::load(&dir, index.config().clone())
+        .err()
+        .expect("a corrupt vector file is refused");
+    assert_eq!(err.kind(), "corrupt", "{err}");
+    fs::write(&vectors, &bytes[..bytes.len() - 3]).expect("truncate vectors");
+    let err = TieredIndex::load(&dir, index.config().clone())
+        .err()
+        .expect("a truncated vector file is refused");
+    assert_eq!(err.kind(), "corrupt", "{err}");
+    let _ = fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn hybrid_scores_are_exact_for_any_lambda() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let layout = HybridLayout::new(DIM, 64, 0.6).expect("layout");
+    let entries: Vec<(Vec<f32>, Vec<f32>)> = (0..3000)
+        .map(|_| (random_unit(&mut rng, DIM), random_unit(&mut rng, 64)))
+        .collect();
+    let cfg = IndexConfig {
+        dim: layout.dim(),
+        ..small_cfg(1000)
+    };
+    let index = TieredIndex::new(cfg).expect("index");
+    for (i, (t, v)) in entries.iter().enumerate() {
+        let e = layout.entry(t, v).expect("entry");
+        assert!((dot(&e, &e) - 1.0).abs() < 1e-5, "entries are unit vectors");
+        index.insert(i as u64, &e).expect("insert");
+    }
+    index.wait_idle();
+    // A query near entry 42, at several weights.
+    let (qt, qv) = (&entries[42].0, &entries[42].1);
+    for lambda in [0.0f32, 0.3, 0.6, 1.0] {
+        let hits = index
+            .search_hybrid(&layout, qt, qv, lambda, 5)
+            .expect("hybrid search");
+        let want =
+            |i: usize| lambda * dot(qt, &entries[i].0) + (1.0 - lambda) * dot(qv, &entries[i].1);
+        for h in &hits {
+            assert!(
+                (h.score - want(h.id as usize)).abs() < 1e-4,
+                "exact score at λ {lambda}"
+            );
+            let e = layout
+                .entry(&entries[h.id as usize].0, &entries[h.id as usize].1)
+                .expect("entry");
+            assert!((layout.score(&e, qt, qv, lambda) - h.score).abs() < 1e-4);
+        }
+        let mut truth: Vec<(f32, usize)> = (0..entries.len()).map(|i| (want(i), i)).collect();
+        truth.sort_by(|a, b| b.0.total_cmp(&a.0));
+        assert_eq!(hits[0].id, truth[0].1 as u64, "best hit at λ {lambda}");
+    }
+    assert!(HybridLayout::new(DIM, 64, 1.0).is_err());
+}
+
+#[test]
+fn bad_inputs_are_errors() {
+    let index = TieredIndex::new(small_cfg(10)).expect("index");
+    assert_eq!(index.insert(1, &[1.0; 3]).unwrap_err().kind(), "dimension");
+    assert_eq!(
+        index.insert(1, &[0.0; DIM]).unwrap_err().kind(),
+        "degenerate"
+    );
+    assert_eq!(
+        index.search(&[f32::NAN; DIM], 3).unwrap_err().kind(),
+        "degenerate"
+    );
+    assert!(index
+        .search(&[1.0; DIM], 3)
+        .expect("empty index")
+        .is_empty());
+    let bad = IndexConfig {
+        max_connections: 300,
+        ..small_cfg(10)
+    };
+    assert_eq!(
+        TieredIndex::new(bad).err().map(|e| e.kind()),
+        Some("config")
+    );
+}
+
+#[test]
+fn checksum_does_not_depend_on_how_bytes_are_split() {
+    let bytes: Vec<u8> = (0..1000u32).map(|i| (i * 7 % 251) as u8).collect();
+    let mut whole = Checksum::new();
+    whole.update(&bytes);
+    let mut parts = Checksum::new();
+    for c in bytes.chunks(13) {
+        parts.update(c);
+    }
+    assert_eq!(whole.finish(), parts.finish());
+}
+
+#[test]
+fn wait_idle_returns_on_an_idle_index() {
+    let index = TieredIndex::new(small_cfg(10)).expect("index");
+    let deadline = Instant::now() + Duration::from_secs(5);
+    index.wait_idle();
+    assert!(Instant::now() < deadline);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(16))]
+
+    /// No insert is ever lost: each entry is its own best match, whichever segment it is in.
+    #[test]
+    fn every_insert_is_found(seed in any::<u64>(), n in 1usize..400, seal_at in 1usize..120) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let index = TieredIndex::new(IndexConfig { dim: 32, ..small_cfg(seal_at.max(1)) })
+            .expect("index");
+        let data: Vec<Vec<f32>> = (0..n).map(|_| random_unit(&mut rng, 32)).collect();
+        for (i, v) in data.iter().enumerate() {
+            index.insert(i as u64, v).expect("insert");
+        }
+        prop_assert_eq!(index.stats().len, n);
+        for (i, v) in data.iter().enumerate() {
+            let exact = index.search_exact(v, 1).expect("exact");
+            prop_assert_eq!(exact[0].id, i as u64);
+        }
+        index.wait_idle();
+        for (i, v) in data.iter().enumerate() {
+            let hits = index.search(v, 1).expect("search");
+            prop_assert_eq!(hits[0].id, i as u64);
+        }
+    }
+}
