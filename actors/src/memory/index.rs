@@ -2,12 +2,12 @@
 //!
 //! Entries (an id and a fixed-dimension `f32` vector, L2-normalised on insert) live in
 //! segments. Inserts append to a small mutable *hot* segment that queries scan exactly; when it
-//! reaches [`IndexConfig::seal_at`] entries it is *sealed*: it becomes a read-only *frozen*
-//! segment, still scanned exactly, and a background thread builds an HNSW graph (hnsw_rs) for
-//! it and swaps the indexed segment in. The same thread merges small indexed segments into
-//! bigger ones (tiers of [`IndexConfig::merge_fanout`], up to [`IndexConfig::max_segment_len`]),
-//! so a query visits few graphs. A query asks every graph for `k * overfetch` candidates, scans
-//! the hot and frozen segments, and re-ranks the union exactly against the stored vectors.
+//! reaches [`IndexConfig::seal_at`] entries it is *sealed* into a read-only block, still
+//! scanned exactly, that a background thread (module `builder`) appends to the newest HNSW
+//! graph (hnsw_rs) with room, up to [`IndexConfig::max_segment_len`], so a query visits few
+//! graphs and every entry is inserted into a graph once. A query asks every graph for
+//! `k * overfetch` candidates, scans the rows no graph answers for yet, and re-ranks the union
+//! exactly against the stored vectors.
 //!
 //! Searches never wait for a build: the segment list is an `Arc<Vec<_>>` swapped under a lock
 //! held only for the swap, and the hot segment's lock is held only to append or to scan it.
@@ -32,7 +32,7 @@ mod tests;
 
 use std::io;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering as AtomicOrdering};
+use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Condvar, Mutex, PoisonError, RwLock};
 use std::thread::JoinHandle;
 
@@ -42,7 +42,7 @@ use tracing::warn;
 
 use self::builder::{build_graph, builder_loop, lock, Control, Shared};
 pub use self::hybrid::HybridLayout;
-use self::segment::{Segment, SegmentData, TopK};
+use self::segment::{Rows, Segment, SegmentData, TopK};
 
 /// A failed index operation.
 #[derive(Debug, Error)]
@@ -96,11 +96,14 @@ pub struct IndexConfig {
     pub ef_search: usize,
     /// Each graph returns `k * overfetch` candidates for exact re-ranking.
     pub overfetch: usize,
-    /// Indexed segments of one size tier merged together; below 2, no merging.
+    /// Merging switch, kept under its old name: from 2 up, each sealed block is appended to
+    /// the newest graph segment with room (inserted into its graph, never rebuilt); below 2,
+    /// every sealed block keeps a graph of its own.
     pub merge_fanout: usize,
-    /// No merge produces a segment longer than this.
+    /// No merge produces a segment longer than this; bulk loads cut segments at this length.
     pub max_segment_len: usize,
-    /// Build graphs with hnsw_rs's parallel insert (rayon, every core) instead of one thread.
+    /// Bulk loads build graphs with hnsw_rs's parallel insert (rayon, every core) instead of
+    /// one thread. The background builder always uses its one low-priority thread.
     pub parallel_build: bool,
 }
 
@@ -108,7 +111,8 @@ impl Default for IndexConfig {
     fn default() -> Self {
         IndexConfig {
             dim: 384,
-            seal_at: 16_384,
+            // Small enough that scanning the hot segment costs less than one graph search.
+            seal_at: 1_024,
             max_connections: 16,
             ef_construction: 100,
             ef_search: 64,
@@ -143,6 +147,24 @@ impl IndexConfig {
     }
 }
 
+/// Per-query search effort; [`IndexConfig`] gives the defaults.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SearchParams {
+    /// HNSW `ef` (raised to the candidate count when smaller).
+    pub ef: usize,
+    /// Each graph returns `k * overfetch` candidates for exact re-ranking.
+    pub overfetch: usize,
+}
+
+impl From<&IndexConfig> for SearchParams {
+    fn from(cfg: &IndexConfig) -> Self {
+        SearchParams {
+            ef: cfg.ef_search,
+            overfetch: cfg.overfetch,
+        }
+    }
+}
+
 /// One search result: the entry's id and its exact score.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Hit {
@@ -159,6 +181,8 @@ pub struct IndexStats {
     pub hot: usize,
     /// Sealed segments still waiting for their graph (scanned exactly).
     pub frozen_segments: usize,
+    /// Sealed entries not yet searchable through a graph (scanned exactly), hot ones excluded.
+    pub unindexed: usize,
     /// Sealed segments with a graph.
     pub indexed_segments: usize,
     /// Length of every sealed segment, in search order.
@@ -212,7 +236,7 @@ impl TieredIndex {
     ) -> Result<Self, IndexError> {
         cfg.validate()?;
         let next_seq = segments.iter().map(|s| s.seq + 1).max().unwrap_or(0);
-        let pending = segments.iter().any(|s| s.graph.is_none());
+        let pending = segments.iter().any(|s| s.unindexed() > 0);
         let shared = Arc::new(Shared {
             cfg,
             hot: RwLock::new(hot),
@@ -220,6 +244,7 @@ impl TieredIndex {
             next_seq: AtomicU64::new(next_seq),
             control: Mutex::new(Control::default()),
             changed: Condvar::new(),
+            graph_writes: Mutex::new(()),
         });
         let for_worker = Arc::clone(&shared);
         let worker = std::thread::Builder::new()
@@ -272,20 +297,9 @@ impl TieredIndex {
             hot.vecs.extend_from_slice(&unit);
             if hot.len() >= self.shared.cfg.seal_at {
                 // Still under the hot lock, so no search sees the entries in neither place.
-                let data = Arc::new(std::mem::take(&mut *hot));
-                let seq = self.shared.next_seq.fetch_add(1, AtomicOrdering::Relaxed);
-                let mut sealed = self
-                    .shared
-                    .sealed
-                    .write()
-                    .unwrap_or_else(PoisonError::into_inner);
-                let mut next = (**sealed).clone();
-                next.push(Segment {
-                    seq,
-                    data,
-                    graph: None,
-                });
-                *sealed = Arc::new(next);
+                let rows = Rows::new(Arc::new(std::mem::take(&mut *hot)));
+                let frozen = Segment::frozen(self.shared.next_seq(), rows);
+                self.shared.update(|segments| segments.push(frozen));
                 true
             } else {
                 false
@@ -316,19 +330,18 @@ impl TieredIndex {
         }
         let per = self.shared.cfg.max_segment_len;
         for (cids, cvecs) in ids.chunks(per).zip(units.chunks(per * dim)) {
-            let data = Arc::new(SegmentData {
+            let rows = Rows::new(Arc::new(SegmentData {
                 ids: cids.to_vec(),
                 vecs: cvecs.to_vec(),
-            });
-            let graph = build_graph(&self.shared.cfg, &data, &|| false)
-                .expect("an uncancellable build always finishes");
-            let seq = self.shared.next_seq.fetch_add(1, AtomicOrdering::Relaxed);
+            }));
+            let graph = build_graph(&self.shared.cfg, &rows);
             let seg = Segment {
-                seq,
-                data,
+                seq: self.shared.next_seq(),
+                in_graph: rows.len(),
+                rows,
                 graph: Some(Arc::new(graph)),
             };
-            self.shared.replace(&[], seg);
+            self.shared.update(|segments| segments.push(seg));
         }
         Ok(())
     }
@@ -338,7 +351,24 @@ impl TieredIndex {
         const OP: &str = "searching the memory index";
         self.check_dim(OP, query)?;
         let q = normalized(query).ok_or(IndexError::Degenerate { op: OP })?;
-        Ok(self.search_scored(&q, k, &|v| dot(&q, v)))
+        Ok(self.search_scored(&q, k, self.default_params(), &|v| dot(&q, v)))
+    }
+
+    /// [`search`](Self::search) with its effort chosen per query (`ef`, overfetch).
+    pub fn search_with(
+        &self,
+        query: &[f32],
+        k: usize,
+        params: SearchParams,
+    ) -> Result<Vec<Hit>, IndexError> {
+        const OP: &str = "searching the memory index";
+        self.check_dim(OP, query)?;
+        let q = normalized(query).ok_or(IndexError::Degenerate { op: OP })?;
+        Ok(self.search_scored(&q, k, params, &|v| dot(&q, v)))
+    }
+
+    fn default_params(&self) -> SearchParams {
+        SearchParams::from(&self.shared.cfg)
     }
 
     /// The exact re-rank path: candidates are drawn by `query`'s direction (graphs) and by
@@ -354,7 +384,7 @@ impl TieredIndex {
         const OP: &str = "searching the memory index";
         self.check_dim(OP, query)?;
         let q = normalized(query).ok_or(IndexError::Degenerate { op: OP })?;
-        Ok(self.search_scored(&q, k, score))
+        Ok(self.search_scored(&q, k, self.default_params(), score))
     }
 
     /// Hybrid top-`k` for a query text vector, image vector and weight `lambda` (which may
@@ -371,7 +401,13 @@ impl TieredIndex {
         self.search_rerank(&q, k, &|stored| dot(&q, stored))
     }
 
-    fn search_scored(&self, q: &[f32], k: usize, score: &dyn Fn(&[f32]) -> f32) -> Vec<Hit> {
+    fn search_scored(
+        &self,
+        q: &[f32],
+        k: usize,
+        params: SearchParams,
+        score: &dyn Fn(&[f32]) -> f32,
+    ) -> Vec<Hit> {
         let cfg = &self.shared.cfg;
         let mut top = TopK::new(k);
         if k == 0 {
@@ -389,20 +425,19 @@ impl TieredIndex {
             hot.scan(cfg.dim, score, &mut top);
             snapshot
         };
-        let fetch = k.saturating_mul(cfg.overfetch);
-        let ef = cfg.ef_search.max(fetch);
+        let fetch = k.saturating_mul(params.overfetch.max(1));
+        let ef = params.ef.max(fetch);
         for seg in snapshot.iter() {
-            match &seg.graph {
-                None => seg.data.scan(cfg.dim, score, &mut top),
-                Some(graph) => {
-                    for n in graph.search(q, fetch, ef) {
-                        let row = n.get_origin_id();
-                        if row < seg.data.len() {
-                            top.push(seg.data.ids[row], score(seg.data.row(cfg.dim, row)));
-                        }
+            if let (Some(graph), true) = (&seg.graph, seg.in_graph > 0) {
+                for n in graph.search(q, fetch, ef) {
+                    let row = n.get_origin_id();
+                    // Rows past `in_graph` are being inserted and are scanned below instead.
+                    if row < seg.in_graph {
+                        top.push(seg.rows.id(row), score(seg.rows.row(cfg.dim, row)));
                     }
                 }
             }
+            seg.rows.scan_from(cfg.dim, seg.in_graph, score, &mut top);
         }
         top.into_hits()
     }
@@ -424,7 +459,7 @@ impl TieredIndex {
             self.shared.snapshot()
         };
         for seg in snapshot.iter() {
-            seg.data.scan(dim, &|v| dot(&q, v), &mut top);
+            seg.rows.scan_from(dim, 0, &|v| dot(&q, v), &mut top);
         }
         Ok(top.into_hits())
     }
@@ -438,12 +473,13 @@ impl TieredIndex {
             .unwrap_or_else(PoisonError::into_inner)
             .len();
         let snapshot = self.shared.snapshot();
-        let segment_lens: Vec<usize> = snapshot.iter().map(|s| s.data.len()).collect();
+        let segment_lens: Vec<usize> = snapshot.iter().map(Segment::len).collect();
         let indexed = snapshot.iter().filter(|s| s.graph.is_some()).count();
         IndexStats {
             len: hot + segment_lens.iter().sum::<usize>(),
             hot,
             frozen_segments: snapshot.len() - indexed,
+            unindexed: snapshot.iter().map(Segment::unindexed).sum(),
             indexed_segments: indexed,
             segment_lens,
         }

@@ -1,18 +1,31 @@
-//! The background builder: graphs for sealed segments and the tiered merges, off the query path.
+//! The background builder: it gives sealed segments their graphs, off the query path.
+//!
+//! Merging is incremental. A sealed block is *absorbed* into the newest graph segment that
+//! still has room (up to [`IndexConfig::max_segment_len`]) and the builder inserts its rows
+//! into that graph, [`BUILD_CHUNK`] at a time, publishing after each chunk how many rows the
+//! graph now answers for. Every entry is thus inserted into a graph once, instead of once per
+//! merge tier when merges rebuild graphs from scratch; this is what lets the builder keep up
+//! with a steady insert rate on a small machine. Rows not yet in a graph are scanned exactly.
+//!
+//! The builder thread runs at a lower OS priority ([`BUILDER_NICE`]), so on a busy machine the
+//! scheduler hands a core to a query before it hands it to a graph insert.
 
 use std::sync::atomic::{AtomicU64, Ordering as AtomicOrdering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError, RwLock};
+use std::time::Instant;
 
 use hnsw_rs::prelude::{DistL2, Hnsw};
-use tracing::{debug, info};
+use tracing::{debug, warn};
 
-use super::segment::{Segment, SegmentData};
+use super::segment::{Rows, Segment, SegmentData};
 use super::IndexConfig;
 
 /// hnsw_rs's `file_dump` only works for graphs built with 16 layers.
 const MAX_LAYER: usize = 16;
-/// Inserts between two checks of the shutdown flag while a graph builds.
-const BUILD_CHUNK: usize = 1024;
+/// Rows inserted into a graph between two publications (and two checks of the shutdown flag).
+const BUILD_CHUNK: usize = 256;
+/// The builder thread's nice value (Linux: per thread): queries, at 0, win a contended core.
+const BUILDER_NICE: i32 = 10;
 
 pub(super) type Graph = Hnsw<'static, f32, DistL2>;
 
@@ -30,6 +43,9 @@ pub(super) struct Shared {
     pub(super) next_seq: AtomicU64,
     pub(super) control: Mutex<Control>,
     pub(super) changed: Condvar,
+    /// Held by the builder while it changes a graph, and by `dump` so that every graph it
+    /// writes holds exactly the rows its segment says.
+    pub(super) graph_writes: Mutex<()>,
 }
 
 pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -54,76 +70,92 @@ impl Shared {
         self.changed.notify_all();
     }
 
-    /// Replaces the segments `remove` by `add` (at the first one's place) in one swap.
-    pub(super) fn replace(&self, remove: &[u64], add: Segment) {
+    pub(super) fn next_seq(&self) -> u64 {
+        self.next_seq.fetch_add(1, AtomicOrdering::Relaxed)
+    }
+
+    /// Applies `edit` to a copy of the segment list and publishes it in one swap.
+    pub(super) fn update(&self, edit: impl FnOnce(&mut Vec<Segment>)) {
         let mut sealed = self.sealed.write().unwrap_or_else(PoisonError::into_inner);
-        let mut next = Vec::with_capacity(sealed.len() + 1);
-        let mut add = Some(add);
-        for s in sealed.iter() {
-            if remove.contains(&s.seq) {
-                if let Some(a) = add.take() {
-                    next.push(a);
-                }
-            } else {
-                next.push(s.clone());
-            }
-        }
-        if let Some(a) = add {
-            next.push(a);
-        }
+        let mut next = (**sealed).clone();
+        edit(&mut next);
         *sealed = Arc::new(next);
     }
 
-    /// Builds graphs for frozen segments, then merges, until there is nothing left to do.
+    /// Absorbs a frozen segment into a graph segment with room, or gives it a graph of its
+    /// own, then fills graphs chunk by chunk, until there is nothing left to do.
     fn run_pending(&self) {
         while !self.shutting_down() {
             let snapshot = self.snapshot();
-            if let Some(seg) = snapshot.iter().find(|s| s.graph.is_none()) {
-                let started = std::time::Instant::now();
-                let Some(graph) = build_graph(&self.cfg, &seg.data, &|| self.shutting_down())
-                else {
-                    return;
-                };
-                debug!(
-                    segment = seg.seq,
-                    len = seg.data.len(),
-                    secs = started.elapsed().as_secs_f64(),
-                    "index: segment graph built"
-                );
-                let indexed = Segment {
-                    graph: Some(Arc::new(graph)),
-                    ..seg.clone()
-                };
-                self.replace(&[seg.seq], indexed);
+            if let Some(frozen) = snapshot.iter().find(|s| s.graph.is_none()) {
+                let target = absorb_target(&self.cfg, &snapshot, frozen).map(|s| s.seq);
+                let graph = target
+                    .is_none()
+                    .then(|| Arc::new(new_graph(&self.cfg, frozen.len())));
+                self.update(|segments| match target {
+                    Some(target) => {
+                        segments.retain(|s| s.seq != frozen.seq);
+                        if let Some(t) = segments.iter_mut().find(|s| s.seq == target) {
+                            t.rows.append(&frozen.rows);
+                        }
+                    }
+                    None => {
+                        if let Some(s) = segments.iter_mut().find(|s| s.seq == frozen.seq) {
+                            s.graph = graph;
+                        }
+                    }
+                });
                 continue;
             }
-            if let Some(group) = merge_group(&self.cfg, &snapshot) {
-                let started = std::time::Instant::now();
-                let data = Arc::new(concat(&group));
-                let Some(graph) = build_graph(&self.cfg, &data, &|| self.shutting_down()) else {
-                    return;
-                };
-                let seqs: Vec<u64> = group.iter().map(|s| s.seq).collect();
-                info!(
-                    segments = seqs.len(),
-                    len = data.len(),
-                    secs = started.elapsed().as_secs_f64(),
-                    "index: segments merged"
-                );
-                let merged = Segment {
-                    seq: self.next_seq.fetch_add(1, AtomicOrdering::Relaxed),
-                    data,
-                    graph: Some(Arc::new(graph)),
-                };
-                self.replace(&seqs, merged);
+            if let Some(seg) = snapshot.iter().find(|s| s.unindexed() > 0) {
+                self.insert_chunk(seg);
                 continue;
             }
             return;
         }
     }
+
+    /// Inserts the next [`BUILD_CHUNK`] rows of `seg` into its graph and publishes them.
+    fn insert_chunk(&self, seg: &Segment) {
+        let Some(graph) = &seg.graph else { return };
+        let _writing = lock(&self.graph_writes);
+        let started = Instant::now();
+        let end = (seg.in_graph + BUILD_CHUNK).min(seg.len());
+        // One thread, at low priority: a parallel insert would take every core from queries.
+        insert_rows(&self.cfg, graph, &seg.rows, seg.in_graph..end, false);
+        self.update(|segments| {
+            if let Some(s) = segments.iter_mut().find(|s| s.seq == seg.seq) {
+                s.in_graph = s.in_graph.max(end);
+            }
+        });
+        debug!(
+            segment = seg.seq,
+            in_graph = end,
+            len = seg.len(),
+            ms = started.elapsed().as_secs_f64() * 1e3,
+            "index: rows inserted into a segment graph"
+        );
+    }
+}
+
+/// The graph segment `frozen` is appended to: the newest one with room for it, when merging
+/// is on (`merge_fanout >= 2`).
+fn absorb_target<'a>(
+    cfg: &IndexConfig,
+    segments: &'a [Segment],
+    frozen: &Segment,
+) -> Option<&'a Segment> {
+    if cfg.merge_fanout < 2 {
+        return None;
+    }
+    segments
+        .iter()
+        .filter(|s| s.graph.is_some() && s.len() + frozen.len() <= cfg.max_segment_len)
+        .max_by_key(|s| s.seq)
 }
 
 pub(super) fn builder_loop(shared: Arc<Shared>) {
+    lower_priority();
     loop {
         {
             let mut c = lock(&shared.control);
@@ -145,81 +177,64 @@ pub(super) fn builder_loop(shared: Arc<Shared>) {
     }
 }
 
-/// Builds the HNSW graph of `data` (data ids are row numbers); `None` when cancelled.
-pub(super) fn build_graph(
-    cfg: &IndexConfig,
-    data: &SegmentData,
-    cancel: &dyn Fn() -> bool,
-) -> Option<Graph> {
-    let n = data.len();
-    let mut graph = Graph::new(
+#[cfg(target_os = "linux")]
+fn lower_priority() {
+    // SAFETY: gettid and setpriority only read their arguments; on Linux a nice value set
+    // for a thread id applies to that thread alone.
+    let rc = unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, BUILDER_NICE)
+    };
+    if rc != 0 {
+        warn!(
+            error = %std::io::Error::last_os_error(),
+            "index: could not lower the builder thread's priority"
+        );
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn lower_priority() {}
+
+/// An empty graph sized for `hint` rows (an allocation hint only).
+pub(super) fn new_graph(cfg: &IndexConfig, hint: usize) -> Graph {
+    let hint = if cfg.merge_fanout < 2 {
+        hint
+    } else {
+        cfg.max_segment_len
+    };
+    Graph::new(
         cfg.max_connections,
-        n.max(1),
+        hint.max(1),
         MAX_LAYER,
         cfg.ef_construction,
         DistL2,
-    );
-    let mut start = 0;
-    while start < n {
-        if cancel() {
-            return None;
+    )
+}
+
+/// Inserts `rows` of `data` into `graph`, with the row numbers as graph ids; `parallel` uses
+/// hnsw_rs's rayon insert on every core.
+fn insert_rows(
+    cfg: &IndexConfig,
+    graph: &Graph,
+    data: &Rows,
+    rows: std::ops::Range<usize>,
+    parallel: bool,
+) {
+    if parallel {
+        let batch: Vec<(&[f32], usize)> = rows.map(|i| (data.row(cfg.dim, i), i)).collect();
+        graph.parallel_insert_slice(&batch);
+    } else {
+        for i in rows {
+            graph.insert_slice((data.row(cfg.dim, i), i));
         }
-        let end = (start + BUILD_CHUNK).min(n);
-        if cfg.parallel_build {
-            let batch: Vec<(&[f32], usize)> =
-                (start..end).map(|i| (data.row(cfg.dim, i), i)).collect();
-            graph.parallel_insert_slice(&batch);
-        } else {
-            for i in start..end {
-                graph.insert_slice((data.row(cfg.dim, i), i));
-            }
-        }
-        start = end;
     }
+}
+
+/// A complete graph of `data`, built on the calling thread (for bulk loads).
+pub(super) fn build_graph(cfg: &IndexConfig, data: &Rows) -> Graph {
+    let mut graph = new_graph(cfg, data.len());
+    insert_rows(cfg, &graph, data, 0..data.len(), cfg.parallel_build);
     graph.set_searching_mode(true);
-    Some(graph)
-}
-
-/// Size tier of a segment: 0 up to `seal_at`, then one more per factor `fanout`.
-fn tier(cfg: &IndexConfig, len: usize) -> u32 {
-    let mut cap = cfg.seal_at;
-    let mut t = 0;
-    while len > cap {
-        cap = cap.saturating_mul(cfg.merge_fanout);
-        t += 1;
-    }
-    t
-}
-
-/// The `fanout` smallest indexed segments of the lowest tier that has that many, if their
-/// merge stays within `max_segment_len`.
-fn merge_group(cfg: &IndexConfig, segments: &[Segment]) -> Option<Vec<Segment>> {
-    if cfg.merge_fanout < 2 {
-        return None;
-    }
-    let mut by_tier: Vec<(u32, Segment)> = segments
-        .iter()
-        .filter(|s| s.graph.is_some())
-        .map(|s| (tier(cfg, s.data.len()), s.clone()))
-        .collect();
-    by_tier.sort_by_key(|(t, s)| (*t, s.data.len()));
-    by_tier
-        .chunk_by(|a, b| a.0 == b.0)
-        .filter(|g| g.len() >= cfg.merge_fanout)
-        .map(|g| {
-            g[..cfg.merge_fanout]
-                .iter()
-                .map(|(_, s)| s.clone())
-                .collect::<Vec<_>>()
-        })
-        .find(|g| g.iter().map(|s| s.data.len()).sum::<usize>() <= cfg.max_segment_len)
-}
-
-fn concat(group: &[Segment]) -> SegmentData {
-    let mut out = SegmentData::default();
-    for s in group {
-        out.ids.extend_from_slice(&s.data.ids);
-        out.vecs.extend_from_slice(&s.data.vecs);
-    }
-    out
+    graph
 }

@@ -10,8 +10,8 @@ use hnsw_rs::prelude::{AnnT, DistL2, HnswIo};
 use serde::{Deserialize, Serialize};
 use tracing::warn;
 
-use super::builder::Graph;
-use super::segment::{Segment, SegmentData};
+use super::builder::{lock, Graph};
+use super::segment::{Rows, Segment, SegmentData};
 use super::{IndexConfig, IndexError, TieredIndex};
 
 const VECTOR_MAGIC: &[u8; 8] = b"SEGAVEC1";
@@ -30,6 +30,8 @@ impl TieredIndex {
         };
         fs::create_dir_all(dir).map_err(io("creating the index directory", dir))?;
         let dim = self.shared.cfg.dim;
+        // The builder waits meanwhile, so each graph written holds exactly its `in_graph` rows.
+        let _paused = lock(&self.shared.graph_writes);
         let (hot, snapshot) = {
             let hot = self
                 .shared
@@ -40,7 +42,7 @@ impl TieredIndex {
                 ids: hot.ids.clone(),
                 vecs: hot.vecs.clone(),
             };
-            (copy, self.shared.snapshot())
+            (Rows::new(Arc::new(copy)), self.shared.snapshot())
         };
         let mut manifest = Manifest {
             version: MANIFEST_VERSION,
@@ -51,10 +53,9 @@ impl TieredIndex {
         write_vectors(&dir.join(&manifest.hot), dim, &hot)?;
         for seg in snapshot.iter() {
             let vectors = format!("segment-{}.vec", seg.seq);
-            write_vectors(&dir.join(&vectors), dim, &seg.data)?;
+            write_vectors(&dir.join(&vectors), dim, &seg.rows)?;
             let graph = match &seg.graph {
-                None => None,
-                Some(g) => {
+                Some(g) if seg.in_graph > 0 => {
                     let basename =
                         g.file_dump(dir, &format!("segment-{}", seg.seq))
                             .map_err(|e| IndexError::Io {
@@ -65,6 +66,7 @@ impl TieredIndex {
                     let checksum = graph_checksum(dir, &basename)?;
                     Some(GraphEntry { basename, checksum })
                 }
+                _ => None,
             };
             manifest.segments.push(SegmentEntry {
                 seq: seg.seq,
@@ -112,7 +114,7 @@ impl TieredIndex {
         let hot = read_vectors(&dir.join(&manifest.hot), cfg.dim)?;
         let mut segments = Vec::with_capacity(manifest.segments.len());
         for entry in &manifest.segments {
-            let data = Arc::new(read_vectors(&dir.join(&entry.vectors), cfg.dim)?);
+            let rows = Rows::new(Arc::new(read_vectors(&dir.join(&entry.vectors), cfg.dim)?));
             let graph = match &entry.graph {
                 None => {
                     warn!(
@@ -121,8 +123,8 @@ impl TieredIndex {
                     );
                     None
                 }
-                Some(g) => match load_graph(dir, g, data.len()) {
-                    Ok(graph) => Some(Arc::new(graph)),
+                Some(g) => match load_graph(dir, g, rows.len()) {
+                    Ok(graph) => Some(graph),
                     Err(reason) => {
                         warn!(
                             segment = entry.seq,
@@ -134,10 +136,13 @@ impl TieredIndex {
                     }
                 },
             };
+            // A graph dumped part-filled answers for its first rows; the builder adds the rest.
+            let in_graph = graph.as_ref().map_or(0, |g| g.get_nb_point());
             segments.push(Segment {
                 seq: entry.seq,
-                data,
-                graph,
+                rows,
+                graph: graph.map(Arc::new),
+                in_graph,
             });
         }
         Self::with_segments(cfg, hot, segments)
@@ -224,7 +229,7 @@ impl Checksum {
 
 /// `MAGIC | version u32 | dim u32 | count u64 | ids u64 x count | f32 x count*dim | checksum`,
 /// little-endian, written to a temporary file then renamed.
-fn write_vectors(path: &Path, dim: usize, data: &SegmentData) -> Result<(), IndexError> {
+fn write_vectors(path: &Path, dim: usize, data: &Rows) -> Result<(), IndexError> {
     let err = |source| IndexError::Io {
         op: "writing index vectors",
         path: path.to_path_buf(),
@@ -243,12 +248,12 @@ fn write_vectors(path: &Path, dim: usize, data: &SegmentData) -> Result<(), Inde
     put(&(dim as u32).to_le_bytes()).map_err(err)?;
     put(&(data.len() as u64).to_le_bytes()).map_err(err)?;
     let mut buf = Vec::with_capacity(1 << 16);
-    for chunk in data.ids.chunks(8192) {
+    for chunk in data.blocks().iter().flat_map(|b| b.ids.chunks(8192)) {
         buf.clear();
         chunk.iter().for_each(|id| buf.extend(id.to_le_bytes()));
         put(&buf).map_err(err)?;
     }
-    for chunk in data.vecs.chunks(16384) {
+    for chunk in data.blocks().iter().flat_map(|b| b.vecs.chunks(16384)) {
         buf.clear();
         chunk.iter().for_each(|x| buf.extend(x.to_le_bytes()));
         put(&buf).map_err(err)?;
@@ -346,9 +351,9 @@ fn load_graph(dir: &Path, entry: &GraphEntry, len: usize) -> Result<Graph, Strin
     }))
     .map_err(|_| "hnsw_rs panicked while loading it".to_string())?
     .map_err(|e| format!("{e:#}"))?;
-    if loaded.get_nb_point() != len {
+    if loaded.get_nb_point() > len || loaded.get_nb_point() == 0 {
         return Err(format!(
-            "{} points in the graph, {len} in the segment",
+            "{} points in the graph, {len} rows in the segment",
             loaded.get_nb_point()
         ));
     }

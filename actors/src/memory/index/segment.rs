@@ -30,12 +30,112 @@ impl SegmentData {
     }
 }
 
-/// A sealed segment; `graph` is `None` while it is frozen (waiting for its build).
+/// The rows of a sealed segment: sealed blocks in insertion order. Cloning copies only the
+/// block pointers, so appending a block publishes a new segment without copying vectors.
+#[derive(Clone, Default)]
+pub(super) struct Rows {
+    blocks: Vec<Arc<SegmentData>>,
+    /// `ends[b]`: the row after block `b`'s last.
+    ends: Vec<usize>,
+}
+
+impl Rows {
+    pub(super) fn new(block: Arc<SegmentData>) -> Self {
+        let mut rows = Rows::default();
+        rows.push(block);
+        rows
+    }
+
+    pub(super) fn push(&mut self, block: Arc<SegmentData>) {
+        self.ends.push(self.len() + block.len());
+        self.blocks.push(block);
+    }
+
+    pub(super) fn append(&mut self, other: &Rows) {
+        other.blocks.iter().for_each(|b| self.push(Arc::clone(b)));
+    }
+
+    pub(super) fn len(&self) -> usize {
+        self.ends.last().copied().unwrap_or(0)
+    }
+
+    pub(super) fn blocks(&self) -> &[Arc<SegmentData>] {
+        &self.blocks
+    }
+
+    fn locate(&self, row: usize) -> (&SegmentData, usize) {
+        let b = self.ends.partition_point(|&end| end <= row);
+        let start = if b == 0 { 0 } else { self.ends[b - 1] };
+        (&self.blocks[b], row - start)
+    }
+
+    pub(super) fn id(&self, row: usize) -> u64 {
+        let (block, i) = self.locate(row);
+        block.ids[i]
+    }
+
+    pub(super) fn row(&self, dim: usize, row: usize) -> &[f32] {
+        let (block, i) = self.locate(row);
+        block.row(dim, i)
+    }
+
+    /// Every row from `from` on, in order.
+    pub(super) fn iter_from(&self, dim: usize, from: usize) -> impl Iterator<Item = (u64, &[f32])> {
+        let mut start = 0;
+        self.blocks.iter().flat_map(move |block| {
+            let skip = from.saturating_sub(start).min(block.len());
+            start += block.len();
+            block.ids[skip..]
+                .iter()
+                .copied()
+                .zip(block.vecs[skip * dim..].chunks_exact(dim))
+        })
+    }
+
+    /// Scores rows `from..` exactly.
+    pub(super) fn scan_from(
+        &self,
+        dim: usize,
+        from: usize,
+        score: &dyn Fn(&[f32]) -> f32,
+        top: &mut TopK,
+    ) {
+        for (id, v) in self.iter_from(dim, from) {
+            top.push(id, score(v));
+        }
+    }
+}
+
+/// A sealed segment. Rows `..in_graph` are in `graph` and found through it; the rest (all of
+/// them while `graph` is `None`: a *frozen* segment) wait for the builder and are scanned
+/// exactly. The graph may already hold a few rows past `in_graph` while the builder inserts;
+/// searches ignore those until `in_graph` is published.
 #[derive(Clone)]
 pub(super) struct Segment {
     pub(super) seq: u64,
-    pub(super) data: Arc<SegmentData>,
+    pub(super) rows: Rows,
     pub(super) graph: Option<Arc<Graph>>,
+    pub(super) in_graph: usize,
+}
+
+impl Segment {
+    pub(super) fn frozen(seq: u64, rows: Rows) -> Self {
+        Segment {
+            seq,
+            rows,
+            graph: None,
+            in_graph: 0,
+        }
+    }
+
+    pub(super) fn len(&self) -> usize {
+        self.rows.len()
+    }
+
+    /// Rows sealed here but not yet searchable through the graph.
+    pub(super) fn unindexed(&self) -> usize {
+        self.len() - self.in_graph
+    }
 }
 
 #[derive(Clone, Copy, PartialEq)]
