@@ -1,18 +1,29 @@
 //! The memory index (`memory::index::TieredIndex`) against an exact scan, in one run.
 //!
-//! Data: `SEGA_BENCH_N` (default [`DEFAULT_N`]) seeded 384-d vectors near a low-rank subspace
-//! in clusters (closer to sentence embeddings than uniform noise). All but [`HOT_PREFILL`]
-//! entries are bulk-loaded into sealed HNSW segments; the rest sit in the hot segment, a few
-//! thousand short of sealing, so the concurrent phase seals one and builds its graph.
+//! Data (`SEGA_BENCH_DATA`):
+//! - `minilm` (the default when `SEGA_MINILM_DIR` names an all-MiniLM-L6-v2 directory): the
+//!   instructions of [`ANCHOR_TASKS_PER_TEMPLATE`] SimWorld tasks per template, embedded with
+//!   MiniLM through candle. Experiential memory holds many trajectories of the same tasks, so
+//!   each entry is one of those real embeddings moved within the span of the others (a few
+//!   other instructions mixed in with small weights, as a paraphrase or other slot values
+//!   would) plus a little isotropic noise: clustered like real keys, never exact duplicates.
+//! - `synthetic`: seeded vectors near a [`RANK`]-dimensional subspace in [`CLUSTERS`] clusters.
 //!
-//! Printed, besides criterion's timings of one query (`search_k10`, `exact_k10`):
-//! - build time; query p50/p99 over [`QUERIES`] queries; recall@10 against the exact scan;
-//!   the speedup of the p50 over the exact scan's p50, both measured here;
-//! - query p50/p99 while another thread inserts [`INSERTS_PER_SEC`] entries per second.
+//! `SEGA_BENCH_N` entries (default [`DEFAULT_N`]); all but [`HOT_TAIL`] are bulk-loaded, the
+//! rest go through `insert` (hot segment, seal, append to a graph) as the Memory actor's would.
+//! Printed: build time; for each `ef` in `SEGA_BENCH_EF` (comma-separated), query p50/p99 over
+//! [`QUERIES`] queries, recall@10 against the exact scan, and the speedup over the exact scan
+//! measured in the same run; then query p50/p99 while another thread inserts
+//! [`INSERTS_PER_SEC`] entries per second. Other knobs: `SEGA_BENCH_M`, `SEGA_BENCH_EFC`,
+//! `SEGA_BENCH_OVERFETCH`, `SEGA_BENCH_SEGMENT` (max segment length), `SEGA_BENCH_SEAL`,
+//! `SEGA_BENCH_NICE` (the builder's nice value),
+//! `SEGA_BENCH_CACHE` (a directory: the built index is dumped there and reloaded by later runs
+//! with the same data, so a 1M index is built once).
 //!
-//! `SEGA_BENCH_N=1000000 cargo bench -p sega-actors --bench index` for the big run (~4 GB).
+//! `SEGA_BENCH_N=1000000 cargo bench -p sega-actors --bench index` for the big run (~6 GB).
 
 use std::hint::black_box;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -20,41 +31,26 @@ use std::time::{Duration, Instant};
 use criterion::{criterion_group, criterion_main, Criterion};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sega_actors::memory::index::{IndexConfig, TieredIndex};
+use sega_actors::emulator::sim::tasks;
+use sega_actors::memory::encoders::{MiniLmEncoder, TextEncoder};
+use sega_actors::memory::index::{IndexConfig, SearchParams, TieredIndex};
 
 const DIM: usize = 384;
 const DEFAULT_N: usize = 100_000;
 const SEED: u64 = 2026;
 const RANK: usize = 24;
 const CLUSTERS: usize = 256;
+const ANCHOR_TASKS_PER_TEMPLATE: u32 = 40;
+/// Other instructions mixed into each entry, and the largest weight each gets.
+const MIX: usize = 3;
+const MIX_WEIGHT: f32 = 0.15;
+const NOISE: f32 = 0.02;
 const K: usize = 10;
 const QUERIES: usize = 300;
-const SEAL_AT: usize = 16_384;
-/// Hot entries at the start: the concurrent phase seals the segment after a few seconds.
-const HOT_PREFILL: usize = SEAL_AT - 3_000;
+/// Entries inserted one by one after the bulk load.
+const HOT_TAIL: usize = 5_000;
 const INSERTS_PER_SEC: u64 = 1_000;
 const CONCURRENT_SECS: u64 = 8;
-
-fn bench_n() -> usize {
-    std::env::var("SEGA_BENCH_N")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(DEFAULT_N)
-}
-
-fn config() -> IndexConfig {
-    IndexConfig {
-        dim: DIM,
-        seal_at: SEAL_AT,
-        max_connections: env_or("SEGA_BENCH_M", 16),
-        ef_construction: env_or("SEGA_BENCH_EFC", 100),
-        ef_search: env_or("SEGA_BENCH_EF", 64),
-        overfetch: env_or("SEGA_BENCH_OVERFETCH", 2),
-        max_segment_len: env_or("SEGA_BENCH_SEGMENT", 262_144),
-        parallel_build: true,
-        ..IndexConfig::default()
-    }
-}
 
 fn env_or(name: &str, default: usize) -> usize {
     std::env::var(name)
@@ -63,40 +59,132 @@ fn env_or(name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
-/// Seeded clustered low-rank vectors, `n` rows of [`DIM`].
+fn config() -> IndexConfig {
+    let defaults = IndexConfig::default();
+    IndexConfig {
+        dim: DIM,
+        seal_at: env_or("SEGA_BENCH_SEAL", defaults.seal_at),
+        max_connections: env_or("SEGA_BENCH_M", 16),
+        ef_construction: env_or("SEGA_BENCH_EFC", 100),
+        ef_search: 64,
+        overfetch: env_or("SEGA_BENCH_OVERFETCH", 2),
+        max_segment_len: env_or("SEGA_BENCH_SEGMENT", defaults.max_segment_len),
+        parallel_build: true,
+        builder_nice: env_or("SEGA_BENCH_NICE", 0) as i32,
+        ..defaults
+    }
+}
+
+fn ef_sweep() -> Vec<usize> {
+    std::env::var("SEGA_BENCH_EF")
+        .unwrap_or_else(|_| "32,64,128".into())
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect()
+}
+
+/// Where entries come from.
+enum Source {
+    /// Real MiniLM embeddings of SimWorld instructions.
+    Anchors(Vec<Vec<f32>>),
+    /// A random low-rank basis and cluster centres in it.
+    LowRank {
+        basis: Vec<Vec<f32>>,
+        centres: Vec<Vec<f32>>,
+    },
+}
+
+/// Seeded entries, see the module doc.
 struct Generator {
     rng: ChaCha8Rng,
-    basis: Vec<Vec<f32>>,
-    centres: Vec<Vec<f32>>,
+    source: Arc<Source>,
 }
 
 impl Generator {
-    fn new(seed: u64) -> Self {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let basis = (0..RANK)
-            .map(|_| (0..DIM).map(|_| rng.random_range(-1.0f32..1.0)).collect())
-            .collect();
-        let centres = (0..CLUSTERS)
-            .map(|_| (0..RANK).map(|_| rng.random_range(-1.0f32..1.0)).collect())
-            .collect();
+    fn new(source: Arc<Source>, seed: u64) -> Self {
         Generator {
-            rng,
-            basis,
-            centres,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            source,
         }
     }
 
     fn next(&mut self) -> Vec<f32> {
-        let c = &self.centres[self.rng.random_range(0..CLUSTERS)];
+        let rng = &mut self.rng;
         let mut v = vec![0f32; DIM];
-        for (coef, b) in c.iter().zip(&self.basis) {
-            let coef = coef + self.rng.random_range(-0.5f32..0.5);
-            v.iter_mut().zip(b).for_each(|(x, y)| *x += coef * y);
+        match &*self.source {
+            Source::Anchors(anchors) => {
+                v.copy_from_slice(&anchors[rng.random_range(0..anchors.len())]);
+                for _ in 0..MIX {
+                    let other = &anchors[rng.random_range(0..anchors.len())];
+                    let w = rng.random_range(-MIX_WEIGHT..MIX_WEIGHT);
+                    v.iter_mut().zip(other).for_each(|(x, y)| *x += w * y);
+                }
+                v.iter_mut()
+                    .for_each(|x| *x += rng.random_range(-NOISE..NOISE));
+            }
+            Source::LowRank { basis, centres } => {
+                let c = &centres[rng.random_range(0..CLUSTERS)];
+                for (coef, b) in c.iter().zip(basis) {
+                    let coef = coef + rng.random_range(-0.5f32..0.5);
+                    v.iter_mut().zip(b).for_each(|(x, y)| *x += coef * y);
+                }
+                v.iter_mut()
+                    .for_each(|x| *x += rng.random_range(-0.3f32..0.3));
+            }
         }
-        v.iter_mut()
-            .for_each(|x| *x += self.rng.random_range(-0.3f32..0.3));
         v
     }
+}
+
+fn source() -> (String, Source) {
+    let minilm = std::env::var("SEGA_MINILM_DIR").ok();
+    let wanted = std::env::var("SEGA_BENCH_DATA").unwrap_or_else(|_| {
+        if minilm.is_some() {
+            "minilm".into()
+        } else {
+            "synthetic".into()
+        }
+    });
+    if wanted == "minilm" {
+        let dir = minilm.expect("SEGA_BENCH_DATA=minilm needs SEGA_MINILM_DIR");
+        let encoder = MiniLmEncoder::load(&dir).expect("loading MiniLM");
+        let mut texts: Vec<String> = tasks::suite(SEED, ANCHOR_TASKS_PER_TEMPLATE, &[])
+            .into_iter()
+            .map(|t| t.instruction)
+            .collect();
+        texts.sort();
+        texts.dedup();
+        let started = Instant::now();
+        let mut anchors = Vec::with_capacity(texts.len());
+        for batch in texts.chunks(64) {
+            let refs: Vec<&str> = batch.iter().map(String::as_str).collect();
+            anchors.extend(encoder.encode_batch(&refs).expect("MiniLM encode"));
+        }
+        let label = format!(
+            "minilm: {} distinct SimWorld instructions embedded in {:.1} s",
+            anchors.len(),
+            started.elapsed().as_secs_f64()
+        );
+        return (label, Source::Anchors(anchors));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    let basis = (0..RANK)
+        .map(|_| (0..DIM).map(|_| rng.random_range(-1.0f32..1.0)).collect())
+        .collect();
+    let centres = (0..CLUSTERS)
+        .map(|_| (0..RANK).map(|_| rng.random_range(-1.0f32..1.0)).collect())
+        .collect();
+    (
+        format!("synthetic: rank {RANK}, {CLUSTERS} clusters"),
+        Source::LowRank { basis, centres },
+    )
+}
+
+/// The machine's 1/5/15-minute load averages: the other work these timings competed with.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
 }
 
 fn percentile(sorted: &[Duration], p: f64) -> Duration {
@@ -121,73 +209,130 @@ fn timed(queries: &[Vec<f32>], f: impl Fn(&[f32])) -> Vec<Duration> {
     t
 }
 
-fn bench(c: &mut Criterion) {
-    let n = bench_n();
-    let cfg = config();
-    let mut generator = Generator::new(SEED);
-    let bulk = n.saturating_sub(HOT_PREFILL);
+/// The index over the first `n` entries of `generator`, built or reloaded from the cache.
+fn build(cfg: &IndexConfig, n: usize, generator: &mut Generator, label: &str) -> TieredIndex {
+    let bulk = n.saturating_sub(HOT_TAIL);
+    let cache = std::env::var("SEGA_BENCH_CACHE").ok().map(|dir| {
+        PathBuf::from(dir).join(format!(
+            "n{n}-m{}-efc{}-seg{}-{}",
+            cfg.max_connections,
+            cfg.ef_construction,
+            cfg.max_segment_len,
+            label.split(':').next().unwrap_or("data")
+        ))
+    });
     let mut vectors = Vec::with_capacity(bulk * DIM);
     for _ in 0..bulk {
         vectors.extend(generator.next());
     }
-    let ids: Vec<u64> = (0..bulk as u64).collect();
-    let index = Arc::new(TieredIndex::new(cfg.clone()).expect("index"));
+    let tail: Vec<Vec<f32>> = (bulk..n).map(|_| generator.next()).collect();
     let started = Instant::now();
-    index.bulk_insert(&ids, &vectors).expect("bulk insert");
-    drop(vectors);
-    let build = started.elapsed();
-    for i in bulk..n {
-        index.insert(i as u64, &generator.next()).expect("insert");
+    if let Some(dir) = &cache {
+        if let Ok(index) = TieredIndex::load(dir, cfg.clone()) {
+            index.wait_idle();
+            if index.stats().len == n {
+                println!(
+                    "index: reloaded from {} in {:.1} s",
+                    dir.display(),
+                    started.elapsed().as_secs_f64()
+                );
+                return index;
+            }
+        }
     }
+    let index = TieredIndex::new(cfg.clone()).expect("index");
+    let ids: Vec<u64> = (0..bulk as u64).collect();
+    index.bulk_insert(&ids, &vectors).expect("bulk insert");
+    let bulk_secs = started.elapsed().as_secs_f64();
+    let started = Instant::now();
+    for (i, v) in tail.iter().enumerate() {
+        index.insert((bulk + i) as u64, v).expect("insert");
+    }
+    index.wait_idle();
+    println!(
+        "index: bulk build of {bulk} in {bulk_secs:.1} s ({} threads); {} single inserts + background indexing in {:.1} s",
+        std::thread::available_parallelism().map_or(1, |p| p.get()),
+        tail.len(),
+        started.elapsed().as_secs_f64()
+    );
+    if let Some(dir) = &cache {
+        let started = Instant::now();
+        index.dump(dir).expect("dumping the bench index");
+        println!(
+            "index: dumped to {} in {:.1} s",
+            dir.display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    index
+}
+
+fn bench(c: &mut Criterion) {
+    let n = env_or("SEGA_BENCH_N", DEFAULT_N);
+    let cfg = config();
+    let (label, source) = source();
+    let source = Arc::new(source);
+    println!("index: data {label}; load average {}", load_average());
+    let mut generator = Generator::new(Arc::clone(&source), SEED);
+    let index = Arc::new(build(&cfg, n, &mut generator, &label));
     let queries: Vec<Vec<f32>> = (0..QUERIES).map(|_| generator.next()).collect();
     let stats = index.stats();
     println!(
-        "index: n {n}, {:?} segments + {} hot; M {} ef_c {} ef {} overfetch {}; bulk build of {bulk} in {:.1} s",
+        "index: n {n}, segments {:?} + {} hot; M {} ef_c {} overfetch {} seal_at {}",
         stats.segment_lens,
         stats.hot,
         cfg.max_connections,
         cfg.ef_construction,
-        cfg.ef_search,
         cfg.overfetch,
-        build.as_secs_f64()
+        cfg.seal_at,
     );
 
-    let ann = timed(&queries, |q| {
-        black_box(index.search(q, K).expect("search"));
-    });
     let exact = timed(&queries, |q| {
         black_box(index.search_exact(q, K).expect("exact"));
     });
-    let mut found = 0;
-    for q in &queries {
-        let truth: Vec<u64> = index
-            .search_exact(q, K)
-            .expect("exact")
-            .iter()
-            .map(|h| h.id)
-            .collect();
-        found += index
-            .search(q, K)
-            .expect("search")
-            .iter()
-            .filter(|h| truth.contains(&h.id))
-            .count();
-    }
-    let recall = found as f64 / (QUERIES * K) as f64;
+    let truth: Vec<Vec<u64>> = queries
+        .iter()
+        .map(|q| {
+            let hits = index.search_exact(q, K).expect("exact");
+            hits.iter().map(|h| h.id).collect()
+        })
+        .collect();
     println!(
-        "index: query p50 {:.3} ms p99 {:.3} ms; exact p50 {:.3} ms p99 {:.3} ms; speedup (p50) {:.1}x; recall@{K} {recall:.4}",
-        ms(percentile(&ann, 0.5)),
-        ms(percentile(&ann, 0.99)),
+        "index: exact p50 {:.3} ms p99 {:.3} ms",
         ms(percentile(&exact, 0.5)),
         ms(percentile(&exact, 0.99)),
-        percentile(&exact, 0.5).as_secs_f64() / percentile(&ann, 0.5).as_secs_f64()
     );
+    for ef in ef_sweep() {
+        let params = SearchParams {
+            ef,
+            overfetch: cfg.overfetch,
+        };
+        let ann = timed(&queries, |q| {
+            black_box(index.search_with(q, K, params).expect("search"));
+        });
+        let found: usize = queries
+            .iter()
+            .zip(&truth)
+            .map(|(q, t)| {
+                let hits = index.search_with(q, K, params).expect("search");
+                hits.iter().filter(|h| t.contains(&h.id)).count()
+            })
+            .sum();
+        println!(
+            "index: ef {ef}: query p50 {:.3} ms p99 {:.3} ms; recall@{K} {:.4}; speedup over exact p50 {:.1}x p99 {:.1}x",
+            ms(percentile(&ann, 0.5)),
+            ms(percentile(&ann, 0.99)),
+            found as f64 / (QUERIES * K) as f64,
+            percentile(&exact, 0.5).as_secs_f64() / percentile(&ann, 0.5).as_secs_f64(),
+            percentile(&exact, 0.99).as_secs_f64() / percentile(&ann, 0.99).as_secs_f64(),
+        );
+    }
 
-    // Queries while another thread inserts at a steady rate (and a seal triggers a build).
+    // Queries while another thread inserts at a steady rate (seals, appends to a graph).
     let stop = Arc::new(AtomicBool::new(false));
     let inserter = {
         let (index, stop) = (Arc::clone(&index), Arc::clone(&stop));
-        let mut generator = Generator::new(SEED + 1);
+        let mut generator = Generator::new(Arc::clone(&source), SEED + 1);
         std::thread::spawn(move || {
             let start = Instant::now();
             let mut done = 0u64;
@@ -206,6 +351,7 @@ fn bench(c: &mut Criterion) {
     };
     let deadline = Instant::now() + Duration::from_secs(CONCURRENT_SECS);
     let mut under_load = Vec::new();
+    let mut most_unindexed = 0;
     'outer: loop {
         for q in &queries {
             if Instant::now() >= deadline {
@@ -215,20 +361,20 @@ fn bench(c: &mut Criterion) {
             black_box(index.search(q, K).expect("search"));
             under_load.push(start.elapsed());
         }
+        let s = index.stats();
+        most_unindexed = most_unindexed.max(s.unindexed + s.hot);
     }
     stop.store(true, Ordering::Relaxed);
     let inserted = inserter.join().expect("inserter");
     under_load.sort();
-    let stats = index.stats();
     println!(
-        "index: with {INSERTS_PER_SEC} inserts/s ({inserted} in {CONCURRENT_SECS} s; now {} indexed + {} frozen segments, {} hot): {} queries, p50 {:.3} ms p99 {:.3} ms",
-        stats.indexed_segments,
-        stats.frozen_segments,
-        stats.hot,
+        "index: with {INSERTS_PER_SEC} inserts/s ({inserted} in {CONCURRENT_SECS} s; at most {most_unindexed} entries scanned exactly): {} queries at ef {}, p50 {:.3} ms p99 {:.3} ms",
         under_load.len(),
+        cfg.ef_search,
         ms(percentile(&under_load, 0.5)),
         ms(percentile(&under_load, 0.99)),
     );
+    println!("index: load average {}", load_average());
     index.wait_idle();
 
     let mut g = c.benchmark_group("memory_index");

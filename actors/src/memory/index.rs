@@ -103,8 +103,12 @@ pub struct IndexConfig {
     /// No merge produces a segment longer than this; bulk loads cut segments at this length.
     pub max_segment_len: usize,
     /// Bulk loads build graphs with hnsw_rs's parallel insert (rayon, every core) instead of
-    /// one thread. The background builder always uses its one low-priority thread.
+    /// one thread. The background builder always uses its one thread.
     pub parallel_build: bool,
+    /// The background builder thread's nice value (Linux; 0 leaves it as is). Positive values
+    /// let queries win a contended core, but on a machine kept busy by other work a high
+    /// value starves the builder, and the rows it has not indexed are scanned exactly.
+    pub builder_nice: i32,
 }
 
 impl Default for IndexConfig {
@@ -120,6 +124,7 @@ impl Default for IndexConfig {
             merge_fanout: 4,
             max_segment_len: 262_144,
             parallel_build: false,
+            builder_nice: 0,
         }
     }
 }
@@ -139,6 +144,9 @@ impl IndexConfig {
         }
         if self.ef_construction == 0 || self.ef_search == 0 || self.overfetch == 0 {
             return fail("ef_construction, ef_search and overfetch must be positive");
+        }
+        if !(0..=19).contains(&self.builder_nice) {
+            return fail("builder_nice must be in 0..=19");
         }
         if self.max_segment_len < self.seal_at {
             return fail("max_segment_len must be at least seal_at");

@@ -7,8 +7,8 @@
 //! merge tier when merges rebuild graphs from scratch; this is what lets the builder keep up
 //! with a steady insert rate on a small machine. Rows not yet in a graph are scanned exactly.
 //!
-//! The builder thread runs at a lower OS priority ([`BUILDER_NICE`]), so on a busy machine the
-//! scheduler hands a core to a query before it hands it to a graph insert.
+//! The builder inserts on one thread, never with hnsw_rs's parallel insert, so on a 2-core
+//! machine queries keep a core; [`IndexConfig::builder_nice`] can lower its priority further.
 
 use std::sync::atomic::{AtomicU64, Ordering as AtomicOrdering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError, RwLock};
@@ -24,8 +24,6 @@ use super::IndexConfig;
 const MAX_LAYER: usize = 16;
 /// Rows inserted into a graph between two publications (and two checks of the shutdown flag).
 const BUILD_CHUNK: usize = 256;
-/// The builder thread's nice value (Linux: per thread): queries, at 0, win a contended core.
-const BUILDER_NICE: i32 = 10;
 
 pub(super) type Graph = Hnsw<'static, f32, DistL2>;
 
@@ -155,7 +153,9 @@ fn absorb_target<'a>(
 }
 
 pub(super) fn builder_loop(shared: Arc<Shared>) {
-    lower_priority();
+    if shared.cfg.builder_nice > 0 {
+        lower_priority(shared.cfg.builder_nice);
+    }
     loop {
         {
             let mut c = lock(&shared.control);
@@ -178,12 +178,12 @@ pub(super) fn builder_loop(shared: Arc<Shared>) {
 }
 
 #[cfg(target_os = "linux")]
-fn lower_priority() {
+fn lower_priority(nice: i32) {
     // SAFETY: gettid and setpriority only read their arguments; on Linux a nice value set
     // for a thread id applies to that thread alone.
     let rc = unsafe {
         let tid = libc::gettid();
-        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, BUILDER_NICE)
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice)
     };
     if rc != 0 {
         warn!(
@@ -194,7 +194,7 @@ fn lower_priority() {
 }
 
 #[cfg(not(target_os = "linux"))]
-fn lower_priority() {}
+fn lower_priority(_nice: i32) {}
 
 /// An empty graph sized for `hint` rows (an allocation hint only).
 pub(super) fn new_graph(cfg: &IndexConfig, hint: usize) -> Graph {

@@ -190,3 +190,31 @@ impl TopK {
             .collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn block(ids: std::ops::Range<u64>) -> Arc<SegmentData> {
+        Arc::new(SegmentData {
+            vecs: ids.clone().flat_map(|i| [i as f32, -(i as f32)]).collect(),
+            ids: ids.collect(),
+        })
+    }
+
+    #[test]
+    fn rows_address_rows_across_blocks() {
+        let mut rows = Rows::new(block(0..3));
+        rows.push(block(3..4));
+        rows.push(block(4..9));
+        assert_eq!(rows.len(), 9);
+        for r in 0..9 {
+            assert_eq!(rows.id(r), r as u64);
+            assert_eq!(rows.row(2, r), &[r as f32, -(r as f32)]);
+        }
+        for from in 0..=9 {
+            let ids: Vec<u64> = rows.iter_from(2, from).map(|(id, _)| id).collect();
+            assert_eq!(ids, (from as u64..9).collect::<Vec<_>>(), "from {from}");
+        }
+    }
+}

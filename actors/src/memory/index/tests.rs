@@ -112,9 +112,14 @@ fn recall_on_clustered_data_with_merges() {
     let stats = index.stats();
     assert_eq!(stats.len, 20_000);
     assert_eq!(stats.frozen_segments, 0);
-    assert!(
-        stats.segment_lens.iter().filter(|l| **l == 8192).count() == 2,
-        "merged into two 8192-entry segments: {stats:?}"
+    assert_eq!(
+        stats.unindexed, 0,
+        "every sealed entry is in a graph: {stats:?}"
+    );
+    assert_eq!(
+        stats.segment_lens,
+        vec![8192, 8192, 2048],
+        "sealed blocks appended to the newest graph with room: {stats:?}"
     );
     let queries: Vec<Vec<f32>> = clustered(&mut rng, 50);
     let r = recall(&index, &queries, 10);
@@ -189,6 +194,54 @@ fn populated(n: usize, seal_at: usize) -> (TieredIndex, Vec<Vec<f32>>) {
     let index = TieredIndex::new(small_cfg(seal_at)).expect("index");
     fill(&index, &data);
     (index, data)
+}
+
+#[test]
+fn a_reloaded_graph_takes_appended_blocks() {
+    let dir = temp_dir("append-after-load");
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let data: Vec<Vec<f32>> = (0..1500).map(|_| random_unit(&mut rng, DIM)).collect();
+    let cfg = IndexConfig {
+        merge_fanout: 2,
+        max_segment_len: 2000,
+        ..small_cfg(300)
+    };
+    let index = TieredIndex::new(cfg.clone()).expect("index");
+    fill(&index, &data[..700]);
+    index.dump(&dir).expect("dump");
+    drop(index);
+    let loaded = TieredIndex::load(&dir, cfg).expect("load");
+    for (i, v) in data.iter().enumerate().skip(700) {
+        loaded.insert(i as u64, v).expect("insert");
+    }
+    loaded.wait_idle();
+    let stats = loaded.stats();
+    assert_eq!(stats.segment_lens, vec![1500], "{stats:?}");
+    assert_eq!((stats.hot, stats.unindexed), (0, 0), "{stats:?}");
+    for (i, v) in data.iter().enumerate() {
+        assert_eq!(loaded.search(v, 1).expect("search")[0].id, i as u64);
+    }
+    let _ = fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn search_params_trade_effort_per_query() {
+    let (index, data) = populated(3000, 1000);
+    let defaults = SearchParams::from(index.config());
+    let wide = SearchParams {
+        ef: 1000,
+        overfetch: 100,
+    };
+    let q = &data[123];
+    assert_eq!(
+        index.search_with(q, 5, defaults).expect("search"),
+        index.search(q, 5).expect("search")
+    );
+    // Graphs searched with ef ≥ their size (1000) visit every reachable row: exact.
+    assert_eq!(
+        index.search_with(q, 10, wide).expect("search"),
+        index.search_exact(q, 10).expect("exact")
+    );
 }
 
 #[test]
