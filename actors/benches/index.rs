@@ -287,16 +287,17 @@ fn bench(c: &mut Criterion) {
         cfg.seal_at,
     );
 
-    let exact = timed(&queries, |q| {
-        black_box(index.search_exact(q, K).expect("exact"));
-    });
-    let truth: Vec<Vec<u64>> = queries
-        .iter()
-        .map(|q| {
-            let hits = index.search_exact(q, K).expect("exact");
-            hits.iter().map(|h| h.id).collect()
-        })
-        .collect();
+    // One exact pass gives both the baseline's timings and the ground truth (at 1M a scan is
+    // tens of milliseconds: timing it twice would double the run).
+    let mut truth: Vec<Vec<u64>> = Vec::with_capacity(QUERIES);
+    let mut exact: Vec<Duration> = Vec::with_capacity(QUERIES);
+    for q in &queries {
+        let start = Instant::now();
+        let hits = index.search_exact(q, K).expect("exact");
+        exact.push(start.elapsed());
+        truth.push(hits.iter().map(|h| h.id).collect());
+    }
+    exact.sort();
     println!(
         "index: exact p50 {:.3} ms p99 {:.3} ms",
         ms(percentile(&exact, 0.5)),
