@@ -62,10 +62,7 @@ impl Default for MemoryConfig {
             rules: None,
             learn_rules: true,
             keep_failures: true,
-            index: IndexConfig {
-                seal_at: 4096,
-                ..IndexConfig::default()
-            },
+            index: IndexConfig::default(),
         }
     }
 }
