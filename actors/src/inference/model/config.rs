@@ -218,13 +218,15 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         let t = &self.text;
         let v = &self.vision;
-        if t.num_attention_heads == 0 || t.hidden_size % t.num_attention_heads != 0 {
+        if t.num_attention_heads == 0 || !t.hidden_size.is_multiple_of(t.num_attention_heads) {
             return Err(format!(
                 "`hidden_size` {} is not a multiple of `num_attention_heads` {}",
                 t.hidden_size, t.num_attention_heads
             ));
         }
-        if t.num_key_value_heads == 0 || t.num_attention_heads % t.num_key_value_heads != 0 {
+        if t.num_key_value_heads == 0
+            || !t.num_attention_heads.is_multiple_of(t.num_key_value_heads)
+        {
             return Err(format!(
                 "`num_attention_heads` {} is not a multiple of `num_key_value_heads` {}",
                 t.num_attention_heads, t.num_key_value_heads
@@ -237,7 +239,10 @@ impl Config {
                 t.head_dim() / 2
             ));
         }
-        if v.num_heads == 0 || v.hidden_size % v.num_heads != 0 || v.head_dim() % 4 != 0 {
+        if v.num_heads == 0
+            || !v.hidden_size.is_multiple_of(v.num_heads)
+            || !v.head_dim().is_multiple_of(4)
+        {
             return Err(format!(
                 "vision `hidden_size` {} / `num_heads` {} must give a head_dim divisible by 4",
                 v.hidden_size, v.num_heads
@@ -250,7 +255,8 @@ impl Config {
             ));
         }
         let unit = v.spatial_merge_size * v.patch_size;
-        if v.spatial_merge_size == 0 || v.window_size < unit || v.window_size % unit != 0 {
+        if v.spatial_merge_size == 0 || v.window_size < unit || !v.window_size.is_multiple_of(unit)
+        {
             return Err(format!(
                 "vision `window_size` {} must be a positive multiple of spatial_merge_size x patch_size = {unit}",
                 v.window_size
