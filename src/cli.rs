@@ -27,6 +27,8 @@ pub enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// Serve a SimWorld phone over the ADB protocol (`adb connect 127.0.0.1:7555`).
+    Simdevice(crate::commands::simdevice::SimdeviceArgs),
 }
 
 /// Which policy chooses actions.
@@ -137,6 +139,29 @@ pub struct RolloutArgs {
     /// No progress bar (logs and the summary only).
     #[arg(long)]
     pub quiet: bool,
+    /// Where episodes run: `sim` (SimWorld in-process) or `adb` (devices) [default: sim].
+    #[arg(long, value_enum)]
+    pub env: Option<EnvKind>,
+    /// adb devices, one worker each (`emulator-5554,127.0.0.1:7555`).
+    #[arg(long, value_delimiter = ',')]
+    pub serial: Option<Vec<String>>,
+    /// The adb server, or `direct` for adb_client's own TCP transport to each `host:port`
+    /// serial [default: 127.0.0.1:5037].
+    #[arg(long)]
+    pub adb_server: Option<String>,
+}
+
+/// Where episodes run.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvKind {
+    /// SimWorld, in-process.
+    #[default]
+    Sim,
+    /// Android devices or emulators over adb (or `segactl simdevice`).
+    Adb,
 }
 
 #[derive(Debug, Subcommand)]
@@ -177,6 +202,8 @@ pub enum BenchCommand {
     /// The actor runtime against plain threads (same envs and policy), latency hiding with a
     /// simulated slow device, and the inference batch sizes.
     Rollout(BenchArgs),
+    /// The ADB path: framebuffer vs `screencap -p`, and a step through adb vs the direct backend.
+    Adb(crate::commands::bench::adb::BenchAdbArgs),
 }
 
 #[derive(Debug, Args)]

@@ -2,8 +2,10 @@
 //! loop ([`episode`]), and the backends themselves (SimWorld, the embedded simulated phone,
 //! in [`sim`]).
 
+pub mod adb;
 pub mod chaos;
 pub mod env;
 pub mod episode;
 pub mod sim;
+pub mod simdevice;
 pub mod worker;

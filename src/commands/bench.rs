@@ -25,6 +25,8 @@ use sega_actors::trajectory::read_episodes;
 
 use crate::cli::BenchArgs;
 
+pub mod adb;
+
 struct Measured {
     steps: u64,
     secs: f64,

@@ -20,7 +20,7 @@ use sega_actors::telemetry;
 use sega_actors::trajectory::{read_episodes, Outcome, RunDir};
 use serde::{Deserialize, Serialize};
 
-use crate::cli::{PolicyKind, RealismKind, RolloutArgs};
+use crate::cli::{EnvKind, PolicyKind, RealismKind, RolloutArgs};
 
 /// Every rollout setting, resolved: defaults < config file (or a resumed run's manifest) <
 /// flags. Also what the manifest records.
@@ -46,6 +46,9 @@ pub struct Settings {
     pub width: u32,
     pub height: u32,
     pub realism: RealismKind,
+    pub env: EnvKind,
+    pub serial: Vec<String>,
+    pub adb_server: String,
 }
 
 impl Default for Settings {
@@ -70,6 +73,9 @@ impl Default for Settings {
             width: 1080,
             height: 2400,
             realism: RealismKind::Default,
+            env: EnvKind::Sim,
+            serial: Vec::new(),
+            adb_server: sega_actors::emulator::adb::DEFAULT_SERVER.into(),
         }
     }
 }
@@ -96,7 +102,10 @@ impl Settings {
             max_wait_ms,
             width,
             height,
-            realism
+            realism,
+            env,
+            serial,
+            adb_server
         );
         if a.run_id.is_some() {
             self.run_id = a.run_id.clone();
@@ -184,6 +193,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         settings.width = keep.width;
         settings.height = keep.height;
         settings.realism = keep.realism;
+        settings.env = keep.env;
     } else {
         settings.apply(&args);
     }
@@ -203,12 +213,20 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         height: settings.height,
         realism: settings.realism,
     })?;
-    let suite = tasks::suite(settings.seed, settings.per_template, &settings.tasks);
+    let mut suite = tasks::suite(settings.seed, settings.per_template, &settings.tasks);
     anyhow::ensure!(
         !suite.is_empty(),
         "no task template matches {:?}; `segactl sim tasks` lists them",
         settings.tasks
     );
+    let adb_devices = if settings.env == EnvKind::Adb {
+        let devices = super::adb_devices(&settings.serial, &settings.adb_server)?;
+        settings.workers = devices.len();
+        suite = super::adb_supported(suite)?;
+        Some(devices)
+    } else {
+        None
+    };
 
     let run_dir = match &args.resume {
         Some(dir) => dir.clone(),
@@ -236,7 +254,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             "run_id": settings.run_id,
             "segactl_version": env!("CARGO_PKG_VERSION"),
             "runner": "actors",
-            "env": "simworld",
+            "env": if settings.env == EnvKind::Adb { "adb" } else { "simworld" },
             "policy": settings.policy,
             "policy_version": 0,
             "episodes_planned": suite.len() * settings.group_size as usize,
@@ -257,23 +275,32 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     if let Some(a) = metrics_addr {
         eprintln!("metrics: http://{a}/metrics");
     }
+    let sim = SimConfig {
+        realism: match settings.realism {
+            RealismKind::Default => Realism::default(),
+            RealismKind::None => Realism::none(),
+        },
+        ..sim
+    };
+    let env: Arc<dyn rollout::EnvFactory> = match adb_devices {
+        Some(devices) => Arc::new(sega_actors::emulator::adb::AdbFactory {
+            devices,
+            sim,
+            wait_for_device: Duration::from_secs(10),
+        }),
+        None => Arc::new(SimFactory {
+            sim,
+            chaos,
+            step_delay: Duration::from_millis(settings.step_delay_ms),
+        }),
+    };
     let cfg = RolloutConfig {
         run_dir: run_dir.clone(),
         tasks: suite,
         group_size: settings.group_size,
         workers: settings.workers,
         screenshots: settings.screenshots,
-        env: Arc::new(SimFactory {
-            sim: SimConfig {
-                realism: match settings.realism {
-                    RealismKind::Default => Realism::default(),
-                    RealismKind::None => Realism::none(),
-                },
-                ..sim
-            },
-            chaos,
-            step_delay: Duration::from_millis(settings.step_delay_ms),
-        }),
+        env,
         policy: Arc::new(match settings.policy {
             PolicyKind::Oracle => ScriptedPolicy::Oracle,
             PolicyKind::Random => ScriptedPolicy::Random {

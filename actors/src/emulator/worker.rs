@@ -305,7 +305,9 @@ impl Actor for EnvWorkerActor {
         _myself: ActorRef<Self::Msg>,
         args: EnvWorkerArgs,
     ) -> Result<EnvWorkerState, ActorProcessingErr> {
-        let env = args.env.env(args.slot, args.incarnation)?;
+        // Opening a device blocks (an adb connection, waiting for a rebooting phone).
+        let (factory, slot, incarnation) = (args.env.clone(), args.slot, args.incarnation);
+        let env = tokio::task::spawn_blocking(move || factory.env(slot, incarnation)).await??;
         Ok(EnvWorkerState {
             slot: args.slot,
             env: Some(env),

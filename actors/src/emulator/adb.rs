@@ -1,0 +1,704 @@
+//! The adb backend of [`Env`]: a phone or emulator driven through adb_client, either via the
+//! adb server (`127.0.0.1:5037`, a device by serial) or directly over adb's TCP transport.
+//!
+//! Every device call runs on its own thread with a deadline, so a stuck transport is a
+//! [`EmulatorError::Timeout`], never a hung worker; a dropped transport is reconnected (a few
+//! tries, with backoff) and a query retried once; an action is never retried (it may have
+//! run), and a device that stays away is [`EmulatorError::Unavailable`], which fails the
+//! worker: the supervisor restarts it on a fresh connection and the episode is retried.
+//!
+//! Observations: the framebuffer service (raw pixels, the fast path), falling back to
+//! `screencap -p`; taken again until two consecutive frames agree (bounded); the UI tree from
+//! `uiautomator dump`; the foreground from `dumpsys window`. Actions are single shell
+//! commands ([`escape`] for text), so an action is one step on the device.
+
+use std::net::{SocketAddr, SocketAddrV4};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use adb_client::server::ADBServer;
+use adb_client::server_device::ADBServerDevice;
+use adb_client::tcp::ADBTcpDevice;
+use adb_client::ADBDeviceExt;
+
+use crate::action::{Action, Point, ScrollDirection};
+use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
+use crate::emulator::sim::apps::App;
+use crate::emulator::sim::{SimConfig, SimWorld};
+use crate::observation::{Bounds, Observation, UiElement};
+use crate::rollout::EnvFactory;
+use crate::task::{StateProbe, TaskInstance, Verdict};
+
+#[cfg(test)]
+mod e2e;
+pub mod escape;
+pub mod probe;
+pub mod uitree;
+
+/// The adb server's default address.
+pub const DEFAULT_SERVER: &str = "127.0.0.1:5037";
+
+/// How a device is reached.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Transport {
+    /// Through an adb server, by serial (`emulator-5554`, `127.0.0.1:7555`). A `host:port`
+    /// serial the server does not list yet is `adb connect`ed first.
+    Server {
+        server: SocketAddrV4,
+        serial: String,
+    },
+    /// adb_client's own TCP transport to the device's adbd, no server involved.
+    Direct { addr: SocketAddr },
+}
+
+impl std::fmt::Display for Transport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Transport::Server { server, serial } => write!(f, "{serial} via adb server {server}"),
+            Transport::Direct { addr } => write!(f, "{addr} (direct TCP)"),
+        }
+    }
+}
+
+/// How a task's initial state is put on the device.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ResetMode {
+    /// `simworld load TEMPLATE SEED`: the simulated device builds the instance's phone.
+    SimWorld,
+    /// `avd snapshot load NAME` on the emulator console (serials `emulator-PORT`).
+    Snapshot(String),
+    /// Home, then `pm clear` of each app the task touches.
+    HomeAndClear,
+}
+
+/// Which screenshot path to use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Capture {
+    /// The framebuffer service, falling back to `screencap -p` if the device refuses it.
+    Framebuffer,
+    /// Always `screencap -p` (PNG over `exec:`).
+    Screencap,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct AdbConfig {
+    pub transport: Transport,
+    /// Deadline of one device call.
+    pub call_timeout: Duration,
+    /// Connection attempts after a drop, and the first backoff (doubling).
+    pub reconnect_tries: u32,
+    pub reconnect_backoff: Duration,
+    /// Extra frames taken while the screen keeps changing, and the pause between them.
+    pub settle_frames: u32,
+    pub settle_interval: Duration,
+    pub capture: Capture,
+    pub reset: ResetMode,
+}
+
+impl AdbConfig {
+    pub fn new(transport: Transport) -> AdbConfig {
+        AdbConfig {
+            transport,
+            call_timeout: Duration::from_secs(10),
+            reconnect_tries: 3,
+            reconnect_backoff: Duration::from_millis(100),
+            settle_frames: 3,
+            settle_interval: Duration::from_millis(0),
+            capture: Capture::Framebuffer,
+            reset: ResetMode::SimWorld,
+        }
+    }
+}
+
+type Device = Arc<dyn ADBDeviceExt + Send + Sync>;
+
+fn dev_err(op: &'static str, e: impl std::fmt::Display) -> EmulatorError {
+    EmulatorError::Device {
+        op,
+        detail: e.to_string(),
+    }
+}
+
+/// A buffer a device call writes into from its own thread.
+#[derive(Clone, Default)]
+struct Sink(Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for Sink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Sink {
+    fn take(&self) -> Vec<u8> {
+        std::mem::take(
+            &mut self
+                .0
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner),
+        )
+    }
+}
+
+/// Runs `f` on its own thread and waits at most `timeout` (adb_client's reads have no
+/// deadline of their own).
+fn with_deadline<T: Send + 'static>(
+    op: &'static str,
+    timeout: Duration,
+    f: impl FnOnce() -> Result<T, String> + Send + 'static,
+) -> Result<T, EmulatorError> {
+    let (tx, rx) = std::sync::mpsc::sync_channel(1);
+    std::thread::Builder::new()
+        .name(format!("adb-{op}"))
+        .spawn(move || {
+            let _ = tx.send(f());
+        })
+        .map_err(|e| dev_err(op, e))?;
+    match rx.recv_timeout(timeout) {
+        Ok(Ok(t)) => Ok(t),
+        Ok(Err(e)) => Err(EmulatorError::Device { op, detail: e }),
+        Err(_) => Err(EmulatorError::Timeout {
+            op,
+            ms: timeout.as_millis() as u64,
+        }),
+    }
+}
+
+/// Opens the device (and for a server transport, `adb connect`s a `host:port` serial).
+fn connect(t: &Transport, timeout: Duration) -> Result<Device, EmulatorError> {
+    let t = t.clone();
+    with_deadline("connect", timeout, move || match t {
+        Transport::Server { server, serial } => {
+            let mut s = ADBServer::new(server);
+            let listed = s
+                .devices()
+                .map_err(|e| format!("adb server {server} does not answer: {e}"))?;
+            let state = listed
+                .iter()
+                .find(|d| d.identifier == serial)
+                .map(|d| d.state.to_string());
+            if state.as_deref() != Some("device") {
+                match serial.parse::<SocketAddrV4>() {
+                    Ok(addr) => {
+                        // A stale offline entry would keep the reconnect from happening.
+                        if state.is_some() {
+                            let _ = s.disconnect_device(addr);
+                        }
+                        s.connect_device(addr)
+                            .map_err(|e| format!("adb connect {addr}: {e}"))?;
+                    }
+                    Err(_) => {
+                        return Err(format!(
+                            "device {serial} is {} on adb server {server}",
+                            state.as_deref().unwrap_or("not listed")
+                        ))
+                    }
+                }
+            }
+            let d: Device = Arc::new(ADBServerDevice::new(serial, Some(server)));
+            Ok(d)
+        }
+        Transport::Direct { addr } => {
+            let d: Device = Arc::new(ADBTcpDevice::new(addr).map_err(|e| format!("{addr}: {e}"))?);
+            Ok(d)
+        }
+    })
+}
+
+/// What the last settled look at the screen found.
+#[derive(Clone)]
+struct Seen {
+    obs: Observation,
+    tree: Vec<UiElement>,
+}
+
+/// An adb-driven device.
+pub struct AdbEnv {
+    cfg: AdbConfig,
+    device: Option<Device>,
+    size: (u32, u32),
+    /// Set when the framebuffer service failed once: use `screencap -p` from then on.
+    framebuffer_broken: bool,
+    task: Option<TaskInstance>,
+    steps: u32,
+    done: bool,
+    started: Instant,
+    seen: Option<Seen>,
+    /// The current observation is stale (an action ran since).
+    stale: bool,
+}
+
+impl AdbEnv {
+    /// Connects and reads the screen size.
+    pub fn connect(cfg: AdbConfig) -> Result<AdbEnv, EmulatorError> {
+        let mut env = AdbEnv {
+            device: None,
+            size: (0, 0),
+            framebuffer_broken: cfg.capture == Capture::Screencap,
+            cfg,
+            task: None,
+            steps: 0,
+            done: false,
+            started: Instant::now(),
+            seen: None,
+            stale: true,
+        };
+        env.reconnect()?;
+        let out = env.shell("wm size", "wm size", true)?;
+        env.size = parse_wm_size(&out)
+            .ok_or_else(|| dev_err("wm size", format!("unexpected answer {out:?}")))?;
+        Ok(env)
+    }
+
+    pub fn screen_size(&self) -> (u32, u32) {
+        self.size
+    }
+
+    fn reconnect(&mut self) -> Result<(), EmulatorError> {
+        self.device = None;
+        let mut backoff = self.cfg.reconnect_backoff;
+        let mut last = None;
+        for attempt in 0..self.cfg.reconnect_tries.max(1) {
+            if attempt > 0 {
+                std::thread::sleep(backoff);
+                backoff *= 2;
+            }
+            match connect(&self.cfg.transport, self.cfg.call_timeout) {
+                Ok(d) => {
+                    self.device = Some(d);
+                    return Ok(());
+                }
+                Err(e) => last = Some(e),
+            }
+        }
+        Err(EmulatorError::Unavailable(format!(
+            "{}: {}",
+            self.cfg.transport,
+            last.map_or_else(String::new, |e| e.to_string())
+        )))
+    }
+
+    /// Runs one device call; on a transport failure reconnects and, if `idempotent`, retries
+    /// once.
+    fn call<T: Send + 'static>(
+        &mut self,
+        op: &'static str,
+        idempotent: bool,
+        f: impl Fn(&Device) -> Result<T, String> + Send + Sync + Clone + 'static,
+    ) -> Result<T, EmulatorError> {
+        for attempt in 0..2 {
+            if self.device.is_none() {
+                self.reconnect()?;
+            }
+            let d = self.device.clone().ok_or(EmulatorError::NotReset)?;
+            let g = f.clone();
+            match with_deadline(op, self.cfg.call_timeout, move || g(&d)) {
+                Ok(t) => return Ok(t),
+                Err(e) => {
+                    tracing::warn!(transport = %self.cfg.transport, "adb {op} failed: {e}");
+                    self.device = None;
+                    if !idempotent || attempt == 1 {
+                        // Tell a dead device from a failed command: can we reach it at all?
+                        self.reconnect()?;
+                        return Err(e);
+                    }
+                }
+            }
+        }
+        unreachable!("the loop returns")
+    }
+
+    /// Runs a shell command line built by this module (never raw model text) and returns its
+    /// output; a non-zero exit status is an error carrying the output.
+    fn shell(
+        &mut self,
+        op: &'static str,
+        cmd: &str,
+        idempotent: bool,
+    ) -> Result<String, EmulatorError> {
+        let line = format!("{cmd}; echo @@rc=$?");
+        let out = self.call(op, idempotent, move |d| {
+            let mut buf = Vec::new();
+            d.shell_command(&line, Some(&mut buf), None)
+                .map_err(|e| e.to_string())?;
+            Ok(buf)
+        })?;
+        let text = String::from_utf8_lossy(&out).replace("\r\n", "\n");
+        let (body, rc) = match text.rfind("@@rc=") {
+            Some(i) => (
+                text[..i].to_string(),
+                text[i + 5..].trim().parse::<i32>().ok(),
+            ),
+            None => (text.clone(), None),
+        };
+        match rc {
+            Some(0) => Ok(body),
+            Some(rc) => Err(dev_err(op, format!("`{cmd}` exited {rc}: {}", body.trim()))),
+            None => Err(dev_err(
+                op,
+                format!("`{cmd}`: the device closed the stream early: {text:?}"),
+            )),
+        }
+    }
+
+    fn frame(&mut self) -> Result<image::RgbaImage, EmulatorError> {
+        if !self.framebuffer_broken {
+            match self.call("framebuffer", true, |d| {
+                d.framebuffer_inner().map_err(|e| e.to_string())
+            }) {
+                Ok(img) => return Ok(img),
+                Err(e @ EmulatorError::Unavailable(_)) => return Err(e),
+                Err(e) => {
+                    tracing::warn!(
+                        "framebuffer service failed ({e}); falling back to screencap -p"
+                    );
+                    self.framebuffer_broken = true;
+                }
+            }
+        }
+        self.screencap()
+    }
+
+    /// `screencap -p` through `exec:` (no PTY, so the PNG arrives unmangled).
+    pub fn screencap(&mut self) -> Result<image::RgbaImage, EmulatorError> {
+        let png = self.call("screencap", true, |d| {
+            let sink = Sink::default();
+            d.exec(
+                "screencap -p",
+                Box::new(std::io::empty()),
+                Box::new(sink.clone()),
+            )
+            .map_err(|e| e.to_string())?;
+            Ok(sink.take())
+        })?;
+        image::load_from_memory_with_format(&png, image::ImageFormat::Png)
+            .map(|i| i.to_rgba8())
+            .map_err(|e| dev_err("screencap", format!("not a PNG ({} bytes): {e}", png.len())))
+    }
+
+    /// The framebuffer service once (for the benchmark).
+    pub fn framebuffer(&mut self) -> Result<image::RgbaImage, EmulatorError> {
+        self.call("framebuffer", true, |d| {
+            d.framebuffer_inner().map_err(|e| e.to_string())
+        })
+    }
+
+    /// A frame once the screen stops changing (at most `settle_frames` extra frames).
+    fn settled_frame(&mut self) -> Result<image::RgbaImage, EmulatorError> {
+        let mut frame = self.frame()?;
+        for _ in 0..self.cfg.settle_frames {
+            if !self.cfg.settle_interval.is_zero() {
+                std::thread::sleep(self.cfg.settle_interval);
+            }
+            let next = self.frame()?;
+            if next == frame {
+                return Ok(frame);
+            }
+            frame = next;
+        }
+        tracing::debug!(
+            "screen still changing after {} frames",
+            self.cfg.settle_frames
+        );
+        Ok(frame)
+    }
+
+    fn look(&mut self) -> Result<Seen, EmulatorError> {
+        let frame = self.settled_frame()?;
+        let out = self.shell(
+            "uiautomator dump",
+            "uiautomator dump /sdcard/window_dump.xml && cat /sdcard/window_dump.xml; echo @@focus; dumpsys window | grep mCurrentFocus",
+            true,
+        )?;
+        let (dump, focus) = out.split_once("@@focus").unwrap_or((&out, ""));
+        let tree = uitree::parse(dump).map_err(|e| dev_err("uiautomator dump", e))?;
+        let foreground = probe::parse_focus(focus).and_then(|(p, _)| probe::foreground_of(&p));
+        let obs = Observation {
+            screenshot: Arc::new(frame),
+            ui: Some(Arc::new(tree.clone())),
+            foreground,
+            time_ms: self.started.elapsed().as_millis() as u64,
+        };
+        Ok(Seen { obs, tree })
+    }
+
+    fn current(&mut self) -> Result<Seen, EmulatorError> {
+        match &self.seen {
+            Some(s) if !self.stale => Ok(s.clone()),
+            _ => {
+                let s = self.look()?;
+                self.seen = Some(s.clone());
+                self.stale = false;
+                Ok(s)
+            }
+        }
+    }
+
+    fn px(&self, p: Point) -> (u32, u32) {
+        p.to_pixels(self.size.0, self.size.1)
+    }
+
+    /// The swipe for a scroll: along the given path, else through the middle of the scrollable
+    /// container under `at` (or the largest one on screen, or the screen).
+    fn swipe_for(
+        &self,
+        direction: ScrollDirection,
+        at: Option<Point>,
+        from: Option<Point>,
+        to: Option<Point>,
+    ) -> String {
+        if let (Some(f), Some(t)) = (from, to) {
+            let ((x1, y1), (x2, y2)) = (self.px(f), self.px(t));
+            return format!("input swipe {x1} {y1} {x2} {y2} 300");
+        }
+        let (w, h) = self.size;
+        let screen = Bounds::new(0, 0, w as i32, h as i32);
+        let tree = self.seen.as_ref().map_or(&[][..], |s| s.tree.as_slice());
+        let scrollables = tree.iter().filter(|e| e.scrollable && !e.bounds.is_empty());
+        let target = match at.or(from) {
+            Some(p) => {
+                let (x, y) = self.px(p);
+                scrollables
+                    .filter(|e| e.bounds.contains(x as i32, y as i32))
+                    .min_by_key(|e| e.bounds.area())
+                    .map(|e| e.bounds)
+            }
+            None => scrollables
+                .max_by_key(|e| e.bounds.area())
+                .map(|e| e.bounds),
+        }
+        .unwrap_or(screen);
+        let (cx, cy) = target.center();
+        let (l, t) = (target.left, target.top);
+        let (bw, bh) = (target.width(), target.height());
+        let (x1, y1, x2, y2) = match direction {
+            ScrollDirection::Down => (cx, t + bh * 3 / 4, cx, t + bh / 4),
+            ScrollDirection::Up => (cx, t + bh / 4, cx, t + bh * 3 / 4),
+            ScrollDirection::Right => (l + bw * 3 / 4, cy, l + bw / 4, cy),
+            ScrollDirection::Left => (l + bw / 4, cy, l + bw * 3 / 4, cy),
+        };
+        format!("input swipe {x1} {y1} {x2} {y2} 300")
+    }
+
+    /// The one device command for an action (`None`: nothing to send).
+    fn command_for(&self, action: &Action) -> Option<String> {
+        Some(match action {
+            Action::Click { x, y } => {
+                let (px, py) = self.px(Point::new(*x, *y));
+                format!("input tap {px} {py}")
+            }
+            Action::LongPress { x, y } => {
+                let (px, py) = self.px(Point::new(*x, *y));
+                format!("input swipe {px} {py} {px} {py} 1000")
+            }
+            Action::Scroll {
+                direction,
+                at,
+                from,
+                to,
+            } => self.swipe_for(*direction, *at, *from, *to),
+            // Only packages from the app table reach the device: the model's app name is a
+            // lookup key, never part of the command.
+            Action::OpenApp { app } => {
+                let pkg = App::find(app)?.package();
+                format!("monkey -p {pkg} -c android.intent.category.LAUNCHER 1")
+            }
+            Action::InputText { text } => escape::type_command(text),
+            Action::NavigateHome => "input keyevent 3".into(),
+            Action::NavigateBack => "input keyevent 4".into(),
+            Action::Wait => "sleep 1".into(),
+            Action::Complete { .. } | Action::Impossible => return None,
+        })
+    }
+}
+
+fn parse_wm_size(out: &str) -> Option<(u32, u32)> {
+    // `Override size:` (if any) is what apps see and what input coordinates use.
+    let line = out
+        .lines()
+        .find(|l| l.starts_with("Override size:"))
+        .or_else(|| out.lines().find(|l| l.starts_with("Physical size:")))?;
+    let (w, h) = line.split(':').nth(1)?.trim().split_once('x')?;
+    Some((w.trim().parse().ok()?, h.trim().parse().ok()?))
+}
+
+impl Env for AdbEnv {
+    fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
+        match self.cfg.reset.clone() {
+            ResetMode::SimWorld => {
+                let cmd = format!(
+                    "simworld load {} {}",
+                    escape::quote(&task.template),
+                    task.seed
+                );
+                self.shell("reset", &cmd, true)?;
+            }
+            ResetMode::Snapshot(name) => {
+                let Transport::Server { serial, .. } = &self.cfg.transport else {
+                    return Err(dev_err(
+                        "reset",
+                        "snapshot reset needs an emulator serial through the adb server",
+                    ));
+                };
+                let (serial, name) = (serial.clone(), name.clone());
+                with_deadline("snapshot load", self.cfg.call_timeout, move || {
+                    let mut emu = adb_client::emulator::ADBEmulatorDevice::new(serial, None)
+                        .map_err(|e| e.to_string())?;
+                    emu.send_raw_command(&format!("avd snapshot load {name}"))
+                        .map_err(|e| e.to_string())
+                })?;
+            }
+            ResetMode::HomeAndClear => {
+                self.shell("reset", "input keyevent 3", false)?;
+                for app in &task.apps {
+                    if let Some(a) = App::find(app) {
+                        self.shell("reset", &format!("pm clear {}", a.package()), false)?;
+                    }
+                }
+            }
+        }
+        self.task = Some(task.clone());
+        self.steps = 0;
+        self.done = false;
+        self.started = Instant::now();
+        self.stale = true;
+        self.seen = None;
+        self.observe()
+    }
+
+    fn observe(&mut self) -> Result<Observation, EmulatorError> {
+        Ok(self.current()?.obs)
+    }
+
+    fn step(&mut self, action: &Action) -> Result<StepOutcome, EmulatorError> {
+        let task = self.task.clone().ok_or(EmulatorError::NotReset)?;
+        if self.done {
+            return Err(EmulatorError::EpisodeOver);
+        }
+        let t0 = Instant::now();
+        let before = self.current()?.obs.screenshot;
+        let effective = match self.command_for(action) {
+            Some(cmd) => {
+                self.shell("step", &cmd, false)?;
+                self.stale = true;
+                let after = self.current()?;
+                *after.obs.screenshot != *before
+            }
+            None => !matches!(action, Action::OpenApp { .. }),
+        };
+        self.steps += 1;
+        self.done = action.is_terminal() || self.steps >= task.step_budget;
+        Ok(StepOutcome {
+            effective,
+            done: self.done,
+            elapsed_ms: t0.elapsed().as_millis() as u64,
+        })
+    }
+
+    fn probe(&mut self) -> Result<StateProbe, EmulatorError> {
+        let seen = self.current()?;
+        let out = self.shell("probe", &probe::script(), true)?;
+        probe::parse(&out, &seen.tree, seen.obs.time_ms).map_err(|e| dev_err("probe", e))
+    }
+
+    fn close(&mut self) -> Result<(), EmulatorError> {
+        self.device = None;
+        self.task = None;
+        Ok(())
+    }
+}
+
+/// Judges tasks on adb probes: SimWorld's checks for the [`probe::SUPPORTED`] templates, an
+/// error for the rest (never a verdict made up from a probe that lacks what the check reads).
+pub struct AdbJudge {
+    sim: SimWorld,
+}
+
+impl AdbJudge {
+    pub fn new(sim: SimConfig) -> AdbJudge {
+        AdbJudge {
+            sim: SimWorld::new(sim),
+        }
+    }
+}
+
+impl TaskJudge for AdbJudge {
+    fn judge(
+        &self,
+        task: &TaskInstance,
+        before: &StateProbe,
+        after: &StateProbe,
+        answer: Option<&str>,
+    ) -> Result<Verdict, EmulatorError> {
+        if !probe::is_supported(&task.template) {
+            return Err(EmulatorError::Device {
+                op: "judge",
+                detail: format!(
+                    "task {} is unsupported on adb: its check reads app data adb cannot probe",
+                    task.template
+                ),
+            });
+        }
+        self.sim.judge(task, before, after, answer)
+    }
+}
+
+/// One worker per device.
+pub struct AdbFactory {
+    /// One config per device; worker `slot` drives device `slot % len`.
+    pub devices: Vec<AdbConfig>,
+    /// The SimWorld configuration whose task checks judge the episodes.
+    pub sim: SimConfig,
+    /// How long a (re)started worker waits for its device to come back.
+    pub wait_for_device: Duration,
+}
+
+impl EnvFactory for AdbFactory {
+    fn env(&self, slot: usize, _incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
+        let cfg = self
+            .devices
+            .get(slot % self.devices.len().max(1))
+            .cloned()
+            .ok_or_else(|| EmulatorError::Unavailable("no adb devices configured".into()))?;
+        let deadline = Instant::now() + self.wait_for_device;
+        loop {
+            match AdbEnv::connect(cfg.clone()) {
+                Ok(env) => return Ok(Box::new(env)),
+                Err(e) if Instant::now() >= deadline => return Err(e),
+                Err(e) => {
+                    tracing::info!("waiting for {}: {e}", cfg.transport);
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+            }
+        }
+    }
+
+    fn judge(&self) -> Box<dyn TaskJudge + Send> {
+        Box::new(AdbJudge::new(self.sim.clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_wm_size() {
+        assert_eq!(
+            parse_wm_size("Physical size: 1080x2400\n"),
+            Some((1080, 2400))
+        );
+        assert_eq!(
+            parse_wm_size("Physical size: 1440x3120\nOverride size: 1080x2340\n"),
+            Some((1080, 2340))
+        );
+        assert_eq!(parse_wm_size("wm: not found"), None);
+    }
+}

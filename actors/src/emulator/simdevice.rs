@@ -1,0 +1,397 @@
+//! `segactl simdevice`: a SimWorld phone served over the ADB transport protocol, so the adb
+//! backend is tested end to end where no emulator can run — a real `adb` server (`adb connect
+//! 127.0.0.1:7555`) or adb_client's direct TCP transport talks to it as to a phone.
+//!
+//! Speaks CNXN (no authentication: like an emulator's adbd), OPEN/OKAY/WRTE/CLSE with
+//! per-stream flow control, the `shell:` (v1: one output stream, no exit-status channel) and
+//! `exec:` services, and `framebuffer:` (version 1, RGBA_8888). It does not advertise
+//! `shell_v2`, so clients fall back to v1 as they do on old devices. Commands are answered by
+//! [`phone::Phone`] through the [`shell`] interpreter.
+//!
+//! It listens on loopback by default and refuses ports 5555–5585, which the adb server scans
+//! for emulators (a device there would be listed twice). A planned drop ([`DropPlan`]) cuts
+//! every connection after N screen actions and refuses new ones for a while, as a phone that
+//! reboots or loses its link does.
+
+use std::collections::HashMap;
+use std::io::{self, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::{Duration, Instant};
+
+use thiserror::Error;
+
+use crate::emulator::sim::SimConfig;
+
+pub mod phone;
+pub mod shell;
+pub mod wire;
+
+use phone::Phone;
+use wire::{
+    Message, A_AUTH, A_CLSE, A_CNXN, A_OKAY, A_OPEN, A_STLS, A_VERSION, A_WRTE, MAX_PAYLOAD,
+};
+
+/// Ports the adb server probes for emulators.
+pub const EMULATOR_PORTS: std::ops::RangeInclusive<u16> = 5555..=5585;
+/// The default listen address.
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:7555";
+
+/// How long a stream waits for the host to acknowledge a WRTE before giving up on it.
+const ACK_TIMEOUT: Duration = Duration::from_secs(30);
+
+#[derive(Debug, Error)]
+pub enum SimDeviceError {
+    #[error("port {0} is in 5555–5585, which the adb server scans for emulators (the device would be listed twice): pick another, e.g. 7555")]
+    EmulatorPort(u16),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind { addr: SocketAddr, source: io::Error },
+}
+
+/// Cut every connection after `after_actions` screen actions, then refuse connections for
+/// `outage`. Fires once.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DropPlan {
+    pub after_actions: u64,
+    pub outage: Duration,
+}
+
+#[derive(Clone, Debug)]
+pub struct SimDeviceConfig {
+    pub listen: SocketAddr,
+    pub sim: SimConfig,
+    /// The suite seed of the task the phone shows before a client loads one.
+    pub seed: u64,
+    pub drop: Option<DropPlan>,
+}
+
+impl Default for SimDeviceConfig {
+    fn default() -> SimDeviceConfig {
+        SimDeviceConfig {
+            listen: DEFAULT_LISTEN.parse().expect("a valid default address"),
+            sim: SimConfig::default(),
+            seed: 0,
+            drop: None,
+        }
+    }
+}
+
+struct Shared {
+    phone: Mutex<Phone>,
+    conns: Mutex<Vec<TcpStream>>,
+    down_until: Mutex<Option<Instant>>,
+    drop: Mutex<Option<DropPlan>>,
+    drops: AtomicU32,
+    stop: AtomicBool,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+impl Shared {
+    /// Cuts every connection and refuses new ones for `outage`.
+    fn cut(&self, outage: Duration) {
+        *lock(&self.down_until) = Some(Instant::now() + outage);
+        for c in lock(&self.conns).drain(..) {
+            let _ = c.shutdown(std::net::Shutdown::Both);
+        }
+        self.drops.fetch_add(1, Ordering::SeqCst);
+    }
+
+    fn after_command(&self, actions: u64) {
+        let fire = {
+            let mut plan = lock(&self.drop);
+            match *plan {
+                Some(p) if actions >= p.after_actions => plan.take(),
+                _ => None,
+            }
+        };
+        if let Some(p) = fire {
+            tracing::info!(actions, "simdevice: dropping every connection (planned)");
+            self.cut(p.outage);
+        }
+    }
+
+    fn is_down(&self) -> bool {
+        lock(&self.down_until).is_some_and(|t| Instant::now() < t)
+    }
+}
+
+/// A running simulated device; dropping it stops accepting connections.
+pub struct SimDevice {
+    addr: SocketAddr,
+    shared: Arc<Shared>,
+}
+
+impl SimDevice {
+    /// Binds and starts serving on its own threads (blocking I/O, off any async executor).
+    pub fn start(cfg: SimDeviceConfig) -> Result<SimDevice, SimDeviceError> {
+        if EMULATOR_PORTS.contains(&cfg.listen.port()) {
+            return Err(SimDeviceError::EmulatorPort(cfg.listen.port()));
+        }
+        let listener = TcpListener::bind(cfg.listen).map_err(|source| SimDeviceError::Bind {
+            addr: cfg.listen,
+            source,
+        })?;
+        let addr = listener
+            .local_addr()
+            .map_err(|source| SimDeviceError::Bind {
+                addr: cfg.listen,
+                source,
+            })?;
+        let shared = Arc::new(Shared {
+            phone: Mutex::new(Phone::new(cfg.sim.clone(), cfg.seed)),
+            conns: Mutex::new(Vec::new()),
+            down_until: Mutex::new(None),
+            drop: Mutex::new(cfg.drop),
+            drops: AtomicU32::new(0),
+            stop: AtomicBool::new(false),
+        });
+        let s = shared.clone();
+        std::thread::Builder::new()
+            .name("simdevice-accept".into())
+            .spawn(move || accept_loop(listener, s))
+            .map_err(|source| SimDeviceError::Bind { addr, source })?;
+        Ok(SimDevice { addr, shared })
+    }
+
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// The `host:port` serial adb gives this device after `adb connect`.
+    pub fn serial(&self) -> String {
+        self.addr.to_string()
+    }
+
+    /// Every simple command the phone has executed.
+    pub fn command_log(&self) -> Vec<Vec<String>> {
+        lock(&self.shared.phone).log().to_vec()
+    }
+
+    /// Screen actions executed so far.
+    pub fn actions(&self) -> u64 {
+        lock(&self.shared.phone).actions()
+    }
+
+    /// How many times the device dropped its connections.
+    pub fn drops(&self) -> u32 {
+        self.shared.drops.load(Ordering::SeqCst)
+    }
+
+    /// Plans a drop (replacing any pending one).
+    pub fn plan_drop(&self, plan: DropPlan) {
+        *lock(&self.shared.drop) = Some(plan);
+    }
+
+    /// Drops every connection now and refuses new ones for `outage`.
+    pub fn cut(&self, outage: Duration) {
+        self.shared.cut(outage);
+    }
+
+    /// Runs a command line on the phone directly (tests and tools).
+    pub fn run(&self, line: &str) -> (Vec<u8>, i32) {
+        lock(&self.shared.phone).run(line)
+    }
+
+    /// Serves until the process ends (the `segactl simdevice` command).
+    pub fn wait(self) {
+        loop {
+            std::thread::park();
+        }
+    }
+}
+
+impl Drop for SimDevice {
+    fn drop(&mut self) {
+        self.shared.stop.store(true, Ordering::SeqCst);
+        self.shared.cut(Duration::ZERO);
+        // Wake the accept loop so it sees the stop flag.
+        let _ = TcpStream::connect_timeout(&self.addr, Duration::from_millis(200));
+    }
+}
+
+fn accept_loop(listener: TcpListener, shared: Arc<Shared>) {
+    for conn in listener.incoming() {
+        if shared.stop.load(Ordering::SeqCst) {
+            return;
+        }
+        let Ok(conn) = conn else { continue };
+        if shared.is_down() {
+            drop(conn);
+            continue;
+        }
+        let _ = conn.set_nodelay(true);
+        if let Ok(c) = conn.try_clone() {
+            lock(&shared.conns).push(c);
+        }
+        let s = shared.clone();
+        let _ = std::thread::Builder::new()
+            .name("simdevice-conn".into())
+            .spawn(move || {
+                if let Err(e) = serve_connection(conn, s) {
+                    tracing::debug!("simdevice: connection ended: {e}");
+                }
+            });
+    }
+}
+
+type Writer = Arc<Mutex<TcpStream>>;
+
+fn send(w: &Writer, m: &Message) -> io::Result<()> {
+    let bytes = m.encode();
+    let mut s = lock(w);
+    s.write_all(&bytes)?;
+    s.flush()
+}
+
+/// What a stream thread hears from the host.
+enum StreamEvent {
+    Okay,
+    Close,
+}
+
+fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
+    let mut reader = conn.try_clone()?;
+    let writer: Writer = Arc::new(Mutex::new(conn));
+    let mut streams: HashMap<u32, Sender<StreamEvent>> = HashMap::new();
+    let mut next_id: u32 = 1;
+    let mut max_payload = MAX_PAYLOAD as usize;
+    loop {
+        let m = Message::read_from(&mut reader)?;
+        match m.command {
+            A_CNXN => {
+                max_payload = (m.arg1 as usize).clamp(4096, MAX_PAYLOAD as usize);
+                let banner = format!(
+                    "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir\0"
+                );
+                send(
+                    &writer,
+                    &Message::new(
+                        A_CNXN,
+                        m.arg0.min(A_VERSION),
+                        max_payload as u32,
+                        banner.into_bytes(),
+                    ),
+                )?;
+            }
+            A_OPEN => {
+                let remote = m.arg0;
+                let service = String::from_utf8_lossy(&m.payload)
+                    .trim_end_matches('\0')
+                    .to_string();
+                let local = next_id;
+                next_id = next_id.wrapping_add(1).max(1);
+                let (tx, rx) = mpsc::channel();
+                streams.insert(local, tx);
+                let (w, s) = (writer.clone(), shared.clone());
+                std::thread::spawn(move || {
+                    let _ = serve_stream(&w, &s, local, remote, &service, max_payload, &rx);
+                });
+            }
+            A_OKAY => {
+                if let Some(tx) = streams.get(&m.arg1) {
+                    let _ = tx.send(StreamEvent::Okay);
+                }
+            }
+            A_WRTE => {
+                // Input to a stream (an interactive shell's stdin): acknowledged and dropped,
+                // as no service here reads stdin.
+                send(&writer, &Message::new(A_OKAY, m.arg1, m.arg0, Vec::new()))?;
+            }
+            A_CLSE => {
+                if let Some(tx) = streams.remove(&m.arg1) {
+                    let _ = tx.send(StreamEvent::Close);
+                }
+            }
+            A_AUTH | A_STLS => {
+                // This device never asks for AUTH or STLS, so a host sending them is confused.
+                return Err(io::Error::new(
+                    io::ErrorKind::InvalidData,
+                    format!("unexpected {} from the host", wire::name(m.command)),
+                ));
+            }
+            other => {
+                return Err(io::Error::new(
+                    io::ErrorKind::InvalidData,
+                    format!("unknown ADB command {:#x}", other),
+                ))
+            }
+        }
+    }
+}
+
+fn serve_stream(
+    w: &Writer,
+    shared: &Shared,
+    local: u32,
+    remote: u32,
+    service: &str,
+    max_payload: usize,
+    rx: &Receiver<StreamEvent>,
+) -> io::Result<()> {
+    let output = if let Some(cmd) = service
+        .strip_prefix("shell:")
+        .or(service.strip_prefix("exec:"))
+    {
+        if cmd.trim().is_empty() {
+            b"segactl simdevice: interactive shells are not served; pass a command\n".to_vec()
+        } else {
+            let mut phone = lock(&shared.phone);
+            let (out, _status) = phone.run(cmd);
+            let actions = phone.actions();
+            drop(phone);
+            shared.after_command(actions);
+            out
+        }
+    } else if service == "framebuffer:" {
+        let img = lock(&shared.phone).framebuffer();
+        match img {
+            Ok(img) => framebuffer_v1(&img),
+            Err(_) => Vec::new(),
+        }
+    } else {
+        // Unknown service (or shell v2, which this device does not advertise): refuse the open.
+        tracing::debug!(service, "simdevice: refusing service");
+        return send(w, &Message::new(A_CLSE, 0, remote, Vec::new()));
+    };
+    send(w, &Message::new(A_OKAY, local, remote, Vec::new()))?;
+    for chunk in output.chunks(max_payload) {
+        send(w, &Message::new(A_WRTE, local, remote, chunk.to_vec()))?;
+        match rx.recv_timeout(ACK_TIMEOUT) {
+            Ok(StreamEvent::Okay) => {}
+            Ok(StreamEvent::Close) | Err(RecvTimeoutError::Disconnected) => return Ok(()),
+            Err(RecvTimeoutError::Timeout) => break,
+        }
+    }
+    send(w, &Message::new(A_CLSE, local, remote, Vec::new()))
+}
+
+/// The framebuffer service's version-1 reply: a header of 12 little-endian words (version,
+/// bpp, size, width, height, then offset/length of red, blue, green, alpha) and RGBA pixels.
+fn framebuffer_v1(img: &image::RgbaImage) -> Vec<u8> {
+    let raw = img.as_raw();
+    let mut v = Vec::with_capacity(52 + raw.len());
+    for word in [
+        1u32,
+        32,
+        raw.len() as u32,
+        img.width(),
+        img.height(),
+        0,
+        8,
+        16,
+        8,
+        8,
+        8,
+        24,
+        8,
+    ] {
+        v.extend(word.to_le_bytes());
+    }
+    v.extend_from_slice(raw);
+    v
+}

@@ -1,0 +1,364 @@
+//! `segactl rollout --env adb` against `segactl simdevice`: through a real adb server (skipped,
+//! saying so, when the `adb` binary is absent) and through adb_client's direct TCP transport;
+//! the same instances succeed as on SimWorld and the recorded screenshots are identical; a
+//! device dropped mid-episode costs a worker restart and nothing recorded twice.
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader};
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+
+const TASKS: &str = "settings.wifi,settings.brightness,files.delete";
+
+fn segactl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args(args)
+        .output()
+        .expect("running segactl")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("segactl-adb-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// A `segactl simdevice` child process, killed on drop.
+struct SimDevice {
+    child: Child,
+    serial: String,
+}
+
+impl SimDevice {
+    fn start(extra: &[&str]) -> SimDevice {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_segactl"))
+            .args(["simdevice", "--listen", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("starting segactl simdevice");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        let serial = line
+            .split_whitespace()
+            .nth(3)
+            .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
+            .to_string();
+        SimDevice { child, serial }
+    }
+}
+
+impl Drop for SimDevice {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// An adb server of our own on a free port, killed on drop; `None` when `adb` is missing.
+struct AdbServer {
+    port: u16,
+}
+
+impl AdbServer {
+    fn start() -> Option<AdbServer> {
+        if Command::new("adb").arg("version").output().is_err() {
+            eprintln!("SKIPPED: the `adb` binary is not installed (apt-get install adb); the adb-server path is untested here");
+            return None;
+        }
+        let port = TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let s = AdbServer { port };
+        let o = s.adb(&["start-server"]);
+        assert!(o.status.success(), "adb start-server: {}", text(&o));
+        Some(s)
+    }
+
+    fn adb(&self, args: &[&str]) -> Output {
+        Command::new("adb")
+            .args(["-P", &self.port.to_string()])
+            .args(args)
+            .output()
+            .expect("running adb")
+    }
+
+    fn addr(&self) -> String {
+        format!("127.0.0.1:{}", self.port)
+    }
+}
+
+impl Drop for AdbServer {
+    fn drop(&mut self) {
+        let _ = self.adb(&["kill-server"]);
+    }
+}
+
+fn rollout(out: &Path, id: &str, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "rollout",
+        "--policy",
+        "oracle",
+        "--tasks",
+        TASKS,
+        "--per-template",
+        "2",
+        "--seed",
+        "5",
+        "--out",
+        out.to_str().unwrap(),
+        "--run-id",
+        id,
+        "--metrics-addr",
+        "off",
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    segactl(&args)
+}
+
+/// Episode id -> (outcome, screenshot bytes per step).
+fn recorded(run: &Path) -> BTreeMap<String, (String, Vec<Vec<u8>>)> {
+    let text = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let mut out = BTreeMap::new();
+    for line in text.lines() {
+        let r: serde_json::Value = serde_json::from_str(line).unwrap();
+        let id = r["episode_id"].as_str().unwrap().to_string();
+        let shots = r["steps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| std::fs::read(run.join(s["screenshot"].as_str().unwrap())).unwrap())
+            .collect();
+        let prev = out.insert(
+            id.clone(),
+            (r["outcome"].as_str().unwrap().to_string(), shots),
+        );
+        assert!(prev.is_none(), "episode {id} recorded twice");
+    }
+    out
+}
+
+/// Runs the same suite on SimWorld and over adb; asserts identical outcomes and screenshots.
+fn same_as_simworld(dir: &Path, adb_args: &[&str]) -> String {
+    let o = rollout(dir, "sim", &["--workers", "2"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = rollout(dir, "adb", adb_args);
+    assert!(o.status.success(), "{}", text(&o));
+    let (sim, adb) = (recorded(&dir.join("sim")), recorded(&dir.join("adb")));
+    assert_eq!(sim.len(), 6);
+    assert_eq!(
+        sim.keys().collect::<Vec<_>>(),
+        adb.keys().collect::<Vec<_>>(),
+        "the same episodes"
+    );
+    for (id, (outcome, shots)) in &sim {
+        let (a_outcome, a_shots) = &adb[id];
+        assert_eq!(outcome, "success", "{id} on SimWorld");
+        assert_eq!(a_outcome, outcome, "{id}: outcome over adb");
+        assert_eq!(a_shots.len(), shots.len(), "{id}: steps");
+        for (i, (a, s)) in a_shots.iter().zip(shots).enumerate() {
+            assert!(a == s, "{id}: screenshot {i} differs");
+        }
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("adb/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["env"], "adb");
+    text(&o)
+}
+
+#[test]
+fn rollout_through_the_adb_server_matches_simworld() {
+    let Some(server) = AdbServer::start() else {
+        return;
+    };
+    let dev = SimDevice::start(&[]);
+    let o = server.adb(&["connect", &dev.serial]);
+    assert!(
+        text(&o).contains("connected to"),
+        "adb connect: {}",
+        text(&o)
+    );
+    let o = server.adb(&[
+        "-s",
+        &dev.serial,
+        "shell",
+        "getprop",
+        "ro.product.manufacturer",
+    ]);
+    assert_eq!(
+        String::from_utf8_lossy(&o.stdout).trim(),
+        "SimWorld",
+        "{}",
+        text(&o)
+    );
+    let o = server.adb(&["-s", &dev.serial, "exec-out", "screencap", "-p"]);
+    assert!(
+        o.stdout.starts_with(b"\x89PNG"),
+        "adb exec-out screencap -p: {}",
+        text(&o)
+    );
+    let dir = scratch("server");
+    same_as_simworld(
+        &dir,
+        &[
+            "--env",
+            "adb",
+            "--serial",
+            &dev.serial,
+            "--adb-server",
+            &server.addr(),
+        ],
+    );
+}
+
+#[test]
+fn rollout_over_direct_tcp_matches_simworld() {
+    let dev = SimDevice::start(&[]);
+    let dir = scratch("direct");
+    same_as_simworld(
+        &dir,
+        &[
+            "--env",
+            "adb",
+            "--serial",
+            &dev.serial,
+            "--adb-server",
+            "direct",
+        ],
+    );
+}
+
+#[test]
+fn a_device_dropped_mid_episode_restarts_the_worker_and_records_nothing_twice() {
+    let dev = SimDevice::start(&["--drop-after", "4", "--outage-ms", "1500"]);
+    let dir = scratch("drop");
+    let o = rollout(
+        &dir,
+        "drop",
+        &[
+            "--env",
+            "adb",
+            "--serial",
+            &dev.serial,
+            "--adb-server",
+            "direct",
+        ],
+    );
+    let out = text(&o);
+    assert!(o.status.success(), "{out}");
+    assert!(
+        out.contains("restarts: ") && !out.contains(" 0 restarts"),
+        "no restart: {out}"
+    );
+    let recs = recorded(&dir.join("drop"));
+    assert_eq!(recs.len(), 6, "{out}");
+    assert!(recs.values().all(|(o, _)| o == "success"), "{out}");
+}
+
+#[test]
+fn unsupported_tasks_are_reported_not_faked() {
+    let dev = SimDevice::start(&[]);
+    let dir = scratch("unsupported");
+    let o = segactl(&[
+        "rollout",
+        "--env",
+        "adb",
+        "--serial",
+        &dev.serial,
+        "--adb-server",
+        "direct",
+        "--tasks",
+        "contacts.add",
+        "--out",
+        dir.to_str().unwrap(),
+        "--metrics-addr",
+        "off",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("none of the selected tasks is supported on adb"),
+        "{}",
+        text(&o)
+    );
+    let o = segactl(&[
+        "rollout",
+        "--env",
+        "adb",
+        "--serial",
+        &dev.serial,
+        "--adb-server",
+        "direct",
+        "--tasks",
+        "settings.wifi,contacts.add",
+        "--per-template",
+        "1",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        "mixed",
+        "--metrics-addr",
+        "off",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("unsupported on adb") && text(&o).contains("contacts.add"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(recorded(&dir.join("mixed")).len(), 1);
+}
+
+#[test]
+fn simdevice_and_adb_flags_are_checked() {
+    let o = segactl(&["simdevice", "--listen", "127.0.0.1:5555"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("5555–5585"), "{}", text(&o));
+    let o = segactl(&[
+        "rollout",
+        "--env",
+        "adb",
+        "--metrics-addr",
+        "off",
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--env adb needs --serial"),
+        "{}",
+        text(&o)
+    );
+    let o = segactl(&[
+        "rollout",
+        "--env",
+        "adb",
+        "--serial",
+        "emulator-5554",
+        "--adb-server",
+        "nowhere",
+        "--metrics-addr",
+        "off",
+        "--quiet",
+    ]);
+    assert!(
+        text(&o).contains("--adb-server \"nowhere\""),
+        "{}",
+        text(&o)
+    );
+}
