@@ -192,6 +192,11 @@ impl SimDevice {
         self.shared.cut(outage);
     }
 
+    /// Ends an outage early: connections are accepted again.
+    pub fn revive(&self) {
+        *lock(&self.shared.down_until) = None;
+    }
+
     /// Runs a command line on the phone directly (tests and tools).
     pub fn run(&self, line: &str) -> (Vec<u8>, i32) {
         lock(&self.shared.phone).run(line)
@@ -265,16 +270,14 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
         match m.command {
             A_CNXN => {
                 max_payload = (m.arg1 as usize).clamp(4096, MAX_PAYLOAD as usize);
-                let banner = format!(
-                    "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir\0"
-                );
+                let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir\0";
                 send(
                     &writer,
                     &Message::new(
                         A_CNXN,
                         m.arg0.min(A_VERSION),
                         max_payload as u32,
-                        banner.into_bytes(),
+                        banner.as_bytes().to_vec(),
                     ),
                 )?;
             }

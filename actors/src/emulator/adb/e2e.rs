@@ -214,7 +214,9 @@ fn dropped_device_is_reported_and_reconnects() {
     adb.reset(&t).unwrap();
     dev.plan_drop(DropPlan {
         after_actions: dev.actions() + 1,
-        outage: Duration::from_millis(800),
+        // Down until revived: reconnecting (slow when adb_client has to generate a key because
+        // ~/.android/adbkey is missing) cannot outlast the outage.
+        outage: Duration::from_secs(600),
     });
     let err = adb
         .step(&Action::NavigateHome)
@@ -222,7 +224,8 @@ fn dropped_device_is_reported_and_reconnects() {
         .unwrap_err();
     assert_eq!(err.kind(), "unavailable", "{err}");
     assert_eq!(dev.drops(), 1);
-    std::thread::sleep(Duration::from_millis(900));
+    assert!(AdbEnv::connect(cfg.clone()).is_err(), "the device is down");
+    dev.revive();
     let mut again = AdbEnv::connect(cfg).unwrap();
     assert!(lockstep(&mut again, &t));
 }

@@ -264,7 +264,7 @@ impl Phone {
             .iter()
             .position(|x| x == "-p")
             .and_then(|i| args.get(i + 1));
-        match pkg.and_then(|p| Phone::app_of_package(p)) {
+        match pkg.and_then(|p| Phone::app_of_package(p.as_str())) {
             Some(app) => {
                 let (o, st) = self.act(Action::OpenApp {
                     app: app.name().into(),
