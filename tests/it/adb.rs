@@ -160,7 +160,9 @@ fn same_as_simworld(dir: &Path, adb_args: &[&str]) -> String {
     let o = rollout(dir, "adb", adb_args);
     assert!(o.status.success(), "{}", text(&o));
     let (sim, adb) = (recorded(&dir.join("sim")), recorded(&dir.join("adb")));
-    assert_eq!(sim.len(), 6);
+    // The prefixes match settings.wifi, settings.brightness, files.delete, files.delete_all_ext
+    // and files.delete_many: 5 templates x 2 instances.
+    assert_eq!(sim.len(), 10);
     assert_eq!(
         sim.keys().collect::<Vec<_>>(),
         adb.keys().collect::<Vec<_>>(),
@@ -266,7 +268,7 @@ fn a_device_dropped_mid_episode_restarts_the_worker_and_records_nothing_twice() 
         "no restart: {out}"
     );
     let recs = recorded(&dir.join("drop"));
-    assert_eq!(recs.len(), 6, "{out}");
+    assert_eq!(recs.len(), 10, "{out}");
     assert!(recs.values().all(|(o, _)| o == "success"), "{out}");
 }
 
