@@ -119,34 +119,6 @@ fn dev_err(op: &'static str, e: impl std::fmt::Display) -> EmulatorError {
     }
 }
 
-/// A buffer a device call writes into from its own thread.
-#[derive(Clone, Default)]
-struct Sink(Arc<std::sync::Mutex<Vec<u8>>>);
-
-impl std::io::Write for Sink {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.0
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner)
-            .extend_from_slice(buf);
-        Ok(buf.len())
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        Ok(())
-    }
-}
-
-impl Sink {
-    fn take(&self) -> Vec<u8> {
-        std::mem::take(
-            &mut self
-                .0
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner),
-        )
-    }
-}
-
 /// Runs `f` on its own thread and waits at most `timeout` (adb_client's reads have no
 /// deadline of their own).
 fn with_deadline<T: Send + 'static>(
@@ -366,18 +338,15 @@ impl AdbEnv {
         self.screencap()
     }
 
-    /// `screencap -p` through `exec:` (no PTY, so the PNG arrives unmangled).
+    /// `screencap -p`, base64-encoded on the device: a shell stream may run through a PTY
+    /// (shell v1 on real devices turns `\n` into `\r\n`), and adb_client's `exec` closes
+    /// the stream as soon as its (empty) stdin ends, which can cut the output short.
     pub fn screencap(&mut self) -> Result<image::RgbaImage, EmulatorError> {
-        let png = self.call("screencap", true, |d| {
-            let sink = Sink::default();
-            d.exec(
-                "screencap -p",
-                Box::new(std::io::empty()),
-                Box::new(sink.clone()),
-            )
-            .map_err(|e| e.to_string())?;
-            Ok(sink.take())
-        })?;
+        let text = self.shell("screencap", "screencap -p | base64", true)?;
+        let b64: String = text.chars().filter(|c| !c.is_whitespace()).collect();
+        let png =
+            base64::Engine::decode(&base64::engine::general_purpose::STANDARD, b64.as_bytes())
+                .map_err(|e| dev_err("screencap", format!("not base64: {e}")))?;
         image::load_from_memory_with_format(&png, image::ImageFormat::Png)
             .map(|i| i.to_rgba8())
             .map_err(|e| dev_err("screencap", format!("not a PNG ({} bytes): {e}", png.len())))

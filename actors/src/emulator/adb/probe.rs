@@ -442,8 +442,10 @@ mod tests {
         }
         s.dark_theme = true;
         s.screen_timeout_s = 600;
-        let mut t = Settings::default();
-        t.wifi = !s.wifi;
+        let mut t = Settings {
+            wifi: !s.wifi,
+            ..Settings::default()
+        };
         for k in KEYS {
             (k.set)(&mut t, &(k.get)(&s)).unwrap();
         }

@@ -559,6 +559,16 @@ impl Exec for Phone {
                 (hits.into_bytes(), st)
             }
             "echo" => (format!("{}\n", args.join(" ")).into_bytes(), 0),
+            // toybox base64: 76-column lines.
+            "base64" => {
+                let enc = base64::engine::general_purpose::STANDARD.encode(stdin);
+                let mut out = String::with_capacity(enc.len() + enc.len() / 76 + 1);
+                for line in enc.as_bytes().chunks(76) {
+                    out.push_str(&String::from_utf8_lossy(line));
+                    out.push('\n');
+                }
+                (out.into_bytes(), 0)
+            }
             "sleep" => match args.first().and_then(|s| s.parse::<f64>().ok()) {
                 Some(secs) if secs >= 0.0 => {
                     // Device time passes in SimWorld's wait units (one `wait` per second).
