@@ -270,7 +270,7 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
         match m.command {
             A_CNXN => {
                 max_payload = (m.arg1 as usize).clamp(4096, MAX_PAYLOAD as usize);
-                let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir\0";
+                let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir";
                 send(
                     &writer,
                     &Message::new(
