@@ -22,6 +22,8 @@ pub enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Evaluate on ScreenSpot, AndroidControl, GUIOdyssey (offline) or the SimWorld suite.
+    Eval(Box<crate::commands::eval::EvalArgs>),
     /// SimWorld tools: list the task suite, render a screen.
     Sim {
         #[command(subcommand)]

@@ -1,6 +1,7 @@
 //! One module per subcommand; `dispatch` routes the parsed command line.
 
 mod bench;
+pub(crate) mod eval;
 mod rollout;
 mod sim;
 
@@ -13,6 +14,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Rollout(args) => rollout::run(*args),
         Command::Sim { command } => sim::run(command),
+        Command::Eval(args) => eval::run(*args),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

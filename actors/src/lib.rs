@@ -22,6 +22,7 @@ pub mod action;
 pub mod baseline;
 pub mod dispatcher;
 pub mod emulator;
+pub mod eval;
 pub mod inference;
 pub mod memory;
 pub mod observation;

@@ -1,4 +1,5 @@
 //! Integration tests of `sega-actors`.
 
+mod eval;
 mod rollout;
 mod sim;

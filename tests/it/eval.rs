@@ -1,0 +1,119 @@
+//! `segactl eval` as a user runs it: fixtures, the oracle's full marks, the model policy's
+//! clear refusal, and a predictions file with a broken line.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn segactl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args(args)
+        .output()
+        .expect("running segactl")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("segactl-eval-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+#[test]
+fn eval_screenspot_oracle_model_and_predictions() {
+    let dir = scratch("cli");
+    let fx = dir.join("fixtures");
+    let o = segactl(&[
+        "eval",
+        "make-fixtures",
+        "--out",
+        fx.to_str().unwrap(),
+        "--tasks",
+        "settings.wifi,contacts.add",
+        "--width",
+        "360",
+        "--height",
+        "800",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let data = fx.join("screenspot");
+    let out = dir.join("out");
+    let o = segactl(&[
+        "eval",
+        "--bench",
+        "screenspot",
+        "--data",
+        data.to_str().unwrap(),
+        "--policy",
+        "oracle",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("Mobile Text") && t.contains("Avg"), "{t}");
+    let row = t
+        .lines()
+        .find(|l| l.starts_with("oracle"))
+        .expect("the oracle's row");
+    assert!(row.trim_end().ends_with("100.0"), "{row}");
+    let table = std::fs::read_to_string(out.join("screenspot/table.csv")).unwrap();
+    assert!(table.lines().nth(1).unwrap().ends_with("100.00"), "{table}");
+
+    let o = segactl(&[
+        "eval",
+        "--bench",
+        "screenspot",
+        "--data",
+        data.to_str().unwrap(),
+        "--policy",
+        "model",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("model policy is not available yet"),
+        "{}",
+        text(&o)
+    );
+
+    let preds = dir.join("preds.jsonl");
+    std::fs::write(
+        &preds,
+        "{\"id\": \"mobile-0\", \"action\": {\"type\": \"click\", \"x\": 0.5}}\nnot json\n",
+    )
+    .unwrap();
+    let o = segactl(&[
+        "eval",
+        "--bench",
+        "screenspot",
+        "--data",
+        data.to_str().unwrap(),
+        "--predictions",
+        preds.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.contains("2 unparsable lines") && t.contains("line 2"),
+        "{t}"
+    );
+
+    let o = segactl(&[
+        "eval",
+        "--bench",
+        "guiodyssey",
+        "--data",
+        dir.join("nope").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("nope"), "{}", text(&o));
+}
