@@ -191,23 +191,11 @@ pub fn token_f1(pred: &str, gt: &str) -> f32 {
 
 /// 1 − Levenshtein distance / longer length, on characters, case-sensitive (as GUIOdyssey).
 pub fn anls(a: &str, b: &str) -> f32 {
-    let (a, b): (Vec<char>, Vec<char>) = (a.chars().collect(), b.chars().collect());
-    let longest = a.len().max(b.len());
+    let longest = a.chars().count().max(b.chars().count());
     if longest == 0 {
         return 1.0;
     }
-    let mut prev: Vec<usize> = (0..=b.len()).collect();
-    let mut cur = vec![0; b.len() + 1];
-    for (i, ca) in a.iter().enumerate() {
-        cur[0] = i + 1;
-        for (j, cb) in b.iter().enumerate() {
-            cur[j + 1] = (prev[j] + usize::from(ca != cb))
-                .min(prev[j + 1] + 1)
-                .min(cur[j] + 1);
-        }
-        std::mem::swap(&mut prev, &mut cur);
-    }
-    1.0 - prev[b.len()] as f32 / longest as f32
+    1.0 - strsim::levenshtein(a, b) as f32 / longest as f32
 }
 
 /// A named set of rules.
