@@ -3,6 +3,7 @@
 mod memory;
 pub(crate) mod model;
 pub mod bench;
+pub(crate) mod eval;
 mod rollout;
 mod sim;
 pub mod simdevice;
@@ -19,6 +20,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Memory { command } => memory::run(command),
         Command::Model { command } => model::run(command),
         Command::Simdevice(args) => simdevice::run(args),
+        Command::Eval(args) => eval::run(*args),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

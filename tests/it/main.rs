@@ -3,5 +3,6 @@
 mod adb;
 mod cli;
 mod memory;
+mod eval;
 mod prometheus;
 mod resume;

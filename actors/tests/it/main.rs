@@ -2,5 +2,6 @@
 
 mod memory;
 mod model;
+mod eval;
 mod rollout;
 mod sim;
