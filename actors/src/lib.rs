@@ -23,6 +23,7 @@ pub mod baseline;
 pub mod dispatcher;
 pub mod emulator;
 pub mod inference;
+pub mod learner;
 pub mod memory;
 pub mod observation;
 pub mod prompt;

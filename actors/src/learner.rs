@@ -1,0 +1,70 @@
+//! The Learner: MASE (§4.2), the policy updates of SE-GA.
+//!
+//! - [`reward`]: the hierarchical reward (format, then type and parameters), paper and
+//!   released-code variants.
+//! - [`schedule`]: the cosine schedule of the adaptive upper clip bound ε_cur.
+//! - [`grpo`]: group advantages and the token-level clipped objective with its KL term.
+//! - [`optim`]: AdamW with a state that checkpoints can carry.
+//!
+//! The formulas are plain functions with hand-computed tests; training loops and the actor
+//! build on them.
+
+pub mod checkpoint;
+pub mod dataset;
+pub mod evolve;
+pub mod grpo;
+pub mod optim;
+pub mod policy;
+pub mod reward;
+pub mod schedule;
+pub mod session;
+pub mod sft;
+
+use std::path::PathBuf;
+
+use crate::inference::model::ModelError;
+
+/// Why a learner operation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    #[error("{what}: {detail}")]
+    Data { what: String, detail: String },
+    #[error("{op}: {source}")]
+    Model {
+        op: &'static str,
+        #[source]
+        source: ModelError,
+    },
+    #[error("{op}: {source}")]
+    Candle {
+        op: &'static str,
+        #[source]
+        source: candle_core::Error,
+    },
+    #[error("{op} {path}: {detail}")]
+    Checkpoint {
+        op: &'static str,
+        path: PathBuf,
+        detail: String,
+    },
+}
+
+impl LearnerError {
+    /// A low-cardinality label for metrics.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            LearnerError::Data { .. } => "data",
+            LearnerError::Model { .. } => "model",
+            LearnerError::Candle { .. } => "candle",
+            LearnerError::Checkpoint { .. } => "checkpoint",
+        }
+    }
+
+    pub(crate) fn candle(op: &'static str) -> impl FnOnce(candle_core::Error) -> LearnerError {
+        move |source| LearnerError::Candle { op, source }
+    }
+
+    pub(crate) fn model(op: &'static str) -> impl FnOnce(ModelError) -> LearnerError {
+        move |source| LearnerError::Model { op, source }
+    }
+}

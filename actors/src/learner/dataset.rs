@@ -1,0 +1,190 @@
+//! Training examples: one step of a demonstration as the policy saw it (the SE-GA prompt with
+//! its memory contexts), what it should write (the tagged reasoning and answer), and the
+//! reference its reward is judged against.
+//!
+//! D_ground for SimWorld comes from the oracle: [`from_simworld`] plays each task with the
+//! [`OraclePolicy`] and keeps every step, with the reasoning text [`Reasoning::scripted`] builds
+//! from the action and the screen, the episodic window of the episode so far, and the previous
+//! step's history summary (as the worker would pass it on). [`from_episodes`] reads the same
+//! examples from a run directory's `episodes.jsonl` (the recorded screen summaries and targets
+//! stand in for the observations; a click's reference box is then the tolerance box around its
+//! point, since the run directory stores labels, not bounds).
+
+use serde::{Deserialize, Serialize};
+
+use super::reward::Reference;
+use super::LearnerError;
+use crate::action::{Action, ActionKind};
+use crate::emulator::env::Env;
+use crate::emulator::sim::{SimConfig, SimWorld};
+use crate::inference::policy::{OraclePolicy, Policy};
+use crate::memory::episodic::{target_label, EpisodicWindow, Transition};
+use crate::prompt::{render_output, PromptContext, Reasoning};
+use crate::task::TaskInstance;
+use crate::trajectory::EpisodeRecord;
+
+/// One step of a demonstration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Example {
+    /// `<template>#<index>` of the task the step belongs to (splits keep episodes whole).
+    pub episode: String,
+    pub step: u32,
+    pub context: PromptContext,
+    /// The SFT target y: the four tagged sections.
+    pub target: String,
+    pub reference: Reference,
+}
+
+impl Example {
+    pub fn kind(&self) -> ActionKind {
+        self.reference.action.kind()
+    }
+}
+
+/// How demonstrations become examples.
+#[derive(Clone, Debug)]
+pub struct DemoConfig {
+    /// H of the episodic window.
+    pub horizon: usize,
+    /// Steps kept per episode at most.
+    pub max_steps: u32,
+    pub screen: SimConfig,
+}
+
+impl Default for DemoConfig {
+    fn default() -> Self {
+        DemoConfig {
+            horizon: 10,
+            max_steps: 40,
+            screen: SimConfig {
+                width: 360,
+                height: 800,
+                ..SimConfig::default()
+            },
+        }
+    }
+}
+
+/// Builds the next step's context and target, carrying the history summary forward.
+struct EpisodeBuilder {
+    episode: String,
+    instruction: String,
+    summary: Option<String>,
+    window: Vec<Transition>,
+    step: u32,
+}
+
+impl EpisodeBuilder {
+    fn example(&mut self, action: &Action, label: Option<&str>, reference: Reference) -> Example {
+        let context = PromptContext {
+            instruction: self.instruction.clone(),
+            history_summary: self.summary.clone(),
+            episodic: self.window.clone(),
+            semantic: Vec::new(),
+            experiential: Vec::new(),
+        };
+        let reasoning = Reasoning::scripted(self.summary.as_deref(), action, label);
+        let target = render_output(&reasoning, action, label);
+        self.summary = Some(reasoning.history_summary);
+        let ex = Example {
+            episode: self.episode.clone(),
+            step: self.step,
+            context,
+            target,
+            reference,
+        };
+        self.step += 1;
+        ex
+    }
+}
+
+fn episode_name(task: &TaskInstance) -> String {
+    format!("{}#{}", task.template, task.index)
+}
+
+/// Plays every task with the oracle in SimWorld and returns each step as an example.
+pub fn from_simworld(
+    tasks: &[TaskInstance],
+    cfg: &DemoConfig,
+) -> Result<Vec<Example>, LearnerError> {
+    let mut env = SimWorld::new(cfg.screen.clone());
+    let mut out = Vec::new();
+    let sim = |e: crate::emulator::env::EmulatorError| LearnerError::Data {
+        what: "oracle demonstrations".into(),
+        detail: e.to_string(),
+    };
+    for task in tasks {
+        let mut oracle = OraclePolicy::new();
+        oracle.begin(task).map_err(|e| LearnerError::Data {
+            what: "oracle demonstrations".into(),
+            detail: e.to_string(),
+        })?;
+        let mut obs = env.reset(task).map_err(sim)?;
+        let mut window = EpisodicWindow::new(cfg.horizon);
+        let mut b = EpisodeBuilder {
+            episode: episode_name(task),
+            instruction: task.instruction.clone(),
+            summary: None,
+            window: Vec::new(),
+            step: 0,
+        };
+        for _ in 0..cfg.max_steps.min(task.step_budget) {
+            let Ok(action) = oracle.act(&obs) else { break };
+            if oracle.failure().is_some() {
+                break;
+            }
+            let label = target_label(&obs, &action);
+            b.window = window.context();
+            let reference = Reference::on_screen(action.clone(), &obs);
+            out.push(b.example(&action, label.as_deref(), reference));
+            let outcome = env.step(&action).map_err(sim)?;
+            if action.is_terminal() || outcome.done {
+                break;
+            }
+            let next = env.observe().map_err(sim)?;
+            window.push(&obs, &action, &next);
+            obs = next;
+        }
+    }
+    Ok(out)
+}
+
+/// The examples of recorded episodes (a run directory's `episodes.jsonl`), in step order.
+pub fn from_episodes(records: &[EpisodeRecord], horizon: usize) -> Vec<Example> {
+    let mut out = Vec::new();
+    for r in records {
+        let mut b = EpisodeBuilder {
+            episode: episode_name(&r.task),
+            instruction: r.task.instruction.clone(),
+            summary: None,
+            window: Vec::new(),
+            step: 0,
+        };
+        let mut window: Vec<Transition> = Vec::new();
+        for (k, s) in r.steps.iter().enumerate() {
+            b.window = window.clone();
+            let reference = Reference {
+                action: s.action.clone(),
+                target: None,
+                region: None,
+            };
+            out.push(b.example(&s.action, s.target.as_deref(), reference));
+            let after = r
+                .steps
+                .get(k + 1)
+                .and_then(|n| n.screen.clone())
+                .unwrap_or_default();
+            window.push(Transition {
+                step: k as u32 + 1,
+                before: s.screen.clone().unwrap_or_default(),
+                action: s.action.describe(),
+                target: s.target.clone(),
+                after,
+            });
+            if window.len() > horizon.max(1) {
+                window.remove(0);
+            }
+        }
+    }
+    out
+}
