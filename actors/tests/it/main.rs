@@ -1,6 +1,7 @@
 //! Integration tests of `sega-actors`.
 
-mod model;
+mod learner;
 mod memory;
+mod model;
 mod rollout;
 mod sim;

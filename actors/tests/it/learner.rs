@@ -1,0 +1,306 @@
+//! The learner on sega-tiny: SFT on oracle demonstrations learns (loss down, held-out action
+//! type accuracy up), a resumed run is bit-identical to an uninterrupted one, and GRPO steps
+//! run end to end with their statistics.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use sega_actors::emulator::sim::tasks;
+use sega_actors::inference::model::lora::LoraConfig;
+use sega_actors::inference::model::tiny::{create, TinySpec};
+use sega_actors::learner::checkpoint::{self, TrainerState};
+use sega_actors::learner::dataset::{from_simworld, DemoConfig, Example};
+use sega_actors::learner::evolve::{GrpoConfig, GrpoTrainer};
+use sega_actors::learner::policy::{TrainPolicy, Trainable};
+use sega_actors::learner::schedule::CosineSchedule;
+use sega_actors::learner::sft::{SftConfig, SftTrainer};
+use sega_actors::prompt::PromptTemplate;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sega-learner-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// One sega-tiny for all tests of this file (2k vocabulary: small logits for two cores).
+fn tiny() -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = scratch("tiny");
+        create(
+            &dir,
+            &TinySpec {
+                vocab_size: 2048,
+                ..TinySpec::default()
+            },
+        )
+        .unwrap();
+        dir
+    })
+    .clone()
+}
+
+/// Every memory slot of the SE-GA user part, without the paper's long system text: the
+/// learning tests run on two cores (the default template is ~4x the prompt tokens).
+fn compact_template() -> PromptTemplate {
+    PromptTemplate::new(
+        "You are a GUI agent. Answer with <Progress_Evaluation>, <Decision_Rationale>, \
+         <History_Summary> and <Answer> sections."
+            .into(),
+        "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\n\
+         Recent: {episodic}\nSummary: {history_summary}"
+            .into(),
+    )
+    .unwrap()
+}
+
+fn demos(suite_seed: u64, per_template: u32) -> Vec<Example> {
+    let filters = ["clock".to_string(), "settings".to_string()];
+    let cfg = DemoConfig {
+        horizon: 2,
+        max_steps: 12,
+        ..DemoConfig::default()
+    };
+    from_simworld(&tasks::suite(suite_seed, per_template, &filters), &cfg).unwrap()
+}
+
+#[test]
+fn sft_on_oracle_demonstrations_lowers_loss_and_raises_type_accuracy() {
+    let train = demos(11, 2);
+    let held: Vec<Example> = demos(99, 1).into_iter().step_by(2).take(32).collect();
+    assert!(
+        train.len() > 50 && held.len() >= 16,
+        "{} / {}",
+        train.len(),
+        held.len()
+    );
+    let policy = TrainPolicy::load(&tiny(), Trainable::Full, compact_template(), 0).unwrap();
+    let cfg = SftConfig {
+        // A random-init 4M model needs a far larger rate than the paper's 2e-6 for a 7B one.
+        lr: 2e-3,
+        global_batch: 16,
+        micro_batch: 8,
+        seed: 5,
+        ..SftConfig::default()
+    };
+    let mut t = SftTrainer::new(policy, &train, cfg).unwrap();
+    let before = t.evaluate(&held, 96).unwrap();
+    let mut first = Vec::new();
+    let mut last = Vec::new();
+    let steps = 40;
+    for k in 0..steps {
+        let s = t.train_step().unwrap();
+        assert!(s.loss.is_finite());
+        if k < 3 {
+            first.push(s.loss);
+        }
+        if k >= steps - 3 {
+            last.push(s.loss);
+        }
+    }
+    let after = t.evaluate(&held, 96).unwrap();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    println!(
+        "SFT: train loss {:.3} -> {:.3}; held-out {before:?} -> {after:?}",
+        mean(&first),
+        mean(&last)
+    );
+    assert!(
+        mean(&last) < 0.5 * mean(&first),
+        "train loss {first:?} -> {last:?}"
+    );
+    assert!(after.loss < before.loss, "{before:?} -> {after:?}");
+    assert!(
+        after.type_accuracy >= before.type_accuracy + 0.25,
+        "type accuracy {} -> {}",
+        before.type_accuracy,
+        after.type_accuracy
+    );
+}
+
+fn lora_sft(seed: u64) -> SftTrainer {
+    let lora = LoraConfig {
+        r: 4,
+        lora_alpha: 8.0,
+        ..LoraConfig::paper()
+    };
+    let policy =
+        TrainPolicy::load(&tiny(), Trainable::Lora(lora), compact_template(), seed).unwrap();
+    let train: Vec<Example> = demos(11, 1).into_iter().take(24).collect();
+    let cfg = SftConfig {
+        lr: 1e-3,
+        global_batch: 4,
+        micro_batch: 2,
+        seed,
+        ..SftConfig::default()
+    };
+    SftTrainer::new(policy, &train, cfg).unwrap()
+}
+
+fn state_of(t: &SftTrainer) -> TrainerState {
+    TrainerState {
+        stage: "sft".into(),
+        step: t.step,
+        optimizer_step: t.opt.step_count(),
+        seed: t.cfg.seed,
+        schedule_k: 0,
+        schedule_total: 0,
+        policy_version: t.step,
+        dataset_len: 24,
+    }
+}
+
+#[test]
+fn resumed_sft_is_bit_identical_to_an_uninterrupted_run() {
+    let root = scratch("resume");
+    // Uninterrupted: 4 steps (LoRA dropout on: its draws must repeat too).
+    let mut a = lora_sft(3);
+    for _ in 0..4 {
+        a.train_step().unwrap();
+    }
+    // Interrupted after 2: checkpoint, a fresh process state (new trainer), restore, 2 more.
+    let mut b = lora_sft(3);
+    for _ in 0..2 {
+        b.train_step().unwrap();
+    }
+    let dir = checkpoint::save(&root, &b.policy, &b.opt, &state_of(&b)).unwrap();
+    assert!(
+        dir.join("adapter_config.json").is_file()
+            && dir.join("adapter_model.safetensors").is_file()
+    );
+    drop(b);
+    let mut c = lora_sft(3);
+    let latest = checkpoint::latest(&root).unwrap().unwrap();
+    assert_eq!(latest, dir);
+    let state = checkpoint::restore(&latest, &c.policy, &mut c.opt).unwrap();
+    c.step = state.step;
+    for _ in 0..2 {
+        c.train_step().unwrap();
+    }
+    let (wa, wc) = (a.policy.weights(), c.policy.weights());
+    assert!(!wa.is_empty());
+    for (k, t) in &wa {
+        let x: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = wc[k].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(x, y, "{k} differs after resume");
+    }
+    let (sa, sc) = (a.opt.state(), c.opt.state());
+    for (k, t) in &sa {
+        let x: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = sc[k].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(x, y, "optimizer {k} differs after resume");
+    }
+    // A half-written checkpoint is not the latest; a corrupt state file is a clear error.
+    std::fs::create_dir_all(root.join("step-00000009.tmp")).unwrap();
+    assert_eq!(checkpoint::latest(&root).unwrap().unwrap(), dir);
+    std::fs::write(dir.join("trainer_state.json"), "{\"stage\": 1}").unwrap();
+    let err = checkpoint::restore(&dir, &c.policy, &mut c.opt)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("trainer_state.json"), "{err}");
+}
+
+#[test]
+fn grpo_steps_run_with_groups_rewards_and_schedule() {
+    let examples: Vec<Example> = demos(11, 1).into_iter().take(4).collect();
+    let lora = LoraConfig {
+        r: 4,
+        lora_alpha: 8.0,
+        ..LoraConfig::paper()
+    };
+    let policy = TrainPolicy::load(&tiny(), Trainable::Lora(lora), compact_template(), 1).unwrap();
+    let cfg = GrpoConfig {
+        lr: 1e-3,
+        group_size: 4,
+        contexts_per_step: 2,
+        max_new_tokens: 24,
+        schedule: CosineSchedule::released(2),
+        seed: 2,
+        ..GrpoConfig::default()
+    };
+    let mut t = GrpoTrainer::new(policy, &examples, cfg).unwrap();
+    let s0 = t.train_step().unwrap();
+    let s1 = t.train_step().unwrap();
+    println!("GRPO: {s0:?}\n{s1:?}");
+    assert_eq!((s0.groups, s1.groups), (2, 2));
+    // ε_cur recomputed every step: ε_init at k = 0, the midpoint at k = 1 of K = 2.
+    assert!((s0.eps_cur - 0.3).abs() < 1e-12 && (s1.eps_cur - 0.25).abs() < 1e-12);
+    // A random model rarely writes the format: all-zero groups are counted, not trained on.
+    assert!(s0.zero_spread_groups <= s0.groups);
+    assert!(s0.completion_tokens > 0 && s0.sample_s > 0.0);
+    assert!((0.0..=1.0).contains(&s0.reward.mean));
+}
+
+/// GRPO's update on hand-made groups: completions that earn more reward gain log-probability
+/// against those that earn less, KL to π_ref grows from zero, and the statistics add up.
+#[test]
+fn grpo_update_moves_probability_towards_higher_reward() {
+    use sega_actors::action::Action;
+    use sega_actors::learner::reward::reward;
+    use sega_actors::prompt::render_answer;
+
+    let examples: Vec<Example> = demos(11, 1).into_iter().take(1).collect();
+    let lora = LoraConfig {
+        r: 4,
+        lora_alpha: 8.0,
+        lora_dropout: 0.0,
+        ..LoraConfig::paper()
+    };
+    let policy = TrainPolicy::load(&tiny(), Trainable::Lora(lora), compact_template(), 1).unwrap();
+    let cfg = GrpoConfig {
+        lr: 5e-3,
+        group_size: 3,
+        contexts_per_step: 1,
+        schedule: CosineSchedule::released(10),
+        ..GrpoConfig::default()
+    };
+    let rcfg = cfg.reward;
+    let mut t = GrpoTrainer::new(policy, &examples, cfg).unwrap();
+    let ex = &examples[0];
+    let texts = [
+        ex.target.clone(),
+        render_answer(&Action::Impossible, None),
+        "no answer here".to_string(),
+    ];
+    let rewards: Vec<f64> = texts.iter().map(|y| reward(&rcfg, y, &ex.reference).total).collect();
+    assert!(rewards[0] > rewards[1] && rewards[1] > rewards[2], "{rewards:?}");
+    let prompt = t.policy.encode_prompt(&ex.context).unwrap();
+    let tokens: Vec<Vec<u32>> = texts.iter().map(|y| t.policy.encode_target(y).unwrap()).collect();
+    let mean_logp = |t: &GrpoTrainer| -> Vec<f64> {
+        let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
+        t.policy
+            .logprobs(&batch)
+            .unwrap()
+            .iter()
+            .map(|lp| lp.mean_all().unwrap().to_scalar::<f32>().unwrap() as f64)
+            .collect()
+    };
+    let before = mean_logp(&t);
+    let mut last = None;
+    for _ in 0..4 {
+        // On-policy: π_old is the current weights.
+        let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
+        let old: Vec<Vec<f32>> = t
+            .policy
+            .logprobs(&batch)
+            .unwrap()
+            .iter()
+            .map(|lp| lp.to_vec1().unwrap())
+            .collect();
+        let group: Vec<_> = (0..3)
+            .map(|i| (tokens[i].clone(), old[i].clone(), reward(&rcfg, &texts[i], &ex.reference)))
+            .collect();
+        let s = t.update(&[0], &[group]).unwrap();
+        t.step += 1;
+        assert_eq!((s.groups, s.zero_spread_groups), (1, 0));
+        assert_eq!(s.completion_tokens, tokens.iter().map(Vec::len).sum::<usize>());
+        last = Some(s);
+    }
+    let after = mean_logp(&t);
+    println!("GRPO update: mean log-prob per completion {before:?} -> {after:?}; {last:?}");
+    let gain: Vec<f64> = before.iter().zip(&after).map(|(b, a)| a - b).collect();
+    assert!(gain[0] > gain[2], "{gain:?}");
+    assert!(gain[0] > 0.0 && gain[2] < 0.0, "{gain:?}");
+    assert!(last.unwrap().kl_mean > 0.0);
+}
