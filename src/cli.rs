@@ -37,6 +37,11 @@ pub enum Command {
         #[command(subcommand)]
         command: MemoryCommand,
     },
+    /// MASE training: Stage I SFT or Stage II GRPO, resumable from checkpoints.
+    Train {
+        #[command(subcommand)]
+        command: crate::commands::train::TrainCommand,
+    },
 }
 
 /// Which policy chooses actions.

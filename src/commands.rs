@@ -1,10 +1,11 @@
 //! One module per subcommand; `dispatch` routes the parsed command line.
 
 mod bench;
-pub(crate) mod model;
 mod memory;
+pub(crate) mod model;
 mod rollout;
 mod sim;
+pub(crate) mod train;
 
 use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::SimConfig;
@@ -17,6 +18,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Sim { command } => sim::run(command),
         Command::Model { command } => model::run(command),
         Command::Memory { command } => memory::run(command),
+        Command::Train { command } => train::run(command),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

@@ -19,8 +19,15 @@ pub mod reward;
 pub mod schedule;
 pub mod session;
 pub mod sft;
+pub mod sync;
 
 use std::path::PathBuf;
+
+/// Staleness (learner version − data version) of admitted training data. Declared here until
+/// telemetry.rs (shared) takes the learner's metrics.
+pub const STALENESS_METRIC: &str = "sega_learner_staleness_versions";
+/// Time to publish an adapter to inference (save + swap).
+pub const WEIGHT_SYNC_METRIC: &str = "sega_learner_weight_sync_seconds";
 
 use crate::inference::model::ModelError;
 

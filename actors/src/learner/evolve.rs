@@ -241,13 +241,27 @@ impl GrpoTrainer {
         Ok(total / contexts.len().max(1) as f64)
     }
 
-    /// One GRPO step.
+    /// One GRPO step: sample the step's contexts, then [`GrpoTrainer::update`].
     pub fn train_step(&mut self) -> Result<GrpoStep, LearnerError> {
-        let step = self.step;
-        let contexts = self.step_contexts(step);
+        let contexts = self.step_contexts(self.step);
         let t0 = Instant::now();
-        let groups = self.sample(&contexts, step)?;
+        let groups = self.sample(&contexts, self.step)?;
         let sample_s = t0.elapsed().as_secs_f64();
+        let mut s = self.update(&contexts, &groups)?;
+        s.sample_s = sample_s;
+        Ok(s)
+    }
+
+    /// The update half of a step on completions already sampled (and scored) for `contexts`:
+    /// advantages per group, the clipped objective with ε_cur of this step, one AdamW step.
+    #[allow(clippy::type_complexity)]
+    pub fn update(
+        &mut self,
+        contexts: &[usize],
+        groups: &[Vec<(Vec<u32>, Vec<f32>, super::reward::RewardBreakdown)>],
+    ) -> Result<GrpoStep, LearnerError> {
+        let step = self.step;
+        let sample_s = 0.0;
         let t1 = Instant::now();
         let eps_cur = self.cfg.schedule.at(step);
         let clip = ClipRange {
@@ -270,7 +284,7 @@ impl GrpoTrainer {
         let mut grads = None;
         let mut stats = LossStats::default();
         let mut loss_sum = 0.0;
-        for ((group, adv), &c) in groups.iter().zip(&advs).zip(&contexts) {
+        for ((group, adv), &c) in groups.iter().zip(&advs).zip(contexts) {
             if adv.zero_spread {
                 continue;
             }

@@ -359,7 +359,7 @@ mod tests {
             let old: Vec<f32> = tokens.iter().map(|t| t.0 - 2.0 + t.1).collect();
             let reference: Vec<f32> = tokens.iter().map(|t| t.0 - 2.0 + t.2).collect();
             let (loss, _, g) = loss_of(&logp, &old, &reference, adv, CLIP, beta);
-            let want = group_loss_reference(&[logp.clone()], &[old.clone()], &[reference.clone()], &[adv], CLIP, beta);
+            let want = group_loss_reference(std::slice::from_ref(&logp), std::slice::from_ref(&old), std::slice::from_ref(&reference), &[adv], CLIP, beta);
             prop_assert!((loss - want).abs() < 1e-4 * want.abs().max(1.0), "{loss} vs {want}");
             let n = logp.len() as f64;
             for t in 0..logp.len() {

@@ -245,7 +245,7 @@ impl RewardConfig {
                 return err(format!("`text.threshold` is {t}, must be in [0, 1]"));
             }
         }
-        if !(self.point_tolerance >= 0.0) {
+        if self.point_tolerance.is_nan() || self.point_tolerance < 0.0 {
             return err("`point_tolerance` must be non-negative".into());
         }
         Ok(())

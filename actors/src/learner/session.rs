@@ -200,7 +200,7 @@ pub fn run<S: Stage>(
         })?;
         on_step(&m);
         let step = stage.step();
-        if step % every.max(1) == 0 || step == steps {
+        if step.is_multiple_of(every.max(1)) || step == steps {
             let state = state_of(stage);
             let (policy, opt) = stage.parts();
             checkpoint::save(out, policy, opt, &state)?;

@@ -263,10 +263,19 @@ fn grpo_update_moves_probability_towards_higher_reward() {
         render_answer(&Action::Impossible, None),
         "no answer here".to_string(),
     ];
-    let rewards: Vec<f64> = texts.iter().map(|y| reward(&rcfg, y, &ex.reference).total).collect();
-    assert!(rewards[0] > rewards[1] && rewards[1] > rewards[2], "{rewards:?}");
+    let rewards: Vec<f64> = texts
+        .iter()
+        .map(|y| reward(&rcfg, y, &ex.reference).total)
+        .collect();
+    assert!(
+        rewards[0] > rewards[1] && rewards[1] > rewards[2],
+        "{rewards:?}"
+    );
     let prompt = t.policy.encode_prompt(&ex.context).unwrap();
-    let tokens: Vec<Vec<u32>> = texts.iter().map(|y| t.policy.encode_target(y).unwrap()).collect();
+    let tokens: Vec<Vec<u32>> = texts
+        .iter()
+        .map(|y| t.policy.encode_target(y).unwrap())
+        .collect();
     let mean_logp = |t: &GrpoTrainer| -> Vec<f64> {
         let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
         t.policy
@@ -289,12 +298,21 @@ fn grpo_update_moves_probability_towards_higher_reward() {
             .map(|lp| lp.to_vec1().unwrap())
             .collect();
         let group: Vec<_> = (0..3)
-            .map(|i| (tokens[i].clone(), old[i].clone(), reward(&rcfg, &texts[i], &ex.reference)))
+            .map(|i| {
+                (
+                    tokens[i].clone(),
+                    old[i].clone(),
+                    reward(&rcfg, &texts[i], &ex.reference),
+                )
+            })
             .collect();
         let s = t.update(&[0], &[group]).unwrap();
         t.step += 1;
         assert_eq!((s.groups, s.zero_spread_groups), (1, 0));
-        assert_eq!(s.completion_tokens, tokens.iter().map(Vec::len).sum::<usize>());
+        assert_eq!(
+            s.completion_tokens,
+            tokens.iter().map(Vec::len).sum::<usize>()
+        );
         last = Some(s);
     }
     let after = mean_logp(&t);

@@ -1,0 +1,207 @@
+//! `segactl train sft|grpo`: MASE's two stages on a checkpoint directory. D_ground / D_evolve
+//! come from a run directory's `episodes.jsonl` (`--episodes`) or from oracle demonstrations
+//! played in SimWorld (`--suite-seed`, `--per-template`, `--filter`). Re-running the same
+//! command after a kill resumes from the newest checkpoint in `--out`, bit-identically.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use sega_actors::emulator::sim::tasks;
+use sega_actors::inference::model::lora::LoraConfig;
+use sega_actors::learner::dataset::{from_episodes, from_simworld, DemoConfig, Example};
+use sega_actors::learner::evolve::{GrpoConfig, GrpoTrainer};
+use sega_actors::learner::policy::{TrainPolicy, Trainable};
+use sega_actors::learner::reward::RewardConfig;
+use sega_actors::learner::schedule::CosineSchedule;
+use sega_actors::learner::session;
+use sega_actors::learner::sft::{SftConfig, SftTrainer};
+use sega_actors::prompt::PromptTemplate;
+use sega_actors::trajectory::read_episodes;
+
+#[derive(Debug, Subcommand)]
+pub enum TrainCommand {
+    /// Stage I: grounding SFT (masked mean NLL per sample, gradient accumulation).
+    Sft {
+        #[command(flatten)]
+        common: TrainArgs,
+        /// Samples per forward (the global batch is accumulated over micro-batches).
+        #[arg(long, default_value_t = 4)]
+        micro_batch: usize,
+    },
+    /// Stage II: self-evolution GRPO (groups of G, token-level clipped objective, KL to the base).
+    Grpo {
+        #[command(flatten)]
+        common: TrainArgs,
+        /// G: completions per context.
+        #[arg(long, default_value_t = 16)]
+        group_size: usize,
+        #[arg(long, default_value_t = 0.001)]
+        beta: f64,
+        /// ε of the lower clip bound 1 − ε.
+        #[arg(long, default_value_t = 0.2)]
+        eps_low: f64,
+        /// ε_cur's cosine schedule end points (over --steps).
+        #[arg(long, default_value_t = 0.3)]
+        eps_init: f64,
+        #[arg(long, default_value_t = 0.2)]
+        eps_end: f64,
+        #[arg(long, default_value_t = 1024)]
+        max_new_tokens: usize,
+        #[arg(long, default_value_t = 1.0)]
+        temperature: f32,
+        /// The reward scheme: `paper` or `released` (Levenshtein text matching).
+        #[arg(long, default_value = "paper")]
+        reward: String,
+    },
+}
+
+/// Flags both stages share.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The checkpoint directory to train (and, for GRPO, π_ref).
+    #[arg(long)]
+    model: PathBuf,
+    /// Where checkpoints and metrics.jsonl go; an existing run there is resumed.
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 100)]
+    steps: u64,
+    #[arg(long, default_value_t = 10)]
+    checkpoint_every: u64,
+    /// Learning rate (default: the paper's, 2e-6 for SFT, 2e-5 for GRPO).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// SFT: samples per step (16). GRPO: contexts per step (16, x G completions = 256).
+    #[arg(long, default_value_t = 16)]
+    global_batch: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// LoRA rank (alpha = 2r, dropout 0.05, all linear layers); 0 trains every weight.
+    /// Default: full for SFT, 32 for GRPO (the paper).
+    #[arg(long)]
+    lora_rank: Option<usize>,
+    /// Training data from a run directory's episodes.jsonl instead of SimWorld oracle demos.
+    #[arg(long)]
+    episodes: Option<PathBuf>,
+    #[arg(long, default_value_t = 7)]
+    suite_seed: u64,
+    #[arg(long, default_value_t = 2)]
+    per_template: u32,
+    /// Task templates whose names start with one of these (all when absent).
+    #[arg(long)]
+    filter: Vec<String>,
+    /// H of the episodic window in the prompts.
+    #[arg(long, default_value_t = 10)]
+    horizon: usize,
+    /// A prompt template JSON file (`{"system": …, "user": …}`); default: the paper's.
+    #[arg(long)]
+    template: Option<PathBuf>,
+}
+
+fn examples(a: &TrainArgs) -> anyhow::Result<Vec<Example>> {
+    let ex = match &a.episodes {
+        Some(path) => {
+            let log = read_episodes(path).with_context(|| format!("reading {}", path.display()))?;
+            from_episodes(&log.records, a.horizon)
+        }
+        None => {
+            let suite = tasks::suite(a.suite_seed, a.per_template, &a.filter);
+            anyhow::ensure!(
+                !suite.is_empty(),
+                "no SimWorld template matches --filter {:?}",
+                a.filter
+            );
+            let cfg = DemoConfig {
+                horizon: a.horizon,
+                ..DemoConfig::default()
+            };
+            from_simworld(&suite, &cfg).context("building oracle demonstrations")?
+        }
+    };
+    anyhow::ensure!(!ex.is_empty(), "the training data holds no steps");
+    Ok(ex)
+}
+
+fn policy(a: &TrainArgs, default_rank: usize) -> anyhow::Result<TrainPolicy> {
+    let template = match &a.template {
+        Some(p) => PromptTemplate::load(p)?,
+        None => PromptTemplate::default(),
+    };
+    let what = match a.lora_rank.unwrap_or(default_rank) {
+        0 => Trainable::Full,
+        r => Trainable::Lora(LoraConfig {
+            r,
+            lora_alpha: 2.0 * r as f64,
+            ..LoraConfig::paper()
+        }),
+    };
+    TrainPolicy::load(&a.model, what, template, a.seed)
+        .with_context(|| format!("loading {} for training", a.model.display()))
+}
+
+fn report(a: &TrainArgs, resumed: u64) {
+    if resumed > 0 {
+        println!("resuming {} at step {resumed}", a.out.display());
+    }
+}
+
+pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
+    match cmd {
+        TrainCommand::Sft {
+            common: a,
+            micro_batch,
+        } => {
+            let data = examples(&a)?;
+            let cfg = SftConfig {
+                lr: a.lr.unwrap_or(SftConfig::default().lr),
+                global_batch: a.global_batch,
+                micro_batch,
+                seed: a.seed,
+                ..SftConfig::default()
+            };
+            let mut t = SftTrainer::new(policy(&a, 0)?, &data, cfg)?;
+            report(&a, session::resume(&mut t, &a.out)?);
+            session::run(&mut t, &a.out, a.steps, a.checkpoint_every, |m| {
+                println!("{m}")
+            })?;
+        }
+        TrainCommand::Grpo {
+            common: a,
+            group_size,
+            beta,
+            eps_low,
+            eps_init,
+            eps_end,
+            max_new_tokens,
+            temperature,
+            reward,
+        } => {
+            let reward = RewardConfig::named(&reward)
+                .with_context(|| format!("--reward {reward:?} is not `paper` or `released`"))?;
+            let data = examples(&a)?;
+            let cfg = GrpoConfig {
+                lr: a.lr.unwrap_or(GrpoConfig::default().lr),
+                group_size,
+                contexts_per_step: a.global_batch,
+                beta,
+                eps_low,
+                schedule: CosineSchedule {
+                    eps_init,
+                    eps_end,
+                    total_steps: a.steps,
+                },
+                max_new_tokens,
+                temperature,
+                reward,
+                seed: a.seed,
+            };
+            let mut t = GrpoTrainer::new(policy(&a, 32)?, &data, cfg)?;
+            report(&a, session::resume(&mut t, &a.out)?);
+            session::run(&mut t, &a.out, a.steps, a.checkpoint_every, |m| {
+                println!("{m}")
+            })?;
+        }
+    }
+    Ok(())
+}
