@@ -34,6 +34,11 @@ pub enum Command {
         #[command(subcommand)]
         command: MemoryCommand,
     },
+    /// MASE training: Stage I SFT or Stage II GRPO, resumable from checkpoints.
+    Train {
+        #[command(subcommand)]
+        command: crate::commands::train::TrainCommand,
+    },
     /// The policy model: create sega-tiny, inspect a checkpoint.
     Model {
         #[command(subcommand)]

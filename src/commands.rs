@@ -1,12 +1,13 @@
 //! One module per subcommand; `dispatch` routes the parsed command line.
 
-mod memory;
-pub(crate) mod model;
 pub mod bench;
 pub(crate) mod eval;
+mod memory;
+pub(crate) mod model;
 mod rollout;
 mod sim;
 pub mod simdevice;
+pub(crate) mod train;
 
 use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::SimConfig;
@@ -21,6 +22,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Model { command } => model::run(command),
         Command::Simdevice(args) => simdevice::run(args),
         Command::Eval(args) => eval::run(*args),
+        Command::Train { command } => train::run(command),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

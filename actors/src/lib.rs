@@ -24,6 +24,7 @@ pub mod dispatcher;
 pub mod emulator;
 pub mod eval;
 pub mod inference;
+pub mod learner;
 pub mod memory;
 pub mod observation;
 pub mod prompt;

@@ -2,7 +2,7 @@
 
 mod adb;
 mod cli;
-mod memory;
 mod eval;
+mod memory;
 mod prometheus;
 mod resume;

@@ -27,7 +27,9 @@ pub struct Feature {
     pub kind: Option<Kind>,
 }
 
+/// The variant names are tf.train.Feature's own (`bytes_list`, `float_list`, `int64_list`).
 #[derive(Clone, PartialEq, prost::Oneof)]
+#[allow(clippy::enum_variant_names)]
 pub enum Kind {
     #[prost(message, tag = "1")]
     BytesList(BytesList),

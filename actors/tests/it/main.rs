@@ -1,7 +1,8 @@
 //! Integration tests of `sega-actors`.
 
+mod eval;
+mod learner;
 mod memory;
 mod model;
-mod eval;
 mod rollout;
 mod sim;
