@@ -122,6 +122,75 @@ impl Bounds {
     }
 }
 
+/// An axis-aligned box in normalised (0..1) screen coordinates: what evaluation rules and the
+/// reward test clicks against.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NormBox {
+    pub left: f32,
+    pub top: f32,
+    pub right: f32,
+    pub bottom: f32,
+}
+
+impl NormBox {
+    pub fn new(left: f32, top: f32, right: f32, bottom: f32) -> NormBox {
+        NormBox {
+            left,
+            top,
+            right,
+            bottom,
+        }
+    }
+
+    /// From pixel bounds on a `width` x `height` screen.
+    pub fn from_bounds(b: &Bounds, width: u32, height: u32) -> NormBox {
+        let (w, h) = (width.max(1) as f32, height.max(1) as f32);
+        NormBox::new(
+            b.left as f32 / w,
+            b.top as f32 / h,
+            b.right as f32 / w,
+            b.bottom as f32 / h,
+        )
+    }
+
+    /// The box a finger path sweeps (its two ends as opposite corners).
+    pub fn spanned(a: Point, b: Point) -> NormBox {
+        NormBox::new(a.x.min(b.x), a.y.min(b.y), a.x.max(b.x), a.y.max(b.y))
+    }
+
+    /// Both edges belong to the box (ScreenSpot's inclusive test, used by evaluation).
+    pub fn contains(&self, p: Point) -> bool {
+        (self.left..=self.right).contains(&p.x) && (self.top..=self.bottom).contains(&p.y)
+    }
+
+    /// Right and bottom edges excluded, as pixel bounds are (the reward's R_point).
+    pub fn contains_half_open(&self, p: Point) -> bool {
+        self.left <= p.x && p.x < self.right && self.top <= p.y && p.y < self.bottom
+    }
+
+    /// The area, 0 for an inverted box, at most 1.
+    pub fn area(&self) -> f32 {
+        ((self.right - self.left).max(0.0) * (self.bottom - self.top).max(0.0)).min(1.0)
+    }
+
+    /// Intersection over union; 0 for disjoint or degenerate boxes.
+    pub fn iou(&self, other: &NormBox) -> f64 {
+        let inter = NormBox::new(
+            self.left.max(other.left),
+            self.top.max(other.top),
+            self.right.min(other.right),
+            self.bottom.min(other.bottom),
+        )
+        .area() as f64;
+        let union = self.area() as f64 + other.area() as f64 - inter;
+        if union <= 0.0 {
+            0.0
+        } else {
+            inter / union
+        }
+    }
+}
+
 /// One node of the UI tree, flattened (as uiautomator lists it, in drawing order).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct UiElement {

@@ -21,7 +21,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Point};
-use crate::observation::Bounds;
+pub use crate::observation::NormBox;
 
 /// The 14% of the screen (normalised distance) that AITW introduced.
 pub const SCREEN_DISTANCE: f32 = 0.14;
@@ -29,45 +29,6 @@ pub const SCREEN_DISTANCE: f32 = 0.14;
 pub const TOKEN_F1_THRESHOLD: f32 = 0.5;
 /// GUIOdyssey's ANLS threshold (inclusive).
 pub const ANLS_THRESHOLD: f32 = 0.5;
-
-/// A box in normalised coordinates; both edges belong to it (ScreenSpot's inclusive test).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct NormBox {
-    pub left: f32,
-    pub top: f32,
-    pub right: f32,
-    pub bottom: f32,
-}
-
-impl NormBox {
-    pub fn new(left: f32, top: f32, right: f32, bottom: f32) -> NormBox {
-        NormBox {
-            left,
-            top,
-            right,
-            bottom,
-        }
-    }
-
-    /// From pixel bounds on a `width` x `height` screen.
-    pub fn from_bounds(b: &Bounds, width: u32, height: u32) -> NormBox {
-        let (w, h) = (width.max(1) as f32, height.max(1) as f32);
-        NormBox::new(
-            b.left as f32 / w,
-            b.top as f32 / h,
-            b.right as f32 / w,
-            b.bottom as f32 / h,
-        )
-    }
-
-    pub fn contains(&self, p: Point) -> bool {
-        (self.left..=self.right).contains(&p.x) && (self.top..=self.bottom).contains(&p.y)
-    }
-
-    pub fn area(&self) -> f32 {
-        ((self.right - self.left).max(0.0) * (self.bottom - self.top).max(0.0)).min(1.0)
-    }
-}
 
 /// How a click or long press is judged.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

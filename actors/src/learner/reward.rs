@@ -24,69 +24,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Point};
-use crate::observation::{Bounds, Observation};
+use crate::observation::{NormBox, Observation};
 use crate::prompt::{self, Repair};
-
-/// An axis-aligned box in normalised screen coordinates, right and bottom exclusive.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct NormBox {
-    pub left: f32,
-    pub top: f32,
-    pub right: f32,
-    pub bottom: f32,
-}
-
-impl NormBox {
-    pub fn new(left: f32, top: f32, right: f32, bottom: f32) -> NormBox {
-        NormBox {
-            left,
-            top,
-            right,
-            bottom,
-        }
-    }
-
-    /// A pixel box on a `width` x `height` screen.
-    pub fn from_bounds(b: &Bounds, width: u32, height: u32) -> NormBox {
-        let (w, h) = (width.max(1) as f32, height.max(1) as f32);
-        NormBox::new(
-            b.left as f32 / w,
-            b.top as f32 / h,
-            b.right as f32 / w,
-            b.bottom as f32 / h,
-        )
-    }
-
-    /// The box a finger path sweeps (its two ends as opposite corners).
-    pub fn spanned(a: Point, b: Point) -> NormBox {
-        NormBox::new(a.x.min(b.x), a.y.min(b.y), a.x.max(b.x), a.y.max(b.y))
-    }
-
-    pub fn contains(&self, p: Point) -> bool {
-        self.left <= p.x && p.x < self.right && self.top <= p.y && p.y < self.bottom
-    }
-
-    fn area(&self) -> f64 {
-        ((self.right - self.left).max(0.0) as f64) * ((self.bottom - self.top).max(0.0) as f64)
-    }
-
-    /// Intersection over union; 0 for disjoint or degenerate boxes.
-    pub fn iou(&self, other: &NormBox) -> f64 {
-        let inter = NormBox::new(
-            self.left.max(other.left),
-            self.top.max(other.top),
-            self.right.min(other.right),
-            self.bottom.min(other.bottom),
-        )
-        .area();
-        let union = self.area() + other.area() - inter;
-        if union <= 0.0 {
-            0.0
-        } else {
-            inter / union
-        }
-    }
-}
 
 /// What one step should have done: the reference action and the boxes its parameters are
 /// judged against.
@@ -110,7 +49,7 @@ impl Reference {
             obs.elements()
                 .iter()
                 .map(|e| NormBox::from_bounds(&e.bounds, w, h))
-                .filter(|b| b.contains(p))
+                .filter(|b| b.contains_half_open(p))
                 .min_by(|a, b| a.area().total_cmp(&b.area()))
         });
         let region = match &action {
@@ -330,7 +269,7 @@ fn param_reward(cfg: &RewardConfig, predicted: &Action, reference: &Reference) -
                 .target
                 .unwrap_or_else(|| NormBox::new(rx - t, ry - t, rx + t, ry + t));
             (
-                indicator(target.contains(Point::new(*x, *y))),
+                indicator(target.contains_half_open(Point::new(*x, *y))),
                 ParamKind::Point,
             )
         }
