@@ -3,35 +3,14 @@
 //! the same instances succeed as on SimWorld and the recorded screenshots are identical; a
 //! device dropped mid-episode costs a worker restart and nothing recorded twice.
 
+use crate::common::{scratch, segactl, text};
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 
 const TASKS: &str = "settings.wifi,settings.brightness,files.delete";
-
-fn segactl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_segactl"))
-        .args(args)
-        .output()
-        .expect("running segactl")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("segactl-adb-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
 
 /// A `segactl simdevice` child process, killed on drop.
 struct SimDevice {
@@ -214,7 +193,7 @@ fn rollout_through_the_adb_server_matches_simworld() {
         "adb exec-out screencap -p: {}",
         text(&o)
     );
-    let dir = scratch("server");
+    let dir = scratch("adb", "server");
     same_as_simworld(
         &dir,
         &[
@@ -231,7 +210,7 @@ fn rollout_through_the_adb_server_matches_simworld() {
 #[test]
 fn rollout_over_direct_tcp_matches_simworld() {
     let dev = SimDevice::start(&[]);
-    let dir = scratch("direct");
+    let dir = scratch("adb", "direct");
     same_as_simworld(
         &dir,
         &[
@@ -248,7 +227,7 @@ fn rollout_over_direct_tcp_matches_simworld() {
 #[test]
 fn a_device_dropped_mid_episode_restarts_the_worker_and_records_nothing_twice() {
     let dev = SimDevice::start(&["--drop-after", "4", "--outage-ms", "1500"]);
-    let dir = scratch("drop");
+    let dir = scratch("adb", "drop");
     let o = rollout(
         &dir,
         "drop",
@@ -275,7 +254,7 @@ fn a_device_dropped_mid_episode_restarts_the_worker_and_records_nothing_twice() 
 #[test]
 fn unsupported_tasks_are_reported_not_faked() {
     let dev = SimDevice::start(&[]);
-    let dir = scratch("unsupported");
+    let dir = scratch("adb", "unsupported");
     let o = segactl(&[
         "rollout",
         "--env",

@@ -1,29 +1,6 @@
 //! `segactl sim` and `segactl rollout` as a user runs them.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn segactl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_segactl"))
-        .args(args)
-        .output()
-        .expect("running segactl")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("segactl-it-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
+use crate::common::{scratch, segactl, stderr, stdout};
 
 #[test]
 fn sim_tasks_lists_the_suite() {
@@ -41,7 +18,7 @@ fn sim_tasks_lists_the_suite() {
 
 #[test]
 fn sim_show_writes_a_screenshot() {
-    let dir = scratch("show");
+    let dir = scratch("it", "show");
     let out = dir.join("shot.png");
     let o = segactl(&[
         "sim",
@@ -71,7 +48,7 @@ fn sim_show_writes_a_screenshot() {
 
 #[test]
 fn rollout_records_every_episode() {
-    let dir = scratch("rollout");
+    let dir = scratch("it", "rollout");
     let o = segactl(&[
         "rollout",
         "--workers",
@@ -153,7 +130,7 @@ fn rollout_bad_input_is_a_clear_error() {
         stderr(&o)
     );
     // An output directory that cannot be created (a file is in the way).
-    let dir = scratch("unwritable");
+    let dir = scratch("it", "unwritable");
     let file = dir.join("plain-file");
     std::fs::write(&file, b"x").unwrap();
     let o = segactl(&[
@@ -176,7 +153,7 @@ fn rollout_bad_input_is_a_clear_error() {
 
 #[test]
 fn rollout_config_file_is_validated() {
-    let dir = scratch("config");
+    let dir = scratch("it", "config");
     let good = dir.join("good.toml");
     std::fs::write(
         &good,

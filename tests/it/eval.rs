@@ -1,34 +1,11 @@
 //! `segactl eval` as a user runs it: fixtures, the oracle's full marks, the model policy's
 //! clear refusal, and a predictions file with a broken line.
 
-use std::path::PathBuf;
-use std::process::{Command, Output};
-
-fn segactl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_segactl"))
-        .args(args)
-        .output()
-        .expect("running segactl")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("segactl-eval-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
+use crate::common::{scratch, segactl, text};
 
 #[test]
 fn eval_screenspot_oracle_model_and_predictions() {
-    let dir = scratch("cli");
+    let dir = scratch("eval", "cli");
     let fx = dir.join("fixtures");
     let o = segactl(&[
         "eval",

@@ -2,6 +2,7 @@
 
 mod adb;
 mod cli;
+mod common;
 mod eval;
 mod memory;
 mod prometheus;

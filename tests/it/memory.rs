@@ -1,23 +1,9 @@
 //! `segactl rollout` with memory, then `segactl memory stats|export|import|rebuild` on what it
 //! left, as a user runs them.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn segactl(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_segactl"))
-        .args(args)
-        .env_remove("SEGA_TEXT_ENCODER")
-        .output()
-        .expect("running segactl")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("segactl-mem-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
+use crate::common::{scratch, segactl};
+use std::path::Path;
+use std::process::Output;
 
 fn ok(o: &Output) -> String {
     assert!(
@@ -68,7 +54,7 @@ fn rollout(out: &Path, run: &str, extra: &[&str]) -> String {
 
 #[test]
 fn rollouts_accumulate_memory_and_the_memory_commands_manage_it() {
-    let dir = scratch("cycle");
+    let dir = scratch("mem", "cycle");
     let log = rollout(&dir, "first", &[]);
     assert!(log.contains("memory: "), "{log}");
     assert!(log.contains("hashed-ngram"), "the fallback is named: {log}");
@@ -165,7 +151,7 @@ fn rebuild_switches_the_text_encoder() {
         return;
     };
     let minilm = minilm.to_str().unwrap().to_string();
-    let dir = scratch("rebuild");
+    let dir = scratch("mem", "rebuild");
     rollout(&dir, "r", &[]);
     let mem = dir.join("memory");
     let before = stats(&mem, None);

@@ -1,0 +1,36 @@
+//! Helpers every end-to-end test uses: run the real binary, a fresh scratch directory, output as
+//! text.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// Runs `segactl` with `args` (without a text encoder from the caller's environment, so every
+/// test sees the same defaults).
+pub fn segactl(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args(args)
+        .env_remove("SEGA_TEXT_ENCODER")
+        .output()
+        .expect("running segactl")
+}
+
+/// An empty directory for one test, `area` naming the test file.
+pub fn scratch(area: &str, name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("segactl-{area}-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// stdout, then stderr.
+pub fn text(o: &Output) -> String {
+    format!("{}\n{}", stdout(o), stderr(o))
+}
