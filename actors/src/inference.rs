@@ -5,4 +5,5 @@
 pub mod actor;
 pub mod batcher;
 pub mod model;
+pub mod model_policy;
 pub mod policy;

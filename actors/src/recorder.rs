@@ -53,8 +53,6 @@ pub enum RecorderMessage {
         record: Box<EpisodeRecord>,
         reply: RpcReplyPort<Result<Appended, RecorderError>>,
     },
-    /// Persist without an acknowledgement (the dispatcher's given-up episodes).
-    AppendUnacked { record: Box<EpisodeRecord> },
     /// Answered once everything sent before it is persisted.
     Flush { reply: RpcReplyPort<()> },
 }
@@ -66,12 +64,19 @@ pub struct RecorderArgs {
 
 pub struct RecorderActor;
 
-/// One lock per episode log in the process. A killed recorder's last append may still be
-/// finishing on the blocking pool; its successor reads the log under the same lock, so it sees
-/// that episode and refuses the retry's duplicate.
-fn log_lock(path: &std::path::Path) -> Arc<Mutex<()>> {
-    static LOCKS: OnceLock<Mutex<HashMap<PathBuf, Arc<Mutex<()>>>>> = OnceLock::new();
-    let mut map = LOCKS
+/// The episode ids a log holds, shared by every recorder of that log in the process.
+#[derive(Default)]
+struct LogIds {
+    ids: BTreeSet<String>,
+}
+
+/// One [`LogIds`] per episode log in the process, and the lock every read and append of it
+/// takes. A killed recorder's last append may still be waiting on the blocking pool when its
+/// successor starts; both check and append under this lock, so of two reports of one episode
+/// exactly one line is written, whichever runs first.
+fn log_ids(path: &std::path::Path) -> Arc<Mutex<LogIds>> {
+    static LOGS: OnceLock<Mutex<HashMap<PathBuf, Arc<Mutex<LogIds>>>>> = OnceLock::new();
+    let mut map = LOGS
         .get_or_init(Default::default)
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -81,6 +86,8 @@ fn log_lock(path: &std::path::Path) -> Arc<Mutex<()>> {
 pub struct RecorderState {
     run: RunDir,
     screenshots: bool,
+    log: Arc<Mutex<LogIds>>,
+    /// This incarnation's view of the recorded ids (screenshots of those are not written).
     recorded: BTreeSet<String>,
     pending: HashMap<String, Vec<JoinHandle<()>>>,
     /// Episodes recorded by this incarnation, and how many succeeded (the success ratio).
@@ -124,23 +131,33 @@ impl RecorderActor {
         let outcome = record.outcome;
         let rec = record;
         let id = episode.clone();
-        let lock = log_lock(&path);
+        let log = state.log.clone();
         let result = tokio::task::spawn_blocking(move || {
-            let _held = lock
+            let mut log = log
                 .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
-            append_episode(&path, &rec)
+            if log.ids.contains(&rec.episode_id) {
+                return Ok(Appended::Duplicate);
+            }
+            append_episode(&path, &rec)?;
+            log.ids.insert(rec.episode_id.clone());
+            Ok(Appended::Recorded)
         })
         .await
         .map_err(|e| RecorderError::Task {
             episode: id,
             detail: e.to_string(),
         })?;
-        result.map_err(|source| RecorderError::Write {
+        let appended = result.map_err(|source| RecorderError::Write {
             episode: episode.clone(),
             source,
         })?;
-        state.recorded.insert(episode);
+        state.recorded.insert(episode.clone());
+        if appended == Appended::Duplicate {
+            metrics::counter!(telemetry::DUPLICATES).increment(1);
+            tracing::warn!("{episode}: already recorded, duplicate refused");
+            return Ok(Appended::Duplicate);
+        }
         state.finished += 1;
         if outcome == Outcome::Success {
             state.successes += 1;
@@ -166,16 +183,25 @@ impl Actor for RecorderActor {
         args.run.create()?;
         // Torn tails were truncated before the tree started; a restarted recorder re-reads.
         let path = args.run.episodes();
-        let lock = log_lock(&path);
-        let log = tokio::task::spawn_blocking(move || {
-            let _held = lock
+        let log = log_ids(&path);
+        let shared = log.clone();
+        let recorded = tokio::task::spawn_blocking(move || -> Result<_, RunDirError> {
+            let mut shared = shared
                 .lock()
                 .unwrap_or_else(std::sync::PoisonError::into_inner);
-            read_episodes(&path)
+            // The file is the truth (another process, or a resume, may have written it).
+            let ids: BTreeSet<String> = read_episodes(&path)?
+                .records
+                .into_iter()
+                .map(|r| r.episode_id)
+                .collect();
+            shared.ids.clone_from(&ids);
+            Ok(ids)
         })
         .await??;
         Ok(RecorderState {
-            recorded: log.records.into_iter().map(|r| r.episode_id).collect(),
+            log,
+            recorded,
             run: args.run,
             screenshots: args.screenshots,
             pending: HashMap::new(),
@@ -221,9 +247,6 @@ impl Actor for RecorderActor {
                     // A recorder that cannot write is broken: let the supervisor restart it.
                     return Err("the recorder cannot write the episode log".into());
                 }
-            }
-            RecorderMessage::AppendUnacked { record } => {
-                self.append(state, record).await?;
             }
             RecorderMessage::Flush { reply } => {
                 let pending: Vec<_> = state.pending.drain().flat_map(|(_, v)| v).collect();

@@ -38,6 +38,11 @@ pub trait EnvFactory: Send + Sync + 'static {
 pub trait PolicyFactory: Send + Sync + 'static {
     fn name(&self) -> &'static str;
     fn create(&self, stream: u64) -> Box<dyn Policy>;
+    /// A model policy: the Inference actor then serves it on its model thread, batching every
+    /// worker's steps together, instead of running one session per episode.
+    fn model(&self) -> Option<&crate::inference::model_policy::ModelPolicy> {
+        None
+    }
 }
 
 /// SimWorld devices, optionally with injected faults.

@@ -30,6 +30,9 @@ pub struct Step {
     /// Whether the output parsed into a valid action (scripted policies always do).
     #[serde(default = "yes")]
     pub format_ok: bool,
+    /// Why the output did not parse, when it did not (the step then played a `wait`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub format_error: Option<String>,
     /// Whether the action changed anything.
     pub effective: bool,
     /// Device time at the observation the action was chosen on.
@@ -320,6 +323,7 @@ mod tests {
                 action: Action::Wait,
                 output: None,
                 format_ok: true,
+                format_error: None,
                 effective: true,
                 time_ms: 0,
                 elapsed_ms: 1000,

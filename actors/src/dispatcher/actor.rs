@@ -2,7 +2,9 @@
 //! supervisor owns, so a restarted dispatcher continues with the same queue and ledger.
 
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
 
+use ractor::rpc::CallResult;
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
 use crate::dispatcher::ledger::{Assignment, FailAction, Ledger, LedgerStats};
@@ -41,7 +43,18 @@ pub enum DispatcherMessage {
     Stats {
         reply: RpcReplyPort<Progress>,
     },
+    /// Send a given-up episode's error record (again).
+    Deliver {
+        episode_id: String,
+    },
+    /// The recorder acknowledged a given-up episode's error record.
+    Settled {
+        episode_id: String,
+    },
 }
+
+/// How long the dispatcher waits between tries of an owed error record.
+const REDELIVER: Duration = Duration::from_millis(100);
 
 /// Progress of the run.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -92,6 +105,38 @@ impl DispatcherState {
     }
 }
 
+impl DispatcherState {
+    /// Sends an owed error record on its own task: acknowledged, it is settled; otherwise
+    /// (the recorder is down or restarting) it is tried again shortly.
+    fn deliver(&self, myself: &ActorRef<DispatcherMessage>, a: &Assignment, cause: &'static str) {
+        let record = error_record(a, self.policy, cause);
+        let (peers, me) = (self.peers.clone(), myself.clone());
+        tokio::spawn(async move {
+            let episode_id = record.episode_id.clone();
+            let acked = match peers.get().recorder {
+                Some(r) => matches!(
+                    r.call(
+                        |reply| RecorderMessage::Append {
+                            record: Box::new(record.clone()),
+                            reply,
+                        },
+                        Some(Duration::from_secs(10)),
+                    )
+                    .await,
+                    Ok(CallResult::Success(Ok(_)))
+                ),
+                None => false,
+            };
+            if acked {
+                let _ = me.cast(DispatcherMessage::Settled { episode_id });
+            } else {
+                tokio::time::sleep(REDELIVER).await;
+                let _ = me.cast(DispatcherMessage::Deliver { episode_id });
+            }
+        });
+    }
+}
+
 /// The record of an episode given up after too many failed attempts.
 fn error_record(a: &Assignment, policy: &str, cause: &str) -> EpisodeRecord {
     EpisodeRecord {
@@ -122,22 +167,28 @@ impl Actor for DispatcherActor {
 
     async fn pre_start(
         &self,
-        _myself: ActorRef<Self::Msg>,
+        myself: ActorRef<Self::Msg>,
         args: DispatcherArgs,
     ) -> Result<DispatcherState, ActorProcessingErr> {
-        Ok(DispatcherState {
+        let state = DispatcherState {
             ledger: args.ledger,
             peers: args.peers,
             policy: args.policy,
             finished_sent: false,
             successes: 0,
             recorded: 0,
-        })
+        };
+        // A predecessor may have died owing error records.
+        let owed = state.ledger().owed();
+        for (a, cause) in owed {
+            state.deliver(&myself, &a, cause);
+        }
+        Ok(state)
     }
 
     async fn handle(
         &self,
-        _myself: ActorRef<Self::Msg>,
+        myself: ActorRef<Self::Msg>,
         message: DispatcherMessage,
         state: &mut DispatcherState,
     ) -> Result<(), ActorProcessingErr> {
@@ -186,20 +237,27 @@ impl Actor for DispatcherActor {
                             metrics::counter!(telemetry::GROUP_REQUEUES).increment(1);
                         }
                         FailAction::GiveUp { episodes } => {
-                            let recorder = state.peers.get().recorder;
                             for a in episodes {
                                 tracing::error!("{}: given up ({cause})", a.episode_id);
-                                let record = error_record(&a, state.policy, cause);
-                                if let Some(r) = &recorder {
-                                    let _ = r.cast(RecorderMessage::AppendUnacked {
-                                        record: Box::new(record),
-                                    });
-                                }
+                                state.ledger().owe(a.clone(), cause);
+                                state.deliver(&myself, &a, cause);
                             }
                         }
                         FailAction::Unknown => {}
                     }
                 }
+                let stats = state.ledger().stats();
+                state.publish(stats);
+                state.check_finished();
+            }
+            DispatcherMessage::Deliver { episode_id } => {
+                let owed = state.ledger().owed();
+                if let Some((a, cause)) = owed.iter().find(|(a, _)| a.episode_id == episode_id) {
+                    state.deliver(&myself, a, cause);
+                }
+            }
+            DispatcherMessage::Settled { episode_id } => {
+                state.ledger().settle(&episode_id);
                 let stats = state.ledger().stats();
                 state.publish(stats);
                 state.check_finished();

@@ -10,6 +10,9 @@
 //!   single episode is given up (recorded as an error by the caller), and a GRPO group (G > 1)
 //!   is requeued whole under a new generation, so no biased partial group reaches the learner.
 //! - [`Ledger::worker_lost`] requeues whatever a dead worker held.
+//! - A given-up episode is *owed* an error record until the recorder acknowledges it
+//!   ([`Ledger::owe`], [`Ledger::settle`]); the run is not finished while any is owed, so a
+//!   recorder that is down at that moment delays the record instead of losing it.
 
 use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::sync::Arc;
@@ -90,6 +93,8 @@ pub struct Ledger {
     queue: VecDeque<Queued>,
     in_flight: BTreeMap<String, (usize, Assignment)>,
     done: BTreeSet<String>,
+    /// Given up, and not yet acknowledged by the recorder: the assignment and the last cause.
+    owed: BTreeMap<String, (Assignment, &'static str)>,
     max_attempts: u32,
     max_generations: u32,
 }
@@ -144,6 +149,7 @@ impl Ledger {
             queue,
             in_flight: BTreeMap::new(),
             done,
+            owed: BTreeMap::new(),
             max_attempts: max_attempts.max(1),
             max_generations: 3,
         }
@@ -265,10 +271,26 @@ impl Ledger {
             .collect()
     }
 
-    /// Every group finished (recorded, or given up).
+    /// A given-up episode now needs its error record written.
+    pub fn owe(&mut self, a: Assignment, cause: &'static str) {
+        self.owed.insert(a.episode_id.clone(), (a, cause));
+    }
+
+    /// The error records still owed.
+    pub fn owed(&self) -> Vec<(Assignment, &'static str)> {
+        self.owed.values().cloned().collect()
+    }
+
+    /// The recorder acknowledged an owed record; false if it was not owed.
+    pub fn settle(&mut self, id: &str) -> bool {
+        self.owed.remove(id).is_some()
+    }
+
+    /// Every group finished (recorded, or given up with its error record written).
     pub fn finished(&self) -> bool {
         self.live_queued() == 0
             && self.in_flight.is_empty()
+            && self.owed.is_empty()
             && self
                 .groups
                 .iter()
@@ -325,6 +347,24 @@ mod tests {
             apps: vec![],
             params: serde_json::Value::Null,
         }
+    }
+
+    #[test]
+    fn a_given_up_episode_is_owed_until_its_record_is_acknowledged() {
+        let mut l = Ledger::new(vec![task(0)], 1, 1, &BTreeSet::new());
+        let a = l.next(0).unwrap();
+        let FailAction::GiveUp { episodes } = l.fail(&a.episode_id) else {
+            panic!("one attempt allowed")
+        };
+        for e in episodes {
+            l.owe(e, "peer");
+        }
+        assert!(!l.finished(), "the error record is not written yet");
+        assert_eq!(l.owed().len(), 1);
+        assert!(!l.settle("someone else"));
+        assert!(l.settle(&a.episode_id));
+        assert!(l.finished());
+        assert!(!l.settle(&a.episode_id), "settled once");
     }
 
     #[test]

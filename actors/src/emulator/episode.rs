@@ -61,6 +61,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
             action: action.clone(),
             output: None,
             format_ok: true,
+            format_error: None,
             effective: outcome.effective,
             time_ms: obs.time_ms,
             elapsed_ms: outcome.elapsed_ms,

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ractor::rpc::CallResult;
-use ractor::{Actor, ActorProcessingErr, ActorRef};
+use ractor::{Actor, ActorProcessingErr, ActorRef, ActorStatus, RpcReplyPort};
 use thiserror::Error;
 
 use crate::action::Action;
@@ -24,7 +24,7 @@ use crate::memory::episodic::{describe_screen, target_label, EpisodicWindow};
 use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::recorder::RecorderMessage;
-use crate::rollout::{EnvFactory, Peers, Timeouts};
+use crate::rollout::{EnvFactory, PeerRefs, Peers, Timeouts};
 use crate::supervisor::SupervisorMessage;
 use crate::task::StateProbe;
 use crate::telemetry;
@@ -130,6 +130,59 @@ async fn ask_memory<T: Send + 'static>(
     })
 }
 
+/// How often a worker looks for a singleton peer the supervisor is bringing back.
+const PEER_POLL: Duration = Duration::from_millis(25);
+
+/// The current incarnation of a singleton peer, waiting up to `patience` while it is down
+/// (killed, and not yet respawned after its backoff): a peer's restart should delay an episode,
+/// not burn one of its attempts.
+async fn live<M: ractor::Message>(
+    peers: &Peers,
+    peer: &'static str,
+    patience: Duration,
+    pick: impl Fn(PeerRefs) -> Option<ActorRef<M>>,
+) -> Result<ActorRef<M>, WorkerFailure> {
+    let deadline = Instant::now() + patience;
+    loop {
+        if let Some(r) = pick(peers.get()) {
+            if r.get_status() == ActorStatus::Running {
+                return Ok(r);
+            }
+        }
+        if Instant::now() >= deadline {
+            return Err(WorkerFailure::Peer {
+                peer,
+                detail: format!("not running after {} ms", patience.as_millis()),
+            });
+        }
+        tokio::time::sleep(PEER_POLL).await;
+    }
+}
+
+/// Calls a peer whose request can be repeated (the verifier judges a record, the recorder
+/// refuses duplicates), again on its successor when it dies holding the request, for up to
+/// `timeout` in all. A timeout is not repeated: that peer is alive and stuck.
+async fn call_again<M: ractor::Message, T: Send + 'static>(
+    peers: &Peers,
+    peer: &'static str,
+    timeout: Duration,
+    pick: impl Fn(PeerRefs) -> Option<ActorRef<M>>,
+    msg: impl Fn(RpcReplyPort<T>) -> M,
+) -> Result<T, WorkerFailure> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let patience = deadline.saturating_duration_since(Instant::now());
+        let r = live(peers, peer, patience, &pick).await?;
+        match r.call(&msg, Some(timeout)).await {
+            Ok(CallResult::Success(t)) => return Ok(t),
+            Ok(CallResult::SenderError) | Err(_) if Instant::now() < deadline => {
+                tokio::time::sleep(PEER_POLL).await;
+            }
+            other => return peer_err(peer, other),
+        }
+    }
+}
+
 /// Runs `f` on the env on the blocking pool, with a timeout.
 async fn blocking<T: Send + 'static>(
     env: &mut Option<Box<dyn Env>>,
@@ -190,16 +243,9 @@ type StepResult = (StepOutcome, StateProbe, Option<Observation>);
 impl EnvWorkerActor {
     async fn play(&self, state: &mut EnvWorkerState, a: Assignment) -> Result<(), WorkerFailure> {
         let started = Instant::now();
-        let peers = state.peers.get();
-        let missing = |peer| WorkerFailure::Peer {
-            peer,
-            detail: "not running".into(),
-        };
-        let inference = peers
-            .inference
-            .clone()
-            .ok_or_else(|| missing("inference"))?;
         let t = &state.timeouts;
+        // Every peer is looked up when needed, so one restarted meanwhile is found.
+        live(&state.peers, "inference", t.inference, |p| p.inference).await?;
         let task = a.task.clone();
         let session = format!("{}~{}", a.episode_id, a.attempt);
 
@@ -217,6 +263,8 @@ impl EnvWorkerActor {
         let mut window = state.horizon.map(EpisodicWindow::new);
         // Σ ψ(o_t) over the episode: k^task of the experience it leaves.
         let mut screen_sum: Vec<f32> = Vec::new();
+        // The model's own summary of its progress, fed back at the next step.
+        let mut history: Option<String> = None;
         for index in 0..task.step_budget {
             let mut context = None;
             let mut step_memory = None;
@@ -247,6 +295,7 @@ impl EnvWorkerActor {
                 }));
             }
             let t0 = Instant::now();
+            let inference = live(&state.peers, "inference", t.inference, |p| p.inference).await?;
             let decision = peer_err(
                 "inference",
                 inference
@@ -256,6 +305,8 @@ impl EnvWorkerActor {
                             task: task.clone(),
                             obs: obs.clone(),
                             context: context.clone(),
+                            step: index,
+                            history: history.clone(),
                             reply,
                         },
                         Some(t.inference),
@@ -264,9 +315,9 @@ impl EnvWorkerActor {
             )?
             .map_err(|e| WorkerFailure::Inference(e.to_string()))?;
             phase("inference", t0);
-            metrics::histogram!(telemetry::STALENESS).record(0.0);
+            history = decision.summary.clone();
             let screenshot = if state.screenshots {
-                if let Some(r) = &peers.recorder {
+                if let Some(r) = &state.peers.get().recorder {
                     let _ = r.cast(RecorderMessage::Shot {
                         episode_id: a.episode_id.clone(),
                         step: index,
@@ -294,7 +345,8 @@ impl EnvWorkerActor {
                 index,
                 action,
                 output: decision.output,
-                format_ok: true,
+                format_ok: decision.format_error.is_none(),
+                format_error: decision.format_error,
                 effective: outcome.effective,
                 time_ms: obs.time_ms,
                 elapsed_ms: outcome.elapsed_ms,
@@ -315,7 +367,15 @@ impl EnvWorkerActor {
                 _ => break,
             }
         }
-        let _ = inference.cast(InferenceMessage::End { episode: session });
+        if let Some(inference) = state.peers.get().inference {
+            let _ = inference.cast(InferenceMessage::End { episode: session });
+        }
+        // How far behind the policy that ended the episode each step's policy was: weight
+        // updates that landed mid-episode make its early steps off-policy.
+        let newest = steps.iter().map(|s| s.policy_version).max().unwrap_or(0);
+        for s in &steps {
+            metrics::histogram!(telemetry::STALENESS).record((newest - s.policy_version) as f64);
+        }
 
         let draft = EpisodeRecord {
             episode_id: a.episode_id.clone(),
@@ -333,28 +393,25 @@ impl EnvWorkerActor {
             error: None,
             wall_ms: 0,
         };
-        let verifier = peers.verifier.clone().ok_or_else(|| missing("verifier"))?;
-        let mut record = peer_err(
+        let mut record = call_again(
+            &state.peers,
             "verifier",
-            verifier
-                .call(
-                    |reply| VerifierMessage::Verify {
-                        record: Box::new(draft),
-                        before: Box::new(before),
-                        after: Box::new(after),
-                        reply,
-                    },
-                    Some(t.verify),
-                )
-                .await,
-        )?
+            t.verify,
+            |p| p.verifier,
+            |reply| VerifierMessage::Verify {
+                record: Box::new(draft.clone()),
+                before: Box::new(before.clone()),
+                after: Box::new(after.clone()),
+                reply,
+            },
+        )
+        .await?
         .map_err(|e| WorkerFailure::Peer {
             peer: "verifier",
             detail: e.to_string(),
         })?;
         record.wall_ms = started.elapsed().as_millis() as u64;
         let t0 = Instant::now();
-        let recorder = peers.recorder.clone().ok_or_else(|| missing("recorder"))?;
         let success = record.outcome == Outcome::Success;
         let lesson = window.is_some().then(|| {
             let norm = screen_sum.iter().map(|x| x * x).sum::<f32>().sqrt();
@@ -373,15 +430,17 @@ impl EnvWorkerActor {
             }
             (experience, rule)
         });
-        peer_err(
+        call_again(
+            &state.peers,
             "recorder",
-            recorder
-                .call(
-                    |reply| RecorderMessage::Append { record, reply },
-                    Some(t.record),
-                )
-                .await,
-        )?
+            t.record,
+            |p| p.recorder,
+            |reply| RecorderMessage::Append {
+                record: record.clone(),
+                reply,
+            },
+        )
+        .await?
         .map_err(|e| WorkerFailure::Peer {
             peer: "recorder",
             detail: e.to_string(),
@@ -401,6 +460,7 @@ impl EnvWorkerActor {
                 tracing::warn!("{}: recorded, but not remembered: {e}", a.episode_id);
             }
         }
+        let peers = state.peers.get();
         if let Some(d) = &peers.dispatcher {
             let _ = d.cast(DispatcherMessage::Completed {
                 episode_id: a.episode_id.clone(),

@@ -1,7 +1,14 @@
 //! The Inference actor: owns the policy on a thread of its own and batches requests from all
-//! workers (dynamic batching: up to `max_batch` requests or `max_wait`). Scripted policies keep
-//! per-episode state, so the thread holds one policy session per episode. Every answer carries
-//! the policy version that produced it.
+//! workers. Every answer carries the policy version that produced it.
+//!
+//! Two backends:
+//! - scripted policies (oracle, random) keep per-episode state, so the thread holds one policy
+//!   session per episode and batches dynamically (up to `max_batch` requests or `max_wait`);
+//! - a model policy ([`ModelPolicy`]) runs on its model thread ([`ModelServer`]), which admits
+//!   every worker's step into the running batch between decode steps (continuous batching).
+//!   Prompts are built and answers parsed off the executor, on the blocking pool, so the actor
+//!   only routes. `UpdateWeights` swaps an adapter in between batches without dropping queued
+//!   requests, and is remembered so that a restarted actor serves the same weights.
 
 use std::collections::HashMap;
 use std::panic::AssertUnwindSafe;
@@ -14,6 +21,8 @@ use thiserror::Error;
 
 use crate::action::Action;
 use crate::inference::batcher::next_batch;
+use crate::inference::model::server::ModelServer;
+use crate::inference::model_policy::{self, Published, Served, StepInput};
 use crate::inference::policy::Policy;
 use crate::memory::StepContext;
 use crate::observation::Observation;
@@ -31,6 +40,10 @@ pub enum InferenceError {
     },
     #[error("the inference thread is gone")]
     Closed,
+    #[error("the model failed: {0}")]
+    Model(String),
+    #[error("policy {0} has no weights to update (only a model policy does)")]
+    NoWeights(&'static str),
 }
 
 /// A policy's answer.
@@ -40,6 +53,23 @@ pub struct Decision {
     /// Raw model output, when the policy produces text.
     pub output: Option<String>,
     pub version: u64,
+    /// Why the output did not parse (the action is then a `wait`); `None` when it did.
+    pub format_error: Option<String>,
+    /// The model's `<History_Summary>`: the next step's "Previous History Summary".
+    pub summary: Option<String>,
+}
+
+impl Decision {
+    /// A scripted policy's answer: no text, always well-formed.
+    pub fn scripted(action: Action, version: u64) -> Decision {
+        Decision {
+            action,
+            output: None,
+            version,
+            format_error: None,
+            summary: None,
+        }
+    }
 }
 
 pub enum InferenceMessage {
@@ -50,10 +80,26 @@ pub enum InferenceMessage {
         obs: Observation,
         /// TTME's contexts for this step (scripted policies do not read them).
         context: Option<Arc<StepContext>>,
+        /// The step's index in the episode (a model's sampling seed mixes it in).
+        step: u32,
+        /// The model's history summary from the previous step.
+        history: Option<String>,
         reply: RpcReplyPort<Result<Decision, InferenceError>>,
     },
     /// The episode is over: drop its session.
     End { episode: String },
+    /// Serve `adapter` (a PEFT directory; `None` for the bare checkpoint) as `version` from the
+    /// next batch on; answered with the version once it is in.
+    UpdateWeights {
+        version: u64,
+        adapter: Option<std::path::PathBuf>,
+        reply: RpcReplyPort<Result<u64, InferenceError>>,
+    },
+    /// The model thread's handle, for callers that sample through it directly (the learner's
+    /// groups of G completions); `None` for scripted policies.
+    Server {
+        reply: RpcReplyPort<Option<ModelServer>>,
+    },
 }
 
 enum Request {
@@ -61,6 +107,7 @@ enum Request {
         episode: String,
         task: Arc<TaskInstance>,
         obs: Observation,
+        step: u32,
         reply: RpcReplyPort<Result<Decision, InferenceError>>,
         queued: Instant,
     },
@@ -78,8 +125,18 @@ pub struct InferenceArgs {
 pub struct InferenceActor;
 
 pub struct InferenceState {
-    tx: Sender<Request>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    backend: Backend,
+}
+
+enum Backend {
+    Scripted {
+        tx: Sender<Request>,
+        thread: Option<std::thread::JoinHandle<()>>,
+    },
+    Model {
+        policy: Arc<dyn PolicyFactory>,
+        served: Option<Served>,
+    },
 }
 
 fn serve(
@@ -109,6 +166,7 @@ fn serve(
                     episode,
                     task,
                     obs,
+                    step,
                     reply,
                     queued,
                 } => {
@@ -116,6 +174,19 @@ fn serve(
                         .record(started.duration_since(queued).as_secs_f64());
                     let policy = match sessions.get_mut(&episode) {
                         Some(p) => p,
+                        None if step > 0 => {
+                            // A scripted session holds the episode's progress; one begun
+                            // mid-episode would replay its plan from the start.
+                            let _ = reply.send(Err(InferenceError::Policy {
+                                policy: factory.name(),
+                                episode,
+                                detail: format!(
+                                    "no session at step {step}: it was lost when the inference \
+                                     actor restarted; the episode must be retried"
+                                ),
+                            }));
+                            continue;
+                        }
                         None => {
                             streams += 1;
                             let mut p = factory.create(streams);
@@ -132,11 +203,7 @@ fn serve(
                     };
                     let result = std::panic::catch_unwind(AssertUnwindSafe(|| policy.act(&obs)));
                     let answer = match result {
-                        Ok(Ok(action)) => Ok(Decision {
-                            action,
-                            output: None,
-                            version,
-                        }),
+                        Ok(Ok(action)) => Ok(Decision::scripted(action, version)),
                         Ok(Err(e)) => Err(InferenceError::Policy {
                             policy: factory.name(),
                             episode: episode.clone(),
@@ -168,13 +235,29 @@ impl Actor for InferenceActor {
         _myself: ActorRef<Self::Msg>,
         args: InferenceArgs,
     ) -> Result<InferenceState, ActorProcessingErr> {
+        if args.policy.model().is_some() {
+            let policy = args.policy.clone();
+            let served = tokio::task::spawn_blocking(move || {
+                let m = policy.model().expect("checked above");
+                model_policy::serve(&m.spec, &m.published())
+            })
+            .await??;
+            return Ok(InferenceState {
+                backend: Backend::Model {
+                    policy: args.policy,
+                    served: Some(served),
+                },
+            });
+        }
         let (tx, rx) = crossbeam_channel::unbounded();
         let thread = std::thread::Builder::new()
             .name("inference".into())
             .spawn(move || serve(rx, args.policy, args.batch, args.version))?;
         Ok(InferenceState {
-            tx,
-            thread: Some(thread),
+            backend: Backend::Scripted {
+                tx,
+                thread: Some(thread),
+            },
         })
     }
 
@@ -183,11 +266,21 @@ impl Actor for InferenceActor {
         _myself: ActorRef<Self::Msg>,
         state: &mut InferenceState,
     ) -> Result<(), ActorProcessingErr> {
-        // Closing the channel ends the thread once it has answered what it holds.
-        let (dead, _) = crossbeam_channel::bounded(0);
-        state.tx = dead;
-        if let Some(t) = state.thread.take() {
-            let _ = tokio::task::spawn_blocking(move || t.join()).await;
+        match &mut state.backend {
+            Backend::Scripted { tx, thread } => {
+                // Closing the channel ends the thread once it has answered what it holds.
+                let (dead, _) = crossbeam_channel::bounded(0);
+                *tx = dead;
+                if let Some(t) = thread.take() {
+                    let _ = tokio::task::spawn_blocking(move || t.join()).await;
+                }
+            }
+            Backend::Model { served, .. } => {
+                // The model thread ends when the last handle goes: answers in flight still
+                // arrive (their tasks hold a handle), then it exits. Not joined: a killed
+                // actor must not wait out a long generation.
+                served.take();
+            }
         }
         Ok(())
     }
@@ -198,25 +291,120 @@ impl Actor for InferenceActor {
         message: InferenceMessage,
         state: &mut InferenceState,
     ) -> Result<(), ActorProcessingErr> {
-        let req = match message {
-            InferenceMessage::Generate {
-                episode,
-                task,
-                obs,
-                context: _,
-                reply,
-            } => Request::Generate {
-                episode,
-                task,
-                obs,
-                reply,
-                queued: Instant::now(),
-            },
-            InferenceMessage::End { episode } => Request::End { episode },
-        };
-        if state.tx.send(req).is_err() {
-            return Err("the inference thread is gone".into());
+        match &mut state.backend {
+            Backend::Scripted { tx, .. } => {
+                let req = match message {
+                    InferenceMessage::Generate {
+                        episode,
+                        task,
+                        obs,
+                        step,
+                        reply,
+                        ..
+                    } => Request::Generate {
+                        episode,
+                        task,
+                        obs,
+                        step,
+                        reply,
+                        queued: Instant::now(),
+                    },
+                    InferenceMessage::End { episode } => Request::End { episode },
+                    InferenceMessage::UpdateWeights { reply, .. } => {
+                        let _ = reply.send(Err(InferenceError::NoWeights("scripted")));
+                        return Ok(());
+                    }
+                    InferenceMessage::Server { reply } => {
+                        let _ = reply.send(None);
+                        return Ok(());
+                    }
+                };
+                if tx.send(req).is_err() {
+                    return Err("the inference thread is gone".into());
+                }
+            }
+            Backend::Model { policy, served } => {
+                let Some(served) = served.as_ref() else {
+                    return Err("the model thread is gone".into());
+                };
+                handle_model(policy, served, message);
+            }
         }
         Ok(())
+    }
+}
+
+/// Routes a message to the model thread; the waiting happens on the blocking pool.
+fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: InferenceMessage) {
+    match message {
+        InferenceMessage::Generate {
+            episode,
+            task,
+            obs,
+            context,
+            step,
+            history,
+            reply,
+        } => {
+            let (server, prompter) = (served.server.clone(), served.prompter.clone());
+            let seed = policy.model().map_or(0, |m| m.spec.seed);
+            tokio::task::spawn_blocking(move || {
+                let started = Instant::now();
+                let input = StepInput {
+                    instruction: &task.instruction,
+                    obs: &obs,
+                    context: context.as_deref(),
+                    history,
+                    seed: model_policy::step_seed(seed, &episode, step),
+                };
+                let answer = prompter
+                    .request(&input)
+                    .map_err(|e| InferenceError::Model(e.to_string()))
+                    .and_then(|request| {
+                        server
+                            .generate(request)
+                            .recv()
+                            .map_err(|_| InferenceError::Closed)?
+                            .map_err(|e| InferenceError::Model(e.to_string()))
+                    })
+                    .map(|completion| {
+                        metrics::counter!(telemetry::GENERATED_TOKENS)
+                            .increment(completion.generation.tokens.len() as u64);
+                        prompter.decide(&completion)
+                    });
+                metrics::histogram!(telemetry::GENERATION_LATENCY)
+                    .record(started.elapsed().as_secs_f64());
+                let _ = reply.send(answer);
+            });
+        }
+        // The model keeps no per-episode state: the worker carries the history summary.
+        InferenceMessage::End { .. } => {}
+        InferenceMessage::UpdateWeights {
+            version,
+            adapter,
+            reply,
+        } => {
+            let server = served.server.clone();
+            let policy = policy.clone();
+            tokio::task::spawn_blocking(move || {
+                let started = Instant::now();
+                let answer = server
+                    .update_weights(version, adapter.clone())
+                    .recv()
+                    .map_err(|_| InferenceError::Closed)
+                    .and_then(|r| r.map_err(|e| InferenceError::Model(e.to_string())));
+                if answer.is_ok() {
+                    metrics::histogram!(telemetry::WEIGHT_SWAP)
+                        .record(started.elapsed().as_secs_f64());
+                    if let Some(m) = policy.model() {
+                        m.publish(Published { version, adapter });
+                    }
+                }
+                let _ = reply.send(answer);
+            });
+        }
+        InferenceMessage::Server { reply } => {
+            let _ = reply.send(Some(served.server.clone()));
+        }
     }
 }

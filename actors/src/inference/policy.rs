@@ -25,6 +25,8 @@ pub enum PolicyError {
     },
     #[error("policy {0} was asked to act before an episode began")]
     NoEpisode(&'static str),
+    #[error("the policy model failed: {0}")]
+    Model(String),
 }
 
 /// Chooses actions for one episode at a time.

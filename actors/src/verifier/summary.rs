@@ -165,6 +165,7 @@ mod tests {
             action,
             output: None,
             format_ok: true,
+            format_error: None,
             effective,
             time_ms: 0,
             elapsed_ms: 0,

@@ -2,6 +2,7 @@
 //! (`scripts/make_qwen25vl_fixture.py`, HF transformers) holds a tiny random checkpoint, the
 //! processor's ids and pixels, and the reference logits.
 
+mod policy;
 mod serve;
 mod tiny;
 mod train;

@@ -214,3 +214,70 @@ async fn singleton_actors_are_restarted() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A killed recorder's append may still be on the blocking pool when its successor starts and
+/// the episode's retry arrives: two recorders of one log, sent the same episode at once, write
+/// it once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_recorders_of_one_log_write_an_episode_once() {
+    use sega_actors::recorder::{Appended, RecorderActor, RecorderArgs, RecorderMessage};
+    use sega_actors::trajectory::{EpisodeRecord, RunDir};
+    let dir = scratch("two-recorders");
+    let task = tasks::suite(1, 1, &["clock.".to_string()]).remove(0);
+    let record = |i: usize| EpisodeRecord {
+        episode_id: format!("{}#{i}", task.template),
+        task: task.clone(),
+        replica: 0,
+        policy: "oracle".into(),
+        steps: Vec::new(),
+        outcome: Outcome::Failure,
+        score: 0.0,
+        reward: 0.0,
+        answer: None,
+        completed: false,
+        parts: Vec::new(),
+        subgoals: Vec::new(),
+        error: None,
+        wall_ms: 0,
+    };
+    let args = || RecorderArgs {
+        run: RunDir::new(&dir),
+        screenshots: false,
+    };
+    let (a, _) = ractor::Actor::spawn(None, RecorderActor, args())
+        .await
+        .unwrap();
+    let (b, _) = ractor::Actor::spawn(None, RecorderActor, args())
+        .await
+        .unwrap();
+    for i in 0..20 {
+        let (ra, rb) = tokio::join!(
+            a.call(
+                |reply| RecorderMessage::Append {
+                    record: Box::new(record(i)),
+                    reply
+                },
+                None
+            ),
+            b.call(
+                |reply| RecorderMessage::Append {
+                    record: Box::new(record(i)),
+                    reply
+                },
+                None
+            )
+        );
+        let mut got = [ra.unwrap().unwrap().unwrap(), rb.unwrap().unwrap().unwrap()];
+        got.sort_by_key(|g| *g == Appended::Duplicate);
+        assert_eq!(
+            got,
+            [Appended::Recorded, Appended::Duplicate],
+            "episode {i}"
+        );
+    }
+    let log = read_episodes(&dir.join("episodes.jsonl")).unwrap();
+    assert_eq!(log.records.len(), 20);
+    a.stop(None);
+    b.stop(None);
+    let _ = std::fs::remove_dir_all(&dir);
+}

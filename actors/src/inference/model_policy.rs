@@ -1,0 +1,404 @@
+//! The policy model as a rollout policy: `segactl rollout --policy model --model DIR`.
+//!
+//! A step's prompt is the SE-GA template ([`crate::prompt`]) filled with the instruction, the
+//! model's own `<History_Summary>` from the previous step and TTME's contexts, with the
+//! screenshot attached to the user turn, chat-templated for Qwen2.5-VL. The model's thread
+//! ([`ModelServer`]) batches the steps of every worker continuously; the answer is read by the
+//! tolerant parser. Output that does not parse is a *format failure*: the step is recorded with
+//! the raw output, `format_ok: false` and the reason, and the device is left alone for that step
+//! (a `wait`), so a malformed answer costs a step of budget and never a worker.
+//!
+//! The weights served are the checkpoint plus the adapter last published
+//! ([`ModelPolicy::publish`]); a restarted Inference actor reloads exactly that, so a crash never
+//! silently rolls the policy back to its base.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::Duration;
+
+use candle_core::{DType, Device};
+use image::{buffer::ConvertBuffer, RgbImage};
+use serde::{Deserialize, Serialize};
+use tokenizers::Tokenizer;
+
+use super::actor::Decision;
+use super::model::chat::{self, Content, Message};
+use super::model::generate::{Generation, GenerationRequest};
+use super::model::processor::ImageProcessor;
+use super::model::sampling::SamplingParams;
+use super::model::server::{Completion, ModelServer, Scheduling, ServeConfig};
+use super::model::vlm::Prompt;
+use super::model::weights::Checkpoint;
+use super::model::ModelError;
+use super::policy::{Policy, PolicyError};
+use crate::action::Action;
+use crate::memory::StepContext;
+use crate::observation::Observation;
+use crate::prompt::{self, PromptContext, PromptTemplate};
+use crate::rollout::PolicyFactory;
+use crate::task::{splitmix64, TaskInstance};
+use crate::telemetry;
+
+/// How the model samples an answer.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Decoding {
+    /// 1 samples from the policy itself, so the recorded log-probs are π_old's (GRPO); 0 is
+    /// greedy (evaluation).
+    pub temperature: f32,
+    pub top_p: f32,
+    /// 0 keeps every token.
+    pub top_k: usize,
+    pub max_new_tokens: usize,
+    /// Attach the screenshot to the prompt (a VLM's normal input; off only for ablations).
+    pub image: bool,
+}
+
+impl Default for Decoding {
+    fn default() -> Decoding {
+        Decoding {
+            temperature: 1.0,
+            top_p: 1.0,
+            top_k: 0,
+            max_new_tokens: 384,
+            image: true,
+        }
+    }
+}
+
+/// Everything needed to serve a checkpoint as a policy.
+#[derive(Clone, Debug)]
+pub struct ModelSpec {
+    /// An HF checkpoint directory (config.json, safetensors, tokenizer.json).
+    pub dir: PathBuf,
+    /// A PEFT adapter to serve over it from the start.
+    pub adapter: Option<PathBuf>,
+    pub decoding: Decoding,
+    pub template: PromptTemplate,
+    pub serve: ServeConfig,
+    /// Base of every step's sampling seed (the episode and step are mixed in).
+    pub seed: u64,
+}
+
+impl ModelSpec {
+    pub fn new(dir: &Path) -> ModelSpec {
+        ModelSpec {
+            dir: dir.to_path_buf(),
+            adapter: None,
+            decoding: Decoding::default(),
+            template: PromptTemplate::default(),
+            serve: ServeConfig {
+                max_batch: 16,
+                max_wait: Duration::from_millis(2),
+                scheduling: Scheduling::Continuous,
+            },
+            seed: 0,
+        }
+    }
+}
+
+/// The weights the policy serves: a version and the adapter that makes it.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Published {
+    pub version: u64,
+    pub adapter: Option<PathBuf>,
+}
+
+/// Turns a step into the model's input and its output into a [`Decision`].
+pub struct Prompter {
+    tokenizer: Tokenizer,
+    processor: ImageProcessor,
+    merge_size: usize,
+    stop_tokens: Vec<u32>,
+    template: PromptTemplate,
+    decoding: Decoding,
+}
+
+/// What one step gives the model.
+pub struct StepInput<'a> {
+    pub instruction: &'a str,
+    pub obs: &'a Observation,
+    pub context: Option<&'a StepContext>,
+    /// The model's `<History_Summary>` from the previous step.
+    pub history: Option<String>,
+    /// The step's sampling seed.
+    pub seed: u64,
+}
+
+const PROMPT: &str = "build a model prompt";
+
+impl Prompter {
+    pub fn new(ck: &Checkpoint, template: PromptTemplate, decoding: Decoding) -> Prompter {
+        let config = &ck.model.config;
+        Prompter {
+            tokenizer: ck.tokenizer.clone(),
+            processor: ck.processor.clone(),
+            merge_size: config.vision.spatial_merge_size,
+            stop_tokens: config.eos_token_ids.clone(),
+            template,
+            decoding,
+        }
+    }
+
+    /// The chat-templated prompt of a step, its screenshot preprocessed.
+    pub fn prompt(&self, step: &StepInput) -> Result<Prompt, ModelError> {
+        let ctx = match step.context {
+            Some(c) => PromptContext::for_step(step.instruction, step.history.clone(), c),
+            None => PromptContext {
+                instruction: step.instruction.to_string(),
+                history_summary: step.history.clone(),
+                ..PromptContext::default()
+            },
+        };
+        let p = self.template.render(&ctx);
+        let mut user = Vec::with_capacity(2);
+        let mut images = Vec::new();
+        if self.decoding.image {
+            let rgb: RgbImage = step.obs.screenshot.as_ref().convert();
+            images.push(self.processor.preprocess(&rgb, &Device::Cpu)?);
+            user.push(Content::Image);
+        }
+        user.push(Content::Text(p.user));
+        let text = chat::render(
+            &[
+                Message::text("system", &p.system),
+                Message {
+                    role: "user".into(),
+                    content: user,
+                },
+            ],
+            true,
+        );
+        let ids = chat::encode(&self.tokenizer, &text, &images, self.merge_size)?;
+        if ids.is_empty() {
+            return Err(ModelError::Input {
+                op: PROMPT,
+                detail: "the prompt encodes to no tokens".into(),
+            });
+        }
+        Ok(Prompt { ids, images })
+    }
+
+    /// The generation request of a step.
+    pub fn request(&self, step: &StepInput) -> Result<GenerationRequest, ModelError> {
+        Ok(GenerationRequest {
+            prompt: self.prompt(step)?,
+            sampling: SamplingParams {
+                temperature: self.decoding.temperature,
+                top_p: self.decoding.top_p,
+                top_k: self.decoding.top_k,
+                seed: step.seed,
+            },
+            max_new_tokens: self.decoding.max_new_tokens,
+            stop_tokens: self.stop_tokens.clone(),
+            stop_strings: vec!["</Answer>".into()],
+        })
+    }
+
+    /// The text of a generation (the end-of-turn token dropped).
+    pub fn text(&self, generation: &Generation) -> String {
+        let ids: Vec<u32> = generation
+            .tokens
+            .iter()
+            .copied()
+            .filter(|t| !self.stop_tokens.contains(t))
+            .collect();
+        self.tokenizer.decode(&ids, true).unwrap_or_default()
+    }
+
+    /// Reads a completion: the parsed action, or a recorded format failure.
+    pub fn decide(&self, completion: &Completion) -> Decision {
+        let output = self.text(&completion.generation);
+        match prompt::parse(&output) {
+            Ok(parsed) => Decision {
+                action: parsed.action,
+                output: Some(output),
+                version: completion.version,
+                format_error: None,
+                summary: parsed.history_summary,
+            },
+            Err(e) => {
+                metrics::counter!(telemetry::FORMAT_FAILURES, "kind" => e.kind()).increment(1);
+                Decision {
+                    action: Action::Wait,
+                    output: Some(output),
+                    version: completion.version,
+                    format_error: Some(e.to_string()),
+                    summary: None,
+                }
+            }
+        }
+    }
+}
+
+/// The sampling seed of one step of one episode.
+pub fn step_seed(base: u64, episode: &str, step: u32) -> u64 {
+    let h = episode.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    });
+    splitmix64(base ^ splitmix64(h ^ u64::from(step)))
+}
+
+/// A checkpoint served on its own thread.
+pub struct Served {
+    pub server: ModelServer,
+    pub prompter: Arc<Prompter>,
+    pub thread: std::thread::JoinHandle<()>,
+}
+
+/// Loads the checkpoint with the adapter `published` names and starts the model thread.
+pub fn serve(spec: &ModelSpec, published: &Published) -> Result<Served, ModelError> {
+    let device = Device::Cpu;
+    let mut ck = Checkpoint::load(&spec.dir, &device, DType::F32)?;
+    if let Some(adapter) = published.adapter.as_deref() {
+        let adapters = ck.model.load_lora(adapter)?;
+        ck.model.attach_lora(&adapters)?;
+    }
+    let prompter = Arc::new(Prompter::new(
+        &ck,
+        spec.template.clone(),
+        spec.decoding.clone(),
+    ));
+    let (server, thread) =
+        ModelServer::spawn(ck, spec.serve.clone(), published.version).map_err(|source| {
+            ModelError::Io {
+                op: "start the model thread",
+                path: spec.dir.clone(),
+                source,
+            }
+        })?;
+    Ok(Served {
+        server,
+        prompter,
+        thread,
+    })
+}
+
+/// The model policy: a [`PolicyFactory`] whose Inference actor serves a checkpoint.
+pub struct ModelPolicy {
+    pub spec: ModelSpec,
+    published: Mutex<Published>,
+    /// The model thread of synchronous sessions ([`PolicyFactory::create`]), started on first use.
+    shared: OnceLock<Result<Arc<Served>, String>>,
+}
+
+impl ModelPolicy {
+    pub fn new(spec: ModelSpec) -> ModelPolicy {
+        let published = Published {
+            version: 0,
+            adapter: spec.adapter.clone(),
+        };
+        ModelPolicy {
+            spec,
+            published: Mutex::new(published),
+            shared: OnceLock::new(),
+        }
+    }
+
+    /// The weights a (re)started model thread must serve.
+    pub fn published(&self) -> Published {
+        self.published
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+
+    /// Records new weights as the ones to serve from now on (the Inference actor swaps them in).
+    pub fn publish(&self, weights: Published) {
+        *self
+            .published
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = weights;
+    }
+
+    fn shared(&self) -> Result<Arc<Served>, String> {
+        self.shared
+            .get_or_init(|| {
+                serve(&self.spec, &self.published())
+                    .map(Arc::new)
+                    .map_err(|e| e.to_string())
+            })
+            .clone()
+    }
+}
+
+impl PolicyFactory for ModelPolicy {
+    fn name(&self) -> &'static str {
+        "model"
+    }
+
+    fn create(&self, _stream: u64) -> Box<dyn Policy> {
+        Box::new(ModelSession {
+            served: self.shared(),
+            seed: self.spec.seed,
+            episode: None,
+        })
+    }
+
+    fn model(&self) -> Option<&ModelPolicy> {
+        Some(self)
+    }
+}
+
+struct Episode {
+    instruction: String,
+    id: String,
+    step: u32,
+    history: Option<String>,
+}
+
+/// One episode played synchronously through the shared model thread (the thread-per-worker
+/// baseline and other callers of [`PolicyFactory::create`]); the Inference actor does not use it.
+struct ModelSession {
+    served: Result<Arc<Served>, String>,
+    seed: u64,
+    episode: Option<Episode>,
+}
+
+impl Policy for ModelSession {
+    fn name(&self) -> &'static str {
+        "model"
+    }
+
+    fn begin(&mut self, task: &TaskInstance) -> Result<(), PolicyError> {
+        self.episode = Some(Episode {
+            instruction: task.instruction.clone(),
+            id: format!("{}#{}", task.template, task.seed),
+            step: 0,
+            history: None,
+        });
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Action, PolicyError> {
+        let served = self
+            .served
+            .as_ref()
+            .map_err(|e| PolicyError::Model(e.clone()))?;
+        let ep = self
+            .episode
+            .as_mut()
+            .ok_or(PolicyError::NoEpisode("model"))?;
+        let input = StepInput {
+            instruction: &ep.instruction,
+            obs,
+            context: None,
+            history: ep.history.take(),
+            seed: step_seed(self.seed, &ep.id, ep.step),
+        };
+        let request = served
+            .prompter
+            .request(&input)
+            .map_err(|e| PolicyError::Model(e.to_string()))?;
+        let completion = served
+            .server
+            .generate(request)
+            .recv()
+            .map_err(|_| PolicyError::Model("the model thread is gone".into()))?
+            .map_err(|e| PolicyError::Model(e.to_string()))?;
+        let decision = served.prompter.decide(&completion);
+        ep.step += 1;
+        ep.history = decision.summary;
+        Ok(decision.action)
+    }
+}

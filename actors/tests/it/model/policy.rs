@@ -1,0 +1,301 @@
+//! sega-tiny as a rollout policy: the prompt a step gives the model, how its answer becomes an
+//! action (or a recorded format failure), and a supervised rollout served by the model thread,
+//! with a weight update and an Inference restart in the middle.
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use candle_core::{DType, Device, Tensor};
+use sega_actors::action::Action;
+use sega_actors::emulator::chaos::ChaosConfig;
+use sega_actors::emulator::env::Env;
+use sega_actors::emulator::sim::{tasks, SimConfig, SimWorld};
+use sega_actors::inference::actor::InferenceMessage;
+use sega_actors::inference::model::generate::{FinishReason, Generation};
+use sega_actors::inference::model::lora::LoraConfig;
+use sega_actors::inference::model::server::Completion;
+use sega_actors::inference::model::tiny::{create, TinySpec};
+use sega_actors::inference::model::weights::Checkpoint;
+use sega_actors::inference::model_policy::{
+    step_seed, Decoding, ModelPolicy, ModelSpec, Prompter, StepInput,
+};
+use sega_actors::prompt::{render_output, PromptTemplate, Reasoning};
+use sega_actors::rollout::{
+    self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, SimFactory, Timeouts,
+};
+use sega_actors::trajectory::{read_episodes, Outcome};
+
+/// One sega-tiny (2k vocabulary) for the tests of this file.
+fn tiny() -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("sega-policy-tiny-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        create(
+            &dir,
+            &TinySpec {
+                vocab_size: 2048,
+                ..TinySpec::default()
+            },
+        )
+        .unwrap();
+        dir
+    })
+    .clone()
+}
+
+fn first_observation() -> (
+    sega_actors::task::TaskInstance,
+    sega_actors::observation::Observation,
+) {
+    let task = tasks::suite(3, 1, &["clock.".to_string()]).remove(0);
+    let mut sim = SimWorld::new(SimConfig {
+        width: 360,
+        height: 800,
+        ..SimConfig::default()
+    });
+    let obs = sim.reset(&task).unwrap();
+    (task, obs)
+}
+
+/// What the model thread would answer had it generated `text`.
+fn completion(ck: &Checkpoint, text: &str) -> Completion {
+    let tokens = ck.tokenizer.encode(text, false).unwrap().get_ids().to_vec();
+    Completion {
+        generation: Generation {
+            logprobs: vec![0.0; tokens.len()],
+            tokens,
+            finish: FinishReason::Length,
+        },
+        version: 3,
+    }
+}
+
+#[test]
+fn a_step_prompt_holds_the_template_the_screenshot_and_the_summary() {
+    let ck = Checkpoint::load(&tiny(), &Device::Cpu, DType::F32).unwrap();
+    let prompter = Prompter::new(&ck, PromptTemplate::default(), Decoding::default());
+    let (task, obs) = first_observation();
+    let input = StepInput {
+        instruction: &task.instruction,
+        obs: &obs,
+        context: None,
+        history: Some("Opened the Clock app.".into()),
+        seed: 1,
+    };
+    let prompt = prompter.prompt(&input).unwrap();
+    assert_eq!(prompt.images.len(), 1, "the screenshot rides along");
+    let pad = ck.tokenizer.token_to_id("<|image_pad|>").unwrap();
+    let pads = prompt.ids.iter().filter(|t| **t == pad).count();
+    assert_eq!(pads, prompt.images[0].tokens(2), "one pad per merged patch");
+    let text = ck.tokenizer.decode(&prompt.ids, false).unwrap();
+    assert!(text.contains(&task.instruction), "{text}");
+    assert!(
+        text.contains("Opened the Clock app."),
+        "the history summary is fed back"
+    );
+    assert!(text.ends_with("<|im_start|>assistant\n"), "{text}");
+    // Without the image (an ablation), no vision tokens.
+    let blind = Prompter::new(
+        &ck,
+        PromptTemplate::default(),
+        Decoding {
+            image: false,
+            ..Decoding::default()
+        },
+    );
+    let p = blind.prompt(&input).unwrap();
+    assert!(p.images.is_empty() && !p.ids.contains(&pad));
+    // Seeds differ per step and per episode, and repeat for the same pair.
+    assert_ne!(step_seed(0, "a", 0), step_seed(0, "a", 1));
+    assert_ne!(step_seed(0, "a", 0), step_seed(0, "b", 0));
+    assert_eq!(step_seed(5, "a", 2), step_seed(5, "a", 2));
+}
+
+#[test]
+fn answers_become_actions_and_malformed_ones_are_recorded_failures() {
+    let ck = Checkpoint::load(&tiny(), &Device::Cpu, DType::F32).unwrap();
+    let prompter = Prompter::new(&ck, PromptTemplate::default(), Decoding::default());
+    let action = Action::click(0.25, 0.5);
+    let reasoning = Reasoning::scripted(None, &action, Some("Alarm"));
+    let text = render_output(&reasoning, &action, Some("Alarm"));
+    let d = prompter.decide(&completion(&ck, &text));
+    assert_eq!(d.format_error, None, "{text}");
+    assert_eq!(d.version, 3);
+    assert_eq!(
+        d.summary.as_deref(),
+        Some(reasoning.history_summary.as_str())
+    );
+    match d.action {
+        Action::Click { x, y, .. } => assert!((x - 0.25).abs() < 1e-6 && (y - 0.5).abs() < 1e-6),
+        other => panic!("expected a click, got {other:?}"),
+    }
+    for bad in ["the weather is nice", "<Answer>{'action': 'fly'}</Answer>"] {
+        let d = prompter.decide(&completion(&ck, bad));
+        assert_eq!(
+            d.action,
+            Action::Wait,
+            "a malformed answer leaves the device alone"
+        );
+        assert!(d.format_error.is_some(), "{bad}");
+        assert!(d.output.as_deref().is_some_and(|o| !o.is_empty()));
+        assert_eq!(d.summary, None);
+    }
+}
+
+/// A LoRA adapter with random B (so it changes the output), saved in the PEFT layout.
+fn random_adapter(dir: &std::path::Path) -> PathBuf {
+    let ck = Checkpoint::load(dir, &Device::Cpu, DType::F32).unwrap();
+    let mut lcfg = LoraConfig::paper();
+    lcfg.r = 2;
+    let adapters = ck.model.init_lora(lcfg, 11).unwrap();
+    for (name, var) in adapters.vars() {
+        if name.ends_with("lora_B.weight") {
+            var.set(&Tensor::randn(0f32, 0.5, var.shape(), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+    }
+    let out = std::env::temp_dir().join(format!("sega-policy-adapter-{}", std::process::id()));
+    adapters.save(&out, "sega-tiny").unwrap();
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
+    let model = tiny();
+    let adapter = random_adapter(&model);
+    let mut spec = ModelSpec::new(&model);
+    spec.decoding.max_new_tokens = 6;
+    // The paper's system text is ~4x the prompt; two cores need the short one here (the prompt
+    // test above covers the default).
+    spec.template = PromptTemplate::new(
+        "You are a GUI agent. Answer with <Progress_Evaluation>, <Decision_Rationale>, \
+         <History_Summary> and <Answer> sections."
+            .into(),
+        "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\n\
+         Recent: {episodic}\nSummary: {history_summary}"
+            .into(),
+    )
+    .unwrap();
+    let policy = Arc::new(ModelPolicy::new(spec));
+    let suite = tasks::suite(5, 1, &["clock.".to_string(), "settings.".to_string()]);
+    let mut suite: Vec<_> = suite.into_iter().take(5).collect();
+    for t in &mut suite {
+        // A random model never finishes: budget exhaustion ends each episode.
+        t.step_budget = 6;
+    }
+    let n = suite.len();
+    let dir = std::env::temp_dir().join(format!("sega-policy-rollout-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = RolloutConfig {
+        memory: None,
+        run_dir: dir.clone(),
+        tasks: suite,
+        group_size: 1,
+        workers: 3,
+        screenshots: false,
+        env: Arc::new(SimFactory {
+            sim: SimConfig {
+                width: 360,
+                height: 800,
+                ..SimConfig::default()
+            },
+            chaos: ChaosConfig::default(),
+            step_delay: Duration::ZERO,
+        }),
+        policy: policy.clone(),
+        timeouts: Timeouts {
+            inference: Duration::from_secs(60),
+            ..Timeouts::default()
+        },
+        restart: RestartPolicy::default(),
+        batch: BatchConfig::default(),
+    };
+    let handle = rollout::start(cfg).await.unwrap();
+    let peers = handle.peers.clone();
+    let episodes = dir.join("episodes.jsonl");
+    let count = || read_episodes(&episodes).map_or(0, |l| l.records.len());
+    let deadline = std::time::Instant::now() + Duration::from_secs(600);
+    while count() < 1 {
+        assert!(std::time::Instant::now() < deadline, "no progress");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Publish new weights while episodes run.
+    let inference = peers.get().inference.unwrap();
+    let version = inference
+        .call(
+            |reply| InferenceMessage::UpdateWeights {
+                version: 1,
+                adapter: Some(adapter.clone()),
+                reply,
+            },
+            Some(Duration::from_secs(60)),
+        )
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(version, 1);
+    assert_eq!(policy.published().version, 1);
+    let server = inference
+        .call(|reply| InferenceMessage::Server { reply }, None)
+        .await
+        .unwrap()
+        .unwrap();
+    assert!(server.is_some(), "a model policy exposes its model thread");
+    // Kill Inference: its successor must come back serving version 1, not the base model.
+    let before_kill = count();
+    inference.kill();
+    let outcome = tokio::time::timeout(Duration::from_secs(600), handle.wait())
+        .await
+        .expect("the rollout finishes")
+        .unwrap();
+    let log = read_episodes(&episodes).unwrap();
+    let ids: BTreeSet<_> = log.records.iter().map(|r| r.episode_id.clone()).collect();
+    assert_eq!(log.records.len(), n, "every episode recorded");
+    assert_eq!(ids.len(), n, "exactly once");
+    assert!(
+        outcome.restarts_by.iter().any(|(a, _, _)| a == "inference"),
+        "{:?}",
+        outcome.restarts_by
+    );
+    assert!(
+        !outcome
+            .restarts_by
+            .iter()
+            .any(|(_, cause, _)| cause == "panic"),
+        "format failures never crash anything: {:?}",
+        outcome.restarts_by
+    );
+    let mut versions = BTreeSet::new();
+    for r in &log.records {
+        assert_eq!(r.policy, "model");
+        assert_ne!(r.outcome, Outcome::Error, "{}: {:?}", r.episode_id, r.error);
+        for s in &r.steps {
+            assert!(s.output.is_some(), "the raw answer is recorded");
+            assert_eq!(s.format_ok, s.format_error.is_none());
+            if !s.format_ok {
+                assert_eq!(s.action, Action::Wait);
+            }
+            versions.insert(s.policy_version);
+        }
+    }
+    assert!(
+        versions.contains(&1),
+        "steps after the update carry its version"
+    );
+    // Episodes recorded after the restart were played entirely by the restored weights.
+    let late = &log.records[before_kill.max(1)..];
+    assert!(
+        late.iter()
+            .rev()
+            .take(1)
+            .all(|r| r.steps.iter().all(|s| s.policy_version == 1)),
+        "the restarted Inference serves the published adapter"
+    );
+    assert_eq!(policy.name(), "model");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&adapter);
+}
