@@ -57,6 +57,8 @@ pub enum PolicyKind {
     Oracle,
     /// Uniform random actions (the floor).
     Random,
+    /// A Qwen2.5-VL checkpoint (`--model DIR`) on the SE-GA prompt.
+    Model,
 }
 
 /// How much realism SimWorld adds (settle delays, pop-ups, jitter, permission prompts).
@@ -106,6 +108,10 @@ pub struct RolloutArgs {
     /// Replicas of each task instance; a GRPO group is 16 [default: 1].
     #[arg(long)]
     pub group_size: Option<u32>,
+    /// Cap every episode at this many steps; 0 keeps each task's budget (10x its complexity)
+    /// [default: 0].
+    #[arg(long)]
+    pub max_steps: Option<u32>,
     /// Only templates whose name starts with one of these, comma-separated
     /// (`contacts.,settings.wifi`) [default: all].
     #[arg(long, value_delimiter = ',')]
@@ -155,6 +161,8 @@ pub struct RolloutArgs {
     pub realism: Option<RealismKind>,
     #[command(flatten)]
     pub memory: MemoryFlags,
+    #[command(flatten)]
+    pub model: ModelFlags,
     /// No progress bar (logs and the summary only).
     #[arg(long)]
     pub quiet: bool,
@@ -247,6 +255,48 @@ pub struct BenchArgs {
     pub text_encoder: Option<PathBuf>,
     #[command(flatten)]
     pub sim: SimArgs,
+    /// With `--model DIR`: (e) the model policy's rollout steps/s, N workers against 1.
+    #[command(flatten)]
+    pub model: ModelFlags,
+    /// Episodes of the model-policy comparison.
+    #[arg(long, default_value_t = 16)]
+    pub model_episodes: usize,
+    /// Steps per episode of the model-policy comparison (random weights never finish).
+    #[arg(long, default_value_t = 4)]
+    pub model_steps: u32,
+    /// Skip (a)-(d), the scripted-policy parts.
+    #[arg(long)]
+    pub model_only: bool,
+}
+
+/// The policy model of `--policy model`.
+#[derive(Debug, Default, Args)]
+pub struct ModelFlags {
+    /// The checkpoint: an HF Qwen2.5-VL directory (config.json, safetensors, tokenizer.json),
+    /// e.g. from `segactl model init`.
+    #[arg(long, env = "SEGACTL_MODEL")]
+    pub model: Option<PathBuf>,
+    /// A PEFT LoRA adapter to serve over it (e.g. a `segactl train` checkpoint).
+    #[arg(long)]
+    pub adapter: Option<PathBuf>,
+    /// Sampling temperature; 0 is greedy [default: 1 for rollouts, 0 for eval].
+    #[arg(long)]
+    pub temperature: Option<f32>,
+    /// Nucleus sampling mass [default: 1].
+    #[arg(long)]
+    pub top_p: Option<f32>,
+    /// Keep the k most likely tokens, 0 for all [default: 0].
+    #[arg(long)]
+    pub top_k: Option<usize>,
+    /// Longest answer, in tokens [default: 384].
+    #[arg(long)]
+    pub max_new_tokens: Option<usize>,
+    /// A prompt template JSON (`{"system": …, "user": …}`) instead of the paper's.
+    #[arg(long)]
+    pub prompt_template: Option<PathBuf>,
+    /// Leave the screenshot out of the prompt (an ablation).
+    #[arg(long)]
+    pub no_image: bool,
 }
 
 /// TTME settings of a rollout (paper §4.1; defaults are the released SE-GA code's).

@@ -7,7 +7,10 @@
 //! (c) the inference batch-size distribution with N workers;
 //! (d) TTME's cost: the actor runtime with a memory (retrieval at every step, experiences and
 //!     rules remembered after every episode) against the same run without one, and the
-//!     retrieval latency on the memory thread.
+//!     retrieval latency on the memory thread;
+//! (e) with `--model DIR`: the model policy's rollout steps/s with N workers (every worker's
+//!     step joins the model thread's running batch) against 1 worker, and against N workers
+//!     under dynamic batching, same episodes and sampling seeds.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -154,6 +157,102 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     let sim = super::sim_config(&args.sim)?;
+    if !args.model_only {
+        scripted(&args, &rt, &snap, &sim)?;
+    }
+    if args.model.model.is_some() {
+        model(&args, &rt, &sim)?;
+    } else if args.model_only {
+        anyhow::bail!("--model-only needs --model DIR");
+    }
+    rt.shutdown_timeout(Duration::from_secs(1));
+    Ok(())
+}
+
+/// (e): the model policy, N workers against 1, continuous against dynamic batching.
+fn model(args: &BenchArgs, rt: &tokio::runtime::Runtime, sim: &SimConfig) -> anyhow::Result<()> {
+    use sega_actors::inference::model::server::Scheduling;
+    use sega_actors::inference::model_policy::ModelPolicy;
+    let mut settings = super::model::ModelSettings::default();
+    settings.decoding.max_new_tokens = 32;
+    settings.apply(&args.model);
+    let w = args.workers;
+    let base = settings.policy(args.seed, 16.max(w), Duration::from_millis(2))?;
+    let with = |scheduling| -> Arc<dyn PolicyFactory> {
+        let mut spec = base.spec.clone();
+        spec.serve.scheduling = scheduling;
+        Arc::new(ModelPolicy::new(spec))
+    };
+    let mut suite = tasks::suite(args.seed, 8, &[]);
+    suite.sort_by(|a, b| (a.index, &a.template).cmp(&(b.index, &b.template)));
+    suite.truncate(args.model_episodes.max(w));
+    for t in &mut suite {
+        t.step_budget = t.step_budget.min(args.model_steps.max(1));
+    }
+    let d = &base.spec.decoding;
+    println!(
+        "\n(e) model policy {}: {} episodes x {} steps, <= {} new tokens per step, temperature {}",
+        base.spec.dir.display(),
+        suite.len(),
+        args.model_steps,
+        d.max_new_tokens,
+        d.temperature
+    );
+    // Warm the page cache and the allocator.
+    actors(
+        rt,
+        env(sim, 0),
+        with(Scheduling::Continuous),
+        &suite[..1],
+        1,
+        None,
+    )?;
+    let one = actors(
+        rt,
+        env(sim, 0),
+        with(Scheduling::Continuous),
+        &suite[..suite.len().div_ceil(w).max(1)],
+        1,
+        None,
+    )?;
+    let dynamic = actors(rt, env(sim, 0), with(Scheduling::Dynamic), &suite, w, None)?;
+    let many = actors(
+        rt,
+        env(sim, 0),
+        with(Scheduling::Continuous),
+        &suite,
+        w,
+        None,
+    )?;
+    for (name, m) in [
+        ("1 worker              ", &one),
+        (&format!("{w} workers, dynamic    ") as &str, &dynamic),
+        (&format!("{w} workers, continuous ") as &str, &many),
+    ] {
+        println!(
+            "    {name}: {:>5} steps in {:>7.2} s = {:>6.2} steps/s",
+            m.steps,
+            m.secs,
+            m.rate()
+        );
+    }
+    println!(
+        "    speed-up of {w} workers over 1: {:.2}x continuous, {:.2}x dynamic; continuous/dynamic {:.2}",
+        many.rate() / one.rate(),
+        dynamic.rate() / one.rate(),
+        many.rate() / dynamic.rate()
+    );
+    Ok(())
+}
+
+/// (a)-(d): the runtime with the scripted oracle.
+fn scripted(
+    args: &BenchArgs,
+    rt: &tokio::runtime::Runtime,
+    snap: &Snapshotter,
+    sim: &SimConfig,
+) -> anyhow::Result<()> {
+    let (rt, snap, sim) = (rt, snap, sim.clone());
     let policy: Arc<dyn PolicyFactory> = Arc::new(ScriptedPolicy::Oracle);
     // Round-robin over templates, so any prefix mixes every app and episode length.
     let mut suite = tasks::suite(args.seed, 8, &[]);
@@ -172,7 +271,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
     // Warm up fonts and caches so neither side pays for them.
     threads(env(&sim, 0), policy.clone(), &suite[..w.min(n)], w)?;
     let base = threads(env(&sim, 0), policy.clone(), &suite, w)?;
-    let act = actors(&rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
+    let act = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
     let ratio = act.rate() / base.rate();
     println!(
         "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
@@ -187,7 +286,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         act.rate()
     );
     println!("    ratio            : {ratio:.3} (target >= 0.9)");
-    let sizes = batch_sizes(&snap);
+    let sizes = batch_sizes(snap);
 
     println!(
         "\n(b) latency hiding: {} ms simulated device latency per step",
@@ -195,7 +294,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
     );
     let small = args.latency_episodes.min(n);
     let one = actors(
-        &rt,
+        rt,
         env(&sim, args.delay_ms),
         policy.clone(),
         &suite[..small.div_ceil(w).max(2)],
@@ -203,7 +302,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         None,
     )?;
     let many = actors(
-        &rt,
+        rt,
         env(&sim, args.delay_ms),
         policy.clone(),
         &suite[..small],
@@ -251,8 +350,8 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         setup.text.name(),
         setup.image.name()
     );
-    let without = actors(&rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
-    let with = actors(&rt, env(&sim, 0), policy.clone(), &suite, w, Some(setup))?;
+    let without = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
+    let with = actors(rt, env(&sim, 0), policy.clone(), &suite, w, Some(setup))?;
     let _ = std::fs::remove_dir_all(&memdir);
     println!(
         "    without memory   : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
@@ -270,7 +369,7 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
         "    ratio            : {:.3} of the memory-less throughput",
         with.rate() / without.rate()
     );
-    let mut retrieve = memory_latencies(&snap, "retrieve");
+    let mut retrieve = memory_latencies(snap, "retrieve");
     retrieve.sort_by(f64::total_cmp);
     if !retrieve.is_empty() {
         let q = |p: f64| retrieve[((retrieve.len() - 1) as f64 * p).round() as usize] * 1e3;
@@ -281,6 +380,5 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
             retrieve.len()
         );
     }
-    rt.shutdown_timeout(Duration::from_secs(1));
     Ok(())
 }

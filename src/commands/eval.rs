@@ -14,6 +14,7 @@ use sega_actors::emulator::sim::SimConfig;
 use sega_actors::eval::metrics::{ClickRule, Rules, TextRule};
 use sega_actors::eval::offline::{self, Agent, Predictions};
 use sega_actors::eval::{fixtures, online, Bench};
+use sega_actors::inference::model_policy::ModelPolicy;
 use sega_actors::inference::policy::RandomPolicy;
 use sega_actors::rollout::{PolicyFactory, ScriptedPolicy};
 
@@ -57,6 +58,8 @@ pub struct EvalArgs {
     /// Where report.json and the CSV files go.
     #[arg(long, default_value = "eval-out")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub model: crate::cli::ModelFlags,
     /// Seed of the random policy, and of the held-out suite.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -116,8 +119,13 @@ pub enum EvalPolicy {
     Model,
 }
 
-const NO_MODEL: &str = "the model policy is not available yet (it is being built, issue 5); \
-     score a model's outputs with --predictions FILE meanwhile";
+/// The model policy of `--policy model`; evaluation decodes greedily unless told otherwise.
+fn model_policy(args: &EvalArgs) -> anyhow::Result<ModelPolicy> {
+    let mut m = super::model::ModelSettings::default();
+    m.decoding.temperature = 0.0;
+    m.apply(&args.model);
+    m.policy(args.seed, 16, Duration::from_millis(2))
+}
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if let Some(EvalCommand::MakeFixtures {
@@ -173,9 +181,6 @@ fn rules(args: &EvalArgs, b: Bench) -> anyhow::Result<Rules> {
 fn offline_bench(args: &EvalArgs, b: BenchName) -> anyhow::Result<()> {
     let b = bench(b);
     let rules = rules(args, b)?;
-    if args.predictions.is_none() && args.policy == EvalPolicy::Model {
-        anyhow::bail!(NO_MODEL);
-    }
     let data = args
         .data
         .as_ref()
@@ -201,6 +206,8 @@ fn offline_bench(args: &EvalArgs, b: BenchName) -> anyhow::Result<()> {
     );
     let predictions;
     let mut random = RandomPolicy::new(args.seed);
+    let model;
+    let mut model_session;
     let (agent, name) = match (&args.predictions, args.policy) {
         (Some(p), _) => {
             predictions = Predictions::read(p)?;
@@ -211,7 +218,15 @@ fn offline_bench(args: &EvalArgs, b: BenchName) -> anyhow::Result<()> {
         }
         (None, EvalPolicy::Oracle) => (Agent::Replay, "oracle (ground truth)".to_string()),
         (None, EvalPolicy::Random) => (Agent::Policy(&mut random), "random".to_string()),
-        (None, EvalPolicy::Model) => anyhow::bail!(NO_MODEL),
+        (None, EvalPolicy::Model) => {
+            model = model_policy(args)?;
+            model
+                .warm()
+                .map_err(|e| anyhow::anyhow!("loading --model: {e}"))?;
+            model_session = model.create(0);
+            let name = format!("model:{}", file_name(&model.spec.dir));
+            (Agent::Policy(model_session.as_mut()), name)
+        }
     };
     let is_random = name == "random";
     let mut report = offline::evaluate(&ds, agent, &rules)?;
@@ -240,7 +255,7 @@ fn online_suite(args: &EvalArgs) -> anyhow::Result<()> {
     let policy: Arc<dyn PolicyFactory> = match args.policy {
         EvalPolicy::Oracle => Arc::new(ScriptedPolicy::Oracle),
         EvalPolicy::Random => Arc::new(ScriptedPolicy::Random { seed: args.seed }),
-        EvalPolicy::Model => anyhow::bail!(NO_MODEL),
+        EvalPolicy::Model => Arc::new(model_policy(args)?),
     };
     anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
     anyhow::ensure!(args.per_template >= 1, "--per-template must be at least 1");

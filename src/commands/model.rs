@@ -1,12 +1,114 @@
-//! `segactl model init|inspect`: create sega-tiny, and check that a checkpoint directory loads.
+//! `segactl model init|inspect`: create sega-tiny, and check that a checkpoint directory loads;
+//! and the `--policy model` settings the rollout and eval commands share.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use anyhow::Context;
 use candle_core::{DType, Device};
 use clap::Subcommand;
+use sega_actors::inference::model::config::Config;
+use sega_actors::inference::model::server::{Scheduling, ServeConfig};
 use sega_actors::inference::model::tiny::{self, TinySpec};
 use sega_actors::inference::model::weights::Checkpoint;
+use sega_actors::inference::model_policy::{Decoding, ModelPolicy, ModelSpec};
+use sega_actors::prompt::PromptTemplate;
+use serde::{Deserialize, Serialize};
+
+use crate::cli::ModelFlags;
+
+/// The policy model's settings, as a rollout's manifest records them.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelSettings {
+    pub dir: Option<PathBuf>,
+    pub adapter: Option<PathBuf>,
+    pub prompt_template: Option<PathBuf>,
+    pub decoding: Decoding,
+}
+
+impl ModelSettings {
+    /// Flags over what is already set.
+    pub fn apply(&mut self, f: &ModelFlags) {
+        if let Some(d) = &f.model {
+            self.dir = Some(d.clone());
+        }
+        if let Some(a) = &f.adapter {
+            self.adapter = Some(a.clone());
+        }
+        if let Some(t) = &f.prompt_template {
+            self.prompt_template = Some(t.clone());
+        }
+        let d = &mut self.decoding;
+        if let Some(t) = f.temperature {
+            d.temperature = t;
+        }
+        if let Some(p) = f.top_p {
+            d.top_p = p;
+        }
+        if let Some(k) = f.top_k {
+            d.top_k = k;
+        }
+        if let Some(n) = f.max_new_tokens {
+            d.max_new_tokens = n;
+        }
+        if f.no_image {
+            d.image = false;
+        }
+    }
+
+    /// The model policy, checked before any actor starts: the directory holds a checkpoint,
+    /// the adapter and template exist, the sampling settings are in range.
+    pub fn policy(
+        &self,
+        seed: u64,
+        max_batch: usize,
+        max_wait: Duration,
+    ) -> anyhow::Result<ModelPolicy> {
+        let dir = self.dir.as_ref().context(
+            "--policy model needs --model DIR (a Qwen2.5-VL checkpoint; `segactl model init` \
+             creates sega-tiny)",
+        )?;
+        Config::from_file(&dir.join("config.json"))
+            .with_context(|| format!("--model {} is not a checkpoint", dir.display()))?;
+        anyhow::ensure!(
+            dir.join("tokenizer.json").is_file(),
+            "--model {}: tokenizer.json is missing",
+            dir.display()
+        );
+        if let Some(a) = &self.adapter {
+            anyhow::ensure!(
+                a.join("adapter_config.json").is_file(),
+                "--adapter {}: adapter_config.json is missing (a PEFT adapter directory)",
+                a.display()
+            );
+        }
+        let d = &self.decoding;
+        anyhow::ensure!(
+            d.temperature >= 0.0 && d.temperature.is_finite(),
+            "--temperature must be 0 or more"
+        );
+        anyhow::ensure!(d.top_p > 0.0 && d.top_p <= 1.0, "--top-p must be in (0, 1]");
+        anyhow::ensure!(d.max_new_tokens >= 1, "--max-new-tokens must be at least 1");
+        let template = match &self.prompt_template {
+            Some(p) => PromptTemplate::load(p)
+                .with_context(|| format!("--prompt-template {}", p.display()))?,
+            None => PromptTemplate::default(),
+        };
+        Ok(ModelPolicy::new(ModelSpec {
+            dir: dir.clone(),
+            adapter: self.adapter.clone(),
+            decoding: d.clone(),
+            template,
+            serve: ServeConfig {
+                max_batch,
+                max_wait,
+                scheduling: Scheduling::Continuous,
+            },
+            seed,
+        }))
+    }
+}
 
 #[derive(Debug, Subcommand)]
 pub enum ModelCommand {

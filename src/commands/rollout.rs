@@ -31,6 +31,7 @@ pub struct Settings {
     pub policy: PolicyKind,
     pub per_template: u32,
     pub group_size: u32,
+    pub max_steps: u32,
     pub tasks: Vec<String>,
     pub seed: u64,
     pub out: PathBuf,
@@ -47,6 +48,7 @@ pub struct Settings {
     pub height: u32,
     pub realism: RealismKind,
     pub memory: super::memory::MemorySettings,
+    pub model: super::model::ModelSettings,
     pub env: EnvKind,
     pub serial: Vec<String>,
     pub adb_server: String,
@@ -59,6 +61,7 @@ impl Default for Settings {
             policy: PolicyKind::Oracle,
             per_template: 2,
             group_size: 1,
+            max_steps: 0,
             tasks: Vec::new(),
             seed: 0,
             out: PathBuf::from("runs"),
@@ -75,6 +78,7 @@ impl Default for Settings {
             height: 2400,
             realism: RealismKind::Default,
             memory: Default::default(),
+            model: Default::default(),
             env: EnvKind::Sim,
             serial: Vec::new(),
             adb_server: sega_actors::emulator::adb::DEFAULT_SERVER.into(),
@@ -92,6 +96,7 @@ impl Settings {
             policy,
             per_template,
             group_size,
+            max_steps,
             tasks,
             seed,
             out,
@@ -116,6 +121,11 @@ impl Settings {
             self.screenshots = false;
         }
         self.memory.apply(&a.memory);
+        self.model.apply(&a.model);
+        if a.model.model.is_some() && a.policy.is_none() {
+            // A checkpoint given is a checkpoint meant to play.
+            self.policy = PolicyKind::Model;
+        }
     }
 
     fn validate(&self) -> anyhow::Result<()> {
@@ -200,6 +210,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         settings.seed = keep.seed;
         settings.per_template = keep.per_template;
         settings.group_size = keep.group_size;
+        settings.max_steps = keep.max_steps;
         settings.policy = keep.policy;
         settings.width = keep.width;
         settings.height = keep.height;
@@ -230,6 +241,11 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         "no task template matches {:?}; `segactl sim tasks` lists them",
         settings.tasks
     );
+    if settings.max_steps > 0 {
+        for t in &mut suite {
+            t.step_budget = t.step_budget.min(settings.max_steps);
+        }
+    }
     let adb_devices = if settings.env == EnvKind::Adb {
         let devices = super::adb_devices(&settings.serial, &settings.adb_server)?;
         settings.workers = devices.len();
@@ -274,9 +290,39 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         std::fs::write(run.manifest(), serde_json::to_vec_pretty(&manifest)?)
             .with_context(|| format!("writing {}", run.manifest().display()))?;
     }
-    if settings.policy == PolicyKind::Oracle {
-        eprintln!("policy: oracle (the scripted SimWorld expert; no trained checkpoint ships yet)");
-    }
+    let policy: Arc<dyn sega_actors::rollout::PolicyFactory> = match settings.policy {
+        PolicyKind::Oracle => {
+            eprintln!(
+                "policy: oracle (the scripted SimWorld expert, privileged: it reads the UI tree)"
+            );
+            Arc::new(ScriptedPolicy::Oracle)
+        }
+        PolicyKind::Random => Arc::new(ScriptedPolicy::Random {
+            seed: settings.seed,
+        }),
+        PolicyKind::Model => {
+            let m = settings.model.policy(
+                settings.seed,
+                settings.max_batch,
+                Duration::from_millis(settings.max_wait_ms),
+            )?;
+            let d = &m.spec.decoding;
+            eprintln!(
+                "policy: model {}{} (temperature {}, top-p {}, top-k {}, ≤{} tokens{})",
+                m.spec.dir.display(),
+                m.spec
+                    .adapter
+                    .as_ref()
+                    .map_or(String::new(), |a| format!(" + adapter {}", a.display())),
+                d.temperature,
+                d.top_p,
+                d.top_k,
+                d.max_new_tokens,
+                if d.image { "" } else { ", no screenshot" }
+            );
+            Arc::new(m)
+        }
+    };
 
     let memory = settings.memory.setup(&settings.out)?;
     match &memory {
@@ -332,12 +378,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         workers: settings.workers,
         screenshots: settings.screenshots,
         env,
-        policy: Arc::new(match settings.policy {
-            PolicyKind::Oracle => ScriptedPolicy::Oracle,
-            PolicyKind::Random => ScriptedPolicy::Random {
-                seed: settings.seed,
-            },
-        }),
+        policy,
         timeouts: Timeouts {
             step: Duration::from_millis(settings.step_timeout_ms),
             ..Timeouts::default()
@@ -422,7 +463,9 @@ fn summarize(
     let mut by_family: BTreeMap<&str, (u64, u64)> = BTreeMap::new();
     let mut by_outcome: BTreeMap<&str, u64> = BTreeMap::new();
     let mut steps = 0u64;
+    let mut malformed = 0u64;
     for r in &log.records {
+        malformed += r.steps.iter().filter(|s| !s.format_ok).count() as u64;
         let f = by_family.entry(r.task.family.as_str()).or_default();
         f.1 += 1;
         if r.outcome == Outcome::Success {
@@ -455,6 +498,13 @@ fn summarize(
     );
     let outcomes: Vec<String> = by_outcome.iter().map(|(k, v)| format!("{k} {v}")).collect();
     println!("outcomes: {}", outcomes.join(", "));
+    if malformed > 0 {
+        println!(
+            "format failures: {malformed} of {steps} steps ({:.1}%) did not parse; each played a wait \
+             and is recorded with its output and reason (steps[].format_error)",
+            100.0 * malformed as f64 / steps.max(1) as f64
+        );
+    }
     if !outcome.restarts_by.is_empty() {
         let r: Vec<String> = outcome
             .restarts_by

@@ -1,6 +1,6 @@
 //! `segactl sim` and `segactl rollout` as a user runs them.
 
-use crate::common::{scratch, segactl, stderr, stdout};
+use crate::common::{scratch, segactl, stderr, stdout, text};
 
 #[test]
 fn sim_tasks_lists_the_suite() {
@@ -190,4 +190,100 @@ fn rollout_config_file_is_validated() {
     );
     let o = segactl(&["rollout", "--chaos", "boom=1", "--metrics-addr", "off"]);
     assert!(stderr(&o).contains("unknown chaos kind"), "{}", stderr(&o));
+}
+
+/// `segactl rollout --model DIR`: sega-tiny plays (badly: its weights are random), every step
+/// records the model's raw output, and the ones that do not parse are format failures with their
+/// reason, counted in the summary; nothing crashes.
+#[test]
+fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
+    let dir = scratch("it", "rollout-model");
+    let model = dir.join("sega-tiny");
+    let o = segactl(&[
+        "model",
+        "init",
+        "--out",
+        model.to_str().unwrap(),
+        "--vocab-size",
+        "2048",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = segactl(&["rollout", "--policy", "model", "--metrics-addr", "off"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("needs --model DIR"), "{}", text(&o));
+    // The paper's system text is long for two cores; a template file replaces it.
+    let template = dir.join("template.json");
+    std::fs::write(
+        &template,
+        serde_json::json!({
+            "system": "You are a GUI agent. Answer with <History_Summary> and <Answer>.",
+            "user": "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\nRecent: {episodic}\nSummary: {history_summary}",
+        })
+        .to_string(),
+    )
+    .unwrap();
+    let o = segactl(&[
+        "rollout",
+        "--model",
+        model.to_str().unwrap(),
+        "--prompt-template",
+        template.to_str().unwrap(),
+        "--max-new-tokens",
+        "6",
+        "--max-steps",
+        "4",
+        "--workers",
+        "2",
+        "--per-template",
+        "1",
+        "--tasks",
+        "settings.wifi,clock.alarm",
+        "--width",
+        "360",
+        "--height",
+        "800",
+        "--memory",
+        "off",
+        "--metrics-addr",
+        "off",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        "m1",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let run = dir.join("m1");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["policy"], "model");
+    assert_eq!(
+        manifest["settings"]["model"]["decoding"]["max_new_tokens"],
+        6
+    );
+    let text_log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let recs: Vec<serde_json::Value> = text_log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(recs.len() >= 2, "{text_log}");
+    let mut failures = 0;
+    for r in &recs {
+        assert_eq!(r["policy"], "model");
+        let steps = r["steps"].as_array().unwrap();
+        assert!(!steps.is_empty() && steps.len() <= 4, "{r}");
+        for s in steps {
+            assert!(s["output"].is_string(), "the raw output is recorded: {s}");
+            if s["format_ok"] == false {
+                failures += 1;
+                assert!(s["format_error"].is_string(), "{s}");
+                assert_eq!(s["action"]["type"], "wait", "{s}");
+            }
+        }
+    }
+    assert!(
+        failures > 0,
+        "random weights do not write the tagged format"
+    );
+    assert!(text(&o).contains("format failures:"), "{}", text(&o));
 }

@@ -4,12 +4,13 @@
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
-/// Runs `segactl` with `args` (without a text encoder from the caller's environment, so every
-/// test sees the same defaults).
+/// Runs `segactl` with `args` (without a text encoder or model from the caller's environment, so
+/// every test sees the same defaults).
 pub fn segactl(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_segactl"))
         .args(args)
         .env_remove("SEGA_TEXT_ENCODER")
+        .env_remove("SEGACTL_MODEL")
         .output()
         .expect("running segactl")
 }

@@ -1,5 +1,6 @@
-//! `segactl eval` as a user runs it: fixtures, the oracle's full marks, the model policy's
-//! clear refusal, and a predictions file with a broken line.
+//! `segactl eval` as a user runs it: fixtures, the oracle's full marks, the model policy (a
+//! clear error without a checkpoint, a table with one), and a predictions file with a broken
+//! line.
 
 use crate::common::{scratch, segactl, text};
 
@@ -55,9 +56,43 @@ fn eval_screenspot_oracle_model_and_predictions() {
     ]);
     assert!(!o.status.success());
     assert!(
-        text(&o).contains("model policy is not available yet"),
+        text(&o).contains("--policy model needs --model DIR"),
         "{}",
         text(&o)
+    );
+    // sega-tiny with random weights: it runs, and scores what random weights score.
+    let model = dir.join("sega-tiny");
+    let o = segactl(&[
+        "model",
+        "init",
+        "--out",
+        model.to_str().unwrap(),
+        "--vocab-size",
+        "2048",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = segactl(&[
+        "eval",
+        "--bench",
+        "screenspot",
+        "--data",
+        data.to_str().unwrap(),
+        "--policy",
+        "model",
+        "--model",
+        model.to_str().unwrap(),
+        "--max-new-tokens",
+        "4",
+        "--limit",
+        "6",
+        "--out",
+        dir.join("model-out").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(
+        t.lines().any(|l| l.starts_with("model:sega-tiny")),
+        "the model's row: {t}"
     );
 
     let preds = dir.join("preds.jsonl");

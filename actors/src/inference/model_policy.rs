@@ -311,6 +311,11 @@ impl ModelPolicy {
             .unwrap_or_else(std::sync::PoisonError::into_inner) = weights;
     }
 
+    /// Loads the checkpoint of synchronous sessions now, so a bad one fails before any step.
+    pub fn warm(&self) -> Result<(), String> {
+        self.shared().map(|_| ())
+    }
+
     fn shared(&self) -> Result<Arc<Served>, String> {
         self.shared
             .get_or_init(|| {
