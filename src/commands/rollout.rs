@@ -183,6 +183,14 @@ fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> {
             telemetry::LATENCY_BUCKETS,
         )?
         .set_buckets_for_metric(
+            Matcher::Full(telemetry::GENERATION_LATENCY.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::WEIGHT_SWAP.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
+        .set_buckets_for_metric(
             Matcher::Full(telemetry::MEMORY_BATCH.into()),
             telemetry::BATCH_BUCKETS,
         )?

@@ -99,7 +99,7 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 22] = [
+const DECLARED: [&str; 26] = [
     telemetry::EPISODES,
     telemetry::MEMORY_ENTRIES,
     telemetry::MEMORY_LATENCY,
@@ -122,6 +122,10 @@ const DECLARED: [&str; 22] = [
     telemetry::RECORDED,
     telemetry::DUPLICATES,
     telemetry::CHAOS,
+    telemetry::FORMAT_FAILURES,
+    telemetry::GENERATED_TOKENS,
+    telemetry::WEIGHT_SWAP,
+    telemetry::GENERATION_LATENCY,
 ];
 
 #[test]

@@ -244,7 +244,7 @@ impl EnvWorkerActor {
     async fn play(&self, state: &mut EnvWorkerState, a: Assignment) -> Result<(), WorkerFailure> {
         let started = Instant::now();
         let t = &state.timeouts;
-        // Every peer is looked up when needed, so one restarted meanwhile is found.
+        // Every peer is looked up when it is needed, so one restarted meanwhile is found.
         live(&state.peers, "inference", t.inference, |p| p.inference).await?;
         let task = a.task.clone();
         let session = format!("{}~{}", a.episode_id, a.attempt);
@@ -295,24 +295,25 @@ impl EnvWorkerActor {
                 }));
             }
             let t0 = Instant::now();
-            let inference = live(&state.peers, "inference", t.inference, |p| p.inference).await?;
-            let decision = peer_err(
+            // Asked again of a restarted Inference: a model keeps no per-episode state, and a
+            // scripted policy's successor refuses a session it never began (the episode is
+            // then retried).
+            let decision = call_again(
+                &state.peers,
                 "inference",
-                inference
-                    .call(
-                        |reply| InferenceMessage::Generate {
-                            episode: session.clone(),
-                            task: task.clone(),
-                            obs: obs.clone(),
-                            context: context.clone(),
-                            step: index,
-                            history: history.clone(),
-                            reply,
-                        },
-                        Some(t.inference),
-                    )
-                    .await,
-            )?
+                t.inference,
+                |p| p.inference,
+                |reply| InferenceMessage::Generate {
+                    episode: session.clone(),
+                    task: task.clone(),
+                    obs: obs.clone(),
+                    context: context.clone(),
+                    step: index,
+                    history: history.clone(),
+                    reply,
+                },
+            )
+            .await?
             .map_err(|e| WorkerFailure::Inference(e.to_string()))?;
             phase("inference", t0);
             history = decision.summary.clone();
