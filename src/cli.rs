@@ -310,6 +310,10 @@ pub struct MemoryFlags {
     /// model.safetensors, tokenizer.json); without it, weight-free hashed n-grams.
     #[arg(long, env = "SEGA_TEXT_ENCODER")]
     pub text_encoder: Option<PathBuf>,
+    /// ψ: `screen` (the weight-free screen descriptor), `policy` (the `--model` checkpoint's
+    /// vision tower, pooled) or `clip:DIR` (a CLIP/SigLIP vision tower) [default: screen].
+    #[arg(long)]
+    pub image_encoder: Option<String>,
     /// H: transitions in the episodic window [default: 10].
     #[arg(long)]
     pub memory_horizon: Option<usize>,

@@ -36,6 +36,32 @@ pub fn image_encoder() -> Arc<dyn ImageEncoder> {
     Arc::new(ScreenDescriptorEncoder::new())
 }
 
+/// ψ by name: `screen`, `policy` (the vision tower of `model`) or `clip:DIR`.
+pub fn image_encoder_named(
+    name: &str,
+    model: Option<&Path>,
+) -> anyhow::Result<Arc<dyn ImageEncoder>> {
+    Ok(match name {
+        "screen" => image_encoder(),
+        "policy" => {
+            let dir = model.context(
+                "--image-encoder policy uses the policy's vision tower: give --model DIR",
+            )?;
+            Arc::new(
+                sega_actors::memory::encoders::PolicyVisionEncoder::load(dir)
+                    .with_context(|| format!("loading the vision tower of {}", dir.display()))?,
+            )
+        }
+        other => match other.strip_prefix("clip:") {
+            Some(dir) => Arc::new(
+                sega_actors::memory::encoders::ClipVisionEncoder::load(dir)
+                    .with_context(|| format!("loading the CLIP/SigLIP tower in {dir}"))?,
+            ),
+            None => anyhow::bail!("--image-encoder {other:?}: expected screen, policy or clip:DIR"),
+        },
+    })
+}
+
 /// The rollout's memory settings, as the manifest records them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -43,6 +69,7 @@ pub struct MemorySettings {
     /// `auto` (`<out>/memory`), `off`, or a directory.
     pub dir: String,
     pub text_encoder: Option<PathBuf>,
+    pub image_encoder: String,
     pub horizon: usize,
     pub k: usize,
     pub lambda: f32,
@@ -55,6 +82,7 @@ impl Default for MemorySettings {
         MemorySettings {
             dir: "auto".into(),
             text_encoder: None,
+            image_encoder: "screen".into(),
             horizon: d.horizon,
             k: d.semantic_k,
             lambda: d.lambda,
@@ -71,6 +99,9 @@ impl MemorySettings {
         if let Some(v) = &f.text_encoder {
             self.text_encoder = Some(v.clone());
         }
+        if let Some(v) = &f.image_encoder {
+            self.image_encoder = v.clone();
+        }
         if let Some(v) = f.memory_horizon {
             self.horizon = v;
         }
@@ -85,8 +116,9 @@ impl MemorySettings {
         }
     }
 
-    /// The Memory actor's setup, or `None` with `--memory off`.
-    pub fn setup(&self, out: &Path) -> anyhow::Result<Option<MemorySetup>> {
+    /// The Memory actor's setup, or `None` with `--memory off`; `model` is the policy's
+    /// checkpoint, for `--image-encoder policy`.
+    pub fn setup(&self, out: &Path, model: Option<&Path>) -> anyhow::Result<Option<MemorySetup>> {
         if self.dir == "off" {
             return Ok(None);
         }
@@ -119,7 +151,7 @@ impl MemorySettings {
         Ok(Some(MemorySetup {
             cfg,
             text,
-            image: image_encoder(),
+            image: image_encoder_named(&self.image_encoder, model)?,
         }))
     }
 }

@@ -332,7 +332,9 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         }
     };
 
-    let memory = settings.memory.setup(&settings.out)?;
+    let memory = settings
+        .memory
+        .setup(&settings.out, settings.model.dir.as_deref())?;
     match &memory {
         None => eprintln!("memory: off"),
         Some(m) => eprintln!(

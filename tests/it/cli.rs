@@ -194,7 +194,7 @@ fn rollout_config_file_is_validated() {
 
 /// `segactl rollout --model DIR`: sega-tiny plays (badly: its weights are random), every step
 /// records the model's raw output, and the ones that do not parse are format failures with their
-/// reason, counted in the summary; nothing crashes.
+/// reason, counted in the summary; nothing crashes. TTME's ψ is the model's vision tower.
 #[test]
 fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
     let dir = scratch("it", "rollout-model");
@@ -243,7 +243,9 @@ fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
         "--height",
         "800",
         "--memory",
-        "off",
+        dir.join("memory").to_str().unwrap(),
+        "--image-encoder",
+        "policy",
         "--metrics-addr",
         "off",
         "--out",

@@ -6,15 +6,18 @@
 //! - [`text::MiniLmEncoder`]: all-MiniLM-L6-v2 through candle's BERT, pooled and normalised
 //!   as sentence-transformers does; [`text::HashedNgramEncoder`]: the weight-free fallback.
 //! - [`image::ScreenDescriptorEncoder`]: the weight-free screenshot descriptor (the default);
-//!   [`image::ClipVisionEncoder`]: CLIP or SigLIP vision towers for users who have weights.
+//!   [`image::ClipVisionEncoder`]: CLIP or SigLIP vision towers for users who have weights;
+//!   [`policy::PolicyVisionEncoder`]: the policy checkpoint's own vision tower, pooled.
 
 pub mod image;
+pub mod policy;
 pub mod text;
 pub mod vision;
 
 use std::path::{Path, PathBuf};
 
 pub use self::image::ScreenDescriptorEncoder;
+pub use self::policy::PolicyVisionEncoder;
 pub use self::text::{HashedNgramEncoder, MiniLmEncoder};
 pub use self::vision::ClipVisionEncoder;
 

@@ -24,6 +24,55 @@ fn prefixes(vb: &VarBuilder) -> (&'static str, &'static str) {
     }
 }
 
+/// The vision tower alone (its weights memory-mapped, the decoder's never read): the policy's
+/// own screen features, e.g. TTME's ψ.
+pub struct VisionTower {
+    pub config: Config,
+    vision: VisionModel,
+}
+
+impl VisionTower {
+    /// The tower of the checkpoint in `dir`.
+    pub fn load(dir: &std::path::Path, device: &Device) -> Result<VisionTower, ModelError> {
+        let config = Config::from_file(&dir.join("config.json"))?;
+        let vb = super::weights::var_builder(dir, candle_core::DType::F32, device)?;
+        let (_, vision_prefix) = prefixes(&vb);
+        let mut vision = VisionModel::new(&config.vision, vb.pp(vision_prefix))
+            .map_err(ModelError::candle("build the Qwen2.5-VL vision tower"))?;
+        vision
+            .prepare_inference()
+            .map_err(ModelError::candle("prepare the vision tower"))?;
+        Ok(VisionTower { config, vision })
+    }
+
+    /// Merged image tokens of each image, (tokens_i, out_hidden) per image, in order.
+    pub fn forward(&self, images: &[PreparedImage]) -> Result<Vec<Tensor>, ModelError> {
+        let err = ModelError::candle("run the vision tower");
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let grids: Vec<_> = images.iter().map(|i| i.grid).collect();
+        let pixels =
+            Tensor::cat(&images.iter().map(|i| &i.pixels).collect::<Vec<_>>(), 0).map_err(err)?;
+        let rows = self
+            .vision
+            .forward(&pixels, &grids, Kernels::Fused)
+            .map_err(ModelError::candle("run the vision tower"))?;
+        let merge = self.config.vision.spatial_merge_size;
+        let mut at = 0;
+        let mut out = Vec::with_capacity(images.len());
+        for img in images {
+            let n = img.tokens(merge);
+            out.push(
+                rows.narrow(0, at, n)
+                    .map_err(ModelError::candle("run the vision tower"))?,
+            );
+            at += n;
+        }
+        Ok(out)
+    }
+}
+
 /// The whole model.
 pub struct Qwen25Vl {
     pub config: Config,

@@ -299,3 +299,50 @@ async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::fs::remove_dir_all(&adapter);
 }
+
+/// A screen of `template` after the oracle's first `steps` actions.
+fn screen_of(template: &str, seed: u64, steps: usize) -> image::RgbaImage {
+    use sega_actors::inference::policy::{OraclePolicy, Policy};
+    let task = tasks::suite(seed, 1, &[template.to_string()]).remove(0);
+    let mut sim = SimWorld::new(SimConfig {
+        width: 360,
+        height: 800,
+        realism: sega_actors::emulator::sim::apps::Realism::none(),
+        ..SimConfig::default()
+    });
+    let mut obs = sim.reset(&task).unwrap();
+    let mut oracle = OraclePolicy::new();
+    oracle.begin(&task).unwrap();
+    for _ in 0..steps {
+        let a = oracle.act(&obs).unwrap();
+        sim.step(&a).unwrap();
+        obs = sim.observe().unwrap();
+    }
+    (*obs.screenshot).clone()
+}
+
+#[test]
+fn the_policy_vision_tower_is_a_screen_encoder() {
+    use sega_actors::memory::encoders::{dot, ImageEncoder, PolicyVisionEncoder};
+    let enc = PolicyVisionEncoder::load(&tiny()).unwrap();
+    let ck = Checkpoint::load(&tiny(), &Device::Cpu, DType::F32).unwrap();
+    assert_eq!(enc.dim(), ck.model.config.vision.out_hidden_size);
+    assert!(enc.name().starts_with("qwen25vl-vision:"), "{}", enc.name());
+    let a = screen_of("settings.wifi", 1, 2);
+    let a2 = screen_of("settings.wifi", 2, 2);
+    let b = screen_of("clock.alarm", 1, 2);
+    let v = enc.encode_batch(&[&a, &a2, &b, &a]).unwrap();
+    for x in &v {
+        let norm: f32 = x.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-4, "unit norm, got {norm}");
+    }
+    assert!((dot(&v[0], &v[3]) - 1.0).abs() < 1e-5, "deterministic");
+    let (same, other) = (dot(&v[0], &v[1]), dot(&v[0], &v[2]));
+    assert!(
+        same > other,
+        "the same app's screen ranks above another app's: {same} vs {other}"
+    );
+    // A batch gives what one-by-one gives.
+    let solo = enc.encode_batch(&[&b]).unwrap();
+    assert!((dot(&solo[0], &v[2]) - 1.0).abs() < 1e-5);
+}
