@@ -5,10 +5,13 @@
 //! - [`schedule`]: the cosine schedule of the adaptive upper clip bound ε_cur.
 //! - [`grpo`]: group advantages and the token-level clipped objective with its KL term.
 //! - [`optim`]: AdamW with a state that checkpoints can carry.
+//! - [`actor`]: the Learner actor, GRPO beside rollouts: samples from the model server,
+//!   publishes adapters to it, bounds staleness.
 //!
 //! The formulas are plain functions with hand-computed tests; training loops and the actor
 //! build on them.
 
+pub mod actor;
 pub mod checkpoint;
 pub mod dataset;
 pub mod evolve;
@@ -22,12 +25,6 @@ pub mod sft;
 pub mod sync;
 
 use std::path::PathBuf;
-
-/// Staleness (learner version − data version) of admitted training data. Declared here until
-/// telemetry.rs (shared) takes the learner's metrics.
-pub const STALENESS_METRIC: &str = "sega_learner_staleness_versions";
-/// Time to publish an adapter to inference (save + swap).
-pub const WEIGHT_SYNC_METRIC: &str = "sega_learner_weight_sync_seconds";
 
 use crate::inference::model::ModelError;
 

@@ -53,6 +53,39 @@ pub const MEMORY_BATCH: &str = "sega_memory_batch_size";
 /// Memory operations that failed, by `kind`.
 pub const MEMORY_ERRORS: &str = "sega_memory_errors_total";
 
+/// Learner steps taken, by `stage` (sft, grpo).
+pub const LEARNER_STEPS: &str = "sega_learner_steps_total";
+/// The last step's loss, by `stage`: SFT's mean target NLL, GRPO's −J.
+pub const LEARNER_LOSS: &str = "sega_learner_loss";
+/// The last GRPO step's mean per-token KL(π_θ‖π_ref) (k3 estimator).
+pub const LEARNER_KL: &str = "sega_learner_kl";
+/// Fraction of the last GRPO step's tokens clipped, by `bound` (low: 1 − ε, high: 1 + ε_cur).
+pub const LEARNER_CLIP_FRACTION: &str = "sega_learner_clip_fraction_ratio";
+/// Mean reward of the last GRPO step's completions, by `component` (total, format, type, param).
+pub const LEARNER_REWARD_MEAN: &str = "sega_learner_reward_mean";
+/// Standard deviation of the same, by `component`.
+pub const LEARNER_REWARD_STD: &str = "sega_learner_reward_std";
+/// GRPO groups trained on or skipped.
+pub const LEARNER_GROUPS: &str = "sega_learner_groups_total";
+/// GRPO groups whose rewards were all equal (no signal, left out of the loss).
+pub const LEARNER_ZERO_SPREAD: &str = "sega_learner_zero_spread_groups_total";
+/// Tokens trained on per second in the last step, by `stage` (GRPO: sampling included).
+pub const LEARNER_TOKENS_PER_S: &str = "sega_learner_tokens_per_second";
+/// Time of a GRPO step's phases, by `phase` (sample, update).
+pub const LEARNER_STEP_PHASE: &str = "sega_learner_step_phase_seconds";
+/// Learner version − data version of admitted training data, by `source` (context: the rollout
+/// that visited it; completion: the sampled answers).
+pub const LEARNER_STALENESS: &str = "sega_learner_staleness_versions";
+/// Training data dropped, by `reason` (stale: past the staleness bound; overflow: too many
+/// contexts waiting).
+pub const LEARNER_DROPPED: &str = "sega_learner_dropped_total";
+/// Time to publish an adapter to inference (save + swap acknowledged).
+pub const WEIGHT_SYNC: &str = "sega_learner_weight_sync_seconds";
+/// The policy version the learner last published.
+pub const LEARNER_VERSION: &str = "sega_learner_policy_version";
+/// Learner failures that stopped its thread, by `kind`.
+pub const LEARNER_ERRORS: &str = "sega_learner_errors_total";
+
 /// The step phases of [`STEP_LATENCY`].
 pub const PHASES: [&str; 5] = ["env", "retrieval", "inference", "verify", "record"];
 
@@ -128,6 +161,73 @@ pub fn describe() {
         MEMORY_ERRORS,
         Unit::Count,
         "Memory operations that failed, by kind."
+    );
+    describe_counter!(
+        LEARNER_STEPS,
+        Unit::Count,
+        "Learner steps taken, by stage (sft, grpo)."
+    );
+    describe_gauge!(
+        LEARNER_LOSS,
+        "The last learner step's loss, by stage: SFT mean target NLL, GRPO -J."
+    );
+    describe_gauge!(
+        LEARNER_KL,
+        "Mean per-token KL(pi_theta || pi_ref) of the last GRPO step (k3 estimator)."
+    );
+    describe_gauge!(
+        LEARNER_CLIP_FRACTION,
+        "Fraction of the last GRPO step's tokens clipped, by bound (low 1-eps, high 1+eps_cur)."
+    );
+    describe_gauge!(
+        LEARNER_REWARD_MEAN,
+        "Mean reward of the last GRPO step's completions, by component (total, format, type, param)."
+    );
+    describe_gauge!(
+        LEARNER_REWARD_STD,
+        "Standard deviation of the last GRPO step's rewards, by component."
+    );
+    describe_counter!(
+        LEARNER_GROUPS,
+        Unit::Count,
+        "GRPO groups sampled and scored."
+    );
+    describe_counter!(
+        LEARNER_ZERO_SPREAD,
+        Unit::Count,
+        "GRPO groups whose rewards were all equal (left out of the loss)."
+    );
+    describe_gauge!(
+        LEARNER_TOKENS_PER_S,
+        "Tokens trained on per second in the last step, by stage (GRPO includes sampling)."
+    );
+    describe_histogram!(
+        LEARNER_STEP_PHASE,
+        Unit::Seconds,
+        "Time of a GRPO step's phases: sample (on the model server), update (learner)."
+    );
+    describe_histogram!(
+        LEARNER_STALENESS,
+        "Learner version minus data version of admitted training data, by source (context, completion)."
+    );
+    describe_counter!(
+        LEARNER_DROPPED,
+        Unit::Count,
+        "Training data dropped, by reason (stale, overflow)."
+    );
+    describe_histogram!(
+        WEIGHT_SYNC,
+        Unit::Seconds,
+        "Time to publish an adapter to inference: save, swap, acknowledgement."
+    );
+    describe_gauge!(
+        LEARNER_VERSION,
+        "The policy version the learner last published."
+    );
+    describe_counter!(
+        LEARNER_ERRORS,
+        Unit::Count,
+        "Learner failures that stopped its thread, by kind."
     );
 }
 

@@ -17,7 +17,7 @@ use super::dataset::Example;
 use super::grpo::{group_advantages, group_loss, ClipRange, Completion, LossStats};
 use super::optim::{accumulate, AdamW};
 use super::policy::TrainPolicy;
-use super::reward::{reward, Reference, RewardConfig};
+use super::reward::{reward, Reference, RewardBreakdown, RewardConfig};
 use super::schedule::CosineSchedule;
 use super::LearnerError;
 use crate::inference::model::config::Config;
@@ -65,6 +65,9 @@ impl Default for GrpoConfig {
         }
     }
 }
+
+/// One sampled completion: its tokens, log π_old per token, and its reward.
+pub type Sampled = (Vec<u32>, Vec<f32>, RewardBreakdown);
 
 /// Mean and standard deviation of one reward component over a step's completions.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -123,14 +126,31 @@ impl GrpoTrainer {
         examples: &[Example],
         cfg: GrpoConfig,
     ) -> Result<GrpoTrainer, LearnerError> {
+        if examples.is_empty() {
+            return Err(LearnerError::Data {
+                what: "GRPO config".into(),
+                detail: "D_evolve has no contexts".into(),
+            });
+        }
+        let mut t = GrpoTrainer::online(policy, cfg)?;
+        t.contexts = examples
+            .iter()
+            .map(|e| Ok((t.policy.encode_prompt(&e.context)?, e.reference.clone())))
+            .collect::<Result<Vec<_>, LearnerError>>()?;
+        Ok(t)
+    }
+
+    /// A trainer without a fixed D_evolve: its caller samples the completions elsewhere (the
+    /// Learner actor, from the model server) and calls [`GrpoTrainer::update_prompts`].
+    pub fn online(policy: TrainPolicy, cfg: GrpoConfig) -> Result<GrpoTrainer, LearnerError> {
         cfg.reward.validate().map_err(|e| LearnerError::Data {
             what: "GRPO config".into(),
             detail: e.to_string(),
         })?;
-        if examples.is_empty() || cfg.group_size < 2 || cfg.contexts_per_step == 0 {
+        if cfg.group_size < 2 || cfg.contexts_per_step == 0 {
             return Err(LearnerError::Data {
                 what: "GRPO config".into(),
-                detail: "needs contexts, `group_size` >= 2 and `contexts_per_step` >= 1".into(),
+                detail: "needs `group_size` >= 2 and `contexts_per_step` >= 1".into(),
             });
         }
         let op = "load the reference policy";
@@ -139,10 +159,6 @@ impl GrpoTrainer {
         let vb =
             var_builder(&policy.dir, DType::F32, &Device::Cpu).map_err(LearnerError::model(op))?;
         let reference = Qwen25Vl::new(&config, vb).map_err(LearnerError::model(op))?;
-        let contexts = examples
-            .iter()
-            .map(|e| Ok((policy.encode_prompt(&e.context)?, e.reference.clone())))
-            .collect::<Result<Vec<_>, LearnerError>>()?;
         let opt = AdamW::new(
             policy.vars().to_vec(),
             ParamsAdamW {
@@ -157,7 +173,7 @@ impl GrpoTrainer {
             reference,
             opt,
             cfg,
-            contexts,
+            contexts: Vec::new(),
             step: 0,
         })
     }
@@ -181,12 +197,7 @@ impl GrpoTrainer {
 
     /// Samples G completions for each of `contexts` and scores them; returns, per context,
     /// (tokens, old log-probs, reward breakdowns).
-    #[allow(clippy::type_complexity)]
-    pub fn sample(
-        &self,
-        contexts: &[usize],
-        step: u64,
-    ) -> Result<Vec<Vec<(Vec<u32>, Vec<f32>, super::reward::RewardBreakdown)>>, LearnerError> {
+    pub fn sample(&self, contexts: &[usize], step: u64) -> Result<Vec<Vec<Sampled>>, LearnerError> {
         let g = self.cfg.group_size;
         let mut prompts = Vec::new();
         let mut sampling = Vec::new();
@@ -197,9 +208,7 @@ impl GrpoTrainer {
                     temperature: self.cfg.temperature,
                     top_p: 1.0,
                     top_k: 0,
-                    seed: splitmix64(
-                        self.cfg.seed ^ splitmix64(step) ^ ((ci * g + i) as u64) << 20,
-                    ),
+                    seed: self.sampling_seed(step, ci * g + i),
                 });
             }
         }
@@ -252,14 +261,39 @@ impl GrpoTrainer {
         Ok(s)
     }
 
-    /// The update half of a step on completions already sampled (and scored) for `contexts`:
-    /// advantages per group, the clipped objective with ε_cur of this step, one AdamW step.
-    #[allow(clippy::type_complexity)]
+    /// The sampling seed of completion `k` (context-major) of `step`.
+    pub fn sampling_seed(&self, step: u64, k: usize) -> u64 {
+        splitmix64(self.cfg.seed ^ splitmix64(step) ^ (k as u64) << 20)
+    }
+
+    /// The update half of a step on completions already sampled (and scored) for `contexts`
+    /// of D_evolve.
     pub fn update(
         &mut self,
         contexts: &[usize],
-        groups: &[Vec<(Vec<u32>, Vec<f32>, super::reward::RewardBreakdown)>],
+        groups: &[Vec<Sampled>],
     ) -> Result<GrpoStep, LearnerError> {
+        let prompts: Vec<Vec<u32>> = contexts
+            .iter()
+            .map(|&c| self.contexts[c].0.clone())
+            .collect();
+        self.update_prompts(&prompts, groups)
+    }
+
+    /// The update half of a step on completions already sampled (and scored), one group per
+    /// prompt: advantages per group, the clipped objective with ε_cur of this step, one AdamW
+    /// step.
+    pub fn update_prompts(
+        &mut self,
+        prompts: &[Vec<u32>],
+        groups: &[Vec<Sampled>],
+    ) -> Result<GrpoStep, LearnerError> {
+        if prompts.len() != groups.len() {
+            return Err(LearnerError::Data {
+                what: "GRPO update".into(),
+                detail: format!("{} prompts for {} groups", prompts.len(), groups.len()),
+            });
+        }
         let step = self.step;
         let sample_s = 0.0;
         let t1 = Instant::now();
@@ -268,9 +302,8 @@ impl GrpoTrainer {
             low: self.cfg.eps_low,
             high: eps_cur,
         };
-        let all: Vec<&super::reward::RewardBreakdown> =
-            groups.iter().flatten().map(|c| &c.2).collect();
-        let comp = |f: fn(&super::reward::RewardBreakdown) -> f64| {
+        let all: Vec<&RewardBreakdown> = groups.iter().flatten().map(|c| &c.2).collect();
+        let comp = |f: fn(&RewardBreakdown) -> f64| {
             MeanStd::of(&all.iter().map(|r| f(r)).collect::<Vec<_>>())
         };
         let advs: Vec<_> = groups
@@ -284,13 +317,13 @@ impl GrpoTrainer {
         let mut grads = None;
         let mut stats = LossStats::default();
         let mut loss_sum = 0.0;
-        for ((group, adv), &c) in groups.iter().zip(&advs).zip(contexts) {
+        for ((group, adv), prompt) in groups.iter().zip(&advs).zip(prompts) {
             if adv.zero_spread {
                 continue;
             }
             let batch: Vec<(Vec<u32>, Vec<u32>)> = group
                 .iter()
-                .map(|(tokens, _, _)| (self.contexts[c].0.clone(), tokens.clone()))
+                .map(|(tokens, _, _)| (prompt.clone(), tokens.clone()))
                 .collect();
             let scored: Vec<Scored> = batch
                 .iter()

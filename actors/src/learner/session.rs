@@ -13,7 +13,9 @@ use super::evolve::GrpoTrainer;
 use super::optim::AdamW;
 use super::policy::TrainPolicy;
 use super::sft::SftTrainer;
+use super::actor::record_grpo;
 use super::LearnerError;
+use crate::telemetry;
 
 /// What a session drives: SFT or GRPO.
 pub trait Stage {
@@ -53,7 +55,11 @@ impl Stage for SftTrainer {
         0
     }
     fn train_step(&mut self) -> Result<serde_json::Value, LearnerError> {
-        SftTrainer::train_step(self).map(|s| json(&s))
+        let s = SftTrainer::train_step(self)?;
+        metrics::counter!(telemetry::LEARNER_STEPS, "stage" => "sft").increment(1);
+        metrics::gauge!(telemetry::LEARNER_LOSS, "stage" => "sft").set(s.loss);
+        metrics::gauge!(telemetry::LEARNER_TOKENS_PER_S, "stage" => "sft").set(s.tokens_per_s);
+        Ok(json(&s))
     }
     fn parts(&mut self) -> (&TrainPolicy, &mut AdamW) {
         (&self.policy, &mut self.opt)
@@ -80,7 +86,9 @@ impl Stage for GrpoTrainer {
         self.cfg.schedule.total_steps
     }
     fn train_step(&mut self) -> Result<serde_json::Value, LearnerError> {
-        GrpoTrainer::train_step(self).map(|s| json(&s))
+        let s = GrpoTrainer::train_step(self)?;
+        record_grpo(&s);
+        Ok(json(&s))
     }
     fn parts(&mut self) -> (&TrainPolicy, &mut AdamW) {
         (&self.policy, &mut self.opt)

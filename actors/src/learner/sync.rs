@@ -39,8 +39,6 @@ impl StalenessGate {
         if ok {
             self.admitted += 1;
             self.max_seen = self.max_seen.max(learner_version - data_version);
-            metrics::histogram!(super::STALENESS_METRIC)
-                .record((learner_version - data_version) as f64);
         } else {
             self.dropped += 1;
         }
@@ -75,7 +73,7 @@ pub fn publish(
         })?;
     answered.map_err(LearnerError::model("publish weights"))?;
     let took = started.elapsed();
-    metrics::histogram!(super::WEIGHT_SYNC_METRIC).record(took.as_secs_f64());
+    metrics::histogram!(crate::telemetry::WEIGHT_SYNC).record(took.as_secs_f64());
     Ok((dir, took))
 }
 

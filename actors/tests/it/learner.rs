@@ -16,7 +16,7 @@ use sega_actors::learner::schedule::CosineSchedule;
 use sega_actors::learner::sft::{SftConfig, SftTrainer};
 use sega_actors::prompt::PromptTemplate;
 
-fn scratch(name: &str) -> PathBuf {
+pub(crate) fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("sega-learner-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -24,7 +24,7 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// One sega-tiny for all tests of this file (2k vocabulary: small logits for two cores).
-fn tiny() -> PathBuf {
+pub(crate) fn tiny() -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = scratch("tiny");
@@ -43,7 +43,7 @@ fn tiny() -> PathBuf {
 
 /// Every memory slot of the SE-GA user part, without the paper's long system text: the
 /// learning tests run on two cores (the default template is ~4x the prompt tokens).
-fn compact_template() -> PromptTemplate {
+pub(crate) fn compact_template() -> PromptTemplate {
     PromptTemplate::new(
         "You are a GUI agent. Answer with <Progress_Evaluation>, <Decision_Rationale>, \
          <History_Summary> and <Answer> sections."
@@ -65,58 +65,68 @@ fn demos(suite_seed: u64, per_template: u32) -> Vec<Example> {
     from_simworld(&tasks::suite(suite_seed, per_template, &filters), &cfg).unwrap()
 }
 
-/// ~24 minutes on the shared two-core machine (load ~10): run with `--ignored`. At this budget
-/// (40 steps of 16) the loss falls but greedy outputs do not parse yet, so type accuracy is
-/// printed, not asserted (README, "Training (MASE)").
+/// Short demonstrations (the first `max_steps` steps of each episode, a one-transition
+/// episodic window) keep prompts and targets near 100 tokens each, so SFT learns in CI time.
+pub(crate) fn short_demos(suite_seed: u64, per_template: u32, max_steps: u32) -> Vec<Example> {
+    let filters = ["clock".to_string(), "settings".to_string()];
+    let cfg = DemoConfig {
+        horizon: 1,
+        max_steps,
+        ..DemoConfig::default()
+    };
+    from_simworld(&tasks::suite(suite_seed, per_template, &filters), &cfg).unwrap()
+}
+
+/// Stage I learns on sega-tiny from random weights: the held-out loss falls and greedy answers
+/// come to parse and to pick the reference's action type on steps of unseen task instances.
 #[test]
-#[ignore = "long: 40 SFT steps of 16 samples plus two greedy evaluations"]
-fn sft_on_oracle_demonstrations_lowers_loss() {
-    let train = demos(11, 2);
-    let held: Vec<Example> = demos(99, 1).into_iter().step_by(2).take(32).collect();
-    assert!(
-        train.len() > 50 && held.len() >= 16,
-        "{} / {}",
-        train.len(),
-        held.len()
-    );
+fn sft_on_oracle_demonstrations_lowers_loss_and_raises_type_accuracy() {
+    let started = std::time::Instant::now();
+    let train = short_demos(11, 2, 3);
+    let held: Vec<Example> = short_demos(99, 1, 3).into_iter().take(16).collect();
     let policy = TrainPolicy::load(&tiny(), Trainable::Full, compact_template(), 0).unwrap();
+    let longest = held
+        .iter()
+        .map(|e| policy.encode_target(&e.target).unwrap().len())
+        .max()
+        .unwrap();
     let cfg = SftConfig {
         // A random-init 4M model needs a far larger rate than the paper's 2e-6 for a 7B one.
-        lr: 2e-3,
-        global_batch: 16,
+        lr: std::env::var("X_LR").map(|v| v.parse().unwrap()).unwrap_or(2e-3),
+        global_batch: std::env::var("X_B").map(|v| v.parse().unwrap()).unwrap_or(8),
         micro_batch: 8,
         seed: 5,
         ..SftConfig::default()
     };
     let mut t = SftTrainer::new(policy, &train, cfg).unwrap();
-    let before = t.evaluate(&held, 96).unwrap();
-    let mut first = Vec::new();
-    let mut last = Vec::new();
-    let steps = 40;
-    for k in 0..steps {
+    // Room for the longest reference answer: a shorter budget cuts `<Answer>` off and no
+    // output parses, whatever the model learnt.
+    let budget = longest + 8;
+    let before = t.evaluate(&held, budget).unwrap();
+    let steps: usize = std::env::var("X_S").map(|v| v.parse().unwrap()).unwrap_or(30);
+    let mut losses = Vec::new();
+    for _ in 0..steps {
         let s = t.train_step().unwrap();
         assert!(s.loss.is_finite());
-        if k < 3 {
-            first.push(s.loss);
-        }
-        if k >= steps - 3 {
-            last.push(s.loss);
-        }
+        if std::env::var("X_V").is_ok() { println!("{s:?}"); }
+        losses.push(s.loss);
     }
-    let after = t.evaluate(&held, 96).unwrap();
+    let after = t.evaluate(&held, budget).unwrap();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     println!(
-        "SFT: train loss {:.3} -> {:.3}; held-out {before:?} -> {after:?}",
-        mean(&first),
-        mean(&last)
+        "SFT ({} train / {} held-out examples, {steps} steps of {}, {:.0} s): train loss {:.3} -> {:.3}; \
+         held-out {before:?} -> {after:?}",
+        train.len(),
+        held.len(),
+        t.cfg.global_batch,
+        started.elapsed().as_secs_f64(),
+        mean(&losses[..3]),
+        mean(&losses[steps - 3..]),
     );
+    assert!(after.loss < 0.5 * before.loss, "{before:?} -> {after:?}");
+    assert!(after.format_rate >= 0.5, "{before:?} -> {after:?}");
     assert!(
-        mean(&last) < 0.5 * mean(&first),
-        "train loss {first:?} -> {last:?}"
-    );
-    assert!(after.loss < 0.6 * before.loss, "{before:?} -> {after:?}");
-    assert!(
-        after.type_accuracy >= before.type_accuracy,
+        after.type_accuracy >= before.type_accuracy + 0.4,
         "{before:?} -> {after:?}"
     );
 }
@@ -377,3 +387,4 @@ fn published_adapter_reaches_the_model_server_and_staleness_is_bounded() {
     drop(server);
     thread.join().unwrap();
 }
+

@@ -2,6 +2,7 @@
 
 mod eval;
 mod learner;
+mod learner_actor;
 mod memory;
 mod model;
 mod rollout;

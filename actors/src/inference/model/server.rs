@@ -92,6 +92,11 @@ impl ModelServer {
         Ok((ModelServer { tx }, thread))
     }
 
+    /// Whether `other` is a handle to the same model thread (a restarted server is not).
+    pub fn same_server(&self, other: &ModelServer) -> bool {
+        self.tx.same_channel(&other.tx)
+    }
+
     /// Queues a generation; the answer arrives on the returned channel.
     pub fn generate(&self, request: GenerationRequest) -> Receiver<Result<Completion, ModelError>> {
         let (reply, rx) = crossbeam_channel::bounded(1);

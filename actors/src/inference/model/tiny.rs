@@ -26,8 +26,13 @@ use super::ModelError;
 use crate::emulator::env::Env;
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::inference::policy::{OraclePolicy, Policy};
+use crate::memory::episodic::{target_label, EpisodicWindow};
+use crate::prompt::{render_output, PromptContext, PromptTemplate, Reasoning};
 
 const CREATE: &str = "create sega-tiny";
+
+/// The episodic window of the corpus's prompts (the worker's default H).
+const CORPUS_HORIZON: usize = 10;
 
 /// What to build.
 #[derive(Clone, Debug)]
@@ -57,7 +62,12 @@ impl Default for TinySpec {
 }
 
 /// Text a GUI agent reads and writes in SimWorld: instructions, each screen's texts and
-/// labels, and the oracle's answers as SE-GA answer JSON.
+/// labels, the oracle's answers as SE-GA answer JSON, and the prompt and tagged output of each
+/// oracle step as the learner renders them (the paper's template with the episodic window and
+/// history summary; the scripted reasoning sections and answer). Without the last two the BPE
+/// never sees the section tags or the reasoning sentences, and a one-step output costs ~160
+/// tokens instead of ~60: longer than a short generation budget, so greedy answers never reach
+/// `<Answer>`.
 pub fn simworld_corpus(spec: &TinySpec) -> Result<Vec<String>, ModelError> {
     let mut env = SimWorld::new(SimConfig {
         width: 360,
@@ -77,6 +87,10 @@ pub fn simworld_corpus(spec: &TinySpec) -> Result<Vec<String>, ModelError> {
             detail: e.to_string(),
         })?;
         let mut obs = env.reset(&task).map_err(sim_err)?;
+        let template = PromptTemplate::default();
+        let mut window = EpisodicWindow::new(CORPUS_HORIZON);
+        let mut summary: Option<String> = None;
+        out.push(template.system().to_string());
         for _ in 0..spec.steps {
             for el in obs.ui.iter().flat_map(|ui| ui.iter()) {
                 for t in [&el.text, &el.content_desc] {
@@ -87,11 +101,24 @@ pub fn simworld_corpus(spec: &TinySpec) -> Result<Vec<String>, ModelError> {
             }
             let Ok(action) = oracle.act(&obs) else { break };
             out.push(serde_json::to_string(&action.to_answer(None)).expect("answers serialise"));
+            let ctx = PromptContext {
+                instruction: task.instruction.clone(),
+                history_summary: summary.clone(),
+                episodic: window.context(),
+                ..PromptContext::default()
+            };
+            out.push(template.render(&ctx).user);
+            let label = target_label(&obs, &action);
+            let reasoning = Reasoning::scripted(summary.as_deref(), &action, label.as_deref());
+            out.push(render_output(&reasoning, &action, label.as_deref()));
+            summary = Some(reasoning.history_summary);
             let outcome = env.step(&action).map_err(sim_err)?;
             if outcome.done {
                 break;
             }
-            obs = env.observe().map_err(sim_err)?;
+            let next = env.observe().map_err(sim_err)?;
+            window.push(&obs, &action, &next);
+            obs = next;
         }
     }
     Ok(out)

@@ -1,0 +1,694 @@
+//! The Learner actor: Stage II GRPO running beside rollouts.
+//!
+//! It owns a LoRA [`TrainPolicy`] (inside a [`GrpoTrainer`]) on a thread of its own, so forward
+//! and backward passes never run on the async executor. Verified steps arrive as
+//! [`LearnerMessage::Contexts`] or [`LearnerMessage::Episodes`], each carrying the policy
+//! version that produced it. Every `contexts_per_step` of them make one GRPO step: G
+//! completions of each context are sampled from the [`ModelServer`] (the same server rollouts
+//! use, so the group is batched with their requests and every answer carries the version that
+//! wrote it), scored with the hierarchical reward, and one AdamW update is taken against those
+//! answers' log-probabilities as π_old.
+//!
+//! Versions and staleness. The learner's version is the number of adapters it has published.
+//! Every `publish_every` steps it writes a checkpoint (PEFT adapter, AdamW moments, step,
+//! version) and then publishes the same adapter to the server as version + 1, so a version
+//! names one set of weights even across a kill: a resumed learner republishes its checkpoint's
+//! version. Staleness is learner version − data version, for the rollout that visited a context
+//! and for the sampled answers. Data past the bound (default 1) is **dropped** and counted,
+//! never waited on: a context cannot become fresher by waiting, and a learner that paused for
+//! slow rollouts would stall training on the slowest worker. Answers from a version newer than
+//! the learner's (a server that outlived a learner's crash) are dropped too.
+//!
+//! The server comes from a [`ServerSource`], asked again whenever the one held stops
+//! answering, so the learner survives an Inference restart: it republishes its weights to the
+//! new server before sampling from it.
+
+use std::collections::VecDeque;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
+use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
+use serde::Serialize;
+
+use super::checkpoint::{self, TrainerState};
+use super::dataset::{from_episodes, Example};
+use super::evolve::{GrpoConfig, GrpoStep, GrpoTrainer, Sampled};
+use super::policy::{TrainPolicy, Trainable};
+use super::reward::reward;
+use super::sync::{publish, StalenessGate};
+use super::LearnerError;
+use crate::inference::model::generate::GenerationRequest;
+use crate::inference::model::lora::LoraConfig;
+use crate::inference::model::sampling::SamplingParams;
+use crate::inference::model::server::ModelServer;
+use crate::inference::model::vlm::Prompt;
+use crate::prompt::PromptTemplate;
+use crate::telemetry;
+use crate::trajectory::EpisodeRecord;
+
+/// Gives the learner a model server to sample from and publish to; `None` while there is none
+/// (Inference restarting). Asked again whenever the server held stops answering.
+pub type ServerSource = Arc<dyn Fn() -> Option<ModelServer> + Send + Sync>;
+
+/// The `stage` a learner actor's checkpoints record.
+pub const STAGE: &str = "grpo-online";
+
+/// How the learner trains and publishes.
+#[derive(Clone, Debug)]
+pub struct LearnerConfig {
+    /// The base checkpoint (the model the server serves under the adapters).
+    pub model: PathBuf,
+    /// Checkpoints (`step-N/`), published adapters (`published/vN/`), `metrics.jsonl`, `LOCK`.
+    pub out: PathBuf,
+    pub lora: LoraConfig,
+    pub template: PromptTemplate,
+    pub grpo: GrpoConfig,
+    /// GRPO steps per published version (each publication is preceded by a checkpoint).
+    pub publish_every: u64,
+    /// Largest learner version − data version admitted (ARCHITECTURE.md: default 1).
+    pub max_staleness: u64,
+    /// Contexts held waiting for a step at most; beyond it the oldest are dropped.
+    pub max_pending: usize,
+    /// How long a generation or a weight swap may take on the server.
+    pub server_timeout: Duration,
+    /// How long a new learner waits for the one it replaces to release `out/LOCK`.
+    pub lock_wait: Duration,
+}
+
+impl LearnerConfig {
+    /// The paper's GRPO settings over `model`, writing into `out`.
+    pub fn new(model: PathBuf, out: PathBuf) -> LearnerConfig {
+        LearnerConfig {
+            model,
+            out,
+            lora: LoraConfig::paper(),
+            template: PromptTemplate::default(),
+            grpo: GrpoConfig::default(),
+            publish_every: 1,
+            max_staleness: 1,
+            max_pending: 4096,
+            server_timeout: Duration::from_secs(600),
+            lock_wait: Duration::from_secs(600),
+        }
+    }
+}
+
+/// One context to train on: a verified step and the policy version that reached it.
+#[derive(Clone, Debug)]
+pub struct TrainingContext {
+    pub example: Example,
+    pub policy_version: u64,
+}
+
+/// What the learner has done, as [`LearnerMessage::Status`] reports it.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct LearnerStatus {
+    /// GRPO steps taken (checkpointed ones survive a restart).
+    pub step: u64,
+    /// The version last published (the learner's version).
+    pub version: u64,
+    /// The checkpoint step this incarnation resumed from.
+    pub resumed_from: Option<u64>,
+    /// Contexts waiting for a step.
+    pub pending: usize,
+    /// Contexts and answer groups admitted / dropped for staleness.
+    pub admitted: u64,
+    pub dropped_stale: u64,
+    /// Contexts dropped because too many were waiting.
+    pub dropped_overflow: u64,
+    /// Largest staleness admitted.
+    pub max_staleness_seen: u64,
+    /// Versions published by this incarnation, and the last publication's time.
+    pub published: u64,
+    pub last_sync_s: f64,
+    pub last: Option<GrpoStep>,
+}
+
+/// The learner's only input.
+pub enum LearnerMessage {
+    /// Verified steps to train on.
+    Contexts(Vec<TrainingContext>),
+    /// Recorded episodes (the verifier's output): every step becomes a context, at the oldest
+    /// policy version among the episode's steps.
+    Episodes(Arc<[EpisodeRecord]>),
+    Status {
+        reply: RpcReplyPort<LearnerStatus>,
+    },
+    /// The learner thread failed: the actor stops with the error for its supervisor.
+    Failed(String),
+}
+
+pub struct LearnerArgs {
+    pub cfg: LearnerConfig,
+    pub server: ServerSource,
+}
+
+pub struct LearnerActor;
+
+pub struct LearnerState {
+    tx: Sender<Vec<TrainingContext>>,
+    status: Arc<Mutex<LearnerStatus>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+/// The contexts of recorded episodes, each at its episode's oldest policy version.
+pub fn contexts_of(records: &[EpisodeRecord], horizon: usize) -> Vec<TrainingContext> {
+    records
+        .iter()
+        .flat_map(|r| {
+            let version = r.steps.iter().map(|s| s.policy_version).min().unwrap_or(0);
+            from_episodes(std::slice::from_ref(r), horizon)
+                .into_iter()
+                .map(move |example| TrainingContext {
+                    example,
+                    policy_version: version,
+                })
+        })
+        .collect()
+}
+
+/// The episodic window of contexts built from recorded episodes (the worker's default H).
+const EPISODE_HORIZON: usize = 10;
+
+/// The learner's thread and what it owns.
+struct Worker {
+    cfg: LearnerConfig,
+    trainer: GrpoTrainer,
+    source: ServerSource,
+    /// The server last used.
+    server: Option<ModelServer>,
+    /// Whether `server` already serves `version`.
+    synced: bool,
+    version: u64,
+    gate: StalenessGate,
+    pending: VecDeque<TrainingContext>,
+    status: Arc<Mutex<LearnerStatus>>,
+    metrics: std::fs::File,
+    _lock: std::fs::File,
+}
+
+fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError {
+    let path = path.to_path_buf();
+    move |e| LearnerError::Checkpoint {
+        op,
+        path,
+        detail: e.to_string(),
+    }
+}
+
+/// One learner per directory: a replacement waits for the learner it replaces to finish its
+/// step and let go, so two never write checkpoints side by side.
+fn lock_dir(dir: &Path, wait: Duration) -> Result<std::fs::File, LearnerError> {
+    let path = dir.join("LOCK");
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .map_err(io_err("open the learner lock", &path))?;
+    let deadline = Instant::now() + wait;
+    loop {
+        match file.try_lock() {
+            Ok(()) => return Ok(file),
+            Err(std::fs::TryLockError::WouldBlock) if Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(LearnerError::Checkpoint {
+                    op: "lock the learner directory",
+                    path,
+                    detail: "held by another learner".into(),
+                })
+            }
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(io_err("lock the learner directory", &path)(e))
+            }
+        }
+    }
+}
+
+impl Worker {
+    /// Loads the policy and resumes from the newest checkpoint under `out`, if any.
+    fn open(
+        cfg: LearnerConfig,
+        source: ServerSource,
+        status: Arc<Mutex<LearnerStatus>>,
+    ) -> Result<Worker, LearnerError> {
+        std::fs::create_dir_all(&cfg.out).map_err(io_err("create the learner dir", &cfg.out))?;
+        let lock = lock_dir(&cfg.out, cfg.lock_wait)?;
+        let policy = TrainPolicy::load(
+            &cfg.model,
+            Trainable::Lora(cfg.lora.clone()),
+            cfg.template.clone(),
+            cfg.grpo.seed,
+        )?;
+        let mut trainer = GrpoTrainer::online(policy, cfg.grpo.clone())?;
+        let mut version = 0;
+        let mut resumed_from = None;
+        if let Some(dir) = checkpoint::latest(&cfg.out)? {
+            let state = checkpoint::read_state(&dir)?;
+            if state.stage != STAGE || state.seed != cfg.grpo.seed {
+                return Err(LearnerError::Checkpoint {
+                    op: "resume the learner",
+                    path: dir.join("trainer_state.json"),
+                    detail: format!(
+                        "stage {} seed {} but this learner is stage {STAGE} seed {}",
+                        state.stage, state.seed, cfg.grpo.seed
+                    ),
+                });
+            }
+            let state = checkpoint::restore(&dir, &trainer.policy, &mut trainer.opt)?;
+            trainer.step = state.step;
+            version = state.policy_version;
+            resumed_from = Some(state.step);
+        }
+        let path = cfg.out.join("metrics.jsonl");
+        let metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io_err("open metrics", &path))?;
+        {
+            let mut s = status.lock().expect("status lock is not poisoned");
+            s.step = trainer.step;
+            s.version = version;
+            s.resumed_from = resumed_from;
+        }
+        metrics::gauge!(telemetry::LEARNER_VERSION).set(version as f64);
+        Ok(Worker {
+            gate: StalenessGate::new(cfg.max_staleness),
+            cfg,
+            trainer,
+            source,
+            server: None,
+            // Version 0 is the bare base, which every server starts with.
+            synced: version == 0,
+            version,
+            pending: VecDeque::new(),
+            status,
+            metrics,
+            _lock: lock,
+        })
+    }
+
+    fn run(mut self, rx: Receiver<Vec<TrainingContext>>) -> Result<(), LearnerError> {
+        loop {
+            let need = self.trainer.cfg.contexts_per_step;
+            if self.pending.len() < need {
+                match rx.recv() {
+                    Ok(batch) => self.admit(batch),
+                    Err(_) => return Ok(()),
+                }
+            }
+            while let Ok(batch) = rx.try_recv() {
+                self.admit(batch);
+            }
+            if self.pending.len() >= need {
+                let contexts: Vec<TrainingContext> = self.pending.drain(..need).collect();
+                if !self.step(contexts)? {
+                    // No server now: wait a little for one (or for the channel to close).
+                    match rx.recv_timeout(Duration::from_millis(200)) {
+                        Ok(batch) => self.admit(batch),
+                        Err(RecvTimeoutError::Timeout) => {}
+                        Err(RecvTimeoutError::Disconnected) => return Ok(()),
+                    }
+                }
+            }
+            self.report();
+        }
+    }
+
+    fn admit(&mut self, batch: Vec<TrainingContext>) {
+        self.pending.extend(batch);
+        let over = self.pending.len().saturating_sub(self.cfg.max_pending);
+        if over > 0 {
+            self.pending.drain(..over);
+            metrics::counter!(telemetry::LEARNER_DROPPED, "reason" => "overflow")
+                .increment(over as u64);
+            self.status
+                .lock()
+                .expect("status lock is not poisoned")
+                .dropped_overflow += over as u64;
+        }
+        self.report();
+    }
+
+    /// Whether `data_version` may train now; counted either way.
+    fn fresh(&mut self, data_version: u64, source: &'static str) -> bool {
+        let ok = self.gate.admit(data_version, self.version);
+        if ok {
+            metrics::histogram!(telemetry::LEARNER_STALENESS, "source" => source)
+                .record((self.version - data_version) as f64);
+        } else {
+            metrics::counter!(telemetry::LEARNER_DROPPED, "reason" => "stale").increment(1);
+        }
+        ok
+    }
+
+    /// The server the source names now, with this learner's weights on it: a server not seen
+    /// before (a restarted Inference starts from the bare base) gets them republished first.
+    fn server(&mut self) -> Result<Option<ModelServer>, LearnerError> {
+        let Some(current) = (self.source)() else {
+            self.server = None;
+            return Ok(None);
+        };
+        if !self.server.as_ref().is_some_and(|s| s.same_server(&current)) {
+            self.server = Some(current.clone());
+            self.synced = self.version == 0;
+        }
+        if !self.synced {
+            self.publish(&current, self.version)?;
+            self.synced = true;
+        }
+        Ok(Some(current))
+    }
+
+    /// One GRPO step on `contexts`; `false` when no server could sample them (they are kept).
+    fn step(&mut self, contexts: Vec<TrainingContext>) -> Result<bool, LearnerError> {
+        let contexts: Vec<TrainingContext> = contexts
+            .into_iter()
+            .filter(|c| self.fresh(c.policy_version, "context"))
+            .collect();
+        if contexts.is_empty() {
+            return Ok(true);
+        }
+        let Some(server) = self.server()? else {
+            self.requeue(contexts);
+            return Ok(false);
+        };
+        let started = Instant::now();
+        let Some(sampled) = self.sample(&server, &contexts)? else {
+            // The server went away mid-group: ask for another and retry the contexts whole.
+            self.server = None;
+            self.requeue(contexts);
+            return Ok(false);
+        };
+        let sample_s = started.elapsed().as_secs_f64();
+        let mut prompts = Vec::new();
+        let mut groups = Vec::new();
+        for (prompt, group, version) in sampled {
+            if self.fresh(version, "completion") {
+                prompts.push(prompt);
+                groups.push(group);
+            }
+        }
+        if groups.is_empty() {
+            return Ok(true);
+        }
+        let mut s = self.trainer.update_prompts(&prompts, &groups)?;
+        s.sample_s = sample_s;
+        record_grpo(&s);
+        if self.trainer.step.is_multiple_of(self.cfg.publish_every.max(1)) {
+            let next = self.version + 1;
+            self.checkpoint(next)?;
+            self.publish(&server, next)?;
+        }
+        let line = serde_json::to_string(&s).expect("step metrics serialise");
+        let path = self.cfg.out.join("metrics.jsonl");
+        writeln!(self.metrics, "{line}").map_err(io_err("write metrics", &path))?;
+        self.status.lock().expect("status lock is not poisoned").last = Some(s);
+        Ok(true)
+    }
+
+    fn requeue(&mut self, contexts: Vec<TrainingContext>) {
+        for c in contexts.into_iter().rev() {
+            self.pending.push_front(c);
+        }
+    }
+
+    /// G completions of each context from the server, scored; per context its prompt, group
+    /// and the oldest version among its answers. `None` if the server stopped answering.
+    #[allow(clippy::type_complexity)]
+    fn sample(
+        &self,
+        server: &ModelServer,
+        contexts: &[TrainingContext],
+    ) -> Result<Option<Vec<(Vec<u32>, Vec<Sampled>, u64)>>, LearnerError> {
+        let cfg = &self.trainer.cfg;
+        let policy = &self.trainer.policy;
+        let g = cfg.group_size;
+        let mut waiting = Vec::with_capacity(contexts.len());
+        for (ci, c) in contexts.iter().enumerate() {
+            let ids = policy.encode_prompt(&c.example.context)?;
+            let replies: Vec<_> = (0..g)
+                .map(|i| {
+                    server.generate(GenerationRequest {
+                        prompt: Prompt {
+                            ids: ids.clone(),
+                            images: Vec::new(),
+                        },
+                        sampling: SamplingParams {
+                            temperature: cfg.temperature,
+                            top_p: 1.0,
+                            top_k: 0,
+                            seed: self.trainer.sampling_seed(self.trainer.step, ci * g + i),
+                        },
+                        max_new_tokens: cfg.max_new_tokens,
+                        stop_tokens: policy.config.eos_token_ids.clone(),
+                        stop_strings: Vec::new(),
+                    })
+                })
+                .collect();
+            waiting.push((ids, replies));
+        }
+        let mut out = Vec::with_capacity(contexts.len());
+        for ((ids, replies), c) in waiting.into_iter().zip(contexts) {
+            let mut group = Vec::with_capacity(g);
+            let mut oldest = u64::MAX;
+            for rx in replies {
+                let done = match rx.recv_timeout(self.cfg.server_timeout) {
+                    Ok(done) => done.map_err(LearnerError::model("sample a GRPO group"))?,
+                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return Ok(None),
+                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
+                        return Err(LearnerError::Data {
+                            what: "sample a GRPO group".into(),
+                            detail: format!(
+                                "the model server did not answer within {:?}",
+                                self.cfg.server_timeout
+                            ),
+                        })
+                    }
+                };
+                oldest = oldest.min(done.version);
+                let text = policy.decode(&done.generation.tokens);
+                let r = reward(&cfg.reward, &text, &c.example.reference);
+                group.push((done.generation.tokens, done.generation.logprobs, r));
+            }
+            out.push((ids, group, oldest));
+        }
+        Ok(Some(out))
+    }
+
+    /// A checkpoint recording `version` as published (written before the publication, so a
+    /// resumed learner republishes exactly what the version named).
+    fn checkpoint(&mut self, version: u64) -> Result<(), LearnerError> {
+        let state = TrainerState {
+            stage: STAGE.into(),
+            step: self.trainer.step,
+            optimizer_step: self.trainer.opt.step_count(),
+            seed: self.trainer.cfg.seed,
+            schedule_k: self.trainer.step,
+            schedule_total: self.trainer.cfg.schedule.total_steps,
+            policy_version: version,
+            dataset_len: 0,
+        };
+        checkpoint::save(&self.cfg.out, &self.trainer.policy, &self.trainer.opt, &state)?;
+        Ok(())
+    }
+
+    fn publish(&mut self, server: &ModelServer, version: u64) -> Result<(), LearnerError> {
+        let root = self.cfg.out.join("published");
+        let (_, took) = publish(
+            &self.trainer.policy,
+            server,
+            &root,
+            version,
+            self.cfg.server_timeout,
+        )?;
+        self.version = version;
+        metrics::gauge!(telemetry::LEARNER_VERSION).set(version as f64);
+        // The server holds the adapter in memory once swapped: keep the last two on disk.
+        if let Some(old) = version.checked_sub(2) {
+            let _ = std::fs::remove_dir_all(root.join(format!("v{old:06}")));
+        }
+        let mut s = self.status.lock().expect("status lock is not poisoned");
+        s.published += 1;
+        s.last_sync_s = took.as_secs_f64();
+        Ok(())
+    }
+
+    fn report(&self) {
+        let mut s = self.status.lock().expect("status lock is not poisoned");
+        s.step = self.trainer.step;
+        s.version = self.version;
+        s.pending = self.pending.len();
+        s.admitted = self.gate.admitted;
+        s.dropped_stale = self.gate.dropped;
+        s.max_staleness_seen = self.gate.max_seen;
+    }
+}
+
+/// Emits one GRPO step's figures (telemetry.rs names them).
+pub fn record_grpo(s: &GrpoStep) {
+    use metrics::{counter, gauge, histogram};
+    counter!(telemetry::LEARNER_STEPS, "stage" => "grpo").increment(1);
+    gauge!(telemetry::LEARNER_LOSS, "stage" => "grpo").set(s.loss);
+    gauge!(telemetry::LEARNER_KL).set(s.kl_mean);
+    gauge!(telemetry::LEARNER_CLIP_FRACTION, "bound" => "low").set(s.clip_low);
+    gauge!(telemetry::LEARNER_CLIP_FRACTION, "bound" => "high").set(s.clip_high);
+    for (component, m) in [
+        ("total", s.reward),
+        ("format", s.format),
+        ("type", s.type_match),
+        ("param", s.param),
+    ] {
+        gauge!(telemetry::LEARNER_REWARD_MEAN, "component" => component).set(m.mean);
+        gauge!(telemetry::LEARNER_REWARD_STD, "component" => component).set(m.std);
+    }
+    counter!(telemetry::LEARNER_GROUPS).increment(s.groups as u64);
+    counter!(telemetry::LEARNER_ZERO_SPREAD).increment(s.zero_spread_groups as u64);
+    let secs = s.sample_s + s.update_s;
+    gauge!(telemetry::LEARNER_TOKENS_PER_S, "stage" => "grpo")
+        .set(s.completion_tokens as f64 / secs.max(1e-9));
+    histogram!(telemetry::LEARNER_STEP_PHASE, "phase" => "sample").record(s.sample_s);
+    histogram!(telemetry::LEARNER_STEP_PHASE, "phase" => "update").record(s.update_s);
+}
+
+impl Actor for LearnerActor {
+    type Msg = LearnerMessage;
+    type State = LearnerState;
+    type Arguments = LearnerArgs;
+
+    async fn pre_start(
+        &self,
+        myself: ActorRef<Self::Msg>,
+        args: LearnerArgs,
+    ) -> Result<LearnerState, ActorProcessingErr> {
+        let status = Arc::new(Mutex::new(LearnerStatus::default()));
+        let (tx, rx) = crossbeam_channel::unbounded();
+        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+        let shared = status.clone();
+        let thread = std::thread::Builder::new()
+            .name("learner".into())
+            .spawn(move || {
+                let worker = match Worker::open(args.cfg, args.server, shared) {
+                    Ok(w) => {
+                        let _ = ready_tx.send(Ok(()));
+                        w
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                if let Err(e) = worker.run(rx) {
+                    metrics::counter!(telemetry::LEARNER_ERRORS, "kind" => e.kind()).increment(1);
+                    let _ = myself.cast(LearnerMessage::Failed(e.to_string()));
+                }
+            })?;
+        ready_rx
+            .await
+            .map_err(|_| "the learner thread ended while loading")??;
+        Ok(LearnerState {
+            tx,
+            status,
+            thread: Some(thread),
+        })
+    }
+
+    async fn post_stop(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        state: &mut LearnerState,
+    ) -> Result<(), ActorProcessingErr> {
+        // Closing the channel ends the thread after the step it is in.
+        let (dead, _) = crossbeam_channel::bounded(0);
+        state.tx = dead;
+        if let Some(t) = state.thread.take() {
+            let _ = tokio::task::spawn_blocking(move || t.join()).await;
+        }
+        Ok(())
+    }
+
+    async fn handle(
+        &self,
+        _myself: ActorRef<Self::Msg>,
+        message: LearnerMessage,
+        state: &mut LearnerState,
+    ) -> Result<(), ActorProcessingErr> {
+        let contexts = match message {
+            LearnerMessage::Contexts(c) => c,
+            LearnerMessage::Episodes(records) => contexts_of(&records, EPISODE_HORIZON),
+            LearnerMessage::Status { reply } => {
+                let s = state
+                    .status
+                    .lock()
+                    .expect("status lock is not poisoned")
+                    .clone();
+                let _ = reply.send(s);
+                return Ok(());
+            }
+            LearnerMessage::Failed(e) => return Err(format!("learner: {e}").into()),
+        };
+        if state.tx.send(contexts).is_err() {
+            return Err("the learner thread is gone".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::action::Action;
+    use crate::trajectory::{Outcome, Step};
+
+    fn step(index: u32, version: u64) -> Step {
+        Step {
+            index,
+            action: Action::Wait,
+            output: None,
+            format_ok: true,
+            effective: true,
+            time_ms: 0,
+            elapsed_ms: 0,
+            policy_version: version,
+            screenshot: None,
+            target: None,
+            screen: Some("Clock › Alarms".into()),
+            memory: None,
+        }
+    }
+
+    #[test]
+    fn an_episode_trains_at_its_oldest_version() {
+        let task = crate::emulator::sim::tasks::suite(1, 1, &["clock".into()]).remove(0);
+        let record = |id: &str, versions: &[u64]| EpisodeRecord {
+            episode_id: id.into(),
+            task: task.clone(),
+            replica: 0,
+            policy: "model".into(),
+            steps: versions
+                .iter()
+                .enumerate()
+                .map(|(i, v)| step(i as u32, *v))
+                .collect(),
+            outcome: Outcome::Success,
+            score: 1.0,
+            reward: 1.0,
+            answer: None,
+            completed: true,
+            parts: vec![],
+            subgoals: vec![],
+            error: None,
+            wall_ms: 0,
+        };
+        let c = contexts_of(&[record("a", &[3, 2, 3]), record("b", &[5])], 4);
+        let versions: Vec<u64> = c.iter().map(|c| c.policy_version).collect();
+        assert_eq!(versions, [2, 2, 2, 5]);
+        assert_eq!(c[1].example.step, 1);
+    }
+}
