@@ -691,4 +691,50 @@ mod tests {
         assert_eq!(versions, [2, 2, 2, 5]);
         assert_eq!(c[1].example.step, 1);
     }
+
+    #[test]
+    fn learner_metrics_are_described() {
+        use metrics_util::debugging::DebuggingRecorder;
+        let recorder = DebuggingRecorder::new();
+        let snap = recorder.snapshotter();
+        metrics::with_local_recorder(&recorder, || {
+            telemetry::describe();
+            record_grpo(&GrpoStep {
+                step: 1,
+                eps_cur: 0.3,
+                loss: 0.5,
+                reward: Default::default(),
+                format: Default::default(),
+                type_match: Default::default(),
+                param: Default::default(),
+                groups: 2,
+                zero_spread_groups: 1,
+                kl_mean: 0.01,
+                clip_low: 0.0,
+                clip_high: 0.1,
+                completion_tokens: 10,
+                sample_s: 0.5,
+                update_s: 0.5,
+            });
+        });
+        let got = snap.snapshot().into_vec();
+        for name in [
+            telemetry::LEARNER_STEPS,
+            telemetry::LEARNER_LOSS,
+            telemetry::LEARNER_KL,
+            telemetry::LEARNER_CLIP_FRACTION,
+            telemetry::LEARNER_REWARD_MEAN,
+            telemetry::LEARNER_REWARD_STD,
+            telemetry::LEARNER_GROUPS,
+            telemetry::LEARNER_ZERO_SPREAD,
+            telemetry::LEARNER_TOKENS_PER_S,
+            telemetry::LEARNER_STEP_PHASE,
+        ] {
+            let (_, _, help, _) = got
+                .iter()
+                .find(|(k, _, _, _)| k.key().name() == name)
+                .unwrap_or_else(|| panic!("{name} not emitted"));
+            assert!(help.is_some(), "{name} has no description");
+        }
+    }
 }

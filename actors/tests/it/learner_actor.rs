@@ -20,6 +20,7 @@ use sega_actors::learner::actor::{
 };
 use sega_actors::learner::evolve::GrpoConfig;
 use sega_actors::learner::schedule::CosineSchedule;
+use sega_actors::telemetry;
 
 use super::learner::{compact_template, scratch, short_demos, tiny};
 
@@ -110,6 +111,7 @@ async fn served_version(server: &ModelServer) -> u64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill() {
+    let snap = super::rollout::snapshotter();
     let out = scratch("actor");
     let (server, thread) = server();
     let held = server.clone();
@@ -160,6 +162,38 @@ async fn learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill() 
 
     learner.stop(None);
     handle.await.unwrap();
+    // Every learner metric the actor emits is there by its declared name.
+    let seen: Vec<(String, Option<String>)> = snap
+        .snapshot()
+        .into_vec()
+        .into_iter()
+        .map(|(k, _, _, _)| {
+            let key = k.key();
+            let label = key.labels().next().map(|l| l.value().to_string());
+            (key.name().to_string(), label)
+        })
+        .collect();
+    for name in [
+        telemetry::LEARNER_STEPS,
+        telemetry::LEARNER_LOSS,
+        telemetry::LEARNER_KL,
+        telemetry::LEARNER_CLIP_FRACTION,
+        telemetry::LEARNER_REWARD_MEAN,
+        telemetry::LEARNER_REWARD_STD,
+        telemetry::LEARNER_GROUPS,
+        telemetry::LEARNER_ZERO_SPREAD,
+        telemetry::LEARNER_TOKENS_PER_S,
+        telemetry::LEARNER_STEP_PHASE,
+        telemetry::LEARNER_STALENESS,
+        telemetry::LEARNER_DROPPED,
+        telemetry::WEIGHT_SYNC,
+        telemetry::LEARNER_VERSION,
+    ] {
+        assert!(seen.iter().any(|(n, _)| n == name), "{name} not emitted");
+    }
+    assert!(seen
+        .iter()
+        .any(|(n, l)| n == telemetry::LEARNER_DROPPED && l.as_deref() == Some("stale")));
     drop(source);
     drop(server);
     thread.join().unwrap();

@@ -14,7 +14,7 @@ use sega_actors::rollout::{
 use sega_actors::telemetry;
 use sega_actors::trajectory::{read_episodes, Outcome};
 
-fn snapshotter() -> &'static Snapshotter {
+pub(crate) fn snapshotter() -> &'static Snapshotter {
     static SNAP: OnceLock<Snapshotter> = OnceLock::new();
     SNAP.get_or_init(|| {
         let recorder = DebuggingRecorder::new();
