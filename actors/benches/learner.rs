@@ -58,7 +58,9 @@ fn server(ck: Checkpoint, max_batch: usize) -> ModelServer {
         max_wait: Duration::from_millis(1),
         scheduling: Scheduling::Continuous,
     };
-    ModelServer::spawn(ck, cfg, 0).expect("spawn the model server").0
+    ModelServer::spawn(ck, cfg, 0)
+        .expect("spawn the model server")
+        .0
 }
 
 /// G completions of each prompt from `server`, rewarded by rank; the seconds it took.
@@ -189,7 +191,10 @@ fn bench(c: &mut Criterion) {
         ("sample, server continuous batch", sampled / n),
         ("update (ref + fwd + bwd + AdamW)", update / n),
         ("weight sync (save + swap)", sync / n),
-        ("step = sample + update + sync", (sampled + update + sync) / n),
+        (
+            "step = sample + update + sync",
+            (sampled + update + sync) / n,
+        ),
     ];
     for (name, secs) in rows {
         println!("{name:<34} {secs:>9.3} {:>9.3}x", secs / (base / n));
@@ -210,7 +215,13 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("grpo");
     g.sample_size(10);
     g.bench_function("update_1x2x8", |bch| {
-        bch.iter(|| black_box(trainer.update_prompts(&prompts[..1], &small).expect("update")))
+        bch.iter(|| {
+            black_box(
+                trainer
+                    .update_prompts(&prompts[..1], &small)
+                    .expect("update"),
+            )
+        })
     });
     g.finish();
     let _ = std::fs::remove_dir_all(&root);

@@ -355,7 +355,11 @@ impl Worker {
             self.server = None;
             return Ok(None);
         };
-        if !self.server.as_ref().is_some_and(|s| s.same_server(&current)) {
+        if !self
+            .server
+            .as_ref()
+            .is_some_and(|s| s.same_server(&current))
+        {
             self.server = Some(current.clone());
             self.synced = self.version == 0;
         }
@@ -401,7 +405,11 @@ impl Worker {
         let mut s = self.trainer.update_prompts(&prompts, &groups)?;
         s.sample_s = sample_s;
         record_grpo(&s);
-        if self.trainer.step.is_multiple_of(self.cfg.publish_every.max(1)) {
+        if self
+            .trainer
+            .step
+            .is_multiple_of(self.cfg.publish_every.max(1))
+        {
             let next = self.version + 1;
             self.checkpoint(next)?;
             self.publish(&server, next)?;
@@ -409,7 +417,10 @@ impl Worker {
         let line = serde_json::to_string(&s).expect("step metrics serialise");
         let path = self.cfg.out.join("metrics.jsonl");
         writeln!(self.metrics, "{line}").map_err(io_err("write metrics", &path))?;
-        self.status.lock().expect("status lock is not poisoned").last = Some(s);
+        self.status
+            .lock()
+            .expect("status lock is not poisoned")
+            .last = Some(s);
         Ok(true)
     }
 
@@ -495,7 +506,12 @@ impl Worker {
             policy_version: version,
             dataset_len: 0,
         };
-        checkpoint::save(&self.cfg.out, &self.trainer.policy, &self.trainer.opt, &state)?;
+        checkpoint::save(
+            &self.cfg.out,
+            &self.trainer.policy,
+            &self.trainer.opt,
+            &state,
+        )?;
         Ok(())
     }
 

@@ -8,12 +8,12 @@ use std::path::Path;
 
 use serde::Serialize;
 
+use super::actor::record_grpo;
 use super::checkpoint::{self, TrainerState};
 use super::evolve::GrpoTrainer;
 use super::optim::AdamW;
 use super::policy::TrainPolicy;
 use super::sft::SftTrainer;
-use super::actor::record_grpo;
 use super::LearnerError;
 use crate::telemetry;
 

@@ -113,22 +113,19 @@ pub(crate) fn sft_run() -> &'static SftRun {
         let budget = answer_budget(&policy, &held);
         let cfg = SftConfig {
             // A random-init 4M model needs a far larger rate than the paper's 2e-6 for a 7B one.
-            lr: std::env::var("X_LR").map(|v| v.parse().unwrap()).unwrap_or(2e-3),
-            global_batch: std::env::var("X_B").map(|v| v.parse().unwrap()).unwrap_or(4),
+            lr: 2e-3,
+            global_batch: 4,
             micro_batch: 8,
             seed: 5,
             ..SftConfig::default()
         };
         let mut t = SftTrainer::new(policy, &train, cfg).unwrap();
         let before = t.evaluate(&held, budget).unwrap();
-        let steps: usize = std::env::var("X_S").map(|v| v.parse().unwrap()).unwrap_or(SFT_STEPS);
+        let steps = SFT_STEPS;
         let mut losses = Vec::new();
         for _ in 0..steps {
             let s = t.train_step().unwrap();
             assert!(s.loss.is_finite());
-            if std::env::var("X_V").is_ok() {
-                println!("{s:?}");
-            }
             losses.push(s.loss);
         }
         let after = t.evaluate(&held, budget).unwrap();
@@ -306,11 +303,8 @@ fn grpo_steps_run_with_groups_rewards_and_schedule() {
 /// last steps) and on the greedy reward over all of D_evolve before and after.
 #[test]
 fn grpo_raises_the_mean_reward_on_fixed_contexts() {
-    let (model, held) = match std::env::var("X_SFT_MODEL") {
-        Ok(m) => (PathBuf::from(m), short_demos(99, 1, 3).into_iter().take(16).collect::<Vec<_>>()),
-        Err(_) => (sft_run().model.clone(), sft_run().held.clone()),
-    };
-    let contexts: Vec<Example> = held.iter().take(GRPO_CONTEXTS).cloned().collect();
+    let run = sft_run();
+    let contexts: Vec<Example> = run.held.iter().take(GRPO_CONTEXTS).cloned().collect();
     let lora = LoraConfig {
         r: 8,
         lora_alpha: 16.0,
@@ -318,16 +312,18 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         ..LoraConfig::paper()
     };
     let policy =
-        TrainPolicy::load(&model, Trainable::Lora(lora), compact_template(), 7).unwrap();
+        TrainPolicy::load(&run.model, Trainable::Lora(lora), compact_template(), 7).unwrap();
     let budget = answer_budget(&policy, &contexts);
-    let steps = std::env::var("X_GS").map(|v| v.parse().unwrap()).unwrap_or(GRPO_STEPS);
+    let steps = GRPO_STEPS;
     let cfg = GrpoConfig {
         // The paper's 2e-5 is for a 7B model's LoRA; sega-tiny's r8 adapters need more.
-        lr: std::env::var("X_GLR").map(|v| v.parse().unwrap()).unwrap_or(5e-3),
+        lr: 1e-3,
         group_size: 4,
         contexts_per_step: 2,
         max_new_tokens: budget,
-        temperature: std::env::var("X_T").map(|v| v.parse().unwrap()).unwrap_or(0.6),
+        // Below 1 so that more samples of a 4M model write the whole format (π_old stays the
+        // model's untempered log-probs, as generation reports them).
+        temperature: 0.6,
         schedule: CosineSchedule::released(steps as u64),
         seed: 3,
         ..GrpoConfig::default()
@@ -340,14 +336,13 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
     for _ in 0..steps {
         let s = t.train_step().unwrap();
         assert!(s.loss.is_finite() && s.kl_mean.is_finite());
-        if std::env::var("X_V").is_ok() {
-            println!("{s:?}");
-        }
         zero_spread += s.zero_spread_groups;
         rewards.push(s.reward.mean);
     }
     let greedy_after = t.greedy_reward(&all).unwrap();
-    let window = steps / 4;
+    // Whole cycles through D_evolve, so both windows see every context equally often.
+    let cycle = GRPO_CONTEXTS / 2;
+    let window = (steps / 4 / cycle).max(1) * cycle;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&rewards[..window]), mean(&rewards[steps - window..]));
     println!(
@@ -365,7 +360,7 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
 }
 
 const GRPO_CONTEXTS: usize = 4;
-const GRPO_STEPS: usize = 40;
+const GRPO_STEPS: usize = 24;
 
 /// GRPO's update on hand-made groups: completions that earn more reward gain log-probability
 /// against those that earn less, KL to π_ref grows from zero, and the statistics add up.
@@ -510,4 +505,3 @@ fn published_adapter_reaches_the_model_server_and_staleness_is_bounded() {
     drop(server);
     thread.join().unwrap();
 }
-

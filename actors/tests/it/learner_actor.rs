@@ -125,18 +125,26 @@ async fn learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill() 
     // Three contexts from rollouts at version 0: one step each, each publishing a version.
     // The second and third are one and two versions old when their steps start: the bound
     // (1) admits the second and drops the third.
-    learner.cast(LearnerMessage::Contexts(contexts(1, 0))).unwrap();
+    learner
+        .cast(LearnerMessage::Contexts(contexts(1, 0)))
+        .unwrap();
     let s = until(&learner, Duration::from_secs(300), |s| s.version == 1).await;
     assert_eq!((s.step, s.published, s.dropped_stale), (1, 1, 0), "{s:?}");
     assert_eq!(served_version(&server).await, 1);
-    learner.cast(LearnerMessage::Contexts(contexts(1, 0))).unwrap();
+    learner
+        .cast(LearnerMessage::Contexts(contexts(1, 0)))
+        .unwrap();
     let s = until(&learner, Duration::from_secs(300), |s| s.version == 2).await;
     assert_eq!(s.max_staleness_seen, 1, "{s:?}");
-    learner.cast(LearnerMessage::Contexts(contexts(1, 0))).unwrap();
+    learner
+        .cast(LearnerMessage::Contexts(contexts(1, 0)))
+        .unwrap();
     let s = until(&learner, Duration::from_secs(300), |s| s.dropped_stale == 1).await;
     assert_eq!((s.step, s.version), (2, 2), "stale data trained: {s:?}");
     // Fresh data trains again; every admitted answer group was within the bound.
-    learner.cast(LearnerMessage::Contexts(contexts(1, 2))).unwrap();
+    learner
+        .cast(LearnerMessage::Contexts(contexts(1, 2)))
+        .unwrap();
     let s = until(&learner, Duration::from_secs(300), |s| s.version == 3).await;
     assert!(s.max_staleness_seen <= 1 && s.admitted >= 6, "{s:?}");
     let last = s.last.clone().unwrap();
@@ -144,7 +152,9 @@ async fn learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill() 
     assert!(last.sample_s > 0.0 && last.completion_tokens > 0);
     assert_eq!(served_version(&server).await, 3);
     println!("learner before the kill: {s:?}");
-    assert!(out.join("step-00000003/adapter_model.safetensors").is_file());
+    assert!(out
+        .join("step-00000003/adapter_model.safetensors")
+        .is_file());
     let lines = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 3);
 
@@ -154,8 +164,14 @@ async fn learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill() 
     handle.await.unwrap();
     let (learner, handle) = Actor::spawn(None, LearnerActor, args()).await.unwrap();
     let s = status(&learner).await;
-    assert_eq!((s.resumed_from, s.step, s.version), (Some(3), 3, 3), "{s:?}");
-    learner.cast(LearnerMessage::Contexts(contexts(1, 3))).unwrap();
+    assert_eq!(
+        (s.resumed_from, s.step, s.version),
+        (Some(3), 3, 3),
+        "{s:?}"
+    );
+    learner
+        .cast(LearnerMessage::Contexts(contexts(1, 3)))
+        .unwrap();
     let s = until(&learner, Duration::from_secs(300), |s| s.version == 4).await;
     assert_eq!(s.step, 4);
     assert_eq!(served_version(&server).await, 4);
@@ -214,12 +230,16 @@ async fn learner_republishes_to_a_restarted_server() {
         server: source,
     };
     let (learner, handle) = Actor::spawn(None, LearnerActor, args).await.unwrap();
-    learner.cast(LearnerMessage::Contexts(contexts(1, 0))).unwrap();
+    learner
+        .cast(LearnerMessage::Contexts(contexts(1, 0)))
+        .unwrap();
     until(&learner, Duration::from_secs(300), |s| s.version == 1).await;
     // Inference restarts: a fresh server (version 0, the bare base) replaces the old one.
     let (second, second_thread) = server();
     *slot.lock().unwrap() = Some(second.clone());
-    learner.cast(LearnerMessage::Contexts(contexts(1, 1))).unwrap();
+    learner
+        .cast(LearnerMessage::Contexts(contexts(1, 1)))
+        .unwrap();
     let s = until(&learner, Duration::from_secs(300), |s| s.version == 2).await;
     // Version 1 republished to the new server, then version 2 after the step.
     assert_eq!(s.published, 3, "{s:?}");
