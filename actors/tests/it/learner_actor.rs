@@ -155,6 +155,10 @@ async fn learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill() 
     assert!(out
         .join("step-00000003/adapter_model.safetensors")
         .is_file());
+    assert!(
+        !out.join("step-00000001").exists(),
+        "only the newest two are kept"
+    );
     let lines = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 3);
 
