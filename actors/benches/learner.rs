@@ -8,7 +8,9 @@
 //! a random sega-tiny earns 0 everywhere, which would leave every group without signal and
 //! skip the update, and the update's cost does not depend on the reward values.
 //!
-//! Prompts use a compact system turn (see [`compact_template`]). Sizes: [`CONTEXTS`] contexts x [`G`] completions of [`MAX_NEW`] tokens (no stop tokens, so
+//! Prompts use [`PromptTemplate::compact`]: with the paper's system text (~1,000 tokens a
+//! prompt) one group of 16 in one training forward needs more than the two-core machine's
+//! 24 GB. Sizes: [`CONTEXTS`] contexts x [`G`] completions of [`MAX_NEW`] tokens (no stop tokens, so
 //! every completion has exactly that length); `SEGA_BENCH_STEPS` steps (default [`STEPS`]).
 
 use std::hint::black_box;
@@ -36,21 +38,6 @@ const G: usize = 8;
 const MAX_NEW: usize = 48;
 const STEPS: usize = 3;
 const LORA_R: usize = 8;
-
-/// The SE-GA user part with a one-line system turn, as the learner's tests use: the paper's
-/// system text makes prompts ~1,000 tokens, and one group of 16 such sequences in one
-/// training forward needs more than the 24 GB of the two-core machine.
-fn compact_template() -> PromptTemplate {
-    PromptTemplate::new(
-        "You are a GUI agent. Answer with <Progress_Evaluation>, <Decision_Rationale>, \
-         <History_Summary> and <Answer> sections."
-            .into(),
-        "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\n\
-         Recent: {episodic}\nSummary: {history_summary}"
-            .into(),
-    )
-    .expect("a valid template")
-}
 
 fn server(ck: Checkpoint, max_batch: usize) -> ModelServer {
     let cfg = ServeConfig {
@@ -140,7 +127,7 @@ fn bench(c: &mut Criterion) {
         lora_alpha: 2.0 * LORA_R as f64,
         ..LoraConfig::paper()
     };
-    let policy = TrainPolicy::load(&dir, Trainable::Lora(lora), compact_template(), 0)
+    let policy = TrainPolicy::load(&dir, Trainable::Lora(lora), PromptTemplate::compact(), 0)
         .expect("load the policy");
     let cfg = GrpoConfig {
         lr: 1e-3,

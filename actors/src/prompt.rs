@@ -310,6 +310,21 @@ impl PromptTemplate {
         })
     }
 
+    /// Every memory slot of the SE-GA user part under a one-line system turn instead of the
+    /// paper's (~800 tokens with sega-tiny's tokenizer): what CPU training and benches of a
+    /// small model use, where the system text would dominate every sequence.
+    pub fn compact() -> PromptTemplate {
+        PromptTemplate::new(
+            "You are a GUI agent. Answer with <Progress_Evaluation>, <Decision_Rationale>, \
+             <History_Summary> and <Answer> sections."
+                .into(),
+            "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\n\
+             Recent: {episodic}\nSummary: {history_summary}"
+                .into(),
+        )
+        .expect("the compact template names only known placeholders")
+    }
+
     pub fn system(&self) -> &str {
         &self.system
     }

@@ -41,18 +41,9 @@ pub(crate) fn tiny() -> PathBuf {
     .clone()
 }
 
-/// Every memory slot of the SE-GA user part, without the paper's long system text: the
-/// learning tests run on two cores (the default template is ~4x the prompt tokens).
+/// The SE-GA user part under a one-line system turn: the learning tests run on two cores.
 pub(crate) fn compact_template() -> PromptTemplate {
-    PromptTemplate::new(
-        "You are a GUI agent. Answer with <Progress_Evaluation>, <Decision_Rationale>, \
-         <History_Summary> and <Answer> sections."
-            .into(),
-        "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\n\
-         Recent: {episodic}\nSummary: {history_summary}"
-            .into(),
-    )
-    .unwrap()
+    PromptTemplate::compact()
 }
 
 fn demos(suite_seed: u64, per_template: u32) -> Vec<Example> {
