@@ -195,6 +195,7 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 temperature,
                 reward,
                 seed: a.seed,
+                micro_batch: GrpoConfig::default().micro_batch,
             };
             let mut t = GrpoTrainer::new(policy(&a, 32)?, &data, cfg)?;
             report(&a, session::resume(&mut t, &a.out)?);

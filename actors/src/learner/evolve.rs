@@ -47,6 +47,15 @@ pub struct GrpoConfig {
     pub temperature: f32,
     pub reward: RewardConfig,
     pub seed: u64,
+    /// Completions per training forward: a larger group is split and its gradients summed
+    /// (the token-level normalisation stays over the whole group). With the paper's prompt,
+    /// 16 completions in one forward outgrow a 24 GB CPU machine even for sega-tiny.
+    #[serde(default = "default_micro_batch")]
+    pub micro_batch: usize,
+}
+
+fn default_micro_batch() -> usize {
+    16
 }
 
 impl Default for GrpoConfig {
@@ -62,6 +71,7 @@ impl Default for GrpoConfig {
             temperature: 1.0,
             reward: RewardConfig::paper(),
             seed: 0,
+            micro_batch: default_micro_batch(),
         }
     }
 }
@@ -317,53 +327,66 @@ impl GrpoTrainer {
         let mut grads = None;
         let mut stats = LossStats::default();
         let mut loss_sum = 0.0;
+        let micro = self.cfg.micro_batch.max(1);
         for ((group, adv), prompt) in groups.iter().zip(&advs).zip(prompts) {
             if adv.zero_spread {
                 continue;
             }
-            let batch: Vec<(Vec<u32>, Vec<u32>)> = group
-                .iter()
-                .map(|(tokens, _, _)| (prompt.clone(), tokens.clone()))
-                .collect();
-            let scored: Vec<Scored> = batch
-                .iter()
-                .map(|(p, t)| Scored {
-                    prompt: Prompt {
-                        ids: p.clone(),
-                        images: Vec::new(),
-                    },
-                    completion: t.clone(),
-                })
-                .collect();
-            let ref_lp = completion_logprobs(&self.reference, &scored, Kernels::Differentiable)
-                .map_err(LearnerError::model("score under the reference"))?
-                .iter()
-                .map(|t| t.to_vec1::<f32>())
-                .collect::<candle_core::Result<Vec<_>>>()
-                .map_err(LearnerError::candle("reference log-probs"))?;
-            let logps = self.policy.logprobs(&batch)?;
-            let completions: Vec<Completion> = logps
-                .iter()
-                .zip(group)
-                .zip(&ref_lp)
-                .map(|((lp, (_, old, _)), r)| Completion {
-                    logp: lp,
-                    old_logp: old,
-                    ref_logp: r,
-                })
-                .collect();
-            let (loss, s) = group_loss(&completions, &adv.advantages, clip, self.cfg.beta)
-                .map_err(LearnerError::candle("GRPO loss"))?;
-            stats.add(&s);
-            let loss = (loss / signal as f64).map_err(LearnerError::candle("GRPO loss"))?;
-            loss_sum += loss
-                .to_scalar::<f32>()
-                .map_err(LearnerError::candle("GRPO loss"))? as f64;
-            let g = loss
-                .backward()
-                .map_err(LearnerError::candle("GRPO backward"))?;
-            accumulate(&mut grads, &vars, g)
-                .map_err(LearnerError::candle("accumulate gradients"))?;
+            // A group too large for one forward is split; each part's −J is over its own
+            // tokens, so it is reweighted by its share of the group's Σ|y_i| (the sum of the
+            // parts' gradients is then the whole group's).
+            let group_tokens: usize = group.iter().map(|c| c.0.len()).sum();
+            for (k, part) in group.chunks(micro).enumerate() {
+                let advantages = &adv.advantages[k * micro..k * micro + part.len()];
+                let batch: Vec<(Vec<u32>, Vec<u32>)> = part
+                    .iter()
+                    .map(|(tokens, _, _)| (prompt.clone(), tokens.clone()))
+                    .collect();
+                let scored: Vec<Scored> = batch
+                    .iter()
+                    .map(|(p, t)| Scored {
+                        prompt: Prompt {
+                            ids: p.clone(),
+                            images: Vec::new(),
+                        },
+                        completion: t.clone(),
+                    })
+                    .collect();
+                let ref_lp = completion_logprobs(&self.reference, &scored, Kernels::Differentiable)
+                    .map_err(LearnerError::model("score under the reference"))?
+                    .iter()
+                    .map(|t| t.to_vec1::<f32>())
+                    .collect::<candle_core::Result<Vec<_>>>()
+                    .map_err(LearnerError::candle("reference log-probs"))?;
+                let logps = self.policy.logprobs(&batch)?;
+                let completions: Vec<Completion> = logps
+                    .iter()
+                    .zip(part)
+                    .zip(&ref_lp)
+                    .map(|((lp, (_, old, _)), r)| Completion {
+                        logp: lp,
+                        old_logp: old,
+                        ref_logp: r,
+                    })
+                    .collect();
+                let (loss, s) = group_loss(&completions, advantages, clip, self.cfg.beta)
+                    .map_err(LearnerError::candle("GRPO loss"))?;
+                stats.add(&s);
+                let share = s.tokens as f64 / group_tokens.max(1) as f64;
+                let loss = if part.len() == group.len() {
+                    (loss / signal as f64).map_err(LearnerError::candle("GRPO loss"))?
+                } else {
+                    (loss * (share / signal as f64)).map_err(LearnerError::candle("GRPO loss"))?
+                };
+                loss_sum += loss
+                    .to_scalar::<f32>()
+                    .map_err(LearnerError::candle("GRPO loss"))? as f64;
+                let g = loss
+                    .backward()
+                    .map_err(LearnerError::candle("GRPO backward"))?;
+                accumulate(&mut grads, &vars, g)
+                    .map_err(LearnerError::candle("accumulate gradients"))?;
+            }
         }
         if let Some(grads) = grads {
             self.opt

@@ -445,6 +445,80 @@ fn grpo_update_moves_probability_towards_higher_reward() {
     assert!(last.unwrap().kl_mean > 0.0);
 }
 
+/// A group split into micro-batches (one completion per forward) has the same objective and,
+/// by linearity of the gradient, takes the same AdamW step as the group in one forward.
+#[test]
+fn a_group_split_into_micro_batches_takes_the_same_step() {
+    use sega_actors::action::Action;
+    use sega_actors::learner::reward::reward;
+    use sega_actors::prompt::render_answer;
+
+    let examples: Vec<Example> = demos(11, 1).into_iter().take(1).collect();
+    let make = |micro_batch: usize| {
+        let lora = LoraConfig {
+            r: 4,
+            lora_alpha: 8.0,
+            lora_dropout: 0.0,
+            ..LoraConfig::paper()
+        };
+        let policy =
+            TrainPolicy::load(&tiny(), Trainable::Lora(lora), compact_template(), 1).unwrap();
+        let cfg = GrpoConfig {
+            lr: 5e-3,
+            group_size: 3,
+            contexts_per_step: 1,
+            micro_batch,
+            ..GrpoConfig::default()
+        };
+        GrpoTrainer::new(policy, &examples, cfg).unwrap()
+    };
+    let (mut whole, mut split) = (make(3), make(1));
+    let ex = &examples[0];
+    let texts = [
+        ex.target.clone(),
+        render_answer(&Action::Impossible, None),
+        "no answer here".to_string(),
+    ];
+    let prompt = whole.policy.encode_prompt(&ex.context).unwrap();
+    let tokens: Vec<Vec<u32>> = texts
+        .iter()
+        .map(|y| whole.policy.encode_target(y).unwrap())
+        .collect();
+    let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
+    let old: Vec<Vec<f32>> = whole
+        .policy
+        .logprobs(&batch)
+        .unwrap()
+        .iter()
+        .map(|lp| lp.to_vec1().unwrap())
+        .collect();
+    let group: Vec<_> = (0..3)
+        .map(|i| {
+            let r = reward(&whole.cfg.reward, &texts[i], &ex.reference);
+            (tokens[i].clone(), old[i].clone(), r)
+        })
+        .collect();
+    let a = whole.update(&[0], std::slice::from_ref(&group)).unwrap();
+    let b = split.update(&[0], &[group]).unwrap();
+    assert!((a.loss - b.loss).abs() < 1e-5, "{} vs {}", a.loss, b.loss);
+    assert_eq!(a.completion_tokens, b.completion_tokens);
+    assert!((a.kl_mean - b.kl_mean).abs() < 1e-7);
+    let (wa, wb) = (whole.policy.weights(), split.policy.weights());
+    let (mut differ, mut total) = (0, 0);
+    for (k, t) in &wa {
+        let x: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = wb[k].flatten_all().unwrap().to_vec1().unwrap();
+        total += x.len();
+        differ += x
+            .iter()
+            .zip(&y)
+            .filter(|(p, q)| (*p - *q).abs() > 1e-6)
+            .count();
+    }
+    // Adam's first step is ±lr wherever the gradient is not ~0: only float noise may differ.
+    assert!(differ * 100 < total, "{differ} of {total} weights differ");
+}
+
 /// The learner publishes its adapter to a running model server: the swap is acknowledged with
 /// the new version, generations after it report that version, and the staleness gate admits
 /// data one version old but not two.
