@@ -13,10 +13,10 @@ use sega_actors::learner::dataset::{from_simworld, DemoConfig, Example};
 use sega_actors::learner::evolve::{GrpoConfig, GrpoTrainer};
 use sega_actors::learner::policy::{TrainPolicy, Trainable};
 use sega_actors::learner::schedule::CosineSchedule;
-use sega_actors::learner::sft::{SftConfig, SftTrainer};
+use sega_actors::learner::sft::{SftConfig, SftEval, SftTrainer};
 use sega_actors::prompt::PromptTemplate;
 
-fn scratch(name: &str) -> PathBuf {
+pub(crate) fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("sega-learner-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -24,7 +24,7 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// One sega-tiny for all tests of this file (2k vocabulary: small logits for two cores).
-fn tiny() -> PathBuf {
+pub(crate) fn tiny() -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let dir = scratch("tiny");
@@ -41,18 +41,9 @@ fn tiny() -> PathBuf {
     .clone()
 }
 
-/// Every memory slot of the SE-GA user part, without the paper's long system text: the
-/// learning tests run on two cores (the default template is ~4x the prompt tokens).
-fn compact_template() -> PromptTemplate {
-    PromptTemplate::new(
-        "You are a GUI agent. Answer with <Progress_Evaluation>, <Decision_Rationale>, \
-         <History_Summary> and <Answer> sections."
-            .into(),
-        "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\n\
-         Recent: {episodic}\nSummary: {history_summary}"
-            .into(),
-    )
-    .unwrap()
+/// The SE-GA user part under a one-line system turn: the learning tests run on two cores.
+pub(crate) fn compact_template() -> PromptTemplate {
+    PromptTemplate::compact()
 }
 
 fn demos(suite_seed: u64, per_template: u32) -> Vec<Example> {
@@ -65,60 +56,123 @@ fn demos(suite_seed: u64, per_template: u32) -> Vec<Example> {
     from_simworld(&tasks::suite(suite_seed, per_template, &filters), &cfg).unwrap()
 }
 
-/// ~24 minutes on the shared two-core machine (load ~10): run with `--ignored`. At this budget
-/// (40 steps of 16) the loss falls but greedy outputs do not parse yet, so type accuracy is
-/// printed, not asserted (README, "Training (MASE)").
-#[test]
-#[ignore = "long: 40 SFT steps of 16 samples plus two greedy evaluations"]
-fn sft_on_oracle_demonstrations_lowers_loss() {
-    let train = demos(11, 2);
-    let held: Vec<Example> = demos(99, 1).into_iter().step_by(2).take(32).collect();
-    assert!(
-        train.len() > 50 && held.len() >= 16,
-        "{} / {}",
-        train.len(),
-        held.len()
-    );
-    let policy = TrainPolicy::load(&tiny(), Trainable::Full, compact_template(), 0).unwrap();
-    let cfg = SftConfig {
-        // A random-init 4M model needs a far larger rate than the paper's 2e-6 for a 7B one.
-        lr: 2e-3,
-        global_batch: 16,
-        micro_batch: 8,
-        seed: 5,
-        ..SftConfig::default()
+/// Short demonstrations (the first `max_steps` steps of each episode, a one-transition
+/// episodic window) keep prompts and targets near 100 tokens each, so SFT learns in CI time.
+pub(crate) fn short_demos(suite_seed: u64, per_template: u32, max_steps: u32) -> Vec<Example> {
+    let filters = ["clock".to_string(), "settings".to_string()];
+    let cfg = DemoConfig {
+        horizon: 1,
+        max_steps,
+        ..DemoConfig::default()
     };
-    let mut t = SftTrainer::new(policy, &train, cfg).unwrap();
-    let before = t.evaluate(&held, 96).unwrap();
-    let mut first = Vec::new();
-    let mut last = Vec::new();
-    let steps = 40;
-    for k in 0..steps {
-        let s = t.train_step().unwrap();
-        assert!(s.loss.is_finite());
-        if k < 3 {
-            first.push(s.loss);
+    from_simworld(&tasks::suite(suite_seed, per_template, &filters), &cfg).unwrap()
+}
+
+/// A Stage I run on sega-tiny from random weights, shared by the SFT test (which judges it)
+/// and the GRPO test (which starts from its weights, so that some answers earn reward).
+pub(crate) struct SftRun {
+    /// The trained model, a full HF checkpoint directory.
+    pub model: PathBuf,
+    pub held: Vec<Example>,
+    pub before: SftEval,
+    pub after: SftEval,
+    pub train_loss: (f64, f64),
+    pub secs: f64,
+    pub summary: String,
+}
+
+/// Generation budget of the SFT evaluation: room for the longest reference answer (a shorter
+/// budget cuts `<Answer>` off and no output parses, whatever the model learnt).
+pub(crate) fn answer_budget(policy: &TrainPolicy, examples: &[Example]) -> usize {
+    examples
+        .iter()
+        .map(|e| policy.encode_target(&e.target).unwrap().len())
+        .max()
+        .unwrap()
+        + 8
+}
+
+const SFT_STEPS: usize = 120;
+
+pub(crate) fn sft_run() -> &'static SftRun {
+    static RUN: OnceLock<SftRun> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let started = std::time::Instant::now();
+        let train = short_demos(11, 2, 3);
+        let held: Vec<Example> = short_demos(99, 1, 3).into_iter().take(16).collect();
+        let policy = TrainPolicy::load(&tiny(), Trainable::Full, compact_template(), 0).unwrap();
+        let budget = answer_budget(&policy, &held);
+        let cfg = SftConfig {
+            // A random-init 4M model needs a far larger rate than the paper's 2e-6 for a 7B one.
+            lr: 2e-3,
+            global_batch: 4,
+            micro_batch: 8,
+            seed: 5,
+            ..SftConfig::default()
+        };
+        let mut t = SftTrainer::new(policy, &train, cfg).unwrap();
+        let before = t.evaluate(&held, budget).unwrap();
+        let steps = SFT_STEPS;
+        let mut losses = Vec::new();
+        for _ in 0..steps {
+            let s = t.train_step().unwrap();
+            assert!(s.loss.is_finite());
+            losses.push(s.loss);
         }
-        if k >= steps - 3 {
-            last.push(s.loss);
+        let after = t.evaluate(&held, budget).unwrap();
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let train_loss = (mean(&losses[..3]), mean(&losses[steps - 3..]));
+        let state = TrainerState {
+            stage: "sft".into(),
+            step: t.step,
+            optimizer_step: t.opt.step_count(),
+            seed: t.cfg.seed,
+            schedule_k: 0,
+            schedule_total: 0,
+            policy_version: 0,
+            dataset_len: train.len(),
+        };
+        let model = checkpoint::save(&scratch("sft"), &t.policy, &t.opt, &state).unwrap();
+        let secs = started.elapsed().as_secs_f64();
+        let summary = format!(
+            "SFT ({} train / {} held-out examples, {steps} steps of {}, {secs:.0} s): \
+             train loss {:.3} -> {:.3}; held-out {before:?} -> {after:?}",
+            train.len(),
+            held.len(),
+            t.cfg.global_batch,
+            train_loss.0,
+            train_loss.1,
+        );
+        SftRun {
+            model,
+            held,
+            before,
+            after,
+            train_loss,
+            secs,
+            summary,
         }
-    }
-    let after = t.evaluate(&held, 96).unwrap();
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    println!(
-        "SFT: train loss {:.3} -> {:.3}; held-out {before:?} -> {after:?}",
-        mean(&first),
-        mean(&last)
-    );
+    })
+}
+
+/// Stage I learns on sega-tiny from random weights: the held-out loss falls and greedy answers
+/// come to parse and to pick the reference's action type on steps of unseen task instances.
+#[test]
+fn sft_on_oracle_demonstrations_lowers_loss_and_raises_type_accuracy() {
+    let run = sft_run();
+    println!("{}", run.summary);
+    let (before, after) = (&run.before, &run.after);
+    assert!(run.train_loss.1 < 0.5 * run.train_loss.0, "{}", run.summary);
+    assert!(after.loss < 0.5 * before.loss, "{}", run.summary);
+    // Greedy answers parse and name the reference's action type on a good share of unseen
+    // steps (0 before: a random model never writes the format).
+    assert!(after.format_rate >= 0.25, "{}", run.summary);
     assert!(
-        mean(&last) < 0.5 * mean(&first),
-        "train loss {first:?} -> {last:?}"
+        after.type_accuracy >= before.type_accuracy + 0.25,
+        "{}",
+        run.summary
     );
-    assert!(after.loss < 0.6 * before.loss, "{before:?} -> {after:?}");
-    assert!(
-        after.type_accuracy >= before.type_accuracy,
-        "{before:?} -> {after:?}"
-    );
+    assert!(run.secs > 0.0 && run.held.len() == 16);
 }
 
 fn lora_sft(seed: u64) -> SftTrainer {
@@ -234,6 +288,71 @@ fn grpo_steps_run_with_groups_rewards_and_schedule() {
     assert!((0.0..=1.0).contains(&s0.reward.mean));
 }
 
+/// Stage II raises the mean hierarchical reward: from the SFT run's weights (so that some
+/// sampled answers earn reward and groups have spread), LoRA GRPO on a fixed D_evolve of
+/// held-out contexts, seeded. Judged on the mean reward of the sampled groups (first steps vs
+/// last steps) and on the greedy reward over all of D_evolve before and after.
+#[test]
+fn grpo_raises_the_mean_reward_on_fixed_contexts() {
+    let run = sft_run();
+    let contexts: Vec<Example> = run.held.iter().take(GRPO_CONTEXTS).cloned().collect();
+    let lora = LoraConfig {
+        r: 8,
+        lora_alpha: 16.0,
+        lora_dropout: 0.0,
+        ..LoraConfig::paper()
+    };
+    let policy =
+        TrainPolicy::load(&run.model, Trainable::Lora(lora), compact_template(), 7).unwrap();
+    let budget = answer_budget(&policy, &contexts);
+    let steps = GRPO_STEPS;
+    let cfg = GrpoConfig {
+        // The paper's 2e-5 is for a 7B model's LoRA; sega-tiny's r8 adapters need more.
+        lr: 1e-3,
+        group_size: 4,
+        contexts_per_step: 2,
+        max_new_tokens: budget,
+        // Below 1 so that more samples of a 4M model write the whole format (π_old stays the
+        // model's untempered log-probs, as generation reports them).
+        temperature: 0.6,
+        schedule: CosineSchedule::released(steps as u64),
+        seed: 3,
+        ..GrpoConfig::default()
+    };
+    let mut t = GrpoTrainer::new(policy, &contexts, cfg).unwrap();
+    let all: Vec<usize> = (0..contexts.len()).collect();
+    let greedy_before = t.greedy_reward(&all).unwrap();
+    let mut rewards = Vec::new();
+    let mut zero_spread = 0;
+    for _ in 0..steps {
+        let s = t.train_step().unwrap();
+        assert!(s.loss.is_finite() && s.kl_mean.is_finite());
+        zero_spread += s.zero_spread_groups;
+        rewards.push(s.reward.mean);
+    }
+    let greedy_after = t.greedy_reward(&all).unwrap();
+    // Whole cycles through D_evolve, so both windows see every context equally often.
+    let cycle = GRPO_CONTEXTS / 2;
+    let window = (steps / 4 / cycle).max(1) * cycle;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&rewards[..window]), mean(&rewards[steps - window..]));
+    println!(
+        "GRPO ({} contexts, {steps} steps of 2 x G 4): sampled reward {first:.3} -> {last:.3} \
+         (mean of the first / last {window} steps); greedy reward {greedy_before:.3} -> \
+         {greedy_after:.3}; {zero_spread} zero-spread groups of {}",
+        contexts.len(),
+        2 * steps
+    );
+    assert!(last > first, "sampled reward {first} -> {last}");
+    assert!(
+        greedy_after >= greedy_before,
+        "greedy {greedy_before} -> {greedy_after}"
+    );
+}
+
+const GRPO_CONTEXTS: usize = 4;
+const GRPO_STEPS: usize = 24;
+
 /// GRPO's update on hand-made groups: completions that earn more reward gain log-probability
 /// against those that earn less, KL to π_ref grows from zero, and the statistics add up.
 #[test]
@@ -324,6 +443,80 @@ fn grpo_update_moves_probability_towards_higher_reward() {
     assert!(gain[0] - gain[2] > 0.2, "{gain:?}");
     assert_eq!(t.step, 4);
     assert!(last.unwrap().kl_mean > 0.0);
+}
+
+/// A group split into micro-batches (one completion per forward) has the same objective and,
+/// by linearity of the gradient, takes the same AdamW step as the group in one forward.
+#[test]
+fn a_group_split_into_micro_batches_takes_the_same_step() {
+    use sega_actors::action::Action;
+    use sega_actors::learner::reward::reward;
+    use sega_actors::prompt::render_answer;
+
+    let examples: Vec<Example> = demos(11, 1).into_iter().take(1).collect();
+    let make = |micro_batch: usize| {
+        let lora = LoraConfig {
+            r: 4,
+            lora_alpha: 8.0,
+            lora_dropout: 0.0,
+            ..LoraConfig::paper()
+        };
+        let policy =
+            TrainPolicy::load(&tiny(), Trainable::Lora(lora), compact_template(), 1).unwrap();
+        let cfg = GrpoConfig {
+            lr: 5e-3,
+            group_size: 3,
+            contexts_per_step: 1,
+            micro_batch,
+            ..GrpoConfig::default()
+        };
+        GrpoTrainer::new(policy, &examples, cfg).unwrap()
+    };
+    let (mut whole, mut split) = (make(3), make(1));
+    let ex = &examples[0];
+    let texts = [
+        ex.target.clone(),
+        render_answer(&Action::Impossible, None),
+        "no answer here".to_string(),
+    ];
+    let prompt = whole.policy.encode_prompt(&ex.context).unwrap();
+    let tokens: Vec<Vec<u32>> = texts
+        .iter()
+        .map(|y| whole.policy.encode_target(y).unwrap())
+        .collect();
+    let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
+    let old: Vec<Vec<f32>> = whole
+        .policy
+        .logprobs(&batch)
+        .unwrap()
+        .iter()
+        .map(|lp| lp.to_vec1().unwrap())
+        .collect();
+    let group: Vec<_> = (0..3)
+        .map(|i| {
+            let r = reward(&whole.cfg.reward, &texts[i], &ex.reference);
+            (tokens[i].clone(), old[i].clone(), r)
+        })
+        .collect();
+    let a = whole.update(&[0], std::slice::from_ref(&group)).unwrap();
+    let b = split.update(&[0], &[group]).unwrap();
+    assert!((a.loss - b.loss).abs() < 1e-5, "{} vs {}", a.loss, b.loss);
+    assert_eq!(a.completion_tokens, b.completion_tokens);
+    assert!((a.kl_mean - b.kl_mean).abs() < 1e-7);
+    let (wa, wb) = (whole.policy.weights(), split.policy.weights());
+    let (mut differ, mut total) = (0, 0);
+    for (k, t) in &wa {
+        let x: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+        let y: Vec<f32> = wb[k].flatten_all().unwrap().to_vec1().unwrap();
+        total += x.len();
+        differ += x
+            .iter()
+            .zip(&y)
+            .filter(|(p, q)| (*p - *q).abs() > 1e-6)
+            .count();
+    }
+    // Adam's first step is ±lr wherever the gradient is not ~0: only float noise may differ.
+    assert!(differ * 100 < total, "{differ} of {total} weights differ");
 }
 
 /// The learner publishes its adapter to a running model server: the swap is acknowledged with
