@@ -112,6 +112,11 @@ pub struct RolloutArgs {
     /// [default: 0].
     #[arg(long)]
     pub max_steps: Option<u32>,
+    /// Train online beside the rollout (GRPO, the paper's settings; a model policy only):
+    /// checkpoints and published adapters go to this directory, and every adapter is served to
+    /// the workers as a new policy version.
+    #[arg(long)]
+    pub learn: Option<PathBuf>,
     /// Only templates whose name starts with one of these, comma-separated
     /// (`contacts.,settings.wifi`) [default: all].
     #[arg(long, value_delimiter = ',')]

@@ -215,6 +215,9 @@ pub struct RolloutConfig {
     pub batch: BatchConfig,
     /// TTME's long-term memory; `None` runs without memory contexts.
     pub memory: Option<MemorySetup>,
+    /// Online GRPO beside the rollout (a model policy only): the Learner trains on every
+    /// recorded episode and publishes adapters to the model thread rollouts are served from.
+    pub learner: Option<crate::learner::actor::LearnerConfig>,
 }
 
 /// The Memory actor's configuration and encoders (loaded once, shared across restarts).
@@ -239,6 +242,7 @@ pub struct PeerRefs {
     pub verifier: Option<ActorRef<VerifierMessage>>,
     pub recorder: Option<ActorRef<RecorderMessage>>,
     pub memory: Option<ActorRef<crate::memory::actor::MemoryMessage>>,
+    pub learner: Option<ActorRef<crate::learner::actor::LearnerMessage>>,
 }
 
 impl Peers {

@@ -32,6 +32,7 @@ pub enum Child {
     Recorder,
     Dispatcher,
     Memory,
+    Learner,
 }
 
 impl Child {
@@ -43,6 +44,7 @@ impl Child {
             Child::Recorder => "recorder",
             Child::Dispatcher => "dispatcher",
             Child::Memory => "memory",
+            Child::Learner => "learner",
         }
     }
 }
@@ -177,6 +179,29 @@ impl RolloutSupervisor {
                 state.peers.update(|p| p.memory = Some(r.clone()));
                 r.get_cell()
             }
+            Child::Learner => {
+                let Some(learner) = &cfg.learner else {
+                    return Ok(());
+                };
+                let policy = cfg.policy.clone();
+                if policy.model().is_none() {
+                    return Err("the learner needs a model policy to train".into());
+                }
+                let server: crate::learner::actor::ServerSource =
+                    Arc::new(move || policy.model().and_then(|m| m.server()));
+                let (r, _) = Actor::spawn_linked(
+                    None,
+                    crate::learner::actor::LearnerActor,
+                    crate::learner::actor::LearnerArgs {
+                        cfg: learner.clone(),
+                        server,
+                    },
+                    sup,
+                )
+                .await?;
+                state.peers.update(|p| p.learner = Some(r.clone()));
+                r.get_cell()
+            }
             Child::Dispatcher => {
                 let (r, _) = Actor::spawn_linked(
                     None,
@@ -305,6 +330,7 @@ impl Actor for RolloutSupervisor {
             Child::Verifier,
             Child::Inference,
             Child::Memory,
+            Child::Learner,
             Child::Dispatcher,
         ] {
             self.spawn(&myself, &mut state, child).await?;

@@ -107,6 +107,7 @@ fn actors(
         timeouts: Timeouts::default(),
         restart: RestartPolicy::default(),
         batch: BatchConfig::default(),
+        learner: None,
     };
     let started = Instant::now();
     rt.block_on(async {

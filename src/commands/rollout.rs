@@ -32,6 +32,7 @@ pub struct Settings {
     pub per_template: u32,
     pub group_size: u32,
     pub max_steps: u32,
+    pub learn: Option<PathBuf>,
     pub tasks: Vec<String>,
     pub seed: u64,
     pub out: PathBuf,
@@ -62,6 +63,7 @@ impl Default for Settings {
             per_template: 2,
             group_size: 1,
             max_steps: 0,
+            learn: None,
             tasks: Vec::new(),
             seed: 0,
             out: PathBuf::from("runs"),
@@ -116,6 +118,9 @@ impl Settings {
         );
         if a.run_id.is_some() {
             self.run_id = a.run_id.clone();
+        }
+        if a.learn.is_some() {
+            self.learn = a.learn.clone();
         }
         if a.no_screenshots {
             self.screenshots = false;
@@ -381,6 +386,22 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             step_delay: Duration::from_millis(settings.step_delay_ms),
         }),
     };
+    let learner = match (&settings.learn, policy.model()) {
+        (None, _) => None,
+        (Some(_), None) => {
+            anyhow::bail!("--learn trains a model: it needs --policy model --model DIR")
+        }
+        (Some(out), Some(m)) => {
+            eprintln!(
+                "learner: online GRPO into {} (G 16, the paper's settings)",
+                out.display()
+            );
+            Some(sega_actors::learner::actor::LearnerConfig {
+                template: m.spec.template.clone(),
+                ..sega_actors::learner::actor::LearnerConfig::new(m.spec.dir.clone(), out.clone())
+            })
+        }
+    };
     let cfg = RolloutConfig {
         run_dir: run_dir.clone(),
         tasks: suite,
@@ -399,6 +420,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             max_wait: Duration::from_millis(settings.max_wait_ms),
         },
         memory,
+        learner,
     };
     let quiet = args.quiet;
     let started = Instant::now();

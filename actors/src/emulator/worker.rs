@@ -18,12 +18,13 @@ use crate::dispatcher::actor::{DispatcherMessage, Work};
 use crate::dispatcher::ledger::Assignment;
 use crate::emulator::env::{EmulatorError, Env, StepOutcome};
 use crate::inference::actor::InferenceMessage;
+use crate::learner::actor::LearnerMessage;
 use crate::memory::actor::{MemoryMessage, Retrieval};
 use crate::memory::encoders::MemoryError;
 use crate::memory::episodic::{describe_screen, target_label, EpisodicWindow};
 use crate::memory::StepContext;
 use crate::observation::Observation;
-use crate::recorder::RecorderMessage;
+use crate::recorder::{Appended, RecorderMessage};
 use crate::rollout::{EnvFactory, PeerRefs, Peers, Timeouts};
 use crate::supervisor::SupervisorMessage;
 use crate::task::StateProbe;
@@ -431,7 +432,7 @@ impl EnvWorkerActor {
             }
             (experience, rule)
         });
-        call_again(
+        let appended = call_again(
             &state.peers,
             "recorder",
             t.record,
@@ -447,6 +448,12 @@ impl EnvWorkerActor {
             detail: e.to_string(),
         })?;
         phase("record", t0);
+        if appended == Appended::Recorded {
+            // Recorded once, trained on once: a retry's duplicate never reaches the learner.
+            if let Some(l) = state.peers.get().learner {
+                let _ = l.cast(LearnerMessage::Episodes(Arc::from([(*record).clone()])));
+            }
+        }
         if let Some((experience, rule)) = lesson {
             // After the recorder's ack: memory never holds an episode the log lacks. A worker
             // lost between the two loses this experience only; a retried message adds nothing

@@ -355,6 +355,7 @@ pub async fn run(cfg: OnlineConfig) -> Result<OnlineReport, EvalError> {
         timeouts: Default::default(),
         restart: Default::default(),
         batch: Default::default(),
+        learner: None,
     })
     .await
     .map_err(|e| EvalError::Online(e.to_string()))?;

@@ -242,6 +242,9 @@ impl Actor for InferenceActor {
                 model_policy::serve(&m.spec, &m.published())
             })
             .await??;
+            if let Some(m) = args.policy.model() {
+                m.set_server(Some(served.server.clone()));
+            }
             return Ok(InferenceState {
                 backend: Backend::Model {
                     policy: args.policy,
@@ -275,11 +278,15 @@ impl Actor for InferenceActor {
                     let _ = tokio::task::spawn_blocking(move || t.join()).await;
                 }
             }
-            Backend::Model { served, .. } => {
+            Backend::Model { served, policy } => {
                 // The model thread ends when the last handle goes: answers in flight still
-                // arrive (their tasks hold a handle), then it exits. Not joined: a killed
+                // arrive (their tasks hold a handle), then it exits. Not joined: a stopping
                 // actor must not wait out a long generation.
-                served.take();
+                if let (Some(m), Some(s)) = (policy.model(), served.take()) {
+                    if m.server().is_some_and(|c| c.same_server(&s.server)) {
+                        m.set_server(None);
+                    }
+                }
             }
         }
         Ok(())

@@ -278,6 +278,9 @@ pub fn serve(spec: &ModelSpec, published: &Published) -> Result<Served, ModelErr
 pub struct ModelPolicy {
     pub spec: ModelSpec,
     published: Mutex<Published>,
+    /// The model thread the current Inference incarnation serves from (the learner samples
+    /// from and publishes to it); `None` while Inference restarts.
+    current: Mutex<Option<ModelServer>>,
     /// The model thread of synchronous sessions ([`PolicyFactory::create`]), started on first use.
     shared: OnceLock<Result<Arc<Served>, String>>,
 }
@@ -291,6 +294,7 @@ impl ModelPolicy {
         ModelPolicy {
             spec,
             published: Mutex::new(published),
+            current: Mutex::new(None),
             shared: OnceLock::new(),
         }
     }
@@ -309,6 +313,22 @@ impl ModelPolicy {
             .published
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner) = weights;
+    }
+
+    /// The model thread rollouts are served from now, if Inference is up.
+    pub fn server(&self) -> Option<ModelServer> {
+        self.current
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+
+    /// Set by the Inference actor when it starts serving, cleared when it stops.
+    pub fn set_server(&self, server: Option<ModelServer>) {
+        *self
+            .current
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = server;
     }
 
     /// Loads the checkpoint of synchronous sessions now, so a bad one fails before any step.

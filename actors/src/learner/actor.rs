@@ -676,6 +676,7 @@ mod tests {
             action: Action::Wait,
             output: None,
             format_ok: true,
+            format_error: None,
             effective: true,
             time_ms: 0,
             elapsed_ms: 0,

@@ -548,6 +548,7 @@ async fn a_rollout_survives_its_memory_being_killed() {
         timeouts: Timeouts::default(),
         restart: RestartPolicy::default(),
         batch: BatchConfig::default(),
+        learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();
     let peers = handle.peers.clone();

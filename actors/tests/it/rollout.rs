@@ -71,6 +71,7 @@ async fn faults_are_restarts_not_lost_episodes() {
             ..RestartPolicy::default()
         },
         batch: BatchConfig::default(),
+        learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();
     let outcome = tokio::time::timeout(Duration::from_secs(300), handle.wait())
@@ -167,6 +168,7 @@ async fn singleton_actors_are_restarted() {
         },
         restart: RestartPolicy::default(),
         batch: BatchConfig::default(),
+        learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();
     let peers = handle.peers.clone();

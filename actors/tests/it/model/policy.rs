@@ -212,6 +212,7 @@ async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
         },
         restart: RestartPolicy::default(),
         batch: BatchConfig::default(),
+        learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();
     let peers = handle.peers.clone();
@@ -345,4 +346,112 @@ fn the_policy_vision_tower_is_a_screen_encoder() {
     // A batch gives what one-by-one gives.
     let solo = enc.encode_batch(&[&b]).unwrap();
     assert!((dot(&solo[0], &v[2]) - 1.0).abs() < 1e-5);
+}
+
+/// Online GRPO beside the rollout: the Learner trains on recorded episodes and publishes
+/// adapters to the model thread the workers are served from, so later steps are played by newer
+/// versions, within the staleness bound.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_learner_trains_beside_a_model_rollout_and_its_versions_reach_the_workers() {
+    use sega_actors::learner::actor::LearnerConfig;
+    use sega_actors::learner::evolve::GrpoConfig;
+    use sega_actors::learner::schedule::CosineSchedule;
+    let model = tiny();
+    let mut spec = ModelSpec::new(&model);
+    spec.decoding.max_new_tokens = 6;
+    spec.template = PromptTemplate::compact();
+    let policy = Arc::new(ModelPolicy::new(spec));
+    let mut suite: Vec<_> = tasks::suite(9, 2, &["clock.".to_string(), "settings.".to_string()])
+        .into_iter()
+        .take(14)
+        .collect();
+    for t in &mut suite {
+        t.step_budget = 3;
+    }
+    let n = suite.len();
+    let dir = std::env::temp_dir().join(format!("sega-policy-learn-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let learner = LearnerConfig {
+        lora: LoraConfig {
+            r: 4,
+            lora_alpha: 8.0,
+            ..LoraConfig::paper()
+        },
+        template: PromptTemplate::compact(),
+        grpo: GrpoConfig {
+            lr: 1e-3,
+            group_size: 2,
+            contexts_per_step: 1,
+            max_new_tokens: 6,
+            schedule: CosineSchedule::released(10),
+            seed: 4,
+            ..GrpoConfig::default()
+        },
+        publish_every: 1,
+        server_timeout: Duration::from_secs(120),
+        lock_wait: Duration::from_secs(120),
+        ..LearnerConfig::new(model.clone(), dir.join("learner"))
+    };
+    let cfg = RolloutConfig {
+        memory: None,
+        run_dir: dir.join("run"),
+        tasks: suite,
+        group_size: 1,
+        workers: 1,
+        screenshots: false,
+        env: Arc::new(SimFactory {
+            sim: SimConfig {
+                width: 360,
+                height: 800,
+                ..SimConfig::default()
+            },
+            chaos: ChaosConfig::default(),
+            step_delay: Duration::ZERO,
+        }),
+        policy: policy.clone(),
+        timeouts: Timeouts {
+            inference: Duration::from_secs(120),
+            ..Timeouts::default()
+        },
+        restart: RestartPolicy::default(),
+        batch: BatchConfig::default(),
+        learner: Some(learner),
+    };
+    let handle = rollout::start(cfg).await.unwrap();
+    assert!(handle.peers.get().learner.is_some(), "a learner child");
+    let outcome = tokio::time::timeout(Duration::from_secs(900), handle.wait())
+        .await
+        .expect("the rollout finishes")
+        .unwrap();
+    assert!(
+        !outcome.restarts_by.iter().any(|(a, _, _)| a == "learner"),
+        "{:?}",
+        outcome.restarts_by
+    );
+    let log = read_episodes(&dir.join("run/episodes.jsonl")).unwrap();
+    assert_eq!(log.records.len(), n);
+    let versions: BTreeSet<u64> = log
+        .records
+        .iter()
+        .flat_map(|r| r.steps.iter().map(|s| s.policy_version))
+        .collect();
+    assert!(
+        versions.iter().any(|v| *v >= 1),
+        "adapters the learner published reached the workers: {versions:?}"
+    );
+    // The newest version the workers saw is one the learner published (it keeps the newest two).
+    let newest = *versions.iter().max().unwrap();
+    let published: Vec<String> = std::fs::read_dir(dir.join("learner/published"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(
+        published.iter().any(|p| p == &format!("v{newest:06}"))
+            || published
+                .iter()
+                .filter_map(|p| p.strip_prefix('v')?.parse::<u64>().ok())
+                .any(|v| v > newest),
+        "v{newest} among {published:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
 }
