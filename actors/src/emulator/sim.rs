@@ -100,6 +100,13 @@ impl SimWorld {
         self.episode.as_ref().map(|e| &e.world)
     }
 
+    /// The device, to change it from outside an action (the simulated adb device's `settings
+    /// put`, `pm clear`, snapshot loads); the next screen is composed afresh.
+    pub fn world_mut(&mut self) -> Option<&mut World> {
+        self.screen = None;
+        self.episode.as_mut().map(|e| &mut e.world)
+    }
+
     /// Builds the initial device and the task for an instance (deterministic in its seed).
     pub fn build_world(
         cfg: &SimConfig,

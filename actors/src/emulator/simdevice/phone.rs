@@ -19,7 +19,11 @@ use crate::emulator::env::Env;
 use crate::emulator::sim::apps::App;
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::emulator::simdevice::shell::{self, Exec};
+use crate::emulator::sim::state::PhoneData;
 use crate::task::TaskInstance;
+
+mod packages;
+pub use packages::PhoneSnapshot;
 
 /// The intent action ADBKeyboard (the IME adb tools install for Unicode text) listens for.
 pub const B64_INPUT_ACTION: &str = "ADB_INPUT_B64";
@@ -38,6 +42,8 @@ pub struct Phone {
     actions: u64,
     /// The loaded task instance (template, seed).
     loaded: Option<(String, u64)>,
+    /// The data the device was provisioned with: what `pm clear` restores an app's data to.
+    baseline: Option<PhoneData>,
 }
 
 impl Phone {
@@ -49,6 +55,7 @@ impl Phone {
             log: Vec::new(),
             actions: 0,
             loaded: None,
+            baseline: None,
         };
         if let Some(t) = tasks::suite(seed, 1, &[]).first() {
             let _ = p.load(&t.template, t.seed);
@@ -100,6 +107,7 @@ impl Phone {
             .reset_without_render(&instance)
             .map_err(|e| e.to_string())?;
         self.loaded = Some((template.to_string(), seed));
+        self.baseline = self.sim.world().map(|w| w.data.clone());
         Ok(())
     }
 
@@ -254,7 +262,7 @@ impl Phone {
                     0,
                 )
             }
-            Some(&"force-stop") => (Vec::new(), 0),
+            Some(&"force-stop") => self.force_stop(a.get(1).copied()),
             _ => (b"Error: unknown am command\n".to_vec(), 1),
         }
     }
@@ -362,10 +370,7 @@ impl Phone {
                 }
             }
             ["put", ns @ ("system" | "secure" | "global"), key, value] => {
-                // Settings written from a shell change the device like the UI would; SimWorld
-                // has no API for that, so they are refused rather than silently ignored.
-                let _ = (ns, key, value);
-                (b"java.lang.SecurityException: Permission denial: writing to settings requires:android.permission.WRITE_SECURE_SETTINGS\n".to_vec(), 255)
+                self.settings_put(ns, key, value)
             }
             _ => (
                 b"usage:  settings [--user <USER_ID> | current] get namespace key\n".to_vec(),
@@ -609,7 +614,9 @@ impl Exec for Phone {
                     ),
                 }
             }
-            "pm" if args.first().is_some_and(|a| a == "clear") => (b"Success\n".to_vec(), 0),
+            "pm" => self.pm(args),
+            "svc" => self.svc(args),
+            "cmd" => self.cmd(args),
             "id" => (
                 b"uid=2000(shell) gid=2000(shell) groups=2000(shell) context=u:r:shell:s0\n"
                     .to_vec(),
