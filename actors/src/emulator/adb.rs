@@ -23,8 +23,8 @@ use adb_client::ADBDeviceExt;
 
 use crate::action::{Action, Point, ScrollDirection};
 use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
-use crate::emulator::sim::apps::App;
-use crate::emulator::sim::{SimConfig, SimWorld};
+use crate::emulator::sim::apps::{App, Realism};
+use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::observation::{Bounds, Observation, UiElement};
 use crate::rollout::EnvFactory;
 use crate::task::{StateProbe, TaskInstance, Verdict};
@@ -33,7 +33,10 @@ use crate::task::{StateProbe, TaskInstance, Verdict};
 mod e2e;
 pub mod escape;
 pub mod probe;
+pub mod reset;
 pub mod uitree;
+
+pub use reset::ResetMode;
 
 /// The adb server's default address.
 pub const DEFAULT_SERVER: &str = "127.0.0.1:5037";
@@ -60,17 +63,6 @@ impl std::fmt::Display for Transport {
     }
 }
 
-/// How a task's initial state is put on the device.
-#[derive(Clone, Debug, PartialEq)]
-pub enum ResetMode {
-    /// `simworld load TEMPLATE SEED`: the simulated device builds the instance's phone.
-    SimWorld,
-    /// `avd snapshot load NAME` on the emulator console (serials `emulator-PORT`).
-    Snapshot(String),
-    /// Home, then `pm clear` of each app the task touches.
-    HomeAndClear,
-}
-
 /// Which screenshot path to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Capture {
@@ -93,6 +85,9 @@ pub struct AdbConfig {
     pub settle_interval: Duration,
     pub capture: Capture,
     pub reset: ResetMode,
+    /// The SimWorld realism whose task generator says what a task's initial settings are
+    /// (the `clear` reset writes them).
+    pub realism: Realism,
 }
 
 impl AdbConfig {
@@ -105,7 +100,8 @@ impl AdbConfig {
             settle_frames: 3,
             settle_interval: Duration::from_millis(0),
             capture: Capture::Framebuffer,
-            reset: ResetMode::SimWorld,
+            reset: ResetMode::Auto,
+            realism: Realism::default(),
         }
     }
 }
@@ -226,11 +222,73 @@ impl AdbEnv {
         let out = env.shell("wm size", "wm size", true)?;
         env.size = parse_wm_size(&out)
             .ok_or_else(|| dev_err("wm size", format!("unexpected answer {out:?}")))?;
+        if env.cfg.reset == ResetMode::Auto {
+            let maker = env.shell("getprop", "getprop ro.product.manufacturer", true)?;
+            env.cfg.reset = if maker.trim() == "SimWorld" {
+                ResetMode::SimWorld
+            } else {
+                ResetMode::Clear
+            };
+        }
         Ok(env)
     }
 
     pub fn screen_size(&self) -> (u32, u32) {
         self.size
+    }
+
+    /// The reset in use (`auto` resolved).
+    pub fn reset_mode(&self) -> &ResetMode {
+        &self.cfg.reset
+    }
+
+    /// `clear`: home, force-stop and clear the task's apps, write its initial settings, and
+    /// check that the device now holds them.
+    fn clear(&mut self, task: &TaskInstance) -> Result<(), EmulatorError> {
+        let template = tasks::find(&task.template)
+            .ok_or_else(|| EmulatorError::UnknownTask(task.template.clone()))?;
+        let (initial, _) = tasks::generate(template, task.seed, &self.cfg.realism);
+        self.shell(
+            "reset",
+            &reset::clear_script(task, &initial.settings),
+            false,
+        )?;
+        self.stale = true;
+        let seen = self.current()?;
+        let out = self.shell("probe", &probe::script(), true)?;
+        let device = probe::parse(&out, &seen.tree, seen.obs.time_ms)
+            .map_err(|e| dev_err("probe", e))?
+            .device;
+        let off = reset::settings_mismatch(&device.settings, &initial.settings);
+        if !off.is_empty() {
+            return Err(dev_err(
+                "reset",
+                format!(
+                    "after the `clear` reset the device does not hold the initial state of {} (seed {}): {}",
+                    task.template,
+                    task.seed,
+                    off.join("; ")
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `snapshot:NAME`: `avd snapshot load NAME` on the emulator console, as `adb emu` sends it.
+    fn load_snapshot(&mut self, name: &str) -> Result<(), EmulatorError> {
+        let console = reset::console_addr(&self.cfg.transport).map_err(|e| dev_err("reset", e))?;
+        let cmd = format!("avd snapshot load {name}");
+        with_deadline("snapshot load", self.cfg.call_timeout, move || {
+            let mut emu = adb_client::emulator::ADBEmulatorDevice::new(
+                format!("emulator-{}", console.port()),
+                Some(*console.ip()),
+            )
+            .map_err(|e| e.to_string())?;
+            emu.send_raw_command(&cmd).map_err(|e| {
+                format!("emulator console {console} (token from ~/.emulator_console_auth_token): `{cmd}`: {}", e.to_string().trim())
+            })
+        })?;
+        Ok(())
     }
 
     fn reconnect(&mut self) -> Result<(), EmulatorError> {
@@ -501,6 +559,7 @@ fn parse_wm_size(out: &str) -> Option<(u32, u32)> {
 impl Env for AdbEnv {
     fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
         match self.cfg.reset.clone() {
+            ResetMode::Auto => unreachable!("resolved in AdbEnv::connect"),
             ResetMode::SimWorld => {
                 let cmd = format!(
                     "simworld load {} {}",
@@ -509,29 +568,8 @@ impl Env for AdbEnv {
                 );
                 self.shell("reset", &cmd, true)?;
             }
-            ResetMode::Snapshot(name) => {
-                let Transport::Server { serial, .. } = &self.cfg.transport else {
-                    return Err(dev_err(
-                        "reset",
-                        "snapshot reset needs an emulator serial through the adb server",
-                    ));
-                };
-                let (serial, name) = (serial.clone(), name.clone());
-                with_deadline("snapshot load", self.cfg.call_timeout, move || {
-                    let mut emu = adb_client::emulator::ADBEmulatorDevice::new(serial, None)
-                        .map_err(|e| e.to_string())?;
-                    emu.send_raw_command(&format!("avd snapshot load {name}"))
-                        .map_err(|e| e.to_string())
-                })?;
-            }
-            ResetMode::HomeAndClear => {
-                self.shell("reset", "input keyevent 3", false)?;
-                for app in &task.apps {
-                    if let Some(a) = App::find(app) {
-                        self.shell("reset", &format!("pm clear {}", a.package()), false)?;
-                    }
-                }
-            }
+            ResetMode::Snapshot(name) => self.load_snapshot(&name)?,
+            ResetMode::Clear => self.clear(task)?,
         }
         self.task = Some(task.clone());
         self.steps = 0;
@@ -635,6 +673,10 @@ impl EnvFactory for AdbFactory {
             .devices
             .get(slot % self.devices.len().max(1))
             .cloned()
+            .map(|c| AdbConfig {
+                realism: self.sim.realism.clone(),
+                ..c
+            })
             .ok_or_else(|| EmulatorError::Unavailable("no adb devices configured".into()))?;
         let deadline = Instant::now() + self.wait_for_device;
         loop {

@@ -13,9 +13,10 @@
 //! every connection after N screen actions and refuses new ones for a while, as a phone that
 //! reboots or loses its link does.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::{self, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
@@ -25,11 +26,12 @@ use thiserror::Error;
 
 use crate::emulator::sim::SimConfig;
 
+pub mod console;
 pub mod phone;
 pub mod shell;
 pub mod wire;
 
-use phone::Phone;
+use phone::{Phone, PhoneSnapshot};
 use wire::{
     Message, A_AUTH, A_CLSE, A_CNXN, A_OKAY, A_OPEN, A_STLS, A_VERSION, A_WRTE, MAX_PAYLOAD,
 };
@@ -48,6 +50,10 @@ pub enum SimDeviceError {
     EmulatorPort(u16),
     #[error("cannot listen on {addr}: {source}")]
     Bind { addr: SocketAddr, source: io::Error },
+    #[error("the emulator console sits on the port below adb's; port {0} has none")]
+    NoConsolePort(u16),
+    #[error("emulator console token file {}: {detail}", path.display())]
+    ConsoleToken { path: PathBuf, detail: String },
 }
 
 /// Cut every connection after `after_actions` screen actions, then refuse connections for
@@ -65,6 +71,9 @@ pub struct SimDeviceConfig {
     /// The suite seed of the task the phone shows before a client loads one.
     pub seed: u64,
     pub drop: Option<DropPlan>,
+    /// Serve the emulator console on the port below `listen`'s, authenticating with the token
+    /// in this file (created if missing).
+    pub console: Option<PathBuf>,
 }
 
 impl Default for SimDeviceConfig {
@@ -74,6 +83,7 @@ impl Default for SimDeviceConfig {
             sim: SimConfig::default(),
             seed: 0,
             drop: None,
+            console: None,
         }
     }
 }
@@ -85,6 +95,8 @@ struct Shared {
     drop: Mutex<Option<DropPlan>>,
     drops: AtomicU32,
     stop: AtomicBool,
+    /// `avd snapshot save` on the console.
+    snapshots: Mutex<BTreeMap<String, PhoneSnapshot>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -123,7 +135,52 @@ impl Shared {
 /// A running simulated device; dropping it stops accepting connections.
 pub struct SimDevice {
     addr: SocketAddr,
+    console: Option<SocketAddr>,
     shared: Arc<Shared>,
+}
+
+fn bind(addr: SocketAddr) -> Result<TcpListener, SimDeviceError> {
+    TcpListener::bind(addr).map_err(|source| SimDeviceError::Bind { addr, source })
+}
+
+fn local(l: &TcpListener, addr: SocketAddr) -> Result<SocketAddr, SimDeviceError> {
+    l.local_addr()
+        .map_err(|source| SimDeviceError::Bind { addr, source })
+}
+
+/// adbd's listener and, when asked, the console's on the port below it (the emulator's
+/// pairing, which is how clients find a console from a serial). For port 0, pairs of free
+/// ports are tried until one binds.
+fn bind_pair(
+    listen: SocketAddr,
+    console: bool,
+) -> Result<(TcpListener, Option<TcpListener>), SimDeviceError> {
+    if !console {
+        return Ok((bind(listen)?, None));
+    }
+    let at = |port: u16| SocketAddr::new(listen.ip(), port);
+    if listen.port() != 0 {
+        let below = listen
+            .port()
+            .checked_sub(1)
+            .filter(|p| *p > 0)
+            .ok_or(SimDeviceError::NoConsolePort(listen.port()))?;
+        let c = bind(at(below))?;
+        return Ok((bind(listen)?, Some(c)));
+    }
+    let mut last = None;
+    for _ in 0..64 {
+        let c = bind(at(0))?;
+        let port = local(&c, listen)?.port();
+        let Some(above) = port.checked_add(1) else {
+            continue;
+        };
+        match bind(at(above)) {
+            Ok(l) => return Ok((l, Some(c))),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.unwrap_or(SimDeviceError::NoConsolePort(0)))
 }
 
 impl SimDevice {
@@ -132,16 +189,17 @@ impl SimDevice {
         if EMULATOR_PORTS.contains(&cfg.listen.port()) {
             return Err(SimDeviceError::EmulatorPort(cfg.listen.port()));
         }
-        let listener = TcpListener::bind(cfg.listen).map_err(|source| SimDeviceError::Bind {
-            addr: cfg.listen,
-            source,
-        })?;
-        let addr = listener
-            .local_addr()
-            .map_err(|source| SimDeviceError::Bind {
-                addr: cfg.listen,
-                source,
-            })?;
+        let token = cfg
+            .console
+            .as_deref()
+            .map(console::load_or_create_token)
+            .transpose()?;
+        let (listener, console_listener) = bind_pair(cfg.listen, token.is_some())?;
+        let addr = local(&listener, cfg.listen)?;
+        let console = console_listener
+            .as_ref()
+            .map(|c| local(c, cfg.listen))
+            .transpose()?;
         let shared = Arc::new(Shared {
             phone: Mutex::new(Phone::new(cfg.sim.clone(), cfg.seed)),
             conns: Mutex::new(Vec::new()),
@@ -149,17 +207,35 @@ impl SimDevice {
             drop: Mutex::new(cfg.drop),
             drops: AtomicU32::new(0),
             stop: AtomicBool::new(false),
+            snapshots: Mutex::new(BTreeMap::new()),
         });
+        if let (Some(c), Some(token)) = (console_listener, token) {
+            let s = shared.clone();
+            let token: Arc<str> = token.into();
+            std::thread::Builder::new()
+                .name("simdevice-console-accept".into())
+                .spawn(move || console::accept_loop(c, s, token))
+                .map_err(|source| SimDeviceError::Bind { addr, source })?;
+        }
         let s = shared.clone();
         std::thread::Builder::new()
             .name("simdevice-accept".into())
             .spawn(move || accept_loop(listener, s))
             .map_err(|source| SimDeviceError::Bind { addr, source })?;
-        Ok(SimDevice { addr, shared })
+        Ok(SimDevice {
+            addr,
+            console,
+            shared,
+        })
     }
 
     pub fn addr(&self) -> SocketAddr {
         self.addr
+    }
+
+    /// The emulator console's address (adb's port − 1), when served.
+    pub fn console_addr(&self) -> Option<SocketAddr> {
+        self.console
     }
 
     /// The `host:port` serial adb gives this device after `adb connect`.
@@ -214,8 +290,10 @@ impl Drop for SimDevice {
     fn drop(&mut self) {
         self.shared.stop.store(true, Ordering::SeqCst);
         self.shared.cut(Duration::ZERO);
-        // Wake the accept loop so it sees the stop flag.
-        let _ = TcpStream::connect_timeout(&self.addr, Duration::from_millis(200));
+        // Wake the accept loops so they see the stop flag.
+        for a in std::iter::once(self.addr).chain(self.console) {
+            let _ = TcpStream::connect_timeout(&a, Duration::from_millis(200));
+        }
     }
 }
 

@@ -6,7 +6,7 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use crate::action::Action;
-use crate::emulator::adb::{AdbConfig, AdbEnv, Capture, Transport};
+use crate::emulator::adb::{AdbConfig, AdbEnv, Capture, Transport, ResetMode};
 use crate::emulator::env::{Env, TaskJudge};
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::emulator::simdevice::{DropPlan, SimDevice, SimDeviceConfig};
@@ -228,4 +228,76 @@ fn dropped_device_is_reported_and_reconnects() {
     dev.revive();
     let mut again = AdbEnv::connect(cfg).unwrap();
     assert!(lockstep(&mut again, &t));
+}
+
+/// Plays `task` with the oracle over adb only and judges it on the adb probes (what the
+/// rollout does); returns the verdict and the probe before the first action.
+fn play(adb: &mut AdbEnv, task: &TaskInstance) -> (bool, crate::task::StateProbe) {
+    let mut obs = adb.reset(task).unwrap();
+    let before = adb.probe().unwrap();
+    let mut policy = OraclePolicy::new();
+    policy.begin(task).unwrap();
+    let mut after = before.clone();
+    let mut answer = None;
+    for _ in 0..task.step_budget {
+        let action = policy.act(&obs).unwrap();
+        let done = adb.step(&action).unwrap().done;
+        after = adb.probe().unwrap();
+        if let Action::Complete { answer: a } = &action {
+            answer = a.clone();
+        }
+        if done {
+            break;
+        }
+        obs = adb.observe().unwrap();
+    }
+    let judge = super::AdbJudge::new(SimConfig::default());
+    let v = judge
+        .judge(task, &before, &after, answer.as_deref())
+        .unwrap();
+    (v.passed(), before)
+}
+
+/// `clear`: after an episode changed the settings, the reset (home, force-stop, pm clear,
+/// settings written back) restores the task's start and the next episode succeeds again.
+#[test]
+fn clear_reset_restores_the_settings_a_task_changed() {
+    let dev = device();
+    let mut cfg = direct(dev.addr());
+    cfg.reset = ResetMode::Clear;
+    let mut adb = AdbEnv::connect(cfg).unwrap();
+    for (template, index) in [("settings.wifi", 0), ("settings.brightness", 1)] {
+        let t = task(template, index);
+        let (ok, first) = play(&mut adb, &t);
+        assert!(ok, "{template}: first episode");
+        let changed = adb.probe().unwrap();
+        assert_ne!(
+            changed.device.settings, first.device.settings,
+            "{template}: the episode changed nothing"
+        );
+        let (ok, second) = play(&mut adb, &t);
+        assert!(ok, "{template}: the episode after the clear reset");
+        assert_eq!(
+            second.device.settings, first.device.settings,
+            "{template}: the reset restored the settings"
+        );
+    }
+    let log = dev.command_log();
+    assert!(
+        log.iter().any(|c| c[..] == ["pm", "clear", "com.android.settings"])
+            && log.iter().any(|c| c[..] == ["am", "force-stop", "com.android.settings"]),
+        "no pm clear / force-stop reached the device"
+    );
+    assert!(
+        !log.iter().any(|c| c[0] == "simworld"),
+        "the clear reset used the simulator's back door"
+    );
+}
+
+/// `auto` resolves to `simworld` on the simulated device.
+#[test]
+fn auto_reset_picks_simworld_on_the_simdevice() {
+    let dev = device();
+    let adb = AdbEnv::connect(direct(dev.addr())).unwrap();
+    assert_eq!(adb.reset_mode(), &ResetMode::SimWorld);
 }

@@ -69,7 +69,7 @@ fn clear_data(data: &mut PhoneData, baseline: &PhoneData, app: App) {
 }
 
 impl Phone {
-    pub(super) fn snapshot(&self) -> PhoneSnapshot {
+    pub fn snapshot(&self) -> PhoneSnapshot {
         PhoneSnapshot {
             loaded: self.loaded.clone(),
             world: self.sim.world().cloned(),
