@@ -168,6 +168,12 @@ pub struct RolloutArgs {
     /// serial [default: 127.0.0.1:5037].
     #[arg(long)]
     pub adb_server: Option<String>,
+    /// How adb devices are reset before each episode: `auto` (simworld on a segactl
+    /// simdevice, clear elsewhere), `simworld`, `snapshot:NAME` (emulator console `avd
+    /// snapshot load NAME`) or `clear` (home, force-stop + pm clear the task's apps, write its
+    /// settings) [default: auto].
+    #[arg(long)]
+    pub adb_reset: Option<String>,
 }
 
 /// Where episodes run.

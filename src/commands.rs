@@ -55,13 +55,18 @@ pub fn sim_config(args: &SimArgs) -> anyhow::Result<SimConfig> {
 pub fn adb_devices(
     serials: &[String],
     server: &str,
+    reset: &str,
 ) -> anyhow::Result<Vec<sega_actors::emulator::adb::AdbConfig>> {
-    use sega_actors::emulator::adb::{AdbConfig, Transport};
+    use anyhow::Context as _;
+    use sega_actors::emulator::adb::{AdbConfig, AdbEnv, ResetMode, Transport};
     anyhow::ensure!(
         !serials.is_empty(),
         "--env adb needs --serial (one or more devices, comma-separated)"
     );
-    serials
+    let reset: ResetMode = reset
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("--adb-reset: {e}"))?;
+    let devices: Vec<AdbConfig> = serials
         .iter()
         .map(|serial| {
             let transport = if server == "direct" {
@@ -76,7 +81,27 @@ pub fn adb_devices(
                     .map_err(|_| anyhow::anyhow!("--adb-server {server:?} is not an IPv4 host:port (or `direct`)"))?;
                 Transport::Server { server, serial: serial.clone() }
             };
-            Ok(AdbConfig::new(transport))
+            Ok(AdbConfig {
+                reset: reset.clone(),
+                ..AdbConfig::new(transport)
+            })
+        })
+        .collect::<anyhow::Result<_>>()?;
+    // `auto` is settled now, by asking each device what it is, so the tasks its reset cannot
+    // set up are known before any is played.
+    devices
+        .into_iter()
+        .map(|cfg| {
+            if cfg.reset != ResetMode::Auto {
+                return Ok(cfg);
+            }
+            let env = AdbEnv::connect(cfg.clone()).with_context(|| {
+                format!("reaching {} to pick its reset (--adb-reset auto)", cfg.transport)
+            })?;
+            Ok(AdbConfig {
+                reset: env.reset_mode().clone(),
+                ..cfg
+            })
         })
         .collect()
 }
@@ -84,16 +109,31 @@ pub fn adb_devices(
 /// The tasks adb can judge; the others are listed as unsupported and not played.
 pub fn adb_supported(
     suite: Vec<sega_actors::task::TaskInstance>,
+    devices: &[sega_actors::emulator::adb::AdbConfig],
 ) -> anyhow::Result<Vec<sega_actors::task::TaskInstance>> {
-    use sega_actors::emulator::adb::probe::is_supported;
-    let (ok, unsupported): (Vec<_>, Vec<_>) =
-        suite.into_iter().partition(|t| is_supported(&t.template));
+    // Any worker may draw any task, so a task must be playable under every device's reset.
+    let why_not = |template: &str| {
+        devices
+            .iter()
+            .find_map(|d| d.reset.supports(template).err().map(|e| (d, e)))
+    };
+    let mut ok = Vec::new();
+    let mut unsupported: Vec<String> = Vec::new();
+    for t in suite {
+        match why_not(&t.template) {
+            None => ok.push(t),
+            Some((d, why)) => {
+                let line = format!("{} ({why}; reset {})", t.template, d.reset);
+                if !unsupported.contains(&line) {
+                    unsupported.push(line);
+                }
+            }
+        }
+    }
     if !unsupported.is_empty() {
-        let mut names: Vec<&str> = unsupported.iter().map(|t| t.template.as_str()).collect();
-        names.dedup();
         eprintln!(
-            "unsupported on adb (their checks read app data adb cannot probe), not played: {}",
-            names.join(", ")
+            "unsupported on adb, not played: {}",
+            unsupported.join(", ")
         );
     }
     anyhow::ensure!(

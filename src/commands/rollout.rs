@@ -50,6 +50,7 @@ pub struct Settings {
     pub env: EnvKind,
     pub serial: Vec<String>,
     pub adb_server: String,
+    pub adb_reset: String,
 }
 
 impl Default for Settings {
@@ -78,6 +79,7 @@ impl Default for Settings {
             env: EnvKind::Sim,
             serial: Vec::new(),
             adb_server: sega_actors::emulator::adb::DEFAULT_SERVER.into(),
+            adb_reset: "auto".into(),
         }
     }
 }
@@ -107,7 +109,8 @@ impl Settings {
             realism,
             env,
             serial,
-            adb_server
+            adb_server,
+            adb_reset
         );
         if a.run_id.is_some() {
             self.run_id = a.run_id.clone();
@@ -231,9 +234,10 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         settings.tasks
     );
     let adb_devices = if settings.env == EnvKind::Adb {
-        let devices = super::adb_devices(&settings.serial, &settings.adb_server)?;
+        let devices =
+            super::adb_devices(&settings.serial, &settings.adb_server, &settings.adb_reset)?;
         settings.workers = devices.len();
-        suite = super::adb_supported(suite)?;
+        suite = super::adb_supported(suite, &devices)?;
         Some(devices)
     } else {
         None
@@ -318,6 +322,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             devices,
             sim,
             wait_for_device: Duration::from_secs(10),
+            chaos,
         }),
         None => Arc::new(SimFactory {
             sim,

@@ -13,13 +13,15 @@ use std::process::{Child, Command, Output, Stdio};
 const TASKS: &str = "settings.wifi,settings.brightness,files.delete";
 
 /// A `segactl simdevice` child process, killed on drop.
-struct SimDevice {
+pub(crate) struct SimDevice {
     child: Child,
-    serial: String,
+    pub(crate) serial: String,
+    /// The emulator console's address, when started with `--console`.
+    pub(crate) console: Option<String>,
 }
 
 impl SimDevice {
-    fn start(extra: &[&str]) -> SimDevice {
+    pub(crate) fn start(extra: &[&str]) -> SimDevice {
         let mut child = Command::new(env!("CARGO_BIN_EXE_segactl"))
             .args(["simdevice", "--listen", "127.0.0.1:0"])
             .args(extra)
@@ -35,7 +37,14 @@ impl SimDevice {
             .nth(3)
             .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
             .to_string();
-        SimDevice { child, serial }
+        let console = line
+            .split_once("emulator console on ")
+            .map(|(_, c)| c.trim().to_string());
+        SimDevice {
+            child,
+            serial,
+            console,
+        }
     }
 }
 
@@ -47,12 +56,12 @@ impl Drop for SimDevice {
 }
 
 /// An adb server of our own on a free port, killed on drop; `None` when `adb` is missing.
-struct AdbServer {
+pub(crate) struct AdbServer {
     port: u16,
 }
 
 impl AdbServer {
-    fn start() -> Option<AdbServer> {
+    pub(crate) fn start() -> Option<AdbServer> {
         if Command::new("adb").arg("version").output().is_err() {
             eprintln!("SKIPPED: the `adb` binary is not installed (apt-get install adb); the adb-server path is untested here");
             return None;
@@ -68,7 +77,7 @@ impl AdbServer {
         Some(s)
     }
 
-    fn adb(&self, args: &[&str]) -> Output {
+    pub(crate) fn adb(&self, args: &[&str]) -> Output {
         Command::new("adb")
             .args(["-P", &self.port.to_string()])
             .args(args)
@@ -76,7 +85,7 @@ impl AdbServer {
             .expect("running adb")
     }
 
-    fn addr(&self) -> String {
+    pub(crate) fn addr(&self) -> String {
         format!("127.0.0.1:{}", self.port)
     }
 }
@@ -111,7 +120,7 @@ fn rollout(out: &Path, id: &str, extra: &[&str]) -> Output {
 }
 
 /// Episode id -> (outcome, screenshot bytes per step).
-fn recorded(run: &Path) -> BTreeMap<String, (String, Vec<Vec<u8>>)> {
+pub(crate) fn recorded(run: &Path) -> BTreeMap<String, (String, Vec<Vec<u8>>)> {
     let text = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
     let mut out = BTreeMap::new();
     for line in text.lines() {

@@ -22,6 +22,7 @@ use adb_client::tcp::ADBTcpDevice;
 use adb_client::ADBDeviceExt;
 
 use crate::action::{Action, Point, ScrollDirection};
+use crate::emulator::chaos::{ChaosConfig, ChaosEnv};
 use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
 use crate::emulator::sim::apps::{App, Realism};
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
@@ -665,10 +666,12 @@ pub struct AdbFactory {
     pub sim: SimConfig,
     /// How long a (re)started worker waits for its device to come back.
     pub wait_for_device: Duration,
+    /// Seeded faults injected around the device (`--chaos`), as on SimWorld.
+    pub chaos: ChaosConfig,
 }
 
 impl EnvFactory for AdbFactory {
-    fn env(&self, slot: usize, _incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
+    fn env(&self, slot: usize, incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
         let cfg = self
             .devices
             .get(slot % self.devices.len().max(1))
@@ -681,6 +684,10 @@ impl EnvFactory for AdbFactory {
         let deadline = Instant::now() + self.wait_for_device;
         loop {
             match AdbEnv::connect(cfg.clone()) {
+                Ok(env) if self.chaos.is_active() => {
+                    let stream = ((slot as u64) << 32) | u64::from(incarnation);
+                    return Ok(Box::new(ChaosEnv::new(env, self.chaos.clone(), stream)));
+                }
                 Ok(env) => return Ok(Box::new(env)),
                 Err(e) if Instant::now() >= deadline => return Err(e),
                 Err(e) => {
