@@ -36,6 +36,11 @@ pub struct SimdeviceArgs {
     /// [default: ~/.emulator_console_auth_token, where adb and adb_client read it].
     #[arg(long, requires = "console")]
     pub console_token_file: Option<PathBuf>,
+    /// Ask every host for AUTH and let in only those whose key is in this file (adb's
+    /// adb_keys format: one `adbkey.pub` line per host). Without it the device asks for no
+    /// AUTH, as an emulator's adbd does.
+    #[arg(long)]
+    pub adb_keys: Option<PathBuf>,
     #[command(flatten)]
     pub sim: SimArgs,
 }
@@ -58,6 +63,7 @@ pub fn run(args: SimdeviceArgs) -> anyhow::Result<()> {
             outage: Duration::from_millis(args.outage_ms),
         }),
         console,
+        adb_keys: args.adb_keys,
     })
     .context("starting the simulated device")?;
     // One line on stdout, so scripts and tests can wait for it and read the serial.

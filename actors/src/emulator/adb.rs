@@ -89,6 +89,9 @@ pub struct AdbConfig {
     /// The SimWorld realism whose task generator says what a task's initial settings are
     /// (the `clear` reset writes them).
     pub realism: Realism,
+    /// The private key a direct TCP connection signs AUTH with [default: ~/.android/adbkey, as
+    /// adb; adb_client makes up a throwaway key when that is missing].
+    pub adb_key: Option<std::path::PathBuf>,
 }
 
 impl AdbConfig {
@@ -103,6 +106,7 @@ impl AdbConfig {
             capture: Capture::Framebuffer,
             reset: ResetMode::Auto,
             realism: Realism::default(),
+            adb_key: None,
         }
     }
 }
@@ -140,10 +144,22 @@ fn with_deadline<T: Send + 'static>(
     }
 }
 
+/// What to do about a device that has not accepted this host's key.
+const UNAUTHORIZED_HINT: &str = "add the host's adbkey.pub to the device's adb_keys (`segactl simdevice --adb-keys FILE`), or accept the prompt on the phone";
+
 /// Opens the device (and for a server transport, `adb connect`s a `host:port` serial).
-fn connect(t: &Transport, timeout: Duration) -> Result<Device, EmulatorError> {
+fn connect(
+    t: &Transport,
+    key: Option<&std::path::Path>,
+    timeout: Duration,
+) -> Result<Device, EmulatorError> {
+    let key = key.map(std::path::Path::to_path_buf);
+    let direct = match t {
+        Transport::Direct { addr } => Some(*addr),
+        Transport::Server { .. } => None,
+    };
     let t = t.clone();
-    with_deadline("connect", timeout, move || match t {
+    let opened = with_deadline("connect", timeout, move || match t {
         Transport::Server { server, serial } => {
             let mut s = ADBServer::new(server);
             let listed = s
@@ -162,6 +178,22 @@ fn connect(t: &Transport, timeout: Duration) -> Result<Device, EmulatorError> {
                         }
                         s.connect_device(addr)
                             .map_err(|e| format!("adb connect {addr}: {e}"))?;
+                        let now = s
+                            .devices()
+                            .map_err(|e| format!("adb server {server} does not answer: {e}"))?;
+                        if now
+                            .iter()
+                            .any(|d| d.identifier == serial && d.state.to_string() == "unauthorized")
+                        {
+                            return Err(format!(
+                                "device {serial} is unauthorized: it refused adb server {server}'s key (the server's ~/.android/adbkey.pub); {UNAUTHORIZED_HINT}"
+                            ));
+                        }
+                    }
+                    Err(_) if state.as_deref() == Some("unauthorized") => {
+                        return Err(format!(
+                            "device {serial} is unauthorized on adb server {server}: it has not accepted the server's key; {UNAUTHORIZED_HINT}"
+                        ))
                     }
                     Err(_) => {
                         return Err(format!(
@@ -175,10 +207,26 @@ fn connect(t: &Transport, timeout: Duration) -> Result<Device, EmulatorError> {
             Ok(d)
         }
         Transport::Direct { addr } => {
-            let d: Device = Arc::new(ADBTcpDevice::new(addr).map_err(|e| format!("{addr}: {e}"))?);
+            let d = match key {
+                Some(k) => ADBTcpDevice::new_with_custom_private_key(addr, k),
+                None => ADBTcpDevice::new(addr),
+            }
+            .map_err(|e| format!("{addr}: {e}"))?;
+            let d: Device = Arc::new(d);
             Ok(d)
         }
-    })
+    });
+    match (opened, direct) {
+        // adb_client waits for a CNXN that a device asking for AUTH never sends to an unknown
+        // key, so from here an unauthorized device looks like a slow one.
+        (Err(EmulatorError::Timeout { ms, .. }), Some(addr)) => Err(EmulatorError::Device {
+            op: "connect",
+            detail: format!(
+                "{addr} did not complete the adb handshake in {ms} ms: a device that asks for AUTH and does not know this host's key (~/.android/adbkey) leaves it unauthorized; {UNAUTHORIZED_HINT}"
+            ),
+        }),
+        (r, _) => r,
+    }
 }
 
 /// What the last settled look at the screen found.
@@ -301,7 +349,11 @@ impl AdbEnv {
                 std::thread::sleep(backoff);
                 backoff *= 2;
             }
-            match connect(&self.cfg.transport, self.cfg.call_timeout) {
+            match connect(
+                &self.cfg.transport,
+                self.cfg.adb_key.as_deref(),
+                self.cfg.call_timeout,
+            ) {
                 Ok(d) => {
                     self.device = Some(d);
                     return Ok(());

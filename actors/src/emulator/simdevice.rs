@@ -26,6 +26,7 @@ use thiserror::Error;
 
 use crate::emulator::sim::SimConfig;
 
+pub mod auth;
 pub mod console;
 pub mod phone;
 pub mod shell;
@@ -52,6 +53,8 @@ pub enum SimDeviceError {
     Bind { addr: SocketAddr, source: io::Error },
     #[error("the emulator console sits on the port below adb's; port {0} has none")]
     NoConsolePort(u16),
+    #[error("adb keys file {}: {detail}", path.display())]
+    AdbKeys { path: PathBuf, detail: String },
     #[error("emulator console token file {}: {detail}", path.display())]
     ConsoleToken { path: PathBuf, detail: String },
 }
@@ -74,6 +77,8 @@ pub struct SimDeviceConfig {
     /// Serve the emulator console on the port below `listen`'s, authenticating with the token
     /// in this file (created if missing).
     pub console: Option<PathBuf>,
+    /// Ask hosts for AUTH and let in only those holding a key in this adb_keys file.
+    pub adb_keys: Option<PathBuf>,
 }
 
 impl Default for SimDeviceConfig {
@@ -84,6 +89,7 @@ impl Default for SimDeviceConfig {
             seed: 0,
             drop: None,
             console: None,
+            adb_keys: None,
         }
     }
 }
@@ -97,6 +103,8 @@ struct Shared {
     stop: AtomicBool,
     /// `avd snapshot save` on the console.
     snapshots: Mutex<BTreeMap<String, PhoneSnapshot>>,
+    /// The keys a host must sign with (`None`: no AUTH, like an emulator).
+    keys: Option<Vec<rsa::RsaPublicKey>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -194,6 +202,7 @@ impl SimDevice {
             .as_deref()
             .map(console::load_or_create_token)
             .transpose()?;
+        let keys = cfg.adb_keys.as_deref().map(auth::read_keys).transpose()?;
         let (listener, console_listener) = bind_pair(cfg.listen, token.is_some())?;
         let addr = local(&listener, cfg.listen)?;
         let console = console_listener
@@ -208,6 +217,7 @@ impl SimDevice {
             drops: AtomicU32::new(0),
             stop: AtomicBool::new(false),
             snapshots: Mutex::new(BTreeMap::new()),
+            keys,
         });
         if let (Some(c), Some(token)) = (console_listener, token) {
             let s = shared.clone();
@@ -343,22 +353,61 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
     let mut streams: HashMap<u32, Sender<StreamEvent>> = HashMap::new();
     let mut next_id: u32 = 1;
     let mut max_payload = MAX_PAYLOAD as usize;
+    let mut version = A_VERSION;
+    // The challenge outstanding, while the host is not (yet) authorized.
+    let mut token = None;
+    let mut authorized = shared.keys.is_none();
+    let connected = |version: u32, max_payload: usize| {
+        let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir";
+        Message::new(A_CNXN, version, max_payload as u32, banner.as_bytes().to_vec())
+    };
     loop {
         let m = Message::read_from(&mut reader)?;
         match m.command {
             A_CNXN => {
                 max_payload = (m.arg1 as usize).clamp(4096, MAX_PAYLOAD as usize);
-                let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir";
-                send(
-                    &writer,
-                    &Message::new(
-                        A_CNXN,
-                        m.arg0.min(A_VERSION),
-                        max_payload as u32,
-                        banner.as_bytes().to_vec(),
-                    ),
-                )?;
+                version = m.arg0.min(A_VERSION);
+                if authorized {
+                    send(&writer, &connected(version, max_payload))?;
+                } else {
+                    let t = auth::token();
+                    token = Some(t);
+                    send(&writer, &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()))?;
+                }
             }
+            A_AUTH if !authorized => {
+                let keys = shared.keys.as_deref().unwrap_or(&[]);
+                match (m.arg0, token) {
+                    (wire::AUTH_SIGNATURE, Some(t)) if auth::verify(keys, &t, &m.payload) => {
+                        authorized = true;
+                        token = None;
+                        send(&writer, &connected(version, max_payload))?;
+                    }
+                    (wire::AUTH_SIGNATURE, _) => {
+                        // Not one of ours: a fresh challenge for the host's next key.
+                        let t = auth::token();
+                        token = Some(t);
+                        send(&writer, &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()))?;
+                    }
+                    (wire::AUTH_RSAPUBLICKEY, _) => {
+                        // A phone would ask its user now; nobody is here to accept, so the
+                        // host stays unauthorized until it goes away.
+                        let key = String::from_utf8_lossy(&m.payload);
+                        let comment = key.trim_end_matches('\0').split_once(' ').map_or("", |(_, c)| c);
+                        tracing::warn!(
+                            "simdevice: refusing an unknown adb key ({comment}); add it to --adb-keys to let this host in"
+                        );
+                    }
+                    (other, _) => {
+                        return Err(io::Error::new(
+                            io::ErrorKind::InvalidData,
+                            format!("AUTH of unknown type {other}"),
+                        ))
+                    }
+                }
+            }
+            // An unauthorized host's stream traffic is dropped, as adbd drops it.
+            A_OPEN | A_OKAY | A_WRTE | A_CLSE if !authorized => {}
             A_OPEN => {
                 let remote = m.arg0;
                 let service = String::from_utf8_lossy(&m.payload)
@@ -389,7 +438,7 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                 }
             }
             A_AUTH | A_STLS => {
-                // This device never asks for AUTH or STLS, so a host sending them is confused.
+                // AUTH once authorized, or STLS, which this device never asks for.
                 return Err(io::Error::new(
                     io::ErrorKind::InvalidData,
                     format!("unexpected {} from the host", wire::name(m.command)),

@@ -301,3 +301,38 @@ fn auto_reset_picks_simworld_on_the_simdevice() {
     let adb = AdbEnv::connect(direct(dev.addr())).unwrap();
     assert_eq!(adb.reset_mode(), &ResetMode::SimWorld);
 }
+
+/// AUTH: a host whose key is in the device's adb_keys connects and plays; one whose key is
+/// not stays unauthorized, and the error says so and what to do.
+#[test]
+fn auth_lets_a_known_key_in_and_keeps_an_unknown_one_out() {
+    use crate::emulator::simdevice::auth::tests::key_pair;
+    let dir = std::env::temp_dir().join(format!("segactl-auth-e2e-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (known_pem, known_pub, _) = key_pair();
+    let (other_pem, _, _) = key_pair();
+    std::fs::write(dir.join("adb_keys"), format!("{known_pub}\n")).unwrap();
+    std::fs::write(dir.join("known"), known_pem).unwrap();
+    std::fs::write(dir.join("other"), other_pem).unwrap();
+    let dev = SimDevice::start(SimDeviceConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        adb_keys: Some(dir.join("adb_keys")),
+        ..SimDeviceConfig::default()
+    })
+    .unwrap();
+
+    let mut cfg = direct(dev.addr());
+    cfg.adb_key = Some(dir.join("known"));
+    let mut adb = AdbEnv::connect(cfg).unwrap();
+    assert!(lockstep(&mut adb, &task("settings.wifi", 0)));
+
+    let mut cfg = direct(dev.addr());
+    cfg.adb_key = Some(dir.join("other"));
+    cfg.call_timeout = Duration::from_millis(1500);
+    cfg.reconnect_tries = 1;
+    let err = AdbEnv::connect(cfg).err().expect("an unknown key is refused");
+    let msg = err.to_string();
+    assert_eq!(err.kind(), "unavailable", "{msg}");
+    assert!(msg.contains("unauthorized") && msg.contains("adb_keys"), "{msg}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
