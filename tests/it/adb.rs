@@ -58,10 +58,17 @@ impl Drop for SimDevice {
 /// An adb server of our own on a free port, killed on drop; `None` when `adb` is missing.
 pub(crate) struct AdbServer {
     port: u16,
+    /// The server's HOME (where it keeps its key, ~/.android/adbkey), if not the test's.
+    home: Option<std::path::PathBuf>,
 }
 
 impl AdbServer {
     pub(crate) fn start() -> Option<AdbServer> {
+        AdbServer::start_in(None)
+    }
+
+    /// A server whose HOME (and so whose adb key) is `home`.
+    pub(crate) fn start_in(home: Option<&Path>) -> Option<AdbServer> {
         if Command::new("adb").arg("version").output().is_err() {
             eprintln!("SKIPPED: the `adb` binary is not installed (apt-get install adb); the adb-server path is untested here");
             return None;
@@ -71,18 +78,22 @@ impl AdbServer {
             .local_addr()
             .unwrap()
             .port();
-        let s = AdbServer { port };
+        let s = AdbServer {
+            port,
+            home: home.map(Path::to_path_buf),
+        };
         let o = s.adb(&["start-server"]);
         assert!(o.status.success(), "adb start-server: {}", text(&o));
         Some(s)
     }
 
     pub(crate) fn adb(&self, args: &[&str]) -> Output {
-        Command::new("adb")
-            .args(["-P", &self.port.to_string()])
-            .args(args)
-            .output()
-            .expect("running adb")
+        let mut c = Command::new("adb");
+        c.args(["-P", &self.port.to_string()]).args(args);
+        if let Some(h) = &self.home {
+            c.env("HOME", h);
+        }
+        c.output().expect("running adb")
     }
 
     pub(crate) fn addr(&self) -> String {

@@ -1,6 +1,7 @@
 //! End-to-end tests that drive the real `segactl` binary.
 
 mod adb;
+mod adb_auth;
 mod adb_reset;
 mod cli;
 mod common;

@@ -147,6 +147,10 @@ fn with_deadline<T: Send + 'static>(
 /// What to do about a device that has not accepted this host's key.
 const UNAUTHORIZED_HINT: &str = "add the host's adbkey.pub to the device's adb_keys (`segactl simdevice --adb-keys FILE`), or accept the prompt on the phone";
 
+fn unauthorized(serial: &str, server: SocketAddrV4) -> String {
+    format!("device {serial} is unauthorized: it refused adb server {server}'s key (the server's ~/.android/adbkey.pub); {UNAUTHORIZED_HINT}")
+}
+
 /// Opens the device (and for a server transport, `adb connect`s a `host:port` serial).
 fn connect(
     t: &Transport,
@@ -176,8 +180,13 @@ fn connect(
                         if state.is_some() {
                             let _ = s.disconnect_device(addr);
                         }
-                        s.connect_device(addr)
-                            .map_err(|e| format!("adb connect {addr}: {e}"))?;
+                        s.connect_device(addr).map_err(|e| {
+                            if e.to_string().contains("failed to authenticate") {
+                                unauthorized(&serial, server)
+                            } else {
+                                format!("adb connect {addr}: {e}")
+                            }
+                        })?;
                         let now = s
                             .devices()
                             .map_err(|e| format!("adb server {server} does not answer: {e}"))?;
@@ -185,15 +194,11 @@ fn connect(
                             .iter()
                             .any(|d| d.identifier == serial && d.state.to_string() == "unauthorized")
                         {
-                            return Err(format!(
-                                "device {serial} is unauthorized: it refused adb server {server}'s key (the server's ~/.android/adbkey.pub); {UNAUTHORIZED_HINT}"
-                            ));
+                            return Err(unauthorized(&serial, server));
                         }
                     }
                     Err(_) if state.as_deref() == Some("unauthorized") => {
-                        return Err(format!(
-                            "device {serial} is unauthorized on adb server {server}: it has not accepted the server's key; {UNAUTHORIZED_HINT}"
-                        ))
+                        return Err(unauthorized(&serial, server))
                     }
                     Err(_) => {
                         return Err(format!(
