@@ -363,3 +363,41 @@ fn simdevice_and_adb_flags_are_checked() {
         text(&o)
     );
 }
+
+/// `--chaos` over adb: the seeded faults (panics, hangs past the step timeout, env errors)
+/// strike around the device as around SimWorld; the workers are restarted, the episodes
+/// retried, and every episode is recorded exactly once.
+#[test]
+fn chaos_over_adb_restarts_workers_and_records_each_episode_once() {
+    let dev = SimDevice::start(&[]);
+    let dir = scratch("adb", "chaos");
+    let o = rollout(
+        &dir,
+        "chaos",
+        &[
+            "--env",
+            "adb",
+            "--serial",
+            &dev.serial,
+            "--adb-server",
+            "direct",
+            "--chaos",
+            "panic=0.2,hang=0.1,error=0.2,seed=11",
+            "--step-timeout-ms",
+            "4000",
+            "--chaos-hang-ms",
+            "6000",
+        ],
+    );
+    let out = text(&o);
+    assert!(o.status.success(), "{out}");
+    assert!(
+        out.contains("restarts: ") && !out.contains(" 0 restarts"),
+        "no fault struck: {out}"
+    );
+    // recorded() fails on an episode recorded twice.
+    let recs = recorded(&dir.join("chaos"));
+    assert_eq!(recs.len(), 10, "{out}");
+    let ok = recs.values().filter(|(o, _)| o == "success").count();
+    assert!(ok >= 8, "retried episodes succeed: {ok}/10\n{out}");
+}
