@@ -96,7 +96,10 @@ pub fn adb_devices(
                 return Ok(cfg);
             }
             let env = AdbEnv::connect(cfg.clone()).with_context(|| {
-                format!("reaching {} to pick its reset (--adb-reset auto)", cfg.transport)
+                format!(
+                    "reaching {} to pick its reset (--adb-reset auto)",
+                    cfg.transport
+                )
             })?;
             Ok(AdbConfig {
                 reset: env.reset_mode().clone(),
@@ -131,10 +134,7 @@ pub fn adb_supported(
         }
     }
     if !unsupported.is_empty() {
-        eprintln!(
-            "unsupported on adb, not played: {}",
-            unsupported.join(", ")
-        );
+        eprintln!("unsupported on adb, not played: {}", unsupported.join(", "));
     }
     anyhow::ensure!(
         !ok.is_empty(),

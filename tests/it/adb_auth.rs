@@ -58,20 +58,46 @@ fn a_known_key_connects_and_an_unknown_one_is_refused() {
     let server = AdbServer::start_in(Some(&known)).unwrap();
     let o = server.adb(&["connect", &dev.serial]);
     assert!(text(&o).contains("connected to"), "{}", text(&o));
-    let o = rollout(&known, &known, "server", &["--serial", &dev.serial, "--adb-server", &server.addr()]);
+    let o = rollout(
+        &known,
+        &known,
+        "server",
+        &["--serial", &dev.serial, "--adb-server", &server.addr()],
+    );
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(recorded(&known.join("server")).len(), 1);
-    let o = rollout(&known, &known, "direct", &["--serial", &dev.serial, "--adb-server", "direct"]);
-    assert!(o.status.success(), "direct TCP with ~/.android/adbkey: {}", text(&o));
+    let o = rollout(
+        &known,
+        &known,
+        "direct",
+        &["--serial", &dev.serial, "--adb-server", "direct"],
+    );
+    assert!(
+        o.status.success(),
+        "direct TCP with ~/.android/adbkey: {}",
+        text(&o)
+    );
     assert_eq!(recorded(&known.join("direct")).len(), 1);
 
     let stranger = AdbServer::start_in(Some(&other)).unwrap();
     let o = stranger.adb(&["connect", &dev.serial]);
     assert!(text(&o).contains("failed to authenticate"), "{}", text(&o));
     let o = stranger.adb(&["devices"]);
-    assert!(text(&o).contains(&format!("{}\tunauthorized", dev.serial)), "{}", text(&o));
-    let o = rollout(&other, &other, "refused", &["--serial", &dev.serial, "--adb-server", &stranger.addr()]);
+    assert!(
+        text(&o).contains(&format!("{}\tunauthorized", dev.serial)),
+        "{}",
+        text(&o)
+    );
+    let o = rollout(
+        &other,
+        &other,
+        "refused",
+        &["--serial", &dev.serial, "--adb-server", &stranger.addr()],
+    );
     assert!(!o.status.success());
     let out = text(&o);
-    assert!(out.contains("unauthorized") && out.contains("--adb-keys"), "{out}");
+    assert!(
+        out.contains("unauthorized") && out.contains("--adb-keys"),
+        "{out}"
+    );
 }

@@ -59,7 +59,9 @@ fn console(addr: &str, token_file: &Path, cmds: &[&str]) {
     for _ in 0..5 {
         r.read_line(&mut line).unwrap();
     }
-    for cmd in std::iter::once(format!("auth {}", token.trim())).chain(cmds.iter().map(|c| c.to_string())) {
+    for cmd in
+        std::iter::once(format!("auth {}", token.trim())).chain(cmds.iter().map(|c| c.to_string()))
+    {
         writeln!(w, "{cmd}").unwrap();
         let mut answer = String::new();
         loop {
@@ -90,10 +92,17 @@ fn same_as_simworld(dir: &Path, home: &Path, adb: &[&str]) {
     assert!(o.status.success(), "{}", text(&o));
     let (sim, adb) = (recorded(&dir.join("sim")), recorded(&dir.join("adb")));
     assert_eq!(adb.len(), 2, "{}", text(&o));
-    assert_eq!(sim.keys().collect::<Vec<_>>(), adb.keys().collect::<Vec<_>>());
+    assert_eq!(
+        sim.keys().collect::<Vec<_>>(),
+        adb.keys().collect::<Vec<_>>()
+    );
     for (id, (outcome, shots)) in &sim {
         let (a_outcome, a_shots) = &adb[id];
-        assert_eq!((outcome.as_str(), a_outcome.as_str()), ("success", "success"), "{id}");
+        assert_eq!(
+            (outcome.as_str(), a_outcome.as_str()),
+            ("success", "success"),
+            "{id}"
+        );
         assert_eq!(a_shots.len(), shots.len(), "{id}: steps");
         assert!(a_shots == shots, "{id}: screenshots differ from SimWorld's");
     }
@@ -170,7 +179,15 @@ fn snapshot_reset_through_the_adb_server_with_adb_emu() {
     // The real adb client finds an emulator's console from its serial and authenticates with
     // ~/.emulator_console_auth_token, as it does for `adb emu` on an emulator.
     let o = Command::new("adb")
-        .args(["-s", &format!("emulator-{port}"), "emu", "avd", "snapshot", "save", "clean"])
+        .args([
+            "-s",
+            &format!("emulator-{port}"),
+            "emu",
+            "avd",
+            "snapshot",
+            "save",
+            "clean",
+        ])
         .env("HOME", &home)
         .output()
         .unwrap();
@@ -237,7 +254,11 @@ fn clear_reset_restores_what_the_first_episode_changed() {
         assert!(recs.values().all(|(o, _)| o == "success"), "{name}: {out}");
         let acts = actions(&home.join(name));
         for pair in acts.chunks(2) {
-            assert_eq!(pair[0].1, pair[1].1, "{name}: {} and {} acted differently", pair[0].0, pair[1].0);
+            assert_eq!(
+                pair[0].1, pair[1].1,
+                "{name}: {} and {} acted differently",
+                pair[0].0, pair[1].0
+            );
         }
     }
 }
@@ -250,8 +271,19 @@ fn adb_reset_flag_is_checked() {
         &home,
         "bad",
         "settings.wifi",
-        &["--env", "adb", "--serial", "127.0.0.1:7", "--adb-reset", "wipe"],
+        &[
+            "--env",
+            "adb",
+            "--serial",
+            "127.0.0.1:7",
+            "--adb-reset",
+            "wipe",
+        ],
     );
     assert!(!o.status.success());
-    assert!(text(&o).contains("--adb-reset: \"wipe\" is not a reset mode"), "{}", text(&o));
+    assert!(
+        text(&o).contains("--adb-reset: \"wipe\" is not a reset mode"),
+        "{}",
+        text(&o)
+    );
 }

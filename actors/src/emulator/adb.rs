@@ -190,10 +190,9 @@ fn connect(
                         let now = s
                             .devices()
                             .map_err(|e| format!("adb server {server} does not answer: {e}"))?;
-                        if now
-                            .iter()
-                            .any(|d| d.identifier == serial && d.state.to_string() == "unauthorized")
-                        {
+                        if now.iter().any(|d| {
+                            d.identifier == serial && d.state.to_string() == "unauthorized"
+                        }) {
                             return Err(unauthorized(&serial, server));
                         }
                     }

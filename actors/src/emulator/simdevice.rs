@@ -359,7 +359,12 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
     let mut authorized = shared.keys.is_none();
     let connected = |version: u32, max_payload: usize| {
         let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir";
-        Message::new(A_CNXN, version, max_payload as u32, banner.as_bytes().to_vec())
+        Message::new(
+            A_CNXN,
+            version,
+            max_payload as u32,
+            banner.as_bytes().to_vec(),
+        )
     };
     loop {
         let m = Message::read_from(&mut reader)?;
@@ -372,7 +377,10 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                 } else {
                     let t = auth::token();
                     token = Some(t);
-                    send(&writer, &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()))?;
+                    send(
+                        &writer,
+                        &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()),
+                    )?;
                 }
             }
             A_AUTH if !authorized => {
@@ -387,13 +395,19 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                         // Not one of ours: a fresh challenge for the host's next key.
                         let t = auth::token();
                         token = Some(t);
-                        send(&writer, &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()))?;
+                        send(
+                            &writer,
+                            &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()),
+                        )?;
                     }
                     (wire::AUTH_RSAPUBLICKEY, _) => {
                         // A phone would ask its user now; nobody is here to accept, so the
                         // host stays unauthorized until it goes away.
                         let key = String::from_utf8_lossy(&m.payload);
-                        let comment = key.trim_end_matches('\0').split_once(' ').map_or("", |(_, c)| c);
+                        let comment = key
+                            .trim_end_matches('\0')
+                            .split_once(' ')
+                            .map_or("", |(_, c)| c);
                         tracing::warn!(
                             "simdevice: refusing an unknown adb key ({comment}); add it to --adb-keys to let this host in"
                         );

@@ -6,7 +6,7 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use crate::action::Action;
-use crate::emulator::adb::{AdbConfig, AdbEnv, Capture, Transport, ResetMode};
+use crate::emulator::adb::{AdbConfig, AdbEnv, Capture, ResetMode, Transport};
 use crate::emulator::env::{Env, TaskJudge};
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::emulator::simdevice::{DropPlan, SimDevice, SimDeviceConfig};
@@ -284,8 +284,11 @@ fn clear_reset_restores_the_settings_a_task_changed() {
     }
     let log = dev.command_log();
     assert!(
-        log.iter().any(|c| c[..] == ["pm", "clear", "com.android.settings"])
-            && log.iter().any(|c| c[..] == ["am", "force-stop", "com.android.settings"]),
+        log.iter()
+            .any(|c| c[..] == ["pm", "clear", "com.android.settings"])
+            && log
+                .iter()
+                .any(|c| c[..] == ["am", "force-stop", "com.android.settings"]),
         "no pm clear / force-stop reached the device"
     );
     assert!(
@@ -330,9 +333,14 @@ fn auth_lets_a_known_key_in_and_keeps_an_unknown_one_out() {
     cfg.adb_key = Some(dir.join("other"));
     cfg.call_timeout = Duration::from_millis(1500);
     cfg.reconnect_tries = 1;
-    let err = AdbEnv::connect(cfg).err().expect("an unknown key is refused");
+    let err = AdbEnv::connect(cfg)
+        .err()
+        .expect("an unknown key is refused");
     let msg = err.to_string();
     assert_eq!(err.kind(), "unavailable", "{msg}");
-    assert!(msg.contains("unauthorized") && msg.contains("adb_keys"), "{msg}");
+    assert!(
+        msg.contains("unauthorized") && msg.contains("adb_keys"),
+        "{msg}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -26,10 +26,11 @@ use crate::emulator::sim::state::Settings;
 use crate::task::TaskInstance;
 
 /// How a task's initial state is put on the device.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub enum ResetMode {
     /// Resolved when the device is first reached: `SimWorld` on a simulated device, `Clear`
     /// elsewhere.
+    #[default]
     Auto,
     /// `simworld load TEMPLATE SEED`: the simulated device builds the instance's phone.
     SimWorld,
@@ -37,12 +38,6 @@ pub enum ResetMode {
     Snapshot(String),
     /// Home, `am force-stop` + `pm clear` of each app the task touches, then its settings.
     Clear,
-}
-
-impl Default for ResetMode {
-    fn default() -> ResetMode {
-        ResetMode::Auto
-    }
 }
 
 impl FromStr for ResetMode {
@@ -208,9 +203,15 @@ mod tests {
             assert_eq!(m.to_string(), s);
         }
         assert!("snapshot:".parse::<ResetMode>().is_err());
-        assert!("snapshot:a b".parse::<ResetMode>().unwrap_err().contains("console command"));
+        assert!("snapshot:a b"
+            .parse::<ResetMode>()
+            .unwrap_err()
+            .contains("console command"));
         assert!("snapshot:a;quit".parse::<ResetMode>().is_err());
-        assert!("wipe".parse::<ResetMode>().unwrap_err().contains("not a reset mode"));
+        assert!("wipe"
+            .parse::<ResetMode>()
+            .unwrap_err()
+            .contains("not a reset mode"));
     }
 
     #[test]
@@ -240,7 +241,9 @@ mod tests {
             console_addr(&s("10.0.2.2:7557")).unwrap(),
             "10.0.2.2:7556".parse().unwrap()
         );
-        assert!(console_addr(&s("R58M123ABC")).unwrap_err().contains("emulator"));
+        assert!(console_addr(&s("R58M123ABC"))
+            .unwrap_err()
+            .contains("emulator"));
         let d = Transport::Direct {
             addr: "127.0.0.1:7555".parse().unwrap(),
         };
@@ -267,8 +270,7 @@ mod tests {
 
     #[test]
     fn the_clear_script_writes_every_settable_setting() {
-        let task = crate::emulator::sim::tasks::suite(0, 1, &["settings.wifi".into()])
-            .remove(0);
+        let task = crate::emulator::sim::tasks::suite(0, 1, &["settings.wifi".into()]).remove(0);
         let s = Settings {
             wifi: false,
             brightness: 100,
@@ -276,9 +278,15 @@ mod tests {
         };
         let script = clear_script(&task, &s);
         assert!(script.starts_with("input keyevent 3 && "), "{script}");
-        assert!(script.contains("am force-stop com.android.settings && pm clear com.android.settings"), "{script}");
+        assert!(
+            script.contains("am force-stop com.android.settings && pm clear com.android.settings"),
+            "{script}"
+        );
         assert!(script.contains("svc wifi disable"), "{script}");
-        assert!(script.contains("settings put system screen_brightness '255'"), "{script}");
+        assert!(
+            script.contains("settings put system screen_brightness '255'"),
+            "{script}"
+        );
         assert!(!script.contains("settings put global wifi_on"), "{script}");
         assert!(!script.contains(" prop "), "{script}");
     }

@@ -145,13 +145,17 @@ pub(crate) mod tests {
         let parsed = parse_key(&public).unwrap();
         assert_eq!(parsed, private.to_public_key());
         let t = token();
-        let sig = private
-            .sign(Pkcs1v15Sign::new::<sha1::Sha1>(), &t)
-            .unwrap();
-        assert!(verify(&[parsed.clone()], &t, &sig));
-        assert!(!verify(&[parsed.clone()], &token(), &sig), "another token");
+        let sig = private.sign(Pkcs1v15Sign::new::<sha1::Sha1>(), &t).unwrap();
+        assert!(verify(std::slice::from_ref(&parsed), &t, &sig));
+        assert!(
+            !verify(std::slice::from_ref(&parsed), &token(), &sig),
+            "another token"
+        );
         let (_, other, _) = key_pair();
-        assert!(!verify(&[parse_key(&other).unwrap()], &t, &sig), "another key");
+        assert!(
+            !verify(&[parse_key(&other).unwrap()], &t, &sig),
+            "another key"
+        );
         assert!(parse_key("bm90IGEga2V5 x@y").unwrap_err().contains("bytes"));
         assert!(parse_key("!!! x@y").unwrap_err().contains("base64"));
     }

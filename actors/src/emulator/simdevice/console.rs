@@ -36,7 +36,8 @@ pub fn load_or_create_token(path: &Path) -> Result<String, SimDeviceError> {
         )),
         Ok(t) => Ok(t.trim().to_string()),
         Err(e) if e.kind() == io::ErrorKind::NotFound => {
-            let token = base64::engine::general_purpose::STANDARD.encode(rand::random::<[u8; 12]>());
+            let token =
+                base64::engine::general_purpose::STANDARD.encode(rand::random::<[u8; 12]>());
             std::fs::write(path, &token).map_err(|e| bad(format!("cannot create it: {e}")))?;
             Ok(token)
         }
@@ -152,7 +153,10 @@ mod tests {
         let mut out = String::new();
         loop {
             let mut l = String::new();
-            assert!(r.read_line(&mut l).unwrap() > 0, "console closed after {out:?}");
+            assert!(
+                r.read_line(&mut l).unwrap() > 0,
+                "console closed after {out:?}"
+            );
             out.push_str(&l);
             if l.trim() == "OK" || l.starts_with("KO:") {
                 return out;
@@ -193,7 +197,11 @@ mod tests {
         assert_eq!(ask(&mut r, &mut w, "avd snapshot save clean"), "OK\r\n");
         let start = dev.run("settings get global wifi_on").0;
         dev.run("monkey -p com.android.settings 1");
-        dev.run(if start == b"1\n" { "svc wifi disable" } else { "svc wifi enable" });
+        dev.run(if start == b"1\n" {
+            "svc wifi disable"
+        } else {
+            "svc wifi enable"
+        });
         assert_ne!(dev.run("settings get global wifi_on").0, start);
         assert_eq!(ask(&mut r, &mut w, "avd snapshot load clean"), "OK\r\n");
         assert_eq!(dev.run("settings get global wifi_on").0, start, "restored");
@@ -203,7 +211,11 @@ mod tests {
         assert_eq!(ask(&mut r, &mut w, "avd snapshot list"), "clean\r\nOK\r\n");
         writeln!(w, "quit").unwrap();
         let mut rest = String::new();
-        assert_eq!(r.read_line(&mut rest).unwrap(), 0, "quit closes the session");
+        assert_eq!(
+            r.read_line(&mut rest).unwrap(),
+            0,
+            "quit closes the session"
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

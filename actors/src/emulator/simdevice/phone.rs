@@ -17,9 +17,9 @@ use crate::emulator::adb::probe::{self, KEYS, STORAGE};
 use crate::emulator::adb::uitree;
 use crate::emulator::env::Env;
 use crate::emulator::sim::apps::App;
+use crate::emulator::sim::state::PhoneData;
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::emulator::simdevice::shell::{self, Exec};
-use crate::emulator::sim::state::PhoneData;
 use crate::task::TaskInstance;
 
 mod packages;

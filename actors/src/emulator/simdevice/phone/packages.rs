@@ -205,7 +205,10 @@ impl Phone {
                 format!("cmd: Can't find service: {service}\n").into_bytes(),
                 20,
             ),
-            [] => (b"cmd: No service specified; use -l to list all services\n".to_vec(), 20),
+            [] => (
+                b"cmd: No service specified; use -l to list all services\n".to_vec(),
+                20,
+            ),
         }
     }
 }
@@ -239,8 +242,14 @@ mod tests {
         assert_eq!(out(&mut p, "settings get global wifi_on").0, "0\n");
         assert_eq!(out(&mut p, "svc wifi enable").1, 0);
         assert_eq!(out(&mut p, "settings get global wifi_on").0, "1\n");
-        assert_eq!(out(&mut p, "settings put system screen_brightness 255").1, 0);
-        assert_eq!(out(&mut p, "settings get system screen_brightness").0, "255\n");
+        assert_eq!(
+            out(&mut p, "settings put system screen_brightness 255").1,
+            0
+        );
+        assert_eq!(
+            out(&mut p, "settings get system screen_brightness").0,
+            "255\n"
+        );
         assert_eq!(out(&mut p, "cmd connectivity airplane-mode enable").1, 0);
         assert_eq!(out(&mut p, "settings get global airplane_mode_on").0, "1\n");
         assert_eq!(out(&mut p, "cmd uimode night yes").1, 0);
@@ -248,7 +257,10 @@ mod tests {
         let (o, st) = out(&mut p, "settings put global no_such_key 1");
         assert_eq!(st, 1);
         assert!(o.contains("not simulated"), "{o}");
-        assert_eq!(out(&mut p, "settings put system screen_brightness lots").1, 1);
+        assert_eq!(
+            out(&mut p, "settings put system screen_brightness lots").1,
+            1
+        );
         assert_eq!(out(&mut p, "cmd nosuchservice x").1, 20);
     }
 
@@ -266,15 +278,27 @@ mod tests {
         assert_eq!((o.as_str(), st), ("Success\n", 0));
         let w = p.sim.world().unwrap();
         assert_eq!(w.data.contacts, before.contacts, "contacts restored");
-        assert_ne!(w.data.settings.wifi, before.settings.wifi, "settings are not app data");
+        assert_ne!(
+            w.data.settings.wifi, before.settings.wifi,
+            "settings are not app data"
+        );
         assert_eq!(w.ui.foreground(), None, "the cleared app was stopped");
-        assert_eq!(out(&mut p, "pm clear com.example.none"), ("Failed\n".into(), 1));
+        assert_eq!(
+            out(&mut p, "pm clear com.example.none"),
+            ("Failed\n".into(), 1)
+        );
 
         assert_eq!(out(&mut p, "monkey -p com.android.settings 1").1, 0);
         assert!(p.sim.world().unwrap().ui.foreground().is_some());
-        assert_eq!(out(&mut p, "am force-stop com.android.settings"), (String::new(), 0));
+        assert_eq!(
+            out(&mut p, "am force-stop com.android.settings"),
+            (String::new(), 0)
+        );
         assert_eq!(p.sim.world().unwrap().ui.foreground(), None);
-        assert_eq!(out(&mut p, "am force-stop com.example.none"), (String::new(), 0));
+        assert_eq!(
+            out(&mut p, "am force-stop com.example.none"),
+            (String::new(), 0)
+        );
     }
 
     #[test]
@@ -287,6 +311,9 @@ mod tests {
         p.load("files.delete", 9).unwrap();
         p.restore(&snap).unwrap();
         assert_eq!(p.framebuffer().unwrap(), shot);
-        assert_eq!(out(&mut p, "simworld status").0, "settings.wifi 3 actions=1\n");
+        assert_eq!(
+            out(&mut p, "simworld status").0,
+            "settings.wifi 3 actions=1\n"
+        );
     }
 }
