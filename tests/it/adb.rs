@@ -107,6 +107,11 @@ impl Drop for AdbServer {
     }
 }
 
+/// The flags that put a rollout on a device: `via` is an adb server's address or `direct`.
+pub(crate) fn on_device<'a>(serial: &'a str, via: &'a str) -> [&'a str; 6] {
+    ["--env", "adb", "--serial", serial, "--adb-server", via]
+}
+
 fn rollout(out: &Path, id: &str, extra: &[&str]) -> Output {
     let mut args = vec![
         "rollout",
@@ -375,19 +380,17 @@ fn chaos_over_adb_restarts_workers_and_records_each_episode_once() {
         &dir,
         "chaos",
         &[
-            "--env",
-            "adb",
-            "--serial",
-            &dev.serial,
-            "--adb-server",
-            "direct",
-            "--chaos",
-            "panic=0.2,hang=0.1,error=0.2,seed=11",
-            "--step-timeout-ms",
-            "4000",
-            "--chaos-hang-ms",
-            "6000",
-        ],
+            &on_device(&dev.serial, "direct")[..],
+            &[
+                "--chaos",
+                "panic=0.2,hang=0.1,error=0.2,seed=11",
+                "--step-timeout-ms",
+                "4000",
+                "--chaos-hang-ms",
+                "6000",
+            ],
+        ]
+        .concat(),
     );
     let out = text(&o);
     assert!(o.status.success(), "{out}");

@@ -5,20 +5,13 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
-use crate::adb::{recorded, AdbServer, SimDevice};
+use crate::adb::{on_device, recorded, AdbServer, SimDevice};
 use crate::common::{scratch, text};
 
-fn rollout(home: &Path, out: &Path, id: &str, extra: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_segactl"))
-        .args(["rollout", "--policy", "oracle", "--tasks", "settings.wifi"])
-        .args(["--per-template", "1", "--seed", "3"])
-        .args(["--out", out.to_str().unwrap(), "--run-id", id])
-        .args(["--metrics-addr", "off", "--quiet", "--env", "adb"])
-        .args(extra)
-        .env("HOME", home)
-        .env_remove("SEGA_TEXT_ENCODER")
-        .output()
-        .expect("running segactl")
+/// Two episodes of settings.wifi on the device, with `HOME` at `home` (its ~/.android/adbkey
+/// signs direct TCP connections).
+fn rollout(home: &Path, id: &str, extra: &[&str]) -> Output {
+    crate::adb_reset::rollout(home, home, id, "settings.wifi", extra)
 }
 
 /// A HOME holding a key pair made by `adb keygen` (None without adb).
@@ -58,26 +51,16 @@ fn a_known_key_connects_and_an_unknown_one_is_refused() {
     let server = AdbServer::start_in(Some(&known)).unwrap();
     let o = server.adb(&["connect", &dev.serial]);
     assert!(text(&o).contains("connected to"), "{}", text(&o));
-    let o = rollout(
-        &known,
-        &known,
-        "server",
-        &["--serial", &dev.serial, "--adb-server", &server.addr()],
-    );
+    let o = rollout(&known, "server", &on_device(&dev.serial, &server.addr()));
     assert!(o.status.success(), "{}", text(&o));
-    assert_eq!(recorded(&known.join("server")).len(), 1);
-    let o = rollout(
-        &known,
-        &known,
-        "direct",
-        &["--serial", &dev.serial, "--adb-server", "direct"],
-    );
+    assert_eq!(recorded(&known.join("server")).len(), 2);
+    let o = rollout(&known, "direct", &on_device(&dev.serial, "direct"));
     assert!(
         o.status.success(),
         "direct TCP with ~/.android/adbkey: {}",
         text(&o)
     );
-    assert_eq!(recorded(&known.join("direct")).len(), 1);
+    assert_eq!(recorded(&known.join("direct")).len(), 2);
 
     let stranger = AdbServer::start_in(Some(&other)).unwrap();
     let o = stranger.adb(&["connect", &dev.serial]);
@@ -88,12 +71,7 @@ fn a_known_key_connects_and_an_unknown_one_is_refused() {
         "{}",
         text(&o)
     );
-    let o = rollout(
-        &other,
-        &other,
-        "refused",
-        &["--serial", &dev.serial, "--adb-server", &stranger.addr()],
-    );
+    let o = rollout(&other, "refused", &on_device(&dev.serial, &stranger.addr()));
     assert!(!o.status.success());
     let out = text(&o);
     assert!(

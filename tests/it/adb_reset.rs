@@ -9,14 +9,14 @@ use std::net::TcpStream;
 use std::path::Path;
 use std::process::{Command, Output};
 
-use crate::adb::{recorded, AdbServer, SimDevice};
+use crate::adb::{on_device, recorded, AdbServer, SimDevice};
 use crate::common::{scratch, text};
 
 const SEED: &str = "5";
 
 /// `segactl rollout` of `tasks`, two replicas each, with `HOME` at `home` (where adb_client
 /// reads the console token and its adb key).
-fn rollout(home: &Path, out: &Path, id: &str, tasks: &str, extra: &[&str]) -> Output {
+pub(crate) fn rollout(home: &Path, out: &Path, id: &str, tasks: &str, extra: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_segactl"))
         .args(["rollout", "--policy", "oracle", "--tasks", tasks])
         .args(["--per-template", "1", "--group-size", "2", "--seed", SEED])
@@ -76,6 +76,19 @@ fn console(addr: &str, token_file: &Path, cmds: &[&str]) {
     }
 }
 
+/// A simulated device serving the emulator console, its token in `home`.
+fn console_device(home: &Path) -> (SimDevice, std::path::PathBuf) {
+    let token = home.join(".emulator_console_auth_token");
+    let dev = SimDevice::start(&[
+        "--seed",
+        SEED,
+        "--console",
+        "--console-token-file",
+        token.to_str().unwrap(),
+    ]);
+    (dev, token)
+}
+
 /// The device boots the first task of the suite for its seed: settings.wifi, so a snapshot
 /// taken at boot holds the initial state of `--tasks settings.wifi --seed SEED`'s instance.
 fn boots_settings_wifi() {
@@ -112,29 +125,17 @@ fn same_as_simworld(dir: &Path, home: &Path, adb: &[&str]) {
 fn snapshot_reset_over_direct_tcp_loads_the_console_snapshot() {
     boots_settings_wifi();
     let home = scratch("adb-reset", "snap-direct");
-    let token = home.join(".emulator_console_auth_token");
-    let dev = SimDevice::start(&[
-        "--seed",
-        SEED,
-        "--console",
-        "--console-token-file",
-        token.to_str().unwrap(),
-    ]);
+    let (dev, token) = console_device(&home);
     let addr = dev.console.clone().expect("the console address is printed");
     console(&addr, &token, &["avd snapshot save clean"]);
     same_as_simworld(
         &home,
         &home,
         &[
-            "--env",
-            "adb",
-            "--serial",
-            &dev.serial,
-            "--adb-server",
-            "direct",
-            "--adb-reset",
-            "snapshot:clean",
-        ],
+            &on_device(&dev.serial, "direct")[..],
+            &["--adb-reset", "snapshot:clean"],
+        ]
+        .concat(),
     );
     // A snapshot the emulator does not have fails the reset, saying which.
     let o = rollout(
@@ -143,15 +144,10 @@ fn snapshot_reset_over_direct_tcp_loads_the_console_snapshot() {
         "missing",
         "settings.wifi",
         &[
-            "--env",
-            "adb",
-            "--serial",
-            &dev.serial,
-            "--adb-server",
-            "direct",
-            "--adb-reset",
-            "snapshot:nope",
-        ],
+            &on_device(&dev.serial, "direct")[..],
+            &["--adb-reset", "snapshot:nope"],
+        ]
+        .concat(),
     );
     assert!(
         text(&o).contains("snapshot 'nope' does not exist"),
@@ -167,14 +163,7 @@ fn snapshot_reset_through_the_adb_server_with_adb_emu() {
     };
     boots_settings_wifi();
     let home = scratch("adb-reset", "snap-server");
-    let token = home.join(".emulator_console_auth_token");
-    let dev = SimDevice::start(&[
-        "--seed",
-        SEED,
-        "--console",
-        "--console-token-file",
-        token.to_str().unwrap(),
-    ]);
+    let (dev, _token) = console_device(&home);
     let port = dev.console.as_deref().unwrap().rsplit(':').next().unwrap();
     // The real adb client finds an emulator's console from its serial and authenticates with
     // ~/.emulator_console_auth_token, as it does for `adb emu` on an emulator.
@@ -198,15 +187,10 @@ fn snapshot_reset_through_the_adb_server_with_adb_emu() {
         &home,
         &home,
         &[
-            "--env",
-            "adb",
-            "--serial",
-            &dev.serial,
-            "--adb-server",
-            &server.addr(),
-            "--adb-reset",
-            "snapshot:clean",
-        ],
+            &on_device(&dev.serial, &server.addr())[..],
+            &["--adb-reset", "snapshot:clean"],
+        ]
+        .concat(),
     );
 }
 
@@ -231,17 +215,10 @@ fn clear_reset_restores_what_the_first_episode_changed() {
             name,
             tasks,
             &[
-                "--realism",
-                "none",
-                "--env",
-                "adb",
-                "--serial",
-                &dev.serial,
-                "--adb-server",
-                &via,
-                "--adb-reset",
-                "clear",
-            ],
+                &on_device(&dev.serial, &via)[..],
+                &["--realism", "none", "--adb-reset", "clear"],
+            ]
+            .concat(),
         );
         let out = text(&o);
         assert!(o.status.success(), "{name}: {out}");

@@ -341,6 +341,13 @@ fn send(w: &Writer, m: &Message) -> io::Result<()> {
     s.flush()
 }
 
+/// Sends a fresh `AUTH TOKEN` and returns the token the host must sign.
+fn challenge(w: &Writer) -> io::Result<[u8; auth::TOKEN_LEN]> {
+    let t = auth::token();
+    send(w, &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()))?;
+    Ok(t)
+}
+
 /// What a stream thread hears from the host.
 enum StreamEvent {
     Okay,
@@ -375,12 +382,7 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                 if authorized {
                     send(&writer, &connected(version, max_payload))?;
                 } else {
-                    let t = auth::token();
-                    token = Some(t);
-                    send(
-                        &writer,
-                        &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()),
-                    )?;
+                    token = Some(challenge(&writer)?);
                 }
             }
             A_AUTH if !authorized => {
@@ -393,12 +395,7 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                     }
                     (wire::AUTH_SIGNATURE, _) => {
                         // Not one of ours: a fresh challenge for the host's next key.
-                        let t = auth::token();
-                        token = Some(t);
-                        send(
-                            &writer,
-                            &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()),
-                        )?;
+                        token = Some(challenge(&writer)?);
                     }
                     (wire::AUTH_RSAPUBLICKEY, _) => {
                         // A phone would ask its user now; nobody is here to accept, so the

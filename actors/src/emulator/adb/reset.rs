@@ -8,9 +8,9 @@
 //!   snapshot is the initial state of every episode, so it must hold the task's.
 //! - `clear`: home, `am force-stop` and `pm clear` of the task's apps, then the instance's
 //!   initial system settings written the way adb can (`svc`, `cmd`, `settings put`), and read
-//!   back: a device whose state still differs (a property adb cannot set) fails the reset
+//!   back: a device whose settings still differ (one it did not take) fails the reset
 //!   rather than playing a task whose start is not the task's. Only templates whose initial
-//!   state is system settings are playable so ([`CLEAR_SUPPORTED`]); the files tasks need
+//!   state is system settings are playable so ([`clear_supports`]); the files tasks need
 //!   files adb would have to fabricate, and are reported unsupported under `clear`.
 //! - `auto` (the default): `simworld` on a segactl simdevice, `clear` on anything else.
 
@@ -79,18 +79,17 @@ impl fmt::Display for ResetMode {
     }
 }
 
-/// Templates playable under `clear`: their initial state is system settings that adb can
-/// write. (`settings.phone_model` reads build properties adb cannot set.)
-pub const CLEAR_SUPPORTED: &[&str] = &[
-    "settings.wifi",
-    "settings.bluetooth",
-    "settings.airplane",
-    "settings.dark_theme",
-    "settings.dnd",
-    "settings.brightness",
-    "settings.screen_timeout",
-    "settings.verify_wifi",
-];
+/// Settings templates `clear` cannot start: `settings.phone_model` asks about build
+/// properties adb cannot set. The other adb-supported settings templates start from system
+/// settings adb can write; the files templates need files it would have to fabricate.
+const CLEAR_EXCLUDED: &[&str] = &["settings.phone_model"];
+
+/// Whether `clear` can put the template's initial state on a device.
+pub fn clear_supports(template: &str) -> bool {
+    probe::is_supported(template)
+        && template.starts_with("settings.")
+        && !CLEAR_EXCLUDED.contains(&template)
+}
 
 impl ResetMode {
     /// Whether a template can be played on adb under this reset; the error says why not.
@@ -98,7 +97,7 @@ impl ResetMode {
         if !probe::is_supported(template) {
             return Err("its check reads app data adb cannot probe");
         }
-        if *self == ResetMode::Clear && !CLEAR_SUPPORTED.contains(&template) {
+        if *self == ResetMode::Clear && !clear_supports(template) {
             return Err("its initial state holds files or data that the `clear` reset cannot put on a device (use snapshot:NAME)");
         }
         Ok(())
@@ -180,8 +179,8 @@ pub fn clear_script(task: &TaskInstance, initial: &Settings) -> String {
 
 /// The settings the `clear` reset writes (with Android's names and encodings) where the
 /// device differs from what the task starts with: `ns/key: device V, task W`. Build
-/// properties (the model, the Android version) are what the phone is; no
-/// [`CLEAR_SUPPORTED`] check reads them.
+/// properties (the model, the Android version) are what the phone is; no check of a
+/// template [`clear_supports`] reads them.
 pub fn settings_mismatch(device: &Settings, initial: &Settings) -> Vec<String> {
     KEYS.iter()
         .filter(|k| k.namespace != "prop")
@@ -221,9 +220,12 @@ mod tests {
         assert!(ResetMode::Clear.supports("settings.phone_model").is_err());
         assert!(ResetMode::SimWorld.supports("files.delete").is_ok());
         assert!(ResetMode::SimWorld.supports("contacts.add").is_err());
-        for t in CLEAR_SUPPORTED {
-            assert!(probe::is_supported(t), "{t}");
-        }
+        let clear: Vec<&str> = probe::SUPPORTED
+            .iter()
+            .copied()
+            .filter(|t| clear_supports(t))
+            .collect();
+        assert_eq!(clear.len(), 8, "{clear:?}");
     }
 
     #[test]
