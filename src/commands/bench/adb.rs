@@ -5,13 +5,16 @@
 //! (a) observation: one screenshot through the framebuffer service vs `screencap -p` (PNG
 //!     encode on the device, decode here);
 //! (b) step: one agent step (act, settle, dump the tree, probe) through adb vs the same step on
-//!     the direct SimWorld backend, over the same oracle episodes.
+//!     the direct SimWorld backend, over the same oracle episodes;
+//! (c) reset: `--adb-reset simworld` and `clear` (the first settings task of the suite) vs
+//!     the direct backend's reset of the same instance.
 
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
-use sega_actors::emulator::adb::{AdbConfig, AdbEnv, Transport};
+use sega_actors::emulator::adb::reset::clear_supports;
+use sega_actors::emulator::adb::{AdbConfig, AdbEnv, ResetMode, Transport};
 use sega_actors::emulator::env::Env;
 use sega_actors::emulator::sim::{tasks, SimWorld};
 use sega_actors::emulator::simdevice::{SimDevice, SimDeviceConfig};
@@ -93,8 +96,17 @@ fn measure(
     cfg: AdbConfig,
     args: &BenchAdbArgs,
     suite: &[TaskInstance],
-    direct_step: f64,
+    direct: &Direct,
 ) -> anyhow::Result<()> {
+    let direct_step = direct.step;
+    let clear_cfg = AdbConfig {
+        reset: ResetMode::Clear,
+        ..cfg.clone()
+    };
+    let cfg = AdbConfig {
+        reset: ResetMode::SimWorld,
+        ..cfg
+    };
     let mut adb = AdbEnv::connect(cfg).with_context(|| format!("connecting ({label})"))?;
     adb.reset(&suite[0])?;
     let fb = time_n(args.frames, || Ok(adb.framebuffer().map(|_| ())?))?;
@@ -110,7 +122,27 @@ fn measure(
         "  step         adb {step:7.2} ms   direct SimWorld {direct_step:7.2} ms   adb/direct {:.2}x  (median of {n} steps)",
         step / direct_step.max(1e-9)
     );
+    if let Some((task, direct_reset)) = &direct.reset {
+        let n = args.frames.min(10);
+        let simworld = time_n(n, || Ok(adb.reset(task).map(|_| ())?))?;
+        let mut clear =
+            AdbEnv::connect(clear_cfg).with_context(|| format!("connecting ({label})"))?;
+        let cleared = time_n(n, || Ok(clear.reset(task).map(|_| ())?))?;
+        println!(
+            "  reset        simworld {simworld:7.2} ms   clear {cleared:7.2} ms   direct SimWorld {direct_reset:7.2} ms   simworld/direct {:.2}x   clear/direct {:.2}x  (median of {n}, {})",
+            simworld / direct_reset.max(1e-9),
+            cleared / direct_reset.max(1e-9),
+            task.template
+        );
+    }
     Ok(())
+}
+
+/// The direct backend's figures, the baselines of every adb path.
+struct Direct {
+    step: f64,
+    /// The first task `clear` can reset and its median reset time.
+    reset: Option<(TaskInstance, f64)>,
 }
 
 pub fn run(args: BenchAdbArgs) -> anyhow::Result<()> {
@@ -122,14 +154,22 @@ pub fn run(args: BenchAdbArgs) -> anyhow::Result<()> {
         sim: sim.clone(),
         ..SimDeviceConfig::default()
     })?;
-    let mut direct = SimWorld::new(sim);
-    let (direct_step, _) = step_ms(&mut direct, &suite)?;
+    let mut sim = SimWorld::new(sim);
+    let (step, _) = step_ms(&mut sim, &suite)?;
+    let reset = match suite.iter().find(|t| clear_supports(&t.template)) {
+        Some(t) => Some((
+            t.clone(),
+            time_n(args.frames.min(10), || Ok(sim.reset(t).map(|_| ())?))?,
+        )),
+        None => None,
+    };
+    let direct = Direct { step, reset };
     measure(
         "direct TCP (adb_client, no server)",
         AdbConfig::new(Transport::Direct { addr: dev.addr() }),
         &args,
         &suite,
-        direct_step,
+        &direct,
     )?;
     if let Some(server) = &args.adb_server {
         let server = server
@@ -139,7 +179,7 @@ pub fn run(args: BenchAdbArgs) -> anyhow::Result<()> {
             server,
             serial: dev.serial(),
         });
-        measure("through the adb server", cfg, &args, &suite, direct_step)?;
+        measure("through the adb server", cfg, &args, &suite, &direct)?;
     }
     Ok(())
 }
