@@ -53,6 +53,7 @@ pub struct Settings {
     pub env: EnvKind,
     pub serial: Vec<String>,
     pub adb_server: String,
+    pub adb_reset: String,
 }
 
 impl Default for Settings {
@@ -84,6 +85,7 @@ impl Default for Settings {
             env: EnvKind::Sim,
             serial: Vec::new(),
             adb_server: sega_actors::emulator::adb::DEFAULT_SERVER.into(),
+            adb_reset: "auto".into(),
         }
     }
 }
@@ -114,7 +116,8 @@ impl Settings {
             realism,
             env,
             serial,
-            adb_server
+            adb_server,
+            adb_reset
         );
         if a.run_id.is_some() {
             self.run_id = a.run_id.clone();
@@ -260,9 +263,10 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         }
     }
     let adb_devices = if settings.env == EnvKind::Adb {
-        let devices = super::adb_devices(&settings.serial, &settings.adb_server)?;
+        let devices =
+            super::adb_devices(&settings.serial, &settings.adb_server, &settings.adb_reset)?;
         settings.workers = devices.len();
-        suite = super::adb_supported(suite)?;
+        suite = super::adb_supported(suite, &devices)?;
         Some(devices)
     } else {
         None
@@ -379,6 +383,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             devices,
             sim,
             wait_for_device: Duration::from_secs(10),
+            chaos,
         }),
         None => Arc::new(SimFactory {
             sim,

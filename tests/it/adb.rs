@@ -13,13 +13,15 @@ use std::process::{Child, Command, Output, Stdio};
 const TASKS: &str = "settings.wifi,settings.brightness,files.delete";
 
 /// A `segactl simdevice` child process, killed on drop.
-struct SimDevice {
+pub(crate) struct SimDevice {
     child: Child,
-    serial: String,
+    pub(crate) serial: String,
+    /// The emulator console's address, when started with `--console`.
+    pub(crate) console: Option<String>,
 }
 
 impl SimDevice {
-    fn start(extra: &[&str]) -> SimDevice {
+    pub(crate) fn start(extra: &[&str]) -> SimDevice {
         let mut child = Command::new(env!("CARGO_BIN_EXE_segactl"))
             .args(["simdevice", "--listen", "127.0.0.1:0"])
             .args(extra)
@@ -35,7 +37,14 @@ impl SimDevice {
             .nth(3)
             .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
             .to_string();
-        SimDevice { child, serial }
+        let console = line
+            .split_once("emulator console on ")
+            .map(|(_, c)| c.trim().to_string());
+        SimDevice {
+            child,
+            serial,
+            console,
+        }
     }
 }
 
@@ -47,12 +56,19 @@ impl Drop for SimDevice {
 }
 
 /// An adb server of our own on a free port, killed on drop; `None` when `adb` is missing.
-struct AdbServer {
+pub(crate) struct AdbServer {
     port: u16,
+    /// The server's HOME (where it keeps its key, ~/.android/adbkey), if not the test's.
+    home: Option<std::path::PathBuf>,
 }
 
 impl AdbServer {
-    fn start() -> Option<AdbServer> {
+    pub(crate) fn start() -> Option<AdbServer> {
+        AdbServer::start_in(None)
+    }
+
+    /// A server whose HOME (and so whose adb key) is `home`.
+    pub(crate) fn start_in(home: Option<&Path>) -> Option<AdbServer> {
         if Command::new("adb").arg("version").output().is_err() {
             eprintln!("SKIPPED: the `adb` binary is not installed (apt-get install adb); the adb-server path is untested here");
             return None;
@@ -62,21 +78,25 @@ impl AdbServer {
             .local_addr()
             .unwrap()
             .port();
-        let s = AdbServer { port };
+        let s = AdbServer {
+            port,
+            home: home.map(Path::to_path_buf),
+        };
         let o = s.adb(&["start-server"]);
         assert!(o.status.success(), "adb start-server: {}", text(&o));
         Some(s)
     }
 
-    fn adb(&self, args: &[&str]) -> Output {
-        Command::new("adb")
-            .args(["-P", &self.port.to_string()])
-            .args(args)
-            .output()
-            .expect("running adb")
+    pub(crate) fn adb(&self, args: &[&str]) -> Output {
+        let mut c = Command::new("adb");
+        c.args(["-P", &self.port.to_string()]).args(args);
+        if let Some(h) = &self.home {
+            c.env("HOME", h);
+        }
+        c.output().expect("running adb")
     }
 
-    fn addr(&self) -> String {
+    pub(crate) fn addr(&self) -> String {
         format!("127.0.0.1:{}", self.port)
     }
 }
@@ -85,6 +105,11 @@ impl Drop for AdbServer {
     fn drop(&mut self) {
         let _ = self.adb(&["kill-server"]);
     }
+}
+
+/// The flags that put a rollout on a device: `via` is an adb server's address or `direct`.
+pub(crate) fn on_device<'a>(serial: &'a str, via: &'a str) -> [&'a str; 6] {
+    ["--env", "adb", "--serial", serial, "--adb-server", via]
 }
 
 fn rollout(out: &Path, id: &str, extra: &[&str]) -> Output {
@@ -111,7 +136,7 @@ fn rollout(out: &Path, id: &str, extra: &[&str]) -> Output {
 }
 
 /// Episode id -> (outcome, screenshot bytes per step).
-fn recorded(run: &Path) -> BTreeMap<String, (String, Vec<Vec<u8>>)> {
+pub(crate) fn recorded(run: &Path) -> BTreeMap<String, (String, Vec<Vec<u8>>)> {
     let text = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
     let mut out = BTreeMap::new();
     for line in text.lines() {
@@ -342,4 +367,40 @@ fn simdevice_and_adb_flags_are_checked() {
         "{}",
         text(&o)
     );
+}
+
+/// `--chaos` over adb: the seeded faults (panics, hangs past the step timeout, env errors)
+/// strike around the device as around SimWorld; the workers are restarted, the episodes
+/// retried, and every episode is recorded exactly once.
+#[test]
+fn chaos_over_adb_restarts_workers_and_records_each_episode_once() {
+    let dev = SimDevice::start(&[]);
+    let dir = scratch("adb", "chaos");
+    let o = rollout(
+        &dir,
+        "chaos",
+        &[
+            &on_device(&dev.serial, "direct")[..],
+            &[
+                "--chaos",
+                "panic=0.2,hang=0.1,error=0.2,seed=11",
+                "--step-timeout-ms",
+                "4000",
+                "--chaos-hang-ms",
+                "6000",
+            ],
+        ]
+        .concat(),
+    );
+    let out = text(&o);
+    assert!(o.status.success(), "{out}");
+    assert!(
+        out.contains("restarts: ") && !out.contains(" 0 restarts"),
+        "no fault struck: {out}"
+    );
+    // recorded() fails on an episode recorded twice.
+    let recs = recorded(&dir.join("chaos"));
+    assert_eq!(recs.len(), 10, "{out}");
+    let ok = recs.values().filter(|(o, _)| o == "success").count();
+    assert!(ok >= 8, "retried episodes succeed: {ok}/10\n{out}");
 }

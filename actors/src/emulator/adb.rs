@@ -22,9 +22,10 @@ use adb_client::tcp::ADBTcpDevice;
 use adb_client::ADBDeviceExt;
 
 use crate::action::{Action, Point, ScrollDirection};
+use crate::emulator::chaos::{ChaosConfig, ChaosEnv};
 use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
-use crate::emulator::sim::apps::App;
-use crate::emulator::sim::{SimConfig, SimWorld};
+use crate::emulator::sim::apps::{App, Realism};
+use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::observation::{Bounds, Observation, UiElement};
 use crate::rollout::EnvFactory;
 use crate::task::{StateProbe, TaskInstance, Verdict};
@@ -33,7 +34,10 @@ use crate::task::{StateProbe, TaskInstance, Verdict};
 mod e2e;
 pub mod escape;
 pub mod probe;
+pub mod reset;
 pub mod uitree;
+
+pub use reset::ResetMode;
 
 /// The adb server's default address.
 pub const DEFAULT_SERVER: &str = "127.0.0.1:5037";
@@ -60,17 +64,6 @@ impl std::fmt::Display for Transport {
     }
 }
 
-/// How a task's initial state is put on the device.
-#[derive(Clone, Debug, PartialEq)]
-pub enum ResetMode {
-    /// `simworld load TEMPLATE SEED`: the simulated device builds the instance's phone.
-    SimWorld,
-    /// `avd snapshot load NAME` on the emulator console (serials `emulator-PORT`).
-    Snapshot(String),
-    /// Home, then `pm clear` of each app the task touches.
-    HomeAndClear,
-}
-
 /// Which screenshot path to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Capture {
@@ -93,6 +86,12 @@ pub struct AdbConfig {
     pub settle_interval: Duration,
     pub capture: Capture,
     pub reset: ResetMode,
+    /// The SimWorld realism whose task generator says what a task's initial settings are
+    /// (the `clear` reset writes them).
+    pub realism: Realism,
+    /// The private key a direct TCP connection signs AUTH with [default: ~/.android/adbkey, as
+    /// adb; adb_client makes up a throwaway key when that is missing].
+    pub adb_key: Option<std::path::PathBuf>,
 }
 
 impl AdbConfig {
@@ -105,7 +104,9 @@ impl AdbConfig {
             settle_frames: 3,
             settle_interval: Duration::from_millis(0),
             capture: Capture::Framebuffer,
-            reset: ResetMode::SimWorld,
+            reset: ResetMode::Auto,
+            realism: Realism::default(),
+            adb_key: None,
         }
     }
 }
@@ -143,10 +144,26 @@ fn with_deadline<T: Send + 'static>(
     }
 }
 
+/// What to do about a device that has not accepted this host's key.
+const UNAUTHORIZED_HINT: &str = "add the host's adbkey.pub to the device's adb_keys (`segactl simdevice --adb-keys FILE`), or accept the prompt on the phone";
+
+fn unauthorized(serial: &str, server: SocketAddrV4) -> String {
+    format!("device {serial} is unauthorized: it refused adb server {server}'s key (the server's ~/.android/adbkey.pub); {UNAUTHORIZED_HINT}")
+}
+
 /// Opens the device (and for a server transport, `adb connect`s a `host:port` serial).
-fn connect(t: &Transport, timeout: Duration) -> Result<Device, EmulatorError> {
+fn connect(
+    t: &Transport,
+    key: Option<&std::path::Path>,
+    timeout: Duration,
+) -> Result<Device, EmulatorError> {
+    let key = key.map(std::path::Path::to_path_buf);
+    let direct = match t {
+        Transport::Direct { addr } => Some(*addr),
+        Transport::Server { .. } => None,
+    };
     let t = t.clone();
-    with_deadline("connect", timeout, move || match t {
+    let opened = with_deadline("connect", timeout, move || match t {
         Transport::Server { server, serial } => {
             let mut s = ADBServer::new(server);
             let listed = s
@@ -163,8 +180,24 @@ fn connect(t: &Transport, timeout: Duration) -> Result<Device, EmulatorError> {
                         if state.is_some() {
                             let _ = s.disconnect_device(addr);
                         }
-                        s.connect_device(addr)
-                            .map_err(|e| format!("adb connect {addr}: {e}"))?;
+                        s.connect_device(addr).map_err(|e| {
+                            if e.to_string().contains("failed to authenticate") {
+                                unauthorized(&serial, server)
+                            } else {
+                                format!("adb connect {addr}: {e}")
+                            }
+                        })?;
+                        let now = s
+                            .devices()
+                            .map_err(|e| format!("adb server {server} does not answer: {e}"))?;
+                        if now.iter().any(|d| {
+                            d.identifier == serial && d.state.to_string() == "unauthorized"
+                        }) {
+                            return Err(unauthorized(&serial, server));
+                        }
+                    }
+                    Err(_) if state.as_deref() == Some("unauthorized") => {
+                        return Err(unauthorized(&serial, server))
                     }
                     Err(_) => {
                         return Err(format!(
@@ -178,10 +211,26 @@ fn connect(t: &Transport, timeout: Duration) -> Result<Device, EmulatorError> {
             Ok(d)
         }
         Transport::Direct { addr } => {
-            let d: Device = Arc::new(ADBTcpDevice::new(addr).map_err(|e| format!("{addr}: {e}"))?);
+            let d = match key {
+                Some(k) => ADBTcpDevice::new_with_custom_private_key(addr, k),
+                None => ADBTcpDevice::new(addr),
+            }
+            .map_err(|e| format!("{addr}: {e}"))?;
+            let d: Device = Arc::new(d);
             Ok(d)
         }
-    })
+    });
+    match (opened, direct) {
+        // adb_client waits for a CNXN that a device asking for AUTH never sends to an unknown
+        // key, so from here an unauthorized device looks like a slow one.
+        (Err(EmulatorError::Timeout { ms, .. }), Some(addr)) => Err(EmulatorError::Device {
+            op: "connect",
+            detail: format!(
+                "{addr} did not complete the adb handshake in {ms} ms: a device that asks for AUTH and does not know this host's key (~/.android/adbkey) leaves it unauthorized; {UNAUTHORIZED_HINT}"
+            ),
+        }),
+        (r, _) => r,
+    }
 }
 
 /// What the last settled look at the screen found.
@@ -226,11 +275,73 @@ impl AdbEnv {
         let out = env.shell("wm size", "wm size", true)?;
         env.size = parse_wm_size(&out)
             .ok_or_else(|| dev_err("wm size", format!("unexpected answer {out:?}")))?;
+        if env.cfg.reset == ResetMode::Auto {
+            let maker = env.shell("getprop", "getprop ro.product.manufacturer", true)?;
+            env.cfg.reset = if maker.trim() == "SimWorld" {
+                ResetMode::SimWorld
+            } else {
+                ResetMode::Clear
+            };
+        }
         Ok(env)
     }
 
     pub fn screen_size(&self) -> (u32, u32) {
         self.size
+    }
+
+    /// The reset in use (`auto` resolved).
+    pub fn reset_mode(&self) -> &ResetMode {
+        &self.cfg.reset
+    }
+
+    /// `clear`: home, force-stop and clear the task's apps, write its initial settings, and
+    /// check that the device now holds them.
+    fn clear(&mut self, task: &TaskInstance) -> Result<(), EmulatorError> {
+        let template = tasks::find(&task.template)
+            .ok_or_else(|| EmulatorError::UnknownTask(task.template.clone()))?;
+        let (initial, _) = tasks::generate(template, task.seed, &self.cfg.realism);
+        self.shell(
+            "reset",
+            &reset::clear_script(task, &initial.settings),
+            false,
+        )?;
+        self.stale = true;
+        let seen = self.current()?;
+        let out = self.shell("probe", &probe::script(), true)?;
+        let device = probe::parse(&out, &seen.tree, seen.obs.time_ms)
+            .map_err(|e| dev_err("probe", e))?
+            .device;
+        let off = reset::settings_mismatch(&device.settings, &initial.settings);
+        if !off.is_empty() {
+            return Err(dev_err(
+                "reset",
+                format!(
+                    "after the `clear` reset the device does not hold the initial state of {} (seed {}): {}",
+                    task.template,
+                    task.seed,
+                    off.join("; ")
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// `snapshot:NAME`: `avd snapshot load NAME` on the emulator console, as `adb emu` sends it.
+    fn load_snapshot(&mut self, name: &str) -> Result<(), EmulatorError> {
+        let console = reset::console_addr(&self.cfg.transport).map_err(|e| dev_err("reset", e))?;
+        let cmd = format!("avd snapshot load {name}");
+        with_deadline("snapshot load", self.cfg.call_timeout, move || {
+            let mut emu = adb_client::emulator::ADBEmulatorDevice::new(
+                format!("emulator-{}", console.port()),
+                Some(*console.ip()),
+            )
+            .map_err(|e| e.to_string())?;
+            emu.send_raw_command(&cmd).map_err(|e| {
+                format!("emulator console {console} (token from ~/.emulator_console_auth_token): `{cmd}`: {}", e.to_string().trim())
+            })
+        })?;
+        Ok(())
     }
 
     fn reconnect(&mut self) -> Result<(), EmulatorError> {
@@ -242,7 +353,11 @@ impl AdbEnv {
                 std::thread::sleep(backoff);
                 backoff *= 2;
             }
-            match connect(&self.cfg.transport, self.cfg.call_timeout) {
+            match connect(
+                &self.cfg.transport,
+                self.cfg.adb_key.as_deref(),
+                self.cfg.call_timeout,
+            ) {
                 Ok(d) => {
                     self.device = Some(d);
                     return Ok(());
@@ -501,6 +616,7 @@ fn parse_wm_size(out: &str) -> Option<(u32, u32)> {
 impl Env for AdbEnv {
     fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
         match self.cfg.reset.clone() {
+            ResetMode::Auto => unreachable!("resolved in AdbEnv::connect"),
             ResetMode::SimWorld => {
                 let cmd = format!(
                     "simworld load {} {}",
@@ -509,29 +625,8 @@ impl Env for AdbEnv {
                 );
                 self.shell("reset", &cmd, true)?;
             }
-            ResetMode::Snapshot(name) => {
-                let Transport::Server { serial, .. } = &self.cfg.transport else {
-                    return Err(dev_err(
-                        "reset",
-                        "snapshot reset needs an emulator serial through the adb server",
-                    ));
-                };
-                let (serial, name) = (serial.clone(), name.clone());
-                with_deadline("snapshot load", self.cfg.call_timeout, move || {
-                    let mut emu = adb_client::emulator::ADBEmulatorDevice::new(serial, None)
-                        .map_err(|e| e.to_string())?;
-                    emu.send_raw_command(&format!("avd snapshot load {name}"))
-                        .map_err(|e| e.to_string())
-                })?;
-            }
-            ResetMode::HomeAndClear => {
-                self.shell("reset", "input keyevent 3", false)?;
-                for app in &task.apps {
-                    if let Some(a) = App::find(app) {
-                        self.shell("reset", &format!("pm clear {}", a.package()), false)?;
-                    }
-                }
-            }
+            ResetMode::Snapshot(name) => self.load_snapshot(&name)?,
+            ResetMode::Clear => self.clear(task)?,
         }
         self.task = Some(task.clone());
         self.steps = 0;
@@ -627,18 +722,28 @@ pub struct AdbFactory {
     pub sim: SimConfig,
     /// How long a (re)started worker waits for its device to come back.
     pub wait_for_device: Duration,
+    /// Seeded faults injected around the device (`--chaos`), as on SimWorld.
+    pub chaos: ChaosConfig,
 }
 
 impl EnvFactory for AdbFactory {
-    fn env(&self, slot: usize, _incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
+    fn env(&self, slot: usize, incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
         let cfg = self
             .devices
             .get(slot % self.devices.len().max(1))
             .cloned()
+            .map(|c| AdbConfig {
+                realism: self.sim.realism.clone(),
+                ..c
+            })
             .ok_or_else(|| EmulatorError::Unavailable("no adb devices configured".into()))?;
         let deadline = Instant::now() + self.wait_for_device;
         loop {
             match AdbEnv::connect(cfg.clone()) {
+                Ok(env) if self.chaos.is_active() => {
+                    let stream = ((slot as u64) << 32) | u64::from(incarnation);
+                    return Ok(Box::new(ChaosEnv::new(env, self.chaos.clone(), stream)));
+                }
                 Ok(env) => return Ok(Box::new(env)),
                 Err(e) if Instant::now() >= deadline => return Err(e),
                 Err(e) => {

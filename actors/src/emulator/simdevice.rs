@@ -13,9 +13,10 @@
 //! every connection after N screen actions and refuses new ones for a while, as a phone that
 //! reboots or loses its link does.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::{self, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
@@ -25,11 +26,13 @@ use thiserror::Error;
 
 use crate::emulator::sim::SimConfig;
 
+pub mod auth;
+pub mod console;
 pub mod phone;
 pub mod shell;
 pub mod wire;
 
-use phone::Phone;
+use phone::{Phone, PhoneSnapshot};
 use wire::{
     Message, A_AUTH, A_CLSE, A_CNXN, A_OKAY, A_OPEN, A_STLS, A_VERSION, A_WRTE, MAX_PAYLOAD,
 };
@@ -48,6 +51,12 @@ pub enum SimDeviceError {
     EmulatorPort(u16),
     #[error("cannot listen on {addr}: {source}")]
     Bind { addr: SocketAddr, source: io::Error },
+    #[error("the emulator console sits on the port below adb's; port {0} has none")]
+    NoConsolePort(u16),
+    #[error("adb keys file {}: {detail}", path.display())]
+    AdbKeys { path: PathBuf, detail: String },
+    #[error("emulator console token file {}: {detail}", path.display())]
+    ConsoleToken { path: PathBuf, detail: String },
 }
 
 /// Cut every connection after `after_actions` screen actions, then refuse connections for
@@ -65,6 +74,11 @@ pub struct SimDeviceConfig {
     /// The suite seed of the task the phone shows before a client loads one.
     pub seed: u64,
     pub drop: Option<DropPlan>,
+    /// Serve the emulator console on the port below `listen`'s, authenticating with the token
+    /// in this file (created if missing).
+    pub console: Option<PathBuf>,
+    /// Ask hosts for AUTH and let in only those holding a key in this adb_keys file.
+    pub adb_keys: Option<PathBuf>,
 }
 
 impl Default for SimDeviceConfig {
@@ -74,6 +88,8 @@ impl Default for SimDeviceConfig {
             sim: SimConfig::default(),
             seed: 0,
             drop: None,
+            console: None,
+            adb_keys: None,
         }
     }
 }
@@ -85,6 +101,10 @@ struct Shared {
     drop: Mutex<Option<DropPlan>>,
     drops: AtomicU32,
     stop: AtomicBool,
+    /// `avd snapshot save` on the console.
+    snapshots: Mutex<BTreeMap<String, PhoneSnapshot>>,
+    /// The keys a host must sign with (`None`: no AUTH, like an emulator).
+    keys: Option<Vec<rsa::RsaPublicKey>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -123,7 +143,52 @@ impl Shared {
 /// A running simulated device; dropping it stops accepting connections.
 pub struct SimDevice {
     addr: SocketAddr,
+    console: Option<SocketAddr>,
     shared: Arc<Shared>,
+}
+
+fn bind(addr: SocketAddr) -> Result<TcpListener, SimDeviceError> {
+    TcpListener::bind(addr).map_err(|source| SimDeviceError::Bind { addr, source })
+}
+
+fn local(l: &TcpListener, addr: SocketAddr) -> Result<SocketAddr, SimDeviceError> {
+    l.local_addr()
+        .map_err(|source| SimDeviceError::Bind { addr, source })
+}
+
+/// adbd's listener and, when asked, the console's on the port below it (the emulator's
+/// pairing, which is how clients find a console from a serial). For port 0, pairs of free
+/// ports are tried until one binds.
+fn bind_pair(
+    listen: SocketAddr,
+    console: bool,
+) -> Result<(TcpListener, Option<TcpListener>), SimDeviceError> {
+    if !console {
+        return Ok((bind(listen)?, None));
+    }
+    let at = |port: u16| SocketAddr::new(listen.ip(), port);
+    if listen.port() != 0 {
+        let below = listen
+            .port()
+            .checked_sub(1)
+            .filter(|p| *p > 0)
+            .ok_or(SimDeviceError::NoConsolePort(listen.port()))?;
+        let c = bind(at(below))?;
+        return Ok((bind(listen)?, Some(c)));
+    }
+    let mut last = None;
+    for _ in 0..64 {
+        let c = bind(at(0))?;
+        let port = local(&c, listen)?.port();
+        let Some(above) = port.checked_add(1) else {
+            continue;
+        };
+        match bind(at(above)) {
+            Ok(l) => return Ok((l, Some(c))),
+            Err(e) => last = Some(e),
+        }
+    }
+    Err(last.unwrap_or(SimDeviceError::NoConsolePort(0)))
 }
 
 impl SimDevice {
@@ -132,16 +197,18 @@ impl SimDevice {
         if EMULATOR_PORTS.contains(&cfg.listen.port()) {
             return Err(SimDeviceError::EmulatorPort(cfg.listen.port()));
         }
-        let listener = TcpListener::bind(cfg.listen).map_err(|source| SimDeviceError::Bind {
-            addr: cfg.listen,
-            source,
-        })?;
-        let addr = listener
-            .local_addr()
-            .map_err(|source| SimDeviceError::Bind {
-                addr: cfg.listen,
-                source,
-            })?;
+        let token = cfg
+            .console
+            .as_deref()
+            .map(console::load_or_create_token)
+            .transpose()?;
+        let keys = cfg.adb_keys.as_deref().map(auth::read_keys).transpose()?;
+        let (listener, console_listener) = bind_pair(cfg.listen, token.is_some())?;
+        let addr = local(&listener, cfg.listen)?;
+        let console = console_listener
+            .as_ref()
+            .map(|c| local(c, cfg.listen))
+            .transpose()?;
         let shared = Arc::new(Shared {
             phone: Mutex::new(Phone::new(cfg.sim.clone(), cfg.seed)),
             conns: Mutex::new(Vec::new()),
@@ -149,17 +216,36 @@ impl SimDevice {
             drop: Mutex::new(cfg.drop),
             drops: AtomicU32::new(0),
             stop: AtomicBool::new(false),
+            snapshots: Mutex::new(BTreeMap::new()),
+            keys,
         });
+        if let (Some(c), Some(token)) = (console_listener, token) {
+            let s = shared.clone();
+            let token: Arc<str> = token.into();
+            std::thread::Builder::new()
+                .name("simdevice-console-accept".into())
+                .spawn(move || console::accept_loop(c, s, token))
+                .map_err(|source| SimDeviceError::Bind { addr, source })?;
+        }
         let s = shared.clone();
         std::thread::Builder::new()
             .name("simdevice-accept".into())
             .spawn(move || accept_loop(listener, s))
             .map_err(|source| SimDeviceError::Bind { addr, source })?;
-        Ok(SimDevice { addr, shared })
+        Ok(SimDevice {
+            addr,
+            console,
+            shared,
+        })
     }
 
     pub fn addr(&self) -> SocketAddr {
         self.addr
+    }
+
+    /// The emulator console's address (adb's port − 1), when served.
+    pub fn console_addr(&self) -> Option<SocketAddr> {
+        self.console
     }
 
     /// The `host:port` serial adb gives this device after `adb connect`.
@@ -214,8 +300,10 @@ impl Drop for SimDevice {
     fn drop(&mut self) {
         self.shared.stop.store(true, Ordering::SeqCst);
         self.shared.cut(Duration::ZERO);
-        // Wake the accept loop so it sees the stop flag.
-        let _ = TcpStream::connect_timeout(&self.addr, Duration::from_millis(200));
+        // Wake the accept loops so they see the stop flag.
+        for a in std::iter::once(self.addr).chain(self.console) {
+            let _ = TcpStream::connect_timeout(&a, Duration::from_millis(200));
+        }
     }
 }
 
@@ -253,6 +341,13 @@ fn send(w: &Writer, m: &Message) -> io::Result<()> {
     s.flush()
 }
 
+/// Sends a fresh `AUTH TOKEN` and returns the token the host must sign.
+fn challenge(w: &Writer) -> io::Result<[u8; auth::TOKEN_LEN]> {
+    let t = auth::token();
+    send(w, &Message::new(A_AUTH, wire::AUTH_TOKEN, 0, t.to_vec()))?;
+    Ok(t)
+}
+
 /// What a stream thread hears from the host.
 enum StreamEvent {
     Okay,
@@ -265,22 +360,65 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
     let mut streams: HashMap<u32, Sender<StreamEvent>> = HashMap::new();
     let mut next_id: u32 = 1;
     let mut max_payload = MAX_PAYLOAD as usize;
+    let mut version = A_VERSION;
+    // The challenge outstanding, while the host is not (yet) authorized.
+    let mut token = None;
+    let mut authorized = shared.keys.is_none();
+    let connected = |version: u32, max_payload: usize| {
+        let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir";
+        Message::new(
+            A_CNXN,
+            version,
+            max_payload as u32,
+            banner.as_bytes().to_vec(),
+        )
+    };
     loop {
         let m = Message::read_from(&mut reader)?;
         match m.command {
             A_CNXN => {
                 max_payload = (m.arg1 as usize).clamp(4096, MAX_PAYLOAD as usize);
-                let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir";
-                send(
-                    &writer,
-                    &Message::new(
-                        A_CNXN,
-                        m.arg0.min(A_VERSION),
-                        max_payload as u32,
-                        banner.as_bytes().to_vec(),
-                    ),
-                )?;
+                version = m.arg0.min(A_VERSION);
+                if authorized {
+                    send(&writer, &connected(version, max_payload))?;
+                } else {
+                    token = Some(challenge(&writer)?);
+                }
             }
+            A_AUTH if !authorized => {
+                let keys = shared.keys.as_deref().unwrap_or(&[]);
+                match (m.arg0, token) {
+                    (wire::AUTH_SIGNATURE, Some(t)) if auth::verify(keys, &t, &m.payload) => {
+                        authorized = true;
+                        token = None;
+                        send(&writer, &connected(version, max_payload))?;
+                    }
+                    (wire::AUTH_SIGNATURE, _) => {
+                        // Not one of ours: a fresh challenge for the host's next key.
+                        token = Some(challenge(&writer)?);
+                    }
+                    (wire::AUTH_RSAPUBLICKEY, _) => {
+                        // A phone would ask its user now; nobody is here to accept, so the
+                        // host stays unauthorized until it goes away.
+                        let key = String::from_utf8_lossy(&m.payload);
+                        let comment = key
+                            .trim_end_matches('\0')
+                            .split_once(' ')
+                            .map_or("", |(_, c)| c);
+                        tracing::warn!(
+                            "simdevice: refusing an unknown adb key ({comment}); add it to --adb-keys to let this host in"
+                        );
+                    }
+                    (other, _) => {
+                        return Err(io::Error::new(
+                            io::ErrorKind::InvalidData,
+                            format!("AUTH of unknown type {other}"),
+                        ))
+                    }
+                }
+            }
+            // An unauthorized host's stream traffic is dropped, as adbd drops it.
+            A_OPEN | A_OKAY | A_WRTE | A_CLSE if !authorized => {}
             A_OPEN => {
                 let remote = m.arg0;
                 let service = String::from_utf8_lossy(&m.payload)
@@ -311,7 +449,7 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                 }
             }
             A_AUTH | A_STLS => {
-                // This device never asks for AUTH or STLS, so a host sending them is confused.
+                // AUTH once authorized, or STLS, which this device never asks for.
                 return Err(io::Error::new(
                     io::ErrorKind::InvalidData,
                     format!("unexpected {} from the host", wire::name(m.command)),
