@@ -309,7 +309,6 @@ fn screen_of(template: &str, seed: u64, steps: usize) -> image::RgbaImage {
         width: 360,
         height: 800,
         realism: sega_actors::emulator::sim::apps::Realism::none(),
-        ..SimConfig::default()
     });
     let mut obs = sim.reset(&task).unwrap();
     let mut oracle = OraclePolicy::new();
