@@ -13,8 +13,10 @@
 //! rest go through `insert` (hot segment, seal, append to a graph) as the Memory actor's would.
 //! Printed: build time; for each `ef` in `SEGA_BENCH_EF` (comma-separated), query p50/p99 over
 //! [`QUERIES`] queries, recall@10 against the exact scan, and the speedup over the exact scan
-//! measured in the same run; then query p50/p99 while another thread inserts
-//! [`INSERTS_PER_SEC`] entries per second. Other knobs: `SEGA_BENCH_M`, `SEGA_BENCH_EFC`,
+//! measured in the same run; then queries in [`WINDOWS`] pairs of windows, one without inserts
+//! and one while another thread inserts [`INSERTS_PER_SEC`] entries per second: wall-clock and
+//! on-CPU (the thread's CPU time: the query's own work, without waiting for a core) p50/p99 of
+//! each side, their ratio, and PASS/FAIL against [`GOAL_P99`]. Other knobs: `SEGA_BENCH_M`, `SEGA_BENCH_EFC`,
 //! `SEGA_BENCH_OVERFETCH`, `SEGA_BENCH_SEGMENT` (max segment length), `SEGA_BENCH_SEAL`,
 //! `SEGA_BENCH_NICE` (the builder's nice value),
 //! `SEGA_BENCH_CACHE` (a directory: the built index is dumped there and reloaded by later runs
@@ -50,7 +52,11 @@ const QUERIES: usize = 300;
 /// Entries inserted one by one after the bulk load.
 const HOT_TAIL: usize = 5_000;
 const INSERTS_PER_SEC: u64 = 1_000;
-const CONCURRENT_SECS: u64 = 8;
+/// Windows with and without inserts alternate, so both see the same machine load.
+const WINDOWS: usize = 4;
+const WINDOW: Duration = Duration::from_secs(2);
+/// The latency goal for queries while inserts run.
+const GOAL_P99: Duration = Duration::from_millis(5);
 
 fn env_or(name: &str, default: usize) -> usize {
     std::env::var(name)
@@ -209,6 +215,142 @@ fn timed(queries: &[Vec<f32>], f: impl Fn(&[f32])) -> Vec<Duration> {
     t
 }
 
+/// The calling thread's CPU time: a query's own work, without the time it waited for a core.
+fn thread_cpu() -> Duration {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given and nothing else.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+    assert_eq!(rc, 0, "clock_gettime(CLOCK_THREAD_CPUTIME_ID)");
+    Duration::new(t.tv_sec as u64, t.tv_nsec as u32)
+}
+
+/// Wall-clock and on-CPU times of a set of queries.
+#[derive(Default)]
+struct Latencies {
+    wall: Vec<Duration>,
+    cpu: Vec<Duration>,
+}
+
+impl Latencies {
+    fn record(&mut self, f: impl FnOnce()) {
+        let (wall, cpu) = (Instant::now(), thread_cpu());
+        f();
+        self.cpu.push(thread_cpu().saturating_sub(cpu));
+        self.wall.push(wall.elapsed());
+    }
+
+    /// (wall p50, wall p99, cpu p50, cpu p99)
+    fn percentiles(&mut self) -> [Duration; 4] {
+        self.wall.sort();
+        self.cpu.sort();
+        [
+            percentile(&self.wall, 0.5),
+            percentile(&self.wall, 0.99),
+            percentile(&self.cpu, 0.5),
+            percentile(&self.cpu, 0.99),
+        ]
+    }
+}
+
+/// Queries back to back at the default `ef`, in windows that alternate between no inserts and
+/// another thread inserting [`INSERTS_PER_SEC`] entries per second (which seal, and go to the
+/// builder), then prints both sides, their ratio and the verdict against [`GOAL_P99`].
+fn under_inserts(
+    index: &Arc<TieredIndex>,
+    queries: &[Vec<f32>],
+    source: &Arc<Source>,
+    first_id: u64,
+) {
+    let inserting = Arc::new(AtomicBool::new(false));
+    let stop = Arc::new(AtomicBool::new(false));
+    let inserter = {
+        let (index, inserting, stop) =
+            (Arc::clone(index), Arc::clone(&inserting), Arc::clone(&stop));
+        let mut generator = Generator::new(Arc::clone(source), SEED + 1);
+        std::thread::spawn(move || {
+            let mut done = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                if !inserting.load(Ordering::Relaxed) {
+                    std::thread::sleep(Duration::from_millis(1));
+                    continue;
+                }
+                // Each window starts its own schedule: no burst to catch up on the last one.
+                let (start, base) = (Instant::now(), done);
+                while inserting.load(Ordering::Relaxed) && !stop.load(Ordering::Relaxed) {
+                    let due =
+                        base + start.elapsed().as_micros() as u64 * INSERTS_PER_SEC / 1_000_000;
+                    while done < due {
+                        index
+                            .insert(first_id + done, &generator.next())
+                            .expect("insert");
+                        done += 1;
+                    }
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+            done
+        })
+    };
+    let (mut quiet, mut loaded) = (Latencies::default(), Latencies::default());
+    let mut most_exact = 0;
+    let mut insert_time = Duration::ZERO;
+    let mut next = 0;
+    for _ in 0..WINDOWS {
+        for with_inserts in [false, true] {
+            inserting.store(with_inserts, Ordering::Relaxed);
+            let started = Instant::now();
+            let side = if with_inserts {
+                &mut loaded
+            } else {
+                &mut quiet
+            };
+            while started.elapsed() < WINDOW {
+                let q = &queries[next % queries.len()];
+                next += 1;
+                side.record(|| {
+                    black_box(index.search(q, K).expect("search"));
+                });
+                if next % 50 == 0 {
+                    let s = index.stats();
+                    most_exact = most_exact.max(s.unindexed + s.hot);
+                }
+            }
+            if with_inserts {
+                insert_time += started.elapsed();
+            }
+        }
+    }
+    inserting.store(false, Ordering::Relaxed);
+    stop.store(true, Ordering::Relaxed);
+    let inserted = inserter.join().expect("inserter");
+    let rate = inserted as f64 / insert_time.as_secs_f64();
+    let (nq, nl) = (quiet.wall.len(), loaded.wall.len());
+    let [qw50, qw99, qc50, qc99] = quiet.percentiles();
+    let [lw50, lw99, lc50, lc99] = loaded.percentiles();
+    println!(
+        "index: {WINDOWS} x {:.0} s windows each, ef {}: no inserts: {nq} queries, wall p50 {:.3} ms p99 {:.3} ms, on-CPU p50 {:.3} ms p99 {:.3} ms",
+        WINDOW.as_secs_f64(),
+        index.config().ef_search,
+        ms(qw50), ms(qw99), ms(qc50), ms(qc99),
+    );
+    println!(
+        "index: with {INSERTS_PER_SEC} inserts/s ({inserted} inserted, {rate:.0}/s achieved; at most {most_exact} entries scanned exactly): {nl} queries, wall p50 {:.3} ms p99 {:.3} ms, on-CPU p50 {:.3} ms p99 {:.3} ms",
+        ms(lw50), ms(lw99), ms(lc50), ms(lc99),
+    );
+    let verdict = |d: Duration| if d <= GOAL_P99 { "PASS" } else { "FAIL" };
+    println!(
+        "index: p99 with / without inserts: wall {:.2}x, on-CPU {:.2}x; goal p99 <= {} ms under inserts: wall {} ({:.3} ms; without inserts {}), on-CPU {} ({:.3} ms)",
+        lw99.as_secs_f64() / qw99.as_secs_f64(),
+        lc99.as_secs_f64() / qc99.as_secs_f64(),
+        GOAL_P99.as_millis(),
+        verdict(lw99), ms(lw99), verdict(qw99),
+        verdict(lc99), ms(lc99),
+    );
+}
+
 /// The index over the first `n` entries of `generator`, built or reloaded from the cache.
 fn build(cfg: &IndexConfig, n: usize, generator: &mut Generator, label: &str) -> TieredIndex {
     let bulk = n.saturating_sub(HOT_TAIL);
@@ -329,52 +471,7 @@ fn bench(c: &mut Criterion) {
         );
     }
 
-    // Queries while another thread inserts at a steady rate (seals, appends to a graph).
-    let stop = Arc::new(AtomicBool::new(false));
-    let inserter = {
-        let (index, stop) = (Arc::clone(&index), Arc::clone(&stop));
-        let mut generator = Generator::new(Arc::clone(&source), SEED + 1);
-        std::thread::spawn(move || {
-            let start = Instant::now();
-            let mut done = 0u64;
-            while !stop.load(Ordering::Relaxed) {
-                let due = start.elapsed().as_micros() as u64 * INSERTS_PER_SEC / 1_000_000;
-                while done < due {
-                    index
-                        .insert((n as u64) + done, &generator.next())
-                        .expect("insert");
-                    done += 1;
-                }
-                std::thread::sleep(Duration::from_millis(1));
-            }
-            done
-        })
-    };
-    let deadline = Instant::now() + Duration::from_secs(CONCURRENT_SECS);
-    let mut under_load = Vec::new();
-    let mut most_unindexed = 0;
-    'outer: loop {
-        for q in &queries {
-            if Instant::now() >= deadline {
-                break 'outer;
-            }
-            let start = Instant::now();
-            black_box(index.search(q, K).expect("search"));
-            under_load.push(start.elapsed());
-        }
-        let s = index.stats();
-        most_unindexed = most_unindexed.max(s.unindexed + s.hot);
-    }
-    stop.store(true, Ordering::Relaxed);
-    let inserted = inserter.join().expect("inserter");
-    under_load.sort();
-    println!(
-        "index: with {INSERTS_PER_SEC} inserts/s ({inserted} in {CONCURRENT_SECS} s; at most {most_unindexed} entries scanned exactly): {} queries at ef {}, p50 {:.3} ms p99 {:.3} ms",
-        under_load.len(),
-        cfg.ef_search,
-        ms(percentile(&under_load, 0.5)),
-        ms(percentile(&under_load, 0.99)),
-    );
+    under_inserts(&index, &queries, &source, n as u64);
     println!("index: load average {}", load_average());
     index.wait_idle();
 

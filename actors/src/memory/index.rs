@@ -42,7 +42,7 @@ use tracing::warn;
 
 use self::builder::{build_graph, builder_loop, lock, Control, Shared};
 pub use self::hybrid::HybridLayout;
-use self::segment::{Rows, Segment, SegmentData, TopK};
+use self::segment::{HotWriter, Rows, Segment, SegmentData, TopK, View};
 
 /// A failed index operation.
 #[derive(Debug, Error)]
@@ -245,10 +245,16 @@ impl TieredIndex {
         cfg.validate()?;
         let next_seq = segments.iter().map(|s| s.seq + 1).max().unwrap_or(0);
         let pending = segments.iter().any(|s| s.unindexed() > 0);
+        let mut hot_rows = Rows::default();
+        hot_rows.push(Arc::new(hot));
+        let view = View {
+            hot: hot_rows.clone(),
+            sealed: Arc::new(segments),
+        };
         let shared = Arc::new(Shared {
             cfg,
-            hot: RwLock::new(hot),
-            sealed: RwLock::new(Arc::new(segments)),
+            view: RwLock::new(Arc::new(view)),
+            writer: Mutex::new(HotWriter::new(hot_rows)),
             next_seq: AtomicU64::new(next_seq),
             control: Mutex::new(Control::default()),
             changed: Condvar::new(),
@@ -295,25 +301,7 @@ impl TieredIndex {
         const OP: &str = "inserting into the memory index";
         self.check_dim(OP, vector)?;
         let unit = normalized(vector).ok_or(IndexError::Degenerate { op: OP })?;
-        let sealed = {
-            let mut hot = self
-                .shared
-                .hot
-                .write()
-                .unwrap_or_else(PoisonError::into_inner);
-            hot.ids.push(id);
-            hot.vecs.extend_from_slice(&unit);
-            if hot.len() >= self.shared.cfg.seal_at {
-                // Still under the hot lock, so no search sees the entries in neither place.
-                let rows = Rows::new(Arc::new(std::mem::take(&mut *hot)));
-                let frozen = Segment::frozen(self.shared.next_seq(), rows);
-                self.shared.update(|segments| segments.push(frozen));
-                true
-            } else {
-                false
-            }
-        };
-        if sealed {
+        if self.shared.insert_hot(id, &unit) {
             self.shared.wake();
         }
         Ok(())
@@ -421,21 +409,11 @@ impl TieredIndex {
         if k == 0 {
             return Vec::new();
         }
-        let snapshot = {
-            // The hot lock is taken first, as `insert` does, so a segment being sealed is
-            // seen exactly once: in the hot segment or in the snapshot.
-            let hot = self
-                .shared
-                .hot
-                .read()
-                .unwrap_or_else(PoisonError::into_inner);
-            let snapshot = self.shared.snapshot();
-            hot.scan(cfg.dim, score, &mut top);
-            snapshot
-        };
+        let view = self.shared.view();
+        view.hot.scan_from(cfg.dim, 0, score, &mut top);
         let fetch = k.saturating_mul(params.overfetch.max(1));
         let ef = params.ef.max(fetch);
-        for seg in snapshot.iter() {
+        for seg in view.sealed.iter() {
             if let (Some(graph), true) = (&seg.graph, seg.in_graph > 0) {
                 for n in graph.search(q, fetch, ef) {
                     let row = n.get_origin_id();
@@ -457,16 +435,9 @@ impl TieredIndex {
         let q = normalized(query).ok_or(IndexError::Degenerate { op: OP })?;
         let dim = self.shared.cfg.dim;
         let mut top = TopK::new(k);
-        let snapshot = {
-            let hot = self
-                .shared
-                .hot
-                .read()
-                .unwrap_or_else(PoisonError::into_inner);
-            hot.scan(dim, &|v| dot(&q, v), &mut top);
-            self.shared.snapshot()
-        };
-        for seg in snapshot.iter() {
+        let view = self.shared.view();
+        view.hot.scan_from(dim, 0, &|v| dot(&q, v), &mut top);
+        for seg in view.sealed.iter() {
             seg.rows.scan_from(dim, 0, &|v| dot(&q, v), &mut top);
         }
         Ok(top.into_hits())
@@ -474,13 +445,8 @@ impl TieredIndex {
 
     /// Where the entries are now.
     pub fn stats(&self) -> IndexStats {
-        let hot = self
-            .shared
-            .hot
-            .read()
-            .unwrap_or_else(PoisonError::into_inner)
-            .len();
-        let snapshot = self.shared.snapshot();
+        let view = self.shared.view();
+        let (hot, snapshot) = (view.hot.len(), &view.sealed);
         let segment_lens: Vec<usize> = snapshot.iter().map(Segment::len).collect();
         let indexed = snapshot.iter().filter(|s| s.graph.is_some()).count();
         IndexStats {

@@ -17,7 +17,7 @@ use std::time::Instant;
 use hnsw_rs::prelude::{DistL2, Hnsw};
 use tracing::{debug, warn};
 
-use super::segment::{Rows, Segment, SegmentData};
+use super::segment::{HotWriter, Rows, Segment, View};
 use super::IndexConfig;
 
 /// hnsw_rs's `file_dump` only works for graphs built with 16 layers.
@@ -36,8 +36,12 @@ pub(super) struct Control {
 
 pub(super) struct Shared {
     pub(super) cfg: IndexConfig,
-    pub(super) hot: RwLock<SegmentData>,
-    pub(super) sealed: RwLock<Arc<Vec<Segment>>>,
+    /// What searches read. The lock is held only to copy or to swap the pointer, never
+    /// while scanning or building, so a search does not wait for an insert or the builder.
+    pub(super) view: RwLock<Arc<View>>,
+    /// Serialises publications (inserts, seals, the builder's edits) and holds the hot
+    /// segment being filled.
+    pub(super) writer: Mutex<HotWriter>,
     pub(super) next_seq: AtomicU64,
     pub(super) control: Mutex<Control>,
     pub(super) changed: Condvar,
@@ -52,11 +56,41 @@ pub(super) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl Shared {
+    /// The published view, taken without waiting on any scan or build.
+    pub(super) fn view(&self) -> Arc<View> {
+        Arc::clone(&self.view.read().unwrap_or_else(PoisonError::into_inner))
+    }
+
     pub(super) fn snapshot(&self) -> Arc<Vec<Segment>> {
-        self.sealed
-            .read()
-            .unwrap_or_else(PoisonError::into_inner)
-            .clone()
+        Arc::clone(&self.view().sealed)
+    }
+
+    /// Publishes `next`; the caller holds `writer`, so no other publication is lost.
+    fn publish(&self, _writer: &MutexGuard<'_, HotWriter>, next: View) {
+        *self.view.write().unwrap_or_else(PoisonError::into_inner) = Arc::new(next);
+    }
+
+    /// Adds a row to the hot segment and publishes it; a hot segment that reaches
+    /// `seal_at` is published as a frozen segment in the same view, so every search sees
+    /// the row exactly once. Returns whether it sealed.
+    pub(super) fn insert_hot(&self, id: u64, unit: &[f32]) -> bool {
+        let mut writer = lock(&self.writer);
+        let hot = writer.push(self.cfg.dim, id, unit);
+        let mut next = (*self.view()).clone();
+        let sealed = hot.len() >= self.cfg.seal_at;
+        if sealed {
+            writer.clear();
+            let mut segments = (*next.sealed).clone();
+            segments.push(Segment::frozen(self.next_seq(), hot));
+            next = View {
+                hot: Rows::default(),
+                sealed: Arc::new(segments),
+            };
+        } else {
+            next.hot = hot;
+        }
+        self.publish(&writer, next);
+        sealed
     }
 
     fn shutting_down(&self) -> bool {
@@ -74,10 +108,12 @@ impl Shared {
 
     /// Applies `edit` to a copy of the segment list and publishes it in one swap.
     pub(super) fn update(&self, edit: impl FnOnce(&mut Vec<Segment>)) {
-        let mut sealed = self.sealed.write().unwrap_or_else(PoisonError::into_inner);
-        let mut next = (**sealed).clone();
-        edit(&mut next);
-        *sealed = Arc::new(next);
+        let writer = lock(&self.writer);
+        let mut next = (*self.view()).clone();
+        let mut segments = (*next.sealed).clone();
+        edit(&mut segments);
+        next.sealed = Arc::new(segments);
+        self.publish(&writer, next);
     }
 
     /// Absorbs a frozen segment into a graph segment with room, or gives it a graph of its

@@ -4,7 +4,7 @@ use std::fs;
 use std::io::{self, BufWriter, Write};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, PoisonError};
+use std::sync::Arc;
 
 use hnsw_rs::prelude::{AnnT, DistL2, HnswIo};
 use serde::{Deserialize, Serialize};
@@ -32,25 +32,15 @@ impl TieredIndex {
         let dim = self.shared.cfg.dim;
         // The builder waits meanwhile, so each graph written holds exactly its `in_graph` rows.
         let _paused = lock(&self.shared.graph_writes);
-        let (hot, snapshot) = {
-            let hot = self
-                .shared
-                .hot
-                .read()
-                .unwrap_or_else(PoisonError::into_inner);
-            let copy = SegmentData {
-                ids: hot.ids.clone(),
-                vecs: hot.vecs.clone(),
-            };
-            (Rows::new(Arc::new(copy)), self.shared.snapshot())
-        };
+        let view = self.shared.view();
+        let (hot, snapshot) = (&view.hot, &view.sealed);
         let mut manifest = Manifest {
             version: MANIFEST_VERSION,
             dim,
             hot: "hot.vec".into(),
             segments: Vec::new(),
         };
-        write_vectors(&dir.join(&manifest.hot), dim, &hot)?;
+        write_vectors(&dir.join(&manifest.hot), dim, hot)?;
         for seg in snapshot.iter() {
             let vectors = format!("segment-{}.vec", seg.seq);
             write_vectors(&dir.join(&vectors), dim, &seg.rows)?;

@@ -8,7 +8,7 @@ use super::builder::Graph;
 use super::Hit;
 
 /// Ids and their vectors, row-major.
-#[derive(Default)]
+#[derive(Clone, Default)]
 pub(super) struct SegmentData {
     pub(super) ids: Vec<u64>,
     pub(super) vecs: Vec<f32>,
@@ -21,12 +21,6 @@ impl SegmentData {
 
     pub(super) fn row(&self, dim: usize, i: usize) -> &[f32] {
         &self.vecs[i * dim..(i + 1) * dim]
-    }
-
-    pub(super) fn scan(&self, dim: usize, score: &dyn Fn(&[f32]) -> f32, top: &mut TopK) {
-        for (id, v) in self.ids.iter().zip(self.vecs.chunks_exact(dim)) {
-            top.push(*id, score(v));
-        }
     }
 }
 
@@ -46,7 +40,11 @@ impl Rows {
         rows
     }
 
+    /// Appends `block` (an empty one adds nothing).
     pub(super) fn push(&mut self, block: Arc<SegmentData>) {
+        if block.len() == 0 {
+            return;
+        }
         self.ends.push(self.len() + block.len());
         self.blocks.push(block);
     }
@@ -138,6 +136,56 @@ impl Segment {
     }
 }
 
+/// Rows of the hot segment per chunk. An insert copies the chunk it lands in (at most this
+/// many rows) into a new immutable chunk, so what searches read is never written again.
+pub(super) const HOT_CHUNK: usize = 32;
+
+/// Everything a search reads, published whole: a search sees each entry exactly once, in
+/// the hot segment or in a sealed one, and holds no lock while it scans.
+#[derive(Clone, Default)]
+pub(super) struct View {
+    /// The hot segment: chunks of at most [`HOT_CHUNK`] rows, scanned exactly.
+    pub(super) hot: Rows,
+    pub(super) sealed: Arc<Vec<Segment>>,
+}
+
+/// The hot segment as inserts build it: the full chunks (shared with the published view)
+/// and the rows of the chunk being filled.
+#[derive(Default)]
+pub(super) struct HotWriter {
+    pub(super) full: Rows,
+    pub(super) open: SegmentData,
+}
+
+impl HotWriter {
+    pub(super) fn new(hot: Rows) -> Self {
+        HotWriter {
+            full: hot,
+            open: SegmentData::default(),
+        }
+    }
+
+    /// Adds a row; returns the hot segment to publish: the full chunks and a copy of the
+    /// open one.
+    pub(super) fn push(&mut self, dim: usize, id: u64, unit: &[f32]) -> Rows {
+        debug_assert_eq!(unit.len(), dim);
+        self.open.ids.push(id);
+        self.open.vecs.extend_from_slice(unit);
+        let mut hot = self.full.clone();
+        hot.push(Arc::new(self.open.clone()));
+        if self.open.len() >= HOT_CHUNK {
+            self.full = hot.clone();
+            self.open = SegmentData::default();
+        }
+        hot
+    }
+
+    /// Empties it: its rows were sealed.
+    pub(super) fn clear(&mut self) {
+        *self = HotWriter::default();
+    }
+}
+
 #[derive(Clone, Copy, PartialEq)]
 struct Scored(f32, u64);
 
@@ -200,6 +248,20 @@ mod tests {
             vecs: ids.clone().flat_map(|i| [i as f32, -(i as f32)]).collect(),
             ids: ids.collect(),
         })
+    }
+
+    #[test]
+    fn hot_writer_publishes_every_row_once_in_bounded_chunks() {
+        let mut w = HotWriter::default();
+        for i in 0..(3 * HOT_CHUNK as u64 + 5) {
+            let hot = w.push(2, i, &[i as f32, -(i as f32)]);
+            let ids: Vec<u64> = hot.iter_from(2, 0).map(|(id, _)| id).collect();
+            assert_eq!(ids, (0..=i).collect::<Vec<_>>());
+            assert!(hot.blocks().iter().all(|b| b.len() <= HOT_CHUNK));
+            assert_eq!(hot.row(2, i as usize), &[i as f32, -(i as f32)]);
+        }
+        w.clear();
+        assert_eq!(w.push(2, 99, &[1.0, 1.0]).len(), 1);
     }
 
     #[test]
