@@ -9,8 +9,13 @@
 //! `k * overfetch` candidates, scans the rows no graph answers for yet, and re-ranks the union
 //! exactly against the stored vectors.
 //!
-//! Searches never wait for a build: the segment list is an `Arc<Vec<_>>` swapped under a lock
-//! held only for the swap, and the hot segment's lock is held only to append or to scan it.
+//! Searches never wait for an insert, a seal or a build: everything they read (the hot
+//! segment as immutable chunks of at most 32 rows, and the sealed segment list) is one
+//! published `View`, replaced whole by each insert and each builder step under a lock held
+//! only to copy or swap the pointer. An insert copies the chunk it lands in; sealing moves
+//! the hot chunks into a frozen segment in the same publication, so every search sees each
+//! entry exactly once. Writers (inserts and the builder's publications) serialise on a mutex
+//! of their own that searches never take.
 //!
 //! The graphs use hnsw_rs's `DistL2`: on unit vectors `|a − b|² = 2 − 2·a·b`, so the L2 order
 //! is the dot-product order, and unlike `DistDot` it never asserts on a self-dot just above 1.

@@ -177,6 +177,96 @@ fn concurrent_inserts_and_searches() {
     }
 }
 
+/// Two writers insert while two readers search, with a seal every 64 inserts and blocks
+/// appended to graphs under way: every acknowledged insert is visible to the next search,
+/// exactly once, and nothing is lost once the builder is done.
+#[test]
+fn inserts_racing_searches_lose_nothing() {
+    const N: usize = 3000;
+    const D: usize = 32;
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let data: Arc<Vec<Vec<f32>>> = Arc::new((0..N).map(|_| random_unit(&mut rng, D)).collect());
+    let cfg = IndexConfig {
+        dim: D,
+        merge_fanout: 2,
+        max_segment_len: 1024,
+        ..small_cfg(64)
+    };
+    let index = Arc::new(TieredIndex::new(cfg).expect("index"));
+    // acked[w]: how many of writer w's inserts (ids w, w + 2, ...) have returned.
+    let acked: Arc<[AtomicU64; 2]> = Arc::new([AtomicU64::new(0), AtomicU64::new(0)]);
+    let writers: Vec<_> = (0..2)
+        .map(|w| {
+            let (index, data, acked) = (Arc::clone(&index), Arc::clone(&data), Arc::clone(&acked));
+            std::thread::spawn(move || {
+                for i in (w..N).step_by(2) {
+                    index.insert(i as u64, &data[i]).expect("insert");
+                    acked[w].fetch_add(1, AtomicOrdering::Release);
+                }
+            })
+        })
+        .collect();
+    let readers: Vec<_> = (0..2u64)
+        .map(|r| {
+            let (index, data, acked) = (Arc::clone(&index), Arc::clone(&data), Arc::clone(&acked));
+            std::thread::spawn(move || {
+                let mut rng = ChaCha8Rng::seed_from_u64(100 + r);
+                let mut checked = 0;
+                while acked
+                    .iter()
+                    .map(|a| a.load(AtomicOrdering::Acquire))
+                    .sum::<u64>()
+                    < N as u64
+                {
+                    let w = rng.random_range(0..2usize);
+                    let done = acked[w].load(AtomicOrdering::Acquire);
+                    if done == 0 {
+                        continue;
+                    }
+                    let before: u64 = acked.iter().map(|a| a.load(AtomicOrdering::Acquire)).sum();
+                    let id = w + 2 * rng.random_range(0..done as usize);
+                    let hits = index.search_exact(&data[id], 2).expect("exact");
+                    assert_eq!(hits[0].id, id as u64, "acknowledged insert {id} not found");
+                    assert!(
+                        hits.len() < 2 || hits[1].id != id as u64,
+                        "{id} seen twice: {hits:?}"
+                    );
+                    let len = index.stats().len as u64;
+                    assert!(
+                        (before..=N as u64).contains(&len),
+                        "len {len}, acknowledged {before}"
+                    );
+                    let ann = index.search(&data[id], 5).expect("search");
+                    let ids: HashSet<u64> = ann.iter().map(|h| h.id).collect();
+                    assert_eq!(ids.len(), ann.len(), "duplicate hits: {ann:?}");
+                    assert!(ann.windows(2).all(|p| p[0].score >= p[1].score));
+                    checked += 1;
+                }
+                checked
+            })
+        })
+        .collect();
+    for t in writers {
+        t.join().expect("writer");
+    }
+    let checked: usize = readers.into_iter().map(|t| t.join().expect("reader")).sum();
+    assert!(checked > 0, "the readers ran while inserts were going on");
+    index.wait_idle();
+    let stats = index.stats();
+    assert_eq!(stats.len, N, "{stats:?}");
+    assert_eq!(stats.unindexed, 0, "{stats:?}");
+    let mut found = 0;
+    for (i, v) in data.iter().enumerate() {
+        assert_eq!(index.search_exact(v, 1).expect("exact")[0].id, i as u64);
+        found += usize::from(index.search(v, 1).expect("search")[0].id == i as u64);
+    }
+    // Through the graphs each entry is its own nearest neighbour, up to HNSW's misses.
+    assert!(
+        found as f64 >= 0.99 * N as f64,
+        "{found} of {N} found through the graphs"
+    );
+}
+
 fn temp_dir(name: &str) -> PathBuf {
     static NEXT: AtomicU64 = AtomicU64::new(0);
     let dir = std::env::temp_dir().join(format!(
