@@ -255,8 +255,8 @@ impl Latencies {
     }
 }
 
-/// Queries back to back at the default `ef`, in windows that alternate between no inserts and
-/// another thread inserting [`INSERTS_PER_SEC`] entries per second (which seal, and go to the
+/// Queries back to back at the default `ef`, in windows that alternate between no inserts (and
+/// an idle builder) and another thread inserting [`INSERTS_PER_SEC`] entries per second (which seal, and go to the
 /// builder), then prints both sides, their ratio and the verdict against [`GOAL_P99`].
 fn under_inserts(
     index: &Arc<TieredIndex>,
@@ -301,6 +301,11 @@ fn under_inserts(
     for _ in 0..WINDOWS {
         for with_inserts in [false, true] {
             inserting.store(with_inserts, Ordering::Relaxed);
+            if !with_inserts {
+                // The baseline has no insert work at all: the builder has indexed the last
+                // window's entries before it starts.
+                index.wait_idle();
+            }
             let started = Instant::now();
             let side = if with_inserts {
                 &mut loaded
