@@ -389,7 +389,19 @@ fn build(cfg: &IndexConfig, n: usize, generator: &mut Generator, label: &str) ->
     }
     let index = TieredIndex::new(cfg.clone()).expect("index");
     let ids: Vec<u64> = (0..bulk as u64).collect();
-    index.bulk_insert(&ids, &vectors).expect("bulk insert");
+    // One segment per call, each timed: a build too slow to finish still gives its rate.
+    let per = cfg.max_segment_len;
+    for (cids, cvecs) in ids.chunks(per).zip(vectors.chunks(per * DIM)) {
+        let t = Instant::now();
+        index.bulk_insert(cids, cvecs).expect("bulk insert");
+        let secs = t.elapsed().as_secs_f64();
+        println!(
+            "index: bulk segment of {} built in {secs:.1} s ({:.0} entries/s); load average {}",
+            cids.len(),
+            cids.len() as f64 / secs,
+            load_average()
+        );
+    }
     let bulk_secs = started.elapsed().as_secs_f64();
     let started = Instant::now();
     for (i, v) in tail.iter().enumerate() {
