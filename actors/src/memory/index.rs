@@ -46,6 +46,19 @@ use thiserror::Error;
 use tracing::warn;
 
 use self::builder::{build_graph, builder_loop, lock, Control, Shared};
+
+/// The threads that search a query's graphs side by side: a pool of its own, so a query never
+/// queues behind graph building (hnsw_rs inserts on rayon's global pool).
+fn search_pool() -> &'static rayon::ThreadPool {
+    static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(std::thread::available_parallelism().map_or(2, |n| n.get().min(8)))
+            .thread_name(|i| format!("memory-search-{i}"))
+            .build()
+            .expect("a thread pool for memory searches")
+    })
+}
 pub use self::hybrid::HybridLayout;
 use self::segment::{HotWriter, Rows, Segment, SegmentData, TopK, View};
 
@@ -380,7 +393,7 @@ impl TieredIndex {
         &self,
         query: &[f32],
         k: usize,
-        score: &dyn Fn(&[f32]) -> f32,
+        score: &(dyn Fn(&[f32]) -> f32 + Sync),
     ) -> Result<Vec<Hit>, IndexError> {
         const OP: &str = "searching the memory index";
         self.check_dim(OP, query)?;
@@ -407,7 +420,7 @@ impl TieredIndex {
         q: &[f32],
         k: usize,
         params: SearchParams,
-        score: &dyn Fn(&[f32]) -> f32,
+        score: &(dyn Fn(&[f32]) -> f32 + Sync),
     ) -> Vec<Hit> {
         let cfg = &self.shared.cfg;
         let mut top = TopK::new(k);
@@ -418,17 +431,34 @@ impl TieredIndex {
         view.hot.scan_from(cfg.dim, 0, score, &mut top);
         let fetch = k.saturating_mul(params.overfetch.max(1));
         let ef = params.ef.max(fetch);
-        for seg in view.sealed.iter() {
+        let one = |seg: &Segment| {
+            let mut part = TopK::new(k);
             if let (Some(graph), true) = (&seg.graph, seg.in_graph > 0) {
                 for n in graph.search(q, fetch, ef) {
                     let row = n.get_origin_id();
                     // Rows past `in_graph` are being inserted and are scanned below instead.
                     if row < seg.in_graph {
-                        top.push(seg.rows.id(row), score(seg.rows.row(cfg.dim, row)));
+                        part.push(seg.rows.id(row), score(seg.rows.row(cfg.dim, row)));
                     }
                 }
             }
-            seg.rows.scan_from(cfg.dim, seg.in_graph, score, &mut top);
+            seg.rows.scan_from(cfg.dim, seg.in_graph, score, &mut part);
+            part
+        };
+        let graphs = view.sealed.iter().filter(|s| s.graph.is_some()).count();
+        if graphs >= 2 {
+            // Each graph is an independent search: at 1M entries (four graphs) they are the
+            // query's whole cost, so they run side by side on the search pool.
+            use rayon::prelude::*;
+            let parts: Vec<TopK> =
+                search_pool().install(|| view.sealed.par_iter().map(|s| one(s)).collect());
+            for p in parts {
+                top.merge(p);
+            }
+        } else {
+            for seg in view.sealed.iter() {
+                top.merge(one(seg));
+            }
         }
         top.into_hits()
     }

@@ -95,7 +95,7 @@ impl Rows {
         &self,
         dim: usize,
         from: usize,
-        score: &dyn Fn(&[f32]) -> f32,
+        score: &(dyn Fn(&[f32]) -> f32 + Sync),
         top: &mut TopK,
     ) {
         for (id, v) in self.iter_from(dim, from) {
@@ -226,6 +226,13 @@ impl TopK {
                 self.heap.pop();
                 self.heap.push(Scored(score, id));
             }
+        }
+    }
+
+    /// Keeps the best `k` of both (ties broken by id, so the order of merging is irrelevant).
+    pub(super) fn merge(&mut self, other: TopK) {
+        for Scored(score, id) in other.heap {
+            self.push(id, score);
         }
     }
 
