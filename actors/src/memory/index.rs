@@ -451,7 +451,7 @@ impl TieredIndex {
             // query's whole cost, so they run side by side on the search pool.
             use rayon::prelude::*;
             let parts: Vec<TopK> =
-                search_pool().install(|| view.sealed.par_iter().map(|s| one(s)).collect());
+                search_pool().install(|| view.sealed.par_iter().map(&one).collect());
             for p in parts {
                 top.merge(p);
             }
