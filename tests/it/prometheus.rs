@@ -23,7 +23,15 @@ const UP_DEADLINE: Duration = Duration::from_secs(30);
 /// How long every expression may take to return data once scraping works.
 const DATA_DEADLINE: Duration = Duration::from_secs(60);
 /// Metrics a chaos rollout may well never emit; the dashboard wraps them in `or vector(0)`.
-const RARE: [&str; 2] = [telemetry::DUPLICATES, telemetry::GROUP_REQUEUES];
+const RARE: [&str; 6] = [
+    telemetry::DUPLICATES,
+    telemetry::GROUP_REQUEUES,
+    // Emitted by a model policy only; the test's rollout plays the oracle.
+    telemetry::FORMAT_FAILURES,
+    telemetry::GENERATED_TOKENS,
+    telemetry::GENERATION_LATENCY,
+    telemetry::WEIGHT_SWAP,
+];
 
 /// One query of one panel.
 struct Target {
