@@ -431,7 +431,8 @@ impl Worker {
     }
 
     /// G completions of each context from the server, scored; per context its prompt, group
-    /// and the oldest version among its answers. `None` if the server stopped answering.
+    /// and the oldest version among its answers. `None` if the server stopped answering; a
+    /// context the server refuses is dropped and counted (`reason="generation"`).
     #[allow(clippy::type_complexity)]
     fn sample(
         &self,
@@ -442,8 +443,20 @@ impl Worker {
         let policy = &self.trainer.policy;
         let g = cfg.group_size;
         let mut waiting = Vec::with_capacity(contexts.len());
+        let refused = |c: &TrainingContext, e: &dyn std::fmt::Display| {
+            // The context cannot be sampled (its prompt does not encode, or the server
+            // refuses it): dropped and counted, the step goes on with the others.
+            tracing::warn!("{}: dropped from GRPO: {e}", c.example.episode);
+            metrics::counter!(telemetry::LEARNER_DROPPED, "reason" => "generation").increment(1);
+        };
         for (ci, c) in contexts.iter().enumerate() {
-            let ids = policy.encode_prompt(&c.example.context)?;
+            let ids = match policy.encode_prompt(&c.example.context) {
+                Ok(ids) => ids,
+                Err(e) => {
+                    refused(c, &e);
+                    continue;
+                }
+            };
             let replies: Vec<_> = (0..g)
                 .map(|i| {
                     server.generate(GenerationRequest {
@@ -463,15 +476,21 @@ impl Worker {
                     })
                 })
                 .collect();
-            waiting.push((ids, replies));
+            waiting.push((ci, ids, replies));
         }
         let mut out = Vec::with_capacity(contexts.len());
-        for ((ids, replies), c) in waiting.into_iter().zip(contexts) {
+        for (ci, ids, replies) in waiting {
+            let c = &contexts[ci];
             let mut group = Vec::with_capacity(g);
             let mut oldest = u64::MAX;
+            let mut failed = None;
             for rx in replies {
                 let done = match rx.recv_timeout(self.cfg.server_timeout) {
-                    Ok(done) => done.map_err(LearnerError::model("sample a GRPO group"))?,
+                    Ok(Ok(done)) => done,
+                    Ok(Err(e)) => {
+                        failed = Some(e);
+                        continue;
+                    }
                     Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return Ok(None),
                     Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
                         return Err(LearnerError::Data {
@@ -487,6 +506,10 @@ impl Worker {
                 let text = policy.decode(&done.generation.tokens);
                 let r = reward(&cfg.reward, &text, &c.example.reference);
                 group.push((done.generation.tokens, done.generation.logprobs, r));
+            }
+            if let Some(e) = failed {
+                refused(c, &e);
+                continue;
             }
             out.push((ids, group, oldest));
         }
