@@ -202,32 +202,11 @@ fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> Learn
 /// One learner per directory: a replacement waits for the learner it replaces to finish its
 /// step and let go, so two never write checkpoints side by side.
 fn lock_dir(dir: &Path, wait: Duration) -> Result<std::fs::File, LearnerError> {
-    let path = dir.join("LOCK");
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .map_err(io_err("open the learner lock", &path))?;
-    let deadline = Instant::now() + wait;
-    loop {
-        match file.try_lock() {
-            Ok(()) => return Ok(file),
-            Err(std::fs::TryLockError::WouldBlock) if Instant::now() < deadline => {
-                std::thread::sleep(Duration::from_millis(20));
-            }
-            Err(std::fs::TryLockError::WouldBlock) => {
-                return Err(LearnerError::Checkpoint {
-                    op: "lock the learner directory",
-                    path,
-                    detail: "held by another learner".into(),
-                })
-            }
-            Err(std::fs::TryLockError::Error(e)) => {
-                return Err(io_err("lock the learner directory", &path)(e))
-            }
-        }
-    }
+    crate::dirlock::lock_dir(dir, wait).map_err(|e| LearnerError::Checkpoint {
+        op: "lock the learner directory",
+        path: dir.join("LOCK"),
+        detail: e.to_string(),
+    })
 }
 
 impl Worker {

@@ -135,39 +135,18 @@ pub struct MemoryBank {
 const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(15);
 
 fn lock_dir(dir: &Path) -> Result<std::fs::File, MemoryError> {
-    let path = dir.join("LOCK");
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .map_err(|source| MemoryError::Io {
-            op: "opening the memory lock",
-            path: path.clone(),
+    use crate::dirlock::DirLockError;
+    crate::dirlock::lock_dir(dir, LOCK_WAIT).map_err(|e| match e {
+        DirLockError::Held { dir } => MemoryError::Invalid(format!(
+            "{} is in use by another segactl process (its LOCK is held)",
+            dir.display()
+        )),
+        DirLockError::Io { path, source } => MemoryError::Io {
+            op: "locking the memory directory",
+            path,
             source,
-        })?;
-    let deadline = std::time::Instant::now() + LOCK_WAIT;
-    loop {
-        match file.try_lock() {
-            Ok(()) => return Ok(file),
-            Err(std::fs::TryLockError::WouldBlock) if std::time::Instant::now() < deadline => {
-                std::thread::sleep(std::time::Duration::from_millis(20));
-            }
-            Err(std::fs::TryLockError::WouldBlock) => {
-                return Err(MemoryError::Invalid(format!(
-                    "{} is in use by another segactl process (its LOCK is held)",
-                    dir.display()
-                )))
-            }
-            Err(std::fs::TryLockError::Error(source)) => {
-                return Err(MemoryError::Io {
-                    op: "locking the memory directory",
-                    path,
-                    source,
-                })
-            }
-        }
-    }
+        },
+    })
 }
 
 impl MemoryBank {
