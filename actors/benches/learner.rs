@@ -51,19 +51,16 @@ fn server(ck: Checkpoint, max_batch: usize) -> ModelServer {
 }
 
 /// G completions of each prompt from `server`, rewarded by rank; the seconds it took.
-fn sample(server: &ModelServer, prompts: &[Vec<u32>], step: usize) -> (Vec<Vec<Sampled>>, f64) {
+fn sample(server: &ModelServer, prompts: &[Prompt], step: usize) -> (Vec<Vec<Sampled>>, f64) {
     let t = Instant::now();
     let replies: Vec<Vec<_>> = prompts
         .iter()
         .enumerate()
-        .map(|(c, ids)| {
+        .map(|(c, prompt)| {
             (0..G)
                 .map(|i| {
                     server.generate(GenerationRequest {
-                        prompt: Prompt {
-                            ids: ids.clone(),
-                            images: vec![],
-                        },
+                        prompt: prompt.clone(),
                         sampling: SamplingParams {
                             temperature: 1.0,
                             top_p: 1.0,
@@ -137,10 +134,10 @@ fn bench(c: &mut Criterion) {
         ..GrpoConfig::default()
     };
     let mut trainer = GrpoTrainer::online(policy, cfg).expect("trainer");
-    let prompts: Vec<Vec<u32>> = examples
+    let prompts: Vec<Prompt> = examples
         .iter()
         .take(CONTEXTS)
-        .map(|e| trainer.policy.encode_prompt(&e.context).expect("prompt"))
+        .map(|e| trainer.policy.encode_example(e).expect("prompt"))
         .collect();
     let load = || Checkpoint::load(&dir, &Device::Cpu, DType::F32).expect("load sega-tiny");
     let one = server(load(), 1);
@@ -148,7 +145,7 @@ fn bench(c: &mut Criterion) {
     println!(
         "GRPO step on sega-tiny (compact template, LoRA r{LORA_R}): {CONTEXTS} contexts x G {G} x \
          {MAX_NEW} new tokens, prompts {:?} tokens, {steps} steps",
-        prompts.iter().map(Vec::len).collect::<Vec<_>>()
+        prompts.iter().map(|p| p.ids.len()).collect::<Vec<_>>()
     );
     println!("{:<34} {:>9} {:>10}", "phase", "seconds", "vs base");
     let (mut base, mut sampled, mut update, mut sync) = (0.0, 0.0, 0.0, 0.0);

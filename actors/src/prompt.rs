@@ -76,6 +76,23 @@ pub struct PromptContext {
 }
 
 impl PromptContext {
+    /// The context of one step as a worker sees it: with TTME's contexts when the rollout
+    /// has memory, the instruction and history summary alone when it has none.
+    pub fn of_step(
+        instruction: &str,
+        history_summary: Option<String>,
+        step: Option<&crate::memory::StepContext>,
+    ) -> PromptContext {
+        match step {
+            Some(c) => PromptContext::for_step(instruction, history_summary, c),
+            None => PromptContext {
+                instruction: instruction.to_string(),
+                history_summary,
+                ..PromptContext::default()
+            },
+        }
+    }
+
     /// The context of one step: the instruction, the model's last history summary, and
     /// C^epi / C^sem / C^exp as the worker and the Memory actor gave them.
     pub fn for_step(

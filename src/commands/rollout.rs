@@ -403,6 +403,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             );
             Some(sega_actors::learner::actor::LearnerConfig {
                 template: m.spec.template.clone(),
+                image: m.spec.decoding.image,
                 ..sega_actors::learner::actor::LearnerConfig::new(m.spec.dir.clone(), out.clone())
             })
         }

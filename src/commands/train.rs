@@ -103,7 +103,9 @@ fn examples(a: &TrainArgs) -> anyhow::Result<Vec<Example>> {
     let ex = match &a.episodes {
         Some(path) => {
             let log = read_episodes(path).with_context(|| format!("reading {}", path.display()))?;
-            from_episodes(&log.records, a.horizon)
+            // The log's screenshots (`shots/`) sit beside it in the run directory.
+            from_episodes(&log.records, a.horizon, path.parent())
+                .context("building examples from the episode log")?
         }
         None => {
             let suite = tasks::suite(a.suite_seed, a.per_template, &a.filter);

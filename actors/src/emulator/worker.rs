@@ -17,13 +17,16 @@ use crate::action::Action;
 use crate::dispatcher::actor::{DispatcherMessage, Work};
 use crate::dispatcher::ledger::Assignment;
 use crate::emulator::env::{EmulatorError, Env, StepOutcome};
-use crate::inference::actor::InferenceMessage;
-use crate::learner::actor::LearnerMessage;
+use crate::inference::actor::{Decision, InferenceMessage};
+use crate::learner::actor::{LearnerMessage, TrainingContext};
+use crate::learner::dataset::Example;
+use crate::learner::reward::Reference;
 use crate::memory::actor::{MemoryMessage, Retrieval};
 use crate::memory::encoders::MemoryError;
 use crate::memory::episodic::{describe_screen, target_label, EpisodicWindow};
 use crate::memory::StepContext;
 use crate::observation::Observation;
+use crate::prompt::PromptContext;
 use crate::recorder::{Appended, RecorderMessage};
 use crate::rollout::{EnvFactory, PeerRefs, Peers, Timeouts};
 use crate::supervisor::SupervisorMessage;
@@ -241,6 +244,30 @@ fn phase(name: &'static str, since: Instant) {
 
 type StepResult = (StepOutcome, StateProbe, Option<Observation>);
 
+/// A step as the learner trains on it: the prompt context and screenshot the policy was given,
+/// the action it chose as the reference (its box from the UI tree), and, as the data's
+/// version, the oldest policy among the steps so far (they wrote the history in the prompt).
+fn training_context(
+    episode: &str,
+    index: u32,
+    context: PromptContext,
+    obs: &Observation,
+    decision: &Decision,
+    oldest: u64,
+) -> TrainingContext {
+    TrainingContext {
+        example: Example {
+            episode: episode.to_string(),
+            step: index,
+            context,
+            target: decision.output.clone().unwrap_or_default(),
+            reference: Reference::on_screen(decision.action.clone(), obs),
+            screenshot: Some(obs.screenshot.clone()),
+        },
+        policy_version: oldest,
+    }
+}
+
 impl EnvWorkerActor {
     async fn play(&self, state: &mut EnvWorkerState, a: Assignment) -> Result<(), WorkerFailure> {
         let started = Instant::now();
@@ -266,6 +293,9 @@ impl EnvWorkerActor {
         let mut screen_sum: Vec<f32> = Vec::new();
         // The model's own summary of its progress, fed back at the next step.
         let mut history: Option<String> = None;
+        // With a learner: each step's context exactly as the policy saw it.
+        let mut learn = state.peers.get().learner.is_some().then(Vec::new);
+        let mut oldest = u64::MAX;
         for index in 0..task.step_budget {
             let mut context = None;
             let mut step_memory = None;
@@ -317,6 +347,19 @@ impl EnvWorkerActor {
             .await?
             .map_err(|e| WorkerFailure::Inference(e.to_string()))?;
             phase("inference", t0);
+            if let Some(learn) = &mut learn {
+                oldest = oldest.min(decision.version);
+                let ctx =
+                    PromptContext::of_step(&task.instruction, history.clone(), context.as_deref());
+                learn.push(training_context(
+                    &a.episode_id,
+                    index,
+                    ctx,
+                    &obs,
+                    &decision,
+                    oldest,
+                ));
+            }
             history = decision.summary.clone();
             let screenshot = if state.screenshots {
                 if let Some(r) = &state.peers.get().recorder {
@@ -450,8 +493,8 @@ impl EnvWorkerActor {
         phase("record", t0);
         if appended == Appended::Recorded {
             // Recorded once, trained on once: a retry's duplicate never reaches the learner.
-            if let Some(l) = state.peers.get().learner {
-                let _ = l.cast(LearnerMessage::Episodes(Arc::from([(*record).clone()])));
+            if let (Some(l), Some(contexts)) = (state.peers.get().learner, learn) {
+                let _ = l.cast(LearnerMessage::Contexts(contexts));
             }
         }
         if let Some((experience, rule)) = lesson {

@@ -17,7 +17,7 @@ use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
 use candle_core::{DType, Device};
-use image::{buffer::ConvertBuffer, RgbImage};
+use image::{buffer::ConvertBuffer, RgbImage, RgbaImage};
 use serde::{Deserialize, Serialize};
 use tokenizers::Tokenizer;
 
@@ -104,57 +104,51 @@ pub struct Published {
     pub adapter: Option<PathBuf>,
 }
 
-/// Turns a step into the model's input and its output into a [`Decision`].
-pub struct Prompter {
+/// Renders a context into the model's input: the SE-GA template, chat-templated for
+/// Qwen2.5-VL, with the screenshot in the user turn. The rollout's [`Prompter`] and the
+/// learner's policy both encode through it, so the learner scores and samples exactly the
+/// prompt a worker acted on.
+#[derive(Clone)]
+pub struct PromptEncoder {
     tokenizer: Tokenizer,
     processor: ImageProcessor,
     merge_size: usize,
-    stop_tokens: Vec<u32>,
-    template: PromptTemplate,
-    decoding: Decoding,
-}
-
-/// What one step gives the model.
-pub struct StepInput<'a> {
-    pub instruction: &'a str,
-    pub obs: &'a Observation,
-    pub context: Option<&'a StepContext>,
-    /// The model's `<History_Summary>` from the previous step.
-    pub history: Option<String>,
-    /// The step's sampling seed.
-    pub seed: u64,
+    pub template: PromptTemplate,
+    /// Attach the screenshot when there is one (`--no-image` turns it off).
+    pub image: bool,
 }
 
 const PROMPT: &str = "build a model prompt";
 
-impl Prompter {
-    pub fn new(ck: &Checkpoint, template: PromptTemplate, decoding: Decoding) -> Prompter {
-        let config = &ck.model.config;
-        Prompter {
-            tokenizer: ck.tokenizer.clone(),
-            processor: ck.processor.clone(),
-            merge_size: config.vision.spatial_merge_size,
-            stop_tokens: config.eos_token_ids.clone(),
+impl PromptEncoder {
+    pub fn new(
+        tokenizer: Tokenizer,
+        processor: ImageProcessor,
+        merge_size: usize,
+        template: PromptTemplate,
+        image: bool,
+    ) -> PromptEncoder {
+        PromptEncoder {
+            tokenizer,
+            processor,
+            merge_size,
             template,
-            decoding,
+            image,
         }
     }
 
-    /// The chat-templated prompt of a step, its screenshot preprocessed.
-    pub fn prompt(&self, step: &StepInput) -> Result<Prompt, ModelError> {
-        let ctx = match step.context {
-            Some(c) => PromptContext::for_step(step.instruction, step.history.clone(), c),
-            None => PromptContext {
-                instruction: step.instruction.to_string(),
-                history_summary: step.history.clone(),
-                ..PromptContext::default()
-            },
-        };
-        let p = self.template.render(&ctx);
+    /// The prompt of `ctx`, the screenshot attached when the encoder takes images and there is
+    /// one (a context recorded without screenshots is text-only).
+    pub fn encode(
+        &self,
+        ctx: &PromptContext,
+        screenshot: Option<&RgbaImage>,
+    ) -> Result<Prompt, ModelError> {
+        let p = self.template.render(ctx);
         let mut user = Vec::with_capacity(2);
         let mut images = Vec::new();
-        if self.decoding.image {
-            let rgb: RgbImage = step.obs.screenshot.as_ref().convert();
+        if let Some(shot) = screenshot.filter(|_| self.image) {
+            let rgb: RgbImage = shot.convert();
             images.push(self.processor.preprocess(&rgb, &Device::Cpu)?);
             user.push(Content::Image);
         }
@@ -177,6 +171,50 @@ impl Prompter {
             });
         }
         Ok(Prompt { ids, images })
+    }
+}
+
+/// Turns a step into the model's input and its output into a [`Decision`].
+pub struct Prompter {
+    tokenizer: Tokenizer,
+    encoder: PromptEncoder,
+    stop_tokens: Vec<u32>,
+    decoding: Decoding,
+}
+
+/// What one step gives the model.
+pub struct StepInput<'a> {
+    pub instruction: &'a str,
+    pub obs: &'a Observation,
+    pub context: Option<&'a StepContext>,
+    /// The model's `<History_Summary>` from the previous step.
+    pub history: Option<String>,
+    /// The step's sampling seed.
+    pub seed: u64,
+}
+
+impl Prompter {
+    pub fn new(ck: &Checkpoint, template: PromptTemplate, decoding: Decoding) -> Prompter {
+        let config = &ck.model.config;
+        Prompter {
+            tokenizer: ck.tokenizer.clone(),
+            encoder: PromptEncoder::new(
+                ck.tokenizer.clone(),
+                ck.processor.clone(),
+                config.vision.spatial_merge_size,
+                template,
+                decoding.image,
+            ),
+            stop_tokens: config.eos_token_ids.clone(),
+            decoding,
+        }
+    }
+
+    /// The chat-templated prompt of a step, its screenshot preprocessed.
+    pub fn prompt(&self, step: &StepInput) -> Result<Prompt, ModelError> {
+        let ctx = PromptContext::of_step(step.instruction, step.history.clone(), step.context);
+        self.encoder
+            .encode(&ctx, Some(step.obs.screenshot.as_ref()))
     }
 
     /// The generation request of a step.

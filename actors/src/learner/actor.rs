@@ -2,8 +2,8 @@
 //!
 //! It owns a LoRA [`TrainPolicy`] (inside a [`GrpoTrainer`]) on a thread of its own, so forward
 //! and backward passes never run on the async executor. Verified steps arrive as
-//! [`LearnerMessage::Contexts`] or [`LearnerMessage::Episodes`], each carrying the policy
-//! version that produced it. Every `contexts_per_step` of them make one GRPO step: G
+//! [`LearnerMessage::Contexts`], each with the prompt context and screenshot the worker's
+//! policy was given and the policy version that produced it. Every `contexts_per_step` of them make one GRPO step: G
 //! completions of each context are sampled from the [`ModelServer`] (the same server rollouts
 //! use, so the group is batched with their requests and every answer carries the version that
 //! wrote it), scored with the hierarchical reward, and one AdamW update is taken against those
@@ -34,7 +34,7 @@ use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 use serde::Serialize;
 
 use super::checkpoint::{self, TrainerState};
-use super::dataset::{from_episodes, Example};
+use super::dataset::Example;
 use super::evolve::{GrpoConfig, GrpoStep, GrpoTrainer, Sampled};
 use super::policy::{TrainPolicy, Trainable};
 use super::reward::reward;
@@ -47,7 +47,6 @@ use crate::inference::model::server::ModelServer;
 use crate::inference::model::vlm::Prompt;
 use crate::prompt::PromptTemplate;
 use crate::telemetry;
-use crate::trajectory::EpisodeRecord;
 
 /// Gives the learner a model server to sample from and publish to; `None` while there is none
 /// (Inference restarting). Asked again whenever the server held stops answering.
@@ -65,6 +64,9 @@ pub struct LearnerConfig {
     pub out: PathBuf,
     pub lora: LoraConfig,
     pub template: PromptTemplate,
+    /// Attach each context's screenshot to its prompt: the rollout's `Decoding::image`, so the
+    /// learner samples and scores the prompt the worker's model acted on.
+    pub image: bool,
     pub grpo: GrpoConfig,
     /// GRPO steps per published version (each publication is preceded by a checkpoint).
     pub publish_every: u64,
@@ -86,6 +88,7 @@ impl LearnerConfig {
             out,
             lora: LoraConfig::paper(),
             template: PromptTemplate::default(),
+            image: true,
             grpo: GrpoConfig::default(),
             publish_every: 1,
             max_staleness: 1,
@@ -131,9 +134,6 @@ pub struct LearnerStatus {
 pub enum LearnerMessage {
     /// Verified steps to train on.
     Contexts(Vec<TrainingContext>),
-    /// Recorded episodes (the verifier's output): every step becomes a context, at the oldest
-    /// policy version among the episode's steps.
-    Episodes(Arc<[EpisodeRecord]>),
     Status {
         reply: RpcReplyPort<LearnerStatus>,
     },
@@ -153,25 +153,6 @@ pub struct LearnerState {
     status: Arc<Mutex<LearnerStatus>>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
-
-/// The contexts of recorded episodes, each at its episode's oldest policy version.
-pub fn contexts_of(records: &[EpisodeRecord], horizon: usize) -> Vec<TrainingContext> {
-    records
-        .iter()
-        .flat_map(|r| {
-            let version = r.steps.iter().map(|s| s.policy_version).min().unwrap_or(0);
-            from_episodes(std::slice::from_ref(r), horizon)
-                .into_iter()
-                .map(move |example| TrainingContext {
-                    example,
-                    policy_version: version,
-                })
-        })
-        .collect()
-}
-
-/// The episodic window of contexts built from recorded episodes (the worker's default H).
-const EPISODE_HORIZON: usize = 10;
 
 /// The learner's thread and what it owns.
 struct Worker {
@@ -223,7 +204,8 @@ impl Worker {
             Trainable::Lora(cfg.lora.clone()),
             cfg.template.clone(),
             cfg.grpo.seed,
-        )?;
+        )?
+        .with_image(cfg.image);
         let mut trainer = GrpoTrainer::online(policy, cfg.grpo.clone())?;
         let mut version = 0;
         let mut resumed_from = None;
@@ -417,7 +399,7 @@ impl Worker {
         &self,
         server: &ModelServer,
         contexts: &[TrainingContext],
-    ) -> Result<Option<Vec<(Vec<u32>, Vec<Sampled>, u64)>>, LearnerError> {
+    ) -> Result<Option<Vec<(Prompt, Vec<Sampled>, u64)>>, LearnerError> {
         let cfg = &self.trainer.cfg;
         let policy = &self.trainer.policy;
         let g = cfg.group_size;
@@ -429,8 +411,8 @@ impl Worker {
             metrics::counter!(telemetry::LEARNER_DROPPED, "reason" => "generation").increment(1);
         };
         for (ci, c) in contexts.iter().enumerate() {
-            let ids = match policy.encode_prompt(&c.example.context) {
-                Ok(ids) => ids,
+            let prompt = match policy.encode_example(&c.example) {
+                Ok(prompt) => prompt,
                 Err(e) => {
                     refused(c, &e);
                     continue;
@@ -439,10 +421,7 @@ impl Worker {
             let replies: Vec<_> = (0..g)
                 .map(|i| {
                     server.generate(GenerationRequest {
-                        prompt: Prompt {
-                            ids: ids.clone(),
-                            images: Vec::new(),
-                        },
+                        prompt: prompt.clone(),
                         sampling: SamplingParams {
                             temperature: cfg.temperature,
                             top_p: 1.0,
@@ -455,10 +434,10 @@ impl Worker {
                     })
                 })
                 .collect();
-            waiting.push((ci, ids, replies));
+            waiting.push((ci, prompt, replies));
         }
         let mut out = Vec::with_capacity(contexts.len());
-        for (ci, ids, replies) in waiting {
+        for (ci, prompt, replies) in waiting {
             let c = &contexts[ci];
             let mut group = Vec::with_capacity(g);
             let mut oldest = u64::MAX;
@@ -490,7 +469,7 @@ impl Worker {
                 refused(c, &e);
                 continue;
             }
-            out.push((ids, group, oldest));
+            out.push((prompt, group, oldest));
         }
         Ok(Some(out))
     }
@@ -647,7 +626,6 @@ impl Actor for LearnerActor {
     ) -> Result<(), ActorProcessingErr> {
         let contexts = match message {
             LearnerMessage::Contexts(c) => c,
-            LearnerMessage::Episodes(records) => contexts_of(&records, EPISODE_HORIZON),
             LearnerMessage::Status { reply } => {
                 let s = state
                     .status
@@ -669,55 +647,6 @@ impl Actor for LearnerActor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::action::Action;
-    use crate::trajectory::{Outcome, Step};
-
-    fn step(index: u32, version: u64) -> Step {
-        Step {
-            index,
-            action: Action::Wait,
-            output: None,
-            format_ok: true,
-            format_error: None,
-            effective: true,
-            time_ms: 0,
-            elapsed_ms: 0,
-            policy_version: version,
-            screenshot: None,
-            target: None,
-            screen: Some("Clock › Alarms".into()),
-            memory: None,
-        }
-    }
-
-    #[test]
-    fn an_episode_trains_at_its_oldest_version() {
-        let task = crate::emulator::sim::tasks::suite(1, 1, &["clock".into()]).remove(0);
-        let record = |id: &str, versions: &[u64]| EpisodeRecord {
-            episode_id: id.into(),
-            task: task.clone(),
-            replica: 0,
-            policy: "model".into(),
-            steps: versions
-                .iter()
-                .enumerate()
-                .map(|(i, v)| step(i as u32, *v))
-                .collect(),
-            outcome: Outcome::Success,
-            score: 1.0,
-            reward: 1.0,
-            answer: None,
-            completed: true,
-            parts: vec![],
-            subgoals: vec![],
-            error: None,
-            wall_ms: 0,
-        };
-        let c = contexts_of(&[record("a", &[3, 2, 3]), record("b", &[5])], 4);
-        let versions: Vec<u64> = c.iter().map(|c| c.policy_version).collect();
-        assert_eq!(versions, [2, 2, 2, 5]);
-        assert_eq!(c[1].example.step, 1);
-    }
 
     #[test]
     fn learner_metrics_are_described() {

@@ -10,6 +10,9 @@
 //! stand in for the observations; a click's reference box is then the tolerance box around its
 //! point, since the run directory stores labels, not bounds).
 
+use std::path::Path;
+use std::sync::Arc;
+
 use serde::{Deserialize, Serialize};
 
 use super::reward::Reference;
@@ -19,12 +22,13 @@ use crate::emulator::env::Env;
 use crate::emulator::sim::{SimConfig, SimWorld};
 use crate::inference::policy::{OraclePolicy, Policy};
 use crate::memory::episodic::{target_label, EpisodicWindow, Transition};
+use crate::observation::Screenshot;
 use crate::prompt::{render_output, PromptContext, Reasoning};
 use crate::task::TaskInstance;
 use crate::trajectory::EpisodeRecord;
 
 /// One step of a demonstration.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, PartialEq, Serialize, Deserialize)]
 pub struct Example {
     /// `<template>#<index>` of the task the step belongs to (splits keep episodes whole).
     pub episode: String,
@@ -33,6 +37,26 @@ pub struct Example {
     /// The SFT target y: the four tagged sections.
     pub target: String,
     pub reference: Reference,
+    /// The screenshot the step was chosen on, attached to the prompt as the rollout attached
+    /// it. Not serialised: a run directory keeps it as a PNG (`Step::screenshot`).
+    #[serde(skip)]
+    pub screenshot: Option<Screenshot>,
+}
+
+impl std::fmt::Debug for Example {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Example")
+            .field("episode", &self.episode)
+            .field("step", &self.step)
+            .field("context", &self.context)
+            .field("target", &self.target)
+            .field("reference", &self.reference)
+            .field(
+                "screenshot",
+                &self.screenshot.as_ref().map(|s| s.dimensions()),
+            )
+            .finish()
+    }
 }
 
 impl Example {
@@ -75,7 +99,13 @@ struct EpisodeBuilder {
 }
 
 impl EpisodeBuilder {
-    fn example(&mut self, action: &Action, label: Option<&str>, reference: Reference) -> Example {
+    fn example(
+        &mut self,
+        action: &Action,
+        label: Option<&str>,
+        reference: Reference,
+        screenshot: Option<Screenshot>,
+    ) -> Example {
         let context = PromptContext {
             instruction: self.instruction.clone(),
             history_summary: self.summary.clone(),
@@ -92,6 +122,7 @@ impl EpisodeBuilder {
             context,
             target,
             reference,
+            screenshot,
         };
         self.step += 1;
         ex
@@ -136,7 +167,8 @@ pub fn from_simworld(
             let label = target_label(&obs, &action);
             b.window = window.context();
             let reference = Reference::on_screen(action.clone(), &obs);
-            out.push(b.example(&action, label.as_deref(), reference));
+            let shot = Some(obs.screenshot.clone());
+            out.push(b.example(&action, label.as_deref(), reference, shot));
             let outcome = env.step(&action).map_err(sim)?;
             if action.is_terminal() || outcome.done {
                 break;
@@ -149,8 +181,15 @@ pub fn from_simworld(
     Ok(out)
 }
 
-/// The examples of recorded episodes (a run directory's `episodes.jsonl`), in step order.
-pub fn from_episodes(records: &[EpisodeRecord], horizon: usize) -> Vec<Example> {
+/// The examples of recorded episodes (a run directory's `episodes.jsonl`), in step order. With
+/// `run_dir`, each step's recorded screenshot (`shots/…png`) is read back for its prompt; a
+/// step that names a screenshot the directory lacks is an error, not a silently text-only
+/// prompt.
+pub fn from_episodes(
+    records: &[EpisodeRecord],
+    horizon: usize,
+    run_dir: Option<&Path>,
+) -> Result<Vec<Example>, LearnerError> {
     let mut out = Vec::new();
     for r in records {
         let mut b = EpisodeBuilder {
@@ -168,7 +207,11 @@ pub fn from_episodes(records: &[EpisodeRecord], horizon: usize) -> Vec<Example> 
                 target: None,
                 region: None,
             };
-            out.push(b.example(&s.action, s.target.as_deref(), reference));
+            let shot = match (run_dir, &s.screenshot) {
+                (Some(dir), Some(rel)) => Some(read_screenshot(&dir.join(rel))?),
+                _ => None,
+            };
+            out.push(b.example(&s.action, s.target.as_deref(), reference, shot));
             let after = r
                 .steps
                 .get(k + 1)
@@ -186,5 +229,13 @@ pub fn from_episodes(records: &[EpisodeRecord], horizon: usize) -> Vec<Example> 
             }
         }
     }
-    out
+    Ok(out)
+}
+
+fn read_screenshot(path: &Path) -> Result<Screenshot, LearnerError> {
+    let img = image::open(path).map_err(|e| LearnerError::Data {
+        what: format!("screenshot {}", path.display()),
+        detail: e.to_string(),
+    })?;
+    Ok(Arc::new(img.to_rgba8()))
 }

@@ -124,7 +124,7 @@ pub struct GrpoTrainer {
     reference: Qwen25Vl,
     pub opt: AdamW,
     pub cfg: GrpoConfig,
-    contexts: Vec<(Vec<u32>, Reference)>,
+    contexts: Vec<(Prompt, Reference)>,
     pub step: u64,
 }
 
@@ -145,7 +145,7 @@ impl GrpoTrainer {
         let mut t = GrpoTrainer::online(policy, cfg)?;
         t.contexts = examples
             .iter()
-            .map(|e| Ok((t.policy.encode_prompt(&e.context)?, e.reference.clone())))
+            .map(|e| Ok((t.policy.encode_example(e)?, e.reference.clone())))
             .collect::<Result<Vec<_>, LearnerError>>()?;
         Ok(t)
     }
@@ -237,7 +237,7 @@ impl GrpoTrainer {
 
     /// Mean total reward of greedy answers on `contexts` (a learning curve's y axis).
     pub fn greedy_reward(&self, contexts: &[usize]) -> Result<f64, LearnerError> {
-        let prompts: Vec<Vec<u32>> = contexts
+        let prompts: Vec<Prompt> = contexts
             .iter()
             .map(|&c| self.contexts[c].0.clone())
             .collect();
@@ -283,7 +283,7 @@ impl GrpoTrainer {
         contexts: &[usize],
         groups: &[Vec<Sampled>],
     ) -> Result<GrpoStep, LearnerError> {
-        let prompts: Vec<Vec<u32>> = contexts
+        let prompts: Vec<Prompt> = contexts
             .iter()
             .map(|&c| self.contexts[c].0.clone())
             .collect();
@@ -295,7 +295,7 @@ impl GrpoTrainer {
     /// step.
     pub fn update_prompts(
         &mut self,
-        prompts: &[Vec<u32>],
+        prompts: &[Prompt],
         groups: &[Vec<Sampled>],
     ) -> Result<GrpoStep, LearnerError> {
         if prompts.len() != groups.len() {
@@ -338,17 +338,14 @@ impl GrpoTrainer {
             let group_tokens: usize = group.iter().map(|c| c.0.len()).sum();
             for (k, part) in group.chunks(micro).enumerate() {
                 let advantages = &adv.advantages[k * micro..k * micro + part.len()];
-                let batch: Vec<(Vec<u32>, Vec<u32>)> = part
+                let batch: Vec<(Prompt, Vec<u32>)> = part
                     .iter()
                     .map(|(tokens, _, _)| (prompt.clone(), tokens.clone()))
                     .collect();
                 let scored: Vec<Scored> = batch
                     .iter()
                     .map(|(p, t)| Scored {
-                        prompt: Prompt {
-                            ids: p.clone(),
-                            images: Vec::new(),
-                        },
+                        prompt: p.clone(),
                         completion: t.clone(),
                     })
                     .collect();

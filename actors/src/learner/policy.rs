@@ -8,18 +8,21 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use image::RgbaImage;
 use tokenizers::Tokenizer;
 
+use super::dataset::Example;
 use super::LearnerError;
-use crate::inference::model::chat::{self, Message};
 use crate::inference::model::config::Config;
 use crate::inference::model::generate::{generate, Generation, GenerationRequest};
 use crate::inference::model::lora::{LoraAdapters, LoraConfig};
+use crate::inference::model::processor::ImageProcessor;
 use crate::inference::model::sampling::SamplingParams;
 use crate::inference::model::train::{completion_logprobs, Scored};
 use crate::inference::model::vlm::{Prompt, Qwen25Vl};
 use crate::inference::model::weights::{load_tokenizer, trainable, var_builder};
 use crate::inference::model::Kernels;
+use crate::inference::model_policy::PromptEncoder;
 use crate::prompt::{PromptContext, PromptTemplate};
 
 /// What the learner trains.
@@ -35,7 +38,8 @@ pub enum Trainable {
 pub struct TrainPolicy {
     pub config: Config,
     pub tokenizer: Tokenizer,
-    pub template: PromptTemplate,
+    /// The rollout's prompt encoder: template, chat template and screenshot.
+    pub prompts: PromptEncoder,
     /// The model on the autograd graph.
     model: Qwen25Vl,
     /// Full fine-tuning: the same weights, detached (generation records no graph).
@@ -61,6 +65,14 @@ impl TrainPolicy {
             Config::from_file(&dir.join("config.json")).map_err(LearnerError::model(LOAD))?;
         let tokenizer =
             load_tokenizer(&dir.join("tokenizer.json")).map_err(LearnerError::model(LOAD))?;
+        let processor = ImageProcessor::from_dir(dir).map_err(LearnerError::model(LOAD))?;
+        let prompts = PromptEncoder::new(
+            tokenizer.clone(),
+            processor,
+            config.vision.spatial_merge_size,
+            template,
+            true,
+        );
         let (model, snapshot, varmap, lora, vars) = match what {
             Trainable::Full => {
                 let (model, varmap) = trainable(dir, &config, DType::F32, &device)
@@ -93,7 +105,7 @@ impl TrainPolicy {
         Ok(TrainPolicy {
             config,
             tokenizer,
-            template,
+            prompts,
             model,
             snapshot,
             varmap,
@@ -119,23 +131,29 @@ impl TrainPolicy {
         }
     }
 
-    /// The chat-templated prompt of a step: system and user turns, then the assistant header.
-    pub fn encode_prompt(&self, ctx: &PromptContext) -> Result<Vec<u32>, LearnerError> {
-        let p = self.template.render(ctx);
-        let text = chat::render(
-            &[
-                Message::text("system", &p.system),
-                Message::text("user", &p.user),
-            ],
-            true,
-        );
-        chat::encode(
-            &self.tokenizer,
-            &text,
-            &[],
-            self.config.vision.spatial_merge_size,
-        )
-        .map_err(LearnerError::model("encode a prompt"))
+    /// Whether prompts attach the step's screenshot (on by default, as a rollout's are; off
+    /// for a rollout run with `--no-image`, and for text-only ablations).
+    pub fn with_image(mut self, image: bool) -> TrainPolicy {
+        self.prompts.image = image;
+        self
+    }
+
+    /// The chat-templated prompt of a step: system and user turns (the screenshot first in the
+    /// user turn), then the assistant header. The same encoder as the rollout's, so the tokens
+    /// are exactly those the worker's model saw.
+    pub fn encode_prompt(
+        &self,
+        ctx: &PromptContext,
+        screenshot: Option<&RgbaImage>,
+    ) -> Result<Prompt, LearnerError> {
+        self.prompts
+            .encode(ctx, screenshot)
+            .map_err(LearnerError::model("encode a prompt"))
+    }
+
+    /// The prompt of an example, with its screenshot.
+    pub fn encode_example(&self, e: &Example) -> Result<Prompt, LearnerError> {
+        self.encode_prompt(&e.context, e.screenshot.as_deref())
     }
 
     /// The target's tokens followed by the end-of-turn token, so the model learns to stop.
@@ -153,14 +171,11 @@ impl TrainPolicy {
     }
 
     /// log π_θ of each completion token, on the graph.
-    pub fn logprobs(&self, batch: &[(Vec<u32>, Vec<u32>)]) -> Result<Vec<Tensor>, LearnerError> {
+    pub fn logprobs(&self, batch: &[(Prompt, Vec<u32>)]) -> Result<Vec<Tensor>, LearnerError> {
         let scored: Vec<Scored> = batch
             .iter()
             .map(|(p, c)| Scored {
-                prompt: Prompt {
-                    ids: p.clone(),
-                    images: Vec::new(),
-                },
+                prompt: p.clone(),
                 completion: c.clone(),
             })
             .collect();
@@ -171,18 +186,15 @@ impl TrainPolicy {
     /// Generates from the current weights (greedy or sampled), one static batch.
     pub fn generate(
         &self,
-        prompts: &[Vec<u32>],
+        prompts: &[Prompt],
         sampling: &[SamplingParams],
         max_new_tokens: usize,
     ) -> Result<Vec<Generation>, LearnerError> {
         let requests = prompts
             .iter()
             .zip(sampling)
-            .map(|(ids, s)| GenerationRequest {
-                prompt: Prompt {
-                    ids: ids.clone(),
-                    images: Vec::new(),
-                },
+            .map(|(p, s)| GenerationRequest {
+                prompt: p.clone(),
                 sampling: s.clone(),
                 max_new_tokens,
                 stop_tokens: self.config.eos_token_ids.clone(),

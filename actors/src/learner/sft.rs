@@ -24,6 +24,7 @@ use super::optim::{accumulate, AdamW};
 use super::policy::TrainPolicy;
 use super::LearnerError;
 use crate::inference::model::sampling::SamplingParams;
+use crate::inference::model::vlm::Prompt;
 use crate::prompt;
 use crate::task::splitmix64;
 
@@ -58,7 +59,7 @@ impl Default for SftConfig {
 /// One example as token ids.
 #[derive(Clone, Debug)]
 pub struct Encoded {
-    pub prompt: Vec<u32>,
+    pub prompt: Prompt,
     pub target: Vec<u32>,
 }
 
@@ -103,7 +104,7 @@ pub fn encode_all(
         .iter()
         .map(|e| {
             Ok(Encoded {
-                prompt: policy.encode_prompt(&e.context)?,
+                prompt: policy.encode_example(e)?,
                 target: policy.encode_target(&e.target)?,
             })
         })
@@ -189,7 +190,7 @@ impl SftTrainer {
         let mut loss_sum = 0.0;
         let mut tokens = 0;
         for chunk in indices.chunks(self.cfg.micro_batch) {
-            let batch: Vec<(Vec<u32>, Vec<u32>)> = chunk
+            let batch: Vec<(Prompt, Vec<u32>)> = chunk
                 .iter()
                 .map(|&i| (self.data[i].prompt.clone(), self.data[i].target.clone()))
                 .collect();
@@ -233,7 +234,7 @@ impl SftTrainer {
                 .collect();
             loss += batch_nll(&self.policy, &batch)?.1;
         }
-        let prompts: Vec<Vec<u32>> = enc.iter().map(|e| e.prompt.clone()).collect();
+        let prompts: Vec<Prompt> = enc.iter().map(|e| e.prompt.clone()).collect();
         let greedy = vec![SamplingParams::greedy(); prompts.len()];
         let mut right = 0;
         let mut parsed = 0;
@@ -270,7 +271,7 @@ impl SftTrainer {
 /// Σ over the batch of each sample's mean target NLL, on the graph, and its value.
 pub fn batch_nll(
     policy: &TrainPolicy,
-    batch: &[(Vec<u32>, Vec<u32>)],
+    batch: &[(Prompt, Vec<u32>)],
 ) -> Result<(Tensor, f64), LearnerError> {
     let logps = policy.logprobs(batch)?;
     let mut per_sample = Vec::with_capacity(logps.len());

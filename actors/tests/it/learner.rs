@@ -392,7 +392,7 @@ fn grpo_update_moves_probability_towards_higher_reward() {
         rewards[0] > rewards[1] && rewards[1] > rewards[2],
         "{rewards:?}"
     );
-    let prompt = t.policy.encode_prompt(&ex.context).unwrap();
+    let prompt = t.policy.encode_example(ex).unwrap();
     let tokens: Vec<Vec<u32>> = texts
         .iter()
         .map(|y| t.policy.encode_target(y).unwrap())
@@ -479,7 +479,7 @@ fn a_group_split_into_micro_batches_takes_the_same_step() {
         render_answer(&Action::Impossible, None),
         "no answer here".to_string(),
     ];
-    let prompt = whole.policy.encode_prompt(&ex.context).unwrap();
+    let prompt = whole.policy.encode_example(ex).unwrap();
     let tokens: Vec<Vec<u32>> = texts
         .iter()
         .map(|y| whole.policy.encode_target(y).unwrap())
@@ -530,7 +530,6 @@ fn published_adapter_reaches_the_model_server_and_staleness_is_bounded() {
     use sega_actors::inference::model::generate::GenerationRequest;
     use sega_actors::inference::model::sampling::SamplingParams;
     use sega_actors::inference::model::server::{ModelServer, Scheduling, ServeConfig};
-    use sega_actors::inference::model::vlm::Prompt;
     use sega_actors::inference::model::weights::Checkpoint;
     use sega_actors::learner::sync::{publish, StalenessGate};
 
@@ -547,13 +546,10 @@ fn published_adapter_reaches_the_model_server_and_staleness_is_bounded() {
     let (dir, took) = publish(&t.policy, &server, &root, 1, Duration::from_secs(60)).unwrap();
     println!("weight sync (save adapter + swap on the server): {took:?}");
     assert!(dir.join("adapter_model.safetensors").is_file());
-    let prompt = t.policy.encode_prompt(&demos(11, 1)[0].context).unwrap();
+    let prompt = t.policy.encode_example(&demos(11, 1)[0]).unwrap();
     let done = server
         .generate(GenerationRequest {
-            prompt: Prompt {
-                ids: prompt,
-                images: Vec::new(),
-            },
+            prompt,
             sampling: SamplingParams::greedy(),
             max_new_tokens: 4,
             stop_tokens: Vec::new(),
@@ -569,4 +565,66 @@ fn published_adapter_reaches_the_model_server_and_staleness_is_bounded() {
     assert_eq!((gate.admitted, gate.dropped, gate.max_seen), (2, 1, 1));
     drop(server);
     thread.join().unwrap();
+}
+
+/// The learner samples and scores the prompt the worker's model acted on: the same tokens
+/// (image placeholders included) and the same preprocessed screenshot as the rollout's
+/// `Prompter`, and the image reaches the model (a text-only prompt scores a completion
+/// differently).
+#[test]
+fn the_learner_encodes_a_step_exactly_as_the_rollout_prompter_does() {
+    use candle_core::{DType, Device};
+    use sega_actors::emulator::env::Env;
+    use sega_actors::emulator::sim::SimWorld;
+    use sega_actors::inference::model::weights::Checkpoint;
+    use sega_actors::inference::model_policy::{Decoding, Prompter, StepInput};
+    use sega_actors::prompt::PromptContext;
+
+    let task = tasks::suite(11, 1, &["clock".to_string()]).remove(0);
+    let mut env = SimWorld::new(DemoConfig::default().screen);
+    let obs = env.reset(&task).unwrap();
+    let history = Some("Opened the clock app.".to_string());
+    let ck = Checkpoint::load(&tiny(), &Device::Cpu, DType::F32).unwrap();
+    let prompter = Prompter::new(&ck, compact_template(), Decoding::default());
+    let rollout = prompter
+        .prompt(&StepInput {
+            instruction: &task.instruction,
+            obs: &obs,
+            context: None,
+            history: history.clone(),
+            seed: 0,
+        })
+        .unwrap();
+
+    let policy = TrainPolicy::load(&tiny(), Trainable::Full, compact_template(), 0).unwrap();
+    let ctx = PromptContext::of_step(&task.instruction, history, None);
+    let learner = policy.encode_prompt(&ctx, Some(&obs.screenshot)).unwrap();
+    assert_eq!(learner.ids, rollout.ids);
+    assert_eq!((learner.images.len(), rollout.images.len()), (1, 1));
+    let (a, b) = (&learner.images[0], &rollout.images[0]);
+    assert_eq!(format!("{:?}", a.grid), format!("{:?}", b.grid));
+    let pixels =
+        |t: &candle_core::Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    assert_eq!(pixels(&a.pixels), pixels(&b.pixels));
+
+    // `--no-image`: the same text, no image placeholders.
+    let text_only = TrainPolicy::load(&tiny(), Trainable::Full, compact_template(), 0)
+        .unwrap()
+        .with_image(false);
+    let plain = text_only
+        .encode_prompt(&ctx, Some(&obs.screenshot))
+        .unwrap();
+    assert!(plain.images.is_empty() && plain.ids.len() < learner.ids.len());
+    let completion = policy.encode_target("<Answer>wait</Answer>").unwrap();
+    let score = |p: &sega_actors::inference::model::vlm::Prompt| -> Vec<f32> {
+        policy.logprobs(&[(p.clone(), completion.clone())]).unwrap()[0]
+            .to_vec1()
+            .unwrap()
+    };
+    let (with, without) = (score(&learner), score(&plain));
+    assert_eq!(with.len(), without.len());
+    assert!(
+        with.iter().zip(&without).any(|(x, y)| (x - y).abs() > 1e-4),
+        "the screenshot does not change the completion's log-probs"
+    );
 }
