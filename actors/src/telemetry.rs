@@ -266,3 +266,12 @@ pub const LATENCY_BUCKETS: &[f64] = &[
 
 /// Histogram buckets for batch sizes.
 pub const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0];
+
+/// Histogram buckets for policy staleness, in versions.
+pub const STALENESS_BUCKETS: &[f64] = &[0.0, 1.0, 2.0, 4.0, 8.0];
+
+/// Histogram buckets for a learner step's phases: from a tiny model's sampling (0.1 s) to a
+/// GRPO update of a full batch on CPU (minutes).
+pub const LEARNER_PHASE_BUCKETS: &[f64] = &[
+    0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0, 50.0, 100.0, 250.0, 500.0, 1000.0,
+];

@@ -165,7 +165,9 @@ fn load_manifest(dir: &Path) -> anyhow::Result<Settings> {
         .with_context(|| format!("cannot resume: {} has no valid settings", path.display()))
 }
 
-fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> {
+/// Installs the Prometheus exporter on `addr` (`off`: none) for this process; `segactl train`
+/// serves through it too, so both stages' histograms get the same buckets.
+pub(crate) fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> {
     if addr == "off" {
         return Ok(None);
     }
@@ -204,7 +206,19 @@ fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> {
         )?
         .set_buckets_for_metric(
             Matcher::Full(telemetry::STALENESS.into()),
-            &[0.0, 1.0, 2.0, 4.0, 8.0],
+            telemetry::STALENESS_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::LEARNER_STALENESS.into()),
+            telemetry::STALENESS_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::LEARNER_STEP_PHASE.into()),
+            telemetry::LEARNER_PHASE_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::WEIGHT_SYNC.into()),
+            telemetry::LATENCY_BUCKETS,
         )?
         .install()
         .with_context(|| format!("cannot serve metrics on {addr}"))?;

@@ -1,7 +1,8 @@
 //! `segactl train sft|grpo`: MASE's two stages on a checkpoint directory. D_ground / D_evolve
 //! come from a run directory's `episodes.jsonl` (`--episodes`) or from oracle demonstrations
 //! played in SimWorld (`--suite-seed`, `--per-template`, `--filter`). Re-running the same
-//! command after a kill resumes from the newest checkpoint in `--out`, bit-identically.
+//! command after a kill resumes from the newest checkpoint in `--out`, bit-identically. The
+//! learner metrics (telemetry.rs) are served on `--metrics-addr` for the dashboard's Learner row.
 
 use std::path::PathBuf;
 
@@ -97,6 +98,10 @@ pub struct TrainArgs {
     /// A prompt template JSON file (`{"system": …, "user": …}`); default: the paper's.
     #[arg(long)]
     template: Option<PathBuf>,
+    /// Serve Prometheus metrics here while training (host:port, or `off`). Loopback by
+    /// default, one port above `segactl rollout`'s so both can run side by side.
+    #[arg(long, default_value = "127.0.0.1:9465")]
+    metrics_addr: String,
 }
 
 fn examples(a: &TrainArgs) -> anyhow::Result<Vec<Example>> {
@@ -147,6 +152,10 @@ fn report(a: &TrainArgs, resumed: u64) {
 }
 
 pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
+    let (TrainCommand::Sft { common, .. } | TrainCommand::Grpo { common, .. }) = &cmd;
+    if let Some(addr) = super::rollout::install_metrics(&common.metrics_addr)? {
+        eprintln!("metrics: http://{addr}/metrics");
+    }
     match cmd {
         TrainCommand::Sft {
             common: a,

@@ -1,4 +1,4 @@
-//! `segactl sim` and `segactl rollout` as a user runs them.
+//! `segactl sim`, `segactl rollout` and `segactl train`'s flags as a user runs them.
 
 use crate::common::{scratch, segactl, stderr, stdout, text};
 
@@ -149,6 +149,45 @@ fn rollout_bad_input_is_a_clear_error() {
         "{}",
         stderr(&o)
     );
+}
+
+/// `segactl train --metrics-addr` is checked, and its port bound, before anything is loaded or
+/// written.
+#[test]
+fn train_bad_metrics_addr_is_a_clear_error() {
+    let dir = scratch("it", "train-metrics");
+    let out = dir.join("out");
+    let args = |addr: &str| {
+        let (model, out) = (dir.join("no-model"), out.to_str().unwrap().to_owned());
+        let model = model.to_str().unwrap().to_owned();
+        segactl(&[
+            "train",
+            "grpo",
+            "--model",
+            &model,
+            "--out",
+            &out,
+            "--metrics-addr",
+            addr,
+        ])
+    };
+    let o = args("nonsense");
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--metrics-addr \"nonsense\" is not host:port (or `off`)"),
+        "{}",
+        stderr(&o)
+    );
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let o = args(&addr);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains(&format!("cannot serve metrics on {addr}")),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.exists(), "a failed start wrote {}", out.display());
 }
 
 #[test]

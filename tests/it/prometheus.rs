@@ -1,7 +1,8 @@
 //! The Grafana dashboard (`dashboards/segactl.json`) against the real thing: every panel
 //! expression must be valid PromQL (`promtool check rules`) and return data from a real
-//! Prometheus scraping a real `segactl rollout --chaos`. Skipped, saying so, where Prometheus
-//! is not installed; CI installs it.
+//! Prometheus scraping a real `segactl rollout --chaos` and a real `segactl train grpo` on
+//! sega-tiny, with its `or vector(0)` fallback taken off wherever the metrics it reads are
+//! emitted there. Skipped, saying so, where Prometheus is not installed; CI installs it.
 
 use std::collections::BTreeSet;
 use std::fmt::Write as _;
@@ -11,6 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use sega_actors::prompt::PromptTemplate;
 use sega_actors::telemetry;
 use serde_json::Value;
 
@@ -18,12 +20,13 @@ const DASHBOARD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/segactl
 const SCRAPE_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/prometheus.yml");
 /// What Grafana's `$__rate_interval` becomes here: several 1 s scrapes.
 const RATE_INTERVAL: &str = "30s";
-/// How long Prometheus may take to scrape the rollout once.
+/// How long Prometheus may take to scrape the rollout and the trainer once.
 const UP_DEADLINE: Duration = Duration::from_secs(30);
 /// How long every expression may take to return data once scraping works.
 const DATA_DEADLINE: Duration = Duration::from_secs(60);
-/// Metrics a chaos rollout may well never emit; the dashboard wraps them in `or vector(0)`.
-const RARE: [&str; 6] = [
+/// Metrics a chaos rollout and a healthy trainer may well never emit; the dashboard wraps them
+/// in `or vector(0)`.
+const RARE: [&str; 7] = [
     telemetry::DUPLICATES,
     telemetry::GROUP_REQUEUES,
     // Emitted by a model policy only; the test's rollout plays the oracle.
@@ -31,7 +34,33 @@ const RARE: [&str; 6] = [
     telemetry::GENERATED_TOKENS,
     telemetry::GENERATION_LATENCY,
     telemetry::WEIGHT_SWAP,
+    // Counted only when the learner thread fails.
+    telemetry::LEARNER_ERRORS,
 ];
+/// Emitted by the Learner actor beside a model rollout only: `segactl train` trains on-policy
+/// from a fixed data set and publishes to no inference server, so it admits no stale data,
+/// drops none, syncs no weights and publishes no version. The dashboard falls back to 0.
+const LEARNER_ACTOR_ONLY: [&str; 4] = [
+    telemetry::LEARNER_STALENESS,
+    telemetry::LEARNER_DROPPED,
+    telemetry::WEIGHT_SYNC,
+    telemetry::LEARNER_VERSION,
+];
+
+/// Whether the test's processes may never emit `name` (a series name or a metric).
+fn excused(name: &str) -> bool {
+    let metric = base_metric(name);
+    RARE.contains(&metric) || LEARNER_ACTOR_ONLY.contains(&metric)
+}
+
+/// An expression without its trailing `or vector(0)` fallback, which would answer for a
+/// broken query too.
+fn without_fallback(expr: &str) -> &str {
+    [" or on() vector(0)", " or vector(0)"]
+        .iter()
+        .find_map(|f| expr.strip_suffix(f))
+        .unwrap_or(expr)
+}
 
 /// One query of one panel.
 struct Target {
@@ -107,7 +136,7 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 26] = [
+const DECLARED: [&str; 41] = [
     telemetry::EPISODES,
     telemetry::MEMORY_ENTRIES,
     telemetry::MEMORY_LATENCY,
@@ -134,6 +163,21 @@ const DECLARED: [&str; 26] = [
     telemetry::GENERATED_TOKENS,
     telemetry::WEIGHT_SWAP,
     telemetry::GENERATION_LATENCY,
+    telemetry::LEARNER_STEPS,
+    telemetry::LEARNER_LOSS,
+    telemetry::LEARNER_KL,
+    telemetry::LEARNER_CLIP_FRACTION,
+    telemetry::LEARNER_REWARD_MEAN,
+    telemetry::LEARNER_REWARD_STD,
+    telemetry::LEARNER_GROUPS,
+    telemetry::LEARNER_ZERO_SPREAD,
+    telemetry::LEARNER_TOKENS_PER_S,
+    telemetry::LEARNER_STEP_PHASE,
+    telemetry::LEARNER_STALENESS,
+    telemetry::LEARNER_DROPPED,
+    telemetry::WEIGHT_SYNC,
+    telemetry::LEARNER_VERSION,
+    telemetry::LEARNER_ERRORS,
 ];
 
 #[test]
@@ -185,7 +229,7 @@ fn dashboard_is_importable_and_reads_declared_metrics() {
 }
 
 #[test]
-fn dashboard_queries_return_data_from_a_live_rollout() {
+fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
     if !installed("prometheus") || !installed("promtool") {
         // Straight to stderr, past the test harness's capture, so a plain `cargo test` shows it.
         let _ = writeln!(
@@ -243,14 +287,16 @@ fn dashboard_queries_return_data_from_a_live_rollout() {
         ]),
     );
 
-    // A Prometheus scraping it every second.
+    // A Prometheus scraping it and the trainer every second.
+    let train_metrics = free_addr();
     let web = free_addr();
     let config = dir.join("prometheus.yml");
     std::fs::write(
         &config,
         format!(
             "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nscrape_configs:\n  \
-             - job_name: segactl\n    static_configs:\n      - targets: [\"{metrics}\"]\n"
+             - job_name: segactl\n    static_configs:\n      \
+             - targets: [\"{metrics}\", \"{train_metrics}\"]\n"
         ),
     )
     .unwrap();
@@ -263,33 +309,111 @@ fn dashboard_queries_return_data_from_a_live_rollout() {
         ]),
     );
 
+    // GRPO on a random sega-tiny, as small as a step gets (one context, G 2, 8 new tokens,
+    // the compact template, LoRA r4: ~0.1 s a step), for more steps than the checks need.
+    let model = dir.join("sega-tiny");
+    let o = Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args([
+            "model",
+            "init",
+            "--vocab-size",
+            "1024",
+            "--per-template",
+            "1",
+            "--out",
+        ])
+        .arg(&model)
+        .output()
+        .expect("running segactl model init");
+    assert!(
+        o.status.success(),
+        "segactl model init: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let template = dir.join("template.json");
+    std::fs::write(
+        &template,
+        serde_json::to_string(&PromptTemplate::compact()).unwrap(),
+    )
+    .unwrap();
+    children.spawn(
+        "trainer",
+        Command::new(env!("CARGO_BIN_EXE_segactl"))
+            .args([
+                "train",
+                "grpo",
+                "--steps",
+                "1000000",
+                "--checkpoint-every",
+                "1000000",
+            ])
+            .args([
+                "--global-batch",
+                "1",
+                "--group-size",
+                "2",
+                "--max-new-tokens",
+                "8",
+            ])
+            .args([
+                "--lora-rank",
+                "4",
+                "--per-template",
+                "1",
+                "--filter",
+                "clock",
+            ])
+            .args([
+                "--horizon",
+                "1",
+                "--metrics-addr",
+                &train_metrics.to_string(),
+            ])
+            .arg("--template")
+            .arg(&template)
+            .arg("--model")
+            .arg(&model)
+            .arg("--out")
+            .arg(dir.join("train")),
+    );
+
     let deadline = Instant::now() + UP_DEADLINE;
     loop {
         if let Some(exited) = children.exited() {
             panic!("{exited} before Prometheus scraped it{}", children.logs());
         }
-        let up = query(web, "up{job=\"segactl\"}").unwrap_or_default();
-        if up.iter().any(|s| s["value"][1] == "1") {
+        let up = query(web, "up{job=\"segactl\"} == 1").unwrap_or_default();
+        if up.len() == 2 {
             break;
         }
         assert!(
             Instant::now() < deadline,
-            "Prometheus did not scrape the rollout within {UP_DEADLINE:?}; up = {up:?}{}",
+            "Prometheus did not scrape the rollout ({metrics}) and the trainer \
+             ({train_metrics}) within {UP_DEADLINE:?}; up = {up:?}{}",
             children.logs()
         );
         std::thread::sleep(Duration::from_millis(200));
     }
     let scraping = started.elapsed();
 
-    // Every expression returns data, and every metric a chaos run emits is there by name
-    // (a fallback `or vector(0)` must not hide a misspelt one).
+    // Every expression returns data, without its fallback where the metrics it reads are
+    // emitted here, and every such metric is there by name (a fallback `or vector(0)` must
+    // not hide a misspelt one).
     let mut pending: Vec<(String, String)> = targets
         .iter()
-        .map(|t| (t.panel.clone(), t.expr.clone()))
+        .map(|t| {
+            let names = metric_names(&t.expr);
+            let expr = if names.iter().any(|n| excused(n)) {
+                t.expr.as_str()
+            } else {
+                without_fallback(&t.expr)
+            };
+            (t.panel.clone(), expr.to_owned())
+        })
         .collect();
     let names: BTreeSet<String> = targets.iter().flat_map(|t| metric_names(&t.expr)).collect();
     for name in names {
-        if !RARE.contains(&base_metric(&name)) {
+        if !excused(&name) {
             pending.push((format!("series {name}"), name));
         }
     }
@@ -320,6 +444,24 @@ fn dashboard_queries_return_data_from_a_live_rollout() {
             .join("\n"),
         children.logs()
     );
+
+    // The dashboard's instance picker lists the trainer beside the rollout.
+    let picker = dash["templating"]["list"]
+        .as_array()
+        .and_then(|vars| vars.iter().find(|v| v["name"] == "instance"))
+        .and_then(|v| v["query"]["query"].as_str())
+        .expect("an instance variable with a query");
+    let selector = picker
+        .strip_prefix("label_values(")
+        .and_then(|q| q.strip_suffix(", instance)"))
+        .unwrap_or_else(|| panic!("{picker} is not label_values(SELECTOR, instance)"));
+    let listed = label_values(web, "instance", selector).unwrap();
+    for addr in [metrics, train_metrics] {
+        assert!(
+            listed.contains(&addr.to_string()),
+            "{picker} lists {listed:?}, not {addr}"
+        );
+    }
     drop(children);
     let _ = std::fs::remove_dir_all(&dir);
     println!(
@@ -432,6 +574,25 @@ fn query(web: SocketAddr, expr: &str) -> Result<Vec<Value>, String> {
         Value::Array(series) => Ok(series.clone()),
         // A scalar or string result is one value.
         other => Ok(vec![other.clone()]),
+    }
+}
+
+/// The values of `label` on the series `selector` matches, through Prometheus's HTTP API (what
+/// Grafana's `label_values(selector, label)` asks).
+fn label_values(web: SocketAddr, label: &str, selector: &str) -> Result<Vec<String>, String> {
+    let target = format!(
+        "/api/v1/label/{label}/values?match[]={}",
+        url_encode(selector)
+    );
+    let (status, body) = http_get(web, &target).map_err(|e| format!("GET {target}: {e}"))?;
+    let v: Value = serde_json::from_str(&body)
+        .map_err(|e| format!("HTTP {status}, not JSON ({e}): {body}"))?;
+    match &v["data"] {
+        Value::Array(values) if v["status"] == "success" => Ok(values
+            .iter()
+            .filter_map(|x| x.as_str().map(str::to_owned))
+            .collect()),
+        _ => Err(format!("{target}: HTTP {status}: {body}")),
     }
 }
 
