@@ -1,4 +1,5 @@
-# Example Prometheus config scraping a local `segactl rollout` (default --metrics-addr).
+# Example Prometheus config scraping a local `segactl rollout` and `segactl train` (their default
+# --metrics-addr; a target that is not running is just down).
 #   prometheus --config.file=dashboards/prometheus.yml
 # then open http://127.0.0.1:9090 or point Grafana at it (see provisioning/).
 global:
@@ -8,4 +9,4 @@ global:
 scrape_configs:
   - job_name: segactl
     static_configs:
-      - targets: ["127.0.0.1:9464"]
+      - targets: ["127.0.0.1:9464", "127.0.0.1:9465"]

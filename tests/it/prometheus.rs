@@ -338,43 +338,36 @@ fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
     .unwrap();
     children.spawn(
         "trainer",
-        Command::new(env!("CARGO_BIN_EXE_segactl"))
-            .args([
-                "train",
-                "grpo",
-                "--steps",
-                "1000000",
-                "--checkpoint-every",
-                "1000000",
-            ])
-            .args([
-                "--global-batch",
-                "1",
-                "--group-size",
-                "2",
-                "--max-new-tokens",
-                "8",
-            ])
-            .args([
-                "--lora-rank",
-                "4",
-                "--per-template",
-                "1",
-                "--filter",
-                "clock",
-            ])
-            .args([
-                "--horizon",
-                "1",
-                "--metrics-addr",
-                &train_metrics.to_string(),
-            ])
-            .arg("--template")
-            .arg(&template)
-            .arg("--model")
-            .arg(&model)
-            .arg("--out")
-            .arg(dir.join("train")),
+        Command::new(env!("CARGO_BIN_EXE_segactl")).args([
+            "train",
+            "grpo",
+            "--model",
+            model.to_str().unwrap(),
+            "--template",
+            template.to_str().unwrap(),
+            "--filter",
+            "clock",
+            "--per-template",
+            "1",
+            "--horizon",
+            "1",
+            "--global-batch",
+            "1",
+            "--group-size",
+            "2",
+            "--max-new-tokens",
+            "8",
+            "--lora-rank",
+            "4",
+            "--steps",
+            "1000000",
+            "--checkpoint-every",
+            "1000000",
+            "--metrics-addr",
+            &train_metrics.to_string(),
+            "--out",
+            dir.join("train").to_str().unwrap(),
+        ]),
     );
 
     let deadline = Instant::now() + UP_DEADLINE;
