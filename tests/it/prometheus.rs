@@ -39,7 +39,9 @@ const RARE: [&str; 7] = [
 ];
 /// Emitted by the Learner actor beside a model rollout only: `segactl train` trains on-policy
 /// from a fixed data set and publishes to no inference server, so it admits no stale data,
-/// drops none, syncs no weights and publishes no version. The dashboard falls back to 0.
+/// drops none, syncs no weights and publishes no version. The dashboard falls back to 0; the
+/// actor's emission of each is asserted in sega-actors'
+/// `learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill`.
 const LEARNER_ACTOR_ONLY: [&str; 4] = [
     telemetry::LEARNER_STALENESS,
     telemetry::LEARNER_DROPPED,
