@@ -102,6 +102,9 @@ pub struct TrainArgs {
     /// default, one port above `segactl rollout`'s so both can run side by side.
     #[arg(long, default_value = "127.0.0.1:9465")]
     metrics_addr: String,
+    /// Leave the screenshot out of the prompts (as `segactl rollout --no-image`).
+    #[arg(long)]
+    no_image: bool,
 }
 
 fn examples(a: &TrainArgs) -> anyhow::Result<Vec<Example>> {
@@ -143,8 +146,9 @@ fn policy(a: &TrainArgs, default_rank: usize) -> anyhow::Result<TrainPolicy> {
             ..LoraConfig::paper()
         }),
     };
-    TrainPolicy::load(&a.model, what, template, a.seed)
-        .with_context(|| format!("loading {} for training", a.model.display()))
+    let policy = TrainPolicy::load(&a.model, what, template, a.seed)
+        .with_context(|| format!("loading {} for training", a.model.display()))?;
+    Ok(policy.with_image(!a.no_image))
 }
 
 fn report(a: &TrainArgs, resumed: u64) {

@@ -327,4 +327,42 @@ fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
         "random weights do not write the tagged format"
     );
     assert!(text(&o).contains("format failures:"), "{}", text(&o));
+
+    // The run directory is training data: `train sft --episodes` reads each step's recorded
+    // screenshot back into its prompt, and a screenshot gone missing is an error naming it.
+    let train = |out: &str| {
+        segactl(&[
+            "train",
+            "sft",
+            "--model",
+            model.to_str().unwrap(),
+            "--out",
+            dir.join(out).to_str().unwrap(),
+            "--episodes",
+            run.join("episodes.jsonl").to_str().unwrap(),
+            "--template",
+            template.to_str().unwrap(),
+            "--steps",
+            "1",
+            "--global-batch",
+            "2",
+            "--micro-batch",
+            "1",
+            "--lr",
+            "1e-3",
+            "--metrics-addr",
+            "off",
+        ])
+    };
+    let o = train("sft");
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(dir.join("sft").join("metrics.jsonl").is_file());
+    let shot = recs[0]["steps"][0]["screenshot"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    std::fs::remove_file(run.join(&shot)).unwrap();
+    let o = train("sft-missing");
+    assert!(!o.status.success());
+    assert!(text(&o).contains(&shot), "{}", text(&o));
 }

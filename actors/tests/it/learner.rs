@@ -288,14 +288,16 @@ fn grpo_steps_run_with_groups_rewards_and_schedule() {
     assert!((0.0..=1.0).contains(&s0.reward.mean));
 }
 
-/// Stage II raises the mean hierarchical reward: from the SFT run's weights (so that some
-/// sampled answers earn reward and groups have spread), LoRA GRPO on a fixed D_evolve of
-/// held-out contexts, seeded. Judged on the mean reward of the sampled groups (first steps vs
-/// last steps) and on the greedy reward over all of D_evolve before and after.
+/// Stage II raises the mean hierarchical reward over a few hundred steps: from the SFT run's
+/// weights (so that some sampled answers earn reward and groups have spread), LoRA GRPO on a
+/// fixed D_evolve of held-out contexts (their screenshots in the prompts), seeded. Judged on the
+/// mean reward of the sampled groups (first steps vs last steps, whole cycles through D_evolve)
+/// and on the greedy reward over all of D_evolve before and after.
 #[test]
 fn grpo_raises_the_mean_reward_on_fixed_contexts() {
     let run = sft_run();
     let contexts: Vec<Example> = run.held.iter().take(GRPO_CONTEXTS).cloned().collect();
+    assert!(contexts.iter().all(|c| c.screenshot.is_some()));
     let lora = LoraConfig {
         r: 8,
         lora_alpha: 16.0,
@@ -310,7 +312,7 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         // The paper's 2e-5 is for a 7B model's LoRA; sega-tiny's r8 adapters need more.
         lr: 1e-3,
         group_size: 4,
-        contexts_per_step: 2,
+        contexts_per_step: 1,
         max_new_tokens: budget,
         // Below 1 so that more samples of a 4M model write the whole format (π_old stays the
         // model's untempered log-probs, as generation reports them).
@@ -319,29 +321,40 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         seed: 3,
         ..GrpoConfig::default()
     };
+    let started = std::time::Instant::now();
     let mut t = GrpoTrainer::new(policy, &contexts, cfg).unwrap();
     let all: Vec<usize> = (0..contexts.len()).collect();
     let greedy_before = t.greedy_reward(&all).unwrap();
     let mut rewards = Vec::new();
-    let mut zero_spread = 0;
-    for _ in 0..steps {
+    let (mut zero_spread, mut sample_s, mut update_s) = (0, 0.0, 0.0);
+    let mut curve = Vec::new();
+    for k in 0..steps {
         let s = t.train_step().unwrap();
         assert!(s.loss.is_finite() && s.kl_mean.is_finite());
         zero_spread += s.zero_spread_groups;
+        sample_s += s.sample_s;
+        update_s += s.update_s;
         rewards.push(s.reward.mean);
+        if (k + 1) % (steps / 5) == 0 {
+            let w = &rewards[k + 1 - steps / 5..];
+            curve.push(format!("{:.3}", w.iter().sum::<f64>() / w.len() as f64));
+        }
     }
     let greedy_after = t.greedy_reward(&all).unwrap();
     // Whole cycles through D_evolve, so both windows see every context equally often.
-    let cycle = GRPO_CONTEXTS / 2;
-    let window = (steps / 4 / cycle).max(1) * cycle;
+    let window = steps / 10 / GRPO_CONTEXTS * GRPO_CONTEXTS;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&rewards[..window]), mean(&rewards[steps - window..]));
     println!(
-        "GRPO ({} contexts, {steps} steps of 2 x G 4): sampled reward {first:.3} -> {last:.3} \
-         (mean of the first / last {window} steps); greedy reward {greedy_before:.3} -> \
-         {greedy_after:.3}; {zero_spread} zero-spread groups of {}",
+        "GRPO ({} contexts, {steps} steps of 1 x G 4, {:.0} s): sampled reward {first:.3} -> \
+         {last:.3} (mean of the first / last {window} steps; per fifth of the run: {}); greedy \
+         reward {greedy_before:.3} -> {greedy_after:.3}; {zero_spread} zero-spread groups of \
+         {steps}; per step {:.2} s sampling + {:.2} s update",
         contexts.len(),
-        2 * steps
+        started.elapsed().as_secs_f64(),
+        curve.join(", "),
+        sample_s / steps as f64,
+        update_s / steps as f64,
     );
     assert!(last > first, "sampled reward {first} -> {last}");
     assert!(
@@ -351,7 +364,7 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
 }
 
 const GRPO_CONTEXTS: usize = 4;
-const GRPO_STEPS: usize = 24;
+const GRPO_STEPS: usize = 200;
 
 /// GRPO's update on hand-made groups: completions that earn more reward gain log-probability
 /// against those that earn less, KL to π_ref grows from zero, and the statistics add up.
