@@ -21,7 +21,24 @@ fn main() {
         tracing::error!("panic in {}: {info}", thread.name().unwrap_or("a thread"));
     }));
     if let Err(err) = commands::dispatch(cli) {
-        eprintln!("error: {err:#}");
+        eprintln!("error: {}", chain(&err));
         std::process::exit(1);
     }
+}
+
+/// The error and its causes joined by ": ", each said once: many library errors already
+/// quote their source in their own message, which `{:#}` would then repeat.
+fn chain(err: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
 }
