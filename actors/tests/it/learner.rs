@@ -356,9 +356,9 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         sample_s / steps as f64,
         update_s / steps as f64,
     );
-    assert!(last > first, "sampled reward {first} -> {last}");
+    assert!(last > first + 0.05, "sampled reward {first} -> {last}");
     assert!(
-        greedy_after >= greedy_before,
+        greedy_after > greedy_before,
         "greedy {greedy_before} -> {greedy_after}"
     );
 }
