@@ -329,3 +329,62 @@ fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
     assert!(e.contains("layers.9"), "{e}");
     std::fs::remove_dir_all(&out).unwrap();
 }
+
+/// G completions of one prompt share its forward (the prompt runs once, its cache is cloned
+/// for each completion): their log-probs and the gradient of their sum equal those of scoring
+/// each completion alone, a one-token completion included.
+#[test]
+fn completions_sharing_a_prompt_score_and_differentiate_as_if_alone() {
+    let ck = load_tiny();
+    let dir = fixture_dir().join("model");
+    let cfg = Config::from_file(&dir.join("config.json")).unwrap();
+    let (model, varmap) = trainable(&dir, &cfg, DType::F64, &Device::Cpu).unwrap();
+    let prompt = fixture_prompt(&ck, "image");
+    let prompt = sega_actors::inference::model::vlm::Prompt {
+        ids: prompt.ids,
+        images: prompt
+            .images
+            .into_iter()
+            .map(|mut i| {
+                i.pixels = i.pixels.to_dtype(DType::F64).unwrap();
+                i
+            })
+            .collect(),
+    };
+    let completions = [vec![208, 207, 28], vec![11], vec![148, 26, 363, 5]];
+    let group: Vec<Scored> = completions
+        .iter()
+        .map(|c| Scored {
+            prompt: prompt.clone(),
+            completion: c.clone(),
+        })
+        .collect();
+    let shared = completion_logprobs(&model, &group, Kernels::Differentiable).unwrap();
+    let alone: Vec<Tensor> = group
+        .iter()
+        .map(|s| {
+            completion_logprobs(&model, std::slice::from_ref(s), Kernels::Differentiable)
+                .unwrap()
+                .remove(0)
+        })
+        .collect();
+    for (a, b) in shared.iter().zip(&alone) {
+        let (a, b) = (a.to_vec1::<f64>().unwrap(), b.to_vec1::<f64>().unwrap());
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-9, "shared {x} vs alone {y}");
+        }
+    }
+    let g_shared = total(&shared).backward().unwrap();
+    let g_alone = total(&alone).backward().unwrap();
+    let data = varmap.data().lock().unwrap();
+    for (name, var) in data.iter() {
+        let (Some(a), Some(b)) = (g_shared.get(var.as_tensor()), g_alone.get(var.as_tensor()))
+        else {
+            panic!("{name}: a gradient is missing");
+        };
+        let diff = scalar(&(a - b).unwrap().abs().unwrap().max_all().unwrap());
+        let scale = scalar(&b.abs().unwrap().max_all().unwrap()).max(1e-12);
+        assert!(diff <= 1e-8 * scale.max(1.0), "{name}: gradients differ by {diff}");
+    }
+}
