@@ -4,7 +4,8 @@
 //!
 //! Baseline, measured in the same run on the same requests: sampling the same completions one
 //! at a time (server `max_batch` 1). Printed: seconds per phase and each phase's ratio to the
-//! baseline sampling time. Rewards are assigned by rank within each group (0, 1/(G−1), …, 1):
+//! baseline sampling time. Then the update's scoring (forward + backward) of one group with its
+//! G completions sharing the prompt's forward, against each completion scored alone. Rewards are assigned by rank within each group (0, 1/(G−1), …, 1):
 //! a random sega-tiny earns 0 everywhere, which would leave every group without signal and
 //! skip the update, and the update's cost does not depend on the reward values.
 //!
@@ -16,7 +17,7 @@
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use criterion::{criterion_group, criterion_main, Criterion};
 use sega_actors::emulator::sim::tasks;
 use sega_actors::inference::model::generate::GenerationRequest;
@@ -183,6 +184,47 @@ fn bench(c: &mut Criterion) {
     for (name, secs) in rows {
         println!("{name:<34} {secs:>9.3} {:>9.3}x", secs / (base / n));
     }
+
+    // The update's scoring of one group, forward and backward: its G completions sharing one
+    // forward of their prompt (as the learner runs it) against each scored alone (the baseline:
+    // G prompt forwards, what packing every sequence whole costs), on the same completions.
+    let (groups, _) = sample(&batched, &prompts[..1], steps);
+    let group: Vec<(Prompt, Vec<u32>)> = groups[0]
+        .iter()
+        .map(|(t, _, _)| (prompts[0].clone(), t.clone()))
+        .collect();
+    let score = |batches: Vec<&[(Prompt, Vec<u32>)]>| {
+        let t = Instant::now();
+        let mut total: Option<Tensor> = None;
+        for b in batches {
+            for lp in trainer.policy.logprobs(b).expect("score") {
+                let s = lp.sum_all().expect("sum");
+                total = Some(match total {
+                    Some(t) => (t + s).expect("add"),
+                    None => s,
+                });
+            }
+        }
+        black_box(total.expect("a group").backward().expect("backward"));
+        t.elapsed().as_secs_f64()
+    };
+    let (mut alone, mut shared) = (0.0, 0.0);
+    for _ in 0..steps {
+        alone += score(group.chunks(1).collect());
+        shared += score(vec![&group[..]]);
+    }
+    println!(
+        "{:<34} {:>9.3} {:>9.3}x",
+        format!("score G {G}, each alone (baseline)"),
+        alone / n,
+        1.0
+    );
+    println!(
+        "{:<34} {:>9.3} {:>9.3}x",
+        format!("score G {G}, sharing the prompt"),
+        shared / n,
+        shared / alone
+    );
 
     // Criterion times the update on one group of 2 short completions (a full step takes too
     // long for its sampling on two cores; the table above has those).
