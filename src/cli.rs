@@ -112,9 +112,10 @@ pub struct RolloutArgs {
     /// [default: 0].
     #[arg(long)]
     pub max_steps: Option<u32>,
-    /// Train online beside the rollout (GRPO, the paper's settings; a model policy only):
-    /// checkpoints and published adapters go to this directory, and every adapter is served to
-    /// the workers as a new policy version.
+    /// Train online beside the rollout (GRPO; a model policy only; the `--learn-*` flags and
+    /// the config's `[learner]` section set it, the paper's settings by default): checkpoints
+    /// and published adapters go to this directory, and every adapter is served to the workers
+    /// as a new policy version.
     #[arg(long)]
     pub learn: Option<PathBuf>,
     /// Only templates whose name starts with one of these, comma-separated
@@ -168,6 +169,8 @@ pub struct RolloutArgs {
     pub memory: MemoryFlags,
     #[command(flatten)]
     pub model: ModelFlags,
+    #[command(flatten)]
+    pub learner: crate::commands::learner::LearnerFlags,
     /// No progress bar (logs and the summary only).
     #[arg(long)]
     pub quiet: bool,

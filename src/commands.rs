@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub(crate) mod eval;
+pub(crate) mod learner;
 mod memory;
 pub(crate) mod model;
 mod rollout;

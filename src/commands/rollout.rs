@@ -50,6 +50,7 @@ pub struct Settings {
     pub realism: RealismKind,
     pub memory: super::memory::MemorySettings,
     pub model: super::model::ModelSettings,
+    pub learner: super::learner::LearnerSettings,
     pub env: EnvKind,
     pub serial: Vec<String>,
     pub adb_server: String,
@@ -82,6 +83,7 @@ impl Default for Settings {
             realism: RealismKind::Default,
             memory: Default::default(),
             model: Default::default(),
+            learner: Default::default(),
             env: EnvKind::Sim,
             serial: Vec::new(),
             adb_server: sega_actors::emulator::adb::DEFAULT_SERVER.into(),
@@ -130,6 +132,7 @@ impl Settings {
         }
         self.memory.apply(&a.memory);
         self.model.apply(&a.model);
+        self.learner.apply(&a.learner);
         if a.model.model.is_some() && a.policy.is_none() {
             // A checkpoint given is a checkpoint meant to play.
             self.policy = PolicyKind::Model;
@@ -145,6 +148,9 @@ impl Settings {
             self.step_timeout_ms >= 10,
             "step_timeout_ms must be at least 10"
         );
+        if self.learn.is_some() {
+            self.learner.validate()?;
+        }
         Ok(())
     }
 }
@@ -248,6 +254,9 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         settings.env = keep.env;
     } else {
         settings.apply(&args);
+    }
+    if let (None, Some(flag)) = (&settings.learn, args.learner.first_given()) {
+        anyhow::bail!("{flag} needs --learn DIR (the online learner it configures)");
     }
     settings.validate()?;
     let chaos: ChaosConfig = if settings.chaos.is_empty() {
@@ -412,13 +421,14 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         }
         (Some(out), Some(m)) => {
             eprintln!(
-                "learner: online GRPO into {} (G 16, the paper's settings)",
-                out.display()
+                "learner: online GRPO into {} ({})",
+                out.display(),
+                settings.learner.describe()
             );
             Some(sega_actors::learner::actor::LearnerConfig {
                 template: m.spec.template.clone(),
                 image: m.spec.decoding.image,
-                ..sega_actors::learner::actor::LearnerConfig::new(m.spec.dir.clone(), out.clone())
+                ..settings.learner.config(m.spec.dir.clone(), out.clone())
             })
         }
     };

@@ -366,3 +366,190 @@ fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
     assert!(!o.status.success());
     assert!(text(&o).contains(&shot), "{}", text(&o));
 }
+
+#[test]
+fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
+    let dir = scratch("it", "rollout-learn");
+    let model = dir.join("sega-tiny");
+    let learn = dir.join("learn");
+    // Refused before anything is loaded, each naming what set the bad value.
+    let refused = |args: &[&str], says: &str| {
+        let o = segactl(&[&["rollout", "--metrics-addr", "off", "--quiet"], args].concat());
+        assert!(!o.status.success(), "{args:?} was accepted");
+        assert!(text(&o).contains(says), "{args:?}: {}", text(&o));
+    };
+    refused(
+        &["--learn-group-size", "2"],
+        "--learn-group-size needs --learn DIR",
+    );
+    let learn_arg = learn.to_str().unwrap();
+    refused(
+        &["--learn", learn_arg, "--learn-group-size", "1"],
+        "--learn-group-size (learner.group_size) must be at least 2",
+    );
+    refused(
+        &["--learn", learn_arg, "--learn-lr", "0"],
+        "--learn-lr (learner.lr) must be a positive number",
+    );
+    refused(
+        &["--learn", learn_arg, "--learn-contexts-per-step", "0"],
+        "--learn-contexts-per-step (learner.contexts_per_step) must be at least 1",
+    );
+    let bad_config = dir.join("bad.toml");
+    std::fs::write(&bad_config, "[learner]\ntemperature = 0.0\n").unwrap();
+    refused(
+        &[
+            "--learn",
+            learn_arg,
+            "--config",
+            bad_config.to_str().unwrap(),
+        ],
+        "[learner] temperature must be above 0",
+    );
+    std::fs::write(&bad_config, "[learner]\ngroups = 4\n").unwrap();
+    refused(
+        &["--config", bad_config.to_str().unwrap()],
+        "unknown field `groups`",
+    );
+    assert!(!learn.exists(), "a refused run wrote nothing");
+
+    let o = segactl(&[
+        "model",
+        "init",
+        "--out",
+        model.to_str().unwrap(),
+        "--vocab-size",
+        "1024",
+        "--per-template",
+        "1",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let template = dir.join("template.json");
+    std::fs::write(
+        &template,
+        serde_json::to_string(&sega_actors::prompt::PromptTemplate::compact()).unwrap(),
+    )
+    .unwrap();
+    // The config file's [learner] section under the flags: both reach the manifest.
+    let config = dir.join("rollout.toml");
+    std::fs::write(
+        &config,
+        "[learner]\nreward = \"released\"\nmax_pending = 64\n",
+    )
+    .unwrap();
+    let o = segactl(&[
+        "rollout",
+        "--config",
+        config.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--prompt-template",
+        template.to_str().unwrap(),
+        "--learn",
+        learn_arg,
+        "--learn-group-size",
+        "2",
+        "--learn-contexts-per-step",
+        "1",
+        "--learn-max-new-tokens",
+        "6",
+        "--learn-lora-rank",
+        "4",
+        "--learn-lr",
+        "1e-3",
+        "--max-new-tokens",
+        "6",
+        "--max-steps",
+        "3",
+        "--workers",
+        "1",
+        "--per-template",
+        "1",
+        "--tasks",
+        "clock.,settings.wifi",
+        "--width",
+        "360",
+        "--height",
+        "800",
+        "--memory",
+        "off",
+        "--metrics-addr",
+        "off",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        "l1",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        stderr(&o)
+            .contains("(G 2, 1 context/step, ≤6 new tokens, lr 0.001, temperature 1, LoRA r4"),
+        "the startup line shows the settings in force: {}",
+        stderr(&o)
+    );
+
+    let steps: Vec<serde_json::Value> = std::fs::read_to_string(learn.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(!steps.is_empty(), "the learner took no step");
+    for s in &steps {
+        // One context of G 2 per step, each completion at most 6 tokens.
+        assert_eq!(s["groups"], 1, "{s}");
+        assert!(s["completion_tokens"].as_u64().unwrap() <= 12, "{s}");
+    }
+    let published: Vec<std::path::PathBuf> = std::fs::read_dir(learn.join("published"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert!(!published.is_empty());
+    for v in &published {
+        let adapter: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(v.join("adapter_config.json")).unwrap()).unwrap();
+        assert_eq!(
+            (adapter["r"].as_u64(), adapter["lora_alpha"].as_f64()),
+            (Some(4), Some(8.0))
+        );
+        assert!(v.join("adapter_model.safetensors").is_file());
+    }
+
+    let run = dir.join("l1");
+    let versions: Vec<u64> = std::fs::read_to_string(run.join("episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .flat_map(|l| {
+            let r: serde_json::Value = serde_json::from_str(l).unwrap();
+            r["steps"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|s| s["policy_version"].as_u64().unwrap())
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert!(
+        versions.iter().any(|&v| v > 0),
+        "no step ran under a published adapter: {versions:?}"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    let recorded = &manifest["settings"]["learner"];
+    assert_eq!(
+        recorded,
+        &serde_json::json!({
+            "group_size": 2,
+            "contexts_per_step": 1,
+            "max_new_tokens": 6,
+            "lr": 1e-3,
+            "temperature": 1.0,
+            "lora_rank": 4,
+            "publish_every": 1,
+            "max_staleness": 1,
+            "max_pending": 64,
+            "seed": 0,
+            "reward": "released",
+        })
+    );
+}
