@@ -1,7 +1,8 @@
 //! The Grafana dashboard (`dashboards/segactl.json`) against the real thing: every panel
 //! expression must be valid PromQL (`promtool check rules`) and return data from a real
-//! Prometheus scraping a real `segactl rollout --chaos` and a real `segactl train grpo` on
-//! sega-tiny, with its `or vector(0)` fallback taken off wherever the metrics it reads are
+//! Prometheus scraping a real `segactl rollout --chaos`, a real `segactl train grpo` on
+//! sega-tiny and a real `segactl rollout --model sega-tiny --learn` (the Learner actor beside a
+//! model rollout), with its `or vector(0)` fallback taken off wherever the metrics it reads are
 //! emitted there. Skipped, saying so, where Prometheus is not installed; CI installs it.
 
 use std::collections::BTreeSet;
@@ -20,39 +21,26 @@ const DASHBOARD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/segactl
 const SCRAPE_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/prometheus.yml");
 /// What Grafana's `$__rate_interval` becomes here: several 1 s scrapes.
 const RATE_INTERVAL: &str = "30s";
-/// How long Prometheus may take to scrape the rollout and the trainer once.
+/// How long Prometheus may take to scrape the rollouts and the trainer once.
 const UP_DEADLINE: Duration = Duration::from_secs(30);
 /// How long every expression may take to return data once scraping works.
 const DATA_DEADLINE: Duration = Duration::from_secs(60);
-/// Metrics a chaos rollout and a healthy trainer may well never emit; the dashboard wraps them
-/// in `or vector(0)`.
-const RARE: [&str; 7] = [
+/// Metrics the test's processes may well never emit; the dashboard wraps them in
+/// `or vector(0)`. Everything else, the Learner actor's staleness, dropped data, weight sync
+/// and published version included, must return data by name.
+const RARE: [&str; 4] = [
     telemetry::DUPLICATES,
     telemetry::GROUP_REQUEUES,
-    // Emitted by a model policy only; the test's rollout plays the oracle.
-    telemetry::FORMAT_FAILURES,
-    telemetry::GENERATED_TOKENS,
-    telemetry::GENERATION_LATENCY,
+    // Timed by the Inference actor's `UpdateWeights` message, which nothing in a rollout sends:
+    // the Learner publishes straight to the model server (and times that as WEIGHT_SYNC).
     telemetry::WEIGHT_SWAP,
     // Counted only when the learner thread fails.
     telemetry::LEARNER_ERRORS,
 ];
-/// Emitted by the Learner actor beside a model rollout only: `segactl train` trains on-policy
-/// from a fixed data set and publishes to no inference server, so it admits no stale data,
-/// drops none, syncs no weights and publishes no version. The dashboard falls back to 0; the
-/// actor's emission of each is asserted in sega-actors'
-/// `learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill`.
-const LEARNER_ACTOR_ONLY: [&str; 4] = [
-    telemetry::LEARNER_STALENESS,
-    telemetry::LEARNER_DROPPED,
-    telemetry::WEIGHT_SYNC,
-    telemetry::LEARNER_VERSION,
-];
 
 /// Whether the test's processes may never emit `name` (a series name or a metric).
 fn excused(name: &str) -> bool {
-    let metric = base_metric(name);
-    RARE.contains(&metric) || LEARNER_ACTOR_ONLY.contains(&metric)
+    RARE.contains(&base_metric(name))
 }
 
 /// An expression without its trailing `or vector(0)` fallback, which would answer for a
@@ -231,7 +219,7 @@ fn dashboard_is_importable_and_reads_declared_metrics() {
 }
 
 #[test]
-fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
+fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
     if !installed("prometheus") || !installed("promtool") {
         // Straight to stderr, past the test harness's capture, so a plain `cargo test` shows it.
         let _ = writeln!(
@@ -289,8 +277,9 @@ fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
         ]),
     );
 
-    // A Prometheus scraping it and the trainer every second.
+    // A Prometheus scraping it, the trainer and the learning rollout every second.
     let train_metrics = free_addr();
+    let learn_metrics = free_addr();
     let web = free_addr();
     let config = dir.join("prometheus.yml");
     std::fs::write(
@@ -298,7 +287,7 @@ fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
         format!(
             "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nscrape_configs:\n  \
              - job_name: segactl\n    static_configs:\n      \
-             - targets: [\"{metrics}\", \"{train_metrics}\"]\n"
+             - targets: [\"{metrics}\", \"{train_metrics}\", \"{learn_metrics}\"]\n"
         ),
     )
     .unwrap();
@@ -372,19 +361,76 @@ fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
         ]),
     );
 
+    // The Learner actor beside a sega-tiny rollout, at the same tiny GRPO size, for more
+    // episodes (one worker, 3 steps each, ~1.5 s an episode) than the checks need. The learner
+    // admits at most one waiting context, so every episode's 3 contexts arriving at once drop
+    // 2 (`reason="overflow"`): a dropped count that does not hang on the learner's timing
+    // against the worker's, as stale drops do.
+    let learn_config = dir.join("learn.toml");
+    std::fs::write(&learn_config, "[learner]\nmax_pending = 1\n").unwrap();
+    children.spawn(
+        "learner",
+        Command::new(env!("CARGO_BIN_EXE_segactl")).args([
+            "rollout",
+            "--quiet",
+            "--config",
+            learn_config.to_str().unwrap(),
+            "--model",
+            model.to_str().unwrap(),
+            "--prompt-template",
+            template.to_str().unwrap(),
+            "--max-new-tokens",
+            "6",
+            "--max-steps",
+            "3",
+            // A slow device leaves the cores to the trainer between the rollout's steps.
+            "--step-delay-ms",
+            "200",
+            "--workers",
+            "1",
+            "--per-template",
+            "4",
+            "--width",
+            "360",
+            "--height",
+            "800",
+            "--memory",
+            "off",
+            "--no-screenshots",
+            "--learn",
+            dir.join("learn").to_str().unwrap(),
+            "--learn-group-size",
+            "2",
+            "--learn-contexts-per-step",
+            "1",
+            "--learn-max-new-tokens",
+            "6",
+            "--learn-lora-rank",
+            "4",
+            "--learn-lr",
+            "1e-3",
+            "--metrics-addr",
+            &learn_metrics.to_string(),
+            "--out",
+            dir.join("runs").to_str().unwrap(),
+            "--run-id",
+            "learn",
+        ]),
+    );
+
     let deadline = Instant::now() + UP_DEADLINE;
     loop {
         if let Some(exited) = children.exited() {
             panic!("{exited} before Prometheus scraped it{}", children.logs());
         }
         let up = query(web, "up{job=\"segactl\"} == 1").unwrap_or_default();
-        if up.len() == 2 {
+        if up.len() == 3 {
             break;
         }
         assert!(
             Instant::now() < deadline,
-            "Prometheus did not scrape the rollout ({metrics}) and the trainer \
-             ({train_metrics}) within {UP_DEADLINE:?}; up = {up:?}{}",
+            "Prometheus did not scrape the rollout ({metrics}), the trainer ({train_metrics}) \
+             and the learning rollout ({learn_metrics}) within {UP_DEADLINE:?}; up = {up:?}{}",
             children.logs()
         );
         std::thread::sleep(Duration::from_millis(200));
@@ -440,7 +486,11 @@ fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
         children.logs()
     );
 
-    // The dashboard's instance picker lists the trainer beside the rollout.
+    let all_data = started.elapsed();
+
+    // The dashboard's instance picker lists the trainer beside the rollouts, each once it has
+    // stepped: the learning rollout's learner answers the step panels above on its own, so
+    // this is where a trainer that never stepped would show.
     let picker = dash["templating"]["list"]
         .as_array()
         .and_then(|vars| vars.iter().find(|v| v["name"] == "instance"))
@@ -450,19 +500,40 @@ fn dashboard_queries_return_data_from_a_live_rollout_and_trainer() {
         .strip_prefix("label_values(")
         .and_then(|q| q.strip_suffix(", instance)"))
         .unwrap_or_else(|| panic!("{picker} is not label_values(SELECTOR, instance)"));
-    let listed = label_values(web, "instance", selector).unwrap();
-    for addr in [metrics, train_metrics] {
+    let deadline = Instant::now() + DATA_DEADLINE;
+    let expected = [
+        ("the rollout", metrics),
+        ("the trainer", train_metrics),
+        ("the learning rollout", learn_metrics),
+    ];
+    loop {
+        let listed = label_values(web, "instance", selector).unwrap();
+        let missing: Vec<String> = expected
+            .iter()
+            .filter(|(_, addr)| !listed.contains(&addr.to_string()))
+            .map(|(what, addr)| format!("{what} ({addr})"))
+            .collect();
+        if missing.is_empty() {
+            break;
+        }
+        let exited = children.exited();
         assert!(
-            listed.contains(&addr.to_string()),
-            "{picker} lists {listed:?}, not {addr}"
+            Instant::now() < deadline && exited.is_none(),
+            "{picker} lists {listed:?}, not {} {}{}",
+            missing.join(", "),
+            exited.map_or(format!("within {DATA_DEADLINE:?}"), |e| format!("when {e}")),
+            children.logs()
         );
+        std::thread::sleep(Duration::from_millis(500));
     }
     drop(children);
     let _ = std::fs::remove_dir_all(&dir);
     println!(
-        "{} dashboard expressions returned data: scraping after {:.1} s, all data after {:.1} s",
+        "{} dashboard expressions returned data: scraping after {:.1} s, all data after {:.1} s, \
+         every instance listed after {:.1} s",
         targets.len(),
         scraping.as_secs_f64(),
+        all_data.as_secs_f64(),
         started.elapsed().as_secs_f64()
     );
 }
