@@ -8,8 +8,8 @@
 //!   trainer_state.json                                step, seed, schedule position, versions
 //! ```
 //!
-//! A checkpoint is written into `step-N.tmp` and renamed when complete, so a kill mid-write
-//! leaves the previous one as the latest. Random state is not stored because there is none to
+//! A checkpoint is written into `step-N.tmp`, fsynced, and renamed when complete (the rename
+//! fsynced too), so a kill or a power cut mid-write leaves the previous one as the latest. Random state is not stored because there is none to
 //! store: every draw (batch order, dropout, sampling seeds) is derived from (seed, step).
 
 use std::collections::HashMap;
@@ -98,11 +98,35 @@ pub fn save(
     let path = tmp.join("trainer_state.json");
     let json = serde_json::to_string_pretty(state).expect("trainer state serialises");
     std::fs::write(&path, json + "\n").map_err(io(SAVE, &path))?;
+    // On disk before it is named: a power cut after the rename must not leave a complete-looking
+    // checkpoint of empty or partial files.
+    sync_files(&tmp)?;
     if fin.exists() {
         std::fs::remove_dir_all(&fin).map_err(io(SAVE, &fin))?;
     }
     std::fs::rename(&tmp, &fin).map_err(io(SAVE, &fin))?;
+    sync_dir(root)?;
     Ok(fin)
+}
+
+/// fsyncs every file in `dir` (flat), then `dir` itself.
+fn sync_files(dir: &Path) -> Result<(), LearnerError> {
+    for entry in std::fs::read_dir(dir).map_err(io(SAVE, dir))? {
+        let path = entry.map_err(io(SAVE, dir))?.path();
+        if path.is_file() {
+            std::fs::File::open(&path)
+                .and_then(|f| f.sync_all())
+                .map_err(io(SAVE, &path))?;
+        }
+    }
+    sync_dir(dir)
+}
+
+/// fsyncs a directory, so the names in it (a rename) are durable.
+fn sync_dir(dir: &Path) -> Result<(), LearnerError> {
+    std::fs::File::open(dir)
+        .and_then(|f| f.sync_all())
+        .map_err(io(SAVE, dir))
 }
 
 /// The newest complete checkpoint under `root`, if any (`*.tmp` directories are ignored).

@@ -172,7 +172,10 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<(), LearnerError> {
         })
         .map(|l| format!("{l}\n"))
         .collect();
-    std::fs::write(path, kept).map_err(err)
+    // Replaced whole (write aside, rename), so a kill here keeps either file, not half of one.
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept).map_err(err)?;
+    std::fs::rename(&tmp, path).map_err(err)
 }
 
 /// Runs `stage` until `steps`, checkpointing every `every` steps and at the end; `on_step` sees

@@ -385,6 +385,9 @@ fn completions_sharing_a_prompt_score_and_differentiate_as_if_alone() {
         };
         let diff = scalar(&(a - b).unwrap().abs().unwrap().max_all().unwrap());
         let scale = scalar(&b.abs().unwrap().max_all().unwrap()).max(1e-12);
-        assert!(diff <= 1e-8 * scale.max(1.0), "{name}: gradients differ by {diff}");
+        assert!(
+            diff <= 1e-8 * scale.max(1.0),
+            "{name}: gradients differ by {diff}"
+        );
     }
 }
