@@ -304,8 +304,13 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         lora_dropout: 0.0,
         ..LoraConfig::paper()
     };
-    let policy =
-        TrainPolicy::load(&run.model, Trainable::Lora(lora), compact_template(), 7).unwrap();
+    let policy = TrainPolicy::load(
+        &run.model,
+        Trainable::Lora(lora.clone()),
+        compact_template(),
+        7,
+    )
+    .unwrap();
     let budget = answer_budget(&policy, &contexts);
     let steps = GRPO_STEPS;
     let cfg = GrpoConfig {
@@ -314,22 +319,53 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         group_size: 4,
         contexts_per_step: 1,
         max_new_tokens: budget,
-        // Below 1 so that more samples of a 4M model write the whole format (π_old stays the
-        // model's untempered log-probs, as generation reports them).
-        temperature: 0.6,
+        // 1: the G samples are drawn from π_old itself (generation reports untempered
+        // log-probs). At 0.6 the SFT model's samples mostly earned one reward per group (147
+        // of 200 groups zero-spread in one run) and the reward did not rise; at 1 more of them
+        // break the format at first, and learning not to is signal.
+        temperature: 1.0,
         schedule: CosineSchedule::released(steps as u64),
         seed: 3,
         ..GrpoConfig::default()
     };
     let started = std::time::Instant::now();
-    let mut t = GrpoTrainer::new(policy, &contexts, cfg).unwrap();
+    let mut t = GrpoTrainer::new(policy, &contexts, cfg.clone()).unwrap();
     let all: Vec<usize> = (0..contexts.len()).collect();
     let greedy_before = t.greedy_reward(&all).unwrap();
     let mut rewards = Vec::new();
     let (mut zero_spread, mut sample_s, mut update_s) = (0, 0.0, 0.0);
     let mut curve = Vec::new();
+    // Mid-run, a checkpoint; RESUME_SPAN steps later, the weights, AdamW moments and per-step
+    // metrics a resumed trainer must reproduce (below).
+    let root = scratch("grpo-resume");
+    let (mut after_ckpt, mut at_end) = (Vec::new(), None);
     for k in 0..steps {
+        if k == RESUME_AT {
+            let state = TrainerState {
+                stage: "grpo".into(),
+                step: t.step,
+                optimizer_step: t.opt.step_count(),
+                seed: t.cfg.seed,
+                schedule_k: t.step,
+                schedule_total: steps as u64,
+                policy_version: t.step,
+                dataset_len: contexts.len(),
+            };
+            checkpoint::save(&root, &t.policy, &t.opt, &state).unwrap();
+        }
+        if k == RESUME_AT + RESUME_SPAN {
+            // Copies: the tensors share their storage with the Vars the next steps update.
+            let copied = |m: std::collections::HashMap<String, candle_core::Tensor>| {
+                m.into_iter()
+                    .map(|(k, v)| (k, v.copy().unwrap()))
+                    .collect::<std::collections::HashMap<_, _>>()
+            };
+            at_end = Some((copied(t.policy.weights()), copied(t.opt.state())));
+        }
         let s = t.train_step().unwrap();
+        if (RESUME_AT..RESUME_AT + RESUME_SPAN).contains(&k) {
+            after_ckpt.push(s.clone());
+        }
         assert!(s.loss.is_finite() && s.kl_mean.is_finite());
         zero_spread += s.zero_spread_groups;
         sample_s += s.sample_s;
@@ -346,10 +382,10 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&rewards[..window]), mean(&rewards[steps - window..]));
     println!(
-        "GRPO ({} contexts, {steps} steps of 1 x G 4, {:.0} s): sampled reward {first:.3} -> \
-         {last:.3} (mean of the first / last {window} steps; per fifth of the run: {}); greedy \
-         reward {greedy_before:.3} -> {greedy_after:.3}; {zero_spread} zero-spread groups of \
-         {steps}; per step {:.2} s sampling + {:.2} s update",
+        "GRPO ({} contexts, {steps} steps of 1 x G 4 at temperature 1, {:.0} s): sampled \
+         reward {first:.3} -> {last:.3} (mean of the first / last {window} steps; per fifth of \
+         the run: {}); greedy reward {greedy_before:.3} -> {greedy_after:.3}; {zero_spread} \
+         zero-spread groups of {steps}; per step {:.2} s sampling + {:.2} s update",
         contexts.len(),
         started.elapsed().as_secs_f64(),
         curve.join(", "),
@@ -361,7 +397,63 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         greedy_after > greedy_before,
         "greedy {greedy_before} -> {greedy_after}"
     );
+
+    // Resumption with updates taking place (a random model, as `segactl train grpo`'s kill test
+    // uses, earns no reward spread and never updates): a fresh trainer restored from the
+    // mid-run checkpoint takes the next steps exactly as the uninterrupted run took them.
+    let updates = after_ckpt
+        .iter()
+        .filter(|s| s.zero_spread_groups < s.groups)
+        .count();
+    assert!(updates > 0, "no step after the checkpoint updated");
+    let policy =
+        TrainPolicy::load(&run.model, Trainable::Lora(lora), compact_template(), 7).unwrap();
+    let mut r = GrpoTrainer::new(policy, &contexts, cfg).unwrap();
+    let state = checkpoint::restore(
+        &checkpoint::latest(&root).unwrap().unwrap(),
+        &r.policy,
+        &mut r.opt,
+    )
+    .unwrap();
+    assert_eq!(state.step, RESUME_AT as u64);
+    r.step = state.step;
+    for want in &after_ckpt {
+        let got = r.train_step().unwrap();
+        let untimed = |s: &sega_actors::learner::evolve::GrpoStep| {
+            let mut s = s.clone();
+            (s.sample_s, s.update_s) = (0.0, 0.0);
+            s
+        };
+        assert_eq!(
+            untimed(&got),
+            untimed(want),
+            "step {} after resuming",
+            got.step
+        );
+    }
+    let (weights, moments) = at_end.unwrap();
+    let same = |a: &std::collections::HashMap<String, candle_core::Tensor>,
+                b: &std::collections::HashMap<String, candle_core::Tensor>,
+                what: &str| {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (k, x) in a {
+            let x: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
+            let y: Vec<f32> = b[k].flatten_all().unwrap().to_vec1().unwrap();
+            assert!(x == y, "{what} {k} differs after resuming");
+        }
+    };
+    same(&r.policy.weights(), &weights, "adapter");
+    same(&r.opt.state(), &moments, "AdamW moment");
+    println!(
+        "GRPO resumed at step {RESUME_AT}: the next {RESUME_SPAN} steps ({updates} of them \
+         updating) and the adapter and AdamW moments after them equal the uninterrupted run's"
+    );
+    let _ = std::fs::remove_dir_all(&root);
 }
+
+/// Where the GRPO learning test checkpoints, and how many steps a resumed trainer replays.
+const RESUME_AT: usize = 100;
+const RESUME_SPAN: usize = 10;
 
 const GRPO_CONTEXTS: usize = 4;
 const GRPO_STEPS: usize = 200;
