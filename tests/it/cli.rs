@@ -1,6 +1,6 @@
 //! `segactl sim`, `segactl rollout` and `segactl train`'s flags as a user runs them.
 
-use crate::common::{scratch, segactl, stderr, stdout, text};
+use crate::common::{scratch, segactl, stderr, stdout, text, TINY_LEARNER};
 
 #[test]
 fn sim_tasks_lists_the_suite() {
@@ -437,7 +437,7 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
         "[learner]\nreward = \"released\"\nmax_pending = 64\n",
     )
     .unwrap();
-    let o = segactl(&[
+    let mut args = vec![
         "rollout",
         "--config",
         config.to_str().unwrap(),
@@ -447,16 +447,6 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
         template.to_str().unwrap(),
         "--learn",
         learn_arg,
-        "--learn-group-size",
-        "2",
-        "--learn-contexts-per-step",
-        "1",
-        "--learn-max-new-tokens",
-        "6",
-        "--learn-lora-rank",
-        "4",
-        "--learn-lr",
-        "1e-3",
         "--max-new-tokens",
         "6",
         "--max-steps",
@@ -480,7 +470,9 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
         "--run-id",
         "l1",
         "--quiet",
-    ]);
+    ];
+    args.extend(TINY_LEARNER);
+    let o = segactl(&args);
     assert!(o.status.success(), "{}", text(&o));
     assert!(
         stderr(&o)

@@ -15,6 +15,21 @@ pub fn segactl(args: &[&str]) -> Output {
         .expect("running segactl")
 }
 
+/// `segactl rollout --learn`'s learner at the smallest size a test needs: one context of G 2 a
+/// step, completions of at most 6 tokens, a LoRA r4 adapter at lr 1e-3.
+pub const TINY_LEARNER: [&str; 10] = [
+    "--learn-group-size",
+    "2",
+    "--learn-contexts-per-step",
+    "1",
+    "--learn-max-new-tokens",
+    "6",
+    "--learn-lora-rank",
+    "4",
+    "--learn-lr",
+    "1e-3",
+];
+
 /// An empty directory for one test, `area` naming the test file.
 pub fn scratch(area: &str, name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("segactl-{area}-{}-{name}", std::process::id()));

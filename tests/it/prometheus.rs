@@ -17,6 +17,8 @@ use sega_actors::prompt::PromptTemplate;
 use sega_actors::telemetry;
 use serde_json::Value;
 
+use crate::common::TINY_LEARNER;
+
 const DASHBOARD: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/segactl.json");
 const SCRAPE_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/prometheus.yml");
 /// What Grafana's `$__rate_interval` becomes here: several 1 s scrapes.
@@ -370,52 +372,44 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
     std::fs::write(&learn_config, "[learner]\nmax_pending = 1\n").unwrap();
     children.spawn(
         "learner",
-        Command::new(env!("CARGO_BIN_EXE_segactl")).args([
-            "rollout",
-            "--quiet",
-            "--config",
-            learn_config.to_str().unwrap(),
-            "--model",
-            model.to_str().unwrap(),
-            "--prompt-template",
-            template.to_str().unwrap(),
-            "--max-new-tokens",
-            "6",
-            "--max-steps",
-            "3",
-            // A slow device leaves the cores to the trainer between the rollout's steps.
-            "--step-delay-ms",
-            "200",
-            "--workers",
-            "1",
-            "--per-template",
-            "4",
-            "--width",
-            "360",
-            "--height",
-            "800",
-            "--memory",
-            "off",
-            "--no-screenshots",
-            "--learn",
-            dir.join("learn").to_str().unwrap(),
-            "--learn-group-size",
-            "2",
-            "--learn-contexts-per-step",
-            "1",
-            "--learn-max-new-tokens",
-            "6",
-            "--learn-lora-rank",
-            "4",
-            "--learn-lr",
-            "1e-3",
-            "--metrics-addr",
-            &learn_metrics.to_string(),
-            "--out",
-            dir.join("runs").to_str().unwrap(),
-            "--run-id",
-            "learn",
-        ]),
+        Command::new(env!("CARGO_BIN_EXE_segactl"))
+            .args([
+                "rollout",
+                "--quiet",
+                "--config",
+                learn_config.to_str().unwrap(),
+                "--model",
+                model.to_str().unwrap(),
+                "--prompt-template",
+                template.to_str().unwrap(),
+                "--max-new-tokens",
+                "6",
+                "--max-steps",
+                "3",
+                // A slow device leaves the cores to the trainer between the rollout's steps.
+                "--step-delay-ms",
+                "200",
+                "--workers",
+                "1",
+                "--per-template",
+                "4",
+                "--width",
+                "360",
+                "--height",
+                "800",
+                "--memory",
+                "off",
+                "--no-screenshots",
+                "--learn",
+                dir.join("learn").to_str().unwrap(),
+                "--metrics-addr",
+                &learn_metrics.to_string(),
+                "--out",
+                dir.join("runs").to_str().unwrap(),
+                "--run-id",
+                "learn",
+            ])
+            .args(TINY_LEARNER),
     );
 
     let deadline = Instant::now() + UP_DEADLINE;
