@@ -70,6 +70,10 @@ pub struct TrainArgs {
     steps: u64,
     #[arg(long, default_value_t = 10)]
     checkpoint_every: u64,
+    /// Checkpoints kept in `--out`, the newest ones (0: every one). A resume needs only the
+    /// newest; the one before it stays in case the disk loses the newest.
+    #[arg(long, default_value_t = 2)]
+    keep_checkpoints: usize,
     /// Learning rate (default: the paper's, 2e-6 for SFT, 2e-5 for GRPO).
     #[arg(long)]
     lr: Option<f64>,
@@ -177,9 +181,14 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
             };
             let mut t = SftTrainer::new(policy(&a, 0)?, &data, cfg)?;
             report(&a, session::resume(&mut t, &a.out)?);
-            session::run(&mut t, &a.out, a.steps, a.checkpoint_every, |m| {
-                println!("{m}")
-            })?;
+            session::run(
+                &mut t,
+                &a.out,
+                a.steps,
+                a.checkpoint_every,
+                a.keep_checkpoints,
+                |m| println!("{m}"),
+            )?;
         }
         TrainCommand::Grpo {
             common: a,
@@ -214,9 +223,14 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
             };
             let mut t = GrpoTrainer::new(policy(&a, 32)?, &data, cfg)?;
             report(&a, session::resume(&mut t, &a.out)?);
-            session::run(&mut t, &a.out, a.steps, a.checkpoint_every, |m| {
-                println!("{m}")
-            })?;
+            session::run(
+                &mut t,
+                &a.out,
+                a.steps,
+                a.checkpoint_every,
+                a.keep_checkpoints,
+                |m| println!("{m}"),
+            )?;
         }
     }
     Ok(())

@@ -236,6 +236,17 @@ fn train_killed_mid_run_resumes_bit_identical() {
                 assert!(v == &y[k], "{stage}: {file} {k} differs after the resume");
             }
         }
+        // The default --keep-checkpoints 2: the newest two are left, in both runs.
+        let kept = [(steps - 1) / every * every, steps].map(|s| format!("step-{s:08}"));
+        for run in [&whole, &cut] {
+            let mut names: Vec<String> = std::fs::read_dir(run)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().into_string().unwrap())
+                .filter(|n| n.starts_with("step-"))
+                .collect();
+            names.sort();
+            assert_eq!(names, kept, "{stage}: checkpoints left in {}", run.display());
+        }
         let (ma, mb) = (step_metrics(&whole), step_metrics(&cut));
         assert_eq!(ma.len() as u64, steps, "{stage}");
         assert_eq!(ma, mb, "{stage}: per-step metrics differ after the resume");

@@ -487,19 +487,16 @@ impl Worker {
             policy_version: version,
             dataset_len: 0,
         };
-        let dir = checkpoint::save(
+        checkpoint::save(
             &self.cfg.out,
             &self.trainer.policy,
             &self.trainer.opt,
             &state,
         )?;
-        // A checkpoint per published version would fill the disk: keep the newest two.
-        let every = self.cfg.publish_every.max(1);
-        if let Some(old) = self.trainer.step.checked_sub(2 * every) {
-            let stale = checkpoint::step_dir(&self.cfg.out, old);
-            if stale != dir && stale.is_dir() {
-                let _ = std::fs::remove_dir_all(stale);
-            }
+        // A checkpoint per published version would fill the disk: keep the newest two (a
+        // failure to delete is not a reason to stop learning).
+        if let Err(e) = checkpoint::prune(&self.cfg.out, 2) {
+            tracing::warn!(error = %e, "old checkpoints left in place");
         }
         Ok(())
     }

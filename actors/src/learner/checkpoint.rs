@@ -9,8 +9,9 @@
 //! ```
 //!
 //! A checkpoint is written into `step-N.tmp`, fsynced, and renamed when complete (the rename
-//! fsynced too), so a kill or a power cut mid-write leaves the previous one as the latest. Random state is not stored because there is none to
-//! store: every draw (batch order, dropout, sampling seeds) is derived from (seed, step).
+//! fsynced too), so a kill or a power cut mid-write leaves the previous one as the latest.
+//! [`prune`] deletes all but the newest few. Random state is not stored because there is none
+//! to store: every draw (batch order, dropout, sampling seeds) is derived from (seed, step).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -151,6 +152,41 @@ pub fn latest(root: &Path) -> Result<Option<PathBuf>, LearnerError> {
         }
     }
     Ok(best.map(|(_, p)| p))
+}
+
+/// Deletes all but the newest `keep` complete checkpoints under `root` (0 keeps every one), and
+/// what a kill left of an earlier deletion. Each is renamed out of the `step-N` namespace
+/// before its files go, so a kill mid-deletion never leaves a partial directory that
+/// [`latest`] could take for a checkpoint. The newest is never deleted.
+pub fn prune(root: &Path, keep: usize) -> Result<(), LearnerError> {
+    const PRUNE: &str = "prune checkpoints";
+    let mut complete = Vec::new();
+    for entry in std::fs::read_dir(root).map_err(io(PRUNE, root))? {
+        let path = entry.map_err(io(PRUNE, root))?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let Some(rest) = name.strip_prefix("step-") else {
+            continue;
+        };
+        if rest.ends_with(".old") {
+            std::fs::remove_dir_all(&path).map_err(io(PRUNE, &path))?;
+        } else if let Ok(step) = rest.parse::<u64>() {
+            if path.join("trainer_state.json").is_file() {
+                complete.push((step, path));
+            }
+        }
+    }
+    if keep == 0 || complete.len() <= keep {
+        return Ok(());
+    }
+    complete.sort();
+    for (_, path) in &complete[..complete.len() - keep] {
+        let old = path.with_extension("old");
+        std::fs::rename(path, &old).map_err(io(PRUNE, path))?;
+        std::fs::remove_dir_all(&old).map_err(io(PRUNE, &old))?;
+    }
+    Ok(())
 }
 
 /// Reads a checkpoint's state file.

@@ -178,13 +178,14 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<(), LearnerError> {
     std::fs::rename(&tmp, path).map_err(err)
 }
 
-/// Runs `stage` until `steps`, checkpointing every `every` steps and at the end; `on_step` sees
-/// each step's metrics.
+/// Runs `stage` until `steps`, checkpointing every `every` steps and at the end, keeping the
+/// newest `keep` checkpoints (0: all); `on_step` sees each step's metrics.
 pub fn run<S: Stage>(
     stage: &mut S,
     out: &Path,
     steps: u64,
     every: u64,
+    keep: usize,
     mut on_step: impl FnMut(&serde_json::Value),
 ) -> Result<(), LearnerError> {
     std::fs::create_dir_all(out).map_err(|e| LearnerError::Checkpoint {
@@ -215,6 +216,10 @@ pub fn run<S: Stage>(
             let state = state_of(stage);
             let (policy, opt) = stage.parts();
             checkpoint::save(out, policy, opt, &state)?;
+            // Not a reason to stop training: the new checkpoint is on disk.
+            if let Err(e) = checkpoint::prune(out, keep) {
+                tracing::warn!(error = %e, "old checkpoints left in place");
+            }
         }
     }
     Ok(())

@@ -257,6 +257,52 @@ fn resumed_sft_is_bit_identical_to_an_uninterrupted_run() {
     assert!(err.contains("trainer_state.json"), "{err}");
 }
 
+/// `prune` keeps the newest `keep` complete checkpoints, clears what a killed deletion left
+/// (`step-N.old`), and touches nothing else: not a checkpoint being written (`.tmp`), not a
+/// `step-N` directory without a state file, not other files.
+#[test]
+fn pruning_keeps_the_newest_checkpoints_and_nothing_half_deleted() {
+    let root = scratch("prune");
+    for step in [1u64, 2, 10, 11] {
+        let dir = checkpoint::step_dir(&root, step);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("trainer_state.json"), "{}").unwrap();
+        std::fs::write(dir.join("adapter_model.safetensors"), "x").unwrap();
+    }
+    for other in ["step-00000003.old", "step-00000012.tmp", "step-00000004"] {
+        std::fs::create_dir_all(root.join(other)).unwrap();
+    }
+    std::fs::write(root.join("metrics.jsonl"), "").unwrap();
+    let names = || {
+        let mut n: Vec<String> = std::fs::read_dir(&root)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        n.sort();
+        n
+    };
+    checkpoint::prune(&root, 0).unwrap();
+    assert_eq!(names().len(), 7, "keep 0 keeps every checkpoint: {:?}", names());
+    checkpoint::prune(&root, 2).unwrap();
+    assert_eq!(
+        names(),
+        [
+            "metrics.jsonl",
+            "step-00000004",
+            "step-00000010",
+            "step-00000011",
+            "step-00000012.tmp"
+        ]
+    );
+    // Steps sort as numbers, not names; the newest is kept even at keep 1.
+    checkpoint::prune(&root, 1).unwrap();
+    assert!(!root.join("step-00000010").exists() && root.join("step-00000011").is_dir());
+    assert_eq!(
+        checkpoint::latest(&root).unwrap().unwrap(),
+        checkpoint::step_dir(&root, 11)
+    );
+}
+
 #[test]
 fn grpo_steps_run_with_groups_rewards_and_schedule() {
     let examples: Vec<Example> = demos(11, 1).into_iter().take(4).collect();
