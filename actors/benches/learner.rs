@@ -12,7 +12,8 @@
 //! Prompts use [`PromptTemplate::compact`]: with the paper's system text (~1,000 tokens a
 //! prompt) one group of 16 in one training forward needs more than the two-core machine's
 //! 24 GB. Sizes: [`CONTEXTS`] contexts x [`G`] completions of [`MAX_NEW`] tokens (no stop tokens, so
-//! every completion has exactly that length); `SEGA_BENCH_STEPS` steps (default [`STEPS`]).
+//! every completion has exactly that length; `SEGA_BENCH_G` overrides G, at least 2);
+//! `SEGA_BENCH_STEPS` steps (default [`STEPS`]).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -52,13 +53,18 @@ fn server(ck: Checkpoint, max_batch: usize) -> ModelServer {
 }
 
 /// G completions of each prompt from `server`, rewarded by rank; the seconds it took.
-fn sample(server: &ModelServer, prompts: &[Prompt], step: usize) -> (Vec<Vec<Sampled>>, f64) {
+fn sample(
+    server: &ModelServer,
+    prompts: &[Prompt],
+    g: usize,
+    step: usize,
+) -> (Vec<Vec<Sampled>>, f64) {
     let t = Instant::now();
     let replies: Vec<Vec<_>> = prompts
         .iter()
         .enumerate()
         .map(|(c, prompt)| {
-            (0..G)
+            (0..g)
                 .map(|i| {
                     server.generate(GenerationRequest {
                         prompt: prompt.clone(),
@@ -66,7 +72,7 @@ fn sample(server: &ModelServer, prompts: &[Prompt], step: usize) -> (Vec<Vec<Sam
                             temperature: 1.0,
                             top_p: 1.0,
                             top_k: 0,
-                            seed: (step * 1000 + c * G + i) as u64,
+                            seed: (step * 1000 + c * g + i) as u64,
                         },
                         max_new_tokens: MAX_NEW,
                         stop_tokens: vec![],
@@ -84,7 +90,7 @@ fn sample(server: &ModelServer, prompts: &[Prompt], step: usize) -> (Vec<Vec<Sam
                 .enumerate()
                 .map(|(i, rx)| {
                     let done = rx.recv().expect("server answers").expect("generation");
-                    let total = i as f64 / (G - 1) as f64;
+                    let total = i as f64 / (g - 1) as f64;
                     let r = RewardBreakdown {
                         format: total,
                         type_match: 0.0,
@@ -113,6 +119,11 @@ fn bench(c: &mut Criterion) {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(STEPS);
+    let g: usize = std::env::var("SEGA_BENCH_G")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&g| g >= 2)
+        .unwrap_or(G);
     let filters = ["clock".to_string()];
     let demo = DemoConfig {
         horizon: 1,
@@ -129,7 +140,7 @@ fn bench(c: &mut Criterion) {
         .expect("load the policy");
     let cfg = GrpoConfig {
         lr: 1e-3,
-        group_size: G,
+        group_size: g,
         contexts_per_step: CONTEXTS,
         max_new_tokens: MAX_NEW,
         ..GrpoConfig::default()
@@ -142,17 +153,17 @@ fn bench(c: &mut Criterion) {
         .collect();
     let load = || Checkpoint::load(&dir, &Device::Cpu, DType::F32).expect("load sega-tiny");
     let one = server(load(), 1);
-    let batched = server(load(), CONTEXTS * G);
+    let batched = server(load(), CONTEXTS * g);
     println!(
-        "GRPO step on sega-tiny (compact template, LoRA r{LORA_R}): {CONTEXTS} contexts x G {G} x \
+        "GRPO step on sega-tiny (compact template, LoRA r{LORA_R}): {CONTEXTS} contexts x G {g} x \
          {MAX_NEW} new tokens, prompts {:?} tokens, {steps} steps",
         prompts.iter().map(|p| p.ids.len()).collect::<Vec<_>>()
     );
     println!("{:<34} {:>9} {:>10}", "phase", "seconds", "vs base");
     let (mut base, mut sampled, mut update, mut sync) = (0.0, 0.0, 0.0, 0.0);
     for step in 0..steps {
-        let (_, b) = sample(&one, &prompts, step);
-        let (groups, s) = sample(&batched, &prompts, step);
+        let (_, b) = sample(&one, &prompts, g, step);
+        let (groups, s) = sample(&batched, &prompts, g, step);
         let t = Instant::now();
         let st = trainer.update_prompts(&prompts, &groups).expect("update");
         assert_eq!(st.zero_spread_groups, 0, "ranked rewards always spread");
@@ -188,7 +199,7 @@ fn bench(c: &mut Criterion) {
     // The update's scoring of one group, forward and backward: its G completions sharing one
     // forward of their prompt (as the learner runs it) against each scored alone (the baseline:
     // G prompt forwards, what packing every sequence whole costs), on the same completions.
-    let (groups, _) = sample(&batched, &prompts[..1], steps);
+    let (groups, _) = sample(&batched, &prompts[..1], g, steps);
     let group: Vec<(Prompt, Vec<u32>)> = groups[0]
         .iter()
         .map(|(t, _, _)| (prompts[0].clone(), t.clone()))
@@ -215,25 +226,25 @@ fn bench(c: &mut Criterion) {
     }
     println!(
         "{:<34} {:>9.3} {:>9.3}x",
-        format!("score G {G}, each alone (baseline)"),
+        format!("score G {g}, each alone (baseline)"),
         alone / n,
         1.0
     );
     println!(
         "{:<34} {:>9.3} {:>9.3}x",
-        format!("score G {G}, sharing the prompt"),
+        format!("score G {g}, sharing the prompt"),
         shared / n,
         shared / alone
     );
 
     // Criterion times the update on one group of 2 short completions (a full step takes too
     // long for its sampling on two cores; the table above has those).
-    let small: Vec<Vec<Sampled>> = sample(&batched, &prompts[..1], 0)
+    let small: Vec<Vec<Sampled>> = sample(&batched, &prompts[..1], g, 0)
         .0
         .into_iter()
         .map(|g| {
             g.into_iter()
-                .step_by(G - 1)
+                .step_by(g - 1)
                 .map(|(t, lp, r)| (t[..8].to_vec(), lp[..8].to_vec(), r))
                 .collect()
         })
