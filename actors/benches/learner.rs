@@ -242,16 +242,17 @@ fn bench(c: &mut Criterion) {
     let small: Vec<Vec<Sampled>> = sample(&batched, &prompts[..1], g, 0)
         .0
         .into_iter()
-        .map(|g| {
-            g.into_iter()
+        .map(|group| {
+            group
+                .into_iter()
                 .step_by(g - 1)
                 .map(|(t, lp, r)| (t[..8].to_vec(), lp[..8].to_vec(), r))
                 .collect()
         })
         .collect();
-    let mut g = c.benchmark_group("grpo");
-    g.sample_size(10);
-    g.bench_function("update_1x2x8", |bch| {
+    let mut bg = c.benchmark_group("grpo");
+    bg.sample_size(10);
+    bg.bench_function("update_1x2x8", |bch| {
         bch.iter(|| {
             black_box(
                 trainer
@@ -260,7 +261,7 @@ fn bench(c: &mut Criterion) {
             )
         })
     });
-    g.finish();
+    bg.finish();
     let _ = std::fs::remove_dir_all(&root);
 }
 

@@ -245,7 +245,12 @@ fn train_killed_mid_run_resumes_bit_identical() {
                 .filter(|n| n.starts_with("step-"))
                 .collect();
             names.sort();
-            assert_eq!(names, kept, "{stage}: checkpoints left in {}", run.display());
+            assert_eq!(
+                names,
+                kept,
+                "{stage}: checkpoints left in {}",
+                run.display()
+            );
         }
         let (ma, mb) = (step_metrics(&whole), step_metrics(&cut));
         assert_eq!(ma.len() as u64, steps, "{stage}");

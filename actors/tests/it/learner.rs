@@ -282,7 +282,12 @@ fn pruning_keeps_the_newest_checkpoints_and_nothing_half_deleted() {
         n
     };
     checkpoint::prune(&root, 0).unwrap();
-    assert_eq!(names().len(), 7, "keep 0 keeps every checkpoint: {:?}", names());
+    assert_eq!(
+        names().len(),
+        7,
+        "keep 0 keeps every checkpoint: {:?}",
+        names()
+    );
     checkpoint::prune(&root, 2).unwrap();
     assert_eq!(
         names(),

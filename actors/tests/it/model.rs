@@ -396,6 +396,60 @@ fn sequences_joining_a_running_batch_generate_as_if_alone() {
     }
 }
 
+/// Sequences joining with clones of one prompt (a GRPO group's G samples) run the prompt,
+/// image and all, once, and each still generates what it would alone with its own seed; a
+/// prompt with the same content built anew, and one decoding already, are not shared with.
+#[test]
+fn sequences_sharing_a_prompt_are_prefilled_once_and_generate_as_if_alone() {
+    let ck = load_tiny();
+    let prompts = mixed_prompts(&ck);
+    let shared = &prompts[3];
+    assert!(!shared.images.is_empty());
+    let rebuilt = mixed_prompts(&ck).remove(3);
+    let mut batch = Batch::new();
+    let mut jobs = vec![
+        (shared.clone(), sampled(1)),
+        (prompts[1].clone(), sampled(2)),
+        (shared.clone(), sampled(3)),
+        (shared.clone(), sampled(4)),
+        (rebuilt, sampled(5)),
+    ];
+    for (k, (p, s)) in jobs.iter().enumerate() {
+        batch.add(&ck.model, k, request(p.clone(), s.clone(), 6));
+    }
+    let mut done = std::collections::HashMap::new();
+    for (k, g) in batch.step(&ck.model, None).unwrap() {
+        done.insert(k, g);
+    }
+    let once = shared.ids.len() + prompts[1].ids.len() + shared.ids.len();
+    assert_eq!(
+        batch.prefilled_tokens(),
+        once,
+        "the clones were prefilled again"
+    );
+    // One joins while the others decode: it is prefilled on its own, not from their caches.
+    jobs.push((shared.clone(), sampled(6)));
+    batch.add(&ck.model, 5, request(shared.clone(), sampled(6), 6));
+    while !batch.is_empty() {
+        for (k, g) in batch.step(&ck.model, None).unwrap() {
+            done.insert(k, g);
+        }
+    }
+    assert_eq!(batch.prefilled_tokens(), once + shared.ids.len());
+    for (k, (p, s)) in jobs.into_iter().enumerate() {
+        let alone = generate(&ck.model, None, vec![request(p, s, 6)]).unwrap();
+        assert_eq!(done[&k].tokens, alone[0].tokens, "sequence {k}");
+        for (a, b) in done[&k].logprobs.iter().zip(&alone[0].logprobs) {
+            assert!((a - b).abs() < 1e-4, "sequence {k}: log-probs {a} vs {b}");
+        }
+    }
+    let firsts: std::collections::HashSet<_> = [0, 2, 3].iter().map(|k| &done[k].tokens).collect();
+    assert!(
+        firsts.len() > 1,
+        "the clones' own seeds gave one completion"
+    );
+}
+
 #[test]
 fn checkpoints_in_the_in_memory_key_layout_and_bad_directories() {
     // transformers >= 4.52 names parts model.language_model.* and model.visual.*.

@@ -51,17 +51,37 @@ struct Running<K> {
     tokens: Vec<u32>,
     logprobs: Vec<f32>,
     prefilled: bool,
+    /// Prefilled in the step under way (a sequence joining with the same prompt copies it).
+    joined: bool,
+}
+
+impl<K> Running<K> {
+    /// Whether this sequence is being prefilled in this step with `prompt`: the same token ids
+    /// and the very same image tensors (one prompt cloned; its pixels are not compared).
+    fn prefilled_now(&self, prompt: &Prompt) -> bool {
+        let own = &self.request.prompt;
+        self.joined
+            && own.ids == prompt.ids
+            && own.images.len() == prompt.images.len()
+            && own
+                .images
+                .iter()
+                .zip(&prompt.images)
+                .all(|(a, b)| a.grid == b.grid && a.pixels.id() == b.pixels.id())
+    }
 }
 
 /// The sequences being generated; `K` is the caller's key for each.
 pub struct Batch<K> {
     running: Vec<Running<K>>,
+    prefilled_tokens: usize,
 }
 
 impl<K> Default for Batch<K> {
     fn default() -> Self {
         Batch {
             running: Vec::new(),
+            prefilled_tokens: 0,
         }
     }
 }
@@ -83,6 +103,7 @@ impl<K> Batch<K> {
             tokens: Vec::new(),
             logprobs: Vec::new(),
             prefilled: false,
+            joined: false,
         });
     }
 
@@ -94,7 +115,14 @@ impl<K> Batch<K> {
         self.running.is_empty()
     }
 
-    /// Tokens the next step will feed (prompts of joining sequences, one per running one).
+    /// Prompt tokens run through the model so far (a prompt shared by sequences joining
+    /// together counts once).
+    pub fn prefilled_tokens(&self) -> usize {
+        self.prefilled_tokens
+    }
+
+    /// Tokens the next step will feed at most (prompts of joining sequences, one per running
+    /// one; joining sequences that share a prompt feed it once).
     pub fn pending_tokens(&self) -> usize {
         self.running
             .iter()
@@ -133,8 +161,32 @@ impl<K> Batch<K> {
         let err = ModelError::candle(STEP);
         let mut embeds = Vec::with_capacity(self.running.len());
         let mut segments: Vec<Segment> = Vec::with_capacity(self.running.len());
+        // Sequences joining with one prompt (a GRPO group's G clones of it, or `n` samples of
+        // one request) are prefilled once, image and all: the first one of them (the leader)
+        // runs it, the others start from clones of its cache and sample their own first token
+        // from its logits. `row[i]`: sequence i's row of the logits; `copies`: (follower, leader).
+        let mut row = Vec::with_capacity(self.running.len());
+        let mut copies = Vec::new();
         for r in &mut self.running {
-            if r.prefilled {
+            r.joined = false;
+        }
+        for i in 0..self.running.len() {
+            let leader = (!self.running[i].prefilled)
+                .then(|| {
+                    (0..i).find(|&j| self.running[j].prefilled_now(&self.running[i].request.prompt))
+                })
+                .flatten();
+            match leader {
+                Some(j) => {
+                    copies.push((i, j));
+                    row.push(row[j]);
+                }
+                None => row.push(segments.len()),
+            }
+            let r = &mut self.running[i];
+            if leader.is_some() {
+                r.prefilled = true;
+            } else if r.prefilled {
                 let last = *r
                     .tokens
                     .last()
@@ -147,23 +199,37 @@ impl<K> Batch<K> {
                 r.next_position += 1;
             } else {
                 let (e, pos, next) = model.embed_prompt(&r.request.prompt, Kernels::Fused)?;
+                self.prefilled_tokens += r.request.prompt.ids.len();
                 embeds.push(e);
                 segments.push(text.segment(&pos).map_err(ModelError::candle(STEP))?);
                 r.next_position = next;
                 r.prefilled = true;
+                r.joined = true;
             }
         }
         let packed = candle_core::Tensor::cat(&embeds, 0).map_err(err)?;
-        let mut caches: Vec<&mut KvCache> = self.running.iter_mut().map(|r| &mut r.cache).collect();
-        let hidden = text
+        let mut caches: Vec<&mut KvCache> = self
+            .running
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| copies.iter().all(|(f, _)| f != i))
+            .map(|(_, r)| &mut r.cache)
+            .collect();
+        let logits = text
             .forward(&packed, &segments, &mut caches, Kernels::Fused)
             .and_then(|h| TextModel::last_rows(&h, &segments))
             .and_then(|h| text.logits(&h))
             .and_then(|l| l.to_vec2::<f32>())
             .map_err(ModelError::candle(STEP))?;
+        for &(f, j) in &copies {
+            // Tensors are immutable and a cache grows by concatenation: the clone shares the
+            // prompt's keys and values until each sequence appends its own.
+            self.running[f].cache = self.running[j].cache.clone();
+            self.running[f].next_position = self.running[j].next_position;
+        }
         let mut finished = vec![None; self.running.len()];
-        for ((r, row), slot) in self.running.iter_mut().zip(&hidden).zip(&mut finished) {
-            let (token, lp) = r.sampler.sample(row);
+        for ((r, i), slot) in self.running.iter_mut().zip(row).zip(&mut finished) {
+            let (token, lp) = r.sampler.sample(&logits[i]);
             r.tokens.push(token);
             r.logprobs.push(lp);
             *slot = end_of(r, token, tokenizer)?;
