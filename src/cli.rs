@@ -137,8 +137,9 @@ pub struct RolloutArgs {
     /// Serve Prometheus metrics here (`off` to disable) [default: 127.0.0.1:9464].
     #[arg(long, env = "SEGACTL_METRICS_ADDR")]
     pub metrics_addr: Option<String>,
-    /// Inject seeded faults: a rate for every kind (`0.1`) or per kind
-    /// (`panic=0.1,hang=0.1,slow=0.1,error=0.1,seed=7`), per episode [default: none].
+    /// Inject seeded faults: a rate for every environment kind (`0.1`) or per kind
+    /// (`panic=0.1,hang=0.1,slow=0.1,error=0.1,memory=0.01,seed=7`), per episode; `memory`
+    /// panics the Memory actor's thread [default: none].
     #[arg(long)]
     pub chaos: Option<String>,
     /// A step taking longer than this counts as a hung worker [default: 30000].
@@ -245,6 +246,9 @@ pub enum BenchCommand {
     Rollout(BenchArgs),
     /// The ADB path: framebuffer vs `screencap -p`, and a step through adb vs the direct backend.
     Adb(crate::commands::bench::adb::BenchAdbArgs),
+    /// A long rollout under chaos watched from outside: RSS, threads and open files over
+    /// episodes (growth net of the memory's entries), restarts by cause, exactly-once, panics.
+    Soak(crate::commands::bench::soak::BenchSoakArgs),
 }
 
 #[derive(Debug, Args)]

@@ -30,6 +30,9 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench {
             command: BenchCommand::Adb(args),
         } => bench::adb::run(args),
+        Command::Bench {
+            command: BenchCommand::Soak(args),
+        } => bench::soak::run(args),
     }
 }
 

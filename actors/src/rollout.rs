@@ -312,8 +312,8 @@ impl RolloutHandle {
     }
 }
 
-/// How a finished rollout ended.
-#[derive(Clone, Debug, Default, PartialEq)]
+/// How a finished rollout ended (`segactl rollout` writes it to the run's `outcome.json`).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RolloutOutcome {
     /// Episodes in the log (a resumed run's earlier ones included).
     pub recorded: usize,

@@ -23,6 +23,10 @@ use crate::telemetry;
 use crate::trajectory::RunDir;
 use crate::verifier::{VerifierActor, VerifierArgs};
 
+/// How long a stopping rollout waits for each child to finish its own stop (a Memory thread
+/// dumping its indexes, a Learner writing its last checkpoint).
+const CHILD_STOP_WAIT: Duration = Duration::from_secs(120);
+
 /// The supervised children.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Child {
@@ -349,6 +353,28 @@ impl Actor for RolloutSupervisor {
         // A resumed run may have nothing left to do.
         if state.ledger.lock().map(|l| l.finished()).unwrap_or(false) {
             myself.cast(SupervisorMessage::Finished)?;
+        }
+        Ok(())
+    }
+
+    async fn post_stop(
+        &self,
+        myself: ActorRef<Self::Msg>,
+        _state: &mut SupervisorState,
+    ) -> Result<(), ActorProcessingErr> {
+        // The run is over only when every child has finished stopping: the Memory thread's
+        // last index dump, the Learner's last checkpoint, the Recorder's last fsync. Whoever
+        // awaits the rollout (a process about to exit, a bench about to delete the directory)
+        // must not cut them off.
+        for child in myself.get_children() {
+            if child.wait(Some(CHILD_STOP_WAIT)).await.is_err() {
+                tracing::warn!(
+                    "{} did not stop within {CHILD_STOP_WAIT:?}; the rollout ends without it",
+                    child
+                        .get_name()
+                        .unwrap_or_else(|| child.get_id().to_string())
+                );
+            }
         }
         Ok(())
     }

@@ -189,6 +189,11 @@ impl RunDir {
         self.root.join("episodes.jsonl")
     }
 
+    /// `outcome.json`: how the last session of the run ended (restarts by actor and cause).
+    pub fn outcome(&self) -> PathBuf {
+        self.root.join("outcome.json")
+    }
+
     /// `shots/<episode>/<step>.png`, relative to the root (episode ids are made path-safe).
     pub fn shot_relative(episode_id: &str, step: u32) -> String {
         let safe: String = episode_id

@@ -33,6 +33,7 @@ use sega_actors::trajectory::read_episodes;
 use crate::cli::BenchArgs;
 
 pub mod adb;
+pub mod soak;
 
 struct Measured {
     steps: u64,

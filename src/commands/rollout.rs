@@ -364,9 +364,13 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         }
     };
 
-    let memory = settings
+    let mut memory = settings
         .memory
         .setup(&settings.out, settings.model.dir.as_deref())?;
+    if let Some(m) = &mut memory {
+        m.cfg.chaos_rate = chaos.memory;
+        m.cfg.chaos_seed = chaos.seed;
+    }
     match &memory {
         None => eprintln!("memory: off"),
         Some(m) => eprintln!(
@@ -513,7 +517,21 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     // Hung env threads (a chaos hang, a stuck device) must not hold the process.
     runtime.shutdown_timeout(Duration::from_millis(500));
     let outcome = result?;
+    write_outcome(&run, &outcome)?;
     summarize(&run, started.elapsed().as_secs_f64(), &outcome)
+}
+
+/// `outcome.json`, replaced whole: this session's restarts by actor and cause, for tools that
+/// read a run (`segactl bench soak`, campaigns) without parsing the summary.
+fn write_outcome(
+    run: &RunDir,
+    outcome: &sega_actors::rollout::RolloutOutcome,
+) -> anyhow::Result<()> {
+    let path = run.outcome();
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(outcome)?)
+        .and_then(|_| std::fs::rename(&tmp, &path))
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn summarize(

@@ -9,3 +9,4 @@ mod eval;
 mod memory;
 mod prometheus;
 mod resume;
+mod soak;

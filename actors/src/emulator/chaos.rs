@@ -1,7 +1,8 @@
 //! Seeded fault injection (`--chaos`): an [`Env`] wrapper that, per episode, may pick one fault
 //! and inject it at a random step — a panic, a hang (the step sleeps far past the step
 //! timeout), a slow step, or an environment error — so the supervisor's recovery can be tested
-//! and demonstrated.
+//! and demonstrated. `memory=RATE` also makes the Memory actor's thread panic (per episode
+//! remembered), as a real bug in it would, so its restart is exercised under load.
 
 use std::str::FromStr;
 use std::time::Duration;
@@ -42,6 +43,8 @@ pub struct ChaosConfig {
     pub hang: f64,
     pub slow: f64,
     pub error: f64,
+    /// Per remembered episode: the Memory thread panics with the batch it holds.
+    pub memory: f64,
     pub hang_for: Duration,
     pub slow_for: Duration,
     pub seed: u64,
@@ -54,6 +57,7 @@ impl Default for ChaosConfig {
             hang: 0.0,
             slow: 0.0,
             error: 0.0,
+            memory: 0.0,
             hang_for: Duration::from_secs(60),
             slow_for: Duration::from_millis(300),
             seed: 0,
@@ -62,7 +66,7 @@ impl Default for ChaosConfig {
 }
 
 impl ChaosConfig {
-    /// The same rate for every kind.
+    /// The same rate for every kind of environment fault (the Memory fault is named alone).
     pub fn uniform(rate: f64, seed: u64) -> ChaosConfig {
         ChaosConfig {
             panic: rate,
@@ -79,10 +83,44 @@ impl ChaosConfig {
     }
 }
 
+/// The Memory fault's dice: one throw per remembered episode. Each incarnation of the Memory
+/// thread throws from a stream of its own, so a restarted memory does not replay the throw
+/// that killed its predecessor.
+#[derive(Debug)]
+pub struct MemoryFaults {
+    rate: f64,
+    rng: ChaCha8Rng,
+}
+
+impl MemoryFaults {
+    pub fn new(rate: f64, seed: u64) -> MemoryFaults {
+        static INCARNATIONS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = INCARNATIONS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        MemoryFaults {
+            rate,
+            rng: ChaCha8Rng::seed_from_u64(splitmix64(seed ^ splitmix64(n ^ 0x6d656d))),
+        }
+    }
+
+    /// Panics (an injected fault) with probability `rate` for each of `episodes`.
+    pub fn strike(&mut self, episodes: usize) {
+        if self.rate <= 0.0 {
+            return;
+        }
+        for _ in 0..episodes {
+            if self.rng.random_bool(self.rate) {
+                metrics::counter!(telemetry::CHAOS, "kind" => "memory").increment(1);
+                panic!("chaos: injected memory panic");
+            }
+        }
+    }
+}
+
 impl FromStr for ChaosConfig {
     type Err = String;
 
-    /// `0.1` (every kind at 10%) or `panic=0.1,hang=0.05,slow=0.1,error=0.1[,seed=7]`.
+    /// `0.1` (every environment kind at 10%) or
+    /// `panic=0.1,hang=0.05,slow=0.1,error=0.1,memory=0.01[,seed=7]`.
     fn from_str(s: &str) -> Result<ChaosConfig, String> {
         let mut cfg = ChaosConfig::default();
         if let Ok(rate) = s.trim().parse::<f64>() {
@@ -112,9 +150,10 @@ impl FromStr for ChaosConfig {
                 "hang" => cfg.hang = rate,
                 "slow" => cfg.slow = rate,
                 "error" => cfg.error = rate,
+                "memory" => cfg.memory = rate,
                 other => {
                     return Err(format!(
-                        "unknown chaos kind {other:?} (panic, hang, slow, error, seed)"
+                        "unknown chaos kind {other:?} (panic, hang, slow, error, memory, seed)"
                     ))
                 }
             }

@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Receiver, Sender};
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
+use crate::emulator::chaos::MemoryFaults;
 use crate::inference::batcher::next_batch;
 use crate::memory::bank::{MemoryBank, MemoryConfig, MemoryStats};
 use crate::memory::encoders::{ImageEncoder, MemoryError, TextEncoder};
@@ -82,7 +83,13 @@ fn serve(rx: Receiver<MemoryMessage>, mut bank: MemoryBank) {
         metrics::counter!(telemetry::MEMORY_ERRORS, "kind" => kind).increment(0);
     }
     publish(&bank.stats());
+    let mut faults = MemoryFaults::new(bank.config().chaos_rate, bank.config().chaos_seed);
     while let Some(batch) = next_batch(&rx, MAX_BATCH, MAX_WAIT) {
+        let remembering = batch
+            .iter()
+            .filter(|m| matches!(m, MemoryMessage::Remember { .. }))
+            .count();
+        faults.strike(remembering);
         let mut retrieve = Vec::new();
         let mut changed = false;
         for msg in batch {

@@ -23,7 +23,7 @@ use crate::memory::{MemoryContext, Retrieved};
 const MANIFEST: &str = "memory.json";
 const MANIFEST_VERSION: u32 = 1;
 /// Query embeddings of instructions kept (an episode asks with the same instruction each step).
-const QUERY_CACHE: usize = 4096;
+const QUERY_CACHE: std::num::NonZeroUsize = std::num::NonZeroUsize::new(4096).expect("nonzero");
 
 /// How the memory retrieves; defaults are the released SE-GA code's (H 10, K 3, λ 0.7).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -48,6 +48,12 @@ pub struct MemoryConfig {
     /// Store failed episodes too (the top-k and mixed strategies use them).
     pub keep_failures: bool,
     pub index: IndexConfig,
+    /// Injected faults (`--chaos memory=RATE`): the Memory thread panics with this probability
+    /// per remembered episode. Not part of a memory's description, so never stored.
+    #[serde(skip)]
+    pub chaos_rate: f64,
+    #[serde(skip)]
+    pub chaos_seed: u64,
 }
 
 impl Default for MemoryConfig {
@@ -63,6 +69,8 @@ impl Default for MemoryConfig {
             learn_rules: true,
             keep_failures: true,
             index: IndexConfig::default(),
+            chaos_rate: 0.0,
+            chaos_seed: 0,
         }
     }
 }
@@ -124,7 +132,7 @@ pub struct MemoryBank {
     image: Arc<dyn ImageEncoder>,
     semantic: SemanticTier,
     experiential: ExperientialTier,
-    query_cache: HashMap<String, Arc<[f32]>>,
+    query_cache: lru::LruCache<String, Arc<[f32]>>,
     discarded: usize,
     since_checkpoint: usize,
     /// Held for the bank's lifetime: one writer per directory.
@@ -178,7 +186,7 @@ impl MemoryBank {
             image,
             semantic,
             experiential,
-            query_cache: HashMap::new(),
+            query_cache: lru::LruCache::new(QUERY_CACHE),
             discarded: d1 + d2,
             since_checkpoint: semantic_reindexed + experiential_reindexed,
             _lock: lock,
@@ -269,28 +277,44 @@ impl MemoryBank {
         self.image.as_ref()
     }
 
-    /// φ(Q) for instructions, cached (each step of an episode asks with the same one).
+    /// φ(Q) for instructions, cached (each step of an episode asks with the same one). The
+    /// cache keeps the most recently used instructions; the batch's own answers never depend
+    /// on what it evicts.
     pub fn embed_queries(&mut self, instructions: &[&str]) -> Result<Vec<Arc<[f32]>>, MemoryError> {
-        let missing: Vec<&str> = instructions
+        let mut missing: Vec<&str> = instructions
             .iter()
             .copied()
-            .filter(|q| !self.query_cache.contains_key(*q))
-            .collect::<std::collections::BTreeSet<_>>()
-            .into_iter()
+            .filter(|q| !self.query_cache.contains(*q))
             .collect();
-        if !missing.is_empty() {
-            if self.query_cache.len() + missing.len() > QUERY_CACHE {
-                self.query_cache.clear();
-            }
+        missing.sort_unstable();
+        missing.dedup();
+        let fresh: HashMap<&str, Arc<[f32]>> = if missing.is_empty() {
+            HashMap::new()
+        } else {
             let vecs = self.text.encode_batch(&missing)?;
-            for (q, v) in missing.into_iter().zip(vecs) {
-                self.query_cache.insert(q.to_string(), v.into());
-            }
+            missing
+                .into_iter()
+                .zip(vecs.into_iter().map(Arc::from))
+                .collect()
+        };
+        let mut out = Vec::with_capacity(instructions.len());
+        for q in instructions {
+            let v = match fresh.get(q) {
+                Some(v) => v.clone(),
+                // Present when checked above; nothing was inserted (so nothing evicted) since.
+                None => self.query_cache.get(*q).expect("checked above").clone(),
+            };
+            out.push(v);
         }
-        Ok(instructions
-            .iter()
-            .map(|q| self.query_cache[*q].clone())
-            .collect())
+        for (q, v) in fresh {
+            self.query_cache.put(q.to_string(), v);
+        }
+        Ok(out)
+    }
+
+    /// Instructions whose φ is cached.
+    pub fn cached_queries(&self) -> usize {
+        self.query_cache.len()
     }
 
     /// ψ of screenshots, batched.
@@ -389,6 +413,12 @@ impl MemoryBank {
         Ok(())
     }
 
+    /// Blocks until every index has built the graphs pending (opening a memory returns before).
+    pub fn wait_indexed(&self) {
+        self.semantic.wait_indexed();
+        self.experiential.wait_indexed();
+    }
+
     /// Entries added since the last checkpoint.
     pub fn since_checkpoint(&self) -> usize {
         self.since_checkpoint
@@ -427,4 +457,58 @@ pub fn is_memory_dir(dir: &Path) -> bool {
 /// Retrieved entries' ids, for recording which memories a step saw.
 pub fn ids(items: &[Retrieved]) -> Vec<u64> {
     items.iter().map(|r| r.id).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::memory::encoders::{HashedNgramEncoder, ScreenDescriptorEncoder};
+
+    fn bank(name: &str) -> MemoryBank {
+        let dir = std::env::temp_dir().join(format!("sega-bank-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let cfg = MemoryConfig {
+            dir,
+            ..MemoryConfig::default()
+        };
+        let text = Arc::new(HashedNgramEncoder::new(64));
+        MemoryBank::open(cfg, text, Arc::new(ScreenDescriptorEncoder::new())).expect("opens")
+    }
+
+    #[test]
+    fn a_full_query_cache_answers_a_batch_mixing_cached_and_new_instructions() {
+        let mut bank = bank("query-cache");
+        let full = QUERY_CACHE.get();
+        let held: Vec<String> = (0..full).map(|i| format!("open app number {i}")).collect();
+        for chunk in held.chunks(512) {
+            let qs: Vec<&str> = chunk.iter().map(String::as_str).collect();
+            bank.embed_queries(&qs).expect("embeds");
+        }
+        assert_eq!(bank.cached_queries(), full);
+        // One cached instruction (twice) beside new ones: the cache overflows mid-batch.
+        let batch = [
+            held[7].as_str(),
+            "a new instruction",
+            held[7].as_str(),
+            "another new one",
+        ];
+        let got = bank.embed_queries(&batch).expect("embeds");
+        let direct = HashedNgramEncoder::new(64)
+            .encode_batch(&batch)
+            .expect("embeds");
+        for (g, d) in got.iter().zip(&direct) {
+            assert_eq!(g.as_ref(), d.as_slice());
+        }
+        assert_eq!(bank.cached_queries(), full, "bounded");
+        // Two of the least recently used batch went; the instruction just asked for stayed.
+        assert!(bank.query_cache.contains(held[7].as_str()));
+        let first = held[..512]
+            .iter()
+            .filter(|q| bank.query_cache.contains(q.as_str()));
+        assert_eq!(first.count(), 510);
+        assert!(held[512..]
+            .iter()
+            .all(|q| bank.query_cache.contains(q.as_str())));
+        let _ = std::fs::remove_dir_all(&bank.cfg.dir);
+    }
 }

@@ -201,6 +201,12 @@ impl ExperientialTier {
     }
 
     /// Entries indexed from their vectors on open (not covered by an index dump).
+    /// Blocks until both indexes have built every graph pending.
+    pub fn wait_indexed(&self) {
+        self.successes.wait_idle();
+        self.failures.wait_idle();
+    }
+
     pub fn reindexed(&self) -> usize {
         self.reindexed
     }

@@ -178,6 +178,11 @@ impl SemanticTier {
     }
 
     /// Entries indexed from their vectors on open (not covered by an index dump).
+    /// Blocks until the index has built every graph pending.
+    pub fn wait_indexed(&self) {
+        self.index.wait_idle();
+    }
+
     pub fn reindexed(&self) -> usize {
         self.reindexed
     }

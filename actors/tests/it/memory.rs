@@ -568,6 +568,20 @@ async fn a_rollout_survives_its_memory_being_killed() {
         .await
         .expect("the rollout finishes")
         .unwrap();
+    // A finished rollout has finished its memory too: the directory is free and the final
+    // index dumps are in place (none left half-written beside them).
+    drop(
+        sega_actors::dirlock::lock_dir(&memdir, Duration::ZERO)
+            .expect("the memory's lock is released when the rollout returns"),
+    );
+    for tier in ["experiential-success", "experiential-failure", "semantic"] {
+        let at = memdir.join("index").join(tier);
+        assert!(at.join("covers.json").is_file(), "{} dumped", at.display());
+        assert!(
+            !at.with_extension("tmp").exists(),
+            "{tier}: a half-written dump"
+        );
+    }
     assert!(
         outcome.restarts_by.iter().any(|(a, _, _)| a == "memory"),
         "{:?}",

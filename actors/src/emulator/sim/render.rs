@@ -213,7 +213,8 @@ struct Fonts {
     bold: fontdue::Font,
 }
 
-static REGULAR_TTF: &[u8] = include_bytes!(concat!(
+/// DejaVu Sans, the font every SimWorld screen (and segactl's plots) draw text with.
+pub static REGULAR_TTF: &[u8] = include_bytes!(concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/assets/fonts/DejaVuSans.ttf"
 ));
