@@ -1,7 +1,9 @@
-//! The candle Qwen2.5-VL against the reference implementation: the committed fixture
-//! (`scripts/make_qwen25vl_fixture.py`, HF transformers) holds a tiny random checkpoint, the
-//! processor's ids and pixels, and the reference logits.
+//! The candle Qwen2.5-VL against the reference implementation: the committed fixtures
+//! (`scripts/make_qwen25vl_fixture.py`, HF transformers) hold tiny random checkpoints, the
+//! processor's ids and pixels, and the reference logits. `qwen25vl-tiny` is checked here;
+//! `qwen25vl-tiny2` and the one-factor fixtures in [`parity`].
 
+mod parity;
 mod policy;
 mod serve;
 mod tiny;
@@ -15,32 +17,51 @@ use sega_actors::inference::model::chat::{self, Content, Message};
 use sega_actors::inference::model::generate::{generate, Batch, FinishReason, GenerationRequest};
 use sega_actors::inference::model::processor::PreparedImage;
 use sega_actors::inference::model::sampling::SamplingParams;
-use sega_actors::inference::model::vlm::Prompt;
+use sega_actors::inference::model::vlm::{Prompt, Qwen25Vl};
 use sega_actors::inference::model::weights::Checkpoint;
 use sega_actors::inference::model::Kernels;
 use serde_json::Value;
 
-pub fn fixture_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/qwen25vl-tiny")
+/// The first fixture: equal height/width M-RoPE sections, full attention in the last block.
+pub const TINY: &str = "qwen25vl-tiny";
+
+pub fn fixture_path(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
 }
 
-pub fn load_tiny() -> Checkpoint {
-    Checkpoint::load(&fixture_dir().join("model"), &Device::Cpu, DType::F32)
+pub fn fixture_dir() -> PathBuf {
+    fixture_path(TINY)
+}
+
+/// The checkpoint of fixture `name`.
+pub fn load_fixture(name: &str) -> Checkpoint {
+    Checkpoint::load(&fixture_path(name).join("model"), &Device::Cpu, DType::F32)
         .expect("fixture checkpoint loads")
 }
 
-struct Reference {
-    json: Value,
-    tensors: std::collections::HashMap<String, Tensor>,
+pub fn load_tiny() -> Checkpoint {
+    load_fixture(TINY)
 }
 
-fn reference() -> Reference {
-    let dir = fixture_dir();
+pub struct Reference {
+    pub json: Value,
+    pub tensors: std::collections::HashMap<String, Tensor>,
+}
+
+/// The reference outputs recorded in fixture `name`.
+pub fn reference_of(name: &str) -> Reference {
+    let dir = fixture_path(name);
     let json = serde_json::from_str(&std::fs::read_to_string(dir.join("reference.json")).unwrap())
         .unwrap();
     let tensors =
         candle_core::safetensors::load(dir.join("reference.safetensors"), &Device::Cpu).unwrap();
     Reference { json, tensors }
+}
+
+fn reference() -> Reference {
+    reference_of(TINY)
 }
 
 /// The fixture's chats as our message type.
@@ -68,7 +89,7 @@ pub fn messages(json: &Value) -> Vec<Message> {
         .collect()
 }
 
-fn ids(v: &Value) -> Vec<u32> {
+pub fn ids(v: &Value) -> Vec<u32> {
     v.as_array()
         .unwrap()
         .iter()
@@ -90,55 +111,83 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         .unwrap()
 }
 
-pub fn screen(name: &str) -> image::RgbImage {
-    image::open(fixture_dir().join(name)).unwrap().to_rgb8()
+/// Image `file` of fixture `name`.
+pub fn screen_of(name: &str, file: &str) -> image::RgbImage {
+    image::open(fixture_path(name).join(file)).unwrap().to_rgb8()
 }
 
-/// The fixture's prompt for `case` ("image" or "text"), built by our template and processor.
-pub fn fixture_prompt(ck: &Checkpoint, case: &str) -> Prompt {
-    let r = reference();
-    let text = chat::render(&messages(&r.json["chats"][case]), true);
-    let images: Vec<PreparedImage> = if case == "image" {
-        vec![ck
-            .processor
-            .preprocess(&screen("screen.png"), &Device::Cpu)
-            .unwrap()]
-    } else {
-        vec![]
-    };
-    let ids = chat::encode(
-        &ck.tokenizer,
-        &text,
-        &images,
-        ck.model.config.vision.spatial_merge_size,
-    )
-    .unwrap();
+pub fn screen(file: &str) -> image::RgbImage {
+    screen_of(TINY, file)
+}
+
+/// A chat with `images`, rendered and tokenized by our template, processor and tokenizer.
+pub fn chat_prompt(
+    ck: &Checkpoint,
+    messages: &[Message],
+    images: &[image::RgbImage],
+) -> Prompt {
+    let text = chat::render(messages, true);
+    let images: Vec<PreparedImage> = images
+        .iter()
+        .map(|img| ck.processor.preprocess(img, &Device::Cpu).unwrap())
+        .collect();
+    let merge = ck.model.config.vision.spatial_merge_size;
+    let ids = chat::encode(&ck.tokenizer, &text, &images, merge).unwrap();
     Prompt { ids, images }
 }
 
-#[test]
-fn chat_template_and_processor_match_the_reference() {
-    let ck = load_tiny();
-    let r = reference();
+/// Fixture `name`'s prompt for `case` ("image" or "text"), built by our template and processor.
+pub fn prompt_of(name: &str, ck: &Checkpoint, case: &str) -> Prompt {
+    let r = reference_of(name);
+    let images: Vec<_> = if case == "image" {
+        vec![screen_of(name, "screen.png")]
+    } else {
+        vec![]
+    };
+    chat_prompt(ck, &messages(&r.json["chats"][case]), &images)
+}
+
+pub fn fixture_prompt(ck: &Checkpoint, case: &str) -> Prompt {
+    prompt_of(TINY, ck, case)
+}
+
+/// Grid of the image recorded under `case`.
+pub fn recorded_grid(r: &Reference, case: &str) -> Vec<usize> {
+    ids(&r.json[case]["image_grid_thw"])
+        .iter()
+        .map(|&x| x as usize)
+        .collect()
+}
+
+/// Our template, ids and image grid against fixture `name`'s record; the image prompt's
+/// prepared image is returned for the pixel checks.
+pub fn check_template_and_ids(name: &str, ck: &Checkpoint) -> PreparedImage {
+    let r = reference_of(name);
     for case in ["image", "text"] {
         let rec = &r.json[case];
         let text = chat::render(&messages(&r.json["chats"][case]), true);
         assert_eq!(
             text,
             rec["text"].as_str().unwrap(),
-            "{case}: rendered template"
+            "{name} {case}: rendered template"
         );
-        let prompt = fixture_prompt(&ck, case);
-        assert_eq!(prompt.ids, ids(&rec["input_ids"]), "{case}: token ids");
+        let prompt = prompt_of(name, ck, case);
+        assert_eq!(
+            prompt.ids,
+            ids(&rec["input_ids"]),
+            "{name} {case}: token ids"
+        );
     }
-    let prompt = fixture_prompt(&ck, "image");
-    let img = &prompt.images[0];
-    let grid: Vec<usize> = ids(&r.json["image"]["image_grid_thw"])
-        .iter()
-        .map(|&x| x as usize)
-        .collect();
-    assert_eq!(img.grid.to_vec(), grid);
-    let d = max_abs_diff(&img.pixels, &r.tensors["image.pixel_values"]);
+    let img = prompt_of(name, ck, "image").images.remove(0);
+    assert_eq!(img.grid.to_vec(), recorded_grid(&r, "image"), "{name}: grid");
+    img
+}
+
+#[test]
+fn chat_template_and_processor_match_the_reference() {
+    let ck = load_tiny();
+    let img = check_template_and_ids(TINY, &ck);
+    let d = max_abs_diff(&img.pixels, &reference().tensors["image.pixel_values"]);
     assert!(d < 1e-5, "pixel values differ by {d}");
 }
 
@@ -150,11 +199,7 @@ fn resized_pixels_stay_within_a_grey_level_of_the_reference() {
         .processor
         .preprocess(&screen("screen-resized.png"), &Device::Cpu)
         .unwrap();
-    let grid: Vec<usize> = ids(&r.json["resized"]["image_grid_thw"])
-        .iter()
-        .map(|&x| x as usize)
-        .collect();
-    assert_eq!(img.grid.to_vec(), grid);
+    assert_eq!(img.grid.to_vec(), recorded_grid(&r, "resized"));
     let want = &r.tensors["resized.pixel_values"];
     let diff = (&img.pixels - want).unwrap().abs().unwrap();
     let mean = diff.mean_all().unwrap().to_scalar::<f32>().unwrap();
@@ -170,30 +215,63 @@ fn resized_pixels_stay_within_a_grey_level_of_the_reference() {
     assert!(max < 0.2, "max difference {max}");
 }
 
+/// The largest |logit difference| at each position, (tokens,).
+pub fn per_position_diff(got: &Tensor, want: &Tensor) -> Vec<f32> {
+    assert_eq!(got.dims(), want.dims());
+    (got - want)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max(1)
+        .unwrap()
+        .to_vec1()
+        .unwrap()
+}
+
+/// `prompt`'s logits with both kernel sets against `want`, within 1e-4 at every position; the
+/// message names the first position that drifts (`what` names the case).
+pub fn check_logits(model: &Qwen25Vl, prompt: &Prompt, want: &Tensor, what: &str) -> f32 {
+    let std = want
+        .flatten_all()
+        .unwrap()
+        .var(0)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let mut worst = 0f32;
+    for kernels in [Kernels::Fused, Kernels::Differentiable] {
+        let got = model.forward_logits(prompt, kernels).unwrap();
+        let d = per_position_diff(&got, want);
+        let max = d.iter().copied().fold(0f32, f32::max);
+        eprintln!("{what} {kernels:?}: max logit difference {max:e} (logit std {std:.3})");
+        if let Some(at) = d.iter().position(|&x| x >= 1e-4) {
+            let first_image = prompt.ids.iter().position(|&id| id == model.config.image_token_id);
+            panic!(
+                "{what} {kernels:?}: logits differ by {max} (first at position {at} of {}, \
+                 first image token at {first_image:?})",
+                d.len()
+            );
+        }
+        worst = worst.max(max);
+    }
+    worst
+}
+
+/// Both recorded chats of fixture `name` at every position.
+pub fn check_fixture_logits(name: &str, ck: &Checkpoint) {
+    let r = reference_of(name);
+    for case in ["image", "text"] {
+        let prompt = prompt_of(name, ck, case);
+        let want = &r.tensors[&format!("{case}.logits")];
+        check_logits(&ck.model, &prompt, want, &format!("{name} {case}"));
+    }
+}
+
 #[test]
 fn logits_match_the_reference_at_every_position() {
-    let ck = load_tiny();
-    let r = reference();
-    for case in ["image", "text"] {
-        let prompt = fixture_prompt(&ck, case);
-        let want = &r.tensors[&format!("{case}.logits")];
-        for kernels in [Kernels::Fused, Kernels::Differentiable] {
-            let got = ck.model.forward_logits(&prompt, kernels).unwrap();
-            let d = max_abs_diff(&got, want);
-            eprintln!(
-                "{case} {kernels:?}: max logit difference {d:e} (logit std {:.3})",
-                want.flatten_all()
-                    .unwrap()
-                    .var(0)
-                    .unwrap()
-                    .sqrt()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-            );
-            assert!(d < 1e-4, "{case} {kernels:?}: logits differ by {d}");
-        }
-    }
+    check_fixture_logits(TINY, &load_tiny());
 }
 
 pub fn request(
@@ -219,31 +297,39 @@ pub fn sampled(seed: u64) -> SamplingParams {
     }
 }
 
-#[test]
-fn greedy_generation_matches_the_reference() {
-    let ck = load_tiny();
-    let r = reference();
+/// Greedy continuations of both recorded chats of fixture `name` against the reference's.
+pub fn check_greedy(name: &str) {
+    let ck = load_fixture(name);
+    let r = reference_of(name);
     let n = r.json["greedy_new_tokens"].as_u64().unwrap() as usize;
     for case in ["image", "text"] {
         let out = generate(
             &ck.model,
             None,
             vec![request(
-                fixture_prompt(&ck, case),
+                prompt_of(name, &ck, case),
                 SamplingParams::greedy(),
                 n,
             )],
         )
         .unwrap();
-        assert_eq!(out[0].tokens, ids(&r.json[case]["greedy"]), "{case}");
+        assert_eq!(
+            out[0].tokens,
+            ids(&r.json[case]["greedy"]),
+            "{name} {case}"
+        );
         assert_eq!(out[0].finish, FinishReason::Length);
     }
 }
 
-/// Prompts of different lengths, with and without images.
-fn mixed_prompts(ck: &Checkpoint) -> Vec<Prompt> {
-    let merge = ck.model.config.vision.spatial_merge_size;
-    let mut prompts = vec![fixture_prompt(ck, "image"), fixture_prompt(ck, "text")];
+#[test]
+fn greedy_generation_matches_the_reference() {
+    check_greedy(TINY);
+}
+
+/// Prompts of different lengths, with and without images, from fixture `name`.
+fn mixed_prompts_of(name: &str, ck: &Checkpoint) -> Vec<Prompt> {
+    let mut prompts = vec![prompt_of(name, ck, "image"), prompt_of(name, ck, "text")];
     for (i, words) in [
         "Open Settings.",
         "Type hello, then press send and wait for the reply.",
@@ -255,29 +341,26 @@ fn mixed_prompts(ck: &Checkpoint) -> Vec<Prompt> {
         let mut images = vec![];
         if i == 1 {
             content.insert(0, Content::Image);
-            images.push(
-                ck.processor
-                    .preprocess(&screen("screen-resized.png"), &Device::Cpu)
-                    .unwrap(),
-            );
+            images.push(screen_of(name, "screen-resized.png"));
         }
-        let text = chat::render(
-            &[Message {
-                role: "user".into(),
-                content,
-            }],
-            true,
-        );
-        let ids = chat::encode(&ck.tokenizer, &text, &images, merge).unwrap();
-        prompts.push(Prompt { ids, images });
+        let msg = Message {
+            role: "user".into(),
+            content,
+        };
+        prompts.push(chat_prompt(ck, &[msg], &images));
     }
     prompts
 }
 
-#[test]
-fn batched_generation_gives_the_same_tokens_as_one_by_one() {
-    let ck = load_tiny();
-    let prompts = mixed_prompts(&ck);
+fn mixed_prompts(ck: &Checkpoint) -> Vec<Prompt> {
+    mixed_prompts_of(TINY, ck)
+}
+
+/// Fixture `name`'s mixed prompts sampled in one batch give each sequence the tokens and
+/// log-probs it gets alone.
+pub fn check_batched_matches_one_by_one(name: &str) {
+    let ck = load_fixture(name);
+    let prompts = mixed_prompts_of(name, &ck);
     let lens: Vec<usize> = prompts.iter().map(|p| p.ids.len()).collect();
     assert!(
         lens.windows(2).any(|w| w[0] != w[1]),
@@ -295,13 +378,21 @@ fn batched_generation_gives_the_same_tokens_as_one_by_one() {
     let batched = generate(&ck.model, None, requests()).unwrap();
     for (i, req) in requests().into_iter().enumerate() {
         let alone = generate(&ck.model, None, vec![req]).unwrap().remove(0);
-        assert_eq!(batched[i].tokens, alone.tokens, "sequence {i}");
+        assert_eq!(batched[i].tokens, alone.tokens, "{name} sequence {i}");
         assert_eq!(batched[i].tokens.len(), budgets[i]);
         for (a, b) in batched[i].logprobs.iter().zip(&alone.logprobs) {
-            assert!((a - b).abs() < 1e-4, "sequence {i}: log-probs {a} vs {b}");
+            assert!(
+                (a - b).abs() < 1e-4,
+                "{name} sequence {i}: log-probs {a} vs {b}"
+            );
         }
         assert!(alone.logprobs.iter().all(|&lp| lp <= 0.0 && lp.is_finite()));
     }
+}
+
+#[test]
+fn batched_generation_gives_the_same_tokens_as_one_by_one() {
+    check_batched_matches_one_by_one(TINY);
 }
 
 #[test]
