@@ -278,7 +278,7 @@ def randomise(model: torch.nn.Module) -> None:
                 p.copy_(std * torch.randn(p.shape, generator=g))
 
 
-def build_config(tok: Tokenizer, v: Variant, tie: bool = False) -> Qwen2_5_VLConfig:
+def build_config(tok: Tokenizer, v: Variant) -> Qwen2_5_VLConfig:
     ids = {t: tok.token_to_id(t) for t in SPECIAL_TOKENS}
     return Qwen2_5_VLConfig(
         text_config=dict(
@@ -303,7 +303,7 @@ def build_config(tok: Tokenizer, v: Variant, tie: bool = False) -> Qwen2_5_VLCon
         video_token_id=ids["<|video_pad|>"],
         vision_start_token_id=ids["<|vision_start|>"],
         vision_end_token_id=ids["<|vision_end|>"],
-        tie_word_embeddings=tie,
+        tie_word_embeddings=False,
     )
 
 
@@ -514,7 +514,7 @@ def make_factors(out: str) -> None:
     os.makedirs(out, exist_ok=True)
     tok = build_tokenizer()
     _, processor = make_processor(tok, FACTOR_BASE.max_pixels)
-    base = build_model(build_config(tok, FACTOR_BASE, tie=True), FACTOR_BASE)
+    base = build_model(build_config(tok, FACTOR_BASE), FACTOR_BASE)
     save_checkpoint(base, processor, tok, FACTOR_BASE, out)
     os.remove(os.path.join(out, "config-flat.json"))  # the factors' configs are nested only
 
@@ -523,7 +523,7 @@ def make_factors(out: str) -> None:
     record = {"chat": messages}
     for name, factor in FACTORS.items():
         v = with_factor(FACTOR_BASE, factor)
-        config = build_config(tok, v, tie=True)
+        config = build_config(tok, v)
         config._attn_implementation = "eager"
         model = Qwen2_5_VLForConditionalGeneration(config).eval()
         model.load_state_dict(base.state_dict())
