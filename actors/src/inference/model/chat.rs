@@ -210,4 +210,26 @@ mod tests {
              <|vision_start|><|image_pad|><|vision_end|>Hi<|im_end|>\n<|im_start|>assistant\n"
         );
     }
+
+    #[test]
+    fn image_positions_take_rows_for_height_and_columns_for_width() {
+        // HF get_rope_index on [text, text, image of merged 3x5, text]: the image's tokens run
+        // row by row at (2, 2 + row, 2 + column); the text after it resumes at 2 + max(3, 5).
+        let cfg = Config::from_json_str(
+            include_str!("../../../tests/fixtures/qwen25vl-tiny/model/config.json"),
+            Path::new("config.json"),
+        )
+        .unwrap();
+        let img = cfg.image_token_id;
+        let mut ids = vec![1, 2];
+        ids.extend(std::iter::repeat_n(img, 15));
+        ids.push(3);
+        let (Positions([t, h, w]), next) = rope_positions(&cfg, &ids, &[[1, 6, 10]]).unwrap();
+        assert_eq!(t, [vec![0, 1], vec![2; 15], vec![7]].concat());
+        let rows: Vec<u32> = (0..3).flat_map(|y| [2 + y; 5]).collect();
+        let cols: Vec<u32> = (0..3).flat_map(|_| 2..7).collect();
+        assert_eq!(h, [vec![0, 1], rows, vec![7]].concat());
+        assert_eq!(w, [vec![0, 1], cols, vec![7]].concat());
+        assert_eq!(next, 8);
+    }
 }

@@ -331,6 +331,26 @@ mod tests {
     }
 
     #[test]
+    fn both_layouts_of_the_second_fixture_parse_to_its_config() {
+        let nested = Config::from_json_str(
+            include_str!("../../../tests/fixtures/qwen25vl-tiny2/model/config.json"),
+            Path::new("nested.json"),
+        )
+        .unwrap();
+        let flat = Config::from_json_str(
+            include_str!("../../../tests/fixtures/qwen25vl-tiny2/config-flat.json"),
+            Path::new("flat.json"),
+        )
+        .unwrap();
+        assert_eq!(nested, flat);
+        assert_eq!(nested.text.mrope_section, [4, 6, 2]);
+        assert_eq!(nested.text.rope_theta, 1e6);
+        assert_eq!(nested.vision.rope_theta, 1e4, "the tower keeps its own theta");
+        assert_eq!(nested.vision.fullatt_block_indexes, vec![1, 3]);
+        assert_eq!(nested.vision.window_size, 56);
+    }
+
+    #[test]
     fn bad_configs_name_the_field() {
         let mut v: Value = serde_json::from_str(NESTED).unwrap();
         v["text_config"]["hidden_size"] = Value::from("wide");

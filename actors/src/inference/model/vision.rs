@@ -393,11 +393,8 @@ impl WindowLayout {
 mod tests {
     use super::*;
 
-    #[test]
-    fn window_layout_matches_the_reference_permutation() {
-        // HF get_vision_window_index for grid (1, 8, 6), merge 2, window 56, patch 14:
-        // merged grid 4x3, windows of 2x2 blocks, the right column padded.
-        let cfg = VisionConfig {
+    fn config() -> VisionConfig {
+        VisionConfig {
             depth: 1,
             hidden_size: 8,
             intermediate_size: 8,
@@ -412,13 +409,49 @@ mod tests {
             hidden_act: Activation::Silu,
             rope_theta: 10000.0,
             tokens_per_second: 2.0,
-        };
-        let l = WindowLayout::new(&cfg, &[[1, 8, 6]]);
+        }
+    }
+
+    #[test]
+    fn window_layout_matches_the_reference_permutation() {
+        // HF get_vision_window_index for grid (1, 8, 6), merge 2, window 56, patch 14:
+        // merged grid 4x3, windows of 2x2 blocks, the right column padded.
+        let l = WindowLayout::new(&config(), &[[1, 8, 6]]);
         assert_eq!(l.window_index, vec![0, 1, 3, 4, 2, 5, 6, 7, 9, 10, 8, 11]);
         assert_eq!(l.windows, vec![(0, 16), (16, 8), (24, 16), (40, 8)]);
         assert_eq!(l.images, vec![(0, 48)]);
         for (pos, &b) in l.window_index.iter().enumerate() {
             assert_eq!(l.inverse_index[b as usize] as usize, pos);
         }
+    }
+
+    #[test]
+    fn window_layout_pads_both_axes_like_the_reference() {
+        // HF get_vision_window_index for grid (1, 10, 6): merged 5x3, so the last window row
+        // (one merged row) and the right window column (one merged column) are padded; the
+        // -100 pads are dropped and cu_window_seqlens is [0, 16, 24, 40, 48, 56, 60].
+        let l = WindowLayout::new(&config(), &[[1, 10, 6]]);
+        assert_eq!(
+            l.window_index,
+            vec![0, 1, 3, 4, 2, 5, 6, 7, 9, 10, 8, 11, 12, 13, 14]
+        );
+        assert_eq!(
+            l.windows,
+            vec![(0, 16), (16, 8), (24, 16), (40, 8), (48, 8), (56, 4)]
+        );
+        assert_eq!(l.images, vec![(0, 60)]);
+        for (pos, &b) in l.window_index.iter().enumerate() {
+            assert_eq!(l.inverse_index[b as usize] as usize, pos);
+        }
+        // The tiny2 fixture's grid (merged 15x9): 8 x 5 windows, the last row and column
+        // partial (HF: 40 windows, the fifth of 8 patches at 64, the corner of 4 at 536), every
+        // block once.
+        let l = WindowLayout::new(&config(), &[[1, 30, 18]]);
+        assert_eq!(l.windows.len(), 40);
+        assert_eq!(l.windows[4], (64, 8), "the end of the first window row: 2x1");
+        assert_eq!(l.windows[39], (536, 4), "the corner: 1x1");
+        let mut seen = l.window_index.clone();
+        seen.sort_unstable();
+        assert_eq!(seen, (0..135).collect::<Vec<u32>>());
     }
 }
