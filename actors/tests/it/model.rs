@@ -113,7 +113,9 @@ pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 
 /// Image `file` of fixture `name`.
 pub fn screen_of(name: &str, file: &str) -> image::RgbImage {
-    image::open(fixture_path(name).join(file)).unwrap().to_rgb8()
+    image::open(fixture_path(name).join(file))
+        .unwrap()
+        .to_rgb8()
 }
 
 pub fn screen(file: &str) -> image::RgbImage {
@@ -121,11 +123,7 @@ pub fn screen(file: &str) -> image::RgbImage {
 }
 
 /// A chat with `images`, rendered and tokenized by our template, processor and tokenizer.
-pub fn chat_prompt(
-    ck: &Checkpoint,
-    messages: &[Message],
-    images: &[image::RgbImage],
-) -> Prompt {
+pub fn chat_prompt(ck: &Checkpoint, messages: &[Message], images: &[image::RgbImage]) -> Prompt {
     let text = chat::render(messages, true);
     let images: Vec<PreparedImage> = images
         .iter()
@@ -179,7 +177,11 @@ pub fn check_template_and_ids(name: &str, ck: &Checkpoint) -> PreparedImage {
         );
     }
     let img = prompt_of(name, ck, "image").images.remove(0);
-    assert_eq!(img.grid.to_vec(), recorded_grid(&r, "image"), "{name}: grid");
+    assert_eq!(
+        img.grid.to_vec(),
+        recorded_grid(&r, "image"),
+        "{name}: grid"
+    );
     img
 }
 
@@ -247,7 +249,10 @@ pub fn check_logits(model: &Qwen25Vl, prompt: &Prompt, want: &Tensor, what: &str
         let max = d.iter().copied().fold(0f32, f32::max);
         eprintln!("{what} {kernels:?}: max logit difference {max:e} (logit std {std:.3})");
         if let Some(at) = d.iter().position(|&x| x >= 1e-4) {
-            let first_image = prompt.ids.iter().position(|&id| id == model.config.image_token_id);
+            let first_image = prompt
+                .ids
+                .iter()
+                .position(|&id| id == model.config.image_token_id);
             panic!(
                 "{what} {kernels:?}: logits differ by {max} (first at position {at} of {}, \
                  first image token at {first_image:?})",
@@ -313,11 +318,7 @@ pub fn check_greedy(name: &str) {
             )],
         )
         .unwrap();
-        assert_eq!(
-            out[0].tokens,
-            ids(&r.json[case]["greedy"]),
-            "{name} {case}"
-        );
+        assert_eq!(out[0].tokens, ids(&r.json[case]["greedy"]), "{name} {case}");
         assert_eq!(out[0].finish, FinishReason::Length);
     }
 }

@@ -345,7 +345,10 @@ mod tests {
         assert_eq!(nested, flat);
         assert_eq!(nested.text.mrope_section, [4, 6, 2]);
         assert_eq!(nested.text.rope_theta, 1e6);
-        assert_eq!(nested.vision.rope_theta, 1e4, "the tower keeps its own theta");
+        assert_eq!(
+            nested.vision.rope_theta, 1e4,
+            "the tower keeps its own theta"
+        );
         assert_eq!(nested.vision.fullatt_block_indexes, vec![1, 3]);
         assert_eq!(nested.vision.window_size, 56);
     }

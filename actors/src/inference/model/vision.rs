@@ -448,7 +448,11 @@ mod tests {
         // block once.
         let l = WindowLayout::new(&config(), &[[1, 30, 18]]);
         assert_eq!(l.windows.len(), 40);
-        assert_eq!(l.windows[4], (64, 8), "the end of the first window row: 2x1");
+        assert_eq!(
+            l.windows[4],
+            (64, 8),
+            "the end of the first window row: 2x1"
+        );
         assert_eq!(l.windows[39], (536, 4), "the corner: 1x1");
         let mut seen = l.window_index.clone();
         seen.sort_unstable();

@@ -21,8 +21,8 @@ use sega_actors::inference::model::Kernels;
 
 use super::{
     chat_prompt, check_batched_matches_one_by_one, check_fixture_logits, check_greedy,
-    check_logits, check_template_and_ids, fixture_path, ids, load_fixture, max_abs_diff,
-    messages, per_position_diff, prompt_of, recorded_grid, reference_of, screen_of,
+    check_logits, check_template_and_ids, fixture_path, ids, load_fixture, max_abs_diff, messages,
+    per_position_diff, prompt_of, recorded_grid, reference_of, screen_of,
 };
 
 const TINY2: &str = "qwen25vl-tiny2";
@@ -42,16 +42,25 @@ fn tiny2_has_the_configuration_the_issue_names() {
     let (t, v) = (&ck.model.config.text, &ck.model.config.vision);
     assert_eq!(t.mrope_section, [4, 6, 2]);
     assert_eq!(t.rope_theta, 1e6);
-    assert_eq!((t.num_hidden_layers, t.hidden_size, t.head_dim()), (3, 96, 24));
+    assert_eq!(
+        (t.num_hidden_layers, t.hidden_size, t.head_dim()),
+        (3, 96, 24)
+    );
     assert_eq!((v.depth, v.hidden_size, v.num_heads), (4, 64, 4));
-    assert_eq!((v.window_size, v.fullatt_block_indexes.clone()), (56, vec![1, 3]));
+    assert_eq!(
+        (v.window_size, v.fullatt_block_indexes.clone()),
+        (56, vec![1, 3])
+    );
     let img = check_template_and_ids(TINY2, &ck);
     assert_eq!(img.grid, [1, 30, 18]);
     // Merged 15x9 in windows of 2x2 merged blocks: both axes end in a partial window.
     let m = v.spatial_merge_size;
     let win = v.window_size / m / v.patch_size;
     let (lh, lw) = (img.grid[1] / m, img.grid[2] / m);
-    assert!(lh % win != 0 && lw % win != 0, "merged {lh}x{lw}, window {win}");
+    assert!(
+        lh % win != 0 && lw % win != 0,
+        "merged {lh}x{lw}, window {win}"
+    );
     // Its pixel values are MBs: the fixture keeps each patch's sum.
     let sums = img.pixels.sum(1).unwrap();
     let d = max_abs_diff(&sums, &reference_of(TINY2).tensors["image.pixel_sums"]);
@@ -79,7 +88,12 @@ fn tiny2_logits_match_with_the_published_flat_config_layout() {
     assert_eq!(flat.config, nested.model.config);
     let r = reference_of(TINY2);
     let prompt = prompt_of(TINY2, &nested, "image");
-    check_logits(&flat, &prompt, &r.tensors["image.logits"], "tiny2 flat image");
+    check_logits(
+        &flat,
+        &prompt,
+        &r.tensors["image.logits"],
+        "tiny2 flat image",
+    );
 }
 
 #[test]
@@ -135,10 +149,16 @@ fn check_factor(name: &str) -> Factor {
     check_logits(&f.model, &f.prompt, &f.want, name);
     let base = factor("base");
     if base.model.config != f.model.config {
-        let got = base.model.forward_logits(&f.prompt, Kernels::Fused).unwrap();
+        let got = base
+            .model
+            .forward_logits(&f.prompt, Kernels::Fused)
+            .unwrap();
         let moved = per_position_diff(&got, &f.want);
         let max = moved.iter().copied().fold(0f32, f32::max);
-        assert!(max > 1e-3, "{name}: the factor moves the logits by only {max}");
+        assert!(
+            max > 1e-3,
+            "{name}: the factor moves the logits by only {max}"
+        );
     }
     f
 }
@@ -149,7 +169,11 @@ fn factor_base_matches_the_reference() {
     let (t, v) = (&f.model.config.text, &f.model.config.vision);
     assert_eq!((t.mrope_section, t.rope_theta), ([4, 4, 4], 1e4));
     assert_eq!(v.fullatt_block_indexes, vec![v.depth - 1]);
-    assert_eq!(f.prompt.images[0].grid, [1, 8, 4], "merged 4x2: whole 2x2 windows");
+    assert_eq!(
+        f.prompt.images[0].grid,
+        [1, 8, 4],
+        "merged 4x2: whole 2x2 windows"
+    );
 }
 
 #[test]
