@@ -480,10 +480,14 @@ mod tests {
         (row(cos), row(sin))
     }
 
-    fn assert_close(got: &[f32], want: &[f32], what: &str) {
-        assert_eq!(got.len(), want.len(), "{what}");
-        for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!((g - w).abs() < 1e-6, "{what}[{i}]: {g} vs {w}");
+    /// Our tables for `cfg` at `pos` against the reference's `[cos, sin]`, within 1e-6.
+    fn assert_tables(cfg: &TextConfig, pos: [u32; 3], want: [[f32; 12]; 2]) {
+        let (cos, sin) = tables(cfg, pos);
+        for (name, got, want) in [("cos", cos, want[0]), ("sin", sin, want[1])] {
+            assert_eq!(got.len(), want.len(), "{name}");
+            for (i, (g, w)) in got.iter().zip(want).enumerate() {
+                assert!((g - w).abs() < 1e-6, "{name}[{i}] at {pos:?}: {g} vs {w}");
+            }
         }
     }
 
@@ -492,55 +496,29 @@ mod tests {
         // HF Qwen2_5_VLRotaryEmbedding (head_dim 24, sections [4, 6, 2], theta 1e4) at
         // t=3, h=5, w=7: frequencies 0-3 rotate by t, 4-9 by h, 10-11 by w, the same in both
         // halves of the head (which is why the tables are head_dim / 2 wide).
-        let (cos, sin) = tables(&config(1e4, [4, 6, 2]), [3, 5, 7]);
-        let want_cos = [
-            -0.9899925, 0.1773761, 0.7982993, 0.9553365, 0.9731902, 0.9942036, 0.9987503,
-            0.9997307, 0.999942, 0.9999875, 0.9999948, 0.9999989,
+        #[rustfmt::skip]
+        let want = [
+            [-0.9899925, 0.1773761, 0.7982993, 0.9553365, 0.9731902, 0.9942036, 0.9987503,
+             0.9997307, 0.999942, 0.9999875, 0.9999948, 0.9999989],
+            [0.14112, 0.9841431, 0.602261, 0.2955202, 0.2300017, 0.1075135, 0.04997917,
+             0.02320587, 0.01077196, 0.004999979, 0.003249107, 0.001508103],
         ];
-        let want_sin = [
-            0.14112,
-            0.9841431,
-            0.602261,
-            0.2955202,
-            0.2300017,
-            0.1075135,
-            0.04997917,
-            0.02320587,
-            0.01077196,
-            0.004999979,
-            0.003249107,
-            0.001508103,
-        ];
-        assert_close(&cos, &want_cos, "cos");
-        assert_close(&sin, &want_sin, "sin");
+        assert_tables(&config(1e4, [4, 6, 2]), [3, 5, 7], want);
         // Swapping the height and width section sizes ([4, 2, 6]) must not pass.
         let (_, swapped) = tables(&config(1e4, [4, 2, 6]), [3, 5, 7]);
-        assert!((swapped[6] - want_sin[6]).abs() > 1e-3);
+        assert!((swapped[6] - want[1][6]).abs() > 1e-3);
     }
 
     #[test]
     fn mrope_tables_match_the_reference_at_theta_1e6() {
         // As above with theta 1e6 at t=3, h=50, w=700.
-        let (cos, sin) = tables(&config(1e6, [4, 6, 2]), [3, 50, 700]);
-        let want_cos = [
-            -0.9899925, 0.5827537, 0.9553365, 0.9955034, 0.8775826, 0.987526, 0.9987503, 0.999875,
-            0.9999875, 0.9999987, 0.9999755, 0.9999976,
+        #[rustfmt::skip]
+        let want = [
+            [-0.9899925, 0.5827537, 0.9553365, 0.9955034, 0.8775826, 0.987526, 0.9987503,
+             0.999875, 0.9999875, 0.9999987, 0.9999755, 0.9999976],
+            [0.14112, 0.8126489, 0.2955202, 0.09472609, 0.4794255, 0.1574559, 0.04997917,
+             0.01581073, 0.004999978, 0.001581138, 0.006999945, 0.002213592],
         ];
-        let want_sin = [
-            0.14112,
-            0.8126489,
-            0.2955202,
-            0.09472609,
-            0.4794255,
-            0.1574559,
-            0.04997917,
-            0.01581073,
-            0.004999978,
-            0.001581138,
-            0.006999945,
-            0.002213592,
-        ];
-        assert_close(&cos, &want_cos, "cos");
-        assert_close(&sin, &want_sin, "sin");
+        assert_tables(&config(1e6, [4, 6, 2]), [3, 50, 700], want);
     }
 }
