@@ -1,5 +1,23 @@
 //! One module per subcommand; `dispatch` routes the parsed command line.
 
+/// `println!` that returns the write's error instead of panicking on it: a command whose
+/// reader went away (`segactl sim tasks | head`) ends with a broken pipe that `main` treats
+/// as a quiet exit, as ripgrep does.
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
+/// `print!`, returning the write's error (see [`outln!`]).
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout().lock(), $($arg)*)
+    }};
+}
+
 pub mod bench;
 pub(crate) mod eval;
 pub(crate) mod learner;

@@ -21,9 +21,21 @@ fn main() {
         tracing::error!("panic in {}: {info}", thread.name().unwrap_or("a thread"));
     }));
     if let Err(err) = commands::dispatch(cli) {
+        if broken_pipe(&err) {
+            // The reader of our output went away (`| head`): what it wanted it got. Exit
+            // quietly and successfully, as ripgrep and the Unix tools killed by SIGPIPE do.
+            std::process::exit(0);
+        }
         eprintln!("error: {}", chain(&err));
         std::process::exit(1);
     }
+}
+
+fn broken_pipe(err: &anyhow::Error) -> bool {
+    err.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }
 
 /// The error and its causes joined by ": ", each said once: many library errors already

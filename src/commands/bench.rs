@@ -191,14 +191,14 @@ fn model(args: &BenchArgs, rt: &tokio::runtime::Runtime, sim: &SimConfig) -> any
         t.step_budget = t.step_budget.min(args.model_steps.max(1));
     }
     let d = &base.spec.decoding;
-    println!(
+    outln!(
         "\n(e) model policy {}: {} episodes x {} steps, <= {} new tokens per step, temperature {}",
         base.spec.dir.display(),
         suite.len(),
         args.model_steps,
         d.max_new_tokens,
         d.temperature
-    );
+    )?;
     // Warm the page cache and the allocator.
     actors(
         rt,
@@ -230,19 +230,19 @@ fn model(args: &BenchArgs, rt: &tokio::runtime::Runtime, sim: &SimConfig) -> any
         (&format!("{w} workers, dynamic    ") as &str, &dynamic),
         (&format!("{w} workers, continuous ") as &str, &many),
     ] {
-        println!(
+        outln!(
             "    {name}: {:>5} steps in {:>7.2} s = {:>6.2} steps/s",
             m.steps,
             m.secs,
             m.rate()
-        );
+        )?;
     }
-    println!(
+    outln!(
         "    speed-up of {w} workers over 1: {:.2}x continuous, {:.2}x dynamic; continuous/dynamic {:.2}",
         many.rate() / one.rate(),
         dynamic.rate() / one.rate(),
         many.rate() / dynamic.rate()
-    );
+    )?;
     Ok(())
 }
 
@@ -261,38 +261,38 @@ fn scripted(
     let n = args.episodes.min(suite.len());
     suite.truncate(n);
     let w = args.workers;
-    println!(
+    outln!(
         "segactl bench rollout: SimWorld {}x{}, oracle policy, {} workers, {} episodes",
         sim.width, sim.height, w, n
-    );
+    )?;
 
-    println!(
+    outln!(
         "\n(a) orchestration efficiency: actor runtime vs plain threads, same envs and policy"
-    );
+    )?;
     // Warm up fonts and caches so neither side pays for them.
     threads(env(&sim, 0), policy.clone(), &suite[..w.min(n)], w)?;
     let base = threads(env(&sim, 0), policy.clone(), &suite, w)?;
     let act = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
     let ratio = act.rate() / base.rate();
-    println!(
+    outln!(
         "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
         base.steps,
         base.secs,
         base.rate()
-    );
-    println!(
+    )?;
+    outln!(
         "    actor runtime    : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
         act.steps,
         act.secs,
         act.rate()
-    );
-    println!("    ratio            : {ratio:.3} (target >= 0.9)");
+    )?;
+    outln!("    ratio            : {ratio:.3} (target >= 0.9)")?;
     let sizes = batch_sizes(snap);
 
-    println!(
+    outln!(
         "\n(b) latency hiding: {} ms simulated device latency per step",
         args.delay_ms
-    );
+    )?;
     let small = args.latency_episodes.min(n);
     let one = actors(
         rt,
@@ -311,30 +311,30 @@ fn scripted(
         None,
     )?;
     let speedup = many.rate() / one.rate();
-    println!(
+    outln!(
         "    1 worker         : {:>6} steps in {:>6.2} s = {:>7.2} steps/s",
         one.steps,
         one.secs,
         one.rate()
-    );
-    println!(
+    )?;
+    outln!(
         "    {w} workers        : {:>6} steps in {:>6.2} s = {:>7.2} steps/s",
         many.steps,
         many.secs,
         many.rate()
-    );
-    println!("    speed-up         : {speedup:.2}x (target >= 7x with 8 workers)");
+    )?;
+    outln!("    speed-up         : {speedup:.2}x (target >= 7x with 8 workers)")?;
 
-    println!("\n(c) inference batch sizes with {w} workers (run (a)):");
+    outln!("\n(c) inference batch sizes with {w} workers (run (a)):")?;
     let total: u64 = sizes.values().sum();
     let mean = sizes.iter().map(|(s, c)| s * c).sum::<u64>() as f64 / total.max(1) as f64;
     for (size, count) in &sizes {
-        println!(
+        outln!(
             "    batch {size:>2}: {count:>6} batches ({:>5.1}%)",
             100.0 * *count as f64 / total.max(1) as f64
-        );
+        )?;
     }
-    println!("    mean batch size {mean:.2} over {total} batches");
+    outln!("    mean batch size {mean:.2} over {total} batches")?;
 
     let memdir = std::env::temp_dir().join(format!("segactl-bench-memory-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&memdir);
@@ -346,40 +346,40 @@ fn scripted(
         text: super::memory::text_encoder(args.text_encoder.as_deref())?,
         image: super::memory::image_encoder(),
     };
-    println!(
+    outln!(
         "\n(d) TTME cost: {w} workers with a memory (φ {}, ψ {}) vs without, same episodes",
         setup.text.name(),
         setup.image.name()
-    );
+    )?;
     let without = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
     let with = actors(rt, env(&sim, 0), policy.clone(), &suite, w, Some(setup))?;
     let _ = std::fs::remove_dir_all(&memdir);
-    println!(
+    outln!(
         "    without memory   : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
         without.steps,
         without.secs,
         without.rate()
-    );
-    println!(
+    )?;
+    outln!(
         "    with memory      : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
         with.steps,
         with.secs,
         with.rate()
-    );
-    println!(
+    )?;
+    outln!(
         "    ratio            : {:.3} of the memory-less throughput",
         with.rate() / without.rate()
-    );
+    )?;
     let mut retrieve = memory_latencies(snap, "retrieve");
     retrieve.sort_by(f64::total_cmp);
     if !retrieve.is_empty() {
         let q = |p: f64| retrieve[((retrieve.len() - 1) as f64 * p).round() as usize] * 1e3;
-        println!(
+        outln!(
             "    retrieval on the memory thread: p50 {:.2} ms, p99 {:.2} ms over {} steps",
             q(0.5),
             q(0.99),
             retrieve.len()
-        );
+        )?;
     }
     Ok(())
 }

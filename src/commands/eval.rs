@@ -231,15 +231,15 @@ fn offline_bench(args: &EvalArgs, b: BenchName) -> anyhow::Result<()> {
     let is_random = name == "random";
     let mut report = offline::evaluate(&ds, agent, &rules)?;
     report.agent = name;
-    print!("{}", report.table());
+    out!("{}", report.table())?;
     if is_random {
         if let Some(floor) = offline::random_grounding_floor(&ds, &rules) {
-            println!("expected grounding of the uniform random policy: {floor:.2}%");
+            outln!("expected grounding of the uniform random policy: {floor:.2}%")?;
         }
     }
     let dir = args.out.join(b.as_str());
     for p in report.write(&dir)? {
-        println!("wrote {}", p.display());
+        outln!("wrote {}", p.display())?;
     }
     Ok(())
 }
@@ -295,9 +295,9 @@ fn online_suite(args: &EvalArgs) -> anyhow::Result<()> {
     let result = runtime.block_on(online::run(cfg));
     runtime.shutdown_timeout(Duration::from_millis(500));
     let report = result?;
-    print!("{}", report.table());
+    out!("{}", report.table())?;
     for p in report.write(&args.out)? {
-        println!("wrote {}", p.display());
+        outln!("wrote {}", p.display())?;
     }
     Ok(())
 }
@@ -318,13 +318,13 @@ fn make_fixtures(
     }
     let episodes = fixtures::record(&cfg)?;
     let s = fixtures::write_all(out, &episodes)?;
-    println!(
+    outln!(
         "{} oracle episodes -> {}: screenspot/ {} samples, android_control/ {} episodes, guiodyssey/ {} episodes",
         s.episodes,
         out.display(),
         s.screenspot_samples,
         s.android_control_episodes,
         s.odyssey_episodes
-    );
+    )?;
     Ok(())
 }

@@ -201,24 +201,24 @@ pub fn run(cmd: MemoryCommand) -> anyhow::Result<()> {
             let bank = open(&dir, text_encoder.as_deref())?;
             let s = bank.stats();
             if json {
-                println!("{}", serde_json::to_string_pretty(&s)?);
+                outln!("{}", serde_json::to_string_pretty(&s)?)?;
             } else {
-                println!("memory        {}", s.dir.display());
-                println!("text encoder  {}", s.text_encoder);
-                println!("image encoder {}", s.image_encoder);
-                println!(
+                outln!("memory        {}", s.dir.display())?;
+                outln!("text encoder  {}", s.text_encoder)?;
+                outln!("image encoder {}", s.image_encoder)?;
+                outln!(
                     "semantic      {} rules ({} seeded, {} learned)",
                     s.semantic, s.semantic_seeded, s.semantic_learned
-                );
-                println!(
+                )?;
+                outln!(
                     "experiential  {} experiences ({} successes, {} failures)",
                     s.experiential, s.successes, s.failures
-                );
+                )?;
                 if s.discarded_on_open > 0 {
-                    println!(
+                    outln!(
                         "repaired      {} torn record(s) discarded on open",
                         s.discarded_on_open
-                    );
+                    )?;
                 }
             }
             Ok(())
@@ -274,9 +274,9 @@ pub fn run(cmd: MemoryCommand) -> anyhow::Result<()> {
                 .filter(|d| !bank.experiential().holds_episode(&d.episode_id))
                 .collect();
             let added_exp = bank.remember(fresh)?.len();
-            println!(
+            outln!(
                 "imported {added_rules} of {nr} rules and {added_exp} of {ne} experiences (the rest were already held)"
-            );
+            )?;
             Ok(())
         }
         MemoryCommand::Rebuild { dir, text_encoder } => rebuild(&dir, text_encoder.as_deref()),
@@ -454,14 +454,14 @@ fn rebuild(dir: &Path, text_dir: Option<&Path>) -> anyhow::Result<()> {
     }
     std::fs::rename(dir, &kept).with_context(|| format!("moving {} aside", dir.display()))?;
     std::fs::rename(&fresh, dir).with_context(|| format!("moving {} in", fresh.display()))?;
-    println!(
+    outln!(
         "rebuilt {}: {} rules and {} experiences re-embedded with {} (the previous directory is {})",
         dir.display(),
         s.semantic,
         s.experiential,
         text.name(),
         kept.display()
-    );
+    )?;
     Ok(())
 }
 

@@ -155,20 +155,20 @@ pub fn run(cmd: ModelCommand) -> anyhow::Result<()> {
             };
             let s = tiny::create(&out, &spec)
                 .with_context(|| format!("creating sega-tiny in {}", out.display()))?;
-            println!(
+            outln!(
                 "sega-tiny in {}: {} parameters, vocabulary {} (BPE trained on {} lines of SimWorld text)",
                 out.display(),
                 s.parameters,
                 s.vocab_size,
                 s.corpus_lines
-            );
+            )?;
             Ok(())
         }
         ModelCommand::Inspect { dir } => {
             let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32)
                 .with_context(|| format!("loading {}", dir.display()))?;
             let c = &ck.model.config;
-            println!(
+            outln!(
                 "{}: decoder {} layers x {} wide ({} heads, {} kv), vocabulary {}; vision {} blocks x {} wide; {} adaptable linear layers",
                 dir.display(),
                 c.text.num_hidden_layers,
@@ -179,7 +179,7 @@ pub fn run(cmd: ModelCommand) -> anyhow::Result<()> {
                 c.vision.depth,
                 c.vision.hidden_size,
                 ck.model.projs().len()
-            );
+            )?;
             Ok(())
         }
     }

@@ -538,34 +538,34 @@ fn summarize(
     }
     let n = log.records.len() as u64;
     let ok: u64 = by_family.values().map(|v| v.0).sum();
-    println!("run -> {}", run.root.display());
-    println!(
+    outln!("run -> {}", run.root.display())?;
+    outln!(
         "{n} episodes recorded, {steps} steps; this session {secs:.1} s; {} restarts, {} workers retired",
         outcome.restarts, outcome.retired_workers
-    );
-    println!(
+    )?;
+    outln!(
         "\n{:<12} {:>9} {:>9} {:>8}",
         "family", "episodes", "success", "rate"
-    );
+    )?;
     for (fam, (s, t)) in &by_family {
-        println!(
+        outln!(
             "{fam:<12} {t:>9} {s:>9} {:>7.1}%",
             100.0 * *s as f64 / (*t).max(1) as f64
-        );
+        )?;
     }
-    println!(
+    outln!(
         "{:<12} {n:>9} {ok:>9} {:>7.1}%",
         "all",
         100.0 * ok as f64 / n.max(1) as f64
-    );
+    )?;
     let outcomes: Vec<String> = by_outcome.iter().map(|(k, v)| format!("{k} {v}")).collect();
-    println!("outcomes: {}", outcomes.join(", "));
+    outln!("outcomes: {}", outcomes.join(", "))?;
     if malformed > 0 {
-        println!(
+        outln!(
             "format failures: {malformed} of {steps} steps ({:.1}%) did not parse; each played a wait \
              and is recorded with its output and reason (steps[].format_error)",
             100.0 * malformed as f64 / steps.max(1) as f64
-        );
+        )?;
     }
     if !outcome.restarts_by.is_empty() {
         let r: Vec<String> = outcome
@@ -573,7 +573,7 @@ fn summarize(
             .iter()
             .map(|(a, c, n)| format!("{a}/{c} {n}"))
             .collect();
-        println!("restarts: {}", r.join(", "));
+        outln!("restarts: {}", r.join(", "))?;
     }
     Ok(())
 }

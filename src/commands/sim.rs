@@ -29,7 +29,7 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
             oracle.begin(&instance)?;
             for _ in 0..steps {
                 let action = oracle.act(&obs)?;
-                println!("oracle: {}", action.describe());
+                outln!("oracle: {}", action.describe())?;
                 if world.step(&action)?.done {
                     break;
                 }
@@ -38,14 +38,14 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
             obs.screenshot
                 .save(&out)
                 .with_context(|| format!("writing {}", out.display()))?;
-            println!(
+            outln!(
                 "task: {} (seed {}, budget {} steps)",
                 instance.template, instance.seed, instance.step_budget
-            );
-            println!("instruction: {}", instance.instruction);
-            println!("wrote {} ({}x{})", out.display(), obs.width(), obs.height());
+            )?;
+            outln!("instruction: {}", instance.instruction)?;
+            outln!("wrote {} ({}x{})", out.display(), obs.width(), obs.height())?;
             if tree {
-                print!("{}", obs.describe_ui());
+                out!("{}", obs.describe_ui())?;
             }
             Ok(())
         }
@@ -57,7 +57,7 @@ fn list(json: bool) -> anyhow::Result<()> {
     if json {
         for t in &all {
             let inst = tasks::instance(t, 0, 0);
-            println!(
+            outln!(
                 "{}",
                 serde_json::json!({
                     "template": t.name,
@@ -68,22 +68,22 @@ fn list(json: bool) -> anyhow::Result<()> {
                     "apps": inst.apps,
                     "example": inst.instruction,
                 })
-            );
+            )?;
         }
         return Ok(());
     }
-    println!(
+    outln!(
         "{:<32} {:<10} {:>4}  example instruction",
         "template", "family", "cx"
-    );
+    )?;
     for t in &all {
         let inst = tasks::instance(t, 0, 0);
-        println!(
+        outln!(
             "{:<32} {:<10} {:>4}  {}",
             t.name, t.family, inst.complexity, inst.instruction
-        );
+        )?;
     }
     let cross = all.iter().filter(|t| t.family == "cross_app").count();
-    println!("\n{} templates ({} cross-app)", all.len(), cross);
+    outln!("\n{} templates ({} cross-app)", all.len(), cross)?;
     Ok(())
 }

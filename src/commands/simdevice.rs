@@ -68,16 +68,16 @@ pub fn run(args: SimdeviceArgs) -> anyhow::Result<()> {
     .context("starting the simulated device")?;
     // One line on stdout, so scripts and tests can wait for it and read the serial.
     match device.console_addr() {
-        Some(c) => println!(
+        Some(c) => outln!(
             "simdevice listening on {} (adb connect {}), emulator console on {c}",
             device.addr(),
             device.serial()
-        ),
-        None => println!(
+        )?,
+        None => outln!(
             "simdevice listening on {} (adb connect {})",
             device.addr(),
             device.serial()
-        ),
+        )?,
     }
     use std::io::Write;
     std::io::stdout().flush()?;

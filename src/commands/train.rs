@@ -157,7 +157,7 @@ fn policy(a: &TrainArgs, default_rank: usize) -> anyhow::Result<TrainPolicy> {
 
 fn report(a: &TrainArgs, resumed: u64) {
     if resumed > 0 {
-        println!("resuming {} at step {resumed}", a.out.display());
+        outln!("resuming {} at step {resumed}", a.out.display())?;
     }
 }
 
@@ -187,7 +187,10 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 a.steps,
                 a.checkpoint_every,
                 a.keep_checkpoints,
-                |m| println!("{m}"),
+                // Training goes on if nobody reads its progress any more (`| head`).
+                |m| {
+                    let _ = outln!("{m}");
+                },
             )?;
         }
         TrainCommand::Grpo {
@@ -229,7 +232,10 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 a.steps,
                 a.checkpoint_every,
                 a.keep_checkpoints,
-                |m| println!("{m}"),
+                // Training goes on if nobody reads its progress any more (`| head`).
+                |m| {
+                    let _ = outln!("{m}");
+                },
             )?;
         }
     }

@@ -96,6 +96,10 @@ impl AdbServer {
         c.output().expect("running adb")
     }
 
+    pub(crate) fn port(&self) -> u16 {
+        self.port
+    }
+
     pub(crate) fn addr(&self) -> String {
         format!("127.0.0.1:{}", self.port)
     }

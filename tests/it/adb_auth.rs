@@ -15,7 +15,7 @@ fn rollout(home: &Path, id: &str, extra: &[&str]) -> Output {
 }
 
 /// A HOME holding a key pair made by `adb keygen` (None without adb).
-fn home_with_key(name: &str) -> Option<std::path::PathBuf> {
+pub(crate) fn home_with_key(name: &str) -> Option<std::path::PathBuf> {
     let home = scratch("adb-auth", name);
     std::fs::create_dir_all(home.join(".android")).unwrap();
     let key = home.join(".android/adbkey");

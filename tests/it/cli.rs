@@ -545,3 +545,42 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
         })
     );
 }
+
+/// `segactl sim tasks | head -1`: the reader is gone before segactl writes, so every write
+/// fails with EPIPE; segactl exits 0 and says nothing (no panic, no ERROR log), as ripgrep does.
+#[test]
+fn a_command_whose_reader_went_away_exits_quietly() {
+    for args in [&["sim", "tasks"][..], &["sim", "tasks", "--json"]] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_segactl"))
+            .args(args)
+            .stdout(writer)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{args:?}: {:?} {}", o.status, stderr(&o));
+        assert_eq!(stderr(&o), "", "{args:?}");
+    }
+}
+
+/// Every file `segactl model init` writes, the safetensors weights included, gets the mode the
+/// umask gives (0640 under umask 027), so a model directory can be shared.
+#[test]
+fn model_init_files_follow_the_umask() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = scratch("it", "model-umask").join("sega-tiny");
+    let o = std::process::Command::new("sh")
+        .args([
+            "-c",
+            r#"umask 027 && exec "$0" model init --out "$1" --vocab-size 512"#,
+            env!("CARGO_BIN_EXE_segactl"),
+            dir.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    for f in ["model.safetensors", "config.json", "tokenizer.json"] {
+        let mode = std::fs::metadata(dir.join(f)).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o640, "{f}: {mode:o}");
+    }
+}

@@ -2,6 +2,8 @@
 
 mod adb;
 mod adb_auth;
+mod adb_python;
+mod adb_sync;
 mod adb_reset;
 mod cli;
 mod common;

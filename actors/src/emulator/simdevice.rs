@@ -18,7 +18,7 @@ use std::io::{self, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::mpsc::{self, Sender};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -30,9 +30,12 @@ pub mod auth;
 pub mod console;
 pub mod phone;
 pub mod shell;
+mod stream;
+pub mod sync;
 pub mod wire;
 
 use phone::{Phone, PhoneSnapshot};
+use stream::{Stream, StreamEvent};
 use wire::{
     Message, A_AUTH, A_CLSE, A_CNXN, A_OKAY, A_OPEN, A_STLS, A_VERSION, A_WRTE, MAX_PAYLOAD,
 };
@@ -41,9 +44,6 @@ use wire::{
 pub const EMULATOR_PORTS: std::ops::RangeInclusive<u16> = 5555..=5585;
 /// The default listen address.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:7555";
-
-/// How long a stream waits for the host to acknowledge a WRTE before giving up on it.
-const ACK_TIMEOUT: Duration = Duration::from_secs(30);
 
 #[derive(Debug, Error)]
 pub enum SimDeviceError {
@@ -348,12 +348,6 @@ fn challenge(w: &Writer) -> io::Result<[u8; auth::TOKEN_LEN]> {
     Ok(t)
 }
 
-/// What a stream thread hears from the host.
-enum StreamEvent {
-    Okay,
-    Close,
-}
-
 fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
     let mut reader = conn.try_clone()?;
     let writer: Writer = Arc::new(Mutex::new(conn));
@@ -365,7 +359,7 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
     let mut token = None;
     let mut authorized = shared.keys.is_none();
     let connected = |version: u32, max_payload: usize| {
-        let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir";
+        let banner = "device::ro.product.name=simworld;ro.product.model=SimWorld;ro.product.device=simworld;features=fixed_push_mkdir,stat_v2,ls_v2";
         Message::new(
             A_CNXN,
             version,
@@ -424,13 +418,22 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                 let service = String::from_utf8_lossy(&m.payload)
                     .trim_end_matches('\0')
                     .to_string();
+                let Some(service) = Service::parse(&service) else {
+                    // As adbd refuses a service it does not have: CLSE, at once.
+                    tracing::debug!(service = service.as_str(), "simdevice: refusing service");
+                    send(&writer, &Message::new(A_CLSE, 0, remote, Vec::new()))?;
+                    continue;
+                };
                 let local = next_id;
                 next_id = next_id.wrapping_add(1).max(1);
                 let (tx, rx) = mpsc::channel();
                 streams.insert(local, tx);
                 let (w, s) = (writer.clone(), shared.clone());
                 std::thread::spawn(move || {
-                    let _ = serve_stream(&w, &s, local, remote, &service, max_payload, &rx);
+                    let stream = Stream::new(&w, local, remote, max_payload, &rx);
+                    if let Err(e) = serve_stream(stream, &s, &service) {
+                        tracing::debug!("simdevice: stream {local} ended: {e}");
+                    }
                 });
             }
             A_OKAY => {
@@ -439,9 +442,14 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
                 }
             }
             A_WRTE => {
-                // Input to a stream (an interactive shell's stdin): acknowledged and dropped,
-                // as no service here reads stdin.
-                send(&writer, &Message::new(A_OKAY, m.arg1, m.arg0, Vec::new()))?;
+                // The stream acknowledges the data once it takes it; data for a stream that
+                // has ended is acknowledged here and dropped.
+                let taken = streams
+                    .get(&m.arg1)
+                    .is_some_and(|tx| tx.send(StreamEvent::Data(m.payload.clone())).is_ok());
+                if !taken {
+                    send(&writer, &Message::new(A_OKAY, m.arg1, m.arg0, Vec::new()))?;
+                }
             }
             A_CLSE => {
                 if let Some(tx) = streams.remove(&m.arg1) {
@@ -465,50 +473,53 @@ fn serve_connection(conn: TcpStream, shared: Arc<Shared>) -> io::Result<()> {
     }
 }
 
-fn serve_stream(
-    w: &Writer,
-    shared: &Shared,
-    local: u32,
-    remote: u32,
-    service: &str,
-    max_payload: usize,
-    rx: &Receiver<StreamEvent>,
-) -> io::Result<()> {
-    let output = if let Some(cmd) = service
-        .strip_prefix("shell:")
-        .or(service.strip_prefix("exec:"))
-    {
-        if cmd.trim().is_empty() {
-            b"segactl simdevice: interactive shells are not served; pass a command\n".to_vec()
-        } else {
+/// The services this device serves.
+enum Service {
+    /// `shell:CMD` and `exec:CMD` (v1: one output stream).
+    Shell(String),
+    Framebuffer,
+    Sync,
+}
+
+impl Service {
+    fn parse(name: &str) -> Option<Service> {
+        if let Some(cmd) = name.strip_prefix("shell:").or(name.strip_prefix("exec:")) {
+            return Some(Service::Shell(cmd.to_string()));
+        }
+        match name {
+            "framebuffer:" => Some(Service::Framebuffer),
+            "sync:" => Some(Service::Sync),
+            // Unknown services, and shell v2 (`shell,v2,…:`), which is not advertised.
+            _ => None,
+        }
+    }
+}
+
+fn serve_stream(mut stream: Stream<'_>, shared: &Shared, service: &Service) -> io::Result<()> {
+    stream.accept()?;
+    let served = match service {
+        Service::Shell(cmd) if cmd.trim().is_empty() => stream
+            .write_all(b"segactl simdevice: interactive shells are not served; pass a command\n"),
+        Service::Shell(cmd) => {
             let mut phone = lock(&shared.phone);
             let (out, _status) = phone.run(cmd);
             let actions = phone.actions();
             drop(phone);
             shared.after_command(actions);
-            out
+            stream.write_all(&out)
         }
-    } else if service == "framebuffer:" {
-        let img = lock(&shared.phone).framebuffer();
-        match img {
-            Ok(img) => framebuffer_v1(&img),
-            Err(_) => Vec::new(),
+        Service::Framebuffer => {
+            let img = lock(&shared.phone).framebuffer();
+            match img {
+                Ok(img) => stream.write_all(&framebuffer_v1(&img)),
+                Err(_) => Ok(()),
+            }
         }
-    } else {
-        // Unknown service (or shell v2, which this device does not advertise): refuse the open.
-        tracing::debug!(service, "simdevice: refusing service");
-        return send(w, &Message::new(A_CLSE, 0, remote, Vec::new()));
+        Service::Sync => sync::serve(&mut stream, &shared.phone),
     };
-    send(w, &Message::new(A_OKAY, local, remote, Vec::new()))?;
-    for chunk in output.chunks(max_payload) {
-        send(w, &Message::new(A_WRTE, local, remote, chunk.to_vec()))?;
-        match rx.recv_timeout(ACK_TIMEOUT) {
-            Ok(StreamEvent::Okay) => {}
-            Ok(StreamEvent::Close) | Err(RecvTimeoutError::Disconnected) => return Ok(()),
-            Err(RecvTimeoutError::Timeout) => break,
-        }
-    }
-    send(w, &Message::new(A_CLSE, local, remote, Vec::new()))
+    // Closed either way, so the host is not left waiting on a stream that failed.
+    let closed = stream.close();
+    served.and(closed)
 }
 
 /// The framebuffer service's version-1 reply: a header of 12 little-endian words (version,
@@ -535,4 +546,79 @@ fn framebuffer_v1(img: &image::RgbaImage) -> Vec<u8> {
     }
     v.extend_from_slice(raw);
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::emulator::sim::apps::Realism;
+
+    fn device() -> SimDevice {
+        SimDevice::start(SimDeviceConfig {
+            listen: "127.0.0.1:0".parse().unwrap(),
+            sim: SimConfig {
+                width: 270,
+                height: 600,
+                realism: Realism::none(),
+            },
+            ..SimDeviceConfig::default()
+        })
+        .unwrap()
+    }
+
+    /// A host speaking the transport protocol by hand, with a read deadline.
+    fn host(dev: &SimDevice) -> TcpStream {
+        let mut c = TcpStream::connect(dev.addr()).unwrap();
+        c.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let banner = b"host::features=stat_v2\0".to_vec();
+        Message::new(A_CNXN, A_VERSION, MAX_PAYLOAD, banner)
+            .write_to(&mut c)
+            .unwrap();
+        let m = Message::read_from(&mut c).unwrap();
+        assert_eq!(m.command, A_CNXN);
+        let banner = String::from_utf8_lossy(&m.payload).into_owned();
+        assert!(banner.contains("stat_v2") && banner.contains("ls_v2"), "{banner}");
+        c
+    }
+
+    #[test]
+    fn unknown_services_are_refused_at_once_and_sync_streams_carry_requests() {
+        let dev = device();
+        let mut c = host(&dev);
+        Message::new(A_OPEN, 7, 0, b"nosuch:thing\0".to_vec())
+            .write_to(&mut c)
+            .unwrap();
+        let m = Message::read_from(&mut c).expect("an answer before the read deadline");
+        assert_eq!((m.command, m.arg0, m.arg1), (A_CLSE, 0, 7));
+
+        Message::new(A_OPEN, 8, 0, b"sync:\0".to_vec())
+            .write_to(&mut c)
+            .unwrap();
+        let m = Message::read_from(&mut c).unwrap();
+        assert_eq!((m.command, m.arg1), (A_OKAY, 8));
+        let local = m.arg0;
+        let mut req = b"STAT".to_vec();
+        req.extend(7u32.to_le_bytes());
+        req.extend(b"/sdcard");
+        Message::new(A_WRTE, 8, local, req).write_to(&mut c).unwrap();
+        // The device takes the request (OKAY), then answers it (WRTE).
+        let m = Message::read_from(&mut c).unwrap();
+        assert_eq!((m.command, m.arg0, m.arg1), (A_OKAY, local, 8));
+        let m = Message::read_from(&mut c).unwrap();
+        assert_eq!(m.command, A_WRTE);
+        assert_eq!(&m.payload[..4], b"STAT");
+        assert_eq!(
+            u32::from_le_bytes(m.payload[4..8].try_into().unwrap()) & 0o170_000,
+            0o040_000
+        );
+        Message::new(A_OKAY, 8, local, Vec::new())
+            .write_to(&mut c)
+            .unwrap();
+        // The host closes; the device answers with its own CLSE, as adbd does.
+        Message::new(A_CLSE, 8, local, Vec::new())
+            .write_to(&mut c)
+            .unwrap();
+        let m = Message::read_from(&mut c).unwrap();
+        assert_eq!((m.command, m.arg0, m.arg1), (A_CLSE, local, 8));
+    }
 }

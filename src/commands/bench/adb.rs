@@ -112,28 +112,28 @@ fn measure(
     let fb = time_n(args.frames, || Ok(adb.framebuffer().map(|_| ())?))?;
     let png = time_n(args.frames, || Ok(adb.screencap().map(|_| ())?))?;
     let (step, n) = step_ms(&mut adb, suite)?;
-    println!("{label}:");
-    println!(
+    outln!("{label}:")?;
+    outln!(
         "  observation  framebuffer {fb:7.2} ms   screencap -p {png:7.2} ms   screencap/framebuffer {:.2}x  (median of {})",
         png / fb.max(1e-9),
         args.frames
-    );
-    println!(
+    )?;
+    outln!(
         "  step         adb {step:7.2} ms   direct SimWorld {direct_step:7.2} ms   adb/direct {:.2}x  (median of {n} steps)",
         step / direct_step.max(1e-9)
-    );
+    )?;
     if let Some((task, direct_reset)) = &direct.reset {
         let n = args.frames.min(10);
         let simworld = time_n(n, || Ok(adb.reset(task).map(|_| ())?))?;
         let mut clear =
             AdbEnv::connect(clear_cfg).with_context(|| format!("connecting ({label})"))?;
         let cleared = time_n(n, || Ok(clear.reset(task).map(|_| ())?))?;
-        println!(
+        outln!(
             "  reset        simworld {simworld:7.2} ms   clear {cleared:7.2} ms   direct SimWorld {direct_reset:7.2} ms   simworld/direct {:.2}x   clear/direct {:.2}x  (median of {n}, {})",
             simworld / direct_reset.max(1e-9),
             cleared / direct_reset.max(1e-9),
             task.template
-        );
+        )?;
     }
     Ok(())
 }

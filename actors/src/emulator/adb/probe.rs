@@ -311,6 +311,16 @@ pub fn format_minutes(minutes: u32) -> (String, String) {
     )
 }
 
+/// The minutes after [`EPOCH_DAY`] at a date and time (0 before it).
+pub fn minutes_at(date: crate::emulator::sim::state::Date, hour: u8, minute: u8) -> u32 {
+    let days = days_from_civil(
+        i64::from(date.year),
+        i64::from(date.month),
+        i64::from(date.day),
+    ) - EPOCH_DAY;
+    u32::try_from(days * 1440 + i64::from(hour) * 60 + i64::from(minute)).unwrap_or(0)
+}
+
 fn parse_minutes(date: &str, time: &str) -> Option<u32> {
     let mut d = date.split('-').map(|p| p.parse::<i64>());
     let (y, m, dd) = (d.next()?.ok()?, d.next()?.ok()?, d.next()?.ok()?);

@@ -22,8 +22,11 @@ use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::emulator::simdevice::shell::{self, Exec};
 use crate::task::TaskInstance;
 
+mod display;
 mod packages;
+pub mod storage;
 pub use packages::PhoneSnapshot;
+use storage::{Errno, Fs, Parents, Storage};
 
 /// The intent action ADBKeyboard (the IME adb tools install for Unicode text) listens for.
 pub const B64_INPUT_ACTION: &str = "ADB_INPUT_B64";
@@ -33,8 +36,8 @@ pub const LAUNCHER: &str = "com.google.android.apps.nexuslauncher/.NexusLauncher
 /// A SimWorld phone answering shell commands.
 pub struct Phone {
     sim: SimWorld,
-    /// Files written by commands (`uiautomator dump FILE`, `> FILE`).
-    files: BTreeMap<String, Vec<u8>>,
+    /// Bytes of the files written to the device (adb push, `uiautomator dump FILE`, `> FILE`).
+    storage: Storage,
     /// Every simple command executed, in order (tests read it to prove that typed text never
     /// ran as a command).
     log: Vec<Vec<String>>,
@@ -51,7 +54,7 @@ impl Phone {
     pub fn new(cfg: SimConfig, seed: u64) -> Phone {
         let mut p = Phone {
             sim: SimWorld::new(cfg),
-            files: BTreeMap::new(),
+            storage: Storage::default(),
             log: Vec::new(),
             actions: 0,
             loaded: None,
@@ -83,6 +86,30 @@ impl Phone {
 
     fn size(&self) -> (u32, u32) {
         (self.sim.config().width, self.sim.config().height)
+    }
+
+    /// The density the display reports (`wm density`, `ro.sf.lcd_density`).
+    fn density(&self) -> u32 {
+        if self.size().0 >= 1080 {
+            420
+        } else {
+            320
+        }
+    }
+
+    /// The file system, as the shell user (adb's sync service and the shell) sees it.
+    pub fn fs(&mut self) -> Fs<'_> {
+        Fs {
+            storage: &mut self.storage,
+            data: self.sim.world_mut().map(|w| &mut w.data),
+        }
+    }
+
+    /// A file the shell writes (`> FILE`, `uiautomator dump FILE`, `screencap FILE`).
+    fn shell_write(&mut self, path: &str, data: Vec<u8>) -> Result<(), Errno> {
+        let now = storage::device_now();
+        self.fs()
+            .write(path, data, 0o666, now, Parents::MustExist)
     }
 
     /// Builds the task instance's initial device (what an emulator snapshot per task is on a
@@ -306,8 +333,10 @@ impl Phone {
             out.extend(done.into_bytes());
             return (out, 0);
         }
-        self.files.insert(path, xml.into_bytes());
-        (done.into_bytes(), 0)
+        match self.shell_write(&path, xml.into_bytes()) {
+            Ok(()) => (done.into_bytes(), 0),
+            Err(e) => (format!("ERROR: could not write {path}: {e}\n").into_bytes(), 1),
+        }
     }
 
     fn focus_line(&mut self) -> String {
@@ -345,13 +374,15 @@ impl Phone {
                     0,
                 )
             }
+            Some("display") => (self.dumpsys_display().into_bytes(), 0),
+            Some("input") => (self.dumpsys_input().into_bytes(), 0),
             Some("input_method") => {
                 let shown = self.sim.world().is_some_and(|w| w.ui.focus.is_some());
                 (format!("  mInputShown={shown}\n").into_bytes(), 0)
             }
             Some(other) => (format!("Can't find service: {other}\n").into_bytes(), 0),
             None => (
-                b"Currently running services:\n  activity\n  input_method\n  window\n".to_vec(),
+                b"Currently running services:\n  activity\n  display\n  input\n  input_method\n  window\n".to_vec(),
                 0,
             ),
         }
@@ -394,12 +425,7 @@ impl Phone {
         props.insert("ro.product.device", "simworld".into());
         props.insert("ro.build.version.sdk", "33".into());
         props.insert("sys.boot_completed", "1".into());
-        let (w, h) = self.size();
-        props.insert(
-            "ro.sf.lcd_density",
-            if w >= 1080 { "420" } else { "320" }.into(),
-        );
-        let _ = h;
+        props.insert("ro.sf.lcd_density", self.density().to_string());
         match args.first() {
             Some(k) => (
                 format!("{}\n", props.get(k.as_str()).cloned().unwrap_or_default()).into_bytes(),
@@ -506,10 +532,10 @@ impl Phone {
             v
         };
         match args.iter().find(|a| !a.starts_with('-')) {
-            Some(path) => {
-                self.files.insert(path.clone(), data);
-                (Vec::new(), 0)
-            }
+            Some(path) => match self.shell_write(path, data) {
+                Ok(()) => (Vec::new(), 0),
+                Err(e) => (format!("Error opening file: {path} ({e})\n").into_bytes(), 1),
+            },
             None => (data, 0),
         }
     }
@@ -533,22 +559,10 @@ impl Exec for Phone {
             "dumpsys" => self.dumpsys(args),
             "settings" => self.settings(args),
             "getprop" => self.getprop(args),
-            "wm" if args.first().is_some_and(|a| a == "size") => {
-                let (w, h) = self.size();
-                (format!("Physical size: {w}x{h}\n").into_bytes(), 0)
-            }
+            "wm" => self.wm(args),
             "ls" => self.ls(args),
-            "cat" => match args.first().and_then(|p| self.files.get(p)) {
-                Some(data) => (data.clone(), 0),
-                None => (
-                    format!(
-                        "cat: {}: No such file or directory\n",
-                        args.first().map_or("", String::as_str)
-                    )
-                    .into_bytes(),
-                    1,
-                ),
-            },
+            "cat" => self.cat(args, stdin),
+            "rm" => self.rm(args),
             "grep" => {
                 let pat = args
                     .iter()
@@ -624,7 +638,7 @@ impl Exec for Phone {
             ),
             "true" => (Vec::new(), 0),
             "false" => (Vec::new(), 1),
-            "touch" | "rm" | "reboot" | "sh" => {
+            "touch" | "reboot" | "sh" => {
                 (format!("{}: Permission denied\n", argv[0]).into_bytes(), 1)
             }
             other => (
@@ -635,11 +649,7 @@ impl Exec for Phone {
     }
 
     fn write_file(&mut self, path: &str, data: &[u8]) -> Result<(), String> {
-        if path.starts_with(STORAGE) || path.starts_with("/data/local/tmp") {
-            self.files.insert(path.to_string(), data.to_vec());
-            Ok(())
-        } else {
-            Err(format!("can't create {path}: Read-only file system"))
-        }
+        self.shell_write(path, data.to_vec())
+            .map_err(|e| format!("can't create {path}: {e}"))
     }
 }

@@ -272,8 +272,17 @@ pub fn create(dir: &Path, spec: &TinySpec) -> Result<TinySummary, ModelError> {
         VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
     )?;
     let parameters = init_weights(&varmap, spec.seed)?;
-    varmap
-        .save(dir.join("model.safetensors"))
+    let tensors: std::collections::HashMap<String, Tensor> = varmap
+        .data()
+        .lock()
+        .map_err(|_| ModelError::Input {
+            op: CREATE,
+            detail: "the weights' lock is poisoned".into(),
+        })?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    super::weights::save_safetensors(&tensors, &dir.join("model.safetensors"))
         .map_err(ModelError::candle(CREATE))?;
     write(&dir.join("config.json"), &(cfg_text + "\n"))?;
     write(&dir.join("tokenizer.json"), &tok_json)?;

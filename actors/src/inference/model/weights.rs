@@ -2,10 +2,10 @@
 //! (`model.safetensors`, or the shards that `model.safetensors.index.json` names, memory
 //! mapped), `tokenizer.json` through the tokenizers crate, and the image processor settings.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use tokenizers::Tokenizer;
 
@@ -15,6 +15,49 @@ use super::vlm::Qwen25Vl;
 use super::ModelError;
 
 const LOAD: &str = "load Qwen2.5-VL checkpoint";
+
+/// Writes `tensors` to `path` as safetensors, with the mode any other file the process writes
+/// gets (0666 less the umask). The safetensors crate writes through a temporary file, created
+/// 0600, that it renames into place; checkpoints would otherwise be private to their writer in
+/// model directories that users share.
+pub fn save_safetensors(tensors: &HashMap<String, Tensor>, path: &Path) -> candle_core::Result<()> {
+    candle_core::safetensors::save(tensors, path)?;
+    share_like_other_files(path)?;
+    Ok(())
+}
+
+/// Gives `path` the mode `File::create` would have given it.
+#[cfg(unix)]
+fn share_like_other_files(path: &Path) -> std::io::Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = 0o666 & !umask(path)?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
+}
+
+#[cfg(not(unix))]
+fn share_like_other_files(_: &Path) -> std::io::Result<()> {
+    Ok(())
+}
+
+/// The process's umask: Linux reports it in /proc/self/status; elsewhere a file created
+/// beside `path` shows it (umask(2) itself cannot be read without changing it for every
+/// thread).
+#[cfg(unix)]
+fn umask(path: &Path) -> std::io::Result<u32> {
+    use std::os::unix::fs::PermissionsExt;
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let reported = status
+        .lines()
+        .find_map(|l| l.strip_prefix("Umask:"))
+        .and_then(|m| u32::from_str_radix(m.trim(), 8).ok());
+    if let Some(m) = reported {
+        return Ok(m);
+    }
+    let probe = path.with_extension("mode-probe");
+    let created = std::fs::File::create(&probe).and_then(|f| f.metadata());
+    let _ = std::fs::remove_file(&probe);
+    Ok(!created?.permissions().mode() & 0o777)
+}
 
 /// A loaded checkpoint: the model and what turns chats and images into its inputs.
 pub struct Checkpoint {
@@ -164,5 +207,28 @@ impl Checkpoint {
             processor,
             dir: dir.to_path_buf(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Checkpoints (learner steps, LoRA adapters, `model init`) share this writer: its file
+    /// gets the mode a plain write gets, not the temporary file's 0600.
+    #[cfg(unix)]
+    #[test]
+    fn saved_weights_get_the_mode_of_other_files() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("segactl-weights-mode-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let t = Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
+        let path = dir.join("model.safetensors");
+        save_safetensors(&HashMap::from([("w".to_string(), t)]), &path).unwrap();
+        std::fs::write(dir.join("config.json"), "{}").unwrap();
+        let mode = |f: &str| std::fs::metadata(dir.join(f)).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode("model.safetensors"), mode("config.json"));
+        assert!(!dir.join("model.mode-probe").exists());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

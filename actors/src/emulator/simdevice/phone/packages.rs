@@ -9,8 +9,6 @@
 //! the settings provider, not in the Settings app) nor shared storage (`/sdcard`, where the
 //! Files app's files are).
 
-use std::collections::BTreeMap;
-
 use crate::emulator::adb::probe::KEYS;
 use crate::emulator::sim::apps::{App, World};
 use crate::emulator::sim::state::PhoneData;
@@ -23,7 +21,7 @@ pub struct PhoneSnapshot {
     loaded: Option<(String, u64)>,
     world: Option<World>,
     baseline: Option<PhoneData>,
-    files: BTreeMap<String, Vec<u8>>,
+    storage: super::Storage,
 }
 
 /// Closes every screen of `app`, as Android kills its process and drops its activities.
@@ -74,7 +72,7 @@ impl Phone {
             loaded: self.loaded.clone(),
             world: self.sim.world().cloned(),
             baseline: self.baseline.clone(),
-            files: self.files.clone(),
+            storage: self.storage.clone(),
         }
     }
 
@@ -89,7 +87,7 @@ impl Phone {
         }
         self.loaded = snap.loaded.clone();
         self.baseline = snap.baseline.clone();
-        self.files = snap.files.clone();
+        self.storage = snap.storage.clone();
         Ok(())
     }
 
