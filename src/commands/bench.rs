@@ -263,12 +263,13 @@ fn scripted(
     let w = args.workers;
     outln!(
         "segactl bench rollout: SimWorld {}x{}, oracle policy, {} workers, {} episodes",
-        sim.width, sim.height, w, n
+        sim.width,
+        sim.height,
+        w,
+        n
     )?;
 
-    outln!(
-        "\n(a) orchestration efficiency: actor runtime vs plain threads, same envs and policy"
-    )?;
+    outln!("\n(a) orchestration efficiency: actor runtime vs plain threads, same envs and policy")?;
     // Warm up fonts and caches so neither side pays for them.
     threads(env(&sim, 0), policy.clone(), &suite[..w.min(n)], w)?;
     let base = threads(env(&sim, 0), policy.clone(), &suite, w)?;

@@ -208,11 +208,15 @@ pub fn run(cmd: MemoryCommand) -> anyhow::Result<()> {
                 outln!("image encoder {}", s.image_encoder)?;
                 outln!(
                     "semantic      {} rules ({} seeded, {} learned)",
-                    s.semantic, s.semantic_seeded, s.semantic_learned
+                    s.semantic,
+                    s.semantic_seeded,
+                    s.semantic_learned
                 )?;
                 outln!(
                     "experiential  {} experiences ({} successes, {} failures)",
-                    s.experiential, s.successes, s.failures
+                    s.experiential,
+                    s.successes,
+                    s.failures
                 )?;
                 if s.discarded_on_open > 0 {
                     outln!(

@@ -545,7 +545,10 @@ fn summarize(
     )?;
     outln!(
         "\n{:<12} {:>9} {:>9} {:>8}",
-        "family", "episodes", "success", "rate"
+        "family",
+        "episodes",
+        "success",
+        "rate"
     )?;
     for (fam, (s, t)) in &by_family {
         outln!(

@@ -40,7 +40,9 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
                 .with_context(|| format!("writing {}", out.display()))?;
             outln!(
                 "task: {} (seed {}, budget {} steps)",
-                instance.template, instance.seed, instance.step_budget
+                instance.template,
+                instance.seed,
+                instance.step_budget
             )?;
             outln!("instruction: {}", instance.instruction)?;
             outln!("wrote {} ({}x{})", out.display(), obs.width(), obs.height())?;
@@ -74,13 +76,18 @@ fn list(json: bool) -> anyhow::Result<()> {
     }
     outln!(
         "{:<32} {:<10} {:>4}  example instruction",
-        "template", "family", "cx"
+        "template",
+        "family",
+        "cx"
     )?;
     for t in &all {
         let inst = tasks::instance(t, 0, 0);
         outln!(
             "{:<32} {:<10} {:>4}  {}",
-            t.name, t.family, inst.complexity, inst.instruction
+            t.name,
+            t.family,
+            inst.complexity,
+            inst.instruction
         )?;
     }
     let cross = all.iter().filter(|t| t.family == "cross_app").count();

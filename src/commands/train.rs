@@ -155,10 +155,11 @@ fn policy(a: &TrainArgs, default_rank: usize) -> anyhow::Result<TrainPolicy> {
     Ok(policy.with_image(!a.no_image))
 }
 
-fn report(a: &TrainArgs, resumed: u64) {
+fn report(a: &TrainArgs, resumed: u64) -> std::io::Result<()> {
     if resumed > 0 {
         outln!("resuming {} at step {resumed}", a.out.display())?;
     }
+    Ok(())
 }
 
 pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
@@ -180,7 +181,7 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 ..SftConfig::default()
             };
             let mut t = SftTrainer::new(policy(&a, 0)?, &data, cfg)?;
-            report(&a, session::resume(&mut t, &a.out)?);
+            report(&a, session::resume(&mut t, &a.out)?)?;
             session::run(
                 &mut t,
                 &a.out,
@@ -225,7 +226,7 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 micro_batch: GrpoConfig::default().micro_batch,
             };
             let mut t = GrpoTrainer::new(policy(&a, 32)?, &data, cfg)?;
-            report(&a, session::resume(&mut t, &a.out)?);
+            report(&a, session::resume(&mut t, &a.out)?)?;
             session::run(
                 &mut t,
                 &a.out,

@@ -33,7 +33,7 @@ def with_adbutils(port, serial, work):
         time.sleep(0.1)
     d = client.device(serial)
     out = {}
-    out["shell"] = d.shell("echo hello; getprop ro.product.model")
+    out["shell"] = d.shell("echo hello; getprop ro.product.manufacturer")
     img = d.screenshot()
     out["screenshot_size"] = list(img.size)
     out["window_size"] = list(d.window_size())

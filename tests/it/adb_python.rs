@@ -85,7 +85,10 @@ fn adbutils_and_adb_shell_drive_the_simulated_device() {
         .unwrap()
         .contains(&"from_adbutils.bin".into()));
     assert_eq!(u["pulled_equal"], true);
-    assert!(u["system_push"].as_str().unwrap().starts_with("refused"), "{u}");
+    assert!(
+        u["system_push"].as_str().unwrap().starts_with("refused"),
+        "{u}"
+    );
     assert!(
         u["data_pull"]
             .as_str()
@@ -105,7 +108,10 @@ fn adbutils_and_adb_shell_drive_the_simulated_device() {
         .as_array()
         .unwrap()
         .contains(&"from_adb_shell.txt".into()));
-    assert_eq!(s["dump"], "UI hierchary dumped to: /sdcard/window_dump.xml\n");
+    assert_eq!(
+        s["dump"],
+        "UI hierchary dumped to: /sdcard/window_dump.xml\n"
+    );
     assert!(
         s["window_dump_head"].as_str().unwrap().starts_with("<?xml"),
         "{s}"

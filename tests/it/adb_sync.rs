@@ -64,12 +64,23 @@ fn adb_push_and_pull_round_trip_through_the_files_app() {
     // A directory pull lists it (LIST) and fetches every file in it.
     let (ok, out) = adb_s(&server, &dev, &["pull", "/sdcard/Pictures", path(&dir)]);
     assert!(ok, "{out}");
-    assert_eq!(std::fs::read(dir.join("Pictures/holiday.jpg")).unwrap(), data);
+    assert_eq!(
+        std::fs::read(dir.join("Pictures/holiday.jpg")).unwrap(),
+        data
+    );
 
     // adb's temporary directory keeps modes and takes new subdirectories.
-    let (ok, out) = adb_s(&server, &dev, &["push", path(&local), "/data/local/tmp/a/b/x"]);
+    let (ok, out) = adb_s(
+        &server,
+        &dev,
+        &["push", path(&local), "/data/local/tmp/a/b/x"],
+    );
     assert!(ok, "{out}");
-    let (ok, out) = adb_s(&server, &dev, &["pull", "/data/local/tmp/a/b/x", path(&back)]);
+    let (ok, out) = adb_s(
+        &server,
+        &dev,
+        &["pull", "/data/local/tmp/a/b/x", path(&back)],
+    );
     assert!(ok, "{out}");
     assert_eq!(std::fs::read(&back).unwrap(), data);
 }
@@ -83,17 +94,27 @@ fn the_ui_dump_pulls_and_the_phone_refuses_what_a_phone_refuses() {
     let (ok, out) = adb_s(&server, &dev, &["shell", "uiautomator", "dump"]);
     assert!(ok && out.contains("/sdcard/window_dump.xml"), "{out}");
     let xml = dir.join("window_dump.xml");
-    let (ok, out) = adb_s(&server, &dev, &["pull", "/sdcard/window_dump.xml", path(&xml)]);
+    let (ok, out) = adb_s(
+        &server,
+        &dev,
+        &["pull", "/sdcard/window_dump.xml", path(&xml)],
+    );
     assert!(ok, "{out}");
     let body = std::fs::read_to_string(&xml).unwrap();
-    assert!(body.starts_with("<?xml") && body.contains("<node "), "{body}");
+    assert!(
+        body.starts_with("<?xml") && body.contains("<node "),
+        "{body}"
+    );
 
     let local = dir.join("evil");
     std::fs::write(&local, b"#!/system/bin/sh\nreboot\n").unwrap();
     for (target, why) in [
         ("/system/bin/evil", "Read-only file system"),
         ("/sdcard/../system/evil", "Read-only file system"),
-        ("/data/local/tmp/../../../vendor/evil", "Read-only file system"),
+        (
+            "/data/local/tmp/../../../vendor/evil",
+            "Read-only file system",
+        ),
         ("/data/system/evil", "Permission denied"),
     ] {
         let (ok, out) = adb_s(&server, &dev, &["push", path(&local), target]);

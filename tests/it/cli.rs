@@ -558,7 +558,12 @@ fn a_command_whose_reader_went_away_exits_quietly() {
             .stdout(writer)
             .output()
             .unwrap();
-        assert!(o.status.success(), "{args:?}: {:?} {}", o.status, stderr(&o));
+        assert!(
+            o.status.success(),
+            "{args:?}: {:?} {}",
+            o.status,
+            stderr(&o)
+        );
         assert_eq!(stderr(&o), "", "{args:?}");
     }
 }

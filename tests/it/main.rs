@@ -3,8 +3,8 @@
 mod adb;
 mod adb_auth;
 mod adb_python;
-mod adb_sync;
 mod adb_reset;
+mod adb_sync;
 mod cli;
 mod common;
 mod eval;

@@ -577,7 +577,10 @@ mod tests {
         let m = Message::read_from(&mut c).unwrap();
         assert_eq!(m.command, A_CNXN);
         let banner = String::from_utf8_lossy(&m.payload).into_owned();
-        assert!(banner.contains("stat_v2") && banner.contains("ls_v2"), "{banner}");
+        assert!(
+            banner.contains("stat_v2") && banner.contains("ls_v2"),
+            "{banner}"
+        );
         c
     }
 
@@ -600,7 +603,9 @@ mod tests {
         let mut req = b"STAT".to_vec();
         req.extend(7u32.to_le_bytes());
         req.extend(b"/sdcard");
-        Message::new(A_WRTE, 8, local, req).write_to(&mut c).unwrap();
+        Message::new(A_WRTE, 8, local, req)
+            .write_to(&mut c)
+            .unwrap();
         // The device takes the request (OKAY), then answers it (WRTE).
         let m = Message::read_from(&mut c).unwrap();
         assert_eq!((m.command, m.arg0, m.arg1), (A_OKAY, local, 8));

@@ -86,7 +86,8 @@ pub fn save(
             .map_err(LearnerError::model(SAVE))?;
     } else {
         let path = tmp.join("model.safetensors");
-        crate::inference::model::weights::save_safetensors(&policy.weights(), &path).map_err(candle_err(&path))?;
+        crate::inference::model::weights::save_safetensors(&policy.weights(), &path)
+            .map_err(candle_err(&path))?;
         for f in ["config.json", "tokenizer.json", "preprocessor_config.json"] {
             let src = policy.dir.join(f);
             if src.is_file() {
@@ -95,7 +96,8 @@ pub fn save(
         }
     }
     let path = tmp.join("optimizer.safetensors");
-    crate::inference::model::weights::save_safetensors(&opt.state(), &path).map_err(candle_err(&path))?;
+    crate::inference::model::weights::save_safetensors(&opt.state(), &path)
+        .map_err(candle_err(&path))?;
     let path = tmp.join("trainer_state.json");
     let json = serde_json::to_string_pretty(state).expect("trainer state serialises");
     std::fs::write(&path, json + "\n").map_err(io(SAVE, &path))?;

@@ -108,8 +108,7 @@ impl Phone {
     /// A file the shell writes (`> FILE`, `uiautomator dump FILE`, `screencap FILE`).
     fn shell_write(&mut self, path: &str, data: Vec<u8>) -> Result<(), Errno> {
         let now = storage::device_now();
-        self.fs()
-            .write(path, data, 0o666, now, Parents::MustExist)
+        self.fs().write(path, data, 0o666, now, Parents::MustExist)
     }
 
     /// Builds the task instance's initial device (what an emulator snapshot per task is on a
@@ -335,7 +334,10 @@ impl Phone {
         }
         match self.shell_write(&path, xml.into_bytes()) {
             Ok(()) => (done.into_bytes(), 0),
-            Err(e) => (format!("ERROR: could not write {path}: {e}\n").into_bytes(), 1),
+            Err(e) => (
+                format!("ERROR: could not write {path}: {e}\n").into_bytes(),
+                1,
+            ),
         }
     }
 
@@ -534,7 +536,10 @@ impl Phone {
         match args.iter().find(|a| !a.starts_with('-')) {
             Some(path) => match self.shell_write(path, data) {
                 Ok(()) => (Vec::new(), 0),
-                Err(e) => (format!("Error opening file: {path} ({e})\n").into_bytes(), 1),
+                Err(e) => (
+                    format!("Error opening file: {path} ({e})\n").into_bytes(),
+                    1,
+                ),
             },
             None => (data, 0),
         }

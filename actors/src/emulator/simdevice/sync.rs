@@ -105,9 +105,9 @@ fn stat_v2_body(path: &str, st: Result<Stat, Errno>) -> Vec<u8> {
         }
     };
     // A stable inode number per path; one device for the whole simulated tree.
-    let ino = path
-        .bytes()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    let ino = path.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+    });
     let nlink: u32 = if st.is_dir() { 2 } else { 1 };
     v.extend(0u32.to_le_bytes());
     v.extend(0xfd00u64.to_le_bytes());
@@ -327,12 +327,18 @@ mod tests {
         let mut guard = lock(&p);
         let w = guard.fs();
         let data = w.data.unwrap();
-        assert!(data.files_in("Download").iter().any(|f| f.name == "notes.txt"));
+        assert!(data
+            .files_in("Download")
+            .iter()
+            .any(|f| f.name == "notes.txt"));
         drop(guard);
 
         let out = session(&p, req(b"LIST", b"/sdcard/Download"));
         let text = String::from_utf8_lossy(&out);
-        assert!(text.contains("notes.txt") && text.starts_with("DENT"), "{text}");
+        assert!(
+            text.contains("notes.txt") && text.starts_with("DENT"),
+            "{text}"
+        );
         assert_eq!(&out[out.len() - 20..out.len() - 16], b"DONE");
         let out = session(&p, req(b"LIS2", b"/sdcard/Download"));
         assert_eq!(&out[..4], b"DNT2");

@@ -13,7 +13,12 @@ impl Phone {
     /// `wm size`, `wm density`; setting either is refused (the simulated display is fixed).
     pub(super) fn wm(&mut self, args: &[String]) -> (Vec<u8>, i32) {
         let (w, h) = self.size();
-        match args.iter().map(String::as_str).collect::<Vec<_>>().as_slice() {
+        match args
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>()
+            .as_slice()
+        {
             ["size"] => (format!("Physical size: {w}x{h}\n").into_bytes(), 0),
             ["density"] => (
                 format!("Physical density: {}\n", self.density()).into_bytes(),
@@ -86,8 +91,14 @@ mod tests {
             realism: Realism::none(),
         };
         let mut p = Phone::new(cfg, 0);
-        assert_eq!(run(&mut p, "wm size"), ("Physical size: 1080x2400\n".into(), 0));
-        assert_eq!(run(&mut p, "wm density"), ("Physical density: 420\n".into(), 0));
+        assert_eq!(
+            run(&mut p, "wm size"),
+            ("Physical size: 1080x2400\n".into(), 0)
+        );
+        assert_eq!(
+            run(&mut p, "wm density"),
+            ("Physical density: 420\n".into(), 0)
+        );
         assert_eq!(run(&mut p, "wm size 10x10").1, 1);
         let (display, st) = run(&mut p, "dumpsys display");
         assert_eq!(st, 0);
@@ -96,10 +107,15 @@ mod tests {
             .find_map(|l| l.split_once("orientation=").map(|(_, r)| r))
             .expect("a line with orientation=");
         assert!(first.starts_with("0,"), "{first}");
-        let viewport = display.lines().find(|l| l.contains("DisplayViewport{")).unwrap();
+        let viewport = display
+            .lines()
+            .find(|l| l.contains("DisplayViewport{"))
+            .unwrap();
         let valid = viewport.find("valid=true, ").unwrap();
         let orientation = viewport.find("orientation=0, ").unwrap();
-        let size = viewport.find("deviceWidth=1080, deviceHeight=2400").unwrap();
+        let size = viewport
+            .find("deviceWidth=1080, deviceHeight=2400")
+            .unwrap();
         assert!(valid < orientation && orientation < size, "{viewport}");
         let (input, _) = run(&mut p, "dumpsys input");
         assert!(input.contains("\n      SurfaceOrientation: 0\n"), "{input}");

@@ -138,7 +138,11 @@ pub fn normalize(path: &str) -> String {
         }
     }
     let joined = format!("/{}", parts.join("/"));
-    for alias in ["/storage/emulated/0", "/storage/self/primary", "/mnt/sdcard"] {
+    for alias in [
+        "/storage/emulated/0",
+        "/storage/self/primary",
+        "/mnt/sdcard",
+    ] {
         if let Some(rest) = joined.strip_prefix(alias) {
             if rest.is_empty() || rest.starts_with('/') {
                 return format!("{STORAGE}{rest}");
@@ -260,10 +264,8 @@ impl Tree {
             files.insert(path.clone(), stat);
         }
         let folders: &[String] = data.map(|d| d.file_folders.as_slice()).unwrap_or_default();
-        let mut implied: BTreeSet<String> = folders
-            .iter()
-            .map(|f| format!("{STORAGE}/{f}"))
-            .collect();
+        let mut implied: BTreeSet<String> =
+            folders.iter().map(|f| format!("{STORAGE}/{f}")).collect();
         for path in files.keys() {
             let mut p = parent(path);
             while p != "/" && implied.insert(p.to_string()) {
@@ -454,7 +456,8 @@ impl Fs<'_> {
         }
         self.storage.files.remove(&path);
         if let (Some((folder, name)), Some(data)) = (managed(&path), self.data.as_deref_mut()) {
-            data.files.retain(|f| !(f.folder == folder && f.name == name));
+            data.files
+                .retain(|f| !(f.folder == folder && f.name == name));
         }
         Ok(())
     }
@@ -522,7 +525,10 @@ mod tests {
         assert_eq!(normalize("/sdcard/../../../etc/passwd"), "/etc/passwd");
         assert_eq!(normalize("/data/local/tmp/../../../system/x"), "/system/x");
         assert_eq!(normalize("//sdcard/./Download/"), "/sdcard/Download");
-        assert_eq!(normalize("/storage/emulated/0/Download"), "/sdcard/Download");
+        assert_eq!(
+            normalize("/storage/emulated/0/Download"),
+            "/sdcard/Download"
+        );
         assert_eq!(normalize("/storage/emulated/00"), "/storage/emulated/00");
         assert_eq!(normalize("sdcard/a"), "/sdcard/a");
         assert_eq!(normalize(".."), "/");
@@ -544,7 +550,10 @@ mod tests {
         assert_eq!(w(&mut fs, "/sdcard/../system/evil"), Err(Errno::Rofs));
         assert_eq!(w(&mut fs, "/data/local/tmp/../../evil"), Err(Errno::Acces));
         assert_eq!(w(&mut fs, "/sdcard/Download"), Err(Errno::IsDir));
-        assert_eq!(w(&mut fs, "/sdcard/Download/report.pdf/x"), Err(Errno::NotDir));
+        assert_eq!(
+            w(&mut fs, "/sdcard/Download/report.pdf/x"),
+            Err(Errno::NotDir)
+        );
         assert_eq!(fs.stat("/system/evil"), Err(Errno::NoEnt));
         assert_eq!(w(&mut fs, "/data/local/tmp/a/b/c"), Ok(()));
         assert_eq!(
@@ -563,19 +572,41 @@ mod tests {
             storage: &mut storage,
             data: Some(&mut d),
         };
-        assert_eq!(fs.read("/sdcard/Download/report.pdf").unwrap(), vec![0; 3072]);
+        assert_eq!(
+            fs.read("/sdcard/Download/report.pdf").unwrap(),
+            vec![0; 3072]
+        );
         fn names(fs: &Fs<'_>, p: &str) -> Vec<String> {
             fs.list(p).unwrap().into_iter().map(|(n, _)| n).collect()
         }
         assert_eq!(names(&fs, "/sdcard"), [".", "..", "Download", "Pictures"]);
         let t = unix_of_minutes(500);
-        fs.write("/sdcard/Music/song.mp3", vec![7; 2049], 0o755, t, Parents::Create)
-            .unwrap();
-        fs.write("/sdcard/window_dump.xml", b"<x/>".to_vec(), 0o644, t, Parents::MustExist)
-            .unwrap();
+        fs.write(
+            "/sdcard/Music/song.mp3",
+            vec![7; 2049],
+            0o755,
+            t,
+            Parents::Create,
+        )
+        .unwrap();
+        fs.write(
+            "/sdcard/window_dump.xml",
+            b"<x/>".to_vec(),
+            0o644,
+            t,
+            Parents::MustExist,
+        )
+        .unwrap();
         assert_eq!(
             names(&fs, "/sdcard"),
-            [".", "..", "Download", "Music", "Pictures", "window_dump.xml"]
+            [
+                ".",
+                "..",
+                "Download",
+                "Music",
+                "Pictures",
+                "window_dump.xml"
+            ]
         );
         let st = fs.stat("/storage/emulated/0/Music/song.mp3").unwrap();
         assert_eq!((st.mode, st.size, st.mtime), (S_IFREG | 0o660, 2049, t));
@@ -583,7 +614,10 @@ mod tests {
         assert_eq!(fs.stat("/sdcard/Download/report.pdf"), Err(Errno::NoEnt));
         assert_eq!(fs.remove("/system/bin"), Err(Errno::Rofs));
         let song = d.files.iter().find(|f| f.name == "song.mp3").unwrap();
-        assert_eq!((song.folder.as_str(), song.size_kb, song.modified), ("Music", 3, 500));
+        assert_eq!(
+            (song.folder.as_str(), song.size_kb, song.modified),
+            ("Music", 3, 500)
+        );
         assert!(d.file_folders.contains(&"Music".to_string()));
         assert!(!d.files.iter().any(|f| f.name == "report.pdf"));
     }
@@ -601,10 +635,17 @@ mod tests {
         let mut p = super::super::Phone::new(cfg, 0);
         p.load("files.delete", 2).unwrap();
         p.fs()
-            .write("/sdcard/Download/pushed.pdf", vec![1; 10], 0o644, device_now(), Parents::Create)
+            .write(
+                "/sdcard/Download/pushed.pdf",
+                vec![1; 10],
+                0o644,
+                device_now(),
+                Parents::Create,
+            )
             .unwrap();
         let w = p.sim.world_mut().unwrap();
-        w.ui.stack.push(Route::Files(Page::Folder("Download".into())));
+        w.ui.stack
+            .push(Route::Files(Page::Folder("Download".into())));
         let tree = p.sim.ui_tree().unwrap();
         let xml = crate::emulator::adb::uitree::write(&tree);
         assert!(xml.contains("pushed.pdf"), "{xml}");
