@@ -2,7 +2,9 @@
 
 mod adb;
 mod adb_auth;
+mod adb_python;
 mod adb_reset;
+mod adb_sync;
 mod cli;
 mod common;
 mod eval;
