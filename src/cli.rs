@@ -39,6 +39,11 @@ pub enum Command {
         #[command(subcommand)]
         command: crate::commands::train::TrainCommand,
     },
+    /// The self-evolution datasets (D_ground, D_evolve with D_GS) built from run directories.
+    Data {
+        #[command(subcommand)]
+        command: crate::commands::data::DataCommand,
+    },
     /// The policy model: create sega-tiny, inspect a checkpoint.
     Model {
         #[command(subcommand)]

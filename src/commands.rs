@@ -1,6 +1,7 @@
 //! One module per subcommand; `dispatch` routes the parsed command line.
 
 pub mod bench;
+pub(crate) mod data;
 pub(crate) mod eval;
 pub(crate) mod learner;
 mod memory;
@@ -24,6 +25,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Simdevice(args) => simdevice::run(args),
         Command::Eval(args) => eval::run(*args),
         Command::Train { command } => train::run(command),
+        Command::Data { command } => data::run(command),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

@@ -20,6 +20,7 @@
 
 pub mod action;
 pub mod baseline;
+pub mod data;
 pub mod dirlock;
 pub mod dispatcher;
 pub mod emulator;

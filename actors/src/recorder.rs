@@ -4,6 +4,13 @@
 //! recorder keeps the set of recorded episode ids (read back from the log on start), so a
 //! second report of the same episode — a retry after a worker died past its recording — is
 //! refused: each episode is recorded exactly once.
+//!
+//! A failed episode's hindsight relabels (D_GS, [`hindsight::relabels`]: a pure function of
+//! the recorded episode and the sub-goals the Verifier found it reached) go to
+//! `relabels.jsonl` right after its line, under the same exactly-once machinery keyed by
+//! relabel id. A process killed between the two appends leaves an episode without its
+//! relabels; the next recorder to start writes the missing ones from the episode log, so
+//! every recorded episode's relabels are written once.
 
 use std::collections::{BTreeSet, HashMap};
 use std::io::BufWriter;
@@ -19,8 +26,10 @@ use tokio::task::JoinHandle;
 use crate::observation::Screenshot;
 use crate::telemetry;
 use crate::trajectory::{
-    append_episode, read_episodes, EpisodeRecord, Outcome, RunDir, RunDirError,
+    append_episode, append_jsonl, read_episodes, read_jsonl, EpisodeRecord, Outcome, RunDir,
+    RunDirError,
 };
+use crate::verifier::hindsight::{self, Relabel};
 
 #[derive(Debug, Error)]
 pub enum RecorderError {
@@ -83,10 +92,79 @@ fn log_ids(path: &std::path::Path) -> Arc<Mutex<LogIds>> {
     map.entry(path.to_path_buf()).or_default().clone()
 }
 
+/// Appends the relabels of a recorded episode that `log` lacks; returns those written.
+fn append_relabels(
+    log: &Mutex<LogIds>,
+    path: &std::path::Path,
+    record: &EpisodeRecord,
+) -> Result<Vec<Relabel>, RunDirError> {
+    let mut log = log
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let mut written = Vec::new();
+    for r in hindsight::relabels(record) {
+        if log.ids.contains(&r.id) {
+            continue;
+        }
+        append_jsonl(path, &r)?;
+        log.ids.insert(r.id.clone());
+        written.push(r);
+    }
+    Ok(written)
+}
+
+fn count_relabels(written: &[Relabel]) {
+    for r in written {
+        metrics::counter!(
+            telemetry::RELABELS,
+            "family" => r.task.family.clone(),
+            "subgoal" => r.subgoal.clone()
+        )
+        .increment(1);
+    }
+}
+
+/// Reads back both logs (the files are the truth: another process, or a resume, may have
+/// written them) and writes the relabels of recorded episodes that the relabel log lacks.
+fn reopen(
+    run: &RunDir,
+    episodes: &Mutex<LogIds>,
+    relabels: &Mutex<LogIds>,
+) -> Result<BTreeSet<String>, RunDirError> {
+    let mut shared = episodes
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let records = read_episodes(&run.episodes())?.records;
+    let ids: BTreeSet<String> = records.iter().map(|r| r.episode_id.clone()).collect();
+    shared.ids.clone_from(&ids);
+    let held: BTreeSet<String> = read_jsonl::<Relabel>(&run.relabels())?
+        .records
+        .into_iter()
+        .map(|r| r.id)
+        .collect();
+    relabels
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .ids = held;
+    for r in &records {
+        let written = append_relabels(relabels, &run.relabels(), r)?;
+        if !written.is_empty() {
+            tracing::info!(
+                "{}: wrote {} relabels a previous recorder had not",
+                r.episode_id,
+                written.len()
+            );
+        }
+        count_relabels(&written);
+    }
+    Ok(ids)
+}
+
 pub struct RecorderState {
     run: RunDir,
     screenshots: bool,
     log: Arc<Mutex<LogIds>>,
+    relabels: Arc<Mutex<LogIds>>,
     /// This incarnation's view of the recorded ids (screenshots of those are not written).
     recorded: BTreeSet<String>,
     pending: HashMap<String, Vec<JoinHandle<()>>>,
@@ -128,10 +206,12 @@ impl RecorderActor {
             return Ok(Appended::Duplicate);
         }
         let path = state.run.episodes();
+        let relabel_path = state.run.relabels();
         let outcome = record.outcome;
         let rec = record;
         let id = episode.clone();
         let log = state.log.clone();
+        let relabels = state.relabels.clone();
         let result = tokio::task::spawn_blocking(move || {
             let mut log = log
                 .lock()
@@ -141,6 +221,8 @@ impl RecorderActor {
             }
             append_episode(&path, &rec)?;
             log.ids.insert(rec.episode_id.clone());
+            // Still under the episode log's lock: a successor's `reopen` waits for this.
+            count_relabels(&append_relabels(&relabels, &relabel_path, &rec)?);
             Ok(Appended::Recorded)
         })
         .await
@@ -182,25 +264,13 @@ impl Actor for RecorderActor {
     ) -> Result<RecorderState, ActorProcessingErr> {
         args.run.create()?;
         // Torn tails were truncated before the tree started; a restarted recorder re-reads.
-        let path = args.run.episodes();
-        let log = log_ids(&path);
-        let shared = log.clone();
-        let recorded = tokio::task::spawn_blocking(move || -> Result<_, RunDirError> {
-            let mut shared = shared
-                .lock()
-                .unwrap_or_else(std::sync::PoisonError::into_inner);
-            // The file is the truth (another process, or a resume, may have written it).
-            let ids: BTreeSet<String> = read_episodes(&path)?
-                .records
-                .into_iter()
-                .map(|r| r.episode_id)
-                .collect();
-            shared.ids.clone_from(&ids);
-            Ok(ids)
-        })
-        .await??;
+        let log = log_ids(&args.run.episodes());
+        let relabels = log_ids(&args.run.relabels());
+        let (run, l, r) = (args.run.clone(), log.clone(), relabels.clone());
+        let recorded = tokio::task::spawn_blocking(move || reopen(&run, &l, &r)).await??;
         Ok(RecorderState {
             log,
+            relabels,
             recorded,
             run: args.run,
             screenshots: args.screenshots,

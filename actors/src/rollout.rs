@@ -31,6 +31,11 @@ pub trait EnvFactory: Send + Sync + 'static {
     fn env(&self, slot: usize, incarnation: u32) -> Result<Box<dyn Env>, EmulatorError>;
     /// Judges task instances for the verifier.
     fn judge(&self) -> Box<dyn TaskJudge + Send>;
+    /// How the verifier establishes the sub-goals an episode reached (goal-shifting); none by
+    /// default.
+    fn hindsight(&self) -> crate::verifier::hindsight::Hindsight {
+        crate::verifier::hindsight::Hindsight::Off
+    }
 }
 
 /// Builds policies for the inference actor (one per episode: scripted policies keep
@@ -109,6 +114,10 @@ impl EnvFactory for SimFactory {
 
     fn judge(&self) -> Box<dyn TaskJudge + Send> {
         Box::new(SimWorld::new(self.sim.clone()))
+    }
+
+    fn hindsight(&self) -> crate::verifier::hindsight::Hindsight {
+        crate::verifier::hindsight::Hindsight::Replay(self.sim.clone())
     }
 }
 
@@ -348,6 +357,12 @@ pub async fn start(cfg: RolloutConfig) -> Result<RolloutHandle, RolloutError> {
             run.episodes().display()
         );
         truncate(&run.episodes(), log.valid_len)?;
+    }
+    let relabels =
+        crate::trajectory::read_jsonl::<crate::verifier::hindsight::Relabel>(&run.relabels())?;
+    if relabels.torn_tail {
+        tracing::warn!("{}: discarded a torn last line", run.relabels().display());
+        truncate(&run.relabels(), relabels.valid_len)?;
     }
     let done: BTreeSet<String> = log.records.iter().map(|r| r.episode_id.clone()).collect();
     let peers = Peers::default();

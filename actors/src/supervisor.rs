@@ -139,6 +139,7 @@ impl RolloutSupervisor {
                     VerifierActor,
                     VerifierArgs {
                         judge: cfg.env.judge(),
+                        hindsight: cfg.env.hindsight(),
                     },
                     sup,
                 )

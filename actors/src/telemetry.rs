@@ -49,6 +49,16 @@ pub const GENERATION_LATENCY: &str = "sega_inference_generation_seconds";
 pub const RECORDED: &str = "sega_recorder_episodes_total";
 /// Duplicate episode reports the recorder refused (exactly-once at work).
 pub const DUPLICATES: &str = "sega_recorder_duplicates_total";
+/// Hindsight relabels (D_GS) written to `relabels.jsonl`, by `family` and `subgoal` (the
+/// sub-goal's name within its task: a few dozen names over the suite).
+pub const RELABELS: &str = "sega_verifier_relabels_total";
+/// Sub-goals the Verifier found reached, by `family` and `method` (replay, probes).
+pub const SUBGOALS_REACHED: &str = "sega_verifier_subgoals_reached_total";
+/// SimWorld replays whose states disagreed with the episode's own probes (no sub-goal kept).
+pub const REPLAY_DIVERGED: &str = "sega_verifier_replay_diverged_total";
+/// Verifier time per episode, by `phase` (verify: the whole verification; replay: the
+/// goal-shifting replay within it).
+pub const VERIFIER_SECONDS: &str = "sega_verifier_seconds";
 /// Faults injected by `--chaos`, by `kind` (panic, hang, slow, error).
 pub const CHAOS: &str = "sega_chaos_faults_total";
 
@@ -176,6 +186,26 @@ pub fn describe() {
         DUPLICATES,
         Unit::Count,
         "Duplicate episode reports refused by the recorder."
+    );
+    describe_counter!(
+        RELABELS,
+        Unit::Count,
+        "Hindsight relabels (D_GS) written, by family and sub-goal."
+    );
+    describe_counter!(
+        SUBGOALS_REACHED,
+        Unit::Count,
+        "Sub-goals the verifier found reached, by family and method (replay, probes)."
+    );
+    describe_counter!(
+        REPLAY_DIVERGED,
+        Unit::Count,
+        "SimWorld replays that disagreed with the episode's probes (nothing relabelled)."
+    );
+    describe_histogram!(
+        VERIFIER_SECONDS,
+        Unit::Seconds,
+        "Verifier time per episode, by phase (verify: all of it; replay: the goal-shifting replay)."
     );
     describe_counter!(CHAOS, Unit::Count, "Faults injected by --chaos, by kind.");
     describe_gauge!(MEMORY_ENTRIES, Unit::Count, "Memory entries held, by tier.");

@@ -3,16 +3,18 @@
 //! ```text
 //! runs/<id>/manifest.json          the run's config, seeds and policy
 //! runs/<id>/episodes.jsonl         one EpisodeRecord per line, appended and fsynced
+//! runs/<id>/relabels.jsonl         one hindsight Relabel per line (D_GS), appended and fsynced
 //! runs/<id>/shots/<episode>/<step>.png
 //! ```
 //!
-//! `episodes.jsonl` is append-only. A process killed mid-write leaves at most one torn last
-//! line; [`read_episodes`] detects and reports it instead of failing, so a run can resume.
+//! Both logs are append-only. A process killed mid-write leaves at most one torn last line;
+//! [`read_jsonl`] detects and reports it instead of failing, so a run can resume.
 
 use std::fs::{self, OpenOptions};
 use std::io::{self, BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -133,14 +135,28 @@ pub struct EpisodeRecord {
     /// Which parts of the check held.
     #[serde(default)]
     pub parts: Vec<(String, bool)>,
-    /// Sub-goals reached, with the first step index at which each held.
+    /// Sub-goals of the task reached, each with the first step after which it held (verified
+    /// by the Verifier: replayed on SimWorld, per-step probes on adb).
     #[serde(default)]
-    pub subgoals: Vec<(String, u32)>,
+    pub subgoals: Vec<SubgoalReached>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     /// Wall-clock duration of the episode.
     #[serde(default)]
     pub wall_ms: u64,
+}
+
+/// A sub-goal an episode reached: the prefix `steps[0..=step]` left the device in a state
+/// where the sub-goal holds (and it did not hold on the initial state).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SubgoalReached {
+    /// The sub-goal's name within its task (`clock_open`).
+    pub name: String,
+    /// The instruction that asks for exactly this sub-goal ("Open the Clock app.").
+    pub instruction: String,
+    /// k: the index of the step after which it first held.
+    pub step: u32,
 }
 
 impl EpisodeRecord {
@@ -162,7 +178,7 @@ pub enum RunDirError {
         path: PathBuf,
         source: io::Error,
     },
-    #[error("{path} line {line}: not an episode record: {detail}")]
+    #[error("{path} line {line}: not a valid record: {detail}")]
     Corrupt {
         path: PathBuf,
         line: usize,
@@ -189,6 +205,11 @@ impl RunDir {
         self.root.join("episodes.jsonl")
     }
 
+    /// The hindsight relabels (D_GS) of the run's failed episodes.
+    pub fn relabels(&self) -> PathBuf {
+        self.root.join("relabels.jsonl")
+    }
+
     /// `shots/<episode>/<step>.png`, relative to the root (episode ids are made path-safe).
     pub fn shot_relative(episode_id: &str, step: u32) -> String {
         let safe: String = episode_id
@@ -213,19 +234,38 @@ impl RunDir {
     }
 }
 
-/// What reading `episodes.jsonl` found.
-#[derive(Debug, Default)]
-pub struct EpisodeLog {
-    pub records: Vec<EpisodeRecord>,
+/// What reading an append-only JSONL log found.
+#[derive(Debug)]
+pub struct JsonlLog<T> {
+    pub records: Vec<T>,
     /// Byte length of the valid prefix (truncate here before appending again).
     pub valid_len: u64,
     /// A torn last line was found and left out.
     pub torn_tail: bool,
 }
 
-/// Reads an episode log. A last line without its newline that does not parse is a torn write
-/// and is reported, not fatal; a bad line anywhere else is corruption and is an error.
+impl<T> Default for JsonlLog<T> {
+    fn default() -> Self {
+        JsonlLog {
+            records: Vec::new(),
+            valid_len: 0,
+            torn_tail: false,
+        }
+    }
+}
+
+/// What reading `episodes.jsonl` found.
+pub type EpisodeLog = JsonlLog<EpisodeRecord>;
+
+/// Reads an episode log (see [`read_jsonl`]).
 pub fn read_episodes(path: &Path) -> Result<EpisodeLog, RunDirError> {
+    read_jsonl(path)
+}
+
+/// Reads an append-only JSONL log. A last line without its newline that does not parse is a
+/// torn write and is reported, not fatal; a bad line anywhere else is corruption and is an
+/// error naming the file and line. A missing file is an empty log.
+pub fn read_jsonl<T: DeserializeOwned>(path: &Path) -> Result<JsonlLog<T>, RunDirError> {
     let io_err = |op, source| RunDirError::Io {
         op,
         path: path.to_path_buf(),
@@ -233,11 +273,11 @@ pub fn read_episodes(path: &Path) -> Result<EpisodeLog, RunDirError> {
     };
     let file = match fs::File::open(path) {
         Ok(f) => f,
-        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(EpisodeLog::default()),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(JsonlLog::default()),
         Err(e) => return Err(io_err("open", e)),
     };
     let mut reader = BufReader::new(file);
-    let mut log = EpisodeLog::default();
+    let mut log = JsonlLog::default();
     let mut line = String::new();
     let mut n = 0;
     loop {
@@ -248,7 +288,7 @@ pub fn read_episodes(path: &Path) -> Result<EpisodeLog, RunDirError> {
         }
         n += 1;
         let complete = line.ends_with('\n');
-        match serde_json::from_str::<EpisodeRecord>(line.trim_end()) {
+        match serde_json::from_str::<T>(line.trim_end()) {
             Ok(rec) if complete => {
                 log.records.push(rec);
                 log.valid_len += read as u64;
@@ -274,8 +314,13 @@ pub fn read_episodes(path: &Path) -> Result<EpisodeLog, RunDirError> {
     Ok(log)
 }
 
-/// Appends one record as a line and fsyncs it before returning.
+/// Appends one episode as a line and fsyncs it before returning.
 pub fn append_episode(path: &Path, record: &EpisodeRecord) -> Result<(), RunDirError> {
+    append_jsonl(path, record)
+}
+
+/// Appends one record as a line and fsyncs it before returning.
+pub fn append_jsonl<T: Serialize>(path: &Path, record: &T) -> Result<(), RunDirError> {
     let mut line = serde_json::to_string(record).map_err(|e| RunDirError::Corrupt {
         path: path.to_path_buf(),
         line: 0,

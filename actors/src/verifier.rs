@@ -1,6 +1,8 @@
 //! The Verifier: runs the task's success check on the episode's initial and final state
-//! probes and fills in its outcome, score and reward. (Hindsight goal-shifting and reflective
-//! summaries join it with the learner.)
+//! probes and fills in its outcome, score and reward, then establishes which of the task's
+//! sub-goals the episode reached and at which step ([`hindsight`]: replayed on SimWorld,
+//! judged on per-step probes on adb) and records them in the episode's `subgoals`. The
+//! Recorder turns a failed episode's reached sub-goals into D_GS relabels, exactly once.
 
 use std::sync::{Arc, Mutex};
 
@@ -13,37 +15,78 @@ use crate::task::StateProbe;
 use crate::telemetry;
 use crate::trajectory::EpisodeRecord;
 
+pub mod hindsight;
 pub mod summary;
+
+use hindsight::{Hindsight, Shift};
 
 #[derive(Debug, Error)]
 pub enum VerifierError {
     #[error("verifying {episode}: {source}")]
     Judge {
         episode: String,
+        #[source]
+        source: EmulatorError,
+    },
+    #[error("goal-shifting {episode}: {source}")]
+    Hindsight {
+        episode: String,
+        #[source]
         source: EmulatorError,
     },
     #[error("verifying {episode}: the check panicked or was cancelled: {detail}")]
     Task { episode: String, detail: String },
 }
 
+/// The Verifier's only input.
 pub enum VerifierMessage {
-    /// Judge an episode: `record` holds its steps; its outcome fields are filled in.
+    /// Judge an episode: `record` holds its steps; its outcome fields and `subgoals` are
+    /// filled in. `before` is the probe at the start, `after` the one after the last step,
+    /// `states` the probe after every step (what adb sub-goals are judged on; SimWorld
+    /// replays instead and checks its replay against them).
     Verify {
         record: Box<EpisodeRecord>,
         before: Box<StateProbe>,
         after: Box<StateProbe>,
+        states: Arc<Vec<StateProbe>>,
         reply: RpcReplyPort<Result<Box<EpisodeRecord>, VerifierError>>,
     },
 }
 
 pub struct VerifierArgs {
     pub judge: Box<dyn TaskJudge + Send>,
+    /// How sub-goals are established (the backend's [`crate::rollout::EnvFactory::hindsight`]).
+    pub hindsight: Hindsight,
 }
 
 pub struct VerifierActor;
 
+/// Which half of a verification failed (on the blocking pool).
+enum Failure {
+    Judge(EmulatorError),
+    Hindsight(EmulatorError),
+}
+
 pub struct VerifierState {
     judge: Arc<Mutex<Box<dyn TaskJudge + Send>>>,
+    hindsight: Arc<Hindsight>,
+}
+
+/// Records a goal-shift's metrics.
+fn record_shift(task: &crate::task::TaskInstance, s: &Shift) {
+    if let Some(d) = s.replay {
+        metrics::histogram!(telemetry::VERIFIER_SECONDS, "phase" => "replay")
+            .record(d.as_secs_f64());
+    }
+    if s.diverged {
+        metrics::counter!(telemetry::REPLAY_DIVERGED).increment(1);
+    }
+    metrics::counter!(
+        telemetry::SUBGOALS_REACHED,
+        "family" => task.family.clone(),
+        "method" => s.method.as_str()
+    )
+    .increment(s.reached.len() as u64);
 }
 
 impl Actor for VerifierActor {
@@ -58,6 +101,7 @@ impl Actor for VerifierActor {
     ) -> Result<VerifierState, ActorProcessingErr> {
         Ok(VerifierState {
             judge: Arc::new(Mutex::new(args.judge)),
+            hindsight: Arc::new(args.hindsight),
         })
     }
 
@@ -72,27 +116,38 @@ impl Actor for VerifierActor {
                 mut record,
                 before,
                 after,
+                states,
                 reply,
             } => {
                 let started = std::time::Instant::now();
                 let judge = state.judge.clone();
+                let how = state.hindsight.clone();
                 let episode = record.episode_id.clone();
                 let task = record.task.clone();
-                let last = record.steps.last().map(|s| s.action.clone());
+                let actions: Vec<_> = record.steps.iter().map(|s| s.action.clone()).collect();
                 let result = tokio::task::spawn_blocking(move || {
-                    let answer = match &last {
+                    let last = actions.last();
+                    let answer = match last {
                         Some(crate::action::Action::Complete { answer }) => answer.clone(),
                         _ => None,
                     };
                     let j = judge
                         .lock()
                         .unwrap_or_else(std::sync::PoisonError::into_inner);
-                    j.judge(&task, &before, &after, answer.as_deref())
-                        .map(|v| conclude(last.as_ref(), v))
+                    let c = j
+                        .judge(&task, &before, &after, answer.as_deref())
+                        .map(|v| conclude(last, v))
+                        .map_err(Failure::Judge)?;
+                    drop(j);
+                    let s = hindsight::shift(&how, &task, &actions, &before, &states)
+                        .map_err(Failure::Hindsight)?;
+                    record_shift(&task, &s);
+                    Ok((c, s))
                 })
                 .await;
                 let result = match result {
-                    Ok(Ok(c)) => {
+                    Ok(Ok((c, s))) => {
+                        record.subgoals = s.reached;
                         record.outcome = c.outcome;
                         record.score = c.score;
                         record.reward = c.reward;
@@ -101,13 +156,20 @@ impl Actor for VerifierActor {
                         record.parts = c.parts;
                         Ok(record)
                     }
-                    Ok(Err(source)) => Err(VerifierError::Judge { episode, source }),
+                    Ok(Err(Failure::Judge(source))) => {
+                        Err(VerifierError::Judge { episode, source })
+                    }
+                    Ok(Err(Failure::Hindsight(source))) => {
+                        Err(VerifierError::Hindsight { episode, source })
+                    }
                     Err(e) => Err(VerifierError::Task {
                         episode,
                         detail: e.to_string(),
                     }),
                 };
                 metrics::histogram!(telemetry::STEP_LATENCY, "phase" => "verify")
+                    .record(started.elapsed().as_secs_f64());
+                metrics::histogram!(telemetry::VERIFIER_SECONDS, "phase" => "verify")
                     .record(started.elapsed().as_secs_f64());
                 let _ = reply.send(result);
             }

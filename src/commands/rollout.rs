@@ -203,6 +203,10 @@ pub(crate) fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> 
             telemetry::LATENCY_BUCKETS,
         )?
         .set_buckets_for_metric(
+            Matcher::Full(telemetry::VERIFIER_SECONDS.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
+        .set_buckets_for_metric(
             Matcher::Full(telemetry::WEIGHT_SWAP.into()),
             telemetry::LATENCY_BUCKETS,
         )?

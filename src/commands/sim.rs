@@ -2,6 +2,7 @@
 
 use anyhow::Context;
 use sega_actors::emulator::env::Env;
+use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::{tasks, SimWorld};
 use sega_actors::inference::policy::{OraclePolicy, Policy};
 
@@ -52,11 +53,24 @@ pub fn run(cmd: SimCommand) -> anyhow::Result<()> {
     }
 }
 
+/// Instance 0's sub-goals as (name, instruction).
+fn subgoals(t: &tasks::Template, inst: &sega_actors::task::TaskInstance) -> Vec<(String, String)> {
+    let (_, sim) = tasks::generate(t, inst.seed, &Realism::default());
+    sim.subgoals
+        .into_iter()
+        .map(|g| (g.name, g.instruction))
+        .collect()
+}
+
 fn list(json: bool) -> anyhow::Result<()> {
     let all = tasks::all();
     if json {
         for t in &all {
             let inst = tasks::instance(t, 0, 0);
+            let goals: Vec<_> = subgoals(t, &inst)
+                .into_iter()
+                .map(|(name, instruction)| serde_json::json!({"name": name, "instruction": instruction}))
+                .collect();
             println!(
                 "{}",
                 serde_json::json!({
@@ -67,6 +81,7 @@ fn list(json: bool) -> anyhow::Result<()> {
                     "step_budget": inst.step_budget,
                     "apps": inst.apps,
                     "example": inst.instruction,
+                    "subgoals": goals,
                 })
             );
         }
@@ -82,6 +97,9 @@ fn list(json: bool) -> anyhow::Result<()> {
             "{:<32} {:<10} {:>4}  {}",
             t.name, t.family, inst.complexity, inst.instruction
         );
+        for (name, instruction) in subgoals(t, &inst) {
+            println!("{:<49}  sub-goal {name}: {instruction}", "");
+        }
     }
     let cross = all.iter().filter(|t| t.family == "cross_app").count();
     println!("\n{} templates ({} cross-app)", all.len(), cross);

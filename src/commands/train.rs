@@ -1,6 +1,7 @@
 //! `segactl train sft|grpo`: MASE's two stages on a checkpoint directory. D_ground / D_evolve
-//! come from a run directory's `episodes.jsonl` (`--episodes`) or from oracle demonstrations
-//! played in SimWorld (`--suite-seed`, `--per-template`, `--filter`). Re-running the same
+//! come from a dataset directory built by `segactl data build` (`--data`), a run directory's
+//! `episodes.jsonl` (`--episodes`) or oracle demonstrations played in SimWorld
+//! (`--suite-seed`, `--per-template`, `--filter`). Re-running the same
 //! command after a kill resumes from the newest checkpoint in `--out`, bit-identically. The
 //! learner metrics (telemetry.rs) are served on `--metrics-addr` for the dashboard's Learner row.
 
@@ -8,9 +9,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
+use sega_actors::data;
 use sega_actors::emulator::sim::tasks;
 use sega_actors::inference::model::lora::LoraConfig;
-use sega_actors::learner::dataset::{from_episodes, from_simworld, DemoConfig, Example};
+use sega_actors::learner::dataset::{
+    from_episodes, from_simworld, from_trajectories, DemoConfig, Example,
+};
 use sega_actors::learner::evolve::{GrpoConfig, GrpoTrainer};
 use sega_actors::learner::policy::{TrainPolicy, Trainable};
 use sega_actors::learner::reward::RewardConfig;
@@ -87,8 +91,11 @@ pub struct TrainArgs {
     #[arg(long)]
     lora_rank: Option<usize>,
     /// Training data from a run directory's episodes.jsonl instead of SimWorld oracle demos.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "data")]
     episodes: Option<PathBuf>,
+    /// Training data from a dataset directory (`segactl data build`): D_ground and D_evolve.
+    #[arg(long)]
+    data: Option<PathBuf>,
     #[arg(long, default_value_t = 7)]
     suite_seed: u64,
     #[arg(long, default_value_t = 2)]
@@ -111,7 +118,27 @@ pub struct TrainArgs {
     no_image: bool,
 }
 
+/// A dataset directory's rows, both splits, as examples.
+fn dataset_examples(dir: &std::path::Path, horizon: usize) -> anyhow::Result<Vec<Example>> {
+    let ds =
+        data::read_dataset(dir).with_context(|| format!("reading dataset {}", dir.display()))?;
+    let mut rows = ds.ground;
+    rows.extend(ds.evolve);
+    let trajectories = data::trajectories(&rows)?;
+    Ok(from_trajectories(&trajectories, horizon, Some(dir))
+        .context("building examples from the dataset")?)
+}
+
 fn examples(a: &TrainArgs) -> anyhow::Result<Vec<Example>> {
+    if let Some(dir) = &a.data {
+        let ex = dataset_examples(dir, a.horizon)?;
+        anyhow::ensure!(
+            !ex.is_empty(),
+            "the dataset {} holds no rows",
+            dir.display()
+        );
+        return Ok(ex);
+    }
     let ex = match &a.episodes {
         Some(path) => {
             let log = read_episodes(path).with_context(|| format!("reading {}", path.display()))?;

@@ -14,6 +14,19 @@ fn sim_tasks_lists_the_suite() {
     assert!(lines
         .iter()
         .all(|t| t["example"].as_str().is_some_and(|s| !s.is_empty())));
+    // Sub-goals, with their own instructions, for every template of complexity >= 2.
+    for t in &lines {
+        let goals = t["subgoals"].as_array().expect("a subgoals array");
+        if t["complexity"].as_u64().unwrap() >= 2 {
+            assert!(!goals.is_empty(), "{}", t["template"]);
+        }
+        for g in goals {
+            assert!(g["name"].as_str().is_some_and(|s| !s.is_empty()));
+            assert!(g["instruction"].as_str().is_some_and(|s| s.ends_with('.')));
+        }
+    }
+    let o = segactl(&["sim", "tasks"]);
+    assert!(stdout(&o).contains("sub-goal clock_open: Open the Clock app."));
 }
 
 #[test]

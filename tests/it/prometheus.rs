@@ -30,8 +30,13 @@ const DATA_DEADLINE: Duration = Duration::from_secs(60);
 /// Metrics the test's processes may well never emit; the dashboard wraps them in
 /// `or vector(0)`. Everything else, the Learner actor's staleness, dropped data, weight sync
 /// and published version included, must return data by name.
-const RARE: [&str; 4] = [
+const RARE: [&str; 6] = [
     telemetry::DUPLICATES,
+    // The test's rollout plays the oracle, whose recorded episodes succeed: nothing to relabel
+    // (a random-policy rollout writes them; tests/it/hindsight.rs in sega-actors checks those).
+    telemetry::RELABELS,
+    // Only when a replay disagrees with what the episode probed.
+    telemetry::REPLAY_DIVERGED,
     telemetry::GROUP_REQUEUES,
     // Timed by the Inference actor's `UpdateWeights` message, which nothing in a rollout sends:
     // the Learner publishes straight to the model server (and times that as WEIGHT_SYNC).
@@ -128,7 +133,7 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 41] = [
+const DECLARED: [&str; 45] = [
     telemetry::EPISODES,
     telemetry::MEMORY_ENTRIES,
     telemetry::MEMORY_LATENCY,
@@ -170,6 +175,10 @@ const DECLARED: [&str; 41] = [
     telemetry::WEIGHT_SYNC,
     telemetry::LEARNER_VERSION,
     telemetry::LEARNER_ERRORS,
+    telemetry::RELABELS,
+    telemetry::SUBGOALS_REACHED,
+    telemetry::REPLAY_DIVERGED,
+    telemetry::VERIFIER_SECONDS,
 ];
 
 #[test]

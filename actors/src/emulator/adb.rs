@@ -757,6 +757,11 @@ impl EnvFactory for AdbFactory {
     fn judge(&self) -> Box<dyn TaskJudge + Send> {
         Box::new(AdbJudge::new(self.sim.clone()))
     }
+
+    /// A device cannot be replayed: sub-goals are judged on the episode's per-step probes.
+    fn hindsight(&self) -> crate::verifier::hindsight::Hindsight {
+        crate::verifier::hindsight::Hindsight::Probes(self.sim.clone())
+    }
 }
 
 #[cfg(test)]

@@ -288,6 +288,9 @@ impl EnvWorkerActor {
         phase("env", t0);
         let mut after = before.clone();
         let mut steps = Vec::new();
+        // The probe after every step: adb sub-goals are judged on them, SimWorld's replay is
+        // checked against them.
+        let mut states = Vec::new();
         let mut window = state.horizon.map(EpisodicWindow::new);
         // Σ ψ(o_t) over the episode: k^task of the experience it leaves.
         let mut screen_sum: Vec<f32> = Vec::new();
@@ -401,6 +404,7 @@ impl EnvWorkerActor {
                 screen: Some(describe_screen(&obs)),
                 memory: step_memory,
             });
+            states.push(probe.clone());
             after = probe;
             match next {
                 Some(n) if !outcome.done => {
@@ -422,6 +426,7 @@ impl EnvWorkerActor {
             metrics::histogram!(telemetry::STALENESS).record((newest - s.policy_version) as f64);
         }
 
+        let states = Arc::new(states);
         let draft = EpisodeRecord {
             episode_id: a.episode_id.clone(),
             task: (*task).clone(),
@@ -447,6 +452,7 @@ impl EnvWorkerActor {
                 record: Box::new(draft.clone()),
                 before: Box::new(before.clone()),
                 after: Box::new(after.clone()),
+                states: states.clone(),
                 reply,
             },
         )

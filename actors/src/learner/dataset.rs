@@ -25,7 +25,7 @@ use crate::memory::episodic::{target_label, EpisodicWindow, Transition};
 use crate::observation::Screenshot;
 use crate::prompt::{render_output, PromptContext, Reasoning};
 use crate::task::TaskInstance;
-use crate::trajectory::EpisodeRecord;
+use crate::trajectory::{EpisodeRecord, Trajectory};
 
 /// One step of a demonstration.
 #[derive(Clone, PartialEq, Serialize, Deserialize)]
@@ -190,29 +190,44 @@ pub fn from_episodes(
     horizon: usize,
     run_dir: Option<&Path>,
 ) -> Result<Vec<Example>, LearnerError> {
+    let trajectories: Vec<(String, Trajectory)> = records
+        .iter()
+        .map(|r| (episode_name(&r.task), r.trajectory()))
+        .collect();
+    from_trajectories(&trajectories, horizon, run_dir)
+}
+
+/// The examples of named trajectories (recorded episodes, or a dataset's groups of rows: see
+/// `crate::data`), in step order; screenshots are read relative to `root` as in
+/// [`from_episodes`].
+pub fn from_trajectories(
+    trajectories: &[(String, Trajectory)],
+    horizon: usize,
+    root: Option<&Path>,
+) -> Result<Vec<Example>, LearnerError> {
     let mut out = Vec::new();
-    for r in records {
+    for (name, t) in trajectories {
         let mut b = EpisodeBuilder {
-            episode: episode_name(&r.task),
-            instruction: r.task.instruction.clone(),
+            episode: name.clone(),
+            instruction: t.instruction.clone(),
             summary: None,
             window: Vec::new(),
             step: 0,
         };
         let mut window: Vec<Transition> = Vec::new();
-        for (k, s) in r.steps.iter().enumerate() {
+        for (k, s) in t.steps.iter().enumerate() {
             b.window = window.clone();
             let reference = Reference {
                 action: s.action.clone(),
                 target: None,
                 region: None,
             };
-            let shot = match (run_dir, &s.screenshot) {
+            let shot = match (root, &s.screenshot) {
                 (Some(dir), Some(rel)) => Some(read_screenshot(&dir.join(rel))?),
                 _ => None,
             };
             out.push(b.example(&s.action, s.target.as_deref(), reference, shot));
-            let after = r
+            let after = t
                 .steps
                 .get(k + 1)
                 .and_then(|n| n.screen.clone())

@@ -1,6 +1,7 @@
 //! Integration tests of `sega-actors`.
 
 mod eval;
+mod hindsight;
 mod learner;
 mod learner_actor;
 mod memory;

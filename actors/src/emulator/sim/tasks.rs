@@ -224,6 +224,104 @@ mod tests {
         }
     }
 
+    /// The first step after which each sub-goal held on the oracle's run, and the app in the
+    /// foreground then.
+    fn oracle_reaches(t: &Template, index: u32) -> (SimTask, Vec<(String, Option<String>)>) {
+        use crate::emulator::env::Env;
+        use crate::emulator::sim::{SimConfig, SimWorld};
+        use crate::inference::policy::{OraclePolicy, Policy};
+        let task = instance(t, 3, index);
+        let cfg = SimConfig {
+            width: 360,
+            height: 800,
+            ..SimConfig::default()
+        };
+        let (_, sim) = SimWorld::build_world(&cfg, &task).unwrap();
+        let mut env = SimWorld::new(cfg);
+        let mut obs = env.reset(&task).unwrap();
+        let start = env.probe().unwrap();
+        let mut oracle = OraclePolicy::new();
+        oracle.begin(&task).unwrap();
+        let mut reached: Vec<(String, Option<String>)> = Vec::new();
+        for _ in 0..task.step_budget {
+            let a = oracle.act(&obs).unwrap();
+            let done = env.step(&a).unwrap().done;
+            let p = env.probe().unwrap();
+            for g in &sim.subgoals {
+                if !reached.iter().any(|(n, _)| *n == g.name) && (g.check)(&start, &p) {
+                    reached.push((g.name.clone(), p.foreground.clone()));
+                }
+            }
+            if done {
+                break;
+            }
+            obs = env.observe().unwrap();
+        }
+        (sim, reached)
+    }
+
+    /// Hindsight goal-shifting needs sub-goals: every template of complexity >= 2 has at least
+    /// one, each with its own instruction phrased as a task, and every app a cross-app task
+    /// touches has a sub-goal of its own part (one that first holds while that app is in the
+    /// foreground, other than merely opening it).
+    #[test]
+    fn subgoals_cover_the_suite() {
+        let mut problems = Vec::new();
+        for t in all() {
+            let inst = instance(t, 3, 0);
+            let (_, sim) = generate(t, inst.seed, &Realism::default());
+            if inst.complexity >= 2 && sim.subgoals.is_empty() {
+                problems.push(format!(
+                    "{}: complexity {} and no sub-goal",
+                    t.name, inst.complexity
+                ));
+            }
+            let names: BTreeSet<_> = sim.subgoals.iter().map(|g| g.name.as_str()).collect();
+            if names.len() != sim.subgoals.len() {
+                problems.push(format!("{}: sub-goal names repeat", t.name));
+            }
+            for g in &sim.subgoals {
+                let i = g.instruction.trim();
+                let starts_upper = i.chars().next().is_some_and(char::is_uppercase);
+                if i.split_whitespace().count() < 3 || !starts_upper || !i.ends_with('.') {
+                    problems.push(format!(
+                        "{}/{}: not phrased as a task: {i:?}",
+                        t.name, g.name
+                    ));
+                }
+            }
+            if !sim.subgoals.is_empty()
+                && sim
+                    .subgoals
+                    .iter()
+                    .all(|g| g.instruction == inst.instruction)
+            {
+                problems.push(format!(
+                    "{}: no sub-goal asks for less than the task",
+                    t.name
+                ));
+            }
+            if t.family != "cross_app" {
+                continue;
+            }
+            let (sim, reached) = oracle_reaches(t, 0);
+            for app in &sim.apps {
+                let generic = format!("{}_open", app.name().to_lowercase());
+                let own = reached
+                    .iter()
+                    .any(|(name, fg)| *name != generic && fg.as_deref() == Some(app.package()));
+                if !own {
+                    problems.push(format!(
+                        "{}: no sub-goal for its {} part (reached: {reached:?})",
+                        t.name,
+                        app.name()
+                    ));
+                }
+            }
+        }
+        assert!(problems.is_empty(), "{}", problems.join("\n"));
+    }
+
     #[test]
     fn instances_are_reproducible() {
         for t in all() {

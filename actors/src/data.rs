@@ -1,0 +1,447 @@
+//! The self-evolution datasets (paper §4.2, appendix "Performance Across Multiple Rounds"),
+//! built from run directories by `segactl data build`:
+//!
+//! - **D_ground** ([`ground`]): grounding supervision that keeps base skills — oracle
+//!   demonstrations of the runs' task instances replayed on SimWorld, and element-grounding
+//!   samples from the screens they pass through (instruction "Tap 'X'." -> a click at the
+//!   centre of X's box, with the box).
+//! - **D_evolve** ([`evolve`]): the runs' successful episodes plus their D_GS relabels
+//!   (`relabels.jsonl`), deduplicated by (instance, instruction, action path), with per-source
+//!   counts.
+//!
+//! On disk (loadable as it is by HF `datasets`: `load_dataset("json", data_files=...)`, then
+//! `cast_column("image", Image())`; read back by [`read_dataset`] for `segactl train --data`):
+//!
+//! ```text
+//! DIR/dataset.json        the card (Card): counts per split and source, provenance, flags
+//! DIR/ground.jsonl        D_ground, one Row (one step) per line
+//! DIR/evolve.jsonl        D_evolve, one Row per line
+//! DIR/images/<group>/<step>.png   each row's screenshot; `image` is relative to DIR
+//! ```
+//!
+//! A row is one step of a trajectory (`group` names the trajectory, `step` its position), so
+//! an SFT/GRPO trainer rebuilds each trajectory's episodic context from consecutive rows.
+//! The directory is built under a temporary name beside DIR and renamed into place: a failed
+//! or killed build leaves nothing half written.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::action::Action;
+use crate::trajectory::{Step, Trajectory};
+
+pub mod evolve;
+pub mod ground;
+
+/// The card's `format` value.
+pub const FORMAT: &str = "sega-dataset/1";
+
+/// Where a row came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Source {
+    /// A step of an oracle demonstration replayed on SimWorld (D_ground).
+    Oracle,
+    /// "Tap 'X'." on a SimWorld screen -> a click in X's box (D_ground).
+    Grounding,
+    /// A step of a successful collected episode (D_evolve).
+    Episode,
+    /// A step of a hindsight relabel τ_{0:k} under g' (D_GS, in D_evolve).
+    Relabel,
+}
+
+impl Source {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Source::Oracle => "oracle",
+            Source::Grounding => "grounding",
+            Source::Episode => "episode",
+            Source::Relabel => "relabel",
+        }
+    }
+}
+
+/// One sample: a step, the instruction it serves, its screenshot and the action to take.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Row {
+    /// Unique within the dataset: `<group>/<step>`.
+    pub id: String,
+    pub source: Source,
+    /// The trajectory the step belongs to (rows of one group are consecutive, in step order).
+    pub group: String,
+    pub step: u32,
+    pub instruction: String,
+    /// The screenshot the action was chosen on, relative to the dataset directory.
+    pub image: String,
+    /// The action as SE-GA's internal JSON (`{"type": "click", "x": 0.3, "y": 0.66}`), kept
+    /// as a string so every row has the same column types.
+    pub action: String,
+    /// The label of the element the action touched, when known.
+    pub target: Option<String>,
+    /// A short summary of the screen (app › title), when known.
+    pub screen: Option<String>,
+    /// Grounding rows: the target element's box, normalised (left, top, right, bottom).
+    pub bbox: Option<[f32; 4]>,
+    /// The task instance the trajectory comes from.
+    pub template: String,
+    pub seed: u64,
+}
+
+impl Row {
+    pub fn parsed_action(&self) -> Result<Action, serde_json::Error> {
+        serde_json::from_str(&self.action)
+    }
+}
+
+/// One split's counts.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SplitCard {
+    pub file: String,
+    pub rows: usize,
+    pub trajectories: usize,
+    /// Rows by [`Source`].
+    pub by_source: BTreeMap<String, usize>,
+    /// Trajectories by source.
+    pub trajectories_by_source: BTreeMap<String, usize>,
+}
+
+/// `dataset.json`: what the dataset holds and where it came from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Card {
+    pub format: String,
+    pub created_by: String,
+    /// The run directories it was built from.
+    pub runs: Vec<String>,
+    pub suite_seed: u64,
+    pub seed: u64,
+    pub ground: SplitCard,
+    pub evolve: SplitCard,
+    /// What D_evolve's sources offered before sizing: trajectories by source, and the
+    /// duplicates removed.
+    pub available: BTreeMap<String, usize>,
+    pub duplicates_removed: usize,
+    /// Input skipped under `--skip-bad`, by reason.
+    pub skipped: BTreeMap<String, usize>,
+    /// The share of D_evolve's rows that are D_GS relabels.
+    pub gs_share: f64,
+    /// The build's flags, for provenance.
+    pub config: serde_json::Value,
+}
+
+/// Errors building or reading a dataset.
+#[derive(Debug, Error)]
+pub enum DataError {
+    #[error("{op} {path}: {source}")]
+    Io {
+        op: &'static str,
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path} line {line}: {detail}")]
+    Bad {
+        path: PathBuf,
+        line: usize,
+        detail: String,
+    },
+    #[error("{what}: {detail}")]
+    Input { what: String, detail: String },
+}
+
+pub(crate) fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> DataError {
+    let path = path.to_path_buf();
+    move |source| DataError::Io { op, path, source }
+}
+
+/// A dataset read back: its card and each split's rows.
+#[derive(Debug)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub card: Card,
+    pub ground: Vec<Row>,
+    pub evolve: Vec<Row>,
+}
+
+fn read_rows(path: &Path) -> Result<Vec<Row>, DataError> {
+    let text = std::fs::read_to_string(path).map_err(io_err("read", path))?;
+    let mut rows = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let row: Row = serde_json::from_str(line).map_err(|e| DataError::Bad {
+            path: path.to_path_buf(),
+            line: i + 1,
+            detail: format!("not a dataset row: {e}"),
+        })?;
+        rows.push(row);
+    }
+    if !text.is_empty() && !text.ends_with('\n') {
+        return Err(DataError::Bad {
+            path: path.to_path_buf(),
+            line: text.lines().count(),
+            detail: "torn last line (no newline)".into(),
+        });
+    }
+    Ok(rows)
+}
+
+/// Reads a dataset directory (card, both splits), checking every row's image exists.
+pub fn read_dataset(root: &Path) -> Result<Dataset, DataError> {
+    let card_path = root.join("dataset.json");
+    let text = std::fs::read_to_string(&card_path).map_err(io_err("read", &card_path))?;
+    let card: Card = serde_json::from_str(&text).map_err(|e| DataError::Bad {
+        path: card_path.clone(),
+        line: e.line(),
+        detail: format!("not a dataset card: {e}"),
+    })?;
+    if card.format != FORMAT {
+        return Err(DataError::Input {
+            what: card_path.display().to_string(),
+            detail: format!("format {:?}, expected {FORMAT:?}", card.format),
+        });
+    }
+    let ground = read_rows(&root.join(&card.ground.file))?;
+    let evolve = read_rows(&root.join(&card.evolve.file))?;
+    for (file, rows) in [(&card.ground.file, &ground), (&card.evolve.file, &evolve)] {
+        for (i, r) in rows.iter().enumerate() {
+            if !root.join(&r.image).is_file() {
+                return Err(DataError::Bad {
+                    path: root.join(file),
+                    line: i + 1,
+                    detail: format!("missing screenshot {}", r.image),
+                });
+            }
+        }
+    }
+    Ok(Dataset {
+        root: root.to_path_buf(),
+        card,
+        ground,
+        evolve,
+    })
+}
+
+/// Rows as trajectories, for training: consecutive rows of one group make one trajectory
+/// whose steps carry their screenshot paths (relative to the dataset directory).
+pub fn trajectories(rows: &[Row]) -> Result<Vec<(String, Trajectory)>, DataError> {
+    let mut out: Vec<(String, Trajectory)> = Vec::new();
+    for r in rows {
+        let action = r.parsed_action().map_err(|e| DataError::Input {
+            what: format!("row {}", r.id),
+            detail: format!("not an action: {e}"),
+        })?;
+        let step = Step {
+            index: r.step,
+            action,
+            output: None,
+            format_ok: true,
+            format_error: None,
+            effective: true,
+            time_ms: 0,
+            elapsed_ms: 0,
+            policy_version: 0,
+            screenshot: Some(r.image.clone()),
+            target: r.target.clone(),
+            screen: r.screen.clone(),
+            memory: None,
+        };
+        match out.last_mut() {
+            Some((g, t)) if *g == r.group => t.steps.push(step),
+            _ => out.push((
+                r.group.clone(),
+                Trajectory {
+                    instruction: r.instruction.clone(),
+                    steps: vec![step],
+                },
+            )),
+        }
+    }
+    Ok(out)
+}
+
+/// Path-safe form of a group name (for image folders).
+pub(crate) fn safe(name: &str) -> String {
+    name.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '.' || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+/// Writes a split's rows as JSONL.
+pub(crate) fn write_rows(path: &Path, rows: &[Row]) -> Result<(), DataError> {
+    let mut text = String::new();
+    for r in rows {
+        text.push_str(&serde_json::to_string(r).expect("rows serialise"));
+        text.push('\n');
+    }
+    std::fs::write(path, text).map_err(io_err("write", path))
+}
+
+/// Counts of a split.
+pub(crate) fn split_card(file: &str, rows: &[Row]) -> SplitCard {
+    let mut card = SplitCard {
+        file: file.to_string(),
+        rows: rows.len(),
+        ..SplitCard::default()
+    };
+    let mut last: Option<&str> = None;
+    for r in rows {
+        *card.by_source.entry(r.source.as_str().into()).or_default() += 1;
+        if last != Some(r.group.as_str()) {
+            card.trajectories += 1;
+            *card
+                .trajectories_by_source
+                .entry(r.source.as_str().into())
+                .or_default() += 1;
+            last = Some(&r.group);
+        }
+    }
+    card
+}
+
+/// Builds into a fresh temporary directory beside `out` and renames it into place; `out` must
+/// not exist. On any error the temporary directory is removed.
+pub(crate) fn atomically(
+    out: &Path,
+    build: impl FnOnce(&Path) -> Result<(), DataError>,
+) -> Result<(), DataError> {
+    if out.exists() {
+        return Err(DataError::Input {
+            what: out.display().to_string(),
+            detail: "already exists; pick another --out (nothing is overwritten)".into(),
+        });
+    }
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "dataset".into());
+    let tmp = out.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(tmp.join("images")).map_err(io_err("create", &tmp))?;
+    match build(&tmp) {
+        Ok(()) => std::fs::rename(&tmp, out).map_err(io_err("rename into place", out)),
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// Everything `segactl data build` is told.
+#[derive(Clone, Debug)]
+pub struct BuildConfig {
+    pub runs: Vec<PathBuf>,
+    pub out: PathBuf,
+    /// The suite the runs must be of (default: their manifests' seed, which must agree).
+    pub suite_seed: Option<u64>,
+    pub ground: ground::GroundConfig,
+    pub evolve: evolve::EvolveConfig,
+}
+
+/// The suite seed of the runs: the flag's, or the one every manifest records.
+fn suite_seed(cfg: &BuildConfig) -> Result<u64, DataError> {
+    if let Some(s) = cfg.suite_seed {
+        return Ok(s);
+    }
+    let mut found: Option<(u64, &PathBuf)> = None;
+    for run in &cfg.runs {
+        let Some(seed) = evolve::manifest_suite_seed(run)? else {
+            return Err(DataError::Input {
+                what: run.display().to_string(),
+                detail: "its manifest names no suite seed; pass --suite-seed".into(),
+            });
+        };
+        match found {
+            Some((s, other)) if s != seed => {
+                return Err(DataError::Input {
+                    what: run.display().to_string(),
+                    detail: format!(
+                        "suite seed {seed}, but {} has {s}: runs of different suites",
+                        other.display()
+                    ),
+                })
+            }
+            _ => found = Some((seed, run)),
+        }
+    }
+    found.map(|(s, _)| s).ok_or_else(|| DataError::Input {
+        what: "data build".into(),
+        detail: "no run directories given".into(),
+    })
+}
+
+/// Builds D_ground and D_evolve from run directories into `cfg.out` (see the module doc).
+pub fn build(cfg: &BuildConfig) -> Result<Card, DataError> {
+    let suite = suite_seed(cfg)?;
+    let mut skipped = BTreeMap::new();
+    let mut runs = Vec::new();
+    for (i, root) in cfg.runs.iter().enumerate() {
+        let name = root
+            .file_name()
+            .map_or_else(|| format!("run{i}"), |n| n.to_string_lossy().into_owned());
+        let mut bad = evolve::Bad {
+            skip: cfg.evolve.skip_bad,
+            skipped: &mut skipped,
+        };
+        runs.push(evolve::read_run(
+            root,
+            format!("r{i}-{name}"),
+            suite,
+            &mut bad,
+        )?);
+    }
+    let instances: Vec<_> = runs
+        .iter()
+        .flat_map(|r| r.episodes.iter().map(|e| e.task.clone()))
+        .collect();
+    let mut card = None;
+    atomically(&cfg.out, |tmp| {
+        let ground = ground::build(&instances, &cfg.ground, tmp)?;
+        let ev = evolve::build(&runs, &cfg.evolve, tmp)?;
+        write_rows(&tmp.join("ground.jsonl"), &ground)?;
+        write_rows(&tmp.join("evolve.jsonl"), &ev.rows)?;
+        let evolve = split_card("evolve.jsonl", &ev.rows);
+        let gs = evolve.by_source.get("relabel").copied().unwrap_or(0);
+        let c = Card {
+            format: FORMAT.into(),
+            created_by: format!("segactl {}", env!("CARGO_PKG_VERSION")),
+            runs: cfg.runs.iter().map(|p| p.display().to_string()).collect(),
+            suite_seed: suite,
+            seed: cfg.ground.seed,
+            ground: split_card("ground.jsonl", &ground),
+            gs_share: gs as f64 / evolve.rows.max(1) as f64,
+            evolve,
+            available: ev.available,
+            duplicates_removed: ev.duplicates_removed,
+            skipped: skipped.clone(),
+            config: serde_json::json!({
+                "ground_size": cfg.ground.size,
+                "grounding_share": cfg.ground.grounding_share,
+                "per_screen": cfg.ground.per_screen,
+                "width": cfg.ground.screen.width,
+                "height": cfg.ground.screen.height,
+                "evolve_size": cfg.evolve.size,
+                "include_gs": cfg.evolve.include_gs,
+                "skip_bad": cfg.evolve.skip_bad,
+            }),
+        };
+        let path = tmp.join("dataset.json");
+        let text = serde_json::to_string_pretty(&c).expect("the card serialises");
+        std::fs::write(&path, text + "\n").map_err(io_err("write", &path))?;
+        card = Some(c);
+        Ok(())
+    })?;
+    Ok(card.expect("set by a successful build"))
+}
