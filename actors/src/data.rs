@@ -445,3 +445,236 @@ pub fn build(cfg: &BuildConfig) -> Result<Card, DataError> {
     })?;
     Ok(card.expect("set by a successful build"))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::emulator::episode::{run_episode, StepHook};
+    use crate::emulator::sim::{tasks, SimConfig, SimWorld};
+    use crate::inference::policy::OraclePolicy;
+    use crate::observation::Observation;
+    use crate::task::StateProbe;
+    use crate::trajectory::{append_episode, append_jsonl, EpisodeRecord, Outcome, RunDir};
+    use crate::verifier::hindsight::{self, Hindsight};
+
+    const SUITE: u64 = 21;
+
+    fn sim() -> SimConfig {
+        SimConfig {
+            width: 360,
+            height: 800,
+            ..SimConfig::default()
+        }
+    }
+
+    /// Writes each step's screenshot into the run directory, as the Recorder does.
+    struct Shots<'a> {
+        run: &'a RunDir,
+        episode: String,
+    }
+
+    impl StepHook for Shots<'_> {
+        fn begin(&mut self, episode_id: &str) {
+            self.episode = episode_id.to_string();
+        }
+        fn on_step(&mut self, step: &mut Step, obs: &Observation, _after: &StateProbe) {
+            let rel = RunDir::shot_relative(&self.episode, step.index);
+            crate::recorder::write_png(&self.run.root.join(&rel), &obs.screenshot).unwrap();
+            step.screenshot = Some(rel);
+        }
+    }
+
+    /// A run directory: two oracle successes (one also as a second replica with the same
+    /// path) and a failure cut after its first app's part, with its relabels.
+    fn make_run(dir: &Path) -> RunDir {
+        let _ = std::fs::remove_dir_all(dir);
+        let run = RunDir::new(dir);
+        run.create().unwrap();
+        std::fs::write(run.manifest(), r#"{"settings": {"seed": 21}}"#).unwrap();
+        let mut env = SimWorld::new(sim());
+        let mut hook = Shots {
+            run: &run,
+            episode: String::new(),
+        };
+        for name in ["clock.alarm_create", "settings.wifi"] {
+            let task = tasks::instance(tasks::find(name).unwrap(), SUITE, 0);
+            for replica in 0..if name == "settings.wifi" { 2 } else { 1 } {
+                let mut rec = run_episode(
+                    &mut env,
+                    &mut OraclePolicy::new(),
+                    &task,
+                    replica,
+                    &mut hook,
+                )
+                .unwrap();
+                assert_eq!(rec.outcome, Outcome::Success, "{name}");
+                rec.subgoals = reached(&task, &rec);
+                append_episode(&run.episodes(), &rec).unwrap();
+            }
+        }
+        let task = tasks::instance(tasks::find("cross_app.note_share_sms").unwrap(), SUITE, 0);
+        let mut rec = run_episode(&mut env, &mut OraclePolicy::new(), &task, 0, &mut hook).unwrap();
+        rec.steps.truncate(rec.steps.len() / 2);
+        rec.outcome = Outcome::BudgetExhausted;
+        rec.subgoals = reached(&task, &rec);
+        assert!(!rec.subgoals.is_empty());
+        append_episode(&run.episodes(), &rec).unwrap();
+        for r in hindsight::relabels(&rec) {
+            append_jsonl(&run.relabels(), &r).unwrap();
+        }
+        run
+    }
+
+    fn reached(
+        task: &crate::task::TaskInstance,
+        rec: &EpisodeRecord,
+    ) -> Vec<crate::trajectory::SubgoalReached> {
+        let actions: Vec<Action> = rec.steps.iter().map(|s| s.action.clone()).collect();
+        let (start, states) = hindsight::replay(&sim(), task, &actions).unwrap();
+        hindsight::shift(&Hindsight::Replay(sim()), task, &actions, &start, &states)
+            .unwrap()
+            .reached
+    }
+
+    fn config(runs: Vec<PathBuf>, out: PathBuf, skip_bad: bool) -> BuildConfig {
+        BuildConfig {
+            runs,
+            out,
+            suite_seed: None,
+            ground: ground::GroundConfig {
+                size: 40,
+                grounding_share: 0.5,
+                per_screen: 2,
+                screen: sim(),
+                seed: 1,
+            },
+            evolve: evolve::EvolveConfig {
+                size: 1000,
+                include_gs: true,
+                skip_bad,
+                seed: 1,
+            },
+        }
+    }
+
+    fn scratch(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("sega-data-{}-{name}", std::process::id()))
+    }
+
+    #[test]
+    fn builds_both_splits_with_counts_dedup_and_images() {
+        let root = scratch("ok");
+        let run = make_run(&root.join("run"));
+        let out = root.join("ds");
+        let card = build(&config(vec![run.root.clone()], out.clone(), false)).unwrap();
+        let ds = read_dataset(&out).unwrap();
+        assert_eq!(ds.card, card);
+        assert_eq!(card.ground.rows, ds.ground.len());
+        assert!(card.ground.rows <= 40 && card.ground.rows > 0);
+        assert!(card.ground.by_source["grounding"] > 0 && card.ground.by_source["oracle"] > 0);
+        // The second wifi replica took the same path: removed once.
+        assert_eq!(card.duplicates_removed, 1);
+        assert_eq!(card.available["episode"], 2);
+        let relabels = std::fs::read_to_string(run.relabels())
+            .unwrap()
+            .lines()
+            .count();
+        assert_eq!(card.available["relabel"], relabels);
+        assert_eq!(card.evolve.trajectories_by_source["relabel"], relabels);
+        assert!(card.gs_share > 0.0 && card.gs_share < 1.0);
+        for r in ds.ground.iter().chain(&ds.evolve) {
+            assert!(out.join(&r.image).is_file(), "{}", r.image);
+            r.parsed_action().unwrap();
+        }
+        // A grounding row taps inside its box.
+        let g = ds
+            .ground
+            .iter()
+            .find(|r| r.source == Source::Grounding)
+            .unwrap();
+        let (Action::Click { x, y }, Some(b)) = (g.parsed_action().unwrap(), g.bbox) else {
+            panic!("a grounding row is a click with a box: {g:?}");
+        };
+        assert!(b[0] <= x && x <= b[2] && b[1] <= y && y <= b[3]);
+        assert!(g.instruction.starts_with("Tap '"));
+        // Relabel rows carry g''s instruction and end with `complete` where a next screen exists.
+        let rl: Vec<&Row> = ds
+            .evolve
+            .iter()
+            .filter(|r| r.source == Source::Relabel)
+            .collect();
+        assert!(rl
+            .iter()
+            .all(|r| r.instruction != "" && r.template == "cross_app.note_share_sms"));
+        let t = trajectories(&ds.evolve).unwrap();
+        assert_eq!(t.len(), card.evolve.trajectories);
+        // Same seed, same dataset.
+        let again = root.join("ds2");
+        build(&config(vec![run.root.clone()], again.clone(), false)).unwrap();
+        for f in ["ground.jsonl", "evolve.jsonl"] {
+            assert_eq!(
+                std::fs::read(out.join(f)).unwrap(),
+                std::fs::read(again.join(f)).unwrap(),
+                "{f}"
+            );
+        }
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn bad_input_is_named_or_counted_and_nothing_is_half_written() {
+        let root = scratch("bad");
+        let run = make_run(&root.join("run"));
+        let out = root.join("ds");
+        // A torn last line.
+        let whole = std::fs::read(run.episodes()).unwrap();
+        let lines = String::from_utf8_lossy(&whole).lines().count();
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(run.episodes())
+            .unwrap();
+        std::io::Write::write_all(&mut f, b"{\"episode_id\": \"x#0/0\", \"ta").unwrap();
+        drop(f);
+        let err = build(&config(vec![run.root.clone()], out.clone(), false))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("episodes.jsonl line"), "{err}");
+        assert!(err.contains(&format!("line {}", lines + 1)), "{err}");
+        assert!(!out.exists(), "nothing written");
+        let card = build(&config(vec![run.root.clone()], out.clone(), true)).unwrap();
+        assert_eq!(card.skipped["torn_line"], 1);
+        assert_eq!(card.available["episode"], 2, "the whole lines still count");
+        std::fs::remove_dir_all(&out).unwrap();
+        std::fs::write(run.episodes(), &whole).unwrap();
+        // A missing screenshot of a successful episode.
+        let first = crate::trajectory::read_episodes(&run.episodes())
+            .unwrap()
+            .records[0]
+            .clone();
+        std::fs::remove_file(run.root.join(first.steps[1].screenshot.as_ref().unwrap())).unwrap();
+        let err = build(&config(vec![run.root.clone()], out.clone(), false))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("episodes.jsonl line 1") && err.contains("missing screenshot"),
+            "{err}"
+        );
+        assert!(!out.exists());
+        // Episodes of another suite.
+        let mut cfg = config(vec![run.root.clone()], out.clone(), false);
+        cfg.suite_seed = Some(SUITE + 1);
+        let err = build(&cfg).unwrap_err().to_string();
+        assert!(
+            err.contains("another suite") && err.contains("line 1"),
+            "{err}"
+        );
+        assert!(!out.exists());
+        // An existing output is never overwritten.
+        std::fs::create_dir_all(&out).unwrap();
+        let err = build(&config(vec![run.root.clone()], out.clone(), true))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("already exists"), "{err}");
+        let _ = std::fs::remove_dir_all(&root);
+    }
+}

@@ -103,13 +103,13 @@ fn read_lines<T: DeserializeOwned>(
                 "torn_line",
                 path,
                 n,
-                format!("torn last line: not a whole {what}"),
+                format!("torn last line (a kill mid-write?): not a whole {what}"),
             )?;
             continue;
         }
         match serde_json::from_str::<T>(line) {
             Ok(v) => out.push((n, v)),
-            Err(e) => bad.report("bad_line", path, n, format!("not {what}: {e}"))?,
+            Err(e) => bad.report("bad_line", path, n, format!("not a valid {what}: {e}"))?,
         }
     }
     Ok(out)
@@ -180,7 +180,7 @@ pub fn read_run(
         ..RunInput::default()
     };
     let path = run.episodes();
-    for (line, r) in read_lines::<EpisodeRecord>(&path, "an episode record", bad)? {
+    for (line, r) in read_lines::<EpisodeRecord>(&path, "episode record", bad)? {
         if let Some(why) = other_suite(&r.task, suite_seed) {
             bad.report("other_suite", &path, line, why)?;
         } else if let Some(why) =
@@ -197,7 +197,7 @@ pub fn read_run(
         }
     }
     let path = run.relabels();
-    for (line, r) in read_lines::<Relabel>(&path, "a relabel", bad)? {
+    for (line, r) in read_lines::<Relabel>(&path, "relabel", bad)? {
         if let Some(why) = other_suite(&r.task, suite_seed) {
             bad.report("other_suite", &path, line, why)?;
         } else if let Some(why) = missing_shot(root, &r.trajectory.steps) {
