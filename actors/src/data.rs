@@ -238,19 +238,10 @@ pub fn trajectories(rows: &[Row]) -> Result<Vec<(String, Trajectory)>, DataError
             detail: format!("not an action: {e}"),
         })?;
         let step = Step {
-            index: r.step,
-            action,
-            output: None,
-            format_ok: true,
-            format_error: None,
-            effective: true,
-            time_ms: 0,
-            elapsed_ms: 0,
-            policy_version: 0,
             screenshot: Some(r.image.clone()),
             target: r.target.clone(),
             screen: r.screen.clone(),
-            memory: None,
+            ..Step::of_action(r.step, action)
         };
         match out.last_mut() {
             Some((g, t)) if *g == r.group => t.steps.push(step),
@@ -605,7 +596,7 @@ mod tests {
             .collect();
         assert!(rl
             .iter()
-            .all(|r| r.instruction != "" && r.template == "cross_app.note_share_sms"));
+            .all(|r| !r.instruction.is_empty() && r.template == "cross_app.note_share_sms"));
         let t = trajectories(&ds.evolve).unwrap();
         assert_eq!(t.len(), card.evolve.trajectories);
         // Same seed, same dataset.

@@ -69,6 +69,28 @@ fn yes() -> bool {
     true
 }
 
+impl Step {
+    /// A step with nothing but its action recorded (effective, well-formed, at time 0): what a
+    /// dataset row or a test rebuilds.
+    pub fn of_action(index: u32, action: Action) -> Step {
+        Step {
+            index,
+            action,
+            output: None,
+            format_ok: true,
+            format_error: None,
+            effective: true,
+            time_ms: 0,
+            elapsed_ms: 0,
+            policy_version: 0,
+            screenshot: None,
+            target: None,
+            screen: None,
+            memory: None,
+        }
+    }
+}
+
 /// How an episode ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -103,6 +125,11 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
+    /// The actions of its steps, in order.
+    pub fn actions(&self) -> Vec<Action> {
+        self.steps.iter().map(|s| s.action.clone()).collect()
+    }
+
     /// The first `n` steps under another instruction.
     pub fn relabelled_prefix(&self, n: usize, instruction: &str) -> Trajectory {
         Trajectory {

@@ -125,8 +125,8 @@ fn dataset_examples(dir: &std::path::Path, horizon: usize) -> anyhow::Result<Vec
     let mut rows = ds.ground;
     rows.extend(ds.evolve);
     let trajectories = data::trajectories(&rows)?;
-    Ok(from_trajectories(&trajectories, horizon, Some(dir))
-        .context("building examples from the dataset")?)
+    from_trajectories(&trajectories, horizon, Some(dir))
+        .context("building examples from the dataset")
 }
 
 fn examples(a: &TrainArgs) -> anyhow::Result<Vec<Example>> {

@@ -298,24 +298,6 @@ mod tests {
         out
     }
 
-    fn step(index: u32, action: Action) -> Step {
-        Step {
-            index,
-            action,
-            output: None,
-            format_ok: true,
-            format_error: None,
-            effective: true,
-            time_ms: 0,
-            elapsed_ms: 0,
-            policy_version: 0,
-            screenshot: None,
-            target: None,
-            screen: None,
-            memory: None,
-        }
-    }
-
     fn record(task: &TaskInstance, actions: &[Action], outcome: Outcome) -> EpisodeRecord {
         EpisodeRecord {
             episode_id: format!("{}#{}/0", task.template, task.index),
@@ -325,7 +307,7 @@ mod tests {
             steps: actions
                 .iter()
                 .enumerate()
-                .map(|(i, a)| step(i as u32, a.clone()))
+                .map(|(i, a)| Step::of_action(i as u32, a.clone()))
                 .collect(),
             outcome,
             score: 0.0,
@@ -351,8 +333,10 @@ mod tests {
                 a.screen == "settings"
             }),
         ];
-        let mut start = StateProbe::default();
-        start.screen = "settings".into();
+        let start = StateProbe {
+            screen: "settings".into(),
+            ..StateProbe::default()
+        };
         let mut s1 = start.clone();
         s1.device.settings.wifi = !start.device.settings.wifi;
         let on = s1.device.settings.wifi;
@@ -410,12 +394,7 @@ mod tests {
         for r in &rl {
             assert_eq!(r.trajectory.steps.len(), r.step as usize + 1);
             assert_eq!(r.id, relabel_id(&rec.episode_id, &r.subgoal));
-            let prefix: Vec<Action> = r
-                .trajectory
-                .steps
-                .iter()
-                .map(|s| s.action.clone())
-                .collect();
+            let prefix = r.trajectory.actions();
             assert!(
                 verify(&cfg(), &task, &prefix, &r.subgoal).unwrap(),
                 "{}",

@@ -7,7 +7,6 @@ use std::collections::BTreeSet;
 use std::sync::Arc;
 use std::time::Duration;
 
-use sega_actors::action::Action;
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::{tasks, SimConfig};
 use sega_actors::rollout::{
@@ -102,12 +101,7 @@ async fn relabels_survive_verifier_kills_and_are_written_once() {
     assert!(!written.is_empty(), "a random policy reaches some sub-goal");
     for r in &written {
         assert_ne!(r.outcome, Outcome::Success);
-        let prefix: Vec<Action> = r
-            .trajectory
-            .steps
-            .iter()
-            .map(|s| s.action.clone())
-            .collect();
+        let prefix = r.trajectory.actions();
         assert!(
             hindsight::verify(&sim(), &r.task, &prefix, &r.subgoal).unwrap(),
             "{} does not replay to its sub-goal",
