@@ -125,9 +125,11 @@ async fn relabels_survive_verifier_kills_and_are_written_once() {
     .unwrap();
     let handle = rollout::start(config(&dir, suite)).await.unwrap();
     assert_eq!(handle.resumed, n);
-    tokio::time::timeout(Duration::from_secs(60), handle.wait())
+    // Nothing is left to play: the tree may stop before a `wait` reaches it, so wait for the
+    // supervisor's task itself (its Recorder started, and reconciled, before it could stop).
+    tokio::time::timeout(Duration::from_secs(60), handle.join)
         .await
-        .expect("the resumed rollout finishes")
+        .expect("the resumed rollout stops")
         .unwrap();
     let again: Vec<String> = relabels(&dir).into_iter().map(|r| r.id).collect();
     assert_eq!(again.len(), ids.len(), "restored, none twice");
