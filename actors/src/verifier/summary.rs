@@ -161,19 +161,10 @@ mod tests {
         effective: bool,
     ) -> Step {
         Step {
-            index,
-            action,
-            output: None,
-            format_ok: true,
-            format_error: None,
             effective,
-            time_ms: 0,
-            elapsed_ms: 0,
-            policy_version: 0,
-            screenshot: None,
             target: target.map(str::to_string),
             screen: Some(screen.to_string()),
-            memory: None,
+            ..Step::of_action(index, action)
         }
     }
 
