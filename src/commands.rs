@@ -19,6 +19,7 @@ macro_rules! out {
 }
 
 pub mod bench;
+pub(crate) mod data;
 pub(crate) mod eval;
 pub(crate) mod learner;
 mod memory;
@@ -42,6 +43,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Simdevice(args) => simdevice::run(args),
         Command::Eval(args) => eval::run(*args),
         Command::Train { command } => train::run(command),
+        Command::Data { command } => data::run(command),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

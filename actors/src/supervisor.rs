@@ -143,6 +143,7 @@ impl RolloutSupervisor {
                     VerifierActor,
                     VerifierArgs {
                         judge: cfg.env.judge(),
+                        hindsight: cfg.env.hindsight(),
                     },
                     sup,
                 )

@@ -141,7 +141,7 @@ fn watch_stderr(child: &mut std::process::Child) -> Arc<Mutex<Panics>> {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
             if !line.contains("panicked at") && !line.contains("panic in ") {
                 if !line.contains("WARN") {
-                    eprintln!("  rollout: {line}");
+                    eoutln!("  rollout: {line}")?;
                 }
                 continue;
             }
@@ -149,7 +149,7 @@ fn watch_stderr(child: &mut std::process::Child) -> Arc<Mutex<Panics>> {
             if line.contains("chaos: injected") {
                 p.injected += 1;
             } else {
-                eprintln!("  rollout: {line}");
+                eoutln!("  rollout: {line}")?;
                 p.other.push(line);
             }
         }
@@ -205,7 +205,7 @@ pub fn run(args: BenchSoakArgs) -> anyhow::Result<()> {
         .map_or(0, |d| d.as_secs());
     let id = format!("soak-{stamp}");
     let run = RunDir::new(args.out.join(&id));
-    println!("soak: segactl rollout {}", rollout.join(" "));
+    outln!("soak: segactl rollout {}", rollout.join(" "))?;
     let exe = std::env::current_exe().context("finding the segactl binary")?;
     let mut child = Command::new(exe)
         .arg("rollout")
@@ -230,19 +230,19 @@ pub fn run(args: BenchSoakArgs) -> anyhow::Result<()> {
     let summary = summary.join().unwrap_or_default();
     let report = Report::build(&args, &run, memdir.as_deref(), &samples, status.success())?;
     let panics = std::mem::take(&mut *panics.lock().unwrap_or_else(|e| e.into_inner()));
-    report.print(&summary, &panics);
+    report.print(&summary, &panics)?;
     let plot = args
         .plot
         .clone()
         .unwrap_or_else(|| run.root.join("soak-rss.png"));
     draw(&plot, &samples, &report)?;
-    println!("  plot -> {}", plot.display());
+    outln!("  plot -> {}", plot.display())?;
     let failures = report.failures(&panics, args.max_growth_pct);
     if failures.is_empty() {
-        println!("PASS");
+        outln!("PASS")?;
         return Ok(());
     }
-    println!("FAIL: {}", failures.join("; "));
+    outln!("FAIL: {}", failures.join("; "))?;
     if args.check {
         anyhow::bail!("the soak failed its checks: {}", failures.join("; "));
     }
@@ -385,11 +385,11 @@ impl Report {
         f
     }
 
-    fn print(&self, summary: &str, panics: &Panics) {
+    fn print(&self, summary: &str, panics: &Panics) -> std::io::Result<()> {
         for line in summary.lines() {
-            println!("  | {line}");
+            outln!("  | {line}")?;
         }
-        println!(
+        outln!(
             "  episodes: {} planned, {} recorded, {} distinct ({} lost, {} recorded twice), {} error records",
             self.planned,
             self.lines,
@@ -397,49 +397,50 @@ impl Report {
             self.planned.saturating_sub(self.distinct),
             self.lines - self.distinct,
             self.errors
-        );
-        println!(
+        )?;
+        outln!(
             "  panics: {} injected by chaos, {} not",
             panics.injected,
             panics.other.len()
-        );
+        )?;
         if let Some(o) = &self.outcome {
             let by: Vec<String> = o
                 .restarts_by
                 .iter()
                 .map(|(a, c, n)| format!("{a}/{c} {n}"))
                 .collect();
-            println!(
+            outln!(
                 "  restarts: {} ({}), {} workers retired",
                 o.restarts,
                 by.join(", "),
                 o.retired_workers
-            );
+            )?;
         }
         let mb = |kb: u64| kb as f64 / 1024.0;
         if let (Some(w), Some(e), Some((growth, accounted, excess))) =
             (self.warm, self.end, self.growth())
         {
-            println!(
+            outln!(
                 "  RSS: {:.0} MB at warm-up (episode {}, {} memory entries), {:.0} MB at the end (episode {}, {} entries)",
                 mb(w.proc.rss_kb), w.episodes, w.entries, mb(e.proc.rss_kb), e.episodes, e.entries
-            );
-            println!(
+            )?;
+            outln!(
                 "  growth {:.1} MB; the {} new memory entries account for {:.1} MB ({:.0} B each, measured by loading the memory); excess {excess:+.1}% of RSS at warm-up",
                 growth / 1048576.0,
                 e.entries.saturating_sub(w.entries),
                 accounted / 1048576.0,
                 self.per_entry
-            );
-            println!(
+            )?;
+            outln!(
                 "  threads {} -> {}, open files {} -> {}; {:.0} s from warm-up to the end",
                 w.proc.threads,
                 e.proc.threads,
                 w.proc.fds,
                 e.proc.fds,
                 e.secs - w.secs
-            );
+            )?;
         }
+        Ok(())
     }
 }
 
