@@ -141,7 +141,7 @@ fn watch_stderr(child: &mut std::process::Child) -> Arc<Mutex<Panics>> {
         for line in BufReader::new(stderr).lines().map_while(Result::ok) {
             if !line.contains("panicked at") && !line.contains("panic in ") {
                 if !line.contains("WARN") {
-                    eoutln!("  rollout: {line}")?;
+                    eprintln!("  rollout: {line}");
                 }
                 continue;
             }
@@ -149,7 +149,7 @@ fn watch_stderr(child: &mut std::process::Child) -> Arc<Mutex<Panics>> {
             if line.contains("chaos: injected") {
                 p.injected += 1;
             } else {
-                eoutln!("  rollout: {line}")?;
+                eprintln!("  rollout: {line}");
                 p.other.push(line);
             }
         }
