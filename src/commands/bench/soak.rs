@@ -138,23 +138,35 @@ fn watch_stderr(child: &mut std::process::Child) -> Arc<Mutex<Panics>> {
     let stderr = child.stderr.take().expect("stderr is piped");
     let seen = Arc::clone(&panics);
     std::thread::spawn(move || {
-        for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-            if !line.contains("panicked at") && !line.contains("panic in ") {
+        let mut lines = BufReader::new(stderr).lines().map_while(Result::ok);
+        while let Some(line) = lines.next() {
+            if !line.contains("panicked at") {
                 if !line.contains("WARN") {
                     eprintln!("  rollout: {line}");
                 }
                 continue;
             }
+            // The message follows the location, on the same line or the next.
+            let message = if line.trim_end().ends_with(':') {
+                lines.next().unwrap_or_default()
+            } else {
+                line.clone()
+            };
             let mut p = seen.lock().unwrap_or_else(|e| e.into_inner());
-            if line.contains("chaos: injected") {
+            if is_injected(&message) {
                 p.injected += 1;
             } else {
-                eprintln!("  rollout: {line}");
-                p.other.push(line);
+                eprintln!("  rollout: {line} {message}");
+                p.other.push(format!("{line} {message}"));
             }
         }
     });
     panics
+}
+
+/// Whether a panic's message is one `--chaos` injects.
+fn is_injected(message: &str) -> bool {
+    message.contains("chaos: injected")
 }
 
 /// One sample: when, how far the run was, and the process.
