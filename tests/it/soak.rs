@@ -38,6 +38,9 @@ fn a_short_soak_under_chaos_passes_its_checks() {
         "--chaos-hang-ms",
         "4000",
         "--no-screenshots",
+        // Other tests' rollouts run at the same time: no shared metrics port.
+        "--metrics-addr",
+        "off",
     ]);
     let t = text(&o);
     assert!(o.status.success(), "{t}");
