@@ -320,6 +320,10 @@ pub struct ModelFlags {
     /// Leave the screenshot out of the prompt (an ablation).
     #[arg(long)]
     pub no_image: bool,
+    /// Where the model runs (serving, the online learner, `--image-encoder policy`): cpu,
+    /// cuda:N (a build with `--features cuda`) or metal [default: cpu].
+    #[arg(long, env = "SEGACTL_DEVICE")]
+    pub device: Option<sega_actors::inference::model::device::DeviceSpec>,
 }
 
 /// TTME settings of a rollout (paper §4.1; defaults are the released SE-GA code's).

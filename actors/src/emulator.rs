@@ -6,6 +6,8 @@ pub mod adb;
 pub mod chaos;
 pub mod env;
 pub mod episode;
+pub mod factory;
+pub mod playthrough;
 pub mod sim;
 pub mod simdevice;
 pub mod worker;

@@ -24,6 +24,7 @@ use crate::action::Action;
 use crate::observation::UiElement;
 
 pub mod android_control;
+pub mod export;
 pub mod fixtures;
 pub mod metrics;
 pub mod odyssey;

@@ -4,6 +4,7 @@
 
 pub mod actor;
 pub mod batcher;
+pub mod factory;
 pub mod model;
 pub mod model_policy;
 pub mod policy;

@@ -20,6 +20,7 @@
 
 pub mod action;
 pub mod baseline;
+pub mod config;
 pub mod data;
 pub mod dirlock;
 pub mod dispatcher;
@@ -30,10 +31,12 @@ pub mod learner;
 pub mod memory;
 pub mod observation;
 pub mod prompt;
+pub mod protocol;
 pub mod recorder;
 pub mod rollout;
 pub mod supervisor;
 pub mod task;
 pub mod telemetry;
+pub mod thread_shell;
 pub mod trajectory;
 pub mod verifier;

@@ -42,6 +42,7 @@
 //! and [`PromptTemplate::load`] reads a replacement from a JSON file, checked before use.
 
 mod answer;
+pub mod format;
 mod literal;
 pub mod parse;
 pub mod render;

@@ -31,44 +31,14 @@ use crate::trajectory::{
 };
 use crate::verifier::hindsight::{self, Relabel};
 
-#[derive(Debug, Error)]
-pub enum RecorderError {
-    #[error("recording {episode}: {source}")]
-    Write {
-        episode: String,
-        source: RunDirError,
-    },
-    #[error("recording {episode}: the writer task failed: {detail}")]
-    Task { episode: String, detail: String },
-}
-
-/// How an append ended.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Appended {
-    Recorded,
-    /// Already in the log: refused.
-    Duplicate,
-}
-
-pub enum RecorderMessage {
-    /// One step's screenshot (written to `shots/<episode>/<step>.png`).
-    Shot {
-        episode_id: String,
-        step: u32,
-        image: Screenshot,
-    },
-    /// Persist an episode (after its screenshots), then acknowledge.
-    Append {
-        record: Box<EpisodeRecord>,
-        reply: RpcReplyPort<Result<Appended, RecorderError>>,
-    },
-    /// Answered once everything sent before it is persisted.
-    Flush { reply: RpcReplyPort<()> },
-}
+pub use crate::protocol::recorder::{Appended, RecorderError, RecorderMessage};
 
 pub struct RecorderArgs {
     pub run: RunDir,
     pub screenshots: bool,
+    /// Told the number of episodes in the log after every append (a resumed run's included):
+    /// what [`crate::rollout::RolloutHandle::logged`] waits on. Shared across restarts.
+    pub lines: Arc<tokio::sync::watch::Sender<usize>>,
 }
 
 pub struct RecorderActor;
@@ -163,6 +133,7 @@ fn reopen(
 pub struct RecorderState {
     run: RunDir,
     screenshots: bool,
+    lines: Arc<tokio::sync::watch::Sender<usize>>,
     log: Arc<Mutex<LogIds>>,
     relabels: Arc<Mutex<LogIds>>,
     /// This incarnation's view of the recorded ids (screenshots of those are not written).
@@ -212,6 +183,7 @@ impl RecorderActor {
         let id = episode.clone();
         let log = state.log.clone();
         let relabels = state.relabels.clone();
+        let lines = state.lines.clone();
         let result = tokio::task::spawn_blocking(move || {
             let mut log = log
                 .lock()
@@ -221,6 +193,7 @@ impl RecorderActor {
             }
             append_episode(&path, &rec)?;
             log.ids.insert(rec.episode_id.clone());
+            lines.send_replace(log.ids.len());
             // Still under the episode log's lock: a successor's `reopen` waits for this.
             count_relabels(&append_relabels(&relabels, &relabel_path, &rec)?);
             Ok(Appended::Recorded)
@@ -274,6 +247,7 @@ impl Actor for RecorderActor {
             recorded,
             run: args.run,
             screenshots: args.screenshots,
+            lines: args.lines,
             pending: HashMap::new(),
             finished: 0,
             successes: 0,

@@ -12,75 +12,41 @@ use ractor::{
     Actor, ActorCell, ActorId, ActorProcessingErr, ActorRef, RpcReplyPort, SupervisionEvent,
 };
 
-use crate::dispatcher::actor::{DispatcherActor, DispatcherArgs, DispatcherMessage};
+use crate::config::RolloutConfig;
+use crate::dispatcher::actor::{DispatcherActor, DispatcherArgs};
 use crate::dispatcher::ledger::Ledger;
-use crate::emulator::worker::{EnvWorkerActor, EnvWorkerArgs, EnvWorkerMessage, WorkerFailure};
+use crate::emulator::worker::{EnvWorkerActor, EnvWorkerArgs};
 use crate::inference::actor::{InferenceActor, InferenceArgs};
+use crate::learner::actor::{LearnerActor, LearnerArgs};
 use crate::memory::actor::{MemoryActor, MemoryArgs};
-use crate::recorder::{RecorderActor, RecorderArgs, RecorderMessage};
-use crate::rollout::{Peers, RolloutConfig, RolloutOutcome};
+use crate::protocol::{
+    server_from_inference, DispatcherMessage, EnvWorkerMessage, PeerRefs, Peers,
+    RecorderMessage, RolloutOutcome, WorkerFailure,
+};
+use crate::recorder::{RecorderActor, RecorderArgs};
 use crate::telemetry;
 use crate::trajectory::RunDir;
 use crate::verifier::{VerifierActor, VerifierArgs};
+
+pub use crate::protocol::supervisor::{Child, SupervisorMessage};
 
 /// How long a stopping rollout waits for each child to finish its own stop (a Memory thread
 /// dumping its indexes, a Learner writing its last checkpoint).
 const CHILD_STOP_WAIT: Duration = Duration::from_secs(120);
 
-/// The supervised children.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum Child {
-    Worker(usize),
-    Inference,
-    Verifier,
-    Recorder,
-    Dispatcher,
-    Memory,
-    Learner,
-}
-
-impl Child {
-    pub fn label(self) -> &'static str {
-        match self {
-            Child::Worker(_) => "worker",
-            Child::Inference => "inference",
-            Child::Verifier => "verifier",
-            Child::Recorder => "recorder",
-            Child::Dispatcher => "dispatcher",
-            Child::Memory => "memory",
-            Child::Learner => "learner",
-        }
-    }
-}
-
-/// The supervisor's messages.
-pub enum SupervisorMessage {
-    /// Bring a child back after its backoff.
-    Respawn(Child),
-    /// A worker recorded an episode: its failure streak ends.
-    EpisodeRecorded { slot: usize },
-    /// The dispatcher has every episode recorded.
-    Finished,
-    /// Answered when the run ends.
-    WaitFinished {
-        reply: RpcReplyPort<Result<RolloutOutcome, String>>,
-    },
-    /// Restart counts so far, by (actor, cause).
-    Restarts {
-        reply: RpcReplyPort<Vec<(String, String, u64)>>,
-    },
-}
-
 pub struct SupervisorArgs {
     pub cfg: Arc<RolloutConfig>,
     pub peers: Peers,
     pub already_done: BTreeSet<String>,
+    /// The episode log's length, told by the Recorder (see [`RecorderArgs::lines`]).
+    pub lines: Arc<tokio::sync::watch::Sender<usize>>,
 }
 
 pub struct RolloutSupervisor;
 
 pub struct SupervisorState {
     cfg: Arc<RolloutConfig>,
+    lines: Arc<tokio::sync::watch::Sender<usize>>,
     peers: Peers,
     ledger: Arc<Mutex<Ledger>>,
     children: HashMap<ActorId, Child>,
@@ -108,6 +74,27 @@ pub fn cause_of(err: &ActorProcessingErr) -> &'static str {
     }
 }
 
+/// Spawns `actor` linked to the supervisor and registers its reference with `register` (the
+/// peer registry is how the others find it, so a restarted child replaces its predecessor).
+async fn spawn_child<A: Actor>(
+    sup: ActorCell,
+    peers: &Peers,
+    actor: A,
+    args: A::Arguments,
+    register: impl FnOnce(&mut PeerRefs, ActorRef<A::Msg>),
+) -> Result<ActorRef<A::Msg>, ActorProcessingErr> {
+    let (r, _) = Actor::spawn_linked(None, actor, args, sup).await?;
+    peers.update(|p| register(p, r.clone()));
+    Ok(r)
+}
+
+/// The run's id (its directory's name): it qualifies episode ids in the memory.
+fn run_id(cfg: &RolloutConfig) -> Arc<str> {
+    cfg.run_dir
+        .file_name()
+        .map_or_else(|| "run".into(), |n| n.to_string_lossy().into())
+}
+
 impl RolloutSupervisor {
     async fn spawn(
         &self,
@@ -120,129 +107,93 @@ impl RolloutSupervisor {
             *n += 1;
             *n
         };
-        let cfg = &state.cfg;
-        let sup = myself.get_cell();
+        let cfg = state.cfg.clone();
+        let (sup, peers) = (myself.get_cell(), &state.peers);
         let cell: ActorCell = match child {
             Child::Recorder => {
-                let (r, _) = Actor::spawn_linked(
-                    None,
-                    RecorderActor,
-                    RecorderArgs {
-                        run: RunDir::new(&cfg.run_dir),
-                        screenshots: cfg.screenshots,
-                    },
-                    sup,
-                )
-                .await?;
-                state.peers.update(|p| p.recorder = Some(r.clone()));
-                r.get_cell()
+                let args = RecorderArgs {
+                    run: RunDir::new(&cfg.run_dir),
+                    screenshots: cfg.screenshots,
+                    lines: state.lines.clone(),
+                };
+                spawn_child(sup, peers, RecorderActor, args, |p, r| p.recorder = Some(r))
+                    .await?
+                    .get_cell()
             }
             Child::Verifier => {
-                let (r, _) = Actor::spawn_linked(
-                    None,
-                    VerifierActor,
-                    VerifierArgs {
-                        judge: cfg.env.judge(),
-                        hindsight: cfg.env.hindsight(),
-                    },
-                    sup,
-                )
-                .await?;
-                state.peers.update(|p| p.verifier = Some(r.clone()));
-                r.get_cell()
+                let args = VerifierArgs {
+                    judge: cfg.env.judge(),
+                    hindsight: cfg.env.hindsight(),
+                };
+                spawn_child(sup, peers, VerifierActor, args, |p, r| p.verifier = Some(r))
+                    .await?
+                    .get_cell()
             }
             Child::Inference => {
-                let (r, _) = Actor::spawn_linked(
-                    None,
-                    InferenceActor,
-                    InferenceArgs {
-                        policy: cfg.policy.clone(),
-                        batch: cfg.batch.clone(),
-                        version: 0,
-                    },
-                    sup,
-                )
-                .await?;
-                state.peers.update(|p| p.inference = Some(r.clone()));
-                r.get_cell()
+                let args = InferenceArgs {
+                    policy: cfg.policy.clone(),
+                    batch: cfg.batch.clone(),
+                    version: 0,
+                };
+                spawn_child(sup, peers, InferenceActor, args, |p, r| p.inference = Some(r))
+                    .await?
+                    .get_cell()
             }
             Child::Memory => {
                 let Some(m) = &cfg.memory else {
                     return Ok(());
                 };
-                let (r, _) = Actor::spawn_linked(
-                    None,
-                    MemoryActor,
-                    MemoryArgs {
-                        cfg: m.cfg.clone(),
-                        text: m.text.clone(),
-                        image: m.image.clone(),
-                    },
-                    sup,
-                )
-                .await?;
-                state.peers.update(|p| p.memory = Some(r.clone()));
-                r.get_cell()
+                let args = MemoryArgs {
+                    cfg: m.cfg.clone(),
+                    text: m.text.clone(),
+                    image: m.image.clone(),
+                };
+                spawn_child(sup, peers, MemoryActor, args, |p, r| p.memory = Some(r))
+                    .await?
+                    .get_cell()
             }
             Child::Learner => {
                 let Some(learner) = &cfg.learner else {
                     return Ok(());
                 };
-                let policy = cfg.policy.clone();
-                if policy.model().is_none() {
+                if cfg.policy.model().is_none() {
                     return Err("the learner needs a model policy to train".into());
                 }
-                let server: crate::learner::actor::ServerSource =
-                    Arc::new(move || policy.model().and_then(|m| m.server()));
-                let (r, _) = Actor::spawn_linked(
-                    None,
-                    crate::learner::actor::LearnerActor,
-                    crate::learner::actor::LearnerArgs {
-                        cfg: learner.clone(),
-                        server,
-                    },
-                    sup,
-                )
-                .await?;
-                state.peers.update(|p| p.learner = Some(r.clone()));
-                r.get_cell()
+                let args = LearnerArgs {
+                    cfg: learner.clone(),
+                    server: server_from_inference(
+                        peers.clone(),
+                        tokio::runtime::Handle::current(),
+                        cfg.timeouts.control,
+                    ),
+                };
+                spawn_child(sup, peers, LearnerActor, args, |p, r| p.learner = Some(r))
+                    .await?
+                    .get_cell()
             }
             Child::Dispatcher => {
-                let (r, _) = Actor::spawn_linked(
-                    None,
-                    DispatcherActor,
-                    DispatcherArgs {
-                        ledger: state.ledger.clone(),
-                        peers: state.peers.clone(),
-                        policy: cfg.policy.name(),
-                    },
-                    sup,
-                )
-                .await?;
-                state.peers.update(|p| p.dispatcher = Some(r.clone()));
-                r.get_cell()
+                let args = DispatcherArgs {
+                    ledger: state.ledger.clone(),
+                    peers: peers.clone(),
+                    policy: cfg.policy.name(),
+                };
+                spawn_child(sup, peers, DispatcherActor, args, |p, r| p.dispatcher = Some(r))
+                    .await?
+                    .get_cell()
             }
             Child::Worker(slot) => {
-                let (r, _) = Actor::spawn_linked(
-                    None,
-                    EnvWorkerActor,
-                    EnvWorkerArgs {
-                        slot,
-                        incarnation,
-                        env: cfg.env.clone(),
-                        peers: state.peers.clone(),
-                        timeouts: cfg.timeouts.clone(),
-                        screenshots: cfg.screenshots,
-                        policy: cfg.policy.name(),
-                        horizon: cfg.memory.as_ref().map(|m| m.cfg.horizon),
-                        run_id: cfg
-                            .run_dir
-                            .file_name()
-                            .map_or_else(|| "run".into(), |n| n.to_string_lossy().into()),
-                    },
-                    sup,
-                )
-                .await?;
+                let args = EnvWorkerArgs {
+                    slot,
+                    incarnation,
+                    env: cfg.env.clone(),
+                    peers: peers.clone(),
+                    timeouts: cfg.timeouts.clone(),
+                    screenshots: cfg.screenshots,
+                    policy: cfg.policy.name(),
+                    horizon: cfg.memory.as_ref().map(|m| m.cfg.horizon),
+                    run_id: run_id(&cfg),
+                };
+                let r = spawn_child(sup, peers, EnvWorkerActor, args, |_, _| {}).await?;
                 r.cast(EnvWorkerMessage::Pull)?;
                 r.get_cell()
             }
@@ -320,6 +271,7 @@ impl Actor for RolloutSupervisor {
         let mut state = SupervisorState {
             recorded: args.already_done.len(),
             cfg: args.cfg,
+            lines: args.lines,
             peers: args.peers,
             ledger: Arc::new(Mutex::new(ledger)),
             children: HashMap::new(),

@@ -187,6 +187,33 @@ pub struct SubgoalReached {
 }
 
 impl EpisodeRecord {
+    /// An episode's record before it is judged: its steps, an `Error` outcome and no score
+    /// (the Verifier, or the synchronous loop, fills the outcome in).
+    pub fn draft(
+        episode_id: String,
+        task: TaskInstance,
+        replica: u32,
+        policy: String,
+        steps: Vec<Step>,
+    ) -> EpisodeRecord {
+        EpisodeRecord {
+            episode_id,
+            task,
+            replica,
+            policy,
+            steps,
+            outcome: Outcome::Error,
+            score: 0.0,
+            reward: 0.0,
+            answer: None,
+            completed: false,
+            parts: Vec::new(),
+            subgoals: Vec::new(),
+            error: None,
+            wall_ms: 0,
+        }
+    }
+
     /// The episode's trajectory under its own instruction.
     pub fn trajectory(&self) -> Trajectory {
         Trajectory {

@@ -15,43 +15,12 @@ use crate::task::StateProbe;
 use crate::telemetry;
 use crate::trajectory::EpisodeRecord;
 
+pub use crate::protocol::verifier::{VerifierError, VerifierMessage};
+
 pub mod hindsight;
 pub mod summary;
 
 use hindsight::{Hindsight, Shift};
-
-#[derive(Debug, Error)]
-pub enum VerifierError {
-    #[error("verifying {episode}: {source}")]
-    Judge {
-        episode: String,
-        #[source]
-        source: EmulatorError,
-    },
-    #[error("goal-shifting {episode}: {source}")]
-    Hindsight {
-        episode: String,
-        #[source]
-        source: EmulatorError,
-    },
-    #[error("verifying {episode}: the check panicked or was cancelled: {detail}")]
-    Task { episode: String, detail: String },
-}
-
-/// The Verifier's only input.
-pub enum VerifierMessage {
-    /// Judge an episode: `record` holds its steps; its outcome fields and `subgoals` are
-    /// filled in. `before` is the probe at the start, `after` the one after the last step,
-    /// `states` the probe after every step (what adb sub-goals are judged on; SimWorld
-    /// replays instead and checks its replay against them).
-    Verify {
-        record: Box<EpisodeRecord>,
-        before: Box<StateProbe>,
-        after: Box<StateProbe>,
-        states: Arc<Vec<StateProbe>>,
-        reply: RpcReplyPort<Result<Box<EpisodeRecord>, VerifierError>>,
-    },
-}
 
 pub struct VerifierArgs {
     pub judge: Box<dyn TaskJudge + Send>,

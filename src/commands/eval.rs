@@ -317,7 +317,7 @@ fn make_fixtures(
         cfg.templates = tasks.to_vec();
     }
     let episodes = fixtures::record(&cfg)?;
-    let s = fixtures::write_all(out, &episodes)?;
+    let s = sega_actors::eval::export::write_all(out, &episodes)?;
     outln!(
         "{} oracle episodes -> {}: screenspot/ {} samples, android_control/ {} episodes, guiodyssey/ {} episodes",
         s.episodes,

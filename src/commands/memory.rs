@@ -1,5 +1,6 @@
 //! `segactl memory stats|export|import|rebuild`, and the memory setup `segactl rollout` uses.
 
+use sega_actors::inference::model::device::DeviceSpec;
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -40,6 +41,7 @@ pub fn image_encoder() -> Arc<dyn ImageEncoder> {
 pub fn image_encoder_named(
     name: &str,
     model: Option<&Path>,
+    device: DeviceSpec,
 ) -> anyhow::Result<Arc<dyn ImageEncoder>> {
     Ok(match name {
         "screen" => image_encoder(),
@@ -47,8 +49,9 @@ pub fn image_encoder_named(
             let dir = model.context(
                 "--image-encoder policy uses the policy's vision tower: give --model DIR",
             )?;
+            let device = device.open().context("--device")?;
             Arc::new(
-                sega_actors::memory::encoders::PolicyVisionEncoder::load(dir)
+                sega_actors::memory::encoders::PolicyVisionEncoder::load_on(dir, &device)
                     .with_context(|| format!("loading the vision tower of {}", dir.display()))?,
             )
         }
@@ -117,8 +120,13 @@ impl MemorySettings {
     }
 
     /// The Memory actor's setup, or `None` with `--memory off`; `model` is the policy's
-    /// checkpoint, for `--image-encoder policy`.
-    pub fn setup(&self, out: &Path, model: Option<&Path>) -> anyhow::Result<Option<MemorySetup>> {
+    /// checkpoint and `device` its device, for `--image-encoder policy`.
+    pub fn setup(
+        &self,
+        out: &Path,
+        model: Option<&Path>,
+        device: DeviceSpec,
+    ) -> anyhow::Result<Option<MemorySetup>> {
         if self.dir == "off" {
             return Ok(None);
         }
@@ -151,7 +159,7 @@ impl MemorySettings {
         Ok(Some(MemorySetup {
             cfg,
             text,
-            image: image_encoder_named(&self.image_encoder, model)?,
+            image: image_encoder_named(&self.image_encoder, model, device)?,
         }))
     }
 }

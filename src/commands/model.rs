@@ -8,6 +8,7 @@ use anyhow::Context;
 use candle_core::{DType, Device};
 use clap::Subcommand;
 use sega_actors::inference::model::config::Config;
+use sega_actors::inference::model::device::DeviceSpec;
 use sega_actors::inference::model::server::{Scheduling, ServeConfig};
 use sega_actors::inference::model::tiny::{self, TinySpec};
 use sega_actors::inference::model::weights::Checkpoint;
@@ -25,6 +26,8 @@ pub struct ModelSettings {
     pub adapter: Option<PathBuf>,
     pub prompt_template: Option<PathBuf>,
     pub decoding: Decoding,
+    /// Where the model runs (`--device`).
+    pub device: DeviceSpec,
 }
 
 impl ModelSettings {
@@ -38,6 +41,9 @@ impl ModelSettings {
         }
         if let Some(t) = &f.prompt_template {
             self.prompt_template = Some(t.clone());
+        }
+        if let Some(d) = f.device {
+            self.device = d;
         }
         let d = &mut self.decoding;
         if let Some(t) = f.temperature {
@@ -71,6 +77,7 @@ impl ModelSettings {
         )?;
         Config::from_file(&dir.join("config.json"))
             .with_context(|| format!("--model {} is not a checkpoint", dir.display()))?;
+        self.device.check().context("--device")?;
         anyhow::ensure!(
             dir.join("tokenizer.json").is_file(),
             "--model {}: tokenizer.json is missing",
@@ -106,6 +113,7 @@ impl ModelSettings {
                 scheduling: Scheduling::Continuous,
             },
             seed,
+            device: self.device,
         }))
     }
 }

@@ -370,7 +370,11 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
 
     let mut memory = settings
         .memory
-        .setup(&settings.out, settings.model.dir.as_deref())?;
+        .setup(
+            &settings.out,
+            settings.model.dir.as_deref(),
+            settings.model.device,
+        )?;
     if let Some(m) = &mut memory {
         m.cfg.chaos_rate = chaos.memory;
         m.cfg.chaos_seed = chaos.seed;
@@ -436,6 +440,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             Some(sega_actors::learner::actor::LearnerConfig {
                 template: m.spec.template.clone(),
                 image: m.spec.decoding.image,
+                device: m.spec.device,
                 ..settings.learner.config(m.spec.dir.clone(), out.clone())
             })
         }

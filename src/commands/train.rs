@@ -5,6 +5,7 @@
 //! command after a kill resumes from the newest checkpoint in `--out`, bit-identically. The
 //! learner metrics (telemetry.rs) are served on `--metrics-addr` for the dashboard's Learner row.
 
+use sega_actors::inference::model::device::DeviceSpec;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -116,6 +117,9 @@ pub struct TrainArgs {
     /// Leave the screenshot out of the prompts (as `segactl rollout --no-image`).
     #[arg(long)]
     no_image: bool,
+    /// Where to train: cpu, cuda:N (a build with `--features cuda`) or metal.
+    #[arg(long, env = "SEGACTL_DEVICE", default_value = "cpu")]
+    device: DeviceSpec,
 }
 
 /// A dataset directory's rows, both splits, as examples.
@@ -177,7 +181,8 @@ fn policy(a: &TrainArgs, default_rank: usize) -> anyhow::Result<TrainPolicy> {
             ..LoraConfig::paper()
         }),
     };
-    let policy = TrainPolicy::load(&a.model, what, template, a.seed)
+    a.device.check()?;
+    let policy = TrainPolicy::load_on(&a.model, what, template, a.seed, a.device)
         .with_context(|| format!("loading {} for training", a.model.display()))?;
     Ok(policy.with_image(!a.no_image))
 }

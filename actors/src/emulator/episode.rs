@@ -86,22 +86,21 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
     };
     let verdict = env.judge(task, &before, &after, answer.as_deref())?;
     let c = conclude(last.as_ref(), verdict);
-    Ok(EpisodeRecord {
+    let mut record = EpisodeRecord::draft(
         episode_id,
-        task: task.clone(),
+        task.clone(),
         replica,
-        policy: policy.name().to_string(),
+        policy.name().to_string(),
         steps,
-        outcome: c.outcome,
-        score: c.score,
-        reward: c.reward,
-        answer: c.answer,
-        completed: c.completed,
-        parts: c.parts,
-        subgoals: Vec::new(),
-        error: None,
-        wall_ms: started.elapsed().as_millis() as u64,
-    })
+    );
+    record.outcome = c.outcome;
+    record.score = c.score;
+    record.reward = c.reward;
+    record.answer = c.answer;
+    record.completed = c.completed;
+    record.parts = c.parts;
+    record.wall_ms = started.elapsed().as_millis() as u64;
+    Ok(record)
 }
 
 /// How an episode ends, from its last action and the check's verdict.

@@ -29,12 +29,11 @@ pub mod render;
 pub mod state;
 pub mod system;
 pub mod tasks;
-pub mod ui;
 
 use apps::{App, Realism, Route, World};
 use render::Painter;
 use tasks::SimTask;
-use ui::{Handler, Jitter, Screen};
+use apps::ui::{Handler, Jitter, Screen};
 
 /// Milliseconds an ordinary action takes on the device.
 pub const ACTION_MS: u64 = 350;

@@ -13,61 +13,22 @@ use ractor::rpc::CallResult;
 use ractor::{Actor, ActorProcessingErr, ActorRef, ActorStatus, RpcReplyPort};
 use thiserror::Error;
 
-use crate::action::Action;
-use crate::dispatcher::actor::{DispatcherMessage, Work};
+use crate::config::Timeouts;
 use crate::dispatcher::ledger::Assignment;
 use crate::emulator::env::{EmulatorError, Env, StepOutcome};
-use crate::inference::actor::{Decision, InferenceMessage};
-use crate::learner::actor::{LearnerMessage, TrainingContext};
-use crate::learner::dataset::Example;
-use crate::learner::reward::Reference;
-use crate::memory::actor::{MemoryMessage, Retrieval};
+use crate::emulator::factory::EnvFactory;
+use crate::emulator::playthrough::Playthrough;
 use crate::memory::encoders::MemoryError;
-use crate::memory::episodic::{describe_screen, target_label, EpisodicWindow};
-use crate::memory::StepContext;
 use crate::observation::Observation;
-use crate::prompt::PromptContext;
-use crate::recorder::{Appended, RecorderMessage};
-use crate::rollout::{EnvFactory, PeerRefs, Peers, Timeouts};
-use crate::supervisor::SupervisorMessage;
+use crate::protocol::{
+    call_again, live, Appended, DispatcherMessage, InferenceMessage, LearnerMessage,
+    MemoryMessage, Peers, RecorderMessage, SupervisorMessage, VerifierMessage, Work, PEER_POLL,
+};
 use crate::task::StateProbe;
 use crate::telemetry;
-use crate::trajectory::{EpisodeRecord, Outcome, RunDir, Step, StepMemory};
-use crate::verifier::{summary, VerifierMessage};
+use crate::trajectory::{EpisodeRecord, Outcome, RunDir};
 
-/// Why a worker failed (its supervisor restarts it and labels the restart with [`cause`]).
-///
-/// [`cause`]: WorkerFailure::cause
-#[derive(Debug, Error)]
-pub enum WorkerFailure {
-    #[error("env {op} hung past {ms} ms")]
-    Hang { op: &'static str, ms: u64 },
-    #[error("env {op} failed: {source}")]
-    Env {
-        op: &'static str,
-        source: EmulatorError,
-    },
-    #[error("inference: {0}")]
-    Inference(String),
-    #[error("{peer}: {detail}")]
-    Peer { peer: &'static str, detail: String },
-}
-
-impl WorkerFailure {
-    pub fn cause(&self) -> &'static str {
-        match self {
-            WorkerFailure::Hang { .. } => "hang",
-            WorkerFailure::Env { .. } => "env_error",
-            WorkerFailure::Inference(_) => "inference",
-            WorkerFailure::Peer { .. } => "peer",
-        }
-    }
-}
-
-pub enum EnvWorkerMessage {
-    /// Ask the dispatcher for work and play it.
-    Pull,
-}
+pub use crate::protocol::worker::{EnvWorkerMessage, WorkerFailure};
 
 pub struct EnvWorkerArgs {
     pub slot: usize,
@@ -134,59 +95,6 @@ async fn ask_memory<T: Send + 'static>(
     })
 }
 
-/// How often a worker looks for a singleton peer the supervisor is bringing back.
-const PEER_POLL: Duration = Duration::from_millis(25);
-
-/// The current incarnation of a singleton peer, waiting up to `patience` while it is down
-/// (killed, and not yet respawned after its backoff): a peer's restart should delay an episode,
-/// not burn one of its attempts.
-async fn live<M: ractor::Message>(
-    peers: &Peers,
-    peer: &'static str,
-    patience: Duration,
-    pick: impl Fn(PeerRefs) -> Option<ActorRef<M>>,
-) -> Result<ActorRef<M>, WorkerFailure> {
-    let deadline = Instant::now() + patience;
-    loop {
-        if let Some(r) = pick(peers.get()) {
-            if r.get_status() == ActorStatus::Running {
-                return Ok(r);
-            }
-        }
-        if Instant::now() >= deadline {
-            return Err(WorkerFailure::Peer {
-                peer,
-                detail: format!("not running after {} ms", patience.as_millis()),
-            });
-        }
-        tokio::time::sleep(PEER_POLL).await;
-    }
-}
-
-/// Calls a peer whose request can be repeated (the verifier judges a record, the recorder
-/// refuses duplicates), again on its successor when it dies holding the request, for up to
-/// `timeout` in all. A timeout is not repeated: that peer is alive and stuck.
-async fn call_again<M: ractor::Message, T: Send + 'static>(
-    peers: &Peers,
-    peer: &'static str,
-    timeout: Duration,
-    pick: impl Fn(PeerRefs) -> Option<ActorRef<M>>,
-    msg: impl Fn(RpcReplyPort<T>) -> M,
-) -> Result<T, WorkerFailure> {
-    let deadline = Instant::now() + timeout;
-    loop {
-        let patience = deadline.saturating_duration_since(Instant::now());
-        let r = live(peers, peer, patience, &pick).await?;
-        match r.call(&msg, Some(timeout)).await {
-            Ok(CallResult::Success(t)) => return Ok(t),
-            Ok(CallResult::SenderError) | Err(_) if Instant::now() < deadline => {
-                tokio::time::sleep(PEER_POLL).await;
-            }
-            other => return peer_err(peer, other),
-        }
-    }
-}
-
 /// Runs `f` on the env on the blocking pool, with a timeout.
 async fn blocking<T: Send + 'static>(
     env: &mut Option<Box<dyn Env>>,
@@ -194,7 +102,7 @@ async fn blocking<T: Send + 'static>(
     op: &'static str,
     f: impl FnOnce(&mut Box<dyn Env>) -> Result<T, EmulatorError> + Send + 'static,
 ) -> Result<T, WorkerFailure> {
-    let mut e = env.take().ok_or(WorkerFailure::Hang { op, ms: 0 })?;
+    let mut e = env.take().ok_or(WorkerFailure::NoEnv { op })?;
     let handle = tokio::task::spawn_blocking(move || {
         let r = f(&mut e);
         (e, r)
@@ -216,27 +124,6 @@ async fn blocking<T: Send + 'static>(
     }
 }
 
-fn peer_err<T>(
-    peer: &'static str,
-    r: Result<CallResult<T>, impl std::fmt::Display>,
-) -> Result<T, WorkerFailure> {
-    match r {
-        Ok(CallResult::Success(t)) => Ok(t),
-        Ok(CallResult::Timeout) => Err(WorkerFailure::Peer {
-            peer,
-            detail: "timed out".into(),
-        }),
-        Ok(CallResult::SenderError) => Err(WorkerFailure::Peer {
-            peer,
-            detail: "dropped the request".into(),
-        }),
-        Err(e) => Err(WorkerFailure::Peer {
-            peer,
-            detail: e.to_string(),
-        }),
-    }
-}
-
 fn phase(name: &'static str, since: Instant) {
     metrics::histogram!(telemetry::STEP_LATENCY, "phase" => name)
         .record(since.elapsed().as_secs_f64());
@@ -244,40 +131,17 @@ fn phase(name: &'static str, since: Instant) {
 
 type StepResult = (StepOutcome, StateProbe, Option<Observation>);
 
-/// A step as the learner trains on it: the prompt context and screenshot the policy was given,
-/// the action it chose as the reference (its box from the UI tree), and, as the data's
-/// version, the oldest policy among the steps so far (they wrote the history in the prompt).
-fn training_context(
-    episode: &str,
-    index: u32,
-    context: PromptContext,
-    obs: &Observation,
-    decision: &Decision,
-    oldest: u64,
-) -> TrainingContext {
-    TrainingContext {
-        example: Example {
-            episode: episode.to_string(),
-            step: index,
-            context,
-            target: decision.output.clone().unwrap_or_default(),
-            reference: Reference::on_screen(decision.action.clone(), obs),
-            screenshot: Some(obs.screenshot.clone()),
-        },
-        policy_version: oldest,
-    }
-}
-
 impl EnvWorkerActor {
+    /// Plays an assignment: reset, then retrieve -> decide -> step until the episode ends, then
+    /// verify, record, and leave its lesson in memory. The episode's state is a
+    /// [`Playthrough`]; this does the I/O around it.
     async fn play(&self, state: &mut EnvWorkerState, a: Assignment) -> Result<(), WorkerFailure> {
         let started = Instant::now();
         let t = &state.timeouts;
         // Every peer is looked up when it is needed, so one restarted meanwhile is found.
         live(&state.peers, "inference", t.inference, |p| p.inference).await?;
-        let task = a.task.clone();
         let session = format!("{}~{}", a.episode_id, a.attempt);
-
-        let reset_task = task.clone();
+        let reset_task = a.task.clone();
         let t0 = Instant::now();
         let (mut obs, before) = blocking(&mut state.env, t.step, "reset", move |e| {
             let obs = e.reset(&reset_task)?;
@@ -286,134 +150,12 @@ impl EnvWorkerActor {
         })
         .await?;
         phase("env", t0);
-        let mut after = before.clone();
-        let mut steps = Vec::new();
-        // The probe after every step: adb sub-goals are judged on them, SimWorld's replay is
-        // checked against them.
-        let mut states = Vec::new();
-        let mut window = state.horizon.map(EpisodicWindow::new);
-        // Σ ψ(o_t) over the episode: k^task of the experience it leaves.
-        let mut screen_sum: Vec<f32> = Vec::new();
-        // The model's own summary of its progress, fed back at the next step.
-        let mut history: Option<String> = None;
-        // With a learner: each step's context exactly as the policy saw it.
-        let mut learn = state.peers.get().learner.is_some().then(Vec::new);
-        let mut oldest = u64::MAX;
-        for index in 0..task.step_budget {
-            let mut context = None;
-            let mut step_memory = None;
-            if let Some(window) = &window {
-                let t0 = Instant::now();
-                let (instruction, shot) = (task.instruction.clone(), obs.screenshot.clone());
-                let r: Retrieval =
-                    ask_memory(&state.peers, t.inference, |reply| MemoryMessage::Retrieve {
-                        instruction: instruction.clone(),
-                        screenshot: shot.clone(),
-                        reply,
-                    })
-                    .await?;
-                phase("retrieval", t0);
-                if screen_sum.is_empty() {
-                    screen_sum = vec![0.0; r.screen_key.len()];
-                }
-                for (s, v) in screen_sum.iter_mut().zip(r.screen_key.iter()) {
-                    *s += v;
-                }
-                step_memory = Some(StepMemory {
-                    semantic: crate::memory::bank::ids(&r.context.semantic),
-                    experiential: crate::memory::bank::ids(&r.context.experiential),
-                });
-                context = Some(Arc::new(StepContext {
-                    episodic: window.context(),
-                    memory: r.context,
-                }));
-            }
-            let t0 = Instant::now();
-            // Asked again of a restarted Inference: a model keeps no per-episode state, and a
-            // scripted policy's successor refuses a session it never began (the episode is
-            // then retried).
-            let decision = call_again(
-                &state.peers,
-                "inference",
-                t.inference,
-                |p| p.inference,
-                |reply| InferenceMessage::Generate {
-                    episode: session.clone(),
-                    task: task.clone(),
-                    obs: obs.clone(),
-                    context: context.clone(),
-                    step: index,
-                    history: history.clone(),
-                    reply,
-                },
-            )
-            .await?
-            .map_err(|e| WorkerFailure::Inference(e.to_string()))?;
-            phase("inference", t0);
-            if let Some(learn) = &mut learn {
-                oldest = oldest.min(decision.version);
-                let ctx =
-                    PromptContext::of_step(&task.instruction, history.clone(), context.as_deref());
-                learn.push(training_context(
-                    &a.episode_id,
-                    index,
-                    ctx,
-                    &obs,
-                    &decision,
-                    oldest,
-                ));
-            }
-            history = decision.summary.clone();
-            let screenshot = if state.screenshots {
-                if let Some(r) = &state.peers.get().recorder {
-                    let _ = r.cast(RecorderMessage::Shot {
-                        episode_id: a.episode_id.clone(),
-                        step: index,
-                        image: obs.screenshot.clone(),
-                    });
-                }
-                Some(RunDir::shot_relative(&a.episode_id, index))
-            } else {
-                None
-            };
-            let action: Action = decision.action.clone();
-            let t0 = Instant::now();
-            let act = action.clone();
-            let (outcome, probe, next): StepResult =
-                blocking(&mut state.env, t.step, "step", move |e| {
-                    let o = e.step(&act)?;
-                    let p = e.probe()?;
-                    let n = if o.done { None } else { Some(e.observe()?) };
-                    Ok((o, p, n))
-                })
-                .await?;
-            phase("env", t0);
-            metrics::counter!(telemetry::STEPS).increment(1);
-            steps.push(Step {
-                index,
-                action,
-                output: decision.output,
-                format_ok: decision.format_error.is_none(),
-                format_error: decision.format_error,
-                effective: outcome.effective,
-                time_ms: obs.time_ms,
-                elapsed_ms: outcome.elapsed_ms,
-                policy_version: decision.version,
-                screenshot,
-                target: target_label(&obs, &decision.action),
-                screen: Some(describe_screen(&obs)),
-                memory: step_memory,
-            });
-            states.push(probe.clone());
-            after = probe;
-            match next {
-                Some(n) if !outcome.done => {
-                    if let Some(w) = &mut window {
-                        w.push(&obs, &decision.action, &n);
-                    }
-                    obs = n
-                }
-                _ => break,
+        let learning = state.peers.get().learner.is_some();
+        let mut play = Playthrough::new(&a, before, state.horizon, learning);
+        for index in 0..a.task.step_budget {
+            match self.step(state, &mut play, &session, index, obs).await? {
+                Some(next) => obs = next,
+                None => break,
             }
         }
         if let Some(inference) = state.peers.get().inference {
@@ -421,66 +163,137 @@ impl EnvWorkerActor {
         }
         // How far behind the policy that ended the episode each step's policy was: weight
         // updates that landed mid-episode make its early steps off-policy.
-        let newest = steps.iter().map(|s| s.policy_version).max().unwrap_or(0);
-        for s in &steps {
-            metrics::histogram!(telemetry::STALENESS).record((newest - s.policy_version) as f64);
+        for s in play.staleness() {
+            metrics::histogram!(telemetry::STALENESS).record(s as f64);
         }
+        let mut record = self.verify(state, &play).await?;
+        record.wall_ms = started.elapsed().as_millis() as u64;
+        self.record(state, play, record).await
+    }
 
-        let states = Arc::new(states);
-        let draft = EpisodeRecord {
-            episode_id: a.episode_id.clone(),
-            task: (*task).clone(),
-            replica: a.replica,
-            policy: state.policy.to_string(),
-            steps,
-            outcome: Outcome::Error,
-            score: 0.0,
-            reward: 0.0,
-            answer: None,
-            completed: false,
-            parts: Vec::new(),
-            subgoals: Vec::new(),
-            error: None,
-            wall_ms: 0,
-        };
-        let mut record = call_again(
+    /// One step: retrieve (with a memory), decide, act. Returns the next observation when the
+    /// episode goes on.
+    async fn step(
+        &self,
+        state: &mut EnvWorkerState,
+        play: &mut Playthrough,
+        session: &str,
+        index: u32,
+        obs: Observation,
+    ) -> Result<Option<Observation>, WorkerFailure> {
+        let t = &state.timeouts;
+        let mut memory = None;
+        if play.has_memory() {
+            let t0 = Instant::now();
+            let (instruction, shot) = (play.task.instruction.clone(), obs.screenshot.clone());
+            let r = ask_memory(&state.peers, t.memory, |reply| MemoryMessage::Retrieve {
+                instruction: instruction.clone(),
+                screenshot: shot.clone(),
+                reply,
+            })
+            .await?;
+            phase("retrieval", t0);
+            memory = Some(play.retrieved(r));
+        }
+        let context = memory.as_ref().map(|m| m.context.clone());
+        let t0 = Instant::now();
+        // Asked again of a restarted Inference: a model keeps no per-episode state, and a
+        // scripted policy's successor refuses a session it never began (the episode is then
+        // retried).
+        let decision = call_again(
+            &state.peers,
+            "inference",
+            t.inference,
+            |p| p.inference,
+            |reply| InferenceMessage::Generate {
+                episode: session.to_string(),
+                task: play.task.clone(),
+                obs: obs.clone(),
+                context: context.clone(),
+                step: index,
+                history: play.history.clone(),
+                reply,
+            },
+        )
+        .await?
+        .map_err(WorkerFailure::Inference)?;
+        phase("inference", t0);
+        play.decided(index, &obs, context.as_deref(), &decision);
+        let screenshot = self.send_shot(state, &play.episode_id, index, &obs);
+        let t0 = Instant::now();
+        let act = decision.action.clone();
+        let (outcome, probe, next): StepResult =
+            blocking(&mut state.env, t.step, "step", move |e| {
+                let o = e.step(&act)?;
+                let p = e.probe()?;
+                let n = if o.done { None } else { Some(e.observe()?) };
+                Ok((o, p, n))
+            })
+            .await?;
+        phase("env", t0);
+        metrics::counter!(telemetry::STEPS).increment(1);
+        let ids = memory.map(|m| m.ids);
+        Ok(play.stepped(index, obs, decision, &outcome, probe, next, screenshot, ids))
+    }
+
+    /// Sends the step's screenshot to the Recorder; the path the step records.
+    fn send_shot(
+        &self,
+        state: &EnvWorkerState,
+        episode_id: &str,
+        index: u32,
+        obs: &Observation,
+    ) -> Option<String> {
+        if !state.screenshots {
+            return None;
+        }
+        if let Some(r) = &state.peers.get().recorder {
+            let _ = r.cast(RecorderMessage::Shot {
+                episode_id: episode_id.to_string(),
+                step: index,
+                image: obs.screenshot.clone(),
+            });
+        }
+        Some(RunDir::shot_relative(episode_id, index))
+    }
+
+    /// The Verifier's judgement of the episode.
+    async fn verify(
+        &self,
+        state: &mut EnvWorkerState,
+        play: &Playthrough,
+    ) -> Result<Box<EpisodeRecord>, WorkerFailure> {
+        let draft = play.draft(state.policy);
+        let states = Arc::new(play.states.clone());
+        call_again(
             &state.peers,
             "verifier",
-            t.verify,
+            state.timeouts.verify,
             |p| p.verifier,
             |reply| VerifierMessage::Verify {
                 record: Box::new(draft.clone()),
-                before: Box::new(before.clone()),
-                after: Box::new(after.clone()),
+                before: Box::new(play.before.clone()),
+                after: Box::new(play.after().clone()),
                 states: states.clone(),
                 reply,
             },
         )
         .await?
-        .map_err(|e| WorkerFailure::Peer {
-            peer: "verifier",
-            detail: e.to_string(),
-        })?;
-        record.wall_ms = started.elapsed().as_millis() as u64;
+        .map_err(|e| WorkerFailure::peer("verifier", e))
+    }
+
+    /// Records the judged episode exactly once, then feeds the learner and the memory, and
+    /// tells the dispatcher and the supervisor.
+    async fn record(
+        &self,
+        state: &mut EnvWorkerState,
+        mut play: Playthrough,
+        record: Box<EpisodeRecord>,
+    ) -> Result<(), WorkerFailure> {
+        let t = &state.timeouts;
         let t0 = Instant::now();
         let success = record.outcome == Outcome::Success;
-        let lesson = window.is_some().then(|| {
-            let norm = screen_sum.iter().map(|x| x * x).sum::<f32>().sqrt();
-            let key = if norm > 0.0 {
-                screen_sum.iter().map(|x| x / norm).collect()
-            } else {
-                screen_sum.clone()
-            };
-            let mut experience = summary::experience(&record, key);
-            experience.episode_id = format!("{}/{}", state.run_id, record.episode_id);
-            let mut rule = summary::navigation_rule(&record);
-            if let Some(crate::memory::semantic::RuleSource::Learned { episode }) =
-                rule.as_mut().map(|r| &mut r.source)
-            {
-                *episode = experience.episode_id.clone();
-            }
-            (experience, rule)
-        });
+        let lesson = play.lesson(&record, &state.run_id);
         let appended = call_again(
             &state.peers,
             "recorder",
@@ -492,14 +305,11 @@ impl EnvWorkerActor {
             },
         )
         .await?
-        .map_err(|e| WorkerFailure::Peer {
-            peer: "recorder",
-            detail: e.to_string(),
-        })?;
+        .map_err(|e| WorkerFailure::peer("recorder", e))?;
         phase("record", t0);
         if appended == Appended::Recorded {
             // Recorded once, trained on once: a retry's duplicate never reaches the learner.
-            if let (Some(l), Some(contexts)) = (state.peers.get().learner, learn) {
+            if let (Some(l), Some(contexts)) = (state.peers.get().learner, play.take_training()) {
                 let _ = l.cast(LearnerMessage::Contexts(contexts));
             }
         }
@@ -507,20 +317,20 @@ impl EnvWorkerActor {
             // After the recorder's ack: memory never holds an episode the log lacks. A worker
             // lost between the two loses this experience only; a retried message adds nothing
             // twice (the Memory actor skips episodes it holds).
-            let remembered = ask_memory(&state.peers, t.record, |reply| MemoryMessage::Remember {
+            let remembered = ask_memory(&state.peers, t.memory, |reply| MemoryMessage::Remember {
                 experiences: vec![experience.clone()],
                 rules: rule.clone().into_iter().collect(),
                 reply,
             })
             .await;
             if let Err(e) = remembered {
-                tracing::warn!("{}: recorded, but not remembered: {e}", a.episode_id);
+                tracing::warn!("{}: recorded, but not remembered: {e}", play.episode_id);
             }
         }
         let peers = state.peers.get();
         if let Some(d) = &peers.dispatcher {
             let _ = d.cast(DispatcherMessage::Completed {
-                episode_id: a.episode_id.clone(),
+                episode_id: play.episode_id.clone(),
                 success,
             });
         }
@@ -607,5 +417,32 @@ impl Actor for EnvWorkerActor {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A memory outage: with no Memory actor, a step's request is tried MEMORY_ATTEMPTS times
+    /// with growing backoff (a restarting memory gets time to come back), then fails the step
+    /// with a peer failure naming the memory.
+    #[tokio::test(start_paused = true)]
+    async fn a_memory_outage_is_waited_out_with_backoff_then_fails_the_step() {
+        let peers = Peers::default();
+        let t0 = tokio::time::Instant::now();
+        let r = ask_memory(&peers, Duration::from_secs(1), |reply| {
+            MemoryMessage::Remember {
+                experiences: vec![],
+                rules: vec![],
+                reply,
+            }
+        })
+        .await;
+        let err = r.expect_err("no memory runs");
+        assert_eq!(err.cause(), "peer");
+        assert_eq!(err.to_string(), "memory: not running");
+        let backoff: u64 = (1..MEMORY_ATTEMPTS).map(|a| 50u64 << (2 * a)).sum();
+        assert_eq!(t0.elapsed(), Duration::from_millis(backoff));
     }
 }

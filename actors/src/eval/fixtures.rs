@@ -3,7 +3,7 @@
 //! oracle tapped, so a loader that reads them back and a rule that scores them can be checked
 //! against known answers without downloading any dataset.
 //!
-//! [`record`] plays the episodes; [`write_all`] writes ScreenSpot, AndroidControl and
+//! [`record`] plays the episodes; [`super::export::write_all`] writes ScreenSpot, AndroidControl and
 //! GUIOdyssey layouts side by side under one directory (`segactl eval make-fixtures`).
 
 use std::path::Path;
@@ -202,28 +202,6 @@ pub fn describe(action: &Action, target: Option<&UiElement>) -> String {
         Action::Complete { .. } => "Finish the task".into(),
         Action::Impossible => "Give up".into(),
     }
-}
-
-/// What [`write_all`] wrote.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct FixtureSummary {
-    pub episodes: usize,
-    pub screenspot_samples: usize,
-    pub android_control_episodes: usize,
-    pub odyssey_episodes: usize,
-}
-
-/// Writes every format under `out`: `screenspot/`, `android_control/`, `guiodyssey/`.
-pub fn write_all(out: &Path, episodes: &[RecordedEpisode]) -> Result<FixtureSummary, EvalError> {
-    Ok(FixtureSummary {
-        episodes: episodes.len(),
-        screenspot_samples: super::screenspot::write(&out.join("screenspot"), episodes)?,
-        android_control_episodes: super::android_control::write(
-            &out.join("android_control"),
-            episodes,
-        )?,
-        odyssey_episodes: super::odyssey::write(&out.join("guiodyssey"), episodes)?,
-    })
 }
 
 pub(crate) fn create_dir(dir: &Path) -> Result<(), EvalError> {

@@ -31,14 +31,7 @@ pub enum Agent<'a> {
     Predictions(&'a Predictions),
 }
 
-/// A line of a predictions file that could not be used.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct LineError {
-    /// 1-based line number.
-    pub line: usize,
-    pub id: Option<String>,
-    pub error: String,
-}
+pub use super::report::LineError;
 
 /// A parsed predictions file.
 #[derive(Clone, Debug, Default)]

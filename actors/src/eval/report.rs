@@ -10,7 +10,6 @@ use serde::{Deserialize, Serialize};
 use crate::action::Action;
 
 use super::metrics::{Rules, StepVerdict};
-use super::offline::LineError;
 use super::{Bench, Dataset, EvalError};
 
 /// Counts behind the accuracies of one column.
@@ -260,4 +259,13 @@ fn truncate(s: &str, n: usize) -> String {
     } else {
         s.chars().take(n - 1).collect::<String>() + "…"
     }
+}
+
+/// A line of a predictions file that could not be used.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LineError {
+    /// 1-based line number.
+    pub line: usize,
+    pub id: Option<String>,
+    pub error: String,
 }

@@ -15,7 +15,6 @@ use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::time::Instant;
 
-use crossbeam_channel::Sender;
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 use thiserror::Error;
 
@@ -26,81 +25,13 @@ use crate::inference::model_policy::{self, Published, Served, StepInput};
 use crate::inference::policy::Policy;
 use crate::memory::StepContext;
 use crate::observation::Observation;
-use crate::rollout::{BatchConfig, PolicyFactory};
+use crate::config::BatchConfig;
+use crate::inference::factory::PolicyFactory;
 use crate::task::TaskInstance;
 use crate::telemetry;
+use crate::thread_shell::ThreadShell;
 
-#[derive(Debug, Error)]
-pub enum InferenceError {
-    #[error("policy {policy} failed on {episode}: {detail}")]
-    Policy {
-        policy: &'static str,
-        episode: String,
-        detail: String,
-    },
-    #[error("the inference thread is gone")]
-    Closed,
-    #[error("the model failed: {0}")]
-    Model(String),
-    #[error("policy {0} has no weights to update (only a model policy does)")]
-    NoWeights(&'static str),
-}
-
-/// A policy's answer.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Decision {
-    pub action: Action,
-    /// Raw model output, when the policy produces text.
-    pub output: Option<String>,
-    pub version: u64,
-    /// Why the output did not parse (the action is then a `wait`); `None` when it did.
-    pub format_error: Option<String>,
-    /// The model's `<History_Summary>`: the next step's "Previous History Summary".
-    pub summary: Option<String>,
-}
-
-impl Decision {
-    /// A scripted policy's answer: no text, always well-formed.
-    pub fn scripted(action: Action, version: u64) -> Decision {
-        Decision {
-            action,
-            output: None,
-            version,
-            format_error: None,
-            summary: None,
-        }
-    }
-}
-
-pub enum InferenceMessage {
-    /// The next action for an episode's current observation.
-    Generate {
-        episode: String,
-        task: Arc<TaskInstance>,
-        obs: Observation,
-        /// TTME's contexts for this step (scripted policies do not read them).
-        context: Option<Arc<StepContext>>,
-        /// The step's index in the episode (a model's sampling seed mixes it in).
-        step: u32,
-        /// The model's history summary from the previous step.
-        history: Option<String>,
-        reply: RpcReplyPort<Result<Decision, InferenceError>>,
-    },
-    /// The episode is over: drop its session.
-    End { episode: String },
-    /// Serve `adapter` (a PEFT directory; `None` for the bare checkpoint) as `version` from the
-    /// next batch on; answered with the version once it is in.
-    UpdateWeights {
-        version: u64,
-        adapter: Option<std::path::PathBuf>,
-        reply: RpcReplyPort<Result<u64, InferenceError>>,
-    },
-    /// The model thread's handle, for callers that sample through it directly (the learner's
-    /// groups of G completions); `None` for scripted policies.
-    Server {
-        reply: RpcReplyPort<Option<ModelServer>>,
-    },
-}
+pub use crate::protocol::inference::{Decision, InferenceError, InferenceMessage};
 
 enum Request {
     Generate {
@@ -130,8 +61,7 @@ pub struct InferenceState {
 
 enum Backend {
     Scripted {
-        tx: Sender<Request>,
-        thread: Option<std::thread::JoinHandle<()>>,
+        shell: ThreadShell<Request>,
     },
     Model {
         policy: Arc<dyn PolicyFactory>,
@@ -252,15 +182,11 @@ impl Actor for InferenceActor {
                 },
             });
         }
-        let (tx, rx) = crossbeam_channel::unbounded();
-        let thread = std::thread::Builder::new()
-            .name("inference".into())
-            .spawn(move || serve(rx, args.policy, args.batch, args.version))?;
+        let shell = ThreadShell::spawn("inference", move |rx| {
+            serve(rx, args.policy, args.batch, args.version)
+        })?;
         Ok(InferenceState {
-            backend: Backend::Scripted {
-                tx,
-                thread: Some(thread),
-            },
+            backend: Backend::Scripted { shell },
         })
     }
 
@@ -270,14 +196,8 @@ impl Actor for InferenceActor {
         state: &mut InferenceState,
     ) -> Result<(), ActorProcessingErr> {
         match &mut state.backend {
-            Backend::Scripted { tx, thread } => {
-                // Closing the channel ends the thread once it has answered what it holds.
-                let (dead, _) = crossbeam_channel::bounded(0);
-                *tx = dead;
-                if let Some(t) = thread.take() {
-                    let _ = tokio::task::spawn_blocking(move || t.join()).await;
-                }
-            }
+            // The thread ends once it has answered what it holds.
+            Backend::Scripted { shell } => shell.stop().await,
             Backend::Model { served, policy } => {
                 // The model thread ends when the last handle goes: answers in flight still
                 // arrive (their tasks hold a handle), then it exits. Not joined: a stopping
@@ -299,7 +219,7 @@ impl Actor for InferenceActor {
         state: &mut InferenceState,
     ) -> Result<(), ActorProcessingErr> {
         match &mut state.backend {
-            Backend::Scripted { tx, .. } => {
+            Backend::Scripted { shell } => {
                 let req = match message {
                     InferenceMessage::Generate {
                         episode,
@@ -326,7 +246,7 @@ impl Actor for InferenceActor {
                         return Ok(());
                     }
                 };
-                if tx.send(req).is_err() {
+                if shell.send(req).is_err() {
                     return Err("the inference thread is gone".into());
                 }
             }

@@ -22,11 +22,13 @@
 
 pub mod chat;
 pub mod config;
+pub mod device;
 pub mod generate;
 pub mod lora;
 pub mod processor;
 pub mod sampling;
 pub mod server;
+pub mod tensors;
 pub mod text;
 pub mod tiktoken;
 pub mod tiny;
@@ -70,6 +72,8 @@ pub enum ModelError {
         op: &'static str,
         source: candle_core::Error,
     },
+    #[error(transparent)]
+    Device(#[from] device::DeviceError),
 }
 
 impl ModelError {
@@ -82,6 +86,7 @@ impl ModelError {
             ModelError::Tokenizer { .. } => "tokenizer",
             ModelError::Input { .. } => "input",
             ModelError::Candle { .. } => "candle",
+            ModelError::Device(_) => "device",
         }
     }
 

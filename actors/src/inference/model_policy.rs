@@ -21,21 +21,21 @@ use image::{buffer::ConvertBuffer, RgbImage, RgbaImage};
 use serde::{Deserialize, Serialize};
 use tokenizers::Tokenizer;
 
-use super::actor::Decision;
 use super::model::chat::{self, Content, Message};
 use super::model::generate::{Generation, GenerationRequest};
 use super::model::processor::ImageProcessor;
 use super::model::sampling::SamplingParams;
 use super::model::server::{Completion, ModelServer, Scheduling, ServeConfig};
 use super::model::vlm::Prompt;
-use super::model::weights::Checkpoint;
+use super::model::device::DeviceSpec;
+use super::model::weights::{default_dtype, Checkpoint};
 use super::model::ModelError;
 use super::policy::{Policy, PolicyError};
 use crate::action::Action;
 use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::prompt::{self, PromptContext, PromptTemplate};
-use crate::rollout::PolicyFactory;
+use crate::protocol::Decision;
 use crate::task::{splitmix64, TaskInstance};
 use crate::telemetry;
 
@@ -78,6 +78,8 @@ pub struct ModelSpec {
     pub serve: ServeConfig,
     /// Base of every step's sampling seed (the episode and step are mixed in).
     pub seed: u64,
+    /// Where the model is served (`--device`).
+    pub device: DeviceSpec,
 }
 
 impl ModelSpec {
@@ -93,6 +95,7 @@ impl ModelSpec {
                 scheduling: Scheduling::Continuous,
             },
             seed: 0,
+            device: DeviceSpec::Cpu,
         }
     }
 }
@@ -116,6 +119,8 @@ pub struct PromptEncoder {
     pub template: PromptTemplate,
     /// Attach the screenshot when there is one (`--no-image` turns it off).
     pub image: bool,
+    /// Where the preprocessed pixels go: the model's device.
+    device: Device,
 }
 
 const PROMPT: &str = "build a model prompt";
@@ -134,7 +139,14 @@ impl PromptEncoder {
             merge_size,
             template,
             image,
+            device: Device::Cpu,
         }
+    }
+
+    /// The same encoder, preparing images on `device` (the model's).
+    pub fn on(mut self, device: Device) -> PromptEncoder {
+        self.device = device;
+        self
     }
 
     /// The prompt of `ctx`, the screenshot attached when the encoder takes images and there is
@@ -149,7 +161,7 @@ impl PromptEncoder {
         let mut images = Vec::new();
         if let Some(shot) = screenshot.filter(|_| self.image) {
             let rgb: RgbImage = shot.convert();
-            images.push(self.processor.preprocess(&rgb, &Device::Cpu)?);
+            images.push(self.processor.preprocess(&rgb, &self.device)?);
             user.push(Content::Image);
         }
         user.push(Content::Text(p.user));
@@ -204,7 +216,8 @@ impl Prompter {
                 config.vision.spatial_merge_size,
                 template,
                 decoding.image,
-            ),
+            )
+            .on(ck.model.device().clone()),
             stop_tokens: config.eos_token_ids.clone(),
             decoding,
         }
@@ -286,8 +299,8 @@ pub struct Served {
 
 /// Loads the checkpoint with the adapter `published` names and starts the model thread.
 pub fn serve(spec: &ModelSpec, published: &Published) -> Result<Served, ModelError> {
-    let device = Device::Cpu;
-    let mut ck = Checkpoint::load(&spec.dir, &device, DType::F32)?;
+    let device = spec.device.open()?;
+    let mut ck = Checkpoint::load(&spec.dir, &device, default_dtype(&device))?;
     if let Some(adapter) = published.adapter.as_deref() {
         let adapters = ck.model.load_lora(adapter)?;
         ck.model.attach_lora(&adapters)?;
@@ -374,6 +387,15 @@ impl ModelPolicy {
         self.shared().map(|_| ())
     }
 
+    /// A policy session on this model, for one episode (what its factory creates).
+    pub fn session(&self) -> Box<dyn Policy> {
+        Box::new(ModelSession {
+            served: self.shared(),
+            seed: self.spec.seed,
+            episode: None,
+        })
+    }
+
     fn shared(&self) -> Result<Arc<Served>, String> {
         self.shared
             .get_or_init(|| {
@@ -382,24 +404,6 @@ impl ModelPolicy {
                     .map_err(|e| e.to_string())
             })
             .clone()
-    }
-}
-
-impl PolicyFactory for ModelPolicy {
-    fn name(&self) -> &'static str {
-        "model"
-    }
-
-    fn create(&self, _stream: u64) -> Box<dyn Policy> {
-        Box::new(ModelSession {
-            served: self.shared(),
-            seed: self.spec.seed,
-            episode: None,
-        })
-    }
-
-    fn model(&self) -> Option<&ModelPolicy> {
-        Some(self)
     }
 }
 

@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
+use crossbeam_channel::{Receiver, RecvTimeoutError};
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 use serde::Serialize;
 
@@ -47,99 +47,16 @@ use crate::inference::model::server::ModelServer;
 use crate::inference::model::vlm::Prompt;
 use crate::prompt::PromptTemplate;
 use crate::telemetry;
+use crate::thread_shell::ThreadShell;
 
-/// Gives the learner a model server to sample from and publish to; `None` while there is none
-/// (Inference restarting). Asked again whenever the server held stops answering.
-pub type ServerSource = Arc<dyn Fn() -> Option<ModelServer> + Send + Sync>;
+pub use crate::config::LearnerConfig;
+pub use crate::protocol::learner::{
+    LearnerMessage, LearnerStatus, ServerSource, TrainingContext,
+};
+
 
 /// The `stage` a learner actor's checkpoints record.
 pub const STAGE: &str = "grpo-online";
-
-/// How the learner trains and publishes.
-#[derive(Clone, Debug)]
-pub struct LearnerConfig {
-    /// The base checkpoint (the model the server serves under the adapters).
-    pub model: PathBuf,
-    /// Checkpoints (`step-N/`), published adapters (`published/vN/`), `metrics.jsonl`, `LOCK`.
-    pub out: PathBuf,
-    pub lora: LoraConfig,
-    pub template: PromptTemplate,
-    /// Attach each context's screenshot to its prompt: the rollout's `Decoding::image`, so the
-    /// learner samples and scores the prompt the worker's model acted on.
-    pub image: bool,
-    pub grpo: GrpoConfig,
-    /// GRPO steps per published version (each publication is preceded by a checkpoint).
-    pub publish_every: u64,
-    /// Largest learner version − data version admitted (ARCHITECTURE.md: default 1).
-    pub max_staleness: u64,
-    /// Contexts held waiting for a step at most; beyond it the oldest are dropped.
-    pub max_pending: usize,
-    /// How long a generation or a weight swap may take on the server.
-    pub server_timeout: Duration,
-    /// How long a new learner waits for the one it replaces to release `out/LOCK`.
-    pub lock_wait: Duration,
-}
-
-impl LearnerConfig {
-    /// The paper's GRPO settings over `model`, writing into `out`.
-    pub fn new(model: PathBuf, out: PathBuf) -> LearnerConfig {
-        LearnerConfig {
-            model,
-            out,
-            lora: LoraConfig::paper(),
-            template: PromptTemplate::default(),
-            image: true,
-            grpo: GrpoConfig::default(),
-            publish_every: 1,
-            max_staleness: 1,
-            max_pending: 4096,
-            server_timeout: Duration::from_secs(600),
-            lock_wait: Duration::from_secs(600),
-        }
-    }
-}
-
-/// One context to train on: a verified step and the policy version that reached it.
-#[derive(Clone, Debug)]
-pub struct TrainingContext {
-    pub example: Example,
-    pub policy_version: u64,
-}
-
-/// What the learner has done, as [`LearnerMessage::Status`] reports it.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct LearnerStatus {
-    /// GRPO steps taken (checkpointed ones survive a restart).
-    pub step: u64,
-    /// The version last published (the learner's version).
-    pub version: u64,
-    /// The checkpoint step this incarnation resumed from.
-    pub resumed_from: Option<u64>,
-    /// Contexts waiting for a step.
-    pub pending: usize,
-    /// Contexts and answer groups admitted / dropped for staleness.
-    pub admitted: u64,
-    pub dropped_stale: u64,
-    /// Contexts dropped because too many were waiting.
-    pub dropped_overflow: u64,
-    /// Largest staleness admitted.
-    pub max_staleness_seen: u64,
-    /// Versions published by this incarnation, and the last publication's time.
-    pub published: u64,
-    pub last_sync_s: f64,
-    pub last: Option<GrpoStep>,
-}
-
-/// The learner's only input.
-pub enum LearnerMessage {
-    /// Verified steps to train on.
-    Contexts(Vec<TrainingContext>),
-    Status {
-        reply: RpcReplyPort<LearnerStatus>,
-    },
-    /// The learner thread failed: the actor stops with the error for its supervisor.
-    Failed(String),
-}
 
 pub struct LearnerArgs {
     pub cfg: LearnerConfig,
@@ -149,9 +66,8 @@ pub struct LearnerArgs {
 pub struct LearnerActor;
 
 pub struct LearnerState {
-    tx: Sender<Vec<TrainingContext>>,
+    shell: ThreadShell<Vec<TrainingContext>>,
     status: Arc<Mutex<LearnerStatus>>,
-    thread: Option<std::thread::JoinHandle<()>>,
 }
 
 /// The learner's thread and what it owns.
@@ -199,11 +115,12 @@ impl Worker {
     ) -> Result<Worker, LearnerError> {
         std::fs::create_dir_all(&cfg.out).map_err(io_err("create the learner dir", &cfg.out))?;
         let lock = lock_dir(&cfg.out, cfg.lock_wait)?;
-        let policy = TrainPolicy::load(
+        let policy = TrainPolicy::load_on(
             &cfg.model,
             Trainable::Lora(cfg.lora.clone()),
             cfg.template.clone(),
             cfg.grpo.seed,
+            cfg.device,
         )?
         .with_image(cfg.image);
         let mut trainer = GrpoTrainer::online(policy, cfg.grpo.clone())?;
@@ -570,12 +487,9 @@ impl Actor for LearnerActor {
         args: LearnerArgs,
     ) -> Result<LearnerState, ActorProcessingErr> {
         let status = Arc::new(Mutex::new(LearnerStatus::default()));
-        let (tx, rx) = crossbeam_channel::unbounded();
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
         let shared = status.clone();
-        let thread = std::thread::Builder::new()
-            .name("learner".into())
-            .spawn(move || {
+        let shell = ThreadShell::spawn("learner", move |rx| {
                 let worker = match Worker::open(args.cfg, args.server, shared) {
                     Ok(w) => {
                         let _ = ready_tx.send(Ok(()));
@@ -590,15 +504,11 @@ impl Actor for LearnerActor {
                     metrics::counter!(telemetry::LEARNER_ERRORS, "kind" => e.kind()).increment(1);
                     let _ = myself.cast(LearnerMessage::Failed(e.to_string()));
                 }
-            })?;
+        })?;
         ready_rx
             .await
             .map_err(|_| "the learner thread ended while loading")??;
-        Ok(LearnerState {
-            tx,
-            status,
-            thread: Some(thread),
-        })
+        Ok(LearnerState { shell, status })
     }
 
     async fn post_stop(
@@ -606,12 +516,8 @@ impl Actor for LearnerActor {
         _myself: ActorRef<Self::Msg>,
         state: &mut LearnerState,
     ) -> Result<(), ActorProcessingErr> {
-        // Closing the channel ends the thread after the step it is in.
-        let (dead, _) = crossbeam_channel::bounded(0);
-        state.tx = dead;
-        if let Some(t) = state.thread.take() {
-            let _ = tokio::task::spawn_blocking(move || t.join()).await;
-        }
+        // The thread ends after the step it is in.
+        state.shell.stop().await;
         Ok(())
     }
 
@@ -634,7 +540,7 @@ impl Actor for LearnerActor {
             }
             LearnerMessage::Failed(e) => return Err(format!("learner: {e}").into()),
         };
-        if state.tx.send(contexts).is_err() {
+        if state.shell.send(contexts).is_err() {
             return Err("the learner thread is gone".into());
         }
         Ok(())

@@ -167,7 +167,7 @@ impl GrpoTrainer {
         let config =
             Config::from_file(&policy.dir.join("config.json")).map_err(LearnerError::model(op))?;
         let vb =
-            var_builder(&policy.dir, DType::F32, &Device::Cpu).map_err(LearnerError::model(op))?;
+            var_builder(&policy.dir, DType::F32, policy.device()).map_err(LearnerError::model(op))?;
         let reference = Qwen25Vl::new(&config, vb).map_err(LearnerError::model(op))?;
         let opt = AdamW::new(
             policy.vars().to_vec(),

@@ -14,6 +14,7 @@ use tokenizers::Tokenizer;
 use super::dataset::Example;
 use super::LearnerError;
 use crate::inference::model::config::Config;
+use crate::inference::model::device::DeviceSpec;
 use crate::inference::model::generate::{generate, Generation, GenerationRequest};
 use crate::inference::model::lora::{LoraAdapters, LoraConfig};
 use crate::inference::model::processor::ImageProcessor;
@@ -60,7 +61,21 @@ impl TrainPolicy {
         template: PromptTemplate,
         seed: u64,
     ) -> Result<TrainPolicy, LearnerError> {
-        let device = Device::Cpu;
+        TrainPolicy::load_on(dir, what, template, seed, DeviceSpec::Cpu)
+    }
+
+    /// Loads `dir` on `device`. Weights stay f32 on every device: they are the optimiser's
+    /// master copies (serving follows `default_dtype`: bf16 on CUDA).
+    pub fn load_on(
+        dir: &Path,
+        what: Trainable,
+        template: PromptTemplate,
+        seed: u64,
+        device: DeviceSpec,
+    ) -> Result<TrainPolicy, LearnerError> {
+        let device = device
+            .open()
+            .map_err(|e| LearnerError::model(LOAD)(e.into()))?;
         let config =
             Config::from_file(&dir.join("config.json")).map_err(LearnerError::model(LOAD))?;
         let tokenizer =
@@ -72,7 +87,8 @@ impl TrainPolicy {
             config.vision.spatial_merge_size,
             template,
             true,
-        );
+        )
+        .on(device.clone());
         let (model, snapshot, varmap, lora, vars) = match what {
             Trainable::Full => {
                 let (model, varmap) = trainable(dir, &config, DType::F32, &device)
@@ -113,6 +129,11 @@ impl TrainPolicy {
             vars,
             dir: dir.to_path_buf(),
         })
+    }
+
+    /// The device the policy lives on.
+    pub fn device(&self) -> &Device {
+        self.model.device()
     }
 
     /// The trainable tensors, in a stable order.
@@ -257,6 +278,10 @@ fn detached_model(config: &Config, varmap: &VarMap) -> Result<Qwen25Vl, LearnerE
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect();
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+    let device = tensors
+        .values()
+        .next()
+        .map_or(Device::Cpu, |t| t.device().clone());
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, &device);
     Qwen25Vl::new(config, vb).map_err(LearnerError::model(LOAD))
 }

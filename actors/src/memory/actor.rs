@@ -9,7 +9,7 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, Sender};
+use crossbeam_channel::Receiver;
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
 use crate::emulator::chaos::MemoryFaults;
@@ -21,6 +21,9 @@ use crate::memory::semantic::RuleDraft;
 use crate::memory::MemoryContext;
 use crate::observation::Screenshot;
 use crate::telemetry;
+use crate::thread_shell::ThreadShell;
+
+pub use crate::protocol::memory::{MemoryMessage, Remembered, Retrieval};
 
 /// New entries between two index dumps.
 const CHECKPOINT_EVERY: usize = 20_000;
@@ -28,40 +31,6 @@ const CHECKPOINT_EVERY: usize = 20_000;
 const MAX_BATCH: usize = 64;
 /// How long the thread waits for more requests after the first.
 const MAX_WAIT: Duration = Duration::from_micros(500);
-
-/// What a step gets back.
-#[derive(Clone, Debug)]
-pub struct Retrieval {
-    pub context: MemoryContext,
-    /// ψ(o_t): the worker pools these into the experience's k^task.
-    pub screen_key: Arc<[f32]>,
-}
-
-/// What was added by a `Remember`.
-#[derive(Clone, Debug, Default, PartialEq, Eq)]
-pub struct Remembered {
-    pub experiences: Vec<u64>,
-    pub rules: Vec<u64>,
-}
-
-pub enum MemoryMessage {
-    /// C^sem and C^exp for one step of an episode.
-    Retrieve {
-        instruction: String,
-        screenshot: Screenshot,
-        reply: RpcReplyPort<Result<Retrieval, MemoryError>>,
-    },
-    /// New experiences and rules (answered once they are durable). An experience whose episode
-    /// is already held is skipped, so a retried message adds nothing twice.
-    Remember {
-        experiences: Vec<ExperienceDraft>,
-        rules: Vec<RuleDraft>,
-        reply: RpcReplyPort<Result<Remembered, MemoryError>>,
-    },
-    Stats {
-        reply: RpcReplyPort<MemoryStats>,
-    },
-}
 
 pub struct MemoryArgs {
     pub cfg: MemoryConfig,
@@ -72,8 +41,7 @@ pub struct MemoryArgs {
 pub struct MemoryActor;
 
 pub struct MemoryState {
-    tx: Sender<MemoryMessage>,
-    thread: Option<std::thread::JoinHandle<()>>,
+    shell: ThreadShell<MemoryMessage>,
 }
 
 fn serve(rx: Receiver<MemoryMessage>, mut bank: MemoryBank) {
@@ -232,14 +200,8 @@ impl Actor for MemoryActor {
             s.successes,
             t0.elapsed().as_secs_f64() * 1e3
         );
-        let (tx, rx) = crossbeam_channel::unbounded();
-        let thread = std::thread::Builder::new()
-            .name("memory".into())
-            .spawn(move || serve(rx, bank))?;
-        Ok(MemoryState {
-            tx,
-            thread: Some(thread),
-        })
+        let shell = ThreadShell::spawn("memory", move |rx| serve(rx, bank))?;
+        Ok(MemoryState { shell })
     }
 
     async fn post_stop(
@@ -247,12 +209,8 @@ impl Actor for MemoryActor {
         _myself: ActorRef<Self::Msg>,
         state: &mut MemoryState,
     ) -> Result<(), ActorProcessingErr> {
-        // Closing the channel ends the thread once it has served what it holds.
-        let (dead, _) = crossbeam_channel::bounded(0);
-        state.tx = dead;
-        if let Some(t) = state.thread.take() {
-            let _ = tokio::task::spawn_blocking(move || t.join()).await;
-        }
+        // The thread ends once it has served what it holds.
+        state.shell.stop().await;
         Ok(())
     }
 
@@ -262,7 +220,7 @@ impl Actor for MemoryActor {
         message: MemoryMessage,
         state: &mut MemoryState,
     ) -> Result<(), ActorProcessingErr> {
-        if state.tx.send(message).is_err() {
+        if state.shell.send(message).is_err() {
             return Err("the memory thread is gone".into());
         }
         Ok(())

@@ -2,7 +2,7 @@
 //! position rule that [`super::parse`]'s module doc states.
 
 use super::literal::Literal;
-use super::parse::{FormatError, Repair};
+use super::format::{FormatError, Repair};
 use crate::action::{Action, ActionError, ActionKind, Answer};
 
 fn field<'a>(object: &'a Literal, names: &[&str]) -> Option<&'a Literal> {

@@ -54,7 +54,7 @@ fn fixtures() -> &'static (Vec<RecordedEpisode>, PathBuf) {
             eps.len()
         );
         let dir = scratch("fixtures");
-        let s = fixtures::write_all(&dir, &eps).unwrap();
+        let s = sega_actors::eval::export::write_all(&dir, &eps).unwrap();
         assert!(s.screenspot_samples >= 5, "{s:?}");
         assert!(
             s.android_control_episodes >= 3 && s.odyssey_episodes >= 1,

@@ -69,13 +69,10 @@ async fn relabels_survive_verifier_kills_and_are_written_once() {
     let handle = rollout::start(config(&dir, suite.clone())).await.unwrap();
     let peers = handle.peers.clone();
     let episodes = dir.join("episodes.jsonl");
-    let count = || read_episodes(&episodes).map_or(0, |l| l.records.len());
-    let deadline = std::time::Instant::now() + Duration::from_secs(240);
     for i in 1..=3 {
-        while count() < 8 * i {
-            assert!(std::time::Instant::now() < deadline, "no progress");
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
+        tokio::time::timeout(Duration::from_secs(240), handle.logged(8 * i))
+            .await
+            .expect("no progress");
         peers.get().verifier.expect("a verifier").kill();
     }
     let outcome = tokio::time::timeout(Duration::from_secs(300), handle.wait())

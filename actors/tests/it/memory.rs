@@ -553,16 +553,9 @@ async fn a_rollout_survives_its_memory_being_killed() {
     let handle = rollout::start(cfg).await.unwrap();
     let peers = handle.peers.clone();
     let episodes = dir.join("run").join("episodes.jsonl");
-    let count = || {
-        read_episodes(&episodes)
-            .map(|l| l.records.len())
-            .unwrap_or(0)
-    };
-    let deadline = std::time::Instant::now() + Duration::from_secs(300);
-    while count() < 10 {
-        assert!(std::time::Instant::now() < deadline, "no progress");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    tokio::time::timeout(Duration::from_secs(300), handle.logged(10))
+        .await
+        .expect("no progress");
     peers.get().memory.expect("a memory actor runs").kill();
     let outcome = tokio::time::timeout(Duration::from_secs(600), handle.wait())
         .await

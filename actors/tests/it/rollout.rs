@@ -173,20 +173,13 @@ async fn singleton_actors_are_restarted() {
     let handle = rollout::start(cfg).await.unwrap();
     let peers = handle.peers.clone();
     let episodes = dir.join("episodes.jsonl");
-    let count = || {
-        read_episodes(&episodes)
-            .map(|l| l.records.len())
-            .unwrap_or(0)
-    };
-    let deadline = std::time::Instant::now() + Duration::from_secs(120);
     for (i, kill) in ["inference", "verifier", "recorder"]
         .into_iter()
         .enumerate()
     {
-        while count() < 5 * (i + 1) {
-            assert!(std::time::Instant::now() < deadline, "no progress");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        tokio::time::timeout(Duration::from_secs(120), handle.logged(5 * (i + 1)))
+            .await
+            .expect("no progress");
         let p = peers.get();
         match kill {
             "inference" => p.inference.unwrap().kill(),
@@ -242,9 +235,11 @@ async fn two_recorders_of_one_log_write_an_episode_once() {
         error: None,
         wall_ms: 0,
     };
+    let lines = std::sync::Arc::new(tokio::sync::watch::channel(0).0);
     let args = || RecorderArgs {
         run: RunDir::new(&dir),
         screenshots: false,
+        lines: lines.clone(),
     };
     let (a, _) = ractor::Actor::spawn(None, RecorderActor, args())
         .await

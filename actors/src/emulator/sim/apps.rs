@@ -14,7 +14,6 @@ use rand_chacha::ChaCha8Rng;
 
 use super::render::Icon;
 use super::state::PhoneData;
-use super::ui::{Jitter, SliderTarget};
 
 pub mod calendar;
 pub mod clock;
@@ -25,6 +24,9 @@ pub mod launcher;
 pub mod messages;
 pub mod notes;
 pub mod settings;
+pub mod ui;
+
+use ui::{Jitter, SliderTarget};
 
 /// The installed apps.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]

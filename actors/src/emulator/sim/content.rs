@@ -8,7 +8,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::apps::{App, Realism};
 use super::state::*;
-use super::ui::Jitter;
+use super::apps::ui::Jitter;
 
 pub const FIRST_NAMES: &[&str] = &[
     "Olivia",

@@ -471,6 +471,22 @@ impl PhoneData {
     }
 }
 
+/// Whether a contact matches the search text (name words, or digits of the number).
+pub fn contact_matches(c: &Contact, query: &str) -> bool {
+    let q = query.trim().to_lowercase();
+    if q.is_empty() {
+        return true;
+    }
+    if c.full_name().to_lowercase().contains(&q) {
+        return true;
+    }
+    let digits = normalize_phone(&q);
+    q.chars()
+        .all(|ch| ch.is_ascii_digit() || " +-().".contains(ch))
+        && !digits.is_empty()
+        && normalize_phone(&c.phone).contains(&digits)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

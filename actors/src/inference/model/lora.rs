@@ -398,7 +398,7 @@ impl LoraAdapters {
             .into_iter()
             .map(|(k, v)| (format!("{PEFT_PREFIX}{k}"), v.as_tensor().clone()))
             .collect();
-        super::weights::save_safetensors(&tensors, &dir.join("adapter_model.safetensors"))
+        super::tensors::save_safetensors(&tensors, &dir.join("adapter_model.safetensors"))
             .map_err(ModelError::candle(SAVE))
     }
 

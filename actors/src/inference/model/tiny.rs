@@ -282,7 +282,7 @@ pub fn create(dir: &Path, spec: &TinySpec) -> Result<TinySummary, ModelError> {
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect();
-    super::weights::save_safetensors(&tensors, &dir.join("model.safetensors"))
+    super::tensors::save_safetensors(&tensors, &dir.join("model.safetensors"))
         .map_err(ModelError::candle(CREATE))?;
     write(&dir.join("config.json"), &(cfg_text + "\n"))?;
     write(&dir.join("tokenizer.json"), &tok_json)?;

@@ -35,7 +35,7 @@ impl VisionTower {
     /// The tower of the checkpoint in `dir`.
     pub fn load(dir: &std::path::Path, device: &Device) -> Result<VisionTower, ModelError> {
         let config = Config::from_file(&dir.join("config.json"))?;
-        let vb = super::weights::var_builder(dir, candle_core::DType::F32, device)?;
+        let vb = super::tensors::var_builder(dir, candle_core::DType::F32, device)?;
         let (_, vision_prefix) = prefixes(&vb);
         let mut vision = VisionModel::new(&config.vision, vb.pp(vision_prefix))
             .map_err(ModelError::candle("build the Qwen2.5-VL vision tower"))?;

@@ -14,50 +14,8 @@ use super::processor::ImageProcessor;
 use super::vlm::Qwen25Vl;
 use super::ModelError;
 
-const LOAD: &str = "load Qwen2.5-VL checkpoint";
-
-/// Writes `tensors` to `path` as safetensors, with the mode any other file the process writes
-/// gets (0666 less the umask). The safetensors crate writes through a temporary file, created
-/// 0600, that it renames into place; checkpoints would otherwise be private to their writer in
-/// model directories that users share.
-pub fn save_safetensors(tensors: &HashMap<String, Tensor>, path: &Path) -> candle_core::Result<()> {
-    candle_core::safetensors::save(tensors, path)?;
-    share_like_other_files(path)?;
-    Ok(())
-}
-
-/// Gives `path` the mode `File::create` would have given it.
-#[cfg(unix)]
-fn share_like_other_files(path: &Path) -> std::io::Result<()> {
-    use std::os::unix::fs::PermissionsExt;
-    let mode = 0o666 & !umask(path)?;
-    std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode))
-}
-
-#[cfg(not(unix))]
-fn share_like_other_files(_: &Path) -> std::io::Result<()> {
-    Ok(())
-}
-
-/// The process's umask: Linux reports it in /proc/self/status; elsewhere a file created
-/// beside `path` shows it (umask(2) itself cannot be read without changing it for every
-/// thread).
-#[cfg(unix)]
-fn umask(path: &Path) -> std::io::Result<u32> {
-    use std::os::unix::fs::PermissionsExt;
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let reported = status
-        .lines()
-        .find_map(|l| l.strip_prefix("Umask:"))
-        .and_then(|m| u32::from_str_radix(m.trim(), 8).ok());
-    if let Some(m) = reported {
-        return Ok(m);
-    }
-    let probe = path.with_extension("mode-probe");
-    let created = std::fs::File::create(&probe).and_then(|f| f.metadata());
-    let _ = std::fs::remove_file(&probe);
-    Ok(!created?.permissions().mode() & 0o777)
-}
+pub use super::tensors::{default_dtype, save_safetensors, var_builder, weight_files};
+use super::tensors::LOAD;
 
 /// A loaded checkpoint: the model and what turns chats and images into its inputs.
 pub struct Checkpoint {
@@ -65,76 +23,6 @@ pub struct Checkpoint {
     pub tokenizer: Tokenizer,
     pub processor: ImageProcessor,
     pub dir: PathBuf,
-}
-
-/// The dtype a device runs best: f32 on the CPU, bf16 on CUDA.
-pub fn default_dtype(device: &Device) -> DType {
-    if device.is_cuda() {
-        DType::BF16
-    } else {
-        DType::F32
-    }
-}
-
-/// The safetensors files of a checkpoint, in a stable order.
-pub fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, ModelError> {
-    let index = dir.join("model.safetensors.index.json");
-    if index.is_file() {
-        let text = super::read_text(LOAD, &index)?;
-        let err = |detail: String| ModelError::Config {
-            op: LOAD,
-            path: index.clone(),
-            detail,
-        };
-        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
-        let map = v
-            .get("weight_map")
-            .and_then(|m| m.as_object())
-            .ok_or_else(|| err("missing field `weight_map` (an object)".into()))?;
-        let mut files = BTreeSet::new();
-        for (tensor, file) in map {
-            let file = file
-                .as_str()
-                .ok_or_else(|| err(format!("`weight_map.{tensor}` is not a file name")))?;
-            if file.contains('/') || file.contains('\\') || file == ".." {
-                return Err(err(format!(
-                    "`weight_map.{tensor}` names {file:?} outside the directory"
-                )));
-            }
-            files.insert(file.to_string());
-        }
-        let files: Vec<PathBuf> = files.into_iter().map(|f| dir.join(f)).collect();
-        for f in &files {
-            if !f.is_file() {
-                return Err(ModelError::MissingFile {
-                    op: LOAD,
-                    path: f.clone(),
-                });
-            }
-        }
-        return Ok(files);
-    }
-    let single = dir.join("model.safetensors");
-    if single.is_file() {
-        Ok(vec![single])
-    } else {
-        Err(ModelError::MissingFile {
-            op: LOAD,
-            path: single,
-        })
-    }
-}
-
-/// Memory-maps the checkpoint's weights.
-pub fn var_builder(
-    dir: &Path,
-    dtype: DType,
-    device: &Device,
-) -> Result<VarBuilder<'static>, ModelError> {
-    let files = weight_files(dir)?;
-    // SAFETY: the files are mapped read-only; a checkpoint is not modified while loaded.
-    unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }
-        .map_err(ModelError::candle(LOAD))
 }
 
 /// Builds the model from trainable copies of every checkpoint weight (full fine-tuning, and

@@ -26,17 +26,23 @@ pub struct PolicyVisionEncoder {
     tower: VisionTower,
     processor: ImageProcessor,
     name: String,
+    device: Device,
 }
 
 impl PolicyVisionEncoder {
     /// The tower of the checkpoint in `dir` (config.json, safetensors, the processor config).
     pub fn load(dir: &Path) -> Result<PolicyVisionEncoder, MemoryError> {
+        PolicyVisionEncoder::load_on(dir, &Device::Cpu)
+    }
+
+    /// The tower of `dir` on `device` (the policy's `--device`).
+    pub fn load_on(dir: &Path, device: &Device) -> Result<PolicyVisionEncoder, MemoryError> {
         let unsupported = |reason: String| MemoryError::Unsupported {
             op: LOAD,
             path: dir.to_path_buf(),
             reason,
         };
-        let tower = VisionTower::load(dir, &Device::Cpu).map_err(|e| unsupported(e.to_string()))?;
+        let tower = VisionTower::load(dir, device).map_err(|e| unsupported(e.to_string()))?;
         let processor = ImageProcessor::from_dir(dir).map_err(|e| unsupported(e.to_string()))?;
         let tag = dir
             .file_name()
@@ -48,6 +54,7 @@ impl PolicyVisionEncoder {
             ),
             tower,
             processor,
+            device: device.clone(),
         })
     }
 }
@@ -65,7 +72,7 @@ impl ImageEncoder for PolicyVisionEncoder {
                 .iter()
                 .map(|img| {
                     let rgb: RgbImage = (*img).convert();
-                    self.processor.preprocess(&rgb, &Device::Cpu)
+                    self.processor.preprocess(&rgb, &self.device)
                 })
                 .collect::<Result<Vec<_>, _>>()
                 .map_err(|e| invalid(e.to_string()))?;

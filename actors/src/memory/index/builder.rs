@@ -17,15 +17,13 @@ use std::time::Instant;
 use hnsw_rs::prelude::{DistL2, Hnsw};
 use tracing::{debug, warn};
 
-use super::segment::{HotWriter, Rows, Segment, View};
+use super::segment::{Graph, HotWriter, Rows, Segment, View};
 use super::IndexConfig;
 
 /// hnsw_rs's `file_dump` only works for graphs built with 16 layers.
 const MAX_LAYER: usize = 16;
 /// Rows inserted into a graph between two publications (and two checks of the shutdown flag).
 const BUILD_CHUNK: usize = 256;
-
-pub(super) type Graph = Hnsw<'static, f32, DistL2>;
 
 #[derive(Default)]
 pub(super) struct Control {

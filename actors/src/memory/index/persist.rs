@@ -10,7 +10,8 @@ use hnsw_rs::prelude::{AnnT, DistL2, HnswIo};
 use serde::{Deserialize, Serialize};
 use tracing::warn;
 
-use super::builder::{lock, Graph};
+use super::builder::lock;
+use super::segment::Graph;
 use super::segment::{Rows, Segment, SegmentData};
 use super::{IndexConfig, IndexError, TieredIndex};
 

@@ -4,8 +4,12 @@ use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 use std::sync::Arc;
 
-use super::builder::Graph;
+use hnsw_rs::prelude::{DistL2, Hnsw};
+
 use super::Hit;
+
+/// A segment's graph (hnsw_rs, L2 over unit vectors).
+pub(super) type Graph = Hnsw<'static, f32, DistL2>;
 
 /// Ids and their vectors, row-major.
 #[derive(Clone, Default)]

@@ -217,12 +217,9 @@ async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
     let handle = rollout::start(cfg).await.unwrap();
     let peers = handle.peers.clone();
     let episodes = dir.join("episodes.jsonl");
-    let count = || read_episodes(&episodes).map_or(0, |l| l.records.len());
-    let deadline = std::time::Instant::now() + Duration::from_secs(600);
-    while count() < 1 {
-        assert!(std::time::Instant::now() < deadline, "no progress");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    tokio::time::timeout(Duration::from_secs(600), handle.logged(1))
+        .await
+        .expect("no progress");
     // Publish new weights while episodes run.
     let inference = peers.get().inference.unwrap();
     let version = inference
@@ -247,7 +244,7 @@ async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
         .unwrap();
     assert!(server.is_some(), "a model policy exposes its model thread");
     // Kill Inference: its successor must come back serving version 1, not the base model.
-    let before_kill = count();
+    let before_kill = read_episodes(&episodes).map_or(0, |l| l.records.len());
     inference.kill();
     let outcome = tokio::time::timeout(Duration::from_secs(600), handle.wait())
         .await

@@ -5,8 +5,8 @@
 
 use crate::emulator::sim::apps::{messages, Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
-use crate::emulator::sim::state::{normalize_phone, Contact};
-use crate::emulator::sim::ui::{Item, ScreenBuilder};
+use crate::emulator::sim::state::{contact_matches, normalize_phone, Contact};
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {
@@ -61,22 +61,6 @@ fn contact(w: &World, id: u32) -> Option<&Contact> {
     w.data.contacts.iter().find(|c| c.id == id)
 }
 
-/// Whether a contact matches the search text (name words, or digits of the number).
-pub fn matches(c: &Contact, query: &str) -> bool {
-    let q = query.trim().to_lowercase();
-    if q.is_empty() {
-        return true;
-    }
-    if c.full_name().to_lowercase().contains(&q) {
-        return true;
-    }
-    let digits = normalize_phone(&q);
-    q.chars()
-        .all(|ch| ch.is_ascii_digit() || " +-().".contains(ch))
-        && !digits.is_empty()
-        && normalize_phone(&c.phone).contains(&digits)
-}
-
 fn focused(w: &World, id: &str) -> bool {
     w.ui.focus.as_deref() == Some(id)
 }
@@ -91,7 +75,7 @@ pub fn build(page: &Page, w: &World, b: &mut ScreenBuilder<'_>) {
                 .data
                 .contacts_sorted()
                 .into_iter()
-                .filter(|c| matches(c, query))
+                .filter(|c| contact_matches(c, query))
                 .collect();
             if shown.is_empty() {
                 b.empty(if query.trim().is_empty() {
@@ -255,7 +239,7 @@ mod tests {
     use super::*;
     use crate::emulator::sim::apps::{App, Realism, UiState};
     use crate::emulator::sim::state::PhoneData;
-    use crate::emulator::sim::ui::Jitter;
+    use crate::emulator::sim::apps::ui::Jitter;
 
     fn person(id: u32, first: &str, last: &str, phone: &str) -> Contact {
         Contact {
@@ -285,13 +269,13 @@ mod tests {
     #[test]
     fn search_matches_names_and_digits() {
         let c = person(1, "Olivia", "Smith", "415-555-0134");
-        assert!(matches(&c, ""));
-        assert!(matches(&c, "livia s"));
-        assert!(matches(&c, "OLIVIA"));
-        assert!(matches(&c, "555-01"));
-        assert!(matches(&c, "(415)"));
-        assert!(!matches(&c, "Liam"));
-        assert!(!matches(&c, "999"));
+        assert!(contact_matches(&c, ""));
+        assert!(contact_matches(&c, "livia s"));
+        assert!(contact_matches(&c, "OLIVIA"));
+        assert!(contact_matches(&c, "555-01"));
+        assert!(contact_matches(&c, "(415)"));
+        assert!(!contact_matches(&c, "Liam"));
+        assert!(!contact_matches(&c, "999"));
     }
 
     #[test]

@@ -8,7 +8,7 @@ use crate::emulator::sim::apps::{Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::content::EXPENSE_CATEGORIES;
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::{format_cents, parse_cents, Expense};
-use crate::emulator::sim::ui::{Item, ScreenBuilder};
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

@@ -4,11 +4,11 @@
 //! "Start chat" opens a new conversation with a To field (a number or a contact's name, with
 //! contact suggestions that filter as you type).
 
-use crate::emulator::sim::apps::{contacts, App, Dialog, Ev as AppEv, Route, World};
+use crate::emulator::sim::apps::{App, Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
-use crate::emulator::sim::state::{normalize_phone, Contact, Message, Thread, TODAY};
+use crate::emulator::sim::state::{contact_matches, normalize_phone, Contact, Message, Thread, TODAY};
 use crate::emulator::sim::state::{NOW_HOUR, NOW_MINUTE};
-use crate::emulator::sim::ui::{Item, ScreenBuilder};
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {
@@ -272,7 +272,7 @@ pub fn build(page: &Page, w: &World, b: &mut ScreenBuilder<'_>) {
                 .data
                 .contacts_sorted()
                 .into_iter()
-                .filter(|c| contacts::matches(c, to))
+                .filter(|c| contact_matches(c, to))
                 .collect();
             if !picked && !suggestions.is_empty() {
                 b.section(if to.trim().is_empty() {
@@ -418,7 +418,7 @@ mod tests {
     use super::*;
     use crate::emulator::sim::apps::{Realism, UiState};
     use crate::emulator::sim::state::PhoneData;
-    use crate::emulator::sim::ui::Jitter;
+    use crate::emulator::sim::apps::ui::Jitter;
 
     fn world() -> World {
         let contact = |id: u32, first: &str, last: &str, phone: &str| Contact {

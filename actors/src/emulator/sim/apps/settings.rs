@@ -5,7 +5,7 @@
 use crate::emulator::sim::apps::{App, Dialog, Ev as AppEv, World};
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::SCREEN_TIMEOUTS;
-use crate::emulator::sim::ui::{Item, ScreenBuilder, SliderTarget};
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder, SliderTarget};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

@@ -4,8 +4,8 @@
 
 use crate::observation::{Bounds, UiElement};
 
-use super::super::apps::Ev;
-use super::super::render::{Color, DrawCmd, Icon};
+use super::super::Ev;
+use crate::emulator::sim::render::{Color, DrawCmd, Icon};
 use super::{element, rectf, wrap, Handler, Item, Row, ScreenBuilder, SliderTarget, Widget};
 
 impl ScreenBuilder<'_> {

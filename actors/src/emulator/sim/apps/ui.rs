@@ -12,8 +12,8 @@ mod widgets;
 
 use crate::observation::{Bounds, UiElement};
 
-use super::apps::Ev;
-use super::render::{Color, DrawCmd, Icon, Painter, RectF};
+use super::Ev;
+use crate::emulator::sim::render::{Color, DrawCmd, Icon, Painter, RectF};
 
 /// Colours of the SimWorld theme (Material-like, light and dark).
 #[derive(Clone, Copy, Debug)]
@@ -112,7 +112,7 @@ pub struct Screen {
 /// Where a screen's list can scroll.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ScrollInfo {
-    /// The key under which [`super::state::UiState`] keeps this list's offset.
+    /// The key under which [`crate::emulator::sim::state::UiState`] keeps this list's offset.
     pub key: String,
     pub viewport: Bounds,
     /// First visible row.
@@ -196,7 +196,7 @@ pub fn rid(package: &str, id: &str) -> String {
     }
 }
 
-pub(super) fn element(class: &str, package: &str, id: &str, bounds: Bounds) -> UiElement {
+pub(crate) fn element(class: &str, package: &str, id: &str, bounds: Bounds) -> UiElement {
     UiElement {
         text: String::new(),
         content_desc: String::new(),
@@ -215,7 +215,7 @@ pub(super) fn element(class: &str, package: &str, id: &str, bounds: Bounds) -> U
     }
 }
 
-pub(super) fn rectf(b: Bounds) -> RectF {
+pub(crate) fn rectf(b: Bounds) -> RectF {
     RectF {
         x: b.left as f32,
         y: b.top as f32,

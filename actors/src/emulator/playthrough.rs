@@ -1,0 +1,352 @@
+//! An episode as an EnvWorker plays it, as plain logic: the steps assembled from each decision
+//! and env outcome, TTME's contexts and the ψ(o_t) pooled into the experience's k^task, the
+//! training contexts a learner gets, and the lesson (experience and rule) the episode leaves.
+//! The worker actor only does the I/O around it (env calls, peer messages); everything here is
+//! unit-tested without an actor system.
+
+use std::sync::Arc;
+
+use crate::action::Action;
+use crate::dispatcher::ledger::Assignment;
+use crate::emulator::env::StepOutcome;
+use crate::learner::dataset::Example;
+use crate::learner::reward::Reference;
+use crate::memory::encoders::l2_normalize;
+use crate::memory::episodic::{describe_screen, target_label, EpisodicWindow};
+use crate::memory::experiential::ExperienceDraft;
+use crate::memory::semantic::{RuleDraft, RuleSource};
+use crate::memory::StepContext;
+use crate::observation::Observation;
+use crate::prompt::PromptContext;
+use crate::protocol::{Decision, Retrieval, TrainingContext};
+use crate::task::{StateProbe, TaskInstance};
+use crate::trajectory::{EpisodeRecord, Step, StepMemory};
+use crate::verifier::summary;
+
+/// What an episode has gathered so far.
+pub struct Playthrough {
+    pub episode_id: String,
+    pub task: Arc<TaskInstance>,
+    pub replica: u32,
+    pub steps: Vec<Step>,
+    /// The probe at the start, and after every step (adb sub-goals are judged on them,
+    /// SimWorld's replay is checked against them).
+    pub before: StateProbe,
+    pub states: Vec<StateProbe>,
+    /// TTME's episodic window, when the rollout has a memory.
+    window: Option<EpisodicWindow>,
+    /// Σ ψ(o_t) over the episode: k^task of the experience it leaves.
+    screen_sum: Vec<f32>,
+    /// The model's own summary of its progress, fed back at the next step.
+    pub history: Option<String>,
+    /// With a learner: each step's context exactly as the policy saw it.
+    learn: Option<Vec<TrainingContext>>,
+    /// The oldest policy version among the steps so far.
+    oldest: u64,
+}
+
+/// One step's memory: the contexts the policy gets, and the ids the step records.
+pub struct StepMemoryContext {
+    pub context: Arc<StepContext>,
+    pub ids: StepMemory,
+}
+
+impl Playthrough {
+    /// An episode of `a` starting from `before`; `horizon` is H of the episodic window when the
+    /// rollout has a memory, `learning` whether a learner takes its contexts.
+    pub fn new(
+        a: &Assignment,
+        before: StateProbe,
+        horizon: Option<usize>,
+        learning: bool,
+    ) -> Playthrough {
+        Playthrough {
+            episode_id: a.episode_id.clone(),
+            task: a.task.clone(),
+            replica: a.replica,
+            steps: Vec::new(),
+            before,
+            states: Vec::new(),
+            window: horizon.map(EpisodicWindow::new),
+            screen_sum: Vec::new(),
+            history: None,
+            learn: learning.then(Vec::new),
+            oldest: u64::MAX,
+        }
+    }
+
+    /// Whether the episode reads TTME's memory (each step then retrieves first).
+    pub fn has_memory(&self) -> bool {
+        self.window.is_some()
+    }
+
+    /// The probe after the last step (the start's before any).
+    pub fn after(&self) -> &StateProbe {
+        self.states.last().unwrap_or(&self.before)
+    }
+
+    /// Takes a step's retrieval: pools its ψ(o_t) and builds the policy's contexts.
+    pub fn retrieved(&mut self, r: Retrieval) -> StepMemoryContext {
+        if self.screen_sum.is_empty() {
+            self.screen_sum = vec![0.0; r.screen_key.len()];
+        }
+        for (s, v) in self.screen_sum.iter_mut().zip(r.screen_key.iter()) {
+            *s += v;
+        }
+        let ids = StepMemory {
+            semantic: crate::memory::bank::ids(&r.context.semantic),
+            experiential: crate::memory::bank::ids(&r.context.experiential),
+        };
+        let episodic = self.window.as_ref().map(EpisodicWindow::context);
+        let context = Arc::new(StepContext {
+            episodic: episodic.unwrap_or_default(),
+            memory: r.context,
+        });
+        StepMemoryContext { context, ids }
+    }
+
+    /// Takes the policy's decision on `obs`: with a learner, the step's training context (the
+    /// prompt as the policy saw it, versioned by the oldest policy so far); the model's summary
+    /// becomes the next step's history.
+    pub fn decided(
+        &mut self,
+        index: u32,
+        obs: &Observation,
+        context: Option<&StepContext>,
+        decision: &Decision,
+    ) {
+        if let Some(learn) = &mut self.learn {
+            self.oldest = self.oldest.min(decision.version);
+            let ctx = PromptContext::of_step(&self.task.instruction, self.history.clone(), context);
+            learn.push(TrainingContext {
+                example: Example {
+                    episode: self.episode_id.clone(),
+                    step: index,
+                    context: ctx,
+                    target: decision.output.clone().unwrap_or_default(),
+                    reference: Reference::on_screen(decision.action.clone(), obs),
+                    screenshot: Some(obs.screenshot.clone()),
+                },
+                policy_version: self.oldest,
+            });
+        }
+        self.history = decision.summary.clone();
+    }
+
+    /// Records the step the env took; returns the next observation when the episode goes on.
+    #[allow(clippy::too_many_arguments)]
+    pub fn stepped(
+        &mut self,
+        index: u32,
+        obs: Observation,
+        decision: Decision,
+        outcome: &StepOutcome,
+        probe: StateProbe,
+        next: Option<Observation>,
+        screenshot: Option<String>,
+        memory: Option<StepMemory>,
+    ) -> Option<Observation> {
+        self.steps.push(Step {
+            index,
+            format_ok: decision.format_error.is_none(),
+            effective: outcome.effective,
+            time_ms: obs.time_ms,
+            elapsed_ms: outcome.elapsed_ms,
+            policy_version: decision.version,
+            screenshot,
+            target: target_label(&obs, &decision.action),
+            screen: Some(describe_screen(&obs)),
+            memory,
+            output: decision.output,
+            format_error: decision.format_error,
+            action: decision.action,
+        });
+        self.states.push(probe);
+        let n = next.filter(|_| !outcome.done)?;
+        if let Some(w) = &mut self.window {
+            let action: &Action = &self.steps[self.steps.len() - 1].action;
+            w.push(&obs, action, &n);
+        }
+        Some(n)
+    }
+
+    /// How far behind the newest policy of the episode each step's policy was.
+    pub fn staleness(&self) -> Vec<u64> {
+        let newest = self.steps.iter().map(|s| s.policy_version).max().unwrap_or(0);
+        self.steps.iter().map(|s| newest - s.policy_version).collect()
+    }
+
+    /// The record the Verifier judges (outcome not yet filled in).
+    pub fn draft(&self, policy: &str) -> EpisodeRecord {
+        EpisodeRecord::draft(
+            self.episode_id.clone(),
+            (*self.task).clone(),
+            self.replica,
+            policy.to_string(),
+            self.steps.clone(),
+        )
+    }
+
+    /// The training contexts for the learner (none without one).
+    pub fn take_training(&mut self) -> Option<Vec<TrainingContext>> {
+        self.learn.take()
+    }
+
+    /// The lesson a judged episode leaves in memory: its experience, keyed by the pooled and
+    /// normalised ψ, and a navigation rule when it succeeded. Ids are qualified by `run_id`
+    /// (the memory outlives runs). `None` without a memory.
+    pub fn lesson(
+        &self,
+        record: &EpisodeRecord,
+        run_id: &str,
+    ) -> Option<(ExperienceDraft, Option<RuleDraft>)> {
+        self.window.as_ref()?;
+        let mut key = self.screen_sum.clone();
+        l2_normalize(&mut key);
+        let mut experience = summary::experience(record, key);
+        experience.episode_id = format!("{run_id}/{}", record.episode_id);
+        let mut rule = summary::navigation_rule(record);
+        if let Some(RuleSource::Learned { episode }) = rule.as_mut().map(|r| &mut r.source) {
+            *episode = experience.episode_id.clone();
+        }
+        Some((experience, rule))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::emulator::env::Env;
+    use crate::emulator::sim::{tasks, SimConfig, SimWorld};
+    use crate::memory::{MemoryContext, Retrieved};
+    use crate::trajectory::Outcome;
+
+    fn start(horizon: Option<usize>, learning: bool) -> (SimWorld, Playthrough, Observation) {
+        let task = tasks::suite(7, 1, &["contacts.".to_string()]).remove(0);
+        let mut sim = SimWorld::new(SimConfig::default());
+        let obs = sim.reset(&task).unwrap();
+        let before = sim.probe().unwrap();
+        let a = Assignment {
+            episode_id: format!("{}#0/0", task.template),
+            task: Arc::new(task),
+            group: 0,
+            replica: 0,
+            generation: 0,
+            attempt: 1,
+        };
+        (sim, Playthrough::new(&a, before, horizon, learning), obs)
+    }
+
+    fn decision(action: Action, format_error: Option<&str>, version: u64) -> Decision {
+        Decision {
+            action,
+            output: Some("<Answer>…</Answer>".into()),
+            version,
+            format_error: format_error.map(String::from),
+            summary: Some(format!("summary after v{version}")),
+        }
+    }
+
+    fn retrieval(key: &[f32], id: u64) -> Retrieval {
+        let hit = Retrieved {
+            id,
+            score: 0.5,
+            text: "a rule".into(),
+            success: None,
+        };
+        Retrieval {
+            context: MemoryContext {
+                semantic: vec![hit.clone()],
+                experiential: vec![Retrieved {
+                    success: Some(true),
+                    ..hit
+                }],
+            },
+            screen_key: key.into(),
+        }
+    }
+
+    /// Plays `action` on `sim` and records it in `play`.
+    fn act(
+        sim: &mut SimWorld,
+        play: &mut Playthrough,
+        index: u32,
+        obs: Observation,
+        d: Decision,
+        memory: Option<StepMemory>,
+    ) -> Option<Observation> {
+        let outcome = sim.step(&d.action).unwrap();
+        let probe = sim.probe().unwrap();
+        let next = (!outcome.done).then(|| sim.observe().unwrap());
+        play.stepped(index, obs, d, &outcome, probe, next, None, memory)
+    }
+
+    #[test]
+    fn a_step_with_a_format_failure_is_recorded_as_one_and_the_episode_goes_on() {
+        let (mut sim, mut play, obs) = start(None, false);
+        let d = decision(Action::Wait, Some("no <Answer> tag"), 3);
+        play.decided(0, &obs, None, &d);
+        let next = act(&mut sim, &mut play, 0, obs, d, None);
+        assert!(next.is_some(), "a wait does not end the episode");
+        let s = &play.steps[0];
+        assert!(!s.format_ok);
+        assert_eq!(s.format_error.as_deref(), Some("no <Answer> tag"));
+        assert_eq!((s.index, s.policy_version), (0, 3));
+        assert_eq!(play.history.as_deref(), Some("summary after v3"));
+        assert_eq!(play.states.len(), 1);
+        assert!(play.take_training().is_none(), "no learner, no contexts");
+    }
+
+    #[test]
+    fn effective_and_ineffective_steps_are_told_apart_and_the_window_follows_the_screen() {
+        let (mut sim, mut play, obs) = start(Some(4), false);
+        // A tap on nothing changes nothing; opening the app does.
+        let miss = decision(Action::Click { x: 0.999, y: 0.001 }, None, 0);
+        let r = play.retrieved(retrieval(&[1.0, 0.0], 1));
+        assert!(r.context.episodic.is_empty(), "no transition before the first step");
+        let obs = act(&mut sim, &mut play, 0, obs, miss, Some(r.ids)).unwrap();
+        let open = decision(Action::OpenApp { app: "Contacts".into() }, None, 0);
+        let r = play.retrieved(retrieval(&[0.0, 1.0], 2));
+        assert_eq!(r.context.episodic.len(), 1, "the first step is in the window");
+        act(&mut sim, &mut play, 1, obs, open, Some(r.ids)).unwrap();
+        let effective: Vec<bool> = play.steps.iter().map(|s| s.effective).collect();
+        assert_eq!(effective, vec![false, true]);
+        let ids = play.steps[1].memory.as_ref().unwrap();
+        assert_eq!((ids.semantic.clone(), ids.experiential.clone()), (vec![2], vec![2]));
+        assert_eq!(play.after(), play.states.last().unwrap());
+    }
+
+    #[test]
+    fn the_lesson_keys_the_experience_by_the_normalised_pooled_screens() {
+        let (mut sim, mut play, obs) = start(Some(2), true);
+        let mut obs = Some(obs);
+        for (i, key) in [[3.0f32, 0.0], [0.0, 4.0]].iter().enumerate() {
+            play.retrieved(retrieval(key, i as u64));
+            let d = decision(Action::Wait, None, 5 - i as u64);
+            let o = obs.take().unwrap();
+            play.decided(i as u32, &o, None, &d);
+            obs = act(&mut sim, &mut play, i as u32, o, d, None);
+        }
+        let mut record = play.draft("model");
+        assert_eq!((record.outcome, record.steps.len()), (Outcome::Error, 2));
+        record.outcome = Outcome::Failure;
+        let (experience, rule) = play.lesson(&record, "run-1").unwrap();
+        let k = &experience.task_key;
+        assert!((k[0] - 0.6).abs() < 1e-6 && (k[1] - 0.8).abs() < 1e-6, "{k:?}");
+        assert_eq!(experience.episode_id, format!("run-1/{}", record.episode_id));
+        assert!(rule.is_none(), "a failure teaches no navigation rule");
+        // Training contexts carry the oldest version so far; staleness is against the newest.
+        let versions: Vec<u64> = play.take_training().unwrap().iter().map(|c| c.policy_version).collect();
+        assert_eq!(versions, vec![5, 4]);
+        assert_eq!(play.staleness(), vec![0, 1]);
+    }
+
+    #[test]
+    fn without_a_memory_there_is_no_lesson() {
+        let (_, play, _) = start(None, false);
+        let record = play.draft("oracle");
+        assert!(play.lesson(&record, "run").is_none());
+        assert!(!play.has_memory());
+        assert_eq!(play.after(), &play.before);
+    }
+}

@@ -1,0 +1,54 @@
+//! Policy factories: what the Inference actor builds its policies from (a scripted policy per
+//! episode, or a model served on its own thread).
+
+use crate::inference::model_policy::ModelPolicy;
+use crate::inference::policy::{OraclePolicy, Policy, RandomPolicy};
+
+/// Builds policies for the inference actor (one per episode: scripted policies keep
+/// per-episode state).
+pub trait PolicyFactory: Send + Sync + 'static {
+    fn name(&self) -> &'static str;
+    fn create(&self, stream: u64) -> Box<dyn Policy>;
+    /// A model policy: the Inference actor then serves it on its model thread, batching every
+    /// worker's steps together, instead of running one session per episode.
+    fn model(&self) -> Option<&ModelPolicy> {
+        None
+    }
+}
+
+/// The scripted policies, by name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ScriptedPolicy {
+    Oracle,
+    Random { seed: u64 },
+}
+
+impl PolicyFactory for ScriptedPolicy {
+    fn name(&self) -> &'static str {
+        match self {
+            ScriptedPolicy::Oracle => "oracle",
+            ScriptedPolicy::Random { .. } => "random",
+        }
+    }
+
+    fn create(&self, stream: u64) -> Box<dyn Policy> {
+        match self {
+            ScriptedPolicy::Oracle => Box::new(OraclePolicy::new()),
+            ScriptedPolicy::Random { seed } => Box::new(RandomPolicy::new(seed ^ stream)),
+        }
+    }
+}
+
+impl PolicyFactory for ModelPolicy {
+    fn name(&self) -> &'static str {
+        "model"
+    }
+
+    fn create(&self, _stream: u64) -> Box<dyn Policy> {
+        self.session()
+    }
+
+    fn model(&self) -> Option<&ModelPolicy> {
+        Some(self)
+    }
+}

@@ -1,0 +1,58 @@
+//! The supervisor's messages, the children it supervises, and how a rollout ended.
+
+use ractor::RpcReplyPort;
+
+/// The supervised children.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Child {
+    Worker(usize),
+    Inference,
+    Verifier,
+    Recorder,
+    Dispatcher,
+    Memory,
+    Learner,
+}
+
+impl Child {
+    pub fn label(self) -> &'static str {
+        match self {
+            Child::Worker(_) => "worker",
+            Child::Inference => "inference",
+            Child::Verifier => "verifier",
+            Child::Recorder => "recorder",
+            Child::Dispatcher => "dispatcher",
+            Child::Memory => "memory",
+            Child::Learner => "learner",
+        }
+    }
+}
+
+/// The supervisor's messages.
+pub enum SupervisorMessage {
+    /// Bring a child back after its backoff.
+    Respawn(Child),
+    /// A worker recorded an episode: its failure streak ends.
+    EpisodeRecorded { slot: usize },
+    /// The dispatcher has every episode recorded.
+    Finished,
+    /// Answered when the run ends.
+    WaitFinished {
+        reply: RpcReplyPort<Result<RolloutOutcome, String>>,
+    },
+    /// Restart counts so far, by (actor, cause).
+    Restarts {
+        reply: RpcReplyPort<Vec<(String, String, u64)>>,
+    },
+}
+
+/// How a finished rollout ended (`segactl rollout` writes it to the run's `outcome.json`).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RolloutOutcome {
+    /// Episodes in the log (a resumed run's earlier ones included).
+    pub recorded: usize,
+    pub restarts: u64,
+    /// Restarts by (actor, cause).
+    pub restarts_by: Vec<(String, String, u64)>,
+    pub retired_workers: usize,
+}
