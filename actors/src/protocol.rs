@@ -159,6 +159,9 @@ mod tests {
             other => panic!("expected a peer failure, got {:?}", other.map(|_| ())),
         }
         assert!(waited >= Duration::from_secs(5), "gave up after {waited:?}");
-        assert!(waited < Duration::from_secs(5) + 2 * PEER_POLL, "waited {waited:?}");
+        assert!(
+            waited < Duration::from_secs(5) + 2 * PEER_POLL,
+            "waited {waited:?}"
+        );
     }
 }

@@ -19,11 +19,9 @@ use std::sync::{Arc, Mutex, OnceLock};
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::ImageEncoder;
-use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
-use thiserror::Error;
+use ractor::{Actor, ActorProcessingErr, ActorRef};
 use tokio::task::JoinHandle;
 
-use crate::observation::Screenshot;
 use crate::telemetry;
 use crate::trajectory::{
     append_episode, append_jsonl, read_episodes, read_jsonl, EpisodeRecord, Outcome, RunDir,

@@ -20,8 +20,8 @@ use crate::inference::actor::{InferenceActor, InferenceArgs};
 use crate::learner::actor::{LearnerActor, LearnerArgs};
 use crate::memory::actor::{MemoryActor, MemoryArgs};
 use crate::protocol::{
-    server_from_inference, DispatcherMessage, EnvWorkerMessage, PeerRefs, Peers,
-    RecorderMessage, RolloutOutcome, WorkerFailure,
+    server_from_inference, DispatcherMessage, EnvWorkerMessage, PeerRefs, Peers, RecorderMessage,
+    RolloutOutcome, WorkerFailure,
 };
 use crate::recorder::{RecorderActor, RecorderArgs};
 use crate::telemetry;
@@ -135,9 +135,11 @@ impl RolloutSupervisor {
                     batch: cfg.batch.clone(),
                     version: 0,
                 };
-                spawn_child(sup, peers, InferenceActor, args, |p, r| p.inference = Some(r))
-                    .await?
-                    .get_cell()
+                spawn_child(sup, peers, InferenceActor, args, |p, r| {
+                    p.inference = Some(r)
+                })
+                .await?
+                .get_cell()
             }
             Child::Memory => {
                 let Some(m) = &cfg.memory else {
@@ -177,9 +179,11 @@ impl RolloutSupervisor {
                     peers: peers.clone(),
                     policy: cfg.policy.name(),
                 };
-                spawn_child(sup, peers, DispatcherActor, args, |p, r| p.dispatcher = Some(r))
-                    .await?
-                    .get_cell()
+                spawn_child(sup, peers, DispatcherActor, args, |p, r| {
+                    p.dispatcher = Some(r)
+                })
+                .await?
+                .get_cell()
             }
             Child::Worker(slot) => {
                 let args = EnvWorkerArgs {

@@ -60,7 +60,14 @@ mod tests {
             shell.send(n).unwrap();
         }
         shell.stop().await;
-        assert_eq!(seen.try_iter().collect::<Vec<_>>(), (0..100).collect::<Vec<_>>());
-        assert_eq!(shell.send(7), Err(7), "a stopped shell gives the message back");
+        assert_eq!(
+            seen.try_iter().collect::<Vec<_>>(),
+            (0..100).collect::<Vec<_>>()
+        );
+        assert_eq!(
+            shell.send(7),
+            Err(7),
+            "a stopped shell gives the message back"
+        );
     }
 }

@@ -6,14 +6,11 @@
 
 use std::sync::{Arc, Mutex};
 
-use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
-use thiserror::Error;
+use ractor::{Actor, ActorProcessingErr, ActorRef};
 
 use crate::emulator::env::{EmulatorError, TaskJudge};
 use crate::emulator::episode::conclude;
-use crate::task::StateProbe;
 use crate::telemetry;
-use crate::trajectory::EpisodeRecord;
 
 pub use crate::protocol::verifier::{VerifierError, VerifierMessage};
 

@@ -31,9 +31,12 @@ struct FileFacts {
 fn is_test(attrs: &[syn::Attribute]) -> bool {
     attrs.iter().any(|a| {
         a.path().is_ident("cfg")
-            && a.meta
-                .require_list()
-                .is_ok_and(|l| l.tokens.to_string().split(|c: char| !c.is_alphanumeric() && c != '_').any(|t| t == "test"))
+            && a.meta.require_list().is_ok_and(|l| {
+                l.tokens
+                    .to_string()
+                    .split(|c: char| !c.is_alphanumeric() && c != '_')
+                    .any(|t| t == "test")
+            })
     })
 }
 
@@ -61,7 +64,9 @@ fn use_paths(tree: &syn::UseTree, prefix: &mut Module, out: &mut Vec<(Module, Op
             use_paths(&p.tree, prefix, out);
             prefix.pop();
         }
-        syn::UseTree::Name(n) if n.ident == "self" => out.push((prefix.clone(), prefix.last().cloned())),
+        syn::UseTree::Name(n) if n.ident == "self" => {
+            out.push((prefix.clone(), prefix.last().cloned()))
+        }
         syn::UseTree::Name(n) => {
             let mut p = prefix.clone();
             p.push(n.ident.to_string());
@@ -146,7 +151,9 @@ fn facts(m: &Module, children: &BTreeSet<String>, src: &str) -> Result<FileFacts
             let mut paths = Vec::new();
             use_paths(&u.tree, &mut Vec::new(), &mut paths);
             for (p, name) in paths {
-                let Some(abs) = absolutize(m, children, &p) else { continue };
+                let Some(abs) = absolutize(m, children, &p) else {
+                    continue;
+                };
                 if !matches!(vis, Some(syn::Visibility::Inherited)) {
                     if let Some(name) = name {
                         f.reexports.insert(name, abs.clone());
@@ -156,8 +163,13 @@ fn facts(m: &Module, children: &BTreeSet<String>, src: &str) -> Result<FileFacts
             }
         }
     }
-    Paths { raw: &mut raw, actor: &mut f.actor }.visit_file(&file);
-    f.refs.extend(raw.iter().filter_map(|p| absolutize(m, children, p)));
+    Paths {
+        raw: &mut raw,
+        actor: &mut f.actor,
+    }
+    .visit_file(&file);
+    f.refs
+        .extend(raw.iter().filter_map(|p| absolutize(m, children, p)));
     Ok(f)
 }
 
@@ -182,7 +194,9 @@ impl Layout {
 
     /// The file defining what `path` names.
     fn resolve(&self, path: &[String], depth: usize) -> Option<&Module> {
-        let k = (0..=path.len()).rev().find(|k| self.files.contains_key(&path[..*k]))?;
+        let k = (0..=path.len())
+            .rev()
+            .find(|k| self.files.contains_key(&path[..*k]))?;
         let (module, f) = self.files.get_key_value(&path[..k])?;
         if let Some(next) = path.get(k) {
             if !f.defines.contains(next) && depth < 16 {
@@ -217,8 +231,19 @@ impl Layout {
         let edges = self.edges();
         let nodes: Vec<&Module> = edges.keys().copied().collect();
         let id: BTreeMap<&Module, usize> = nodes.iter().enumerate().map(|(i, m)| (*m, i)).collect();
-        let adj: Vec<Vec<usize>> = nodes.iter().map(|m| edges[m].iter().map(|t| id[t]).collect()).collect();
-        let mut t = Tarjan { adj: &adj, index: vec![None; nodes.len()], low: vec![0; nodes.len()], stack: vec![], on: vec![false; nodes.len()], next: 0, out: vec![] };
+        let adj: Vec<Vec<usize>> = nodes
+            .iter()
+            .map(|m| edges[m].iter().map(|t| id[t]).collect())
+            .collect();
+        let mut t = Tarjan {
+            adj: &adj,
+            index: vec![None; nodes.len()],
+            low: vec![0; nodes.len()],
+            stack: vec![],
+            on: vec![false; nodes.len()],
+            next: 0,
+            out: vec![],
+        };
         for v in 0..nodes.len() {
             if t.index[v].is_none() {
                 t.visit(v);
@@ -291,8 +316,14 @@ impl Tarjan<'_> {
 }
 
 fn module_of(root: &Path, file: &Path) -> Module {
-    let rel = file.strip_prefix(root).expect("under the root").with_extension("");
-    let mut m: Module = rel.iter().map(|s| s.to_string_lossy().into_owned()).collect();
+    let rel = file
+        .strip_prefix(root)
+        .expect("under the root")
+        .with_extension("");
+    let mut m: Module = rel
+        .iter()
+        .map(|s| s.to_string_lossy().into_owned())
+        .collect();
     if m == ["lib"] || m.last().is_some_and(|l| l == "mod") {
         m.pop();
     }
@@ -323,21 +354,56 @@ const NOT_AN_ACTOR_LAYER: &[&str] = &["supervisor"];
 fn no_file_of_the_crate_is_in_an_import_cycle_and_no_actor_imports_another() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let layout = Layout::new(&sources(&root)).unwrap();
-    assert!(layout.files.len() > 100, "read {} files", layout.files.len());
-    let actors: Vec<String> = layout.files.iter().filter(|(_, f)| f.actor).map(|(m, _)| m.join("/")).collect();
-    for expected in ["emulator/worker", "inference/actor", "memory/actor", "learner/actor", "recorder", "verifier", "dispatcher/actor", "supervisor"] {
-        assert!(actors.iter().any(|a| a == expected), "{expected} not recognised as an actor file: {actors:?}");
+    assert!(
+        layout.files.len() > 100,
+        "read {} files",
+        layout.files.len()
+    );
+    let actors: Vec<String> = layout
+        .files
+        .iter()
+        .filter(|(_, f)| f.actor)
+        .map(|(m, _)| m.join("/"))
+        .collect();
+    for expected in [
+        "emulator/worker",
+        "inference/actor",
+        "memory/actor",
+        "learner/actor",
+        "recorder",
+        "verifier",
+        "dispatcher/actor",
+        "supervisor",
+    ] {
+        assert!(
+            actors.iter().any(|a| a == expected),
+            "{expected} not recognised as an actor file: {actors:?}"
+        );
     }
     let cycles = layout.cycles();
-    assert!(cycles.is_empty(), "import cycles between files: {cycles:#?}");
+    assert!(
+        cycles.is_empty(),
+        "import cycles between files: {cycles:#?}"
+    );
     let imports = layout.actor_imports(NOT_AN_ACTOR_LAYER);
-    assert!(imports.is_empty(), "actor files importing another actor's file: {imports:#?}");
+    assert!(
+        imports.is_empty(),
+        "actor files importing another actor's file: {imports:#?}"
+    );
 }
 
 fn tree(files: &[(&str, &str)]) -> BTreeMap<Module, String> {
     files
         .iter()
-        .map(|(m, s)| (m.split('/').filter(|x| !x.is_empty()).map(String::from).collect(), s.to_string()))
+        .map(|(m, s)| {
+            (
+                m.split('/')
+                    .filter(|x| !x.is_empty())
+                    .map(String::from)
+                    .collect(),
+                s.to_string(),
+            )
+        })
         .collect()
 }
 
@@ -345,22 +411,40 @@ fn tree(files: &[(&str, &str)]) -> BTreeMap<Module, String> {
 fn the_check_finds_a_cycle_through_a_reexport_and_an_actor_importing_an_actor() {
     let layout = Layout::new(&tree(&[
         ("", "pub mod a; pub mod b; pub mod top;"),
-        ("a", "mod inner; pub use inner::Thing; pub struct A; impl ractor::Actor for A {}"),
+        (
+            "a",
+            "mod inner; pub use inner::Thing; pub struct A; impl ractor::Actor for A {}",
+        ),
         ("a/inner", "pub struct Thing(crate::b::B);"),
-        ("b", "use crate::a::Thing; pub struct B; impl Actor for B {} fn f(_: Thing) {}"),
+        (
+            "b",
+            "use crate::a::Thing; pub struct B; impl Actor for B {} fn f(_: Thing) {}",
+        ),
         ("top", "use crate::a::A; fn g() { let _ = crate::b::B; }"),
     ]))
     .unwrap();
-    assert_eq!(layout.cycles(), vec![vec!["a/inner".to_string(), "b".to_string()]]);
-    assert!(layout.actor_imports(&[]).is_empty(), "a/inner is not an actor file");
+    assert_eq!(
+        layout.cycles(),
+        vec![vec!["a/inner".to_string(), "b".to_string()]]
+    );
+    assert!(
+        layout.actor_imports(&[]).is_empty(),
+        "a/inner is not an actor file"
+    );
     let layout = Layout::new(&tree(&[
         ("", "pub mod a; pub mod b;"),
-        ("a", "pub struct A; impl Actor for A {} fn f() { crate::b::go(); }"),
+        (
+            "a",
+            "pub struct A; impl Actor for A {} fn f() { crate::b::go(); }",
+        ),
         ("b", "pub struct B; impl Actor for B {} pub fn go() {}"),
     ]))
     .unwrap();
     assert!(layout.cycles().is_empty());
-    assert_eq!(layout.actor_imports(&[]), vec![("a".to_string(), "b".to_string())]);
+    assert_eq!(
+        layout.actor_imports(&[]),
+        vec![("a".to_string(), "b".to_string())]
+    );
     assert!(layout.actor_imports(&["a"]).is_empty());
 }
 
@@ -370,7 +454,10 @@ fn a_parent_and_its_children_and_test_code_are_not_cycles() {
         ("", "pub mod p; pub mod q;"),
         ("p", "mod c; pub use c::C; pub struct P;"),
         ("p/c", "use super::P; pub struct C(P);"),
-        ("q", "pub struct Q; #[cfg(test)] mod tests { use crate::p::C; }"),
+        (
+            "q",
+            "pub struct Q; #[cfg(test)] mod tests { use crate::p::C; }",
+        ),
     ]))
     .unwrap();
     assert!(layout.cycles().is_empty());

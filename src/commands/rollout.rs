@@ -368,13 +368,11 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         }
     };
 
-    let mut memory = settings
-        .memory
-        .setup(
-            &settings.out,
-            settings.model.dir.as_deref(),
-            settings.model.device,
-        )?;
+    let mut memory = settings.memory.setup(
+        &settings.out,
+        settings.model.dir.as_deref(),
+        settings.model.device,
+    )?;
     if let Some(m) = &mut memory {
         m.cfg.chaos_rate = chaos.memory;
         m.cfg.chaos_seed = chaos.seed;

@@ -5,7 +5,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
 use ractor::rpc::CallResult;
-use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
+use ractor::{Actor, ActorProcessingErr, ActorRef};
 
 use crate::dispatcher::ledger::{Assignment, FailAction, Ledger, LedgerStats};
 use crate::protocol::{Peers, RecorderMessage, SupervisorMessage};

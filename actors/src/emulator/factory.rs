@@ -38,19 +38,13 @@ struct Delayed<E> {
 }
 
 impl<E: Env> Env for Delayed<E> {
-    fn reset(
-        &mut self,
-        task: &TaskInstance,
-    ) -> Result<Observation, EmulatorError> {
+    fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
         self.inner.reset(task)
     }
     fn observe(&mut self) -> Result<Observation, EmulatorError> {
         self.inner.observe()
     }
-    fn step(
-        &mut self,
-        action: &Action,
-    ) -> Result<StepOutcome, EmulatorError> {
+    fn step(&mut self, action: &Action) -> Result<StepOutcome, EmulatorError> {
         std::thread::sleep(self.delay);
         self.inner.step(action)
     }

@@ -172,8 +172,16 @@ impl Playthrough {
 
     /// How far behind the newest policy of the episode each step's policy was.
     pub fn staleness(&self) -> Vec<u64> {
-        let newest = self.steps.iter().map(|s| s.policy_version).max().unwrap_or(0);
-        self.steps.iter().map(|s| newest - s.policy_version).collect()
+        let newest = self
+            .steps
+            .iter()
+            .map(|s| s.policy_version)
+            .max()
+            .unwrap_or(0);
+        self.steps
+            .iter()
+            .map(|s| newest - s.policy_version)
+            .collect()
     }
 
     /// The record the Verifier judges (outcome not yet filled in).
@@ -303,16 +311,32 @@ mod tests {
         // A tap on nothing changes nothing; opening the app does.
         let miss = decision(Action::Click { x: 0.999, y: 0.001 }, None, 0);
         let r = play.retrieved(retrieval(&[1.0, 0.0], 1));
-        assert!(r.context.episodic.is_empty(), "no transition before the first step");
+        assert!(
+            r.context.episodic.is_empty(),
+            "no transition before the first step"
+        );
         let obs = act(&mut sim, &mut play, 0, obs, miss, Some(r.ids)).unwrap();
-        let open = decision(Action::OpenApp { app: "Contacts".into() }, None, 0);
+        let open = decision(
+            Action::OpenApp {
+                app: "Contacts".into(),
+            },
+            None,
+            0,
+        );
         let r = play.retrieved(retrieval(&[0.0, 1.0], 2));
-        assert_eq!(r.context.episodic.len(), 1, "the first step is in the window");
+        assert_eq!(
+            r.context.episodic.len(),
+            1,
+            "the first step is in the window"
+        );
         act(&mut sim, &mut play, 1, obs, open, Some(r.ids)).unwrap();
         let effective: Vec<bool> = play.steps.iter().map(|s| s.effective).collect();
         assert_eq!(effective, vec![false, true]);
         let ids = play.steps[1].memory.as_ref().unwrap();
-        assert_eq!((ids.semantic.clone(), ids.experiential.clone()), (vec![2], vec![2]));
+        assert_eq!(
+            (ids.semantic.clone(), ids.experiential.clone()),
+            (vec![2], vec![2])
+        );
         assert_eq!(play.after(), play.states.last().unwrap());
     }
 
@@ -332,11 +356,22 @@ mod tests {
         record.outcome = Outcome::Failure;
         let (experience, rule) = play.lesson(&record, "run-1").unwrap();
         let k = &experience.task_key;
-        assert!((k[0] - 0.6).abs() < 1e-6 && (k[1] - 0.8).abs() < 1e-6, "{k:?}");
-        assert_eq!(experience.episode_id, format!("run-1/{}", record.episode_id));
+        assert!(
+            (k[0] - 0.6).abs() < 1e-6 && (k[1] - 0.8).abs() < 1e-6,
+            "{k:?}"
+        );
+        assert_eq!(
+            experience.episode_id,
+            format!("run-1/{}", record.episode_id)
+        );
         assert!(rule.is_none(), "a failure teaches no navigation rule");
         // Training contexts carry the oldest version so far; staleness is against the newest.
-        let versions: Vec<u64> = play.take_training().unwrap().iter().map(|c| c.policy_version).collect();
+        let versions: Vec<u64> = play
+            .take_training()
+            .unwrap()
+            .iter()
+            .map(|c| c.policy_version)
+            .collect();
         assert_eq!(versions, vec![5, 4]);
         assert_eq!(play.staleness(), vec![0, 1]);
     }

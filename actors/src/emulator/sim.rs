@@ -30,10 +30,10 @@ pub mod state;
 pub mod system;
 pub mod tasks;
 
+use apps::ui::{Handler, Jitter, Screen};
 use apps::{App, Realism, Route, World};
 use render::Painter;
 use tasks::SimTask;
-use apps::ui::{Handler, Jitter, Screen};
 
 /// Milliseconds an ordinary action takes on the device.
 pub const ACTION_MS: u64 = 350;

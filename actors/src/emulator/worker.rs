@@ -10,8 +10,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ractor::rpc::CallResult;
-use ractor::{Actor, ActorProcessingErr, ActorRef, ActorStatus, RpcReplyPort};
-use thiserror::Error;
+use ractor::{Actor, ActorProcessingErr, ActorRef};
 
 use crate::config::Timeouts;
 use crate::dispatcher::ledger::Assignment;
@@ -21,8 +20,8 @@ use crate::emulator::playthrough::Playthrough;
 use crate::memory::encoders::MemoryError;
 use crate::observation::Observation;
 use crate::protocol::{
-    call_again, live, Appended, DispatcherMessage, InferenceMessage, LearnerMessage,
-    MemoryMessage, Peers, RecorderMessage, SupervisorMessage, VerifierMessage, Work, PEER_POLL,
+    call_again, live, Appended, DispatcherMessage, InferenceMessage, LearnerMessage, MemoryMessage,
+    Peers, RecorderMessage, SupervisorMessage, VerifierMessage, Work,
 };
 use crate::task::StateProbe;
 use crate::telemetry;

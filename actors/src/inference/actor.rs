@@ -16,17 +16,13 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
-use thiserror::Error;
 
-use crate::action::Action;
+use crate::config::BatchConfig;
 use crate::inference::batcher::next_batch;
-use crate::inference::model::server::ModelServer;
+use crate::inference::factory::PolicyFactory;
 use crate::inference::model_policy::{self, Published, Served, StepInput};
 use crate::inference::policy::Policy;
-use crate::memory::StepContext;
 use crate::observation::Observation;
-use crate::config::BatchConfig;
-use crate::inference::factory::PolicyFactory;
 use crate::task::TaskInstance;
 use crate::telemetry;
 use crate::thread_shell::ThreadShell;

@@ -16,18 +16,18 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Duration;
 
-use candle_core::{DType, Device};
+use candle_core::Device;
 use image::{buffer::ConvertBuffer, RgbImage, RgbaImage};
 use serde::{Deserialize, Serialize};
 use tokenizers::Tokenizer;
 
 use super::model::chat::{self, Content, Message};
+use super::model::device::DeviceSpec;
 use super::model::generate::{Generation, GenerationRequest};
 use super::model::processor::ImageProcessor;
 use super::model::sampling::SamplingParams;
 use super::model::server::{Completion, ModelServer, Scheduling, ServeConfig};
 use super::model::vlm::Prompt;
-use super::model::device::DeviceSpec;
 use super::model::weights::{default_dtype, Checkpoint};
 use super::model::ModelError;
 use super::policy::{Policy, PolicyError};

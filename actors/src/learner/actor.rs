@@ -25,35 +25,28 @@
 
 use std::collections::VecDeque;
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, RecvTimeoutError};
-use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
-use serde::Serialize;
+use ractor::{Actor, ActorProcessingErr, ActorRef};
 
 use super::checkpoint::{self, TrainerState};
-use super::dataset::Example;
-use super::evolve::{GrpoConfig, GrpoStep, GrpoTrainer, Sampled};
+use super::evolve::{GrpoStep, GrpoTrainer, Sampled};
 use super::policy::{TrainPolicy, Trainable};
 use super::reward::reward;
 use super::sync::{publish, StalenessGate};
 use super::LearnerError;
 use crate::inference::model::generate::GenerationRequest;
-use crate::inference::model::lora::LoraConfig;
 use crate::inference::model::sampling::SamplingParams;
 use crate::inference::model::server::ModelServer;
 use crate::inference::model::vlm::Prompt;
-use crate::prompt::PromptTemplate;
 use crate::telemetry;
 use crate::thread_shell::ThreadShell;
 
 pub use crate::config::LearnerConfig;
-pub use crate::protocol::learner::{
-    LearnerMessage, LearnerStatus, ServerSource, TrainingContext,
-};
-
+pub use crate::protocol::learner::{LearnerMessage, LearnerStatus, ServerSource, TrainingContext};
 
 /// The `stage` a learner actor's checkpoints record.
 pub const STAGE: &str = "grpo-online";
@@ -490,20 +483,20 @@ impl Actor for LearnerActor {
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
         let shared = status.clone();
         let shell = ThreadShell::spawn("learner", move |rx| {
-                let worker = match Worker::open(args.cfg, args.server, shared) {
-                    Ok(w) => {
-                        let _ = ready_tx.send(Ok(()));
-                        w
-                    }
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(e));
-                        return;
-                    }
-                };
-                if let Err(e) = worker.run(rx) {
-                    metrics::counter!(telemetry::LEARNER_ERRORS, "kind" => e.kind()).increment(1);
-                    let _ = myself.cast(LearnerMessage::Failed(e.to_string()));
+            let worker = match Worker::open(args.cfg, args.server, shared) {
+                Ok(w) => {
+                    let _ = ready_tx.send(Ok(()));
+                    w
                 }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            if let Err(e) = worker.run(rx) {
+                metrics::counter!(telemetry::LEARNER_ERRORS, "kind" => e.kind()).increment(1);
+                let _ = myself.cast(LearnerMessage::Failed(e.to_string()));
+            }
         })?;
         ready_rx
             .await

@@ -9,7 +9,7 @@
 
 use std::time::Instant;
 
-use candle_core::{DType, Device};
+use candle_core::DType;
 use candle_nn::ParamsAdamW;
 use serde::{Deserialize, Serialize};
 
@@ -166,8 +166,8 @@ impl GrpoTrainer {
         let op = "load the reference policy";
         let config =
             Config::from_file(&policy.dir.join("config.json")).map_err(LearnerError::model(op))?;
-        let vb =
-            var_builder(&policy.dir, DType::F32, policy.device()).map_err(LearnerError::model(op))?;
+        let vb = var_builder(&policy.dir, DType::F32, policy.device())
+            .map_err(LearnerError::model(op))?;
         let reference = Qwen25Vl::new(&config, vb).map_err(LearnerError::model(op))?;
         let opt = AdamW::new(
             policy.vars().to_vec(),

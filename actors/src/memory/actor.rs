@@ -18,7 +18,6 @@ use crate::memory::bank::{MemoryBank, MemoryConfig, MemoryStats};
 use crate::memory::encoders::{ImageEncoder, MemoryError, TextEncoder};
 use crate::memory::experiential::ExperienceDraft;
 use crate::memory::semantic::RuleDraft;
-use crate::memory::MemoryContext;
 use crate::observation::Screenshot;
 use crate::telemetry;
 use crate::thread_shell::ThreadShell;

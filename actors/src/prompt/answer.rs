@@ -1,8 +1,8 @@
 //! From the answer object to an [`Action`]: the key aliases, value types and the 0..1 / 0..1000
 //! position rule that [`super::parse`]'s module doc states.
 
-use super::literal::Literal;
 use super::format::{FormatError, Repair};
+use super::literal::Literal;
 use crate::action::{Action, ActionError, ActionKind, Answer};
 
 fn field<'a>(object: &'a Literal, names: &[&str]) -> Option<&'a Literal> {

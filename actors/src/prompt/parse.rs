@@ -34,12 +34,10 @@
 //! A [`FormatError`] is a zero format reward and a recorded format failure, never a panic:
 //! property tests feed arbitrary and adversarial text.
 
-use thiserror::Error;
-
 use super::answer::answer_to_action;
 pub use super::format::{FormatError, Repair, Section, MAX_OUTPUT_BYTES};
 use super::literal::{self, Literal};
-use crate::action::{Action, ActionError};
+use crate::action::Action;
 
 /// The untagged search looks this far back from the end of the output (an answer comes last)
 /// and tries at most this many `{`, so hostile text costs it at most a few hundred KiB of reading.

@@ -69,9 +69,8 @@ pub fn server_from_inference(
 ) -> ServerSource {
     Arc::new(move || {
         let inference = peers.get().inference?;
-        let answer = runtime.block_on(
-            inference.call(|reply| InferenceMessage::Server { reply }, Some(timeout)),
-        );
+        let answer = runtime
+            .block_on(inference.call(|reply| InferenceMessage::Server { reply }, Some(timeout)));
         match answer {
             Ok(CallResult::Success(server)) => server,
             _ => None,

@@ -6,9 +6,9 @@ use rand::seq::{IndexedRandom, SliceRandom};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
+use super::apps::ui::Jitter;
 use super::apps::{App, Realism};
 use super::state::*;
-use super::apps::ui::Jitter;
 
 pub const FIRST_NAMES: &[&str] = &[
     "Olivia",

@@ -5,10 +5,12 @@
 use crate::observation::{Bounds, UiElement};
 use crate::task::StateProbe;
 
+use super::apps::ui::{
+    element, rectf, wrap, Handler, Metrics, Screen, ScreenBuilder, Theme, Widget,
+};
 use super::apps::{self, App, Dialog, Ev, Route, World};
 use super::render::{Color, DrawCmd, Icon, Painter, RectF};
 use super::state::{NOW_HOUR, NOW_MINUTE};
-use super::apps::ui::{element, rectf, wrap, Handler, Metrics, Screen, ScreenBuilder, Theme, Widget};
 
 const SYSTEM_PACKAGE: &str = "com.android.systemui";
 

@@ -134,7 +134,10 @@ mod tests {
             "\"cuda:1\""
         );
         for bad in ["tpu", "cuda:", "cuda:x", ""] {
-            assert!(matches!(bad.parse::<DeviceSpec>(), Err(DeviceError::Unknown(_))), "{bad}");
+            assert!(
+                matches!(bad.parse::<DeviceSpec>(), Err(DeviceError::Unknown(_))),
+                "{bad}"
+            );
         }
     }
 
@@ -149,7 +152,11 @@ mod tests {
             );
         }
         if !cfg!(feature = "metal") {
-            assert!(DeviceSpec::Metal.check().unwrap_err().to_string().contains("`metal` feature"));
+            assert!(DeviceSpec::Metal
+                .check()
+                .unwrap_err()
+                .to_string()
+                .contains("`metal` feature"));
         }
     }
 }

@@ -125,3 +125,26 @@ pub fn var_builder(
     unsafe { VarBuilder::from_mmaped_safetensors(&files, dtype, device) }
         .map_err(ModelError::candle(LOAD))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Checkpoints (learner steps, LoRA adapters, `model init`) share this writer: its file
+    /// gets the mode a plain write gets, not the temporary file's 0600.
+    #[cfg(unix)]
+    #[test]
+    fn saved_weights_get_the_mode_of_other_files() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("segactl-weights-mode-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let t = Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
+        let path = dir.join("model.safetensors");
+        save_safetensors(&HashMap::from([("w".to_string(), t)]), &path).unwrap();
+        std::fs::write(dir.join("config.json"), "{}").unwrap();
+        let mode = |f: &str| std::fs::metadata(dir.join(f)).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode("model.safetensors"), mode("config.json"));
+        assert!(!dir.join("model.mode-probe").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -2,10 +2,9 @@
 //! (`model.safetensors`, or the shards that `model.safetensors.index.json` names, memory
 //! mapped), `tokenizer.json` through the tokenizers crate, and the image processor settings.
 
-use std::collections::{BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
 use tokenizers::Tokenizer;
 
@@ -14,8 +13,8 @@ use super::processor::ImageProcessor;
 use super::vlm::Qwen25Vl;
 use super::ModelError;
 
-pub use super::tensors::{default_dtype, save_safetensors, var_builder, weight_files};
 use super::tensors::LOAD;
+pub use super::tensors::{default_dtype, save_safetensors, var_builder, weight_files};
 
 /// A loaded checkpoint: the model and what turns chats and images into its inputs.
 pub struct Checkpoint {
@@ -95,28 +94,5 @@ impl Checkpoint {
             processor,
             dir: dir.to_path_buf(),
         })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Checkpoints (learner steps, LoRA adapters, `model init`) share this writer: its file
-    /// gets the mode a plain write gets, not the temporary file's 0600.
-    #[cfg(unix)]
-    #[test]
-    fn saved_weights_get_the_mode_of_other_files() {
-        use std::os::unix::fs::PermissionsExt;
-        let dir = std::env::temp_dir().join(format!("segactl-weights-mode-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let t = Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap();
-        let path = dir.join("model.safetensors");
-        save_safetensors(&HashMap::from([("w".to_string(), t)]), &path).unwrap();
-        std::fs::write(dir.join("config.json"), "{}").unwrap();
-        let mode = |f: &str| std::fs::metadata(dir.join(f)).unwrap().permissions().mode() & 0o777;
-        assert_eq!(mode("model.safetensors"), mode("config.json"));
-        assert!(!dir.join("model.mode-probe").exists());
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }

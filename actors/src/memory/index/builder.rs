@@ -14,7 +14,7 @@ use std::sync::atomic::{AtomicU64, Ordering as AtomicOrdering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError, RwLock};
 use std::time::Instant;
 
-use hnsw_rs::prelude::{DistL2, Hnsw};
+use hnsw_rs::prelude::DistL2;
 use tracing::{debug, warn};
 
 use super::segment::{Graph, HotWriter, Rows, Segment, View};

@@ -5,10 +5,10 @@
 //! app bar; an event's page shows its details with Edit and Delete (confirmed). A long press on
 //! an event in the day view also offers to delete it.
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 use crate::emulator::sim::apps::{Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::{Date, Event, Time, TODAY};
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

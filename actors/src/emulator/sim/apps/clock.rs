@@ -5,10 +5,10 @@
 //! minutes, seconds) can be saved without starting it or started at once. The stopwatch runs on
 //! device time (`ui.now_ms`).
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 use crate::emulator::sim::apps::{Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::{Alarm, Stopwatch, Time, Timer, NOW_HOUR, NOW_MINUTE, TODAY};
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

@@ -3,10 +3,10 @@
 //! Delete (confirmed) and a Message button that opens the conversation in Messages, and the
 //! new/edit form (first name, last name, phone, email) with Save in the app bar.
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 use crate::emulator::sim::apps::{messages, Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
-use crate::emulator::sim::state::{contact_matches, normalize_phone, Contact};
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
+use crate::emulator::sim::state::{contact_matches, Contact};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {
@@ -237,9 +237,9 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
+    use crate::emulator::sim::apps::ui::Jitter;
     use crate::emulator::sim::apps::{App, Realism, UiState};
     use crate::emulator::sim::state::PhoneData;
-    use crate::emulator::sim::apps::ui::Jitter;
 
     fn person(id: u32, first: &str, last: &str, phone: &str) -> Contact {
         Contact {

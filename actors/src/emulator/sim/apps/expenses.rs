@@ -4,11 +4,11 @@
 //! amount, category from a single-choice dialog, note); a detail page with Edit and Delete
 //! (confirmed); and a long-press menu on every row (Edit, Delete).
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 use crate::emulator::sim::apps::{Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::content::EXPENSE_CATEGORIES;
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::{format_cents, parse_cents, Expense};
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

@@ -5,9 +5,9 @@
 //! outside selection mode opens its details, with Move-to and Delete too. Deleting asks for
 //! confirmation; moving offers a choice of folders.
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 use crate::emulator::sim::apps::{Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

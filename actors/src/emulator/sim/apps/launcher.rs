@@ -1,10 +1,10 @@
 //! The launcher: a home screen with the date and this instance's app icons, and the app
 //! drawer listing every app.
 
+use crate::emulator::sim::apps::ui::ScreenBuilder;
 use crate::emulator::sim::apps::{App, Ev, World};
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::TODAY;
-use crate::emulator::sim::apps::ui::ScreenBuilder;
 
 pub fn build_home(world: &World, b: &mut ScreenBuilder<'_>) {
     let top = b.m.status_bar + b.m.px(120.0);

@@ -4,11 +4,13 @@
 //! "Start chat" opens a new conversation with a To field (a number or a contact's name, with
 //! contact suggestions that filter as you type).
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 use crate::emulator::sim::apps::{App, Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
-use crate::emulator::sim::state::{contact_matches, normalize_phone, Contact, Message, Thread, TODAY};
+use crate::emulator::sim::state::{
+    contact_matches, normalize_phone, Contact, Message, Thread, TODAY,
+};
 use crate::emulator::sim::state::{NOW_HOUR, NOW_MINUTE};
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {
@@ -416,9 +418,9 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     use super::*;
+    use crate::emulator::sim::apps::ui::Jitter;
     use crate::emulator::sim::apps::{Realism, UiState};
     use crate::emulator::sim::state::PhoneData;
-    use crate::emulator::sim::apps::ui::Jitter;
 
     fn world() -> World {
         let contact = |id: u32, first: &str, last: &str, phone: &str| Contact {

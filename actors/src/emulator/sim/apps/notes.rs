@@ -4,10 +4,10 @@
 //! pre-filled, with Move (a choice of folders) and Delete (confirmed) in its app bar. A search
 //! page filters notes as you type.
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 use crate::emulator::sim::apps::{Dialog, Ev as AppEv, Route, World};
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::{Note, PhoneData};
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

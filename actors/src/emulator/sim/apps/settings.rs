@@ -2,10 +2,10 @@
 //! single-choice screen-timeout dialog, per-app info pages with permission switches, and the
 //! "About phone" page (model, Android version, build number).
 
+use crate::emulator::sim::apps::ui::{Item, ScreenBuilder, SliderTarget};
 use crate::emulator::sim::apps::{App, Dialog, Ev as AppEv, World};
 use crate::emulator::sim::render::Icon;
 use crate::emulator::sim::state::SCREEN_TIMEOUTS;
-use crate::emulator::sim::apps::ui::{Item, ScreenBuilder, SliderTarget};
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Page {

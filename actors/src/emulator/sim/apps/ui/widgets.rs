@@ -5,8 +5,8 @@
 use crate::observation::{Bounds, UiElement};
 
 use super::super::Ev;
-use crate::emulator::sim::render::{Color, DrawCmd, Icon};
 use super::{element, rectf, wrap, Handler, Item, Row, ScreenBuilder, SliderTarget, Widget};
+use crate::emulator::sim::render::{Color, DrawCmd, Icon};
 
 impl ScreenBuilder<'_> {
     /// The top app bar: optional back arrow, a title, action icons at the right.
