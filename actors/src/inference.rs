@@ -8,3 +8,4 @@ pub mod factory;
 pub mod model;
 pub mod model_policy;
 pub mod policy;
+pub mod sessions;

@@ -30,7 +30,7 @@ pub enum RolloutError {
     #[error("run directory: {0}")]
     RunDir(#[from] RunDirError),
     #[error("starting the actor tree: {0}")]
-    Spawn(String),
+    Spawn(#[source] ractor::SpawnErr),
     #[error("the rollout stopped before finishing: {0}")]
     Aborted(String),
 }
@@ -59,6 +59,19 @@ impl RolloutHandle {
         .await
         .ok()?
         .success_or_none()
+    }
+
+    /// Restarts so far by (actor, cause), if the supervisor answers (the live form of
+    /// [`RolloutOutcome::restarts_by`]).
+    pub async fn restarts(&self) -> Option<Vec<(String, String, u64)>> {
+        self.supervisor
+            .call(
+                |reply| SupervisorMessage::Restarts { reply },
+                Some(Duration::from_secs(2)),
+            )
+            .await
+            .ok()?
+            .success_or_none()
     }
 
     /// Waits until the episode log holds at least `n` episodes (a resumed run's included) and
@@ -127,7 +140,7 @@ pub async fn start(cfg: RolloutConfig) -> Result<RolloutHandle, RolloutError> {
     };
     let (supervisor, join) = Actor::spawn(None, RolloutSupervisor, args)
         .await
-        .map_err(|e| RolloutError::Spawn(e.to_string()))?;
+        .map_err(RolloutError::Spawn)?;
     Ok(RolloutHandle {
         supervisor,
         join,

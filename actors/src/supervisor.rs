@@ -95,7 +95,96 @@ fn run_id(cfg: &RolloutConfig) -> Arc<str> {
         .map_or_else(|| "run".into(), |n| n.to_string_lossy().into())
 }
 
+/// An EnvWorker's arguments.
+fn worker_args(state: &SupervisorState, slot: usize, incarnation: u32) -> EnvWorkerArgs {
+    let cfg = &state.cfg;
+    EnvWorkerArgs {
+        slot,
+        incarnation,
+        env: cfg.env.clone(),
+        peers: state.peers.clone(),
+        timeouts: cfg.timeouts.clone(),
+        screenshots: cfg.screenshots,
+        policy: cfg.policy.name(),
+        horizon: cfg.memory.as_ref().map(|m| m.cfg.horizon),
+        run_id: run_id(cfg),
+    }
+}
+
+/// Spawns one of the singleton services: Recorder, Verifier, Inference, Memory, Learner.
+/// `None` for an optional one the configuration leaves out.
+async fn spawn_service(
+    sup: ActorCell,
+    state: &SupervisorState,
+    child: Child,
+) -> Result<Option<ActorCell>, ActorProcessingErr> {
+    let (cfg, peers) = (&state.cfg, &state.peers);
+    let cell = match child {
+        Child::Recorder => {
+            let args = RecorderArgs {
+                run: RunDir::new(&cfg.run_dir),
+                screenshots: cfg.screenshots,
+                lines: state.lines.clone(),
+            };
+            let r = spawn_child(sup, peers, RecorderActor, args, |p, r| p.recorder = Some(r));
+            r.await?.get_cell()
+        }
+        Child::Verifier => {
+            let args = VerifierArgs {
+                judge: cfg.env.judge(),
+                hindsight: cfg.env.hindsight(),
+            };
+            let r = spawn_child(sup, peers, VerifierActor, args, |p, r| p.verifier = Some(r));
+            r.await?.get_cell()
+        }
+        Child::Inference => {
+            let args = InferenceArgs {
+                policy: cfg.policy.clone(),
+                batch: cfg.batch.clone(),
+                version: 0,
+            };
+            let r = spawn_child(sup, peers, InferenceActor, args, |p, r| {
+                p.inference = Some(r)
+            });
+            r.await?.get_cell()
+        }
+        Child::Memory => {
+            let Some(m) = &cfg.memory else {
+                return Ok(None);
+            };
+            let args = MemoryArgs {
+                cfg: m.cfg.clone(),
+                text: m.text.clone(),
+                image: m.image.clone(),
+            };
+            let r = spawn_child(sup, peers, MemoryActor, args, |p, r| p.memory = Some(r));
+            r.await?.get_cell()
+        }
+        Child::Learner => {
+            let Some(learner) = &cfg.learner else {
+                return Ok(None);
+            };
+            if cfg.policy.model().is_none() {
+                return Err("the learner needs a model policy to train".into());
+            }
+            let runtime = tokio::runtime::Handle::current();
+            let args = LearnerArgs {
+                cfg: learner.clone(),
+                server: server_from_inference(peers.clone(), runtime, cfg.timeouts.control),
+            };
+            let r = spawn_child(sup, peers, LearnerActor, args, |p, r| p.learner = Some(r));
+            r.await?.get_cell()
+        }
+        Child::Worker(_) | Child::Dispatcher => {
+            return Err(format!("{} is not a service", child.label()).into())
+        }
+    };
+    Ok(Some(cell))
+}
+
 impl RolloutSupervisor {
+    /// Spawns (or respawns) `child` and registers it; an optional child (Memory, Learner) the
+    /// configuration leaves out is not spawned.
     async fn spawn(
         &self,
         myself: &ActorRef<SupervisorMessage>,
@@ -107,103 +196,31 @@ impl RolloutSupervisor {
             *n += 1;
             *n
         };
-        let cfg = state.cfg.clone();
-        let (sup, peers) = (myself.get_cell(), &state.peers);
-        let cell: ActorCell = match child {
-            Child::Recorder => {
-                let args = RecorderArgs {
-                    run: RunDir::new(&cfg.run_dir),
-                    screenshots: cfg.screenshots,
-                    lines: state.lines.clone(),
-                };
-                spawn_child(sup, peers, RecorderActor, args, |p, r| p.recorder = Some(r))
-                    .await?
-                    .get_cell()
-            }
-            Child::Verifier => {
-                let args = VerifierArgs {
-                    judge: cfg.env.judge(),
-                    hindsight: cfg.env.hindsight(),
-                };
-                spawn_child(sup, peers, VerifierActor, args, |p, r| p.verifier = Some(r))
-                    .await?
-                    .get_cell()
-            }
-            Child::Inference => {
-                let args = InferenceArgs {
-                    policy: cfg.policy.clone(),
-                    batch: cfg.batch.clone(),
-                    version: 0,
-                };
-                spawn_child(sup, peers, InferenceActor, args, |p, r| {
-                    p.inference = Some(r)
-                })
-                .await?
-                .get_cell()
-            }
-            Child::Memory => {
-                let Some(m) = &cfg.memory else {
-                    return Ok(());
-                };
-                let args = MemoryArgs {
-                    cfg: m.cfg.clone(),
-                    text: m.text.clone(),
-                    image: m.image.clone(),
-                };
-                spawn_child(sup, peers, MemoryActor, args, |p, r| p.memory = Some(r))
-                    .await?
-                    .get_cell()
-            }
-            Child::Learner => {
-                let Some(learner) = &cfg.learner else {
-                    return Ok(());
-                };
-                if cfg.policy.model().is_none() {
-                    return Err("the learner needs a model policy to train".into());
-                }
-                let args = LearnerArgs {
-                    cfg: learner.clone(),
-                    server: server_from_inference(
-                        peers.clone(),
-                        tokio::runtime::Handle::current(),
-                        cfg.timeouts.control,
-                    ),
-                };
-                spawn_child(sup, peers, LearnerActor, args, |p, r| p.learner = Some(r))
-                    .await?
-                    .get_cell()
+        let sup = myself.get_cell();
+        let cell = match child {
+            Child::Worker(slot) => {
+                let args = worker_args(state, slot, incarnation);
+                let r = spawn_child(sup, &state.peers, EnvWorkerActor, args, |_, _| {}).await?;
+                r.cast(EnvWorkerMessage::Pull)?;
+                Some(r.get_cell())
             }
             Child::Dispatcher => {
                 let args = DispatcherArgs {
                     ledger: state.ledger.clone(),
-                    peers: peers.clone(),
-                    policy: cfg.policy.name(),
+                    peers: state.peers.clone(),
+                    policy: state.cfg.policy.name(),
                 };
-                spawn_child(sup, peers, DispatcherActor, args, |p, r| {
+                let r = spawn_child(sup, &state.peers, DispatcherActor, args, |p, r| {
                     p.dispatcher = Some(r)
-                })
-                .await?
-                .get_cell()
+                });
+                Some(r.await?.get_cell())
             }
-            Child::Worker(slot) => {
-                let args = EnvWorkerArgs {
-                    slot,
-                    incarnation,
-                    env: cfg.env.clone(),
-                    peers: peers.clone(),
-                    timeouts: cfg.timeouts.clone(),
-                    screenshots: cfg.screenshots,
-                    policy: cfg.policy.name(),
-                    horizon: cfg.memory.as_ref().map(|m| m.cfg.horizon),
-                    run_id: run_id(&cfg),
-                };
-                let r = spawn_child(sup, peers, EnvWorkerActor, args, |_, _| {}).await?;
-                r.cast(EnvWorkerMessage::Pull)?;
-                r.get_cell()
-            }
+            service => spawn_service(sup, state, service).await?,
         };
-        state.children.insert(cell.get_id(), child);
-        self.report_workers(state);
+        if let Some(cell) = cell {
+            state.children.insert(cell.get_id(), child);
+            self.report_workers(state);
+        }
         Ok(())
     }
 

@@ -181,7 +181,6 @@ fn policy(a: &TrainArgs, default_rank: usize) -> anyhow::Result<TrainPolicy> {
             ..LoraConfig::paper()
         }),
     };
-    a.device.check()?;
     let policy = TrainPolicy::load_on(&a.model, what, template, a.seed, a.device)
         .with_context(|| format!("loading {} for training", a.model.display()))?;
     Ok(policy.with_image(!a.no_image))
@@ -196,6 +195,7 @@ fn report(a: &TrainArgs, resumed: u64) -> std::io::Result<()> {
 
 pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     let (TrainCommand::Sft { common, .. } | TrainCommand::Grpo { common, .. }) = &cmd;
+    common.device.check().context("--device")?;
     if let Some(addr) = super::rollout::install_metrics(&common.metrics_addr)? {
         eprintln!("metrics: http://{addr}/metrics");
     }

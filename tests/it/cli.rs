@@ -437,6 +437,25 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
         "1",
     ]);
     assert!(o.status.success(), "{}", text(&o));
+    let model_arg = model.to_str().unwrap();
+    refused(&["--device", "tpu"], "unknown device \"tpu\"");
+    if !cfg!(feature = "cuda") {
+        // A GPU this build cannot open stops the run before any actor starts.
+        refused(
+            &["--model", model_arg, "--device", "cuda:0"],
+            "--device: cuda:0 needs a build with the `cuda` feature: cargo build --release --features cuda",
+        );
+        let o = segactl(&[
+            "train", "sft", "--model", model_arg, "--out", learn_arg, "--device", "cuda:1",
+        ]);
+        assert!(!o.status.success());
+        assert!(
+            text(&o).contains("cuda:1 needs a build with the `cuda` feature"),
+            "{}",
+            text(&o)
+        );
+    }
+    assert!(!learn.exists(), "a refused run wrote nothing");
     let template = dir.join("template.json");
     std::fs::write(
         &template,
@@ -540,6 +559,7 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
     );
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["settings"]["model"]["device"], "cpu");
     let recorded = &manifest["settings"]["learner"];
     assert_eq!(
         recorded,

@@ -123,6 +123,7 @@ fn step_metrics(out: &std::path::Path) -> Vec<serde_json::Value> {
 /// the same trainable tensors, the same AdamW moments, the same per-step metrics (LoRA dropout,
 /// batch order, sampling seeds and ε_cur all follow from (seed, step)).
 #[test]
+#[ignore = "long training run: cargo test --workspace -- --ignored"]
 fn train_killed_mid_run_resumes_bit_identical() {
     let dir = std::env::temp_dir().join(format!("segactl-it-{}-train-kill", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

@@ -5,6 +5,7 @@
 use crate::common::{scratch, segactl, text};
 
 #[test]
+#[ignore = "long soak run: cargo test --workspace -- --ignored"]
 fn a_short_soak_under_chaos_passes_its_checks() {
     let out = scratch("soak", "ci");
     let plot = out.join("rss.png");

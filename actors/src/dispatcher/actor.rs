@@ -46,6 +46,40 @@ impl DispatcherState {
         metrics::gauge!(telemetry::IN_FLIGHT).set(stats.in_flight as f64);
     }
 
+    /// A worker died: what it held is retried on a fresh env, a group past its attempts is
+    /// requeued whole, and an episode past its attempts is given up (owed an error record).
+    fn worker_lost(
+        &mut self,
+        myself: &ActorRef<DispatcherMessage>,
+        worker: usize,
+        cause: &'static str,
+    ) {
+        let held = self.ledger().held_by(worker);
+        for id in held {
+            let action = self.ledger().fail(&id);
+            match action {
+                FailAction::Retry { .. } => {
+                    metrics::counter!(telemetry::RETRIES, "cause" => cause).increment(1);
+                }
+                FailAction::GroupRequeued { generation } => {
+                    tracing::warn!("{id}: group requeued whole as generation {generation}");
+                    metrics::counter!(telemetry::GROUP_REQUEUES).increment(1);
+                }
+                FailAction::GiveUp { episodes } => {
+                    for a in episodes {
+                        tracing::error!("{}: given up ({cause})", a.episode_id);
+                        self.ledger().owe(a.clone(), cause);
+                        self.deliver(myself, &a, cause);
+                    }
+                }
+                FailAction::Unknown => {}
+            }
+        }
+        let stats = self.ledger().stats();
+        self.publish(stats);
+        self.check_finished();
+    }
+
     fn check_finished(&mut self) {
         if !self.finished_sent && self.ledger().finished() {
             self.finished_sent = true;
@@ -176,30 +210,7 @@ impl Actor for DispatcherActor {
                 state.check_finished();
             }
             DispatcherMessage::WorkerLost { worker, cause } => {
-                let held = state.ledger().held_by(worker);
-                for id in held {
-                    let action = state.ledger().fail(&id);
-                    match action {
-                        FailAction::Retry { .. } => {
-                            metrics::counter!(telemetry::RETRIES, "cause" => cause).increment(1);
-                        }
-                        FailAction::GroupRequeued { generation } => {
-                            tracing::warn!("{id}: group requeued whole as generation {generation}");
-                            metrics::counter!(telemetry::GROUP_REQUEUES).increment(1);
-                        }
-                        FailAction::GiveUp { episodes } => {
-                            for a in episodes {
-                                tracing::error!("{}: given up ({cause})", a.episode_id);
-                                state.ledger().owe(a.clone(), cause);
-                                state.deliver(&myself, &a, cause);
-                            }
-                        }
-                        FailAction::Unknown => {}
-                    }
-                }
-                let stats = state.ledger().stats();
-                state.publish(stats);
-                state.check_finished();
+                state.worker_lost(&myself, worker, cause);
             }
             DispatcherMessage::Deliver { episode_id } => {
                 let owed = state.ledger().owed();

@@ -9,7 +9,8 @@
 //! - [`Ledger::fail`] retries a member on a fresh environment up to `max_attempts`; past that a
 //!   single episode is given up (recorded as an error by the caller), and a GRPO group (G > 1)
 //!   is requeued whole under a new generation, so no biased partial group reaches the learner.
-//! - [`Ledger::worker_lost`] requeues whatever a dead worker held.
+//! - [`Ledger::held_by`] names what a dead worker held; the dispatcher fails each of those (a retry
+//!   on a fresh environment, as above).
 //! - A given-up episode is *owed* an error record until the recorder acknowledges it
 //!   ([`Ledger::owe`], [`Ledger::settle`]); the run is not finished while any is owed, so a
 //!   recorder that is down at that moment delays the record instead of losing it.

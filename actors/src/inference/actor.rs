@@ -10,8 +10,6 @@
 //!   only routes. `UpdateWeights` swaps an adapter in between batches without dropping queued
 //!   requests, and is remembered so that a restarted actor serves the same weights.
 
-use std::collections::HashMap;
-use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -21,7 +19,7 @@ use crate::config::BatchConfig;
 use crate::inference::batcher::next_batch;
 use crate::inference::factory::PolicyFactory;
 use crate::inference::model_policy::{self, Published, Served, StepInput};
-use crate::inference::policy::Policy;
+use crate::inference::sessions::ScriptedSessions;
 use crate::observation::Observation;
 use crate::task::TaskInstance;
 use crate::telemetry;
@@ -71,8 +69,7 @@ fn serve(
     batch: BatchConfig,
     version: u64,
 ) {
-    let mut sessions: HashMap<String, Box<dyn Policy>> = HashMap::new();
-    let mut streams: u64 = 0;
+    let mut sessions = ScriptedSessions::new(factory, version);
     metrics::gauge!(telemetry::POLICY_VERSION).set(version as f64);
     while let Some(reqs) = next_batch(&rx, batch.max_batch, batch.max_wait) {
         let size = reqs
@@ -85,9 +82,7 @@ fn serve(
         let started = Instant::now();
         for req in reqs {
             match req {
-                Request::End { episode } => {
-                    sessions.remove(&episode);
-                }
+                Request::End { episode } => sessions.end(&episode),
                 Request::Generate {
                     episode,
                     task,
@@ -98,53 +93,7 @@ fn serve(
                 } => {
                     metrics::histogram!(telemetry::BATCH_WAIT)
                         .record(started.duration_since(queued).as_secs_f64());
-                    let policy = match sessions.get_mut(&episode) {
-                        Some(p) => p,
-                        None if step > 0 => {
-                            // A scripted session holds the episode's progress; one begun
-                            // mid-episode would replay its plan from the start.
-                            let _ = reply.send(Err(InferenceError::Policy {
-                                policy: factory.name(),
-                                episode,
-                                detail: format!(
-                                    "no session at step {step}: it was lost when the inference \
-                                     actor restarted; the episode must be retried"
-                                ),
-                            }));
-                            continue;
-                        }
-                        None => {
-                            streams += 1;
-                            let mut p = factory.create(streams);
-                            if let Err(e) = p.begin(&task) {
-                                let _ = reply.send(Err(InferenceError::Policy {
-                                    policy: factory.name(),
-                                    episode,
-                                    detail: e.to_string(),
-                                }));
-                                continue;
-                            }
-                            sessions.entry(episode.clone()).or_insert(p)
-                        }
-                    };
-                    let result = std::panic::catch_unwind(AssertUnwindSafe(|| policy.act(&obs)));
-                    let answer = match result {
-                        Ok(Ok(action)) => Ok(Decision::scripted(action, version)),
-                        Ok(Err(e)) => Err(InferenceError::Policy {
-                            policy: factory.name(),
-                            episode: episode.clone(),
-                            detail: e.to_string(),
-                        }),
-                        Err(_) => Err(InferenceError::Policy {
-                            policy: factory.name(),
-                            episode: episode.clone(),
-                            detail: "the policy panicked".into(),
-                        }),
-                    };
-                    if answer.is_err() {
-                        sessions.remove(&episode);
-                    }
-                    let _ = reply.send(answer);
+                    let _ = reply.send(sessions.act(&episode, &task, &obs, step));
                 }
             }
         }

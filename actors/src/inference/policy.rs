@@ -141,3 +141,45 @@ impl Policy for RandomPolicy {
         })
     }
 }
+
+#[derive(Debug, Error)]
+pub enum InferenceError {
+    #[error("policy {policy} failed on {episode}: {detail}")]
+    Policy {
+        policy: &'static str,
+        episode: String,
+        detail: String,
+    },
+    #[error("the inference thread is gone")]
+    Closed,
+    #[error("the model failed: {0}")]
+    Model(String),
+    #[error("policy {0} has no weights to update (only a model policy does)")]
+    NoWeights(&'static str),
+}
+
+/// A policy's answer.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    pub action: Action,
+    /// Raw model output, when the policy produces text.
+    pub output: Option<String>,
+    pub version: u64,
+    /// Why the output did not parse (the action is then a `wait`); `None` when it did.
+    pub format_error: Option<String>,
+    /// The model's `<History_Summary>`: the next step's "Previous History Summary".
+    pub summary: Option<String>,
+}
+
+impl Decision {
+    /// A scripted policy's answer: no text, always well-formed.
+    pub fn scripted(action: Action, version: u64) -> Decision {
+        Decision {
+            action,
+            output: None,
+            version,
+            format_error: None,
+            summary: None,
+        }
+    }
+}

@@ -158,6 +158,7 @@ pub(crate) fn sft_run() -> &'static SftRun {
 /// Stage I learns on sega-tiny from random weights: the held-out loss falls and greedy answers
 /// come to parse and to pick the reference's action type on steps of unseen task instances.
 #[test]
+#[ignore = "long learning run: cargo test --workspace -- --ignored"]
 fn sft_on_oracle_demonstrations_lowers_loss_and_raises_type_accuracy() {
     let run = sft_run();
     println!("{}", run.summary);
@@ -208,6 +209,7 @@ fn state_of(t: &SftTrainer) -> TrainerState {
 }
 
 #[test]
+#[ignore = "long learning run: cargo test --workspace -- --ignored"]
 fn resumed_sft_is_bit_identical_to_an_uninterrupted_run() {
     let root = scratch("resume");
     // Uninterrupted: 4 steps (LoRA dropout on: its draws must repeat too).
@@ -345,6 +347,7 @@ fn grpo_steps_run_with_groups_rewards_and_schedule() {
 /// mean reward of the sampled groups (first steps vs last steps, whole cycles through D_evolve)
 /// and on the greedy reward over all of D_evolve before and after.
 #[test]
+#[ignore = "long learning run: cargo test --workspace -- --ignored"]
 fn grpo_raises_the_mean_reward_on_fixed_contexts() {
     let run = sft_run();
     let contexts: Vec<Example> = run.held.iter().take(GRPO_CONTEXTS).cloned().collect();

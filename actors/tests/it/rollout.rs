@@ -187,6 +187,9 @@ async fn singleton_actors_are_restarted() {
             _ => p.recorder.unwrap().kill(),
         }
     }
+    // Inference was killed two waits ago: the live count has its restart.
+    let live = handle.restarts().await.expect("the supervisor answers");
+    assert!(live.iter().any(|(a, _, _)| a == "inference"), "{live:?}");
     let outcome = tokio::time::timeout(Duration::from_secs(300), handle.wait())
         .await
         .expect("the rollout finishes")

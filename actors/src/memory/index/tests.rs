@@ -77,6 +77,7 @@ fn fill(index: &TieredIndex, data: &[Vec<f32>]) {
 }
 
 #[test]
+#[ignore = "long recall measurement: cargo test --workspace -- --ignored"]
 fn recall_on_random_data_across_segments() {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let data: Vec<Vec<f32>> = (0..20_000).map(|_| random_unit(&mut rng, DIM)).collect();
@@ -99,6 +100,7 @@ fn recall_on_random_data_across_segments() {
 }
 
 #[test]
+#[ignore = "long recall measurement: cargo test --workspace -- --ignored"]
 fn recall_on_clustered_data_with_merges() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let data = clustered(&mut rng, 20_000);
