@@ -30,12 +30,11 @@ use super::model::server::{Completion, ModelServer, Scheduling, ServeConfig};
 use super::model::vlm::Prompt;
 use super::model::weights::{default_dtype, Checkpoint};
 use super::model::ModelError;
-use super::policy::{Policy, PolicyError};
+use super::policy::{Decision, Policy, PolicyError};
 use crate::action::Action;
 use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::prompt::{self, PromptContext, PromptTemplate};
-use crate::protocol::Decision;
 use crate::task::{splitmix64, TaskInstance};
 use crate::telemetry;
 
