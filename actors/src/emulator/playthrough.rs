@@ -184,15 +184,20 @@ impl Playthrough {
             .collect()
     }
 
-    /// The record the Verifier judges (outcome not yet filled in).
-    pub fn draft(&self, policy: &str) -> EpisodeRecord {
+    /// The record the Verifier judges (outcome not yet filled in); the steps move into it.
+    pub fn take_draft(&mut self, policy: &str) -> EpisodeRecord {
         EpisodeRecord::draft(
             self.episode_id.clone(),
             (*self.task).clone(),
             self.replica,
             policy.to_string(),
-            self.steps.clone(),
+            std::mem::take(&mut self.steps),
         )
+    }
+
+    /// The probes after every step, for the Verifier (moved out: the episode is over).
+    pub fn take_states(&mut self) -> Arc<Vec<StateProbe>> {
+        Arc::new(std::mem::take(&mut self.states))
     }
 
     /// The training contexts for the learner (none without one).
@@ -351,8 +356,11 @@ mod tests {
             play.decided(i as u32, &o, None, &d);
             obs = act(&mut sim, &mut play, i as u32, o, d, None);
         }
-        let mut record = play.draft("model");
+        // Staleness is against the newest version of the episode.
+        assert_eq!(play.staleness(), vec![0, 1]);
+        let mut record = play.take_draft("model");
         assert_eq!((record.outcome, record.steps.len()), (Outcome::Error, 2));
+        assert!(play.steps.is_empty(), "the steps moved into the draft");
         record.outcome = Outcome::Failure;
         let (experience, rule) = play.lesson(&record, "run-1").unwrap();
         let k = &experience.task_key;
@@ -365,7 +373,7 @@ mod tests {
             format!("run-1/{}", record.episode_id)
         );
         assert!(rule.is_none(), "a failure teaches no navigation rule");
-        // Training contexts carry the oldest version so far; staleness is against the newest.
+        // Training contexts carry the oldest version so far.
         let versions: Vec<u64> = play
             .take_training()
             .unwrap()
@@ -373,13 +381,12 @@ mod tests {
             .map(|c| c.policy_version)
             .collect();
         assert_eq!(versions, vec![5, 4]);
-        assert_eq!(play.staleness(), vec![0, 1]);
     }
 
     #[test]
     fn without_a_memory_there_is_no_lesson() {
-        let (_, play, _) = start(None, false);
-        let record = play.draft("oracle");
+        let (_, mut play, _) = start(None, false);
+        let record = play.take_draft("oracle");
         assert!(play.lesson(&record, "run").is_none());
         assert!(!play.has_memory());
         assert_eq!(play.after(), &play.before);

@@ -165,7 +165,7 @@ impl EnvWorkerActor {
         for s in play.staleness() {
             metrics::histogram!(telemetry::STALENESS).record(s as f64);
         }
-        let mut record = self.verify(state, &play).await?;
+        let mut record = self.verify(state, &mut play).await?;
         record.wall_ms = started.elapsed().as_millis() as u64;
         self.record(state, play, record).await
     }
@@ -260,10 +260,11 @@ impl EnvWorkerActor {
     async fn verify(
         &self,
         state: &mut EnvWorkerState,
-        play: &Playthrough,
+        play: &mut Playthrough,
     ) -> Result<Box<EpisodeRecord>, WorkerFailure> {
-        let draft = play.draft(state.policy);
-        let states = Arc::new(play.states.clone());
+        let (before, after) = (play.before.clone(), play.after().clone());
+        let states = play.take_states();
+        let draft = play.take_draft(state.policy);
         call_again(
             &state.peers,
             "verifier",
@@ -271,8 +272,8 @@ impl EnvWorkerActor {
             |p| p.verifier,
             |reply| VerifierMessage::Verify {
                 record: Box::new(draft.clone()),
-                before: Box::new(play.before.clone()),
-                after: Box::new(play.after().clone()),
+                before: Box::new(before.clone()),
+                after: Box::new(after.clone()),
                 states: states.clone(),
                 reply,
             },
