@@ -10,7 +10,7 @@ use ractor::{Actor, ActorProcessingErr, ActorRef};
 use crate::dispatcher::ledger::{Assignment, FailAction, Ledger, LedgerStats};
 use crate::protocol::{Peers, RecorderMessage, SupervisorMessage};
 use crate::telemetry;
-use crate::trajectory::{EpisodeRecord, Outcome};
+use crate::trajectory::EpisodeRecord;
 
 pub use crate::protocol::dispatcher::{DispatcherMessage, Progress, Work};
 
@@ -124,25 +124,18 @@ impl DispatcherState {
 
 /// The record of an episode given up after too many failed attempts.
 fn error_record(a: &Assignment, policy: &str, cause: &str) -> EpisodeRecord {
-    EpisodeRecord {
-        episode_id: a.episode_id.clone(),
-        task: (*a.task).clone(),
-        replica: a.replica,
-        policy: policy.to_string(),
-        steps: Vec::new(),
-        outcome: Outcome::Error,
-        score: 0.0,
-        reward: 0.0,
-        answer: None,
-        completed: false,
-        parts: Vec::new(),
-        subgoals: Vec::new(),
-        error: Some(format!(
-            "given up after {} failed attempts (last cause: {cause})",
-            a.attempt.max(1)
-        )),
-        wall_ms: 0,
-    }
+    let mut record = EpisodeRecord::draft(
+        a.episode_id.clone(),
+        (*a.task).clone(),
+        a.replica,
+        policy.to_string(),
+        Vec::new(),
+    );
+    record.error = Some(format!(
+        "given up after {} failed attempts (last cause: {cause})",
+        a.attempt.max(1)
+    ));
+    record
 }
 
 impl Actor for DispatcherActor {

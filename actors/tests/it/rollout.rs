@@ -223,20 +223,14 @@ async fn two_recorders_of_one_log_write_an_episode_once() {
     let dir = scratch("two-recorders");
     let task = tasks::suite(1, 1, &["clock.".to_string()]).remove(0);
     let record = |i: usize| EpisodeRecord {
-        episode_id: format!("{}#{i}", task.template),
-        task: task.clone(),
-        replica: 0,
-        policy: "oracle".into(),
-        steps: Vec::new(),
         outcome: Outcome::Failure,
-        score: 0.0,
-        reward: 0.0,
-        answer: None,
-        completed: false,
-        parts: Vec::new(),
-        subgoals: Vec::new(),
-        error: None,
-        wall_ms: 0,
+        ..EpisodeRecord::draft(
+            format!("{}#{i}", task.template),
+            task.clone(),
+            0,
+            "oracle".into(),
+            Vec::new(),
+        )
     };
     let lines = std::sync::Arc::new(tokio::sync::watch::channel(0).0);
     let args = || RecorderArgs {
