@@ -44,6 +44,12 @@ pub enum Command {
         #[command(subcommand)]
         command: crate::commands::data::DataCommand,
     },
+    /// Multi-round self-evolution from a scenario file (`scenarios/`): rollout with TTME,
+    /// goal-shifting, datasets, SFT, GRPO and evaluation, round after round, resumable.
+    Campaign {
+        #[command(subcommand)]
+        command: crate::commands::campaign::CampaignCommand,
+    },
     /// The policy model: create sega-tiny, inspect a checkpoint.
     Model {
         #[command(subcommand)]

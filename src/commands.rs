@@ -19,6 +19,7 @@ macro_rules! out {
 }
 
 pub mod bench;
+pub(crate) mod campaign;
 pub(crate) mod data;
 pub(crate) mod eval;
 pub(crate) mod learner;
@@ -44,6 +45,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run(*args),
         Command::Train { command } => train::run(command),
         Command::Data { command } => data::run(command),
+        Command::Campaign { command } => campaign::run(command),
         Command::Bench {
             command: BenchCommand::Rollout(args),
         } => bench::rollout(args),

@@ -136,6 +136,19 @@ pub enum ModelCommand {
         #[arg(long, default_value_t = 4)]
         per_template: u32,
     },
+    /// Fold a LoRA adapter (PEFT layout, e.g. a `segactl train` checkpoint) into its base
+    /// checkpoint, written as a new checkpoint directory (built aside, renamed into place).
+    Merge {
+        /// The base checkpoint the adapter was trained on.
+        #[arg(long)]
+        model: PathBuf,
+        /// The adapter directory (adapter_config.json, adapter_model.safetensors).
+        #[arg(long)]
+        adapter: PathBuf,
+        /// The merged checkpoint directory to create (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Load a checkpoint directory (config, weights, tokenizer, processor) and describe it.
     Inspect {
         /// The checkpoint directory.
@@ -145,6 +158,19 @@ pub enum ModelCommand {
 
 pub fn run(cmd: ModelCommand) -> anyhow::Result<()> {
     match cmd {
+        ModelCommand::Merge {
+            model,
+            adapter,
+            out,
+        } => {
+            anyhow::ensure!(!out.exists(), "--out {} already exists", out.display());
+            let n = sega_actors::inference::model::lora::merge_checkpoint(&model, &adapter, &out)
+                .with_context(|| {
+                format!("merging {} into {}", adapter.display(), model.display())
+            })?;
+            outln!("merged {n} modules into {}", out.display())?;
+            Ok(())
+        }
         ModelCommand::Init {
             out,
             vocab_size,

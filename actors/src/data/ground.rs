@@ -77,6 +77,12 @@ fn demonstrate(
         what: format!("oracle for {}", task.template),
         detail: e.to_string(),
     })?;
+    // The template's own budget: a rollout capped at `--max-steps` records its instances with
+    // the cap, which the oracle's demonstration of the whole task need not fit.
+    let task = &TaskInstance {
+        step_budget: task.step_budget.max(10 * task.complexity),
+        ..task.clone()
+    };
     let mut obs = env.reset(task).map_err(sim)?;
     let mut out = Vec::new();
     for _ in 0..task.step_budget {
@@ -200,4 +206,29 @@ pub fn build(
     }
     oracle_rows.extend(grounding_rows);
     Ok(oracle_rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::emulator::sim::apps::Realism;
+    use crate::emulator::sim::tasks;
+
+    /// A rollout capped at `--max-steps 2` records its instances with that budget; D_ground
+    /// still demonstrates the whole task.
+    #[test]
+    fn a_capped_rollouts_instance_is_demonstrated_whole() {
+        let mut task = tasks::suite(7, 1, &["settings.wifi".into()]).remove(0);
+        task.step_budget = 2;
+        let mut env = SimWorld::new(SimConfig {
+            width: 360,
+            height: 800,
+            realism: Realism::none(),
+        });
+        let demo = demonstrate(&mut env, &task)
+            .unwrap()
+            .expect("the oracle finishes");
+        assert!(demo.len() > 2, "{} steps", demo.len());
+        assert!(demo.last().unwrap().1.is_terminal());
+    }
 }

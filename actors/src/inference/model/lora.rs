@@ -534,3 +534,117 @@ pub fn merge_all(projs: Vec<&mut Proj>) -> Result<(), ModelError> {
     }
     Ok(())
 }
+
+/// Folds a saved adapter (PEFT layout) into a checkpoint's tensors: `W += (alpha / r) B A` for
+/// each module it adapts. Returns the modules merged. Every adapter tensor must name a weight
+/// of `tensors` with the shape its rank implies; nothing is changed unless all do.
+pub fn merge_into(
+    tensors: &mut HashMap<String, Tensor>,
+    adapter: &Path,
+) -> Result<usize, ModelError> {
+    const MERGE: &str = "merge LoRA adapter";
+    let cfg_path = adapter.join("adapter_config.json");
+    let text = super::read_text(MERGE, &cfg_path)?;
+    let err = |path: &Path, detail: String| ModelError::Config {
+        op: MERGE,
+        path: path.to_path_buf(),
+        detail,
+    };
+    let file: AdapterConfigFile =
+        serde_json::from_str(&text).map_err(|e| err(&cfg_path, e.to_string()))?;
+    let scale = file.lora_alpha / file.r.max(1) as f64;
+    let st_path = adapter.join("adapter_model.safetensors");
+    let ad = candle_core::safetensors::load(&st_path, &Device::Cpu)
+        .map_err(ModelError::candle(MERGE))?;
+    let mut merged = Vec::new();
+    for (name, a) in &ad {
+        let key = name.strip_prefix(PEFT_PREFIX).unwrap_or(name);
+        let Some(module) = key.strip_suffix(".lora_A.weight") else {
+            continue;
+        };
+        let b = ad
+            .get(&format!("{PEFT_PREFIX}{}", b_key(module)))
+            .or_else(|| ad.get(&b_key(module)))
+            .ok_or_else(|| {
+                err(
+                    &st_path,
+                    format!("module {module} has lora_A but no lora_B"),
+                )
+            })?;
+        let wkey = format!("{module}.weight");
+        let w = tensors.get(&wkey).ok_or_else(|| {
+            err(
+                &st_path,
+                format!("{name} adapts {wkey}, which the checkpoint lacks"),
+            )
+        })?;
+        let delta = (b
+            .to_dtype(DType::F32)
+            .and_then(|b| b.matmul(&a.to_dtype(DType::F32)?))
+            .map_err(ModelError::candle(MERGE))?
+            * scale)
+            .map_err(ModelError::candle(MERGE))?;
+        if delta.dims() != w.dims() {
+            return Err(err(
+                &st_path,
+                format!(
+                    "{name}: B A has shape {:?}, {wkey} {:?}",
+                    delta.dims(),
+                    w.dims()
+                ),
+            ));
+        }
+        let sum = (w.to_dtype(DType::F32).map_err(ModelError::candle(MERGE))? + delta)
+            .and_then(|t| t.to_dtype(w.dtype()))
+            .map_err(ModelError::candle(MERGE))?;
+        merged.push((wkey, sum));
+    }
+    let n = merged.len();
+    tensors.extend(merged);
+    Ok(n)
+}
+
+/// Writes `base` with `adapter` merged into it as a checkpoint directory `out` (one
+/// `model.safetensors`, the other files copied: config, tokenizer, processor), built as
+/// `out.tmp` and renamed into place. Returns the modules merged.
+pub fn merge_checkpoint(base: &Path, adapter: &Path, out: &Path) -> Result<usize, ModelError> {
+    const MERGE: &str = "merge LoRA adapter";
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ModelError::Io {
+            op: MERGE,
+            path,
+            source,
+        }
+    };
+    let mut tensors = HashMap::new();
+    for f in super::tensors::weight_files(base)? {
+        tensors.extend(
+            candle_core::safetensors::load(&f, &Device::Cpu).map_err(ModelError::candle(MERGE))?,
+        );
+    }
+    let n = merge_into(&mut tensors, adapter)?;
+    if n == 0 {
+        return Err(ModelError::Input {
+            op: MERGE,
+            detail: format!("{} holds no lora_A/lora_B pair", adapter.display()),
+        });
+    }
+    let tmp = out.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    for e in std::fs::read_dir(base).map_err(io(base))? {
+        let e = e.map_err(io(base))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        let weights = name.ends_with(".safetensors") || name == "model.safetensors.index.json";
+        if !weights && e.path().is_file() {
+            std::fs::copy(e.path(), tmp.join(&name)).map_err(io(&e.path()))?;
+        }
+    }
+    super::tensors::save_safetensors(&tensors, &tmp.join("model.safetensors"))
+        .map_err(ModelError::candle(MERGE))?;
+    std::fs::rename(&tmp, out).map_err(io(out))?;
+    Ok(n)
+}

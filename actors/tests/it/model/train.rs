@@ -299,6 +299,26 @@ fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
         max_abs_diff(&merged, &trained)
     );
 
+    // Merged on disk (`segactl model merge`): the sharded fixture plus the adapter as one
+    // checkpoint, which loads and answers as the adapted model does.
+    let merged_dir = out.with_extension("merged");
+    let _ = std::fs::remove_dir_all(&merged_dir);
+    let n = sega_actors::inference::model::lora::merge_checkpoint(&dir, &out, &merged_dir).unwrap();
+    assert_eq!(n, 24, "every adapted module is merged");
+    let on_disk = sega_actors::inference::model::weights::Checkpoint::load(
+        &merged_dir,
+        &Device::Cpu,
+        DType::F32,
+    )
+    .unwrap();
+    let merged_logits = prompt_logits(&on_disk.model, &on_disk);
+    assert!(
+        max_abs_diff(&merged_logits, &trained) < 1e-4,
+        "merged on disk differs by {}",
+        max_abs_diff(&merged_logits, &trained)
+    );
+    std::fs::remove_dir_all(&merged_dir).unwrap();
+
     // A damaged adapter is refused with the tensor named.
     let mut bad = st.clone();
     let key = format!("{PEFT_PREFIX}model.layers.0.self_attn.q_proj.lora_A.weight");
