@@ -5,6 +5,7 @@ mod adb_auth;
 mod adb_python;
 mod adb_reset;
 mod adb_sync;
+mod campaign;
 mod cli;
 mod common;
 mod eval;
