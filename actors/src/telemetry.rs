@@ -103,6 +103,16 @@ pub const WEIGHT_SYNC: &str = "sega_learner_weight_sync_seconds";
 pub const LEARNER_VERSION: &str = "sega_learner_policy_version";
 /// Learner failures that stopped its thread, by `kind`.
 pub const LEARNER_ERRORS: &str = "sega_learner_errors_total";
+/// The round a campaign variant is in (`segactl campaign`), by `variant`.
+pub const CAMPAIGN_ROUND: &str = "sega_campaign_round";
+/// 1 for the campaign phase now running, 0 for the others, by `phase`.
+pub const CAMPAIGN_PHASE: &str = "sega_campaign_phase";
+/// Campaign phases finished, by `phase`.
+pub const CAMPAIGN_PHASES: &str = "sega_campaign_phases_total";
+/// Wall time of the last finished campaign phase of each kind, by `phase`.
+pub const CAMPAIGN_PHASE_SECONDS: &str = "sega_campaign_phase_seconds";
+/// Held-out SimWorld success of each round's model, by `variant` and `round`.
+pub const CAMPAIGN_SUCCESS: &str = "sega_campaign_success_ratio";
 
 /// The step phases of [`STEP_LATENCY`].
 pub const PHASES: [&str; 5] = ["env", "retrieval", "inference", "verify", "record"];
@@ -286,6 +296,30 @@ pub fn describe() {
         LEARNER_ERRORS,
         Unit::Count,
         "Learner failures that stopped its thread, by kind."
+    );
+    describe_gauge!(
+        CAMPAIGN_ROUND,
+        Unit::Count,
+        "The round a campaign variant is in."
+    );
+    describe_gauge!(
+        CAMPAIGN_PHASE,
+        Unit::Count,
+        "1 for the campaign phase now running, 0 for the others."
+    );
+    describe_counter!(
+        CAMPAIGN_PHASES,
+        Unit::Count,
+        "Campaign phases finished, by phase."
+    );
+    describe_gauge!(
+        CAMPAIGN_PHASE_SECONDS,
+        Unit::Seconds,
+        "Wall time of the last finished campaign phase of each kind."
+    );
+    describe_gauge!(
+        CAMPAIGN_SUCCESS,
+        "Held-out SimWorld success of each round's model, by variant and round."
     );
 }
 

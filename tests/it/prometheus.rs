@@ -133,7 +133,7 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 45] = [
+const DECLARED: [&str; 50] = [
     telemetry::EPISODES,
     telemetry::MEMORY_ENTRIES,
     telemetry::MEMORY_LATENCY,
@@ -179,6 +179,11 @@ const DECLARED: [&str; 45] = [
     telemetry::SUBGOALS_REACHED,
     telemetry::REPLAY_DIVERGED,
     telemetry::VERIFIER_SECONDS,
+    telemetry::CAMPAIGN_ROUND,
+    telemetry::CAMPAIGN_PHASE,
+    telemetry::CAMPAIGN_PHASES,
+    telemetry::CAMPAIGN_PHASE_SECONDS,
+    telemetry::CAMPAIGN_SUCCESS,
 ];
 
 #[test]
@@ -291,6 +296,7 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
     // A Prometheus scraping it, the trainer and the learning rollout every second.
     let train_metrics = free_addr();
     let learn_metrics = free_addr();
+    let campaign_metrics = free_addr();
     let web = free_addr();
     let config = dir.join("prometheus.yml");
     std::fs::write(
@@ -298,7 +304,7 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
         format!(
             "global:\n  scrape_interval: 1s\n  evaluation_interval: 1s\nscrape_configs:\n  \
              - job_name: segactl\n    static_configs:\n      \
-             - targets: [\"{metrics}\", \"{train_metrics}\", \"{learn_metrics}\"]\n"
+             - targets: [\"{metrics}\", \"{train_metrics}\", \"{learn_metrics}\", \"{campaign_metrics}\"]\n"
         ),
     )
     .unwrap();
@@ -372,6 +378,39 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
         ]),
     );
 
+    // A campaign from that sega-tiny (the smoke scenario's phases, one held-out template, more
+    // rounds than the checks outlast), for the Campaign row.
+    let scenario = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/smoke.toml"),
+    )
+    .unwrap()
+    .replacen(
+        "base = \"init\"",
+        &format!("base = {:?}", model.to_str().unwrap()),
+        1,
+    )
+    .replacen("rounds = 2", "rounds = 50", 1)
+    .replacen(
+        "[eval]\ntasks = [\"settings.wifi\", \"settings.bluetooth\"]",
+        "[eval]\ntasks = [\"settings.wifi\"]",
+        1,
+    );
+    let scenario_path = dir.join("campaign.toml");
+    std::fs::write(&scenario_path, scenario).unwrap();
+    children.spawn(
+        "campaign",
+        Command::new(env!("CARGO_BIN_EXE_segactl")).args([
+            "campaign",
+            "run",
+            scenario_path.to_str().unwrap(),
+            "--quiet",
+            "--metrics-addr",
+            &campaign_metrics.to_string(),
+            "--out",
+            dir.join("campaign").to_str().unwrap(),
+        ]),
+    );
+
     // The Learner actor beside a sega-tiny rollout, at the same tiny GRPO size, for more
     // episodes (one worker, 3 steps each, ~1.5 s an episode) than the checks need. The learner
     // admits at most one waiting context, so every episode's 3 contexts arriving at once drop
@@ -427,13 +466,13 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
             panic!("{exited} before Prometheus scraped it{}", children.logs());
         }
         let up = query(web, "up{job=\"segactl\"} == 1").unwrap_or_default();
-        if up.len() == 3 {
+        if up.len() == 4 {
             break;
         }
         assert!(
             Instant::now() < deadline,
             "Prometheus did not scrape the rollout ({metrics}), the trainer ({train_metrics}) \
-             and the learning rollout ({learn_metrics}) within {UP_DEADLINE:?}; up = {up:?}{}",
+             the learning rollout ({learn_metrics}) and the campaign ({campaign_metrics}) within {UP_DEADLINE:?}; up = {up:?}{}",
             children.logs()
         );
         std::thread::sleep(Duration::from_millis(200));

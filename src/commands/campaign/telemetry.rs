@@ -4,11 +4,10 @@ use metrics::{counter, gauge};
 
 use super::phase::{Marker, Phase};
 
-pub const ROUND: &str = "sega_campaign_round";
-pub const PHASE: &str = "sega_campaign_phase";
-pub const PHASES: &str = "sega_campaign_phases_total";
-pub const PHASE_SECONDS: &str = "sega_campaign_phase_seconds";
-pub const SUCCESS: &str = "sega_campaign_success_ratio";
+use sega_actors::telemetry::{
+    CAMPAIGN_PHASE as PHASE, CAMPAIGN_PHASES as PHASES, CAMPAIGN_PHASE_SECONDS as PHASE_SECONDS,
+    CAMPAIGN_ROUND as ROUND, CAMPAIGN_SUCCESS as SUCCESS,
+};
 
 const ALL: [Phase; 7] = [
     Phase::Init,
