@@ -84,6 +84,9 @@ pub struct Row {
     pub target: Option<String>,
     /// A short summary of the screen (app › title), when known.
     pub screen: Option<String>,
+    /// The screen's accessibility text (a `{screen}` prompt slot), when known.
+    #[serde(default)]
+    pub screen_text: Option<String>,
     /// Grounding rows: the target element's box, normalised (left, top, right, bottom).
     pub bbox: Option<[f32; 4]>,
     /// The task instance the trajectory comes from.
@@ -241,6 +244,7 @@ pub fn trajectories(rows: &[Row]) -> Result<Vec<(String, Trajectory)>, DataError
             screenshot: Some(r.image.clone()),
             target: r.target.clone(),
             screen: r.screen.clone(),
+            screen_text: r.screen_text.clone(),
             ..Step::of_action(r.step, action)
         };
         match out.last_mut() {

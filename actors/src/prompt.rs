@@ -74,6 +74,10 @@ pub struct PromptContext {
     pub semantic: Vec<String>,
     /// C_exp: reflective summaries g(τ_i), best first.
     pub experiential: Vec<String>,
+    /// The screen's accessibility text ([`render::accessibility_text`]), for templates with a
+    /// `{screen}` slot; the paper's prompt has none.
+    #[serde(default)]
+    pub screen: Option<String>,
 }
 
 impl PromptContext {
@@ -92,6 +96,12 @@ impl PromptContext {
                 ..PromptContext::default()
             },
         }
+    }
+
+    /// This context with the accessibility text of the screen the step acts on.
+    pub fn on_screen(mut self, obs: &crate::observation::Observation) -> PromptContext {
+        self.screen = render::accessibility_text(obs);
+        self
     }
 
     /// The context of one step: the instruction, the model's last history summary, and
@@ -117,6 +127,7 @@ impl PromptContext {
                 .iter()
                 .map(|r| r.text.clone())
                 .collect(),
+            screen: None,
         }
     }
 }
@@ -230,17 +241,19 @@ pub const EMPTY_CONTEXT: &str = "(none)";
 
 /// The slots a template may use; all but `action_space` must appear in one of its parts, so a
 /// template cannot silently drop a memory tier.
-const PLACEHOLDERS: [(&str, bool); 6] = [
+const PLACEHOLDERS: [(&str, bool); 7] = [
     ("instruction", true),
     ("semantic", true),
     ("experiential", true),
     ("episodic", true),
     ("history_summary", true),
     ("action_space", false),
+    ("screen", false),
 ];
 
 /// A validated prompt template: a system and a user part with `{placeholder}` slots
-/// (`instruction`, `semantic`, `experiential`, `episodic`, `history_summary`, `action_space`).
+/// (`instruction`, `semantic`, `experiential`, `episodic`, `history_summary`, `action_space`,
+/// `screen`).
 /// Braces around anything else (the answer object `{'action': …}`) are plain text.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(try_from = "TemplateFile")]
@@ -270,7 +283,7 @@ pub enum TemplateError {
         path: PathBuf,
         source: serde_json::Error,
     },
-    #[error("prompt template {part} part: unknown placeholder {{{name}}} (known: instruction, semantic, experiential, episodic, history_summary, action_space)")]
+    #[error("prompt template {part} part: unknown placeholder {{{name}}} (known: instruction, semantic, experiential, episodic, history_summary, action_space, screen)")]
     UnknownPlaceholder { part: &'static str, name: String },
     #[error("prompt template: no {{{name}}} placeholder in either part, so that context would never reach the model")]
     MissingPlaceholder { name: &'static str },
@@ -343,6 +356,22 @@ impl PromptTemplate {
         .expect("the compact template names only known placeholders")
     }
 
+    /// [`PromptTemplate::compact`] with the screen's accessibility text (element labels and
+    /// positions) after the task: the option for a small model that cannot ground from pixels
+    /// alone in the time it has (`prompt = "compact_screen"` in a campaign).
+    pub fn compact_screen() -> PromptTemplate {
+        let c = PromptTemplate::compact();
+        PromptTemplate::new(
+            c.system,
+            c.user.replacen(
+                "\nRules:",
+                "\nScreen elements (label [x, y]):\n{screen}\nRules:",
+                1,
+            ),
+        )
+        .expect("the compact template names only known placeholders")
+    }
+
     pub fn system(&self) -> &str {
         &self.system
     }
@@ -370,6 +399,10 @@ impl PromptTemplate {
                     .unwrap_or("None")
                     .to_string(),
                 "action_space" => return ACTION_SPACE.to_string(),
+                "screen" => ctx
+                    .screen
+                    .clone()
+                    .unwrap_or_else(|| "(no accessibility tree)".into()),
                 other => unreachable!("placeholder {other} passed validation"),
             };
             defuse(&v)
@@ -471,6 +504,51 @@ fn indent(text: &str, by: &str) -> String {
 
 #[cfg(test)]
 mod tests {
+    /// The `{screen}` slot carries a SimWorld screen's elements with the positions the answer
+    /// would write; the paper's template has no such slot, and a screen without a UI tree says
+    /// so.
+    #[test]
+    fn the_screen_slot_lists_elements_as_the_answer_writes_them() {
+        use crate::emulator::env::Env as _;
+        use crate::emulator::sim::{tasks, SimConfig, SimWorld};
+        let task = tasks::suite(7, 1, &["settings.wifi".into()]).remove(0);
+        let mut env = SimWorld::new(SimConfig {
+            width: 360,
+            height: 800,
+            realism: crate::emulator::sim::apps::Realism::none(),
+        });
+        let obs = env.reset(&task).unwrap();
+        let ctx = PromptContext {
+            instruction: task.instruction.clone(),
+            ..PromptContext::default()
+        }
+        .on_screen(&obs);
+        let text = ctx.screen.clone().expect("SimWorld has a UI tree");
+        let settings = obs
+            .elements()
+            .iter()
+            .find(|e| e.label() == "Settings")
+            .expect("a Settings icon on the home screen");
+        let c = settings.bounds.center_point(360, 800);
+        assert!(
+            text.lines()
+                .any(|l| l == format!("'Settings' [{}, {}]", c.x, c.y)),
+            "{text}"
+        );
+        let user = PromptTemplate::compact_screen().render(&ctx).user;
+        assert!(user.contains(&text), "{user}");
+        assert!(!PromptTemplate::compact().render(&ctx).user.contains(&text));
+        assert!(!PromptTemplate::default().render(&ctx).user.contains(&text));
+        let bare = PromptContext {
+            screen: None,
+            ..ctx
+        };
+        assert!(PromptTemplate::compact_screen()
+            .render(&bare)
+            .user
+            .contains("(no accessibility tree)"));
+    }
+
     #[test]
     fn context_text_cannot_spell_special_tokens() {
         let ctx = PromptContext {
@@ -518,6 +596,7 @@ mod tests {
                 "Dismiss pop-ups before tapping behind them.".into(),
             ],
             experiential: vec!["Reminders live in the To Do app's My Day list.".into()],
+            screen: None,
         }
     }
 

@@ -53,6 +53,11 @@ pub struct Step {
     /// A short summary of the screen the action was chosen on (app › title).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub screen: Option<String>,
+    /// The screen's accessibility text as a `{screen}` prompt slot shows it, when the policy
+    /// was a model and the screen had a UI tree (datasets and training prompts rebuild the
+    /// slot from it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub screen_text: Option<String>,
     /// The memories the step's prompt held (ids in the memory directory).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub memory: Option<StepMemory>,
@@ -86,6 +91,7 @@ impl Step {
             screenshot: None,
             target: None,
             screen: None,
+            screen_text: None,
             memory: None,
         }
     }
@@ -435,6 +441,7 @@ mod tests {
                 screenshot: Some(RunDir::shot_relative(id, 0)),
                 target: None,
                 screen: None,
+                screen_text: None,
                 memory: None,
             }],
             outcome: Outcome::Success,

@@ -358,6 +358,7 @@ pub fn build(runs: &[RunInput], cfg: &EvolveConfig, out: &Path) -> Result<Evolve
                 action: serde_json::to_string(&s.action).expect("actions serialise"),
                 target: s.target.clone(),
                 screen: s.screen.clone(),
+                screen_text: s.screen_text.clone(),
                 bbox: None,
                 template: c.task.template.clone(),
                 seed: c.task.seed,

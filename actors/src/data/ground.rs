@@ -173,6 +173,7 @@ pub fn build(
                 action: serde_json::to_string(action).expect("actions serialise"),
                 target,
                 screen: Some(describe_screen(obs)),
+                screen_text: crate::prompt::render::accessibility_text(obs),
                 bbox,
                 template: task.template.clone(),
                 seed: task.seed,

@@ -69,6 +69,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
             screenshot: None,
             target: crate::memory::episodic::target_label(&obs, &action),
             screen: Some(crate::memory::episodic::describe_screen(&obs)),
+            screen_text: None,
             memory: None,
         };
         after = env.probe()?;

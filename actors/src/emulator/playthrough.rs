@@ -117,7 +117,8 @@ impl Playthrough {
     ) {
         if let Some(learn) = &mut self.learn {
             self.oldest = self.oldest.min(decision.version);
-            let ctx = PromptContext::of_step(&self.task.instruction, self.history.clone(), context);
+            let ctx = PromptContext::of_step(&self.task.instruction, self.history.clone(), context)
+                .on_screen(obs);
             learn.push(TrainingContext {
                 example: Example {
                     episode: self.episode_id.clone(),
@@ -156,6 +157,7 @@ impl Playthrough {
             screenshot,
             target: target_label(&obs, &decision.action),
             screen: Some(describe_screen(&obs)),
+            screen_text: crate::prompt::render::accessibility_text(&obs),
             memory,
             output: decision.output,
             format_error: decision.format_error,

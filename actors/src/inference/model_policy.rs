@@ -224,7 +224,8 @@ impl Prompter {
 
     /// The chat-templated prompt of a step, its screenshot preprocessed.
     pub fn prompt(&self, step: &StepInput) -> Result<Prompt, ModelError> {
-        let ctx = PromptContext::of_step(step.instruction, step.history.clone(), step.context);
+        let ctx = PromptContext::of_step(step.instruction, step.history.clone(), step.context)
+            .on_screen(step.obs);
         self.encoder
             .encode(&ctx, Some(step.obs.screenshot.as_ref()))
     }

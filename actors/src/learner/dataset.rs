@@ -105,6 +105,7 @@ impl EpisodeBuilder {
         label: Option<&str>,
         reference: Reference,
         screenshot: Option<Screenshot>,
+        screen: Option<String>,
     ) -> Example {
         let context = PromptContext {
             instruction: self.instruction.clone(),
@@ -112,6 +113,7 @@ impl EpisodeBuilder {
             episodic: self.window.clone(),
             semantic: Vec::new(),
             experiential: Vec::new(),
+            screen,
         };
         let reasoning = Reasoning::scripted(self.summary.as_deref(), action, label);
         let target = render_output(&reasoning, action, label);
@@ -168,7 +170,8 @@ pub fn from_simworld(
             b.window = window.context();
             let reference = Reference::on_screen(action.clone(), &obs);
             let shot = Some(obs.screenshot.clone());
-            out.push(b.example(&action, label.as_deref(), reference, shot));
+            let screen = crate::prompt::render::accessibility_text(&obs);
+            out.push(b.example(&action, label.as_deref(), reference, shot, screen));
             let outcome = env.step(&action).map_err(sim)?;
             if action.is_terminal() || outcome.done {
                 break;
@@ -226,7 +229,8 @@ pub fn from_trajectories(
                 (Some(dir), Some(rel)) => Some(read_screenshot(&dir.join(rel))?),
                 _ => None,
             };
-            out.push(b.example(&s.action, s.target.as_deref(), reference, shot));
+            let screen = s.screen_text.clone();
+            out.push(b.example(&s.action, s.target.as_deref(), reference, shot, screen));
             let after = t
                 .steps
                 .get(k + 1)

@@ -108,6 +108,28 @@ pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
     )
 }
 
+/// The screen's accessibility text for a prompt (`{screen}`): each labelled element on a
+/// line, its label and centre point written as the answer writes a value and a position
+/// (`'Save' [0.9138889, 0.0625]`), `on`/`off` after a switch and `field` after a text field —
+/// a screen as AndroidWorld's text agents see it. `None` without a UI tree.
+pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<String> {
+    let ui = obs.ui.as_deref()?;
+    let (w, h) = (obs.width(), obs.height());
+    let mut out = String::new();
+    for e in ui.iter().filter(|e| !e.label().is_empty()) {
+        let c = e.bounds.center_point(w, h);
+        out.push_str(&format!("{} [{}, {}]", quote(e.label()), c.x, c.y));
+        if e.checkable {
+            out.push_str(if e.checked { " on" } else { " off" });
+        }
+        if e.editable {
+            out.push_str(" field");
+        }
+        out.push('\n');
+    }
+    Some(out.trim_end().to_string())
+}
+
 /// A single-quoted literal that the reader turns back into `s` exactly.
 fn quote(s: &str) -> String {
     let mut out = String::with_capacity(s.len() + 2);

@@ -47,6 +47,7 @@ impl Runner {
         let template = match &self.scenario.prompt {
             PromptChoice::Paper => PromptTemplate::default(),
             PromptChoice::Compact => PromptTemplate::compact(),
+            PromptChoice::CompactScreen => PromptTemplate::compact_screen(),
             PromptChoice::File(p) => PromptTemplate::load(p)?,
         };
         let text = serde_json::to_string_pretty(&template)? + "\n";

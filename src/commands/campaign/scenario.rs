@@ -71,6 +71,9 @@ pub enum PromptChoice {
     Paper,
     /// `PromptTemplate::compact()`: the same slots under a one-line system turn.
     Compact,
+    /// `PromptTemplate::compact_screen()`: compact, plus the screen's accessibility text
+    /// (element labels and positions), for a model too small to ground from pixels alone.
+    CompactScreen,
     /// A template JSON file (absolute once parsed).
     File(PathBuf),
 }
@@ -446,6 +449,7 @@ impl Scenario {
         let prompt = match file.prompt.as_str() {
             "paper" => PromptChoice::Paper,
             "compact" => PromptChoice::Compact,
+            "compact_screen" => PromptChoice::CompactScreen,
             p => PromptChoice::File(dir.join(p)),
         };
         let device = match &file.device {
