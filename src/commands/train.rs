@@ -193,6 +193,32 @@ fn report(a: &TrainArgs, resumed: u64) -> std::io::Result<()> {
     Ok(())
 }
 
+/// A progress bar on stderr (drawn only on a terminal): steps done of `--steps`, the last
+/// step's loss (SFT) or mean reward (GRPO), and the ETA; the step metrics go to stdout.
+fn progress(a: &TrainArgs, resumed: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(a.steps);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise}, ETA {eta}]",
+        )
+        .expect("a valid progress template"),
+    );
+    bar.set_position(resumed.min(a.steps));
+    bar
+}
+
+/// Advances the bar by a step's metrics line and prints the line.
+fn on_step(bar: &indicatif::ProgressBar, m: &serde_json::Value) {
+    bar.inc(1);
+    if let Some(loss) = m["loss"].as_f64().filter(|_| m["reward"].is_null()) {
+        bar.set_message(format!("loss {loss:.3}"));
+    } else if let Some(r) = m["reward"]["mean"].as_f64() {
+        bar.set_message(format!("reward {r:.3}"));
+    }
+    // Training goes on if nobody reads its progress any more (`| head`).
+    let _ = bar.suspend(|| outln!("{m}"));
+}
+
 pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
     let (TrainCommand::Sft { common, .. } | TrainCommand::Grpo { common, .. }) = &cmd;
     common.device.check().context("--device")?;
@@ -213,18 +239,18 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 ..SftConfig::default()
             };
             let mut t = SftTrainer::new(policy(&a, 0)?, &data, cfg)?;
-            report(&a, session::resume(&mut t, &a.out)?)?;
+            let resumed = session::resume(&mut t, &a.out)?;
+            report(&a, resumed)?;
+            let bar = progress(&a, resumed);
             session::run(
                 &mut t,
                 &a.out,
                 a.steps,
                 a.checkpoint_every,
                 a.keep_checkpoints,
-                // Training goes on if nobody reads its progress any more (`| head`).
-                |m| {
-                    let _ = outln!("{m}");
-                },
+                |m| on_step(&bar, m),
             )?;
+            bar.finish_and_clear();
         }
         TrainCommand::Grpo {
             common: a,
@@ -258,18 +284,18 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 micro_batch: GrpoConfig::default().micro_batch,
             };
             let mut t = GrpoTrainer::new(policy(&a, 32)?, &data, cfg)?;
-            report(&a, session::resume(&mut t, &a.out)?)?;
+            let resumed = session::resume(&mut t, &a.out)?;
+            report(&a, resumed)?;
+            let bar = progress(&a, resumed);
             session::run(
                 &mut t,
                 &a.out,
                 a.steps,
                 a.checkpoint_every,
                 a.keep_checkpoints,
-                // Training goes on if nobody reads its progress any more (`| head`).
-                |m| {
-                    let _ = outln!("{m}");
-                },
+                |m| on_step(&bar, m),
             )?;
+            bar.finish_and_clear();
         }
     }
     Ok(())
