@@ -103,6 +103,9 @@ pub const WEIGHT_SYNC: &str = "sega_learner_weight_sync_seconds";
 pub const LEARNER_VERSION: &str = "sega_learner_policy_version";
 /// Learner failures that stopped its thread, by `kind`.
 pub const LEARNER_ERRORS: &str = "sega_learner_errors_total";
+/// Experiences remembered, by who wrote their reflection g(τ) (`writer` = model, rules) and
+/// why the model's was not used (`fallback` = none, no_model, failed, malformed).
+pub const REFLECTIONS: &str = "sega_reflections_total";
 /// The round a campaign variant is in (`segactl campaign`), by `variant`.
 pub const CAMPAIGN_ROUND: &str = "sega_campaign_round";
 /// 1 for the campaign phase now running, 0 for the others, by `phase`.
@@ -296,6 +299,11 @@ pub fn describe() {
         LEARNER_ERRORS,
         Unit::Count,
         "Learner failures that stopped its thread, by kind."
+    );
+    describe_counter!(
+        REFLECTIONS,
+        Unit::Count,
+        "Experiences remembered, by who wrote their reflection and why the model's was not used."
     );
     describe_gauge!(
         CAMPAIGN_ROUND,

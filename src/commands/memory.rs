@@ -380,6 +380,7 @@ fn read_import(
                     trajectory: entry.trajectory,
                     policy: entry.policy,
                     task_key,
+                    written_by: entry.written_by,
                 });
             }
         }

@@ -133,7 +133,7 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 50] = [
+const DECLARED: [&str; 51] = [
     telemetry::EPISODES,
     telemetry::MEMORY_ENTRIES,
     telemetry::MEMORY_LATENCY,
@@ -179,6 +179,7 @@ const DECLARED: [&str; 50] = [
     telemetry::SUBGOALS_REACHED,
     telemetry::REPLAY_DIVERGED,
     telemetry::VERIFIER_SECONDS,
+    telemetry::REFLECTIONS,
     telemetry::CAMPAIGN_ROUND,
     telemetry::CAMPAIGN_PHASE,
     telemetry::CAMPAIGN_PHASES,

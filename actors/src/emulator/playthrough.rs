@@ -207,25 +207,55 @@ impl Playthrough {
         self.learn.take()
     }
 
+    /// Whether the episode leaves a lesson in memory (the rollout has one).
+    pub fn remembers(&self) -> bool {
+        self.window.is_some()
+    }
+
+    /// The chat (system, user) a model policy writes this episode's reflection g(τ) from.
+    pub fn reflection_prompt(record: &EpisodeRecord) -> (String, String) {
+        summary::reflection_prompt(record)
+    }
+
     /// The lesson a judged episode leaves in memory: its experience, keyed by the pooled and
-    /// normalised ψ, and a navigation rule when it succeeded. Ids are qualified by `run_id`
-    /// (the memory outlives runs). `None` without a memory.
+    /// normalised ψ, with g(τ) as the model wrote it (`reflection`: its text, `None` for a
+    /// scripted policy, or why asking failed) where it reads as one, else the rule-based
+    /// reflection; and a navigation rule when it succeeded. Ids are qualified by `run_id` (the
+    /// memory outlives runs). `None` without a memory.
     pub fn lesson(
         &self,
         record: &EpisodeRecord,
         run_id: &str,
-    ) -> Option<(ExperienceDraft, Option<RuleDraft>)> {
+        reflection: Result<Option<String>, String>,
+    ) -> Option<Lesson> {
         self.window.as_ref()?;
         let mut key = self.screen_sum.clone();
         l2_normalize(&mut key);
-        let mut experience = summary::experience(record, key);
+        let (mut experience, fallback) =
+            summary::choose_reflection(summary::experience(record, key), reflection);
         experience.episode_id = format!("{run_id}/{}", record.episode_id);
         let mut rule = summary::navigation_rule(record);
         if let Some(RuleSource::Learned { episode }) = rule.as_mut().map(|r| &mut r.source) {
             *episode = experience.episode_id.clone();
         }
-        Some((experience, rule))
+        Some(Lesson {
+            experience,
+            rule,
+            fallback: fallback.err().map(summary::Fallback::as_str),
+        })
     }
+}
+
+/// Tokens a model's reflection may take.
+pub const REFLECTION_TOKENS: usize = summary::REFLECTION_TOKENS;
+
+/// What an episode leaves in memory.
+pub struct Lesson {
+    pub experience: ExperienceDraft,
+    pub rule: Option<RuleDraft>,
+    /// Why g(τ) is the rule-based reflection (`no_model`, `failed`, `malformed`); `None` when
+    /// the model wrote it.
+    pub fallback: Option<&'static str>,
 }
 
 #[cfg(test)]
@@ -364,7 +394,9 @@ mod tests {
         assert_eq!((record.outcome, record.steps.len()), (Outcome::Error, 2));
         assert!(play.steps.is_empty(), "the steps moved into the draft");
         record.outcome = Outcome::Failure;
-        let (experience, rule) = play.lesson(&record, "run-1").unwrap();
+        let Lesson {
+            experience, rule, ..
+        } = play.lesson(&record, "run-1", Ok(None)).unwrap();
         let k = &experience.task_key;
         assert!(
             (k[0] - 0.6).abs() < 1e-6 && (k[1] - 0.8).abs() < 1e-6,
@@ -389,7 +421,7 @@ mod tests {
     fn without_a_memory_there_is_no_lesson() {
         let (_, mut play, _) = start(None, false);
         let record = play.take_draft("oracle");
-        assert!(play.lesson(&record, "run").is_none());
+        assert!(play.lesson(&record, "run", Ok(None)).is_none());
         assert!(!play.has_memory());
         assert_eq!(play.after(), &play.before);
     }

@@ -16,7 +16,7 @@ use crate::config::Timeouts;
 use crate::dispatcher::ledger::Assignment;
 use crate::emulator::env::{EmulatorError, Env, StepOutcome};
 use crate::emulator::factory::EnvFactory;
-use crate::emulator::playthrough::Playthrough;
+use crate::emulator::playthrough::{Lesson, Playthrough, REFLECTION_TOKENS};
 use crate::memory::encoders::MemoryError;
 use crate::observation::Observation;
 use crate::protocol::{
@@ -58,6 +58,35 @@ pub struct EnvWorkerState {
 
 /// Attempts of a memory request before the step fails (the Memory actor may be restarting).
 const MEMORY_ATTEMPTS: u32 = 4;
+
+/// The policy's reflection g(τ) on a judged episode, asked of the Inference actor (a model
+/// writes it through the workers' continuous batch; a scripted policy has none). A failed
+/// request is not the episode's failure: the rule-based reflection stands in, counted.
+async fn reflect(
+    peers: &Peers,
+    timeout: Duration,
+    record: &EpisodeRecord,
+) -> Result<Option<String>, String> {
+    let (system, user) = Playthrough::reflection_prompt(record);
+    let asked = call_again(
+        peers,
+        "inference",
+        timeout,
+        |p| p.inference,
+        |reply| InferenceMessage::Reflect {
+            system: system.clone(),
+            user: user.clone(),
+            max_new_tokens: REFLECTION_TOKENS,
+            reply,
+        },
+    )
+    .await;
+    match asked {
+        Ok(Ok(text)) => Ok(text),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(e) => Err(e.to_string()),
+    }
+}
 
 /// Asks the Memory actor (whichever incarnation is current) with retries and backoff, so a
 /// memory restart delays the step instead of failing the episode.
@@ -293,7 +322,12 @@ impl EnvWorkerActor {
         let t = &state.timeouts;
         let t0 = Instant::now();
         let success = record.outcome == Outcome::Success;
-        let lesson = play.lesson(&record, &state.run_id);
+        let lesson = if play.remembers() {
+            let reflection = reflect(&state.peers, t.inference, &record).await;
+            play.lesson(&record, &state.run_id, reflection)
+        } else {
+            None
+        };
         let appended = call_again(
             &state.peers,
             "recorder",
@@ -313,7 +347,18 @@ impl EnvWorkerActor {
                 let _ = l.cast(LearnerMessage::Contexts(contexts));
             }
         }
-        if let Some((experience, rule)) = lesson {
+        if let Some(Lesson {
+            experience,
+            rule,
+            fallback,
+        }) = lesson
+        {
+            metrics::counter!(
+                telemetry::REFLECTIONS,
+                "writer" => experience.written_by.as_str(),
+                "fallback" => fallback.unwrap_or("none")
+            )
+            .increment(1);
             // After the recorder's ack: memory never holds an episode the log lacks. A worker
             // lost between the two loses this experience only; a retried message adds nothing
             // twice (the Memory actor skips episodes it holds).

@@ -190,6 +190,10 @@ impl Actor for InferenceActor {
                         let _ = reply.send(None);
                         return Ok(());
                     }
+                    InferenceMessage::Reflect { reply, .. } => {
+                        let _ = reply.send(Ok(None));
+                        return Ok(());
+                    }
                 };
                 if shell.send(req).is_err() {
                     return Err("the inference thread is gone".into());
@@ -277,6 +281,32 @@ fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: Infer
         }
         InferenceMessage::Server { reply } => {
             let _ = reply.send(Some(served.server.clone()));
+        }
+        InferenceMessage::Reflect {
+            system,
+            user,
+            max_new_tokens,
+            reply,
+        } => {
+            let (server, prompter) = (served.server.clone(), served.prompter.clone());
+            tokio::task::spawn_blocking(move || {
+                let answer = prompter
+                    .chat_request(&system, &user, max_new_tokens)
+                    .map_err(|e| InferenceError::Model(e.to_string()))
+                    .and_then(|request| {
+                        server
+                            .generate(request)
+                            .recv()
+                            .map_err(|_| InferenceError::Closed)?
+                            .map_err(|e| InferenceError::Model(e.to_string()))
+                    })
+                    .map(|completion| {
+                        metrics::counter!(telemetry::GENERATED_TOKENS)
+                            .increment(completion.generation.tokens.len() as u64);
+                        Some(prompter.text(&completion.generation))
+                    });
+                let _ = reply.send(answer);
+            });
         }
     }
 }

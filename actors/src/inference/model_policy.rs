@@ -24,7 +24,7 @@ use tokenizers::Tokenizer;
 use super::model::chat::{self, Content, Message};
 use super::model::device::DeviceSpec;
 use super::model::generate::{Generation, GenerationRequest};
-use super::model::processor::ImageProcessor;
+use super::model::processor::{ImageProcessor, PreparedImage};
 use super::model::sampling::SamplingParams;
 use super::model::server::{Completion, ModelServer, Scheduling, ServeConfig};
 use super::model::vlm::Prompt;
@@ -174,7 +174,23 @@ impl PromptEncoder {
             ],
             true,
         );
-        let ids = chat::encode(&self.tokenizer, &text, &images, self.merge_size)?;
+        self.finish(&text, images)
+    }
+
+    /// A text-only chat of a system and a user turn (no template, no image).
+    pub fn encode_chat(&self, system: &str, user: &str) -> Result<Prompt, ModelError> {
+        let text = chat::render(
+            &[
+                Message::text("system", &prompt::defuse(system)),
+                Message::text("user", &prompt::defuse(user)),
+            ],
+            true,
+        );
+        self.finish(&text, Vec::new())
+    }
+
+    fn finish(&self, text: &str, images: Vec<PreparedImage>) -> Result<Prompt, ModelError> {
+        let ids = chat::encode(&self.tokenizer, text, &images, self.merge_size)?;
         if ids.is_empty() {
             return Err(ModelError::Input {
                 op: PROMPT,
@@ -243,6 +259,28 @@ impl Prompter {
             max_new_tokens: self.decoding.max_new_tokens,
             stop_tokens: self.stop_tokens.clone(),
             stop_strings: vec!["</Answer>".into()],
+        })
+    }
+
+    /// A greedy, text-only completion request of a chat (a reflection), stopping at the end of
+    /// the turn or a blank line.
+    pub fn chat_request(
+        &self,
+        system: &str,
+        user: &str,
+        max_new_tokens: usize,
+    ) -> Result<GenerationRequest, ModelError> {
+        Ok(GenerationRequest {
+            prompt: self.encoder.encode_chat(system, user)?,
+            sampling: SamplingParams {
+                temperature: 0.0,
+                top_p: 1.0,
+                top_k: 0,
+                seed: 0,
+            },
+            max_new_tokens,
+            stop_tokens: self.stop_tokens.clone(),
+            stop_strings: vec!["\n\n".into()],
         })
     }
 

@@ -38,6 +38,30 @@ pub struct ExperienceEntry {
     /// τ, compactly: one line per step (`click(0.41, 0.22) on 'Battery'`).
     pub trajectory: Vec<String>,
     pub policy: String,
+    /// Who wrote `summary`: the policy model, or the rule-based reflection (entries from
+    /// before this field were all rule-based).
+    #[serde(default)]
+    pub written_by: Writer,
+}
+
+/// Who wrote an experience's reflection g(τ).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Writer {
+    /// The rule-based reflection (`verifier::summary::reflect`).
+    #[default]
+    Rules,
+    /// The policy model, asked through the Inference actor.
+    Model,
+}
+
+impl Writer {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Writer::Rules => "rules",
+            Writer::Model => "model",
+        }
+    }
 }
 
 impl Entry for ExperienceEntry {
@@ -59,6 +83,8 @@ pub struct ExperienceDraft {
     pub policy: String,
     /// k^task: ψ pooled over the episode's screens.
     pub task_key: Vec<f32>,
+    #[serde(default)]
+    pub written_by: Writer,
 }
 
 /// Which experiences C^exp draws from.
@@ -254,6 +280,7 @@ impl ExperientialTier {
                 summary: d.summary,
                 trajectory: d.trajectory,
                 policy: d.policy,
+                written_by: d.written_by,
             };
             rows.push((e, raw));
         }

@@ -34,6 +34,15 @@ pub enum InferenceMessage {
         adapter: Option<std::path::PathBuf>,
         reply: RpcReplyPort<Result<u64, InferenceError>>,
     },
+    /// A text-only completion of a chat (`system`, `user`), greedy, at most `max_new_tokens`:
+    /// the model writing an episode's reflection g(τ), through the same continuous batch as
+    /// the workers' steps. `Ok(None)` for scripted policies.
+    Reflect {
+        system: String,
+        user: String,
+        max_new_tokens: usize,
+        reply: RpcReplyPort<Result<Option<String>, InferenceError>>,
+    },
     /// The model thread's handle, for callers that sample through it directly (the learner's
     /// groups of G completions); `None` for scripted policies.
     Server {

@@ -1,14 +1,17 @@
 //! What a finished episode leaves in long-term memory: the reflective summary g(τ) of its
 //! experience, and — for a success — a navigation rule for the semantic tier.
 //!
-//! The paper has the agent write g(τ). Until a model policy is loaded these summaries are
-//! *rule-based reflections*, built from what the episode recorded: the outcome, the path as
-//! element labels and screens (never raw coordinates, which jitter between instances), the
-//! parts of the check that failed, and actions that changed nothing. They are deterministic,
-//! so the same episode always yields the same memory.
+//! The paper has the agent write g(τ). With a model policy the worker asks it
+//! ([`reflection_prompt`], through the Inference actor and the rollout's continuous batch) and
+//! keeps its answer where [`accept_reflection`] reads it as one; otherwise, and with scripted
+//! policies, g(τ) is the *rule-based reflection*, built from what the episode recorded: the
+//! outcome, the path as element labels and screens (never raw coordinates, which jitter
+//! between instances), the parts of the check that failed, and actions that changed nothing.
+//! The rule-based one is deterministic, so the same episode always yields the same memory;
+//! each experience records which wrote it ([`Writer`]).
 
 use crate::action::Action;
-use crate::memory::experiential::ExperienceDraft;
+use crate::memory::experiential::{ExperienceDraft, Writer};
 use crate::memory::semantic::{RuleDraft, RuleSource};
 use crate::trajectory::{EpisodeRecord, Outcome, Step};
 
@@ -115,7 +118,105 @@ pub fn experience(record: &EpisodeRecord, task_key: Vec<f32>) -> ExperienceDraft
             .collect(),
         policy: record.policy.clone(),
         task_key,
+        written_by: Writer::Rules,
     }
+}
+
+/// Tokens a model's reflection may take.
+pub const REFLECTION_TOKENS: usize = 64;
+
+/// The prompt a model policy writes g(τ) from: the instruction, the path as element labels,
+/// the outcome and the parts of the check that failed (the rule-based reflection's facts, as
+/// a question).
+pub fn reflection_prompt(record: &EpisodeRecord) -> (String, String) {
+    let system = "You review a phone agent's finished attempt at a task. Reply with one or two                   sentences of advice for the next attempt at a similar task: what worked, or                   what to do differently. Plain text, no tags."
+        .to_string();
+    let outcome = match record.outcome {
+        Outcome::Success => "succeeded",
+        Outcome::BudgetExhausted => "ran out of steps",
+        Outcome::Error => "ended in an error",
+        Outcome::Failure => "failed",
+    };
+    let missed: Vec<&str> = record
+        .parts
+        .iter()
+        .filter(|(_, ok)| !ok)
+        .map(|(name, _)| name.as_str())
+        .collect();
+    let user = format!(
+        "Task: {}\nSteps: {}\nOutcome: {outcome}\nFailed checks: {}\nAdvice:",
+        record.task.instruction,
+        if record.steps.is_empty() {
+            "none".to_string()
+        } else {
+            path(&record.steps)
+        },
+        if missed.is_empty() {
+            "none".to_string()
+        } else {
+            missed.join(", ")
+        }
+    );
+    (system, user)
+}
+
+/// Why a model's reflection was not used.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fallback {
+    /// The policy is scripted: nobody to ask.
+    NoModel,
+    /// The request failed (the model errored, Inference was gone or too slow).
+    Failed,
+    /// The text was empty, cut off mid-sentence, carried markup, or was mostly not words.
+    Malformed,
+}
+
+impl Fallback {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Fallback::NoModel => "no_model",
+            Fallback::Failed => "failed",
+            Fallback::Malformed => "malformed",
+        }
+    }
+}
+
+/// A model's reflection, if it reads as one: a sentence or two of words, no tags, ending as a
+/// sentence ends. Whitespace is collapsed; nothing else is changed.
+pub fn accept_reflection(text: &str) -> Option<String> {
+    let t = text.split_whitespace().collect::<Vec<_>>().join(" ");
+    let letters = t.chars().filter(|c| c.is_alphabetic()).count();
+    let words = t
+        .split(' ')
+        .filter(|w| w.chars().any(char::is_alphabetic))
+        .count();
+    let ok = (3..=80).contains(&words)
+        && letters * 2 >= t.len()
+        && !t.contains('<')
+        && !t.contains('{')
+        && t.ends_with(['.', '!', '?']);
+    ok.then_some(t)
+}
+
+/// The experience's reflection: the model's where it wrote an acceptable one, else the
+/// rule-based one, with why.
+pub fn choose_reflection(
+    mut experience: ExperienceDraft,
+    model: Result<Option<String>, String>,
+) -> (ExperienceDraft, Result<(), Fallback>) {
+    let outcome = match model {
+        Ok(Some(text)) => match accept_reflection(&text) {
+            Some(t) => {
+                experience.summary = t;
+                experience.written_by = Writer::Model;
+                Ok(())
+            }
+            None => Err(Fallback::Malformed),
+        },
+        Ok(None) => Err(Fallback::NoModel),
+        Err(_) => Err(Fallback::Failed),
+    };
+    (experience, outcome)
 }
 
 /// A navigation rule from a successful episode: the screens it passed through and the labels
@@ -278,5 +379,85 @@ mod tests {
         let s = reflect(&r);
         assert!(s.contains("… (15 steps) …"), "{s}");
         assert_eq!(s.matches("wait").count(), 10);
+    }
+}
+
+#[cfg(test)]
+mod reflection_tests {
+    use super::*;
+    use crate::emulator::sim::tasks;
+
+    fn failed() -> EpisodeRecord {
+        let task = tasks::suite(7, 1, &["settings.wifi".into()]).remove(0);
+        let mut r = EpisodeRecord::draft(
+            "settings.wifi#0/0".into(),
+            task,
+            0,
+            "model".into(),
+            vec![Step {
+                target: Some("Settings".into()),
+                ..Step::of_action(0, Action::click(0.5, 0.5))
+            }],
+        );
+        r.outcome = Outcome::BudgetExhausted;
+        r.parts = vec![("wifi_off".into(), false)];
+        r
+    }
+
+    #[test]
+    fn the_reflection_prompt_names_the_task_path_outcome_and_failed_checks() {
+        let r = failed();
+        let (system, user) = reflection_prompt(&r);
+        assert!(system.contains("advice"));
+        for part in [
+            r.task.instruction.as_str(),
+            "tap 'Settings'",
+            "ran out of steps",
+            "wifi_off",
+        ] {
+            assert!(user.contains(part), "{part}: {user}");
+        }
+    }
+
+    #[test]
+    fn a_model_reflection_is_kept_only_when_it_reads_as_one() {
+        let draft = || experience(&failed(), vec![1.0]);
+        let rules = draft().summary;
+        let (e, why) = choose_reflection(
+            draft(),
+            Ok(Some(
+                "  Open Settings, then\nNetwork & internet, before the toggle. ".into(),
+            )),
+        );
+        assert_eq!(why, Ok(()));
+        assert_eq!(e.written_by, Writer::Model);
+        assert_eq!(
+            e.summary,
+            "Open Settings, then Network & internet, before the toggle."
+        );
+        for (answer, expect) in [
+            (Ok(None), Fallback::NoModel),
+            (Err("timed out".to_string()), Fallback::Failed),
+            (Ok(Some(String::new())), Fallback::Malformed),
+            (
+                Ok(Some("<Answer> tap </Answer>.".into())),
+                Fallback::Malformed,
+            ),
+            (
+                Ok(Some("0.5 0.5 0.5 0.5 0.5 0.5 ok go.".into())),
+                Fallback::Malformed,
+            ),
+            (
+                Ok(Some("Open Settings and then it".into())),
+                Fallback::Malformed,
+            ),
+        ] {
+            let (e, why) = choose_reflection(draft(), answer);
+            assert_eq!(why, Err(expect));
+            assert_eq!(
+                (e.written_by, e.summary.as_str()),
+                (Writer::Rules, rules.as_str())
+            );
+        }
     }
 }

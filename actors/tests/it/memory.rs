@@ -139,6 +139,7 @@ fn draft(episode: &str, instruction: &str, success: bool, colour: [f32; 3]) -> E
         trajectory: vec!["wait".into()],
         policy: "test".into(),
         task_key: colour.iter().map(|x| x / n).collect(),
+        written_by: Default::default(),
     }
 }
 

@@ -243,6 +243,22 @@ async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
         .unwrap()
         .unwrap();
     assert!(server.is_some(), "a model policy exposes its model thread");
+    // The model writes a reflection through the same model thread (random weights: any text).
+    let reflection = inference
+        .call(
+            |reply| InferenceMessage::Reflect {
+                system: "Advise.".into(),
+                user: "Task: Turn Wi-Fi off.\nAdvice:".into(),
+                max_new_tokens: 8,
+                reply,
+            },
+            Some(Duration::from_secs(60)),
+        )
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert!(reflection.is_some(), "a model policy answers a reflection");
     // Kill Inference: its successor must come back serving version 1, not the base model.
     let before_kill = read_episodes(&episodes).map_or(0, |l| l.records.len());
     inference.kill();
