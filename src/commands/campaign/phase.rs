@@ -185,7 +185,8 @@ impl Ctx<'_> {
 
     /// The policy flags shared by rollout and evaluation.
     fn model_flags(&self, max_new_tokens: usize) -> Vec<String> {
-        vec![
+        let mut a = self.image_flag();
+        a.extend([
             "--policy".into(),
             "model".into(),
             "--model".into(),
@@ -196,7 +197,16 @@ impl Ctx<'_> {
             max_new_tokens.to_string(),
             "--device".into(),
             self.scenario.device.to_string(),
-        ]
+        ]);
+        a
+    }
+
+    fn image_flag(&self) -> Vec<String> {
+        if self.scenario.image {
+            Vec::new()
+        } else {
+            vec!["--no-image".into()]
+        }
     }
 
     /// `segactl rollout` for this round, or `--resume` of its run directory when a killed
@@ -320,6 +330,9 @@ impl Ctx<'_> {
             "--device".into(),
             self.scenario.device.to_string(),
         ]
+        .into_iter()
+        .chain(self.image_flag())
+        .collect()
     }
 
     /// `segactl train sft` on the round's data; it resumes from its newest checkpoint.

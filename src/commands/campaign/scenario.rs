@@ -22,6 +22,9 @@ pub struct Scenario {
     pub prompt: PromptChoice,
     /// Where every phase's model runs (`--device`).
     pub device: sega_actors::inference::model::device::DeviceSpec,
+    /// The screenshot in every prompt (`false`: `--no-image` everywhere, a text agent that
+    /// reads the `{screen}` slot instead).
+    pub image: bool,
     /// Round 1 first.
     pub rounds: Vec<RoundSettings>,
     /// The full campaign first, then each ablation.
@@ -383,6 +386,8 @@ struct File {
     prompt: String,
     #[serde(default)]
     device: Option<String>,
+    #[serde(default = "yes")]
+    image: bool,
     #[serde(default)]
     rollout: toml::Table,
     #[serde(default)]
@@ -399,6 +404,10 @@ struct File {
     round: Vec<toml::Table>,
     #[serde(default)]
     variant: Vec<VariantFile>,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn default_prompt() -> String {
@@ -466,6 +475,7 @@ impl Scenario {
             screen: file.screen,
             prompt,
             device,
+            image: file.image,
             rounds,
             variants,
         })
