@@ -112,6 +112,28 @@ fn campaign_smoke_killed_in_every_phase_ends_as_an_uninterrupted_run() {
     }
     let o = segactl(&["campaign", "status", clean.to_str().unwrap()]);
     assert!(text(&o).contains("finished"), "{}", text(&o));
+    // The prompts carry the screen's elements: the dataset rows and the rollout's steps hold
+    // them, and no phase attached a screenshot to its prompt.
+    let ground = std::fs::read_to_string(clean.join("full/round-1/data/ground.jsonl")).unwrap();
+    for line in ground.lines() {
+        let row: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert!(
+            row["screen_text"].as_str().is_some_and(|t| t.contains('[')),
+            "{line}"
+        );
+    }
+    let episodes =
+        std::fs::read_to_string(clean.join("full/round-1/rollout/episodes.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(episodes.lines().next().unwrap()).unwrap();
+    assert!(first["steps"][0]["screen_text"].is_string(), "{first}");
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(clean.join("full/round-1/rollout/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(
+        manifest.to_string().contains("\"image\":false"),
+        "{manifest}"
+    );
 
     let killed = dir.join("killed");
     let phases = [
