@@ -219,8 +219,29 @@ pub fn choose_reflection(
     (experience, outcome)
 }
 
+/// The sub-goals an episode reached, in order, each with the step that reached it:
+/// `Open the Settings app (tap 'Settings', step 1); then …`. `None` when it reached none.
+fn subgoal_path(record: &EpisodeRecord) -> Option<String> {
+    let mut reached: Vec<_> = record.subgoals.iter().collect();
+    reached.sort_by_key(|g| g.step);
+    let parts: Vec<String> = reached
+        .iter()
+        .filter_map(|g| {
+            let step = record.steps.get(g.step as usize)?;
+            Some(format!(
+                "{} ({}, step {})",
+                g.instruction.trim().trim_end_matches('.'),
+                step_phrase(step),
+                g.step + 1
+            ))
+        })
+        .collect();
+    (!parts.is_empty()).then(|| parts.join("; then "))
+}
+
 /// A navigation rule from a successful episode: the screens it passed through and the labels
-/// that led from one to the next. `None` for a failure, or when no step moved between named
+/// that led from one to the next, and the sub-goals it reached on the way (the Verifier's
+/// goal-shifting found them). `None` for a failure, or when no step moved between named
 /// screens (nothing general to learn). Its key is the episode's instruction (φ(Q_hist)).
 pub fn navigation_rule(record: &EpisodeRecord) -> Option<RuleDraft> {
     if record.outcome != Outcome::Success {
@@ -236,12 +257,16 @@ pub fn navigation_rule(record: &EpisodeRecord) -> Option<RuleDraft> {
             hops.push(format!("on {from} tap '{label}' to reach {to}"));
         }
     }
-    if hops.is_empty() {
-        return None;
-    }
     hops.dedup();
+    let subgoals = subgoal_path(record);
+    let text = match (hops.is_empty(), subgoals) {
+        (true, None) => return None,
+        (false, None) => format!("Navigation: {}.", hops.join("; then ")),
+        (true, Some(g)) => format!("Sub-goals: {g}."),
+        (false, Some(g)) => format!("Navigation: {}. Sub-goals: {g}.", hops.join("; then ")),
+    };
     Some(RuleDraft {
-        text: format!("Navigation: {}.", hops.join("; then ")),
+        text,
         when: Some(record.task.instruction.clone()),
         source: RuleSource::Learned {
             episode: record.episode_id.clone(),
@@ -253,6 +278,7 @@ pub fn navigation_rule(record: &EpisodeRecord) -> Option<RuleDraft> {
 mod tests {
     use super::*;
     use crate::task::TaskInstance;
+    use crate::trajectory::SubgoalReached;
 
     fn step(
         index: u32,
@@ -351,6 +377,26 @@ mod tests {
             "Navigation: on Settings tap 'Battery' to reach Settings › Battery."
         );
         assert_eq!(rule.when.as_deref(), Some("Turn on battery saver"));
+        // With the sub-goals the Verifier found, the rule spells out the path to each.
+        let mut r = r;
+        r.subgoals = vec![
+            SubgoalReached {
+                name: "battery_open".into(),
+                instruction: "Open the Battery settings.".into(),
+                step: 1,
+            },
+            SubgoalReached {
+                name: "settings_open".into(),
+                instruction: "Open the Settings app.".into(),
+                step: 0,
+            },
+        ];
+        assert_eq!(
+            navigation_rule(&r).unwrap().text,
+            "Navigation: on Settings tap 'Battery' to reach Settings › Battery. Sub-goals: \
+             Open the Settings app (open Settings, step 1); then Open the Battery settings \
+             (tap 'Battery', step 2)."
+        );
     }
 
     #[test]
