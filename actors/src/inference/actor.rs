@@ -18,6 +18,9 @@ use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 use crate::config::BatchConfig;
 use crate::inference::batcher::next_batch;
 use crate::inference::factory::PolicyFactory;
+use crate::inference::model::generate::GenerationRequest;
+use crate::inference::model::server::{Completion, ModelServer};
+use crate::inference::model::ModelError;
 use crate::inference::model_policy::{self, Published, Served, StepInput};
 use crate::inference::sessions::ScriptedSessions;
 use crate::observation::Observation;
@@ -210,6 +213,23 @@ impl Actor for InferenceActor {
     }
 }
 
+/// Runs a request on the model thread and waits for it (on the blocking pool), counting the
+/// tokens it generated.
+fn complete(
+    server: &ModelServer,
+    request: Result<GenerationRequest, ModelError>,
+) -> Result<Completion, InferenceError> {
+    let request = request.map_err(|e| InferenceError::Model(e.to_string()))?;
+    let completion = server
+        .generate(request)
+        .recv()
+        .map_err(|_| InferenceError::Closed)?
+        .map_err(|e| InferenceError::Model(e.to_string()))?;
+    metrics::counter!(telemetry::GENERATED_TOKENS)
+        .increment(completion.generation.tokens.len() as u64);
+    Ok(completion)
+}
+
 /// Routes a message to the model thread; the waiting happens on the blocking pool.
 fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: InferenceMessage) {
     match message {
@@ -233,21 +253,8 @@ fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: Infer
                     history,
                     seed: model_policy::step_seed(seed, &episode, step),
                 };
-                let answer = prompter
-                    .request(&input)
-                    .map_err(|e| InferenceError::Model(e.to_string()))
-                    .and_then(|request| {
-                        server
-                            .generate(request)
-                            .recv()
-                            .map_err(|_| InferenceError::Closed)?
-                            .map_err(|e| InferenceError::Model(e.to_string()))
-                    })
-                    .map(|completion| {
-                        metrics::counter!(telemetry::GENERATED_TOKENS)
-                            .increment(completion.generation.tokens.len() as u64);
-                        prompter.decide(&completion)
-                    });
+                let answer = complete(&server, prompter.request(&input))
+                    .map(|completion| prompter.decide(&completion));
                 metrics::histogram!(telemetry::GENERATION_LATENCY)
                     .record(started.elapsed().as_secs_f64());
                 let _ = reply.send(answer);
@@ -290,21 +297,9 @@ fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: Infer
         } => {
             let (server, prompter) = (served.server.clone(), served.prompter.clone());
             tokio::task::spawn_blocking(move || {
-                let answer = prompter
-                    .chat_request(&system, &user, max_new_tokens)
-                    .map_err(|e| InferenceError::Model(e.to_string()))
-                    .and_then(|request| {
-                        server
-                            .generate(request)
-                            .recv()
-                            .map_err(|_| InferenceError::Closed)?
-                            .map_err(|e| InferenceError::Model(e.to_string()))
-                    })
-                    .map(|completion| {
-                        metrics::counter!(telemetry::GENERATED_TOKENS)
-                            .increment(completion.generation.tokens.len() as u64);
-                        Some(prompter.text(&completion.generation))
-                    });
+                let request = prompter.chat_request(&system, &user, max_new_tokens);
+                let answer = complete(&server, request)
+                    .map(|completion| Some(prompter.text(&completion.generation)));
                 let _ = reply.send(answer);
             });
         }

@@ -54,6 +54,16 @@ fn path(steps: &[Step]) -> String {
     )
 }
 
+/// The parts of the task's check that failed.
+fn missed_parts(record: &EpisodeRecord) -> Vec<&str> {
+    record
+        .parts
+        .iter()
+        .filter(|(_, ok)| !ok)
+        .map(|(name, _)| name.as_str())
+        .collect()
+}
+
 /// g(τ) for a judged episode.
 pub fn reflect(record: &EpisodeRecord) -> String {
     let n = record.steps.len();
@@ -76,12 +86,7 @@ pub fn reflect(record: &EpisodeRecord) -> String {
                 },
                 path(&record.steps)
             );
-            let missed: Vec<&str> = record
-                .parts
-                .iter()
-                .filter(|(_, ok)| !ok)
-                .map(|(name, _)| name.as_str())
-                .collect();
+            let missed = missed_parts(record);
             if !missed.is_empty() {
                 s.push_str(&format!(" Not achieved: {}.", missed.join(", ")));
             }
@@ -137,12 +142,7 @@ pub fn reflection_prompt(record: &EpisodeRecord) -> (String, String) {
         Outcome::Error => "ended in an error",
         Outcome::Failure => "failed",
     };
-    let missed: Vec<&str> = record
-        .parts
-        .iter()
-        .filter(|(_, ok)| !ok)
-        .map(|(name, _)| name.as_str())
-        .collect();
+    let missed = missed_parts(record);
     let user = format!(
         "Task: {}\nSteps: {}\nOutcome: {outcome}\nFailed checks: {}\nAdvice:",
         record.task.instruction,
