@@ -194,21 +194,42 @@ pub fn markdown(scenario: &Scenario, rows: &[Row]) -> String {
                 (Some(x), Some(y)) => format!("{x:.3} → {y:.3}"),
                 _ => "—".into(),
             };
-            let wall: f64 = r.phases.iter().map(|(.., w)| w).sum();
+            let wall = r.phases.iter().fold(0.0, |sum, (.., w)| sum + w);
+            let cell = |p: Phase, k: &str| match int(Some(&g(p, k))) {
+                s if s.is_empty() => "—".to_string(),
+                s => s,
+            };
+            let held_out = int(r
+                .get(Phase::Eval)
+                .map(|e| &e["online"]["total"]["episodes"]));
+            let rollout = match r.get(Phase::Rollout) {
+                Some(_) => format!(
+                    "{}/{}",
+                    cell(Phase::Rollout, "success"),
+                    cell(Phase::Rollout, "episodes")
+                ),
+                None => "—".into(),
+            };
+            let evolve = match r.get(Phase::Data) {
+                Some(_) => format!(
+                    "{} ({})",
+                    cell(Phase::Data, "evolve_rows"),
+                    cell(Phase::Data, "gs_rows")
+                ),
+                None => "—".into(),
+            };
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {}/{} | {} | {} | {} ({}) | {} | {} | {:.0} |",
+                "| {} | {} | {} | {rollout} | {} | {} | {evolve} | {} | {} | {:.0} |",
                 r.round,
                 pct(r.success()),
-                int(r
-                    .get(Phase::Eval)
-                    .map(|e| &e["online"]["total"]["episodes"])),
-                int(Some(&g(Phase::Rollout, "success"))),
-                int(Some(&g(Phase::Rollout, "episodes"))),
-                int(Some(&g(Phase::Rollout, "relabels"))),
-                int(Some(&g(Phase::Data, "ground_rows"))),
-                int(Some(&g(Phase::Data, "evolve_rows"))),
-                int(Some(&g(Phase::Data, "gs_rows"))),
+                if held_out.is_empty() {
+                    "—"
+                } else {
+                    &held_out
+                },
+                cell(Phase::Rollout, "relabels"),
+                cell(Phase::Data, "ground_rows"),
                 pair(Phase::Sft, "loss_first", "loss_last"),
                 pair(Phase::Grpo, "reward_first", "reward_last"),
                 wall
@@ -231,8 +252,13 @@ pub fn markdown(scenario: &Scenario, rows: &[Row]) -> String {
         }
         md += "\n";
     }
-    if let Some(r) = at("full") {
-        let _ = writeln!(md, "## By family and horizon (full, round {last})\n");
+    // The full campaign's last evaluated round (a campaign still running has later ones).
+    let evaluated = rows
+        .iter()
+        .filter(|r| r.variant == "full" && r.success().is_some())
+        .last();
+    if let Some(r) = evaluated {
+        let _ = writeln!(md, "## By family and horizon (full, round {})\n", r.round);
         md += "| group | success |\n|---|---:|\n";
         for group in ["by_family", "by_horizon"] {
             for k in keys(std::slice::from_ref(r), group) {
