@@ -255,8 +255,7 @@ pub fn markdown(scenario: &Scenario, rows: &[Row]) -> String {
     // The full campaign's last evaluated round (a campaign still running has later ones).
     let evaluated = rows
         .iter()
-        .filter(|r| r.variant == "full" && r.success().is_some())
-        .last();
+        .rfind(|r| r.variant == "full" && r.success().is_some());
     if let Some(r) = evaluated {
         let _ = writeln!(md, "## By family and horizon (full, round {})\n", r.round);
         md += "| group | success |\n|---|---:|\n";
