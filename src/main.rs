@@ -7,6 +7,7 @@ mod plot;
 use clap::Parser;
 
 fn main() {
+    cap_malloc_arenas();
     let cli = cli::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -29,6 +30,21 @@ fn main() {
         }
         eprintln!("error: {}", chain(&err));
         std::process::exit(1);
+    }
+}
+
+/// glibc gives threads that allocate arenas of their own, up to 8 per core. A long run's RSS
+/// then grows with the arenas' free but unreturned pages, not with its live data: the
+/// 10,000-episode soak grew by 36% beyond what the memory's entries account for, and by 17%
+/// with `MALLOC_ARENA_MAX=2` (README, "Long runs"). Two arenas, unless the environment's
+/// `MALLOC_ARENA_MAX` says otherwise; set first, before any thread exists.
+fn cap_malloc_arenas() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
+        // SAFETY: mallopt only sets an allocator parameter; no other thread runs yet.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 2);
+        }
     }
 }
 

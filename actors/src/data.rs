@@ -616,6 +616,52 @@ mod tests {
         let _ = std::fs::remove_dir_all(&root);
     }
 
+    fn copy_tree(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            let dst = to.join(e.file_name());
+            if e.file_type().unwrap().is_dir() {
+                copy_tree(&e.path(), &dst);
+            } else {
+                std::fs::copy(e.path(), dst).unwrap();
+            }
+        }
+    }
+
+    fn reverse_lines(path: &Path) {
+        let text = std::fs::read_to_string(path).unwrap();
+        let mut lines: Vec<&str> = text.lines().collect();
+        lines.reverse();
+        std::fs::write(path, lines.join("\n") + "\n").unwrap();
+    }
+
+    /// Two rollouts of one seed record the same episodes in the order their workers finished.
+    #[test]
+    fn the_same_episodes_in_another_order_build_the_same_dataset() {
+        let root = scratch("order");
+        let run = make_run(&root.join("a").join("run"));
+        let shuffled = RunDir::new(root.join("b").join("run"));
+        copy_tree(&run.root, &shuffled.root);
+        reverse_lines(&shuffled.episodes());
+        reverse_lines(&shuffled.relabels());
+        assert_ne!(
+            std::fs::read(run.episodes()).unwrap(),
+            std::fs::read(shuffled.episodes()).unwrap()
+        );
+        let (one, two) = (root.join("ds-a"), root.join("ds-b"));
+        build(&config(vec![run.root.clone()], one.clone(), false)).unwrap();
+        build(&config(vec![shuffled.root.clone()], two.clone(), false)).unwrap();
+        for f in ["ground.jsonl", "evolve.jsonl"] {
+            assert_eq!(
+                std::fs::read_to_string(one.join(f)).unwrap(),
+                std::fs::read_to_string(two.join(f)).unwrap(),
+                "{f}"
+            );
+        }
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
     #[test]
     fn bad_input_is_named_or_counted_and_nothing_is_half_written() {
         let root = scratch("bad");

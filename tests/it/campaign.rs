@@ -123,11 +123,11 @@ fn campaign_smoke_killed_in_every_phase_ends_as_an_uninterrupted_run() {
         );
     }
     let episodes =
-        std::fs::read_to_string(clean.join("full/round-1/rollout/episodes.jsonl")).unwrap();
+        std::fs::read_to_string(clean.join("full/round-1/rollout-r1/episodes.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(episodes.lines().next().unwrap()).unwrap();
     assert!(first["steps"][0]["screen_text"].is_string(), "{first}");
     let manifest: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(clean.join("full/round-1/rollout/manifest.json")).unwrap(),
+        &std::fs::read_to_string(clean.join("full/round-1/rollout-r1/manifest.json")).unwrap(),
     )
     .unwrap();
     assert!(

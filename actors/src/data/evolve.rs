@@ -211,6 +211,12 @@ pub fn read_run(
             input.relabels.push(r);
         }
     }
+    // Workers append records as their episodes finish, so two rollouts of the same seed hold
+    // the same lines in different orders: the build reads them in id order.
+    input
+        .episodes
+        .sort_by(|a, b| a.episode_id.cmp(&b.episode_id));
+    input.relabels.sort_by(|a, b| a.id.cmp(&b.id));
     Ok(input)
 }
 

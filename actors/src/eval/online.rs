@@ -25,6 +25,7 @@ use crate::observation::Observation;
 use crate::rollout::{self, PolicyFactory, RolloutConfig, SimFactory};
 use crate::task::{splitmix64, TaskInstance};
 use crate::trajectory::{read_episodes, Outcome, RunDir};
+use crate::verifier::hindsight::subgoals;
 
 use super::EvalError;
 
@@ -225,8 +226,12 @@ pub struct Rate {
 
 impl Rate {
     fn add(&mut self, ok: bool) {
-        self.episodes += 1;
-        self.success += u64::from(ok);
+        self.add_n(1, u64::from(ok));
+    }
+
+    fn add_n(&mut self, n: u64, ok: u64) {
+        self.episodes += n;
+        self.success += ok;
     }
 
     pub fn percent(&self) -> Option<f64> {
@@ -245,6 +250,10 @@ pub struct OnlineReport {
     pub total: Rate,
     pub by_family: BTreeMap<String, Rate>,
     pub by_horizon: BTreeMap<Horizon, Rate>,
+    /// Sub-goals reached (as the Verifier recorded them) out of the sub-goals of the
+    /// instances played: `episodes` counts sub-goals here, not episodes.
+    #[serde(default)]
+    pub subgoals: Rate,
     pub run_dir: PathBuf,
 }
 
@@ -268,6 +277,7 @@ impl OnlineReport {
             out.push_str(&format!("{:<16} {}\n", h.as_str(), cell(r)));
         }
         out.push_str(&format!("{:<16} {}\n", "all", cell(&self.total)));
+        out.push_str(&format!("{:<16} {}\n", "sub-goals", cell(&self.subgoals)));
         out
     }
 
@@ -291,7 +301,12 @@ impl OnlineReport {
                     .iter()
                     .map(|(h, r)| ("horizon", h.as_str().to_string(), r)),
             )
-            .chain(std::iter::once(("all", "all".to_string(), &self.total)));
+            .chain(std::iter::once(("all", "all".to_string(), &self.total)))
+            .chain(std::iter::once((
+                "subgoals",
+                "all".to_string(),
+                &self.subgoals,
+            )));
         for (split, name, r) in rows {
             let rate = r.percent().map_or(String::new(), |p| format!("{p:.2}"));
             w.write_record([
@@ -333,7 +348,13 @@ pub async fn run(cfg: OnlineConfig) -> Result<OnlineReport, EvalError> {
     let horizons = tokio::task::spawn_blocking(move || {
         tasks
             .iter()
-            .map(|t| Ok(((t.template.clone(), t.seed), oracle_steps(&sim, t)?)))
+            .map(|t| {
+                let goals = subgoals(&sim, t)?;
+                Ok((
+                    (t.template.clone(), t.seed),
+                    (oracle_steps(&sim, t)?, goals.len() as u64),
+                ))
+            })
             .collect::<Result<BTreeMap<_, _>, EvalError>>()
     })
     .await
@@ -382,10 +403,11 @@ pub async fn run(cfg: OnlineConfig) -> Result<OnlineReport, EvalError> {
             .entry(r.task.family.clone())
             .or_default()
             .add(ok);
-        let steps = horizons
+        let (steps, goals) = horizons
             .get(&(r.task.template.clone(), r.task.seed))
             .copied()
-            .flatten();
+            .unwrap_or((None, 0));
+        report.subgoals.add_n(goals, r.subgoals.len() as u64);
         report
             .by_horizon
             .entry(Horizon::of(steps))

@@ -3,7 +3,9 @@
 //!
 //! Two backends:
 //! - scripted policies (oracle, random) keep per-episode state, so the thread holds one policy
-//!   session per episode and batches dynamically (up to `max_batch` requests or `max_wait`);
+//!   session per episode and answers whatever is queued (up to `max_batch` requests) without
+//!   waiting for more: a scripted policy acts request by request, so a batching wait would only
+//!   hold every worker back (`max_wait` is the model's);
 //! - a model policy ([`ModelPolicy`]) runs on its model thread ([`ModelServer`]), which admits
 //!   every worker's step into the running batch between decode steps (continuous batching).
 //!   Prompts are built and answers parsed off the executor, on the blocking pool, so the actor
@@ -74,7 +76,9 @@ fn serve(
 ) {
     let mut sessions = ScriptedSessions::new(factory, version);
     metrics::gauge!(telemetry::POLICY_VERSION).set(version as f64);
-    while let Some(reqs) = next_batch(&rx, batch.max_batch, batch.max_wait) {
+    // No wait: with fewer workers than `max_batch`, every batch would wait out `max_wait`,
+    // and the workers, all held at once, would leave the cores idle.
+    while let Some(reqs) = next_batch(&rx, batch.max_batch, std::time::Duration::ZERO) {
         let size = reqs
             .iter()
             .filter(|r| matches!(r, Request::Generate { .. }))

@@ -320,6 +320,9 @@ async fn online_suite_reports_family_and_horizon() {
     assert_eq!(by_h, report.total.episodes);
     assert!(!report.by_horizon.contains_key(&Horizon::Unknown));
     assert_eq!(report.by_family.len(), 2);
+    // The oracle reaches every sub-goal of the instances it solves (none holds at the start).
+    assert!(report.subgoals.episodes > 0, "{}", report.table());
+    assert_eq!(report.subgoals.success, report.subgoals.episodes);
     let files = report.write(&dir).unwrap();
     assert!(std::fs::read_to_string(&files[1])
         .unwrap()

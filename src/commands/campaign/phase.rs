@@ -103,9 +103,11 @@ impl Layout {
         }
     }
 
-    /// The run directory of a round's rollout.
+    /// The run directory of a round's rollout. Its name is the run id, which qualifies
+    /// episode ids in the memory: each round's differs, so a carried memory keeps every
+    /// round's experiences (one id for all rounds made the Memory skip later rounds' as held).
     pub fn rollout(&self, variant: &str, round: u32) -> PathBuf {
-        self.round(variant, round).join("rollout")
+        self.round(variant, round).join(rollout_id(round))
     }
 
     pub fn base_model(&self, scenario: &Scenario) -> PathBuf {
@@ -118,6 +120,11 @@ impl Layout {
     pub fn results_csv(&self) -> PathBuf {
         self.root.join("results.csv")
     }
+}
+
+/// A round's rollout run id (and directory name).
+pub fn rollout_id(round: u32) -> String {
+    format!("rollout-r{round}")
 }
 
 /// Reads a phase's marker, if it was written.
@@ -232,7 +239,7 @@ impl Ctx<'_> {
             "--out".into(),
             path(&self.dir()),
             "--run-id".into(),
-            "rollout".into(),
+            rollout_id(self.round),
             "--seed".into(),
             self.scenario.seed.to_string(),
             "--per-template".into(),
@@ -418,5 +425,51 @@ impl Ctx<'_> {
         ];
         a.extend(self.model_flags(self.settings.eval.max_new_tokens));
         os(&a)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn flag(args: &[OsString], name: &str) -> String {
+        let i = args.iter().position(|a| a == name).expect("flag present");
+        args[i + 1].to_string_lossy().into_owned()
+    }
+
+    /// The memory qualifies episode ids by the run directory's name: rounds sharing a carried
+    /// memory must not share it, or the later rounds' experiences are skipped as held.
+    #[test]
+    fn rounds_carrying_one_memory_roll_out_under_run_ids_of_their_own() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+        let scenario = Scenario::load(&dir.join("cpu.toml")).unwrap();
+        let layout = Layout {
+            root: PathBuf::from("/campaign"),
+        };
+        let full = Variant::full();
+        let args = |round: u32| {
+            let ctx = Ctx {
+                scenario: &scenario,
+                layout: &layout,
+                variant: &full,
+                round,
+                settings: full.round(&scenario, round),
+                model: PathBuf::from("/model"),
+                quiet: true,
+            };
+            let run = layout.rollout(&full.name, round);
+            (ctx.rollout(), run)
+        };
+        let (one, run_one) = args(1);
+        let (two, run_two) = args(2);
+        assert_eq!(
+            flag(&one, "--memory"),
+            flag(&two, "--memory"),
+            "memory carried"
+        );
+        for (a, run) in [(&one, &run_one), (&two, &run_two)] {
+            assert_eq!(Path::new(&flag(a, "--out")).join(flag(a, "--run-id")), *run);
+        }
+        assert_ne!(run_one.file_name(), run_two.file_name());
     }
 }

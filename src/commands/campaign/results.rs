@@ -40,7 +40,12 @@ impl Row {
     }
 
     fn rate(&self, group: &str, key: &str) -> Option<f64> {
-        let r = &self.get(Phase::Eval)?["online"][group][key];
+        let online = &self.get(Phase::Eval)?["online"];
+        let r = if key.is_empty() {
+            &online[group]
+        } else {
+            &online[group][key]
+        };
         let n = r["episodes"].as_f64()?;
         (n > 0.0).then(|| r["success"].as_f64().unwrap_or(0.0) / n)
     }
@@ -108,10 +113,16 @@ fn keys(rows: &[Row], group: &str) -> Vec<String> {
 pub fn csv(rows: &[Row]) -> String {
     let families = keys(rows, "by_family");
     let horizons = keys(rows, "by_horizon");
-    let mut head = vec!["variant", "round", "heldout_episodes", "heldout_success"]
-        .into_iter()
-        .map(String::from)
-        .collect::<Vec<_>>();
+    let mut head = vec![
+        "variant",
+        "round",
+        "heldout_episodes",
+        "heldout_success",
+        "heldout_subgoals",
+    ]
+    .into_iter()
+    .map(String::from)
+    .collect::<Vec<_>>();
     head.extend(families.iter().map(|f| format!("family:{f}")));
     head.extend(horizons.iter().map(|h| format!("horizon:{h}")));
     head.extend(
@@ -148,6 +159,7 @@ pub fn csv(rows: &[Row]) -> String {
             r.round.to_string(),
             int(e.map(|e| &e["online"]["total"]["episodes"])),
             num(r.success()),
+            num(r.rate("subgoals", "")),
         ];
         cells.extend(families.iter().map(|f| num(r.rate("by_family", f))));
         cells.extend(horizons.iter().map(|h| num(r.rate("by_horizon", h))));
@@ -186,8 +198,8 @@ pub fn markdown(scenario: &Scenario, rows: &[Row]) -> String {
     let last = scenario.rounds.len() as u32;
     for v in &scenario.variants {
         let _ = writeln!(md, "## {}\n", v.name);
-        md += "| round | held-out success | episodes | rollout success | relabels | D_ground | D_evolve (D_GS) | SFT loss first → last | GRPO reward first → last | wall s |\n";
-        md += "|---:|---:|---:|---:|---:|---:|---:|---|---|---:|\n";
+        md += "| round | held-out success | sub-goals | episodes | rollout success | relabels | D_ground | D_evolve (D_GS) | SFT loss first → last | GRPO reward first → last | wall s |\n";
+        md += "|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---:|\n";
         for r in rows.iter().filter(|r| r.variant == v.name) {
             let g = |p: Phase, k: &str| r.get(p).map(|v| v[k].clone()).unwrap_or(Value::Null);
             let pair = |p: Phase, a: &str, b: &str| match (g(p, a).as_f64(), g(p, b).as_f64()) {
@@ -202,27 +214,19 @@ pub fn markdown(scenario: &Scenario, rows: &[Row]) -> String {
             let held_out = int(r
                 .get(Phase::Eval)
                 .map(|e| &e["online"]["total"]["episodes"]));
-            let rollout = match r.get(Phase::Rollout) {
-                Some(_) => format!(
-                    "{}/{}",
-                    cell(Phase::Rollout, "success"),
-                    cell(Phase::Rollout, "episodes")
-                ),
+            // "a/b" or "a (b)" of one phase's summary, "—" when the phase did not run.
+            let two = |p: Phase, a: &str, b: &str, (mid, end): (&str, &str)| match r.get(p) {
+                Some(_) => format!("{}{mid}{}{end}", cell(p, a), cell(p, b)),
                 None => "—".into(),
             };
-            let evolve = match r.get(Phase::Data) {
-                Some(_) => format!(
-                    "{} ({})",
-                    cell(Phase::Data, "evolve_rows"),
-                    cell(Phase::Data, "gs_rows")
-                ),
-                None => "—".into(),
-            };
+            let rollout = two(Phase::Rollout, "success", "episodes", ("/", ""));
+            let evolve = two(Phase::Data, "evolve_rows", "gs_rows", (" (", ")"));
             let _ = writeln!(
                 md,
-                "| {} | {} | {} | {rollout} | {} | {} | {evolve} | {} | {} | {:.0} |",
+                "| {} | {} | {} | {} | {rollout} | {} | {} | {evolve} | {} | {} | {:.0} |",
                 r.round,
                 pct(r.success()),
+                pct(r.rate("subgoals", "")),
                 if held_out.is_empty() {
                     "—"
                 } else {
@@ -369,7 +373,8 @@ mod tests {
     fn eval(success: u64, of: u64) -> Value {
         json!({"online": {"total": {"episodes": of, "success": success},
             "by_family": {"clock": {"episodes": of, "success": success}},
-            "by_horizon": {"short": {"episodes": of, "success": success}}}})
+            "by_horizon": {"short": {"episodes": of, "success": success}},
+            "subgoals": {"episodes": 2 * of, "success": success}}})
     }
 
     #[test]
@@ -411,6 +416,7 @@ mod tests {
         let cell = |k: &str| row[head.iter().position(|h| *h == k).unwrap()];
         assert_eq!(cell("heldout_success"), "0.5000");
         assert_eq!(cell("family:clock"), "0.5000");
+        assert_eq!(cell("heldout_subgoals"), "0.2500");
         assert_eq!(cell("gs_rows"), "5");
         assert_eq!(cell("sft_loss_last"), "2.5000");
         assert_eq!(cell("grpo_steps"), "", "a phase not run is empty");
