@@ -249,6 +249,9 @@ pub fn run(args: BenchSoakArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| run.root.join("soak-rss.png"));
     draw(&plot, &samples, &report)?;
     outln!("  plot -> {}", plot.display())?;
+    let csv = run.root.join("soak-samples.csv");
+    write_samples(&csv, &samples)?;
+    outln!("  samples -> {}", csv.display())?;
     let failures = report.failures(&panics, args.max_growth_pct);
     if failures.is_empty() {
         outln!("PASS")?;
@@ -298,6 +301,49 @@ fn sample(
     }
 }
 
+/// Share of the planned episodes over which RSS is read at warm-up and at the end.
+const WINDOW: f64 = 0.05;
+
+/// The samples taken while episodes `from..to` were being recorded, as one: the median of
+/// their RSS and of their memory entries (RSS swings by tens of MB between two samples as
+/// allocations come and go, so a single sample at either end can make or hide growth). The
+/// sample nearest `from` when none falls inside.
+fn settled(playing: &[&Sample], from: u64, to: u64) -> Option<Sample> {
+    let inside: Vec<Sample> = playing
+        .iter()
+        .filter(|s| (from..to).contains(&s.episodes))
+        .map(|s| **s)
+        .collect();
+    if inside.is_empty() {
+        return playing
+            .iter()
+            .find(|s| s.episodes >= from)
+            .or(playing.last())
+            .map(|s| **s);
+    }
+    let median = |f: fn(&Sample) -> u64| {
+        let mut v: Vec<u64> = inside.iter().map(f).collect();
+        v.sort_unstable();
+        v[v.len() / 2]
+    };
+    let mut out = inside[inside.len() / 2];
+    out.proc.rss_kb = median(|s| s.proc.rss_kb);
+    out.entries = median(|s| s.entries);
+    Some(out)
+}
+
+/// Writes every sample as CSV, for plots and analyses of one's own.
+fn write_samples(path: &Path, samples: &[Sample]) -> anyhow::Result<()> {
+    let mut text = String::from("secs,episodes,entries,rss_kb,threads,fds\n");
+    for s in samples {
+        text.push_str(&format!(
+            "{:.1},{},{},{},{},{}\n",
+            s.secs, s.episodes, s.entries, s.proc.rss_kb, s.proc.threads, s.proc.fds
+        ));
+    }
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
 /// What the soak found.
 #[derive(Debug)]
 struct Report {
@@ -333,8 +379,9 @@ impl Report {
         // shutdown (final dumps, joins) does not count as growth.
         let playing: Vec<&Sample> = samples.iter().filter(|s| s.episodes < planned).collect();
         let warm_at = (planned as f64 * args.warmup) as u64;
-        let warm = playing.iter().find(|s| s.episodes >= warm_at).map(|s| **s);
-        let end = playing.last().map(|s| **s);
+        let span = ((planned as f64 * WINDOW) as u64).max(1);
+        let warm = settled(&playing, warm_at, warm_at + span);
+        let end = settled(&playing, planned.saturating_sub(span), planned);
         let per_entry = match memdir {
             Some(dir) if bank::is_memory_dir(dir) => {
                 resident_per_entry(dir, args.text_encoder.as_deref())?
@@ -433,7 +480,8 @@ impl Report {
             (self.warm, self.end, self.growth())
         {
             outln!(
-                "  RSS: {:.0} MB at warm-up (episode {}, {} memory entries), {:.0} MB at the end (episode {}, {} entries)",
+                "  RSS (medians over {:.0}% of the episodes): {:.0} MB at warm-up (episode {}, {} memory entries), {:.0} MB at the end (episode {}, {} entries)",
+                100.0 * WINDOW,
                 mb(w.proc.rss_kb), w.episodes, w.entries, mb(e.proc.rss_kb), e.episodes, e.entries
             )?;
             outln!(
@@ -515,6 +563,41 @@ fn draw(path: &Path, samples: &[Sample], report: &Report) -> anyhow::Result<()> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn at(episodes: u64, rss_kb: u64, entries: u64) -> Sample {
+        Sample {
+            secs: episodes as f64,
+            episodes,
+            entries,
+            proc: ProcSample {
+                rss_kb,
+                threads: 1,
+                fds: 1,
+            },
+        }
+    }
+
+    #[test]
+    fn the_ends_are_medians_of_their_windows_not_single_samples() {
+        let samples = [
+            at(10, 100, 1),
+            at(20, 300, 2),
+            at(30, 120, 3),
+            at(40, 110, 4),
+            at(90, 200, 9),
+            at(95, 210, 10),
+            at(99, 150, 11),
+        ];
+        let playing: Vec<&Sample> = samples.iter().collect();
+        let warm = settled(&playing, 20, 45).unwrap();
+        assert_eq!((warm.proc.rss_kb, warm.entries), (120, 3));
+        // The last sample dips; the median of the window does not.
+        let end = settled(&playing, 90, 100).unwrap();
+        assert_eq!((end.proc.rss_kb, end.entries), (200, 10));
+        // A window with no sample falls back to the nearest one after it.
+        assert_eq!(settled(&playing, 50, 60).unwrap().episodes, 90);
+        assert_eq!(settled(&playing, 100, 110).unwrap().episodes, 99);
+    }
 
     #[test]
     fn a_line_counter_counts_only_what_was_appended() {
