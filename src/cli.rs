@@ -165,7 +165,8 @@ pub struct RolloutArgs {
     /// Largest inference batch [default: 16].
     #[arg(long)]
     pub max_batch: Option<usize>,
-    /// Longest wait for a batch to fill, ms [default: 2].
+    /// Longest wait for a model batch to fill, ms; scripted policies answer what is queued
+    /// without waiting [default: 2].
     #[arg(long)]
     pub max_wait_ms: Option<u64>,
     /// Screen width in pixels [default: 1080].

@@ -139,6 +139,19 @@ pub struct MemoryBank {
     _lock: std::fs::File,
 }
 
+/// Hands the pages the allocator holds free back to the system. A memory reopened after its
+/// Memory actor died loads every entry again while the old bank's freed pages stay resident
+/// in the dead thread's malloc arena: the 10,000-episode soak's RSS stepped up by the
+/// memory's whole size at each Memory restart. The lock is held here, so the predecessor's
+/// bank (whose last field is its lock) is already gone.
+fn release_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free heap pages to the system; it takes no pointers.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
 /// How long `open` waits for a previous owner (a Memory actor being replaced) to let go.
 const LOCK_WAIT: std::time::Duration = std::time::Duration::from_secs(15);
 
@@ -173,11 +186,7 @@ impl MemoryBank {
             source,
         })?;
         let lock = lock_dir(&dir)?;
-        // A memory reopened after its Memory actor died loads every entry again while the old
-        // bank's freed pages stay resident in the dead thread's malloc arena: the
-        // 10,000-episode soak's RSS stepped up by the memory's whole size at each Memory
-        // restart. The lock is held here, so the predecessor's bank is already gone.
-        super::index::release_free_pages();
+        release_freed_memory();
         let manifest = Self::manifest(&cfg, text.as_ref(), image.as_ref())?;
         let layout = HybridLayout::new(text.dim(), image.dim(), manifest.layout_lambda)
             .map_err(MemoryError::Index)?;

@@ -28,8 +28,6 @@
 //! (the data would be lost) and rebuilds any graph that is missing or corrupt, in the
 //! background, with a `tracing::warn!`.
 
-pub(crate) use builder::release_free_pages;
-
 mod builder;
 mod hybrid;
 mod persist;

@@ -206,21 +206,8 @@ pub(super) fn builder_loop(shared: Arc<Shared>) {
             c.busy = true;
         }
         shared.run_pending();
-        // Absorbing blocks and growing graphs frees many mid-sized allocations; without this
-        // their pages stay resident in the allocator and a long run's RSS grows past its data.
-        release_free_pages();
         lock(&shared.control).busy = false;
         shared.changed.notify_all();
-    }
-}
-
-/// Hands the pages the allocator holds free back to the system (glibc's `malloc_trim`, which
-/// walks every arena): after the builder's work, and when a memory is reopened.
-pub(crate) fn release_free_pages() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only returns free heap pages to the system; it takes no pointers.
-    unsafe {
-        libc::malloc_trim(0);
     }
 }
 
