@@ -5,7 +5,8 @@
 //! with a seeded budget of [`MIN_NEW`]..=[`MAX_NEW`] new tokens and seeded sampling (no stop
 //! tokens, so every schedule generates exactly the same tokens). Dynamic batching runs each
 //! batch until its longest member ends; continuous batching refills free slots between steps.
-//! Printed: generated tokens/s and the ratio to batch 1; criterion times one small batch.
+//! Printed: generated tokens/s and the ratio to batch 1, the load average before and after (the
+//! machine is shared); criterion times one small batch.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -62,7 +63,15 @@ fn schedule(max_batch: usize, scheduling: Scheduling) -> ServeConfig {
         max_batch,
         max_wait: Duration::ZERO,
         scheduling,
+        kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
     }
+}
+
+/// The 1, 5 and 15 minute load averages: the machine is shared, so every run reports them.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
 }
 
 fn bench(c: &mut Criterion) {
@@ -74,7 +83,10 @@ fn bench(c: &mut Criterion) {
         .and_then(|s| s.parse().ok())
         .unwrap_or(REQUESTS);
     println!(
-        "sega-tiny decode, {n} requests of {MIN_NEW}-{MAX_NEW} new tokens, threads: candle default"
+        "sega-tiny decode, {n} requests of {MIN_NEW}-{MAX_NEW} new tokens, threads: {} \
+         (RAYON_NUM_THREADS), load average {}",
+        candle_core::utils::get_num_threads(),
+        load_average()
     );
     println!(
         "{:<22} {:>8} {:>7} {:>9} {:>11} {:>8}",
@@ -111,6 +123,8 @@ fn bench(c: &mut Criterion) {
             Some(r) => assert_eq!(r, &toks, "schedules must generate the same tokens"),
         }
     }
+
+    println!("load average after: {}", load_average());
 
     let mut g = c.benchmark_group("sega_tiny");
     g.sample_size(10);

@@ -111,6 +111,7 @@ impl ModelSettings {
                 max_batch,
                 max_wait,
                 scheduling: Scheduling::Continuous,
+                kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
             },
             seed,
             device: self.device,

@@ -146,6 +146,21 @@ impl Kernels {
             Kernels::Differentiable => candle_nn::rotary_emb::rope_slow(x, cos, sin),
         }
     }
+
+    /// [`Kernels::rope`] for `x` laid out (b, seq, heads, head_dim).
+    pub(crate) fn rope_thd(
+        self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        match self {
+            Kernels::Fused => candle_nn::rotary_emb::rope_thd(&x.contiguous()?, cos, sin),
+            Kernels::Differentiable => {
+                candle_nn::rotary_emb::rope_slow(&x.transpose(1, 2)?, cos, sin)?.transpose(1, 2)
+            }
+        }
+    }
 }
 
 /// An RMSNorm whose kernel is chosen per call (candle_nn's picks the fused one by itself).

@@ -92,6 +92,7 @@ impl ModelSpec {
                 max_batch: 16,
                 max_wait: Duration::from_millis(2),
                 scheduling: Scheduling::Continuous,
+                kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
             },
             seed: 0,
             device: DeviceSpec::Cpu,

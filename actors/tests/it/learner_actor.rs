@@ -30,6 +30,7 @@ fn server() -> (ModelServer, std::thread::JoinHandle<()>) {
         max_batch: 8,
         max_wait: Duration::from_millis(2),
         scheduling: Scheduling::Continuous,
+        kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
     };
     ModelServer::spawn(ck, serve, 0).unwrap()
 }

@@ -3,6 +3,7 @@
 //! processor's ids and pixels, and the reference logits. `qwen25vl-tiny` is checked here;
 //! `qwen25vl-tiny2` and the one-factor fixtures in [`parity`].
 
+mod cache;
 mod parity;
 mod policy;
 mod serve;
@@ -329,7 +330,7 @@ fn greedy_generation_matches_the_reference() {
 }
 
 /// Prompts of different lengths, with and without images, from fixture `name`.
-fn mixed_prompts_of(name: &str, ck: &Checkpoint) -> Vec<Prompt> {
+pub fn mixed_prompts_of(name: &str, ck: &Checkpoint) -> Vec<Prompt> {
     let mut prompts = vec![prompt_of(name, ck, "image"), prompt_of(name, ck, "text")];
     for (i, words) in [
         "Open Settings.",

@@ -114,6 +114,21 @@ impl DeviceSpec {
     }
 }
 
+/// Fixes candle's CPU thread count once, to the value candle itself would choose. candle 0.11.1
+/// asks for it before every parallel op and, unless `RAYON_NUM_THREADS` (or `CANDLE_CPU_MASK`)
+/// is set, re-reads /proc/cpuinfo each time (`num_cpus::get_physical`): on the 2-core machine
+/// that was 58% of sega-tiny's batch-1 decode time. A count the user set is kept.
+pub fn fix_cpu_threads() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let set = |name| std::env::var_os(name).is_some_and(|v| !v.is_empty());
+        if !set("RAYON_NUM_THREADS") && !set("CANDLE_CPU_MASK") {
+            let n = candle_core::utils::get_num_threads();
+            std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+        }
+    });
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

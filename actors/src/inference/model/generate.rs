@@ -24,6 +24,13 @@ pub struct GenerationRequest {
     pub stop_strings: Vec<String>,
 }
 
+impl GenerationRequest {
+    /// Tokens of KV cache the sequence may fill: its prompt and its whole budget.
+    pub fn kv_tokens(&self) -> usize {
+        self.prompt.ids.len() + self.max_new_tokens
+    }
+}
+
 /// Why a sequence ended.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum FinishReason {
@@ -96,8 +103,8 @@ impl<K> Batch<K> {
         let sampler = Sampler::new(request.sampling.clone());
         self.running.push(Running {
             key,
+            cache: model.new_cache_for(request.kv_tokens()),
             request,
-            cache: model.new_cache(),
             sampler,
             next_position: 0,
             tokens: Vec::new(),
@@ -113,6 +120,12 @@ impl<K> Batch<K> {
 
     pub fn is_empty(&self) -> bool {
         self.running.is_empty()
+    }
+
+    /// Tokens of KV cache the running sequences may fill ([`GenerationRequest::kv_tokens`]):
+    /// what admission counts against the budget.
+    pub fn reserved_tokens(&self) -> usize {
+        self.running.iter().map(|r| r.request.kv_tokens()).sum()
     }
 
     /// Prompt tokens run through the model so far (a prompt shared by sequences joining
@@ -222,9 +235,11 @@ impl<K> Batch<K> {
             .and_then(|l| l.to_vec2::<f32>())
             .map_err(ModelError::candle(STEP))?;
         for &(f, j) in &copies {
-            // Tensors are immutable and a cache grows by concatenation: the clone shares the
-            // prompt's keys and values until each sequence appends its own.
-            self.running[f].cache = self.running[j].cache.clone();
+            // A copy of the prompt's keys and values (each sequence writes its own in place),
+            // limited to the follower's own budget.
+            let mut cache = self.running[j].cache.clone();
+            cache.set_limit(self.running[f].request.kv_tokens());
+            self.running[f].cache = cache;
             self.running[f].next_position = self.running[j].next_position;
         }
         let mut finished = vec![None; self.running.len()];

@@ -34,6 +34,40 @@ pub struct ServeConfig {
     /// How long the first queued request waits for company before an idle batch starts.
     pub max_wait: Duration,
     pub scheduling: Scheduling,
+    /// Bytes of KV cache the running sequences may reserve together (each reserves its prompt
+    /// and its whole token budget, [`GenerationRequest::kv_tokens`]); a request that does not
+    /// fit waits in the queue, one that would not fit in an empty batch is refused.
+    pub kv_budget_bytes: usize,
+}
+
+impl ServeConfig {
+    /// 2 GiB: ~500k tokens of sega-tiny, ~29k of Qwen2.5-VL-3B in f32, on a 24 GiB machine.
+    pub const DEFAULT_KV_BUDGET_BYTES: usize = 2 << 30;
+
+    /// The budget in tokens of `model`'s cache.
+    pub fn kv_budget_tokens(&self, model: &Qwen25Vl) -> usize {
+        self.kv_budget_bytes / model.text().kv_bytes_per_token().max(1)
+    }
+}
+
+/// How many of the queued requests, needing `needs` tokens of KV cache each in queue order, fit
+/// in a budget of `budget` tokens of which `reserved` are taken: a prefix of the queue, so a
+/// request that does not fit is never overtaken by smaller ones behind it.
+pub fn within_budget(
+    budget: usize,
+    reserved: usize,
+    needs: impl IntoIterator<Item = usize>,
+) -> usize {
+    let mut free = budget.saturating_sub(reserved);
+    let mut fit = 0;
+    for need in needs {
+        if need > free {
+            break;
+        }
+        free -= need;
+        fit += 1;
+    }
+    fit
 }
 
 /// Sequences to admit now, given those running and queued; `draining` while a weight update
@@ -214,11 +248,7 @@ fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut v
                 let _ = reply.send(result);
             }
         }
-        let draining = matches!(queue.front(), Some(Queued::Update { .. }));
-        for _ in 0..admissions(&cfg, batch.len(), before_barrier(&queue), draining) {
-            let Some(Queued::Generate { request, reply, .. }) = queue.pop_front() else {
-                unreachable!("admissions never exceed the requests before the barrier")
-            };
+        for (request, reply) in admit(&cfg, &ck.model, &batch, &mut queue) {
             replies.insert(next_key, reply);
             batch.add(&ck.model, next_key, request);
             next_key += 1;
@@ -252,6 +282,53 @@ fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut v
     }
 }
 
+/// Takes the requests to admit now off the front of `queue`: as many as the schedule allows
+/// and the KV budget holds. Into an empty batch, a request that alone needs more than the whole
+/// budget could never run: it is answered with an error instead.
+fn admit(
+    cfg: &ServeConfig,
+    model: &Qwen25Vl,
+    batch: &Batch<u64>,
+    queue: &mut VecDeque<Queued>,
+) -> Vec<(GenerationRequest, Reply<Completion>)> {
+    let budget = cfg.kv_budget_tokens(model);
+    let need = |q: &Queued| match q {
+        Queued::Generate { request, .. } => request.kv_tokens(),
+        Queued::Update { .. } => 0,
+    };
+    while batch.is_empty()
+        && matches!(queue.front(), Some(q @ Queued::Generate { .. }) if need(q) > budget)
+    {
+        if let Some(Queued::Generate { request, reply, .. }) = queue.pop_front() {
+            let _ = reply.send(Err(too_large(&request, budget)));
+        }
+    }
+    let draining = matches!(queue.front(), Some(Queued::Update { .. }));
+    let allowed = admissions(cfg, batch.len(), before_barrier(queue), draining);
+    let fit = within_budget(
+        budget,
+        batch.reserved_tokens(),
+        queue.iter().take(allowed).map(need),
+    );
+    (0..fit)
+        .map(|_| match queue.pop_front() {
+            Some(Queued::Generate { request, reply, .. }) => (request, reply),
+            _ => unreachable!("admissions never exceed the requests before the barrier"),
+        })
+        .collect()
+}
+
+fn too_large(request: &GenerationRequest, budget: usize) -> ModelError {
+    ModelError::Input {
+        op: "admit a generation",
+        detail: format!(
+            "it needs {} tokens of KV cache (prompt and max_new_tokens) but the whole budget \
+             (kv_budget_bytes) holds {budget}",
+            request.kv_tokens()
+        ),
+    }
+}
+
 fn swap_adapter(model: &mut Qwen25Vl, adapter: Option<&std::path::Path>) -> Result<(), ModelError> {
     match adapter {
         Some(dir) => {
@@ -277,8 +354,14 @@ pub fn run_offline(
     let mut out: Vec<Option<Generation>> = vec![None; n];
     let mut batch = Batch::new();
     let mut steps = 0;
+    let budget = cfg.kv_budget_tokens(model);
     while !queue.is_empty() || !batch.is_empty() {
-        for _ in 0..admissions(cfg, batch.len(), queue.len(), false) {
+        if let Some((_, r)) = queue.front().filter(|(_, r)| r.kv_tokens() > budget) {
+            return Err(too_large(r, budget));
+        }
+        let allowed = admissions(cfg, batch.len(), queue.len(), false);
+        let needs = queue.iter().take(allowed).map(|(_, r)| r.kv_tokens());
+        for _ in 0..within_budget(budget, batch.reserved_tokens(), needs) {
             let (i, r) = queue
                 .pop_front()
                 .expect("admissions never exceed the queue");
@@ -306,6 +389,7 @@ mod tests {
             max_batch: 4,
             max_wait: Duration::from_millis(5),
             scheduling,
+            kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
         }
     }
 
@@ -325,13 +409,35 @@ mod tests {
         assert_eq!(admissions(&d, 0, 10, true), 0);
     }
 
+    #[test]
+    fn the_budget_admits_a_prefix_of_the_queue() {
+        assert_eq!(within_budget(100, 0, [30, 30, 30, 30]), 3);
+        assert_eq!(within_budget(100, 40, [30, 30, 30]), 2);
+        // A large request at the front holds back the small ones behind it.
+        assert_eq!(within_budget(100, 40, [70, 1, 1]), 0);
+        assert_eq!(within_budget(100, 120, [1]), 0);
+        assert_eq!(within_budget(100, 0, []), 0);
+    }
+
     proptest::proptest! {
+        #[test]
+        fn the_budget_is_never_exceeded(budget in 0usize..500, reserved in 0usize..500, needs in proptest::collection::vec(0usize..200, 0..12)) {
+            let fit = within_budget(budget, reserved, needs.iter().copied());
+            let taken: usize = needs[..fit].iter().sum();
+            proptest::prop_assert!(fit == 0 || reserved + taken <= budget);
+            // The next request would not have fit.
+            if let Some(next) = needs.get(fit) {
+                proptest::prop_assert!(reserved + taken + next > budget);
+            }
+        }
+
         #[test]
         fn admissions_never_overfill_or_overdraw(running in 0usize..20, queued in 0usize..40, max in 1usize..17, cont: bool) {
             let c = ServeConfig {
                 max_batch: max,
                 max_wait: Duration::ZERO,
                 scheduling: if cont { Scheduling::Continuous } else { Scheduling::Dynamic },
+                kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
             };
             let a = admissions(&c, running.min(max), queued, false);
             proptest::prop_assert!(a <= queued);

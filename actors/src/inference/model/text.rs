@@ -11,19 +11,101 @@ use super::config::TextConfig;
 use super::lora::Proj;
 use super::{Kernels, RmsNorm};
 
-/// One sequence's keys and values, per layer: (kv_heads, tokens, head_dim).
-#[derive(Clone, Debug, Default)]
+/// Tokens a preallocated cache grows by at least, and rounds its capacity up to.
+pub const KV_CHUNK: usize = 64;
+
+/// One layer's keys and values for one sequence, each (tokens, kv_heads, head_dim).
+#[derive(Debug, Default)]
+enum LayerKv {
+    #[default]
+    Empty,
+    /// Grown by concatenation, so autograd sees every past token (the training path).
+    Graph { k: Tensor, v: Tensor },
+    /// Preallocated (capacity, kv_heads, head_dim) written in place: the first `tokens` rows
+    /// hold the sequence, the rest is room to grow (the inference path).
+    Slab { k: Tensor, v: Tensor },
+}
+
+impl LayerKv {
+    /// The first `tokens` keys and values (views, no copy).
+    fn valid(&self, tokens: usize) -> candle_core::Result<Option<(Tensor, Tensor)>> {
+        match self {
+            LayerKv::Empty => Ok(None),
+            LayerKv::Graph { k, v } => Ok(Some((k.clone(), v.clone()))),
+            LayerKv::Slab { k, v } => Ok(Some((k.narrow(0, 0, tokens)?, v.narrow(0, 0, tokens)?))),
+        }
+    }
+
+    fn capacity(&self) -> candle_core::Result<usize> {
+        match self {
+            LayerKv::Empty => Ok(0),
+            LayerKv::Graph { k, .. } | LayerKv::Slab { k, .. } => k.dim(0),
+        }
+    }
+}
+
+/// One sequence's keys and values, per layer. Inference ([`Kernels::Fused`]) writes new tokens
+/// in place into preallocated storage that grows by doubling (rounded to [`KV_CHUNK`] tokens,
+/// never past the sequence's limit unless it outgrows it), so a decode step copies only its
+/// own token; training ([`Kernels::Differentiable`]) concatenates, so gradients reach the past.
+#[derive(Debug, Default)]
 pub struct KvCache {
-    layers: Vec<Option<(Tensor, Tensor)>>,
+    layers: Vec<LayerKv>,
     tokens: usize,
+    /// The most tokens the sequence was admitted with (prompt and budget), if known.
+    limit: Option<usize>,
+}
+
+impl Clone for KvCache {
+    /// A cache of its own: preallocated storage is copied (it is written in place later), a
+    /// concatenated one is shared (its tensors never change).
+    fn clone(&self) -> KvCache {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| match l {
+                LayerKv::Empty => LayerKv::Empty,
+                LayerKv::Graph { k, v } => LayerKv::Graph {
+                    k: k.clone(),
+                    v: v.clone(),
+                },
+                LayerKv::Slab { k, v } => LayerKv::Slab {
+                    k: k.copy()
+                        .expect("copying a CPU or GPU tensor of its own shape"),
+                    v: v.copy()
+                        .expect("copying a CPU or GPU tensor of its own shape"),
+                },
+            })
+            .collect();
+        KvCache {
+            layers,
+            tokens: self.tokens,
+            limit: self.limit,
+        }
+    }
 }
 
 impl KvCache {
     pub fn new(layers: usize) -> KvCache {
         KvCache {
-            layers: vec![None; layers],
+            layers: (0..layers).map(|_| LayerKv::Empty).collect(),
             tokens: 0,
+            limit: None,
         }
+    }
+
+    /// A cache for a sequence that will hold at most `limit` tokens: its storage never grows
+    /// past that (unless the sequence does).
+    pub fn with_limit(layers: usize, limit: usize) -> KvCache {
+        KvCache {
+            limit: Some(limit),
+            ..KvCache::new(layers)
+        }
+    }
+
+    /// Caps later growth at `limit` tokens (see [`KvCache::with_limit`]).
+    pub fn set_limit(&mut self, limit: usize) {
+        self.limit = Some(limit);
     }
 
     /// Tokens already cached.
@@ -35,18 +117,70 @@ impl KvCache {
         self.tokens == 0
     }
 
+    /// Tokens the first layer's storage holds room for (0 before the first forward).
+    pub fn capacity(&self) -> usize {
+        self.layers
+            .first()
+            .and_then(|l| l.capacity().ok())
+            .unwrap_or(0)
+    }
+
+    /// Appends `k` and `v`, (new, kv_heads, head_dim), to `layer`; returns the layer's keys and
+    /// values so far, (past + new, kv_heads, head_dim).
     fn append(
         &mut self,
         layer: usize,
         k: &Tensor,
         v: &Tensor,
+        kernels: Kernels,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        let kv = match &self.layers[layer] {
-            None => (k.clone(), v.clone()),
-            Some((pk, pv)) => (Tensor::cat(&[pk, k], 1)?, Tensor::cat(&[pv, v], 1)?),
+        let past = self.tokens;
+        let total = past + k.dim(0)?;
+        let slot = std::mem::take(&mut self.layers[layer]);
+        if kernels == Kernels::Differentiable {
+            let (k, v) = match slot.valid(past)? {
+                None => (k.clone(), v.clone()),
+                Some((pk, pv)) => (Tensor::cat(&[&pk, k], 0)?, Tensor::cat(&[&pv, v], 0)?),
+            };
+            self.layers[layer] = LayerKv::Graph {
+                k: k.clone(),
+                v: v.clone(),
+            };
+            return Ok((k, v));
+        }
+        let (sk, sv) = match slot {
+            LayerKv::Slab { k, v } if k.dim(0)? >= total => (k, v),
+            old => self.grow(&old, past, total, k)?,
         };
-        self.layers[layer] = Some(kv.clone());
+        sk.slice_set(&k.contiguous()?, 0, past)?;
+        sv.slice_set(&v.contiguous()?, 0, past)?;
+        let kv = (sk.narrow(0, 0, total)?, sv.narrow(0, 0, total)?);
+        self.layers[layer] = LayerKv::Slab { k: sk, v: sv };
         Ok(kv)
+    }
+
+    /// New storage with room for at least `total` tokens, the first `past` copied from `old`
+    /// (once per doubling: amortised O(1) a token).
+    fn grow(
+        &self,
+        old: &LayerKv,
+        past: usize,
+        total: usize,
+        like: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (_, heads, dim) = like.dims3()?;
+        let want = (2 * old.capacity()?).max(total).div_ceil(KV_CHUNK) * KV_CHUNK;
+        let cap = match self.limit {
+            Some(limit) if limit >= total => want.min(limit),
+            _ => want,
+        };
+        let k = Tensor::zeros((cap, heads, dim), like.dtype(), like.device())?;
+        let v = Tensor::zeros((cap, heads, dim), like.dtype(), like.device())?;
+        if let Some((pk, pv)) = old.valid(past)? {
+            k.slice_set(&pk.contiguous()?, 0, 0)?;
+            v.slice_set(&pv.contiguous()?, 0, 0)?;
+        }
+        Ok((k, v))
     }
 }
 
@@ -178,59 +312,83 @@ impl Attention {
         })
     }
 
+    /// `x` is the packed batch, (tokens, hidden); `cos` and `sin` its rotary tables, (tokens,
+    /// head_dim / 2); `lens` each sequence's share of the tokens, in order.
     fn forward(
         &self,
         x: &Tensor,
-        segments: &[Segment],
+        (cos, sin): (&Tensor, &Tensor),
+        lens: &[usize],
         caches: &mut [&mut KvCache],
         layer: usize,
         kernels: Kernels,
     ) -> candle_core::Result<Tensor> {
-        let q = self.q_proj.forward(x)?;
-        let k = self.k_proj.forward(x)?;
-        let v = self.v_proj.forward(x)?;
-        let rep = self.heads / self.kv_heads;
-        let scale = (self.head_dim as f64).powf(-0.5);
-        let mut outs = Vec::with_capacity(segments.len());
+        let (t, hd) = (x.dim(0)?, self.head_dim);
+        // (tokens, heads, hd) for the whole batch: one projection and one rotary call each.
+        let q = self.q_proj.forward(x)?.reshape((1, t, self.heads, hd))?;
+        let k = self.k_proj.forward(x)?.reshape((1, t, self.kv_heads, hd))?;
+        let v = self.v_proj.forward(x)?.reshape((t, self.kv_heads, hd))?;
+        let q = kernels.rope_thd(&q, cos, sin)?.squeeze(0)?;
+        let k = kernels.rope_thd(&k, cos, sin)?.squeeze(0)?;
+        let mut outs = Vec::with_capacity(lens.len());
         let mut start = 0;
-        for (seg, cache) in segments.iter().zip(caches.iter_mut()) {
-            let l = seg.len;
-            // (l, heads*hd) -> (1, heads, l, hd)
-            let heads = |t: &Tensor, n: usize| -> candle_core::Result<Tensor> {
-                t.narrow(0, start, l)?
-                    .reshape((l, n, self.head_dim))?
-                    .transpose(0, 1)?
-                    .unsqueeze(0)?
-                    .contiguous()
-            };
-            let qs = kernels.rope(&heads(&q, self.heads)?, &seg.cos, &seg.sin)?;
-            let ks = kernels.rope(&heads(&k, self.kv_heads)?, &seg.cos, &seg.sin)?;
-            let vs = heads(&v, self.kv_heads)?;
+        for (&l, cache) in lens.iter().zip(caches.iter_mut()) {
             let past = cache.tokens;
-            let (ks, vs) = cache.append(layer, &ks.squeeze(0)?, &vs.squeeze(0)?)?;
-            let total = past + l;
-            let repeat = |t: &Tensor| -> candle_core::Result<Tensor> {
-                // (kv, total, hd) -> (1, heads, total, hd), each kv head serving `rep` heads.
-                t.unsqueeze(1)?
-                    .expand((self.kv_heads, rep, total, self.head_dim))?
-                    .reshape((1, self.heads, total, self.head_dim))
-            };
-            let (ks, vs) = (repeat(&ks)?, repeat(&vs)?);
-            let mut scores = (qs.matmul(&ks.t()?)? * scale)?;
-            if l > 1 {
-                scores =
-                    scores.broadcast_add(&causal_mask(l, past, x.device(), scores.dtype())?)?;
-            }
-            let out = kernels.softmax(&scores)?.matmul(&vs)?; // (1, heads, l, hd)
-            outs.push(
-                out.squeeze(0)?
-                    .transpose(0, 1)?
-                    .reshape((l, self.heads * self.head_dim))?,
-            );
+            let (ks, vs) = cache.append(
+                layer,
+                &k.narrow(0, start, l)?,
+                &v.narrow(0, start, l)?,
+                kernels,
+            )?;
+            outs.push(self.attend(&q.narrow(0, start, l)?, &ks, &vs, past, kernels)?);
             start += l;
         }
-        let out = Tensor::cat(&outs, 0)?;
+        let out = match outs.len() {
+            1 => outs.pop().expect("one output"),
+            _ => Tensor::cat(&outs, 0)?,
+        };
         self.o_proj.forward(&out)
+    }
+
+    /// One sequence's attention: `q` (new, heads, hd) against its cached `k` and `v`, (past +
+    /// new, kv_heads, hd), read in place. Each kv head's `rep` query heads go through one
+    /// matmul as rows, so the keys are never repeated. Returns (new, heads * hd).
+    fn attend(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        past: usize,
+        kernels: Kernels,
+    ) -> candle_core::Result<Tensor> {
+        let (l, hd, kv) = (q.dim(0)?, self.head_dim, self.kv_heads);
+        let rep = self.heads / kv;
+        // (kv, rep * l, hd): query head g * rep + r at row r * l + i of group g.
+        let q = match l {
+            1 => q.reshape((kv, rep, hd))?,
+            _ => q
+                .reshape((l, kv, rep, hd))?
+                .permute((1, 2, 0, 3))?
+                .reshape((kv, rep * l, hd))?,
+        };
+        let (k, v) = (k.transpose(0, 1)?, v.transpose(0, 1)?); // (kv, total, hd) views
+        let scale = (hd as f64).powf(-0.5);
+        let mut scores = (q.matmul(&k.t()?)? * scale)?;
+        if l > 1 {
+            let total = past + l;
+            scores = scores
+                .reshape((kv, rep, l, total))?
+                .broadcast_add(&causal_mask(l, past, q.device(), scores.dtype())?)?
+                .reshape((kv, rep * l, total))?;
+        }
+        let out = kernels.softmax(&scores)?.matmul(&v)?; // (kv, rep * l, hd)
+        match l {
+            1 => out.reshape((1, self.heads * hd)),
+            _ => out
+                .reshape((kv, rep, l, hd))?
+                .permute((2, 0, 1, 3))?
+                .reshape((l, self.heads * hd)),
+        }
     }
 }
 
@@ -373,6 +531,16 @@ impl TextModel {
         self.layers.len()
     }
 
+    /// Bytes of KV cache one token takes: keys and values of every layer.
+    pub fn kv_bytes_per_token(&self) -> usize {
+        let per_layer: usize = self
+            .layers
+            .iter()
+            .map(|l| 2 * l.self_attn.kv_heads * l.self_attn.head_dim)
+            .sum();
+        per_layer * self.dtype.size_in_bytes()
+    }
+
     pub fn device(&self) -> &Device {
         &self.device
     }
@@ -409,10 +577,21 @@ impl TextModel {
         if segments.len() != caches.len() {
             candle_core::bail!("{} segments but {} caches", segments.len(), caches.len());
         }
+        let lens: Vec<usize> = segments.iter().map(|s| s.len).collect();
+        let (cos, sin) = match segments {
+            [one] => (one.cos.clone(), one.sin.clone()),
+            _ => (
+                Tensor::cat(&segments.iter().map(|s| &s.cos).collect::<Vec<_>>(), 0)?,
+                Tensor::cat(&segments.iter().map(|s| &s.sin).collect::<Vec<_>>(), 0)?,
+            ),
+        };
         let mut x = embeds.clone();
         for (i, layer) in self.layers.iter().enumerate() {
             let h = layer.input_layernorm.forward(&x, kernels)?;
-            x = (x + layer.self_attn.forward(&h, segments, caches, i, kernels)?)?;
+            let a = layer
+                .self_attn
+                .forward(&h, (&cos, &sin), &lens, caches, i, kernels)?;
+            x = (x + a)?;
             let h = layer.post_attention_layernorm.forward(&x, kernels)?;
             x = (&x + layer.mlp.forward(&h)?)?;
         }

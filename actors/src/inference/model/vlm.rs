@@ -173,6 +173,11 @@ impl Qwen25Vl {
         KvCache::new(self.text.num_layers())
     }
 
+    /// A fresh cache for a sequence of at most `tokens` tokens (its storage grows no further).
+    pub fn new_cache_for(&self, tokens: usize) -> KvCache {
+        KvCache::with_limit(self.text.num_layers(), tokens)
+    }
+
     /// The prompt's embeddings, (tokens, hidden), with image tokens replaced by the tower's
     /// output, and its rotary positions and next free position.
     pub fn embed_prompt(

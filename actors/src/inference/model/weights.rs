@@ -81,6 +81,9 @@ impl Checkpoint {
                 path: cfg_path,
             });
         }
+        if device.is_cpu() {
+            super::device::fix_cpu_threads();
+        }
         let config = Config::from_file(&cfg_path)?;
         let vb = var_builder(dir, dtype, device)?;
         let mut model = Qwen25Vl::new(&config, vb)?;
