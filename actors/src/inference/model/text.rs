@@ -330,15 +330,6 @@ impl Attention {
         let v = self.v_proj.forward(x)?.reshape((t, self.kv_heads, hd))?;
         let q = kernels.rope_thd(&q, cos, sin)?.squeeze(0)?;
         let k = kernels.rope_thd(&k, cos, sin)?.squeeze(0)?;
-        // Decode rows (one token) in f32 on the CPU skip candle's per-op cost: their queries
-        // come to the host once per layer and attend straight over the cache's storage.
-        let direct = kernels == Kernels::Fused && q.dtype() == DType::F32 && q.device().is_cpu();
-        let host_q = if direct && lens.contains(&1) {
-            Some(q.flatten_all()?.to_vec1::<f32>()?)
-        } else {
-            None
-        };
-        let row = self.heads * hd;
         let mut outs = Vec::with_capacity(lens.len());
         let mut start = 0;
         for (&l, cache) in lens.iter().zip(caches.iter_mut()) {
@@ -349,12 +340,7 @@ impl Attention {
                 &v.narrow(0, start, l)?,
                 kernels,
             )?;
-            outs.push(match &host_q {
-                Some(hq) if l == 1 => {
-                    self.attend_token(&hq[start * row..(start + 1) * row], &ks, &vs)?
-                }
-                _ => self.attend(&q.narrow(0, start, l)?, &ks, &vs, past, kernels)?,
-            });
+            outs.push(self.attend(&q.narrow(0, start, l)?, &ks, &vs, past, kernels)?);
             start += l;
         }
         let out = match outs.len() {
@@ -404,75 +390,6 @@ impl Attention {
                 .reshape((l, self.heads * hd)),
         }
     }
-}
-
-impl Attention {
-    /// One decode token's attention in plain f32 over the cache's own storage: `q` is its
-    /// (heads * hd) query, `k` and `v` the cache's valid (total, kv_heads, hd) views on the
-    /// CPU. The same arithmetic as [`Attention::attend`] without a tensor op per step, which
-    /// at batch 16 cost more than the arithmetic. Returns (1, heads * hd).
-    fn attend_token(&self, q: &[f32], k: &Tensor, v: &Tensor) -> candle_core::Result<Tensor> {
-        let (total, kv, hd) = k.dims3()?;
-        let rep = self.heads / kv;
-        let scale = (hd as f64).powf(-0.5) as f32;
-        let mut out = vec![0f32; self.heads * hd];
-        let mut p = vec![0f32; total];
-        host_f32(k, |ks| {
-            host_f32(v, |vs| {
-                for (h, (qh, oh)) in q.chunks_exact(hd).zip(out.chunks_exact_mut(hd)).enumerate() {
-                    let g = h / rep;
-                    for (t, pt) in p.iter_mut().enumerate() {
-                        *pt = dot(qh, &ks[(t * kv + g) * hd..][..hd]) * scale;
-                    }
-                    let max = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    let mut sum = 0f32;
-                    for pt in p.iter_mut() {
-                        *pt = (*pt - max).exp();
-                        sum += *pt;
-                    }
-                    for (t, &pt) in p.iter().enumerate() {
-                        let vt = &vs[(t * kv + g) * hd..][..hd];
-                        oh.iter_mut().zip(vt).for_each(|(o, &x)| *o += pt / sum * x);
-                    }
-                }
-                Ok(())
-            })
-        })?;
-        Tensor::from_vec(out, (1, self.heads * hd), k.device())
-    }
-}
-
-/// Runs `f` over the f32 elements of a contiguous CPU tensor, in place.
-fn host_f32<R>(
-    t: &Tensor,
-    f: impl FnOnce(&[f32]) -> candle_core::Result<R>,
-) -> candle_core::Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*storage else {
-        candle_core::bail!("host_f32: the tensor is not on the CPU")
-    };
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("host_f32: the tensor is not contiguous")
-    };
-    f(&cpu.as_slice::<f32>()?[start..end])
-}
-
-/// A dot product in eight lanes (so it vectorises without reassociation flags).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    let mut acc = [0f32; 8];
-    for (x, y) in ca.zip(cb) {
-        for ((a, &xi), &yi) in acc.iter_mut().zip(x).zip(y) {
-            *a += xi * yi;
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }
 
 /// (l, past + l): query i (at absolute position past + i) sees keys 0..=past + i.
