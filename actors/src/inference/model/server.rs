@@ -424,10 +424,13 @@ mod tests {
         fn the_budget_is_never_exceeded(budget in 0usize..500, reserved in 0usize..500, needs in proptest::collection::vec(0usize..200, 0..12)) {
             let fit = within_budget(budget, reserved, needs.iter().copied());
             let taken: usize = needs[..fit].iter().sum();
-            proptest::prop_assert!(fit == 0 || reserved + taken <= budget);
-            // The next request would not have fit.
+            // What is admitted fits in what was free (an over-budget batch admits only
+            // requests that need nothing)...
+            let free = budget.saturating_sub(reserved);
+            proptest::prop_assert!(taken <= free);
+            // ...and the next request would not have.
             if let Some(next) = needs.get(fit) {
-                proptest::prop_assert!(reserved + taken + next > budget);
+                proptest::prop_assert!(taken + next > free);
             }
         }
 
