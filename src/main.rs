@@ -8,6 +8,8 @@ use clap::Parser;
 
 fn main() {
     cap_malloc_arenas();
+    // candle's CPU thread count, fixed while no other thread can read the environment.
+    sega_actors::inference::model::device::fix_cpu_threads();
     let cli = cli::Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
