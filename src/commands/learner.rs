@@ -50,6 +50,8 @@ pub struct LearnerSettings {
     /// Longest sampled completion, in tokens.
     pub max_new_tokens: usize,
     pub lr: f64,
+    /// The KL penalty's weight against π_ref (the policy's checkpoint).
+    pub beta: f64,
     /// Sampling temperature of the G completions.
     pub temperature: f32,
     /// LoRA rank; alpha is twice it, as `segactl train` sets it.
@@ -73,6 +75,7 @@ impl Default for LearnerSettings {
             contexts_per_step: paper.grpo.contexts_per_step,
             max_new_tokens: paper.grpo.max_new_tokens,
             lr: paper.grpo.lr,
+            beta: paper.grpo.beta,
             temperature: paper.grpo.temperature,
             lora_rank: paper.lora.r,
             publish_every: paper.publish_every,
@@ -189,6 +192,12 @@ impl LearnerSettings {
             self.lr.to_string(),
         )?;
         check(
+            self.beta >= 0.0 && self.beta.is_finite(),
+            "beta",
+            "must be a number at least 0",
+            self.beta.to_string(),
+        )?;
+        check(
             self.temperature > 0.0 && self.temperature.is_finite(),
             "temperature",
             "must be above 0 (greedy completions of one context are all alike)",
@@ -228,6 +237,7 @@ impl LearnerSettings {
             },
             grpo: GrpoConfig {
                 lr: self.lr,
+                beta: self.beta,
                 group_size: self.group_size,
                 contexts_per_step: self.contexts_per_step,
                 max_new_tokens: self.max_new_tokens,
@@ -246,13 +256,14 @@ impl LearnerSettings {
     /// For the startup line.
     pub fn describe(&self) -> String {
         format!(
-            "G {}, {} context{}/step, ≤{} new tokens, lr {}, temperature {}, LoRA r{}, publish every \
+            "G {}, {} context{}/step, ≤{} new tokens, lr {}, β {}, temperature {}, LoRA r{}, publish every \
              {} step{}, staleness ≤ {}, reward {}{}",
             self.group_size,
             self.contexts_per_step,
             if self.contexts_per_step == 1 { "" } else { "s" },
             self.max_new_tokens,
             self.lr,
+            self.beta,
             self.temperature,
             self.lora_rank,
             self.publish_every,

@@ -214,3 +214,53 @@ fn a_bad_scenario_is_refused_naming_its_key_before_anything_runs() {
     assert!(text(&o).contains("no_memory"), "{}", text(&o));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `grpo.mode = "online"`: Stage II is a rollout of the round's tasks by the SFT model with the
+/// learner beside it; its adapters reach the rollout's later steps, and the newest is merged
+/// into the round's model, which the evaluation plays.
+#[test]
+#[ignore = "long campaign run (online GRPO): cargo test --workspace -- --ignored"]
+fn an_online_stage_two_learns_beside_a_rollout_and_its_adapter_is_the_rounds_model() {
+    let dir = scratch("campaign", "online");
+    let text_of = std::fs::read_to_string(smoke()).unwrap();
+    let online = text_of.replacen("rounds = 2", "rounds = 1", 1).replacen(
+        "[grpo]\n",
+        "[grpo]\nmode = \"online\"\n",
+        1,
+    );
+    let file = dir.join("online.toml");
+    std::fs::write(&file, online).unwrap();
+    let out = dir.join("out");
+    let o = Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args(["campaign", "run"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .args(["--quiet", "--metrics-addr", "off"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let round = out.join("full/round-1");
+    let marker: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(round.join("grpo.done.json")).unwrap()).unwrap();
+    let steps = marker["summary"]["steps"].as_u64().unwrap();
+    assert!(steps >= 1, "{marker}");
+    assert_eq!(marker["summary"]["rollout"]["episodes"], 4, "{marker}");
+    let merged = round.join("grpo-merged");
+    assert_eq!(marker["model"], merged.display().to_string());
+    assert!(merged.join("config.json").is_file());
+    let episodes = std::fs::read_to_string(round.join("grpo-rollout-r1/episodes.jsonl")).unwrap();
+    let newest = episodes
+        .lines()
+        .flat_map(|l| {
+            let e: serde_json::Value = serde_json::from_str(l).unwrap();
+            e["steps"].as_array().unwrap().clone()
+        })
+        .filter_map(|s| s["policy_version"].as_u64())
+        .max();
+    assert!(newest >= Some(1), "no step ran a published adapter");
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(round.join("eval.done.json")).unwrap()).unwrap();
+    assert_eq!(eval["model"], merged.display().to_string());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

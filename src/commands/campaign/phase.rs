@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::scenario::{Base, MemoryScope, RoundSettings, RunScope, Scenario, Variant};
+use crate::commands::learner::{LearnerSettings, RewardKind};
 
 /// What a round does, in order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
@@ -108,6 +109,13 @@ impl Layout {
     /// round's experiences (one id for all rounds made the Memory skip later rounds' as held).
     pub fn rollout(&self, variant: &str, round: u32) -> PathBuf {
         self.round(variant, round).join(rollout_id(round))
+    }
+
+    /// The run directory of an online Stage II's rollout (its own run id, as for
+    /// [`Layout::rollout`]: the memory it grows is the campaign's).
+    pub fn grpo_rollout(&self, variant: &str, round: u32) -> PathBuf {
+        self.round(variant, round)
+            .join(format!("grpo-{}", rollout_id(round)))
     }
 
     pub fn base_model(&self, scenario: &Scenario) -> PathBuf {
@@ -219,13 +227,62 @@ impl Ctx<'_> {
     /// `segactl rollout` for this round, or `--resume` of its run directory when a killed
     /// attempt left one with a manifest.
     pub fn rollout(&self) -> Vec<OsString> {
-        let run = self.layout.rollout(&self.variant.name, self.round);
+        self.play(
+            &self.layout.rollout(&self.variant.name, self.round),
+            Vec::new(),
+        )
+    }
+
+    /// Stage II online: the round's tasks played again by the SFT model (`self.model`) with
+    /// the learner beside the rollout (`--learn`, into the round's `grpo/`), its settings in
+    /// `config` (the text of [`Ctx::online_learner`]); or `--resume` of that run.
+    pub fn grpo_online(&self, config: &Path) -> Vec<OsString> {
+        let learn = self.dir().join(Phase::Grpo.as_str());
+        self.play(
+            &self.layout.grpo_rollout(&self.variant.name, self.round),
+            vec![
+                "--config".into(),
+                path(config),
+                "--learn".into(),
+                path(&learn),
+            ],
+        )
+    }
+
+    /// `[learner]` of the online stage's rollout config: the scenario's `[grpo]` settings.
+    pub fn online_learner(&self) -> String {
+        #[derive(Serialize)]
+        struct File {
+            learner: LearnerSettings,
+        }
+        let g = &self.settings.grpo;
+        let learner = LearnerSettings {
+            group_size: g.group_size,
+            contexts_per_step: g.contexts_per_step,
+            max_new_tokens: g.max_new_tokens,
+            lr: g.lr,
+            beta: g.beta,
+            temperature: g.temperature,
+            lora_rank: g.lora_rank,
+            seed: self.scenario.seed ^ u64::from(self.round),
+            reward: match g.reward.as_str() {
+                "released" => RewardKind::Released,
+                _ => RewardKind::Paper,
+            },
+            ..LearnerSettings::default()
+        };
+        toml::to_string(&File { learner }).expect("learner settings serialise to TOML")
+    }
+
+    /// A rollout of the round's tasks by `self.model` into `run` (its parent is `--out`, its
+    /// name the run id), with `extra` flags; `--resume` where a killed attempt left a manifest.
+    fn play(&self, run: &Path, extra: Vec<String>) -> Vec<OsString> {
         let mut a: Vec<String> = vec!["rollout".into(), "--metrics-addr".into(), "off".into()];
         if self.quiet {
             a.push("--quiet".into());
         }
         if run.join("manifest.json").is_file() {
-            a.extend(["--resume".into(), path(&run)]);
+            a.extend(["--resume".into(), path(run)]);
             return os(&a);
         }
         let r = &self.settings.rollout;
@@ -234,12 +291,16 @@ impl Ctx<'_> {
         } else {
             "off".into()
         };
+        let (out, id) = (
+            run.parent().unwrap_or(run),
+            run.file_name().unwrap_or_default(),
+        );
         a.extend(self.model_flags(r.max_new_tokens));
         a.extend([
             "--out".into(),
-            path(&self.dir()),
+            path(out),
             "--run-id".into(),
-            rollout_id(self.round),
+            id.to_string_lossy().into_owned(),
             "--seed".into(),
             self.scenario.seed.to_string(),
             "--per-template".into(),
@@ -259,6 +320,7 @@ impl Ctx<'_> {
             a.extend(["--tasks".into(), r.tasks.join(",")]);
         }
         a.extend(self.screen());
+        a.extend(extra);
         os(&a)
     }
 
@@ -471,5 +533,66 @@ mod tests {
             assert_eq!(Path::new(&flag(a, "--out")).join(flag(a, "--run-id")), *run);
         }
         assert_ne!(run_one.file_name(), run_two.file_name());
+    }
+
+    /// Online Stage II plays the round's tasks again with the SFT model and the learner beside
+    /// it, the learner's settings being the scenario's `[grpo]`; a killed attempt resumes.
+    #[test]
+    fn an_online_stage_two_rolls_out_the_sft_model_with_the_learner_beside_it() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+        let mut scenario = Scenario::load(&dir.join("smoke.toml")).unwrap();
+        scenario.rounds[0].grpo.mode = super::super::scenario::GrpoMode::Online;
+        let root = std::env::temp_dir().join(format!("segactl-online-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let layout = Layout { root: root.clone() };
+        let full = Variant::full();
+        let ctx = Ctx {
+            scenario: &scenario,
+            layout: &layout,
+            variant: &full,
+            round: 1,
+            settings: full.round(&scenario, 1),
+            model: PathBuf::from("/sft-model"),
+            quiet: true,
+        };
+        let config = root.join("grpo.toml");
+        let args = ctx.grpo_online(&config);
+        let run = layout.grpo_rollout("full", 1);
+        assert_eq!(flag(&args, "--model"), "/sft-model");
+        assert_eq!(flag(&args, "--config"), config.display().to_string());
+        assert_eq!(
+            PathBuf::from(flag(&args, "--learn")),
+            layout.round("full", 1).join("grpo")
+        );
+        assert_eq!(
+            Path::new(&flag(&args, "--out")).join(flag(&args, "--run-id")),
+            run
+        );
+        assert_ne!(run, layout.rollout("full", 1), "a run id of its own");
+        let text = ctx.online_learner();
+        let learner: LearnerSettings = toml::from_str::<toml::Table>(&text).unwrap()["learner"]
+            .clone()
+            .try_into()
+            .unwrap();
+        let g = &ctx.settings.grpo;
+        assert_eq!(
+            (
+                learner.group_size,
+                learner.contexts_per_step,
+                learner.lora_rank
+            ),
+            (g.group_size, g.contexts_per_step, g.lora_rank)
+        );
+        assert_eq!((learner.lr, learner.beta), (g.lr, g.beta));
+        learner.validate().unwrap();
+        std::fs::create_dir_all(&run).unwrap();
+        std::fs::write(run.join("manifest.json"), "{}").unwrap();
+        let again = ctx.grpo_online(&config);
+        assert_eq!(flag(&again, "--resume"), run.display().to_string());
+        assert!(
+            !again.iter().any(|a| a == "--learn"),
+            "the manifest keeps it"
+        );
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -14,7 +14,7 @@ use sega_actors::trajectory::{read_episodes, Outcome};
 use serde_json::json;
 
 use super::phase::{read_marker, write_marker, Ctx, Layout, Marker, Phase};
-use super::scenario::{Base, PromptChoice, Scenario, Variant};
+use super::scenario::{Base, GrpoMode, PromptChoice, Scenario, Variant};
 use super::telemetry;
 
 pub struct Runner {
@@ -252,56 +252,89 @@ impl Runner {
     /// Stage I or II; the model it leaves is its newest checkpoint, or (LoRA) that adapter
     /// merged into the stage's base.
     fn train(&self, ctx: &Ctx, phase: Phase) -> anyhow::Result<PathBuf> {
-        let (args, steps, rank) = match phase {
-            Phase::Sft => (
-                ctx.sft(),
-                ctx.settings.sft.steps,
-                ctx.settings.sft.lora_rank,
-            ),
-            _ => (
-                ctx.grpo(),
-                ctx.settings.grpo.steps,
-                ctx.settings.grpo.lora_rank,
-            ),
+        let (steps, rank) = match phase {
+            Phase::Sft => (ctx.settings.sft.steps, ctx.settings.sft.lora_rank),
+            _ => (ctx.settings.grpo.steps, ctx.settings.grpo.lora_rank),
         };
+        let g = &ctx.settings.grpo;
+        let online = phase == Phase::Grpo && g.mode == GrpoMode::Online;
         let size = match phase {
             Phase::Sft => format!("{steps} steps x {} samples", ctx.settings.sft.global_batch),
+            _ if online => format!(
+                "online beside a rollout of the round's tasks, {} contexts x G {} a step",
+                g.contexts_per_step, g.group_size
+            ),
             _ => format!(
                 "{steps} steps x {} contexts x G {}",
-                ctx.settings.grpo.contexts_per_step, ctx.settings.grpo.group_size
+                g.contexts_per_step, g.group_size
             ),
         };
         let dir = self.layout.round(&ctx.variant.name, ctx.round);
         let out = dir.join(phase.as_str());
         let m = self.phase(ctx, phase, size, || {
-            self.child(args, &out.with_extension("log"))?;
-            let ckpt = sega_actors::learner::checkpoint::latest(&out)?
-                .with_context(|| format!("{} holds no checkpoint", out.display()))?;
+            let mut summary = json!({});
+            if online {
+                summary["rollout"] = self.learn_online(ctx, &out)?;
+            } else {
+                let args = if phase == Phase::Sft {
+                    ctx.sft()
+                } else {
+                    ctx.grpo()
+                };
+                self.child(args, &out.with_extension("log"))?;
+            }
+            let ckpt = sega_actors::learner::checkpoint::latest(&out)?.with_context(|| {
+                format!("{} holds no checkpoint", out.display())
+                    + if online {
+                        " (the online learner made no step: the rollout recorded fewer steps \
+                         than grpo.contexts_per_step, or every one was stale)"
+                    } else {
+                        ""
+                    }
+            })?;
             let model = if rank == 0 {
                 ckpt
             } else {
-                let merged = dir.join(format!("{}-merged", phase.as_str()));
-                if !merged.join("config.json").is_file() {
-                    let a: Vec<OsString> = vec![
-                        "model".into(),
-                        "merge".into(),
-                        "--model".into(),
-                        ctx.model.clone().into(),
-                        "--adapter".into(),
-                        ckpt.into(),
-                        "--out".into(),
-                        merged.clone().into(),
-                    ];
-                    self.child(a, &merged.with_extension("log"))?;
-                }
-                merged
+                self.merge(ctx, &ckpt, &dir.join(format!("{}-merged", phase.as_str())))?
             };
-            Ok((
-                Some(model),
-                train_summary(&out.join("metrics.jsonl"), phase)?,
-            ))
+            let mut trained = train_summary(&out.join("metrics.jsonl"), phase)?;
+            if let (Some(t), Some(s)) = (trained.as_object_mut(), summary.as_object()) {
+                t.extend(s.clone());
+            }
+            Ok((Some(model), trained))
         })?;
         m.model.context("a training marker names no model")
+    }
+
+    /// Stage II online: the round's tasks played by the SFT model with the learner beside the
+    /// rollout (into `out`); the rollout's summary.
+    fn learn_online(&self, ctx: &Ctx, out: &Path) -> anyhow::Result<serde_json::Value> {
+        let run = self.layout.grpo_rollout(&ctx.variant.name, ctx.round);
+        if run.exists() && !run.join("manifest.json").is_file() {
+            remove_dir(&run)?;
+        }
+        let config = out.with_extension("toml");
+        atomic_write(&config, ctx.online_learner().as_bytes())?;
+        self.child(ctx.grpo_online(&config), &out.with_extension("log"))?;
+        rollout_summary(&run)
+    }
+
+    /// `adapter` folded into the stage's base (`ctx.model`) at `merged`, unless already there.
+    fn merge(&self, ctx: &Ctx, adapter: &Path, merged: &Path) -> anyhow::Result<PathBuf> {
+        if !merged.join("config.json").is_file() {
+            let a: Vec<OsString> = vec![
+                "model".into(),
+                "merge".into(),
+                "--model".into(),
+                ctx.model.clone().into(),
+                "--adapter".into(),
+                adapter.into(),
+                "--out".into(),
+                merged.into(),
+            ];
+            self.child(a, &merged.with_extension("log"))?;
+        }
+        Ok(merged.to_path_buf())
     }
 
     /// The held-out suite (and the offline benches) for the round's model, played afresh.

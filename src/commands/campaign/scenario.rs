@@ -211,6 +211,10 @@ impl Default for Sft {
 #[serde(default, deny_unknown_fields)]
 pub struct Grpo {
     pub enabled: bool,
+    /// `offline`: `segactl train grpo` on the round's data. `online`: the round's tasks played
+    /// again by the SFT model with the learner beside the rollout (`segactl rollout --learn`).
+    pub mode: GrpoMode,
+    /// Offline only: an online stage is as long as the rollout it learns beside.
     pub steps: u64,
     pub lr: f64,
     /// Contexts per step (x G completions).
@@ -225,10 +229,23 @@ pub struct Grpo {
     pub checkpoint_every: u64,
 }
 
+/// Where Stage II's samples come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GrpoMode {
+    /// The recorded steps of the round's dataset, G completions each (`segactl train grpo`).
+    #[default]
+    Offline,
+    /// The steps a rollout records while it plays, each cast to the online learner, whose
+    /// adapters the rollout's next steps run (`segactl rollout --learn`).
+    Online,
+}
+
 impl Default for Grpo {
     fn default() -> Grpo {
         Grpo {
             enabled: true,
+            mode: GrpoMode::Offline,
             steps: 100,
             lr: 2e-5,
             contexts_per_step: 16,
@@ -635,8 +652,13 @@ fn check_round(mut s: RoundSettings, dir: &Path) -> anyhow::Result<RoundSettings
     let g = &s.grpo;
     if g.enabled {
         ensure!(
-            g.steps >= 1,
+            g.steps >= 1 || g.mode == GrpoMode::Online,
             "grpo.steps must be at least 1 (or grpo.enabled = false)"
+        );
+        ensure!(
+            g.lora_rank >= 1 || g.mode == GrpoMode::Offline,
+            "grpo.lora_rank must be at least 1 with grpo.mode = \"online\": the online learner \
+             publishes LoRA adapters to the rollout it learns beside"
         );
         ensure!(
             g.group_size >= 2,
@@ -779,6 +801,12 @@ ablate = ["no_ttme"]
                 "eval.benches",
             ),
             ("[grpo]", "[grpo]\nreward = \"best\"", "grpo.reward"),
+            (
+                "[grpo]",
+                "[grpo]\nmode = \"online\"\nlora_rank = 0",
+                "grpo.lora_rank",
+            ),
+            ("[grpo]", "[grpo]\nmode = \"sometimes\"", "mode"),
             (
                 "[grpo]",
                 "[sft]\nmicro_batch = 99\n[grpo]",
