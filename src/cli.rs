@@ -331,6 +331,10 @@ pub struct ModelFlags {
     /// cuda:N (a build with `--features cuda`) or metal [default: cpu].
     #[arg(long, env = "SEGACTL_DEVICE")]
     pub device: Option<sega_actors::inference::model::device::DeviceSpec>,
+    /// The KV cache's budget in MiB: sequences beyond it wait for room rather than fail
+    /// (prompt + new tokens x the model's KV bytes per token) [default: 2048].
+    #[arg(long)]
+    pub kv_budget_mib: Option<u64>,
 }
 
 /// TTME settings of a rollout (paper §4.1; defaults are the released SE-GA code's).

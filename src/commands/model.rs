@@ -28,6 +28,8 @@ pub struct ModelSettings {
     pub decoding: Decoding,
     /// Where the model runs (`--device`).
     pub device: DeviceSpec,
+    /// The KV cache's budget in MiB (`--kv-budget-mib`; 2 GiB when unset).
+    pub kv_budget_mib: Option<u64>,
 }
 
 impl ModelSettings {
@@ -44,6 +46,9 @@ impl ModelSettings {
         }
         if let Some(d) = f.device {
             self.device = d;
+        }
+        if let Some(m) = f.kv_budget_mib {
+            self.kv_budget_mib = Some(m);
         }
         let d = &mut self.decoding;
         if let Some(t) = f.temperature {
@@ -97,6 +102,10 @@ impl ModelSettings {
         );
         anyhow::ensure!(d.top_p > 0.0 && d.top_p <= 1.0, "--top-p must be in (0, 1]");
         anyhow::ensure!(d.max_new_tokens >= 1, "--max-new-tokens must be at least 1");
+        anyhow::ensure!(
+            self.kv_budget_mib != Some(0),
+            "--kv-budget-mib must be at least 1"
+        );
         let template = match &self.prompt_template {
             Some(p) => PromptTemplate::load(p)
                 .with_context(|| format!("--prompt-template {}", p.display()))?,
@@ -111,7 +120,11 @@ impl ModelSettings {
                 max_batch,
                 max_wait,
                 scheduling: Scheduling::Continuous,
-                kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+                kv_budget_bytes: self
+                    .kv_budget_mib
+                    .map_or(ServeConfig::DEFAULT_KV_BUDGET_BYTES, |m| {
+                        usize::try_from(m << 20).unwrap_or(usize::MAX)
+                    }),
             },
             seed,
             device: self.device,

@@ -278,6 +278,19 @@ fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
         "rollout",
         "--model",
         model.to_str().unwrap(),
+        "--kv-budget-mib",
+        "0",
+        "--metrics-addr",
+        "off",
+    ]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--kv-budget-mib"), "{}", text(&o));
+    let o = segactl(&[
+        "rollout",
+        "--model",
+        model.to_str().unwrap(),
+        "--kv-budget-mib",
+        "64",
         "--prompt-template",
         template.to_str().unwrap(),
         "--max-new-tokens",
@@ -315,6 +328,7 @@ fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
         manifest["settings"]["model"]["decoding"]["max_new_tokens"],
         6
     );
+    assert_eq!(manifest["settings"]["model"]["kv_budget_mib"], 64);
     let text_log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
     let recs: Vec<serde_json::Value> = text_log
         .lines()

@@ -323,7 +323,7 @@ fn too_large(request: &GenerationRequest, budget: usize) -> ModelError {
         op: "admit a generation",
         detail: format!(
             "it needs {} tokens of KV cache (prompt and max_new_tokens) but the whole budget \
-             (kv_budget_bytes) holds {budget}",
+             (kv_budget_bytes; `segactl --kv-budget-mib`) holds {budget}",
             request.kv_tokens()
         ),
     }
