@@ -39,16 +39,21 @@ impl Row {
         self.get(Phase::Eval).and_then(success)
     }
 
+    /// The held-out success of one family or horizon (`group` = `by_family`/`by_horizon`).
     fn rate(&self, group: &str, key: &str) -> Option<f64> {
-        let online = &self.get(Phase::Eval)?["online"];
-        let r = if key.is_empty() {
-            &online[group]
-        } else {
-            &online[group][key]
-        };
-        let n = r["episodes"].as_f64()?;
-        (n > 0.0).then(|| r["success"].as_f64().unwrap_or(0.0) / n)
+        rate_of(&self.get(Phase::Eval)?["online"][group][key])
     }
+
+    /// The share of the held-out instances' sub-goals reached.
+    fn subgoals(&self) -> Option<f64> {
+        rate_of(&self.get(Phase::Eval)?["online"]["subgoals"])
+    }
+}
+
+/// `success / episodes` of a `Rate` as `online.json` writes it; none for an empty one.
+fn rate_of(r: &Value) -> Option<f64> {
+    let n = r["episodes"].as_f64()?;
+    (n > 0.0).then(|| r["success"].as_f64().unwrap_or(0.0) / n)
 }
 
 /// Every (variant, round) the markers describe, in scenario order.
@@ -159,7 +164,7 @@ pub fn csv(rows: &[Row]) -> String {
             r.round.to_string(),
             int(e.map(|e| &e["online"]["total"]["episodes"])),
             num(r.success()),
-            num(r.rate("subgoals", "")),
+            num(r.subgoals()),
         ];
         cells.extend(families.iter().map(|f| num(r.rate("by_family", f))));
         cells.extend(horizons.iter().map(|h| num(r.rate("by_horizon", h))));
@@ -226,7 +231,7 @@ pub fn markdown(scenario: &Scenario, rows: &[Row]) -> String {
                 "| {} | {} | {} | {} | {rollout} | {} | {} | {evolve} | {} | {} | {:.0} |",
                 r.round,
                 pct(r.success()),
-                pct(r.rate("subgoals", "")),
+                pct(r.subgoals()),
                 if held_out.is_empty() {
                     "—"
                 } else {

@@ -237,7 +237,10 @@ impl<K> Batch<K> {
         for &(f, j) in &copies {
             // A copy of the prompt's keys and values (each sequence writes its own in place),
             // limited to the follower's own budget.
-            let mut cache = self.running[j].cache.clone();
+            let mut cache = self.running[j]
+                .cache
+                .try_clone()
+                .map_err(ModelError::candle(STEP))?;
             cache.set_limit(self.running[f].request.kv_tokens());
             self.running[f].cache = cache;
             self.running[f].next_position = self.running[j].next_position;

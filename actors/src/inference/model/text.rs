@@ -56,32 +56,33 @@ pub struct KvCache {
     limit: Option<usize>,
 }
 
-impl Clone for KvCache {
+impl KvCache {
     /// A cache of its own: preallocated storage is copied (it is written in place later), a
-    /// concatenated one is shared (its tensors never change).
-    fn clone(&self) -> KvCache {
+    /// concatenated one is shared (its tensors never change). A copy can fail where the device
+    /// is out of memory.
+    pub fn try_clone(&self) -> candle_core::Result<KvCache> {
         let layers = self
             .layers
             .iter()
-            .map(|l| match l {
-                LayerKv::Empty => LayerKv::Empty,
-                LayerKv::Graph { k, v } => LayerKv::Graph {
-                    k: k.clone(),
-                    v: v.clone(),
-                },
-                LayerKv::Slab { k, v } => LayerKv::Slab {
-                    k: k.copy()
-                        .expect("copying a CPU or GPU tensor of its own shape"),
-                    v: v.copy()
-                        .expect("copying a CPU or GPU tensor of its own shape"),
-                },
+            .map(|l| {
+                Ok(match l {
+                    LayerKv::Empty => LayerKv::Empty,
+                    LayerKv::Graph { k, v } => LayerKv::Graph {
+                        k: k.clone(),
+                        v: v.clone(),
+                    },
+                    LayerKv::Slab { k, v } => LayerKv::Slab {
+                        k: k.copy()?,
+                        v: v.copy()?,
+                    },
+                })
             })
-            .collect();
-        KvCache {
+            .collect::<candle_core::Result<_>>()?;
+        Ok(KvCache {
             layers,
             tokens: self.tokens,
             limit: self.limit,
-        }
+        })
     }
 }
 

@@ -94,7 +94,7 @@ fn shared_prompt_logprobs(
                 text.segment(&Positions::text(next, inputs.len()))
                     .map_err(ModelError::candle(SCORE))?,
             );
-            caches.push(cache.clone());
+            caches.push(cache.try_clone().map_err(ModelError::candle(SCORE))?);
         }
     }
     let completions = if embeds.is_empty() {

@@ -208,7 +208,7 @@ fn the_cache_grows_by_doubling_stops_at_its_limit_and_copies_are_independent() {
     // A clone is a cache of its own: writing to one leaves the other as it was.
     let mut a = KvCache::new(layers);
     decode_one_by_one(&ck, &ids[..KV_CHUNK - 1], &mut a);
-    let mut b = a.clone();
+    let mut b = a.try_clone().unwrap();
     feed(&ck, &mut a, 1);
     let from_b = feed(&ck, &mut b, ids[KV_CHUNK - 1]);
     let d = max_row_diff(&[from_b], &want[KV_CHUNK - 1..KV_CHUNK]);
