@@ -78,43 +78,13 @@ impl<E: Entry> TierLog<E> {
     /// Opens (or creates) `<dir>/<name>.jsonl` and `<dir>/<name>.vec` for `dim`-dimensional
     /// vectors, reading back everything committed.
     pub fn open(dir: &Path, name: &str, dim: usize) -> Result<Opened<E>, MemoryError> {
-        const OP: &str = "opening the memory log";
-        std::fs::create_dir_all(dir).map_err(|e| io_err(OP, dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| io_err(OPEN, dir, e))?;
         let jsonl_path = dir.join(format!("{name}.jsonl"));
         let vec_path = dir.join(format!("{name}.vec"));
         let (ids, mut vectors, vec_valid) = read_vectors(&vec_path, dim)?;
         let (mut entries, jsonl_valid, torn_line) = read_entries::<E>(&jsonl_path)?;
 
-        // Lines are the commit marks: every line needs its vector, in order.
-        for (i, e) in entries.iter().enumerate() {
-            if e.id() != i as u64 {
-                return Err(corrupt(
-                    &jsonl_path,
-                    format!("line {} holds entry id {}, expected {i}", i + 1, e.id()),
-                ));
-            }
-        }
-        if entries.len() > ids.len() {
-            // Only possible if the vector file lost records that were fsynced before their
-            // lines: not a torn write.
-            return Err(corrupt(
-                &vec_path,
-                format!(
-                    "{} entries in {} but only {} vectors",
-                    entries.len(),
-                    jsonl_path.display(),
-                    ids.len()
-                ),
-            ));
-        }
-        for (i, id) in ids.iter().take(entries.len()).enumerate() {
-            if *id != i as u64 {
-                return Err(corrupt(
-                    &vec_path,
-                    format!("record {i} holds id {id}, expected {i}"),
-                ));
-            }
-        }
+        check_committed(&entries, &ids, &jsonl_path, &vec_path)?;
         let uncommitted = ids.len() - entries.len();
         let discarded = uncommitted + usize::from(torn_line);
         vectors.truncate(entries.len() * dim);
@@ -122,61 +92,22 @@ impl<E: Entry> TierLog<E> {
 
         let vec_len = HEADER_LEN + entries.len() as u64 * record_len(dim);
         debug_assert!(vec_len <= vec_valid.max(HEADER_LEN));
-        let mut vectors_file = OpenOptions::new()
-            .create(true)
-            .read(true)
-            .write(true)
-            .truncate(false)
-            .open(&vec_path)
-            .map_err(|e| io_err(OP, &vec_path, e))?;
-        let mut jsonl = OpenOptions::new()
-            .create(true)
-            .read(true)
-            .write(true)
-            .truncate(false)
-            .open(&jsonl_path)
-            .map_err(|e| io_err(OP, &jsonl_path, e))?;
+        let mut vectors_file = open_rw(&vec_path)?;
+        let mut jsonl = open_rw(&jsonl_path)?;
         if discarded > 0 {
             tracing::warn!(
                 "{}: discarded {discarded} torn or uncommitted record(s) at the tail (a write was cut off)",
                 dir.join(name).display()
             );
         }
-        let current = vectors_file
-            .metadata()
-            .map_err(|e| io_err(OP, &vec_path, e))?
-            .len();
-        if current < HEADER_LEN {
-            vectors_file
-                .set_len(0)
-                .map_err(|e| io_err(OP, &vec_path, e))?;
-            let mut header = Vec::with_capacity(HEADER_LEN as usize);
-            header.extend_from_slice(MAGIC);
-            header.extend_from_slice(&(dim as u32).to_le_bytes());
-            header.extend_from_slice(&[0; 4]);
-            vectors_file
-                .write_all(&header)
-                .map_err(|e| io_err(OP, &vec_path, e))?;
-        } else if current != vec_len {
-            vectors_file
-                .set_len(vec_len)
-                .map_err(|e| io_err(OP, &vec_path, e))?;
-        }
+        settle_vectors(&mut vectors_file, &vec_path, dim, vec_len)?;
         if torn_line {
             jsonl
                 .set_len(jsonl_valid)
-                .map_err(|e| io_err(OP, &jsonl_path, e))?;
+                .map_err(|e| io_err(OPEN, &jsonl_path, e))?;
         }
-        vectors_file
-            .seek(SeekFrom::End(0))
-            .map_err(|e| io_err(OP, &vec_path, e))?;
-        jsonl
-            .seek(SeekFrom::End(0))
-            .map_err(|e| io_err(OP, &jsonl_path, e))?;
-        vectors_file
-            .sync_all()
-            .map_err(|e| io_err(OP, &vec_path, e))?;
-        jsonl.sync_all().map_err(|e| io_err(OP, &jsonl_path, e))?;
+        to_end_synced(&mut vectors_file, &vec_path)?;
+        to_end_synced(&mut jsonl, &jsonl_path)?;
         let len = entries.len() as u64;
         Ok(Opened {
             log: TierLog {
@@ -520,6 +451,81 @@ mod tests {
     }
 }
 
+const OPEN: &str = "opening the memory log";
+
+/// Lines are the commit marks: every line needs its vector, in order.
+fn check_committed<E: Entry>(
+    entries: &[E],
+    ids: &[u64],
+    jsonl_path: &Path,
+    vec_path: &Path,
+) -> Result<(), MemoryError> {
+    for (i, e) in entries.iter().enumerate() {
+        if e.id() != i as u64 {
+            return Err(corrupt(
+                jsonl_path,
+                format!("line {} holds entry id {}, expected {i}", i + 1, e.id()),
+            ));
+        }
+    }
+    if entries.len() > ids.len() {
+        // Only possible if the vector file lost records that were fsynced before their
+        // lines: not a torn write.
+        return Err(corrupt(
+            vec_path,
+            format!(
+                "{} entries in {} but only {} vectors",
+                entries.len(),
+                jsonl_path.display(),
+                ids.len()
+            ),
+        ));
+    }
+    for (i, id) in ids.iter().take(entries.len()).enumerate() {
+        if *id != i as u64 {
+            return Err(corrupt(
+                vec_path,
+                format!("record {i} holds id {id}, expected {i}"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn open_rw(path: &Path) -> Result<File, MemoryError> {
+    OpenOptions::new()
+        .create(true)
+        .read(true)
+        .write(true)
+        .truncate(false)
+        .open(path)
+        .map_err(|e| io_err(OPEN, path, e))
+}
+
+/// A fresh vector file gets its header; one with an uncommitted tail is cut to `len`.
+fn settle_vectors(file: &mut File, path: &Path, dim: usize, len: u64) -> Result<(), MemoryError> {
+    let io = |e| io_err(OPEN, path, e);
+    let current = file.metadata().map_err(io)?.len();
+    if current < HEADER_LEN {
+        file.set_len(0).map_err(io)?;
+        let mut header = Vec::with_capacity(HEADER_LEN as usize);
+        header.extend_from_slice(MAGIC);
+        header.extend_from_slice(&(dim as u32).to_le_bytes());
+        header.extend_from_slice(&[0; 4]);
+        file.write_all(&header).map_err(io)?;
+    } else if current != len {
+        file.set_len(len).map_err(io)?;
+    }
+    Ok(())
+}
+
+/// Positions `file` for appends and makes its repairs durable.
+fn to_end_synced(file: &mut File, path: &Path) -> Result<(), MemoryError> {
+    file.seek(SeekFrom::End(0))
+        .map_err(|e| io_err(OPEN, path, e))?;
+    file.sync_all().map_err(|e| io_err(OPEN, path, e))
+}
+
 /// Index dumps: `<dir>/index/<name>/` holds a [`TieredIndex::dump`] and `covers.json`, the
 /// number of tier entries it was taken over. They are a cache of what the logs hold: a missing,
 /// stale or corrupt dump is rebuilt from the vectors (with a log line), never trusted.
@@ -529,7 +535,33 @@ pub mod dumps {
     use serde::{Deserialize, Serialize};
 
     use crate::memory::encoders::MemoryError;
-    use crate::memory::index::{IndexConfig, TieredIndex};
+    use crate::memory::index::{IndexConfig, IndexError, TieredIndex};
+
+    /// Why a dump is not used (it is rebuilt instead): logged with its source chain.
+    #[derive(Debug, thiserror::Error)]
+    enum Unusable {
+        #[error("covers.json cannot be read")]
+        Read(#[source] std::io::Error),
+        #[error("covers.json is not valid")]
+        Json(#[source] serde_json::Error),
+        #[error("it covers {covers} entries but the log holds {entries}")]
+        Ahead { covers: u64, entries: u64 },
+        #[error("the index does not load")]
+        Index(#[source] IndexError),
+        #[error("{len} vectors where {dumped} were dumped")]
+        Short { len: usize, dumped: usize },
+    }
+
+    /// `e` and its sources, `: `-separated.
+    fn chain(e: &dyn std::error::Error) -> String {
+        let mut out = e.to_string();
+        let mut next = e.source();
+        while let Some(s) = next {
+            out.push_str(&format!(": {s}"));
+            next = s.source();
+        }
+        out
+    }
 
     #[derive(Serialize, Deserialize)]
     #[serde(deny_unknown_fields)]
@@ -556,19 +588,19 @@ pub mod dumps {
         if !at.exists() {
             return None;
         }
-        let attempt = || -> Result<(TieredIndex, u64), String> {
-            let bytes = std::fs::read(at.join("covers.json")).map_err(|e| e.to_string())?;
-            let c: Covers = serde_json::from_slice(&bytes).map_err(|e| e.to_string())?;
+        let attempt = || -> Result<(TieredIndex, u64), Unusable> {
+            let bytes = std::fs::read(at.join("covers.json")).map_err(Unusable::Read)?;
+            let c: Covers = serde_json::from_slice(&bytes).map_err(Unusable::Json)?;
             if c.covers > entries {
-                return Err(format!(
-                    "it covers {} entries but the log holds {entries}",
-                    c.covers
-                ));
+                return Err(Unusable::Ahead {
+                    covers: c.covers,
+                    entries,
+                });
             }
-            let index = TieredIndex::load(&at, cfg.clone()).map_err(|e| e.to_string())?;
+            let index = TieredIndex::load(&at, cfg.clone()).map_err(Unusable::Index)?;
             let len = index.stats().len;
             if len != c.len {
-                return Err(format!("{len} vectors where {} were dumped", c.len));
+                return Err(Unusable::Short { len, dumped: c.len });
             }
             Ok((index, c.covers))
         };
@@ -576,8 +608,9 @@ pub mod dumps {
             Ok(found) => Some(found),
             Err(why) => {
                 tracing::warn!(
-                    "memory index {} is unusable ({why}); rebuilding it from the stored vectors",
-                    at.display()
+                    "memory index {} is unusable ({}); rebuilding it from the stored vectors",
+                    at.display(),
+                    chain(&why)
                 );
                 None
             }
