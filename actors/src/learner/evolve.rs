@@ -77,6 +77,23 @@ impl Default for GrpoConfig {
 }
 
 /// One sampled completion: its tokens, log π_old per token, and its reward.
+/// What a GRPO step's micro-batches add up: the trained variables, their summed gradients and
+/// the loss statistics.
+struct Accumulated {
+    vars: Vec<candle_core::Var>,
+    grads: Option<candle_core::backprop::GradStore>,
+    stats: LossStats,
+}
+
+/// How a part's −J enters the step's loss: over the groups with signal, and by its share of
+/// its group's tokens where the group was split.
+#[derive(Clone, Copy)]
+struct Weight {
+    signal: usize,
+    group_tokens: usize,
+    whole: bool,
+}
+
 pub type Sampled = (Vec<u32>, Vec<f32>, RewardBreakdown);
 
 /// Mean and standard deviation of one reward component over a step's completions.
@@ -321,11 +338,13 @@ impl GrpoTrainer {
             .map(|g| group_advantages(&g.iter().map(|c| c.2.total).collect::<Vec<_>>()))
             .collect();
         let signal = advs.iter().filter(|a| !a.zero_spread).count();
-        let vars: Vec<_> = self.policy.vars().iter().map(|(_, v)| v.clone()).collect();
+        let mut acc = Accumulated {
+            vars: self.policy.vars().iter().map(|(_, v)| v.clone()).collect(),
+            grads: None,
+            stats: LossStats::default(),
+        };
         self.policy
             .set_dropout(Some(splitmix64(self.cfg.seed ^ 0xd20 ^ step)));
-        let mut grads = None;
-        let mut stats = LossStats::default();
         let mut loss_sum = 0.0;
         let micro = self.cfg.micro_batch.max(1);
         for ((group, adv), prompt) in groups.iter().zip(&advs).zip(prompts) {
@@ -338,53 +357,15 @@ impl GrpoTrainer {
             let group_tokens: usize = group.iter().map(|c| c.0.len()).sum();
             for (k, part) in group.chunks(micro).enumerate() {
                 let advantages = &adv.advantages[k * micro..k * micro + part.len()];
-                let batch: Vec<(Prompt, Vec<u32>)> = part
-                    .iter()
-                    .map(|(tokens, _, _)| (prompt.clone(), tokens.clone()))
-                    .collect();
-                let scored: Vec<Scored> = batch
-                    .iter()
-                    .map(|(p, t)| Scored {
-                        prompt: p.clone(),
-                        completion: t.clone(),
-                    })
-                    .collect();
-                let ref_lp = completion_logprobs(&self.reference, &scored, Kernels::Differentiable)
-                    .map_err(LearnerError::model("score under the reference"))?
-                    .iter()
-                    .map(|t| t.to_vec1::<f32>())
-                    .collect::<candle_core::Result<Vec<_>>>()
-                    .map_err(LearnerError::candle("reference log-probs"))?;
-                let logps = self.policy.logprobs(&batch)?;
-                let completions: Vec<Completion> = logps
-                    .iter()
-                    .zip(part)
-                    .zip(&ref_lp)
-                    .map(|((lp, (_, old, _)), r)| Completion {
-                        logp: lp,
-                        old_logp: old,
-                        ref_logp: r,
-                    })
-                    .collect();
-                let (loss, s) = group_loss(&completions, advantages, clip, self.cfg.beta)
-                    .map_err(LearnerError::candle("GRPO loss"))?;
-                stats.add(&s);
-                let share = s.tokens as f64 / group_tokens.max(1) as f64;
-                let loss = if part.len() == group.len() {
-                    (loss / signal as f64).map_err(LearnerError::candle("GRPO loss"))?
-                } else {
-                    (loss * (share / signal as f64)).map_err(LearnerError::candle("GRPO loss"))?
+                let weight = Weight {
+                    signal,
+                    group_tokens,
+                    whole: part.len() == group.len(),
                 };
-                loss_sum += loss
-                    .to_scalar::<f32>()
-                    .map_err(LearnerError::candle("GRPO loss"))? as f64;
-                let g = loss
-                    .backward()
-                    .map_err(LearnerError::candle("GRPO backward"))?;
-                accumulate(&mut grads, &vars, g)
-                    .map_err(LearnerError::candle("accumulate gradients"))?;
+                loss_sum += self.backward_part(prompt, part, advantages, clip, weight, &mut acc)?;
             }
         }
+        let Accumulated { grads, stats, .. } = acc;
         if let Some(grads) = grads {
             self.opt
                 .step(&grads)
@@ -409,5 +390,65 @@ impl GrpoTrainer {
             sample_s,
             update_s: t1.elapsed().as_secs_f64(),
         })
+    }
+
+    /// One micro-batch `part` of a group: its −J, weighted into the step's loss, is
+    /// backpropagated into `acc`; returns the weighted loss.
+    fn backward_part(
+        &mut self,
+        prompt: &Prompt,
+        part: &[Sampled],
+        advantages: &[f32],
+        clip: ClipRange,
+        weight: Weight,
+        acc: &mut Accumulated,
+    ) -> Result<f64, LearnerError> {
+        let batch: Vec<(Prompt, Vec<u32>)> = part
+            .iter()
+            .map(|(tokens, _, _)| (prompt.clone(), tokens.clone()))
+            .collect();
+        let scored: Vec<Scored> = batch
+            .iter()
+            .map(|(p, t)| Scored {
+                prompt: p.clone(),
+                completion: t.clone(),
+            })
+            .collect();
+        let ref_lp = completion_logprobs(&self.reference, &scored, Kernels::Differentiable)
+            .map_err(LearnerError::model("score under the reference"))?
+            .iter()
+            .map(|t| t.to_vec1::<f32>())
+            .collect::<candle_core::Result<Vec<_>>>()
+            .map_err(LearnerError::candle("reference log-probs"))?;
+        let logps = self.policy.logprobs(&batch)?;
+        let completions: Vec<Completion> = logps
+            .iter()
+            .zip(part)
+            .zip(&ref_lp)
+            .map(|((lp, (_, old, _)), r)| Completion {
+                logp: lp,
+                old_logp: old,
+                ref_logp: r,
+            })
+            .collect();
+        let (loss, s) = group_loss(&completions, advantages, clip, self.cfg.beta)
+            .map_err(LearnerError::candle("GRPO loss"))?;
+        acc.stats.add(&s);
+        let signal = weight.signal as f64;
+        let loss = if weight.whole {
+            loss / signal
+        } else {
+            loss * (s.tokens as f64 / weight.group_tokens.max(1) as f64 / signal)
+        }
+        .map_err(LearnerError::candle("GRPO loss"))?;
+        let value = loss
+            .to_scalar::<f32>()
+            .map_err(LearnerError::candle("GRPO loss"))? as f64;
+        let g = loss
+            .backward()
+            .map_err(LearnerError::candle("GRPO backward"))?;
+        accumulate(&mut acc.grads, &acc.vars, g)
+            .map_err(LearnerError::candle("accumulate gradients"))?;
+        Ok(value)
     }
 }
