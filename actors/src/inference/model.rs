@@ -23,6 +23,7 @@
 pub mod chat;
 pub mod config;
 pub mod device;
+pub mod encoder;
 pub mod generate;
 pub mod lora;
 pub mod processor;

@@ -15,6 +15,7 @@ use super::dataset::Example;
 use super::LearnerError;
 use crate::inference::model::config::Config;
 use crate::inference::model::device::DeviceSpec;
+use crate::inference::model::encoder::PromptEncoder;
 use crate::inference::model::generate::{generate, Generation, GenerationRequest};
 use crate::inference::model::lora::{LoraAdapters, LoraConfig};
 use crate::inference::model::processor::ImageProcessor;
@@ -23,7 +24,6 @@ use crate::inference::model::train::{completion_logprobs, Scored};
 use crate::inference::model::vlm::{Prompt, Qwen25Vl};
 use crate::inference::model::weights::{load_tokenizer, trainable, var_builder};
 use crate::inference::model::Kernels;
-use crate::inference::model_policy::PromptEncoder;
 use crate::prompt::{PromptContext, PromptTemplate};
 
 /// What the learner trains.
