@@ -34,6 +34,13 @@ impl Runner {
         let resolved = serde_json::to_string_pretty(&self.scenario)? + "\n";
         match std::fs::read_to_string(self.layout.scenario()) {
             Ok(held) if held == resolved => {}
+            Ok(held)
+                if serde_json::from_str::<Scenario>(&held).is_ok_and(|s| s == self.scenario) =>
+            {
+                // Written by an older segactl: the same settings, with the keys added since
+                // at their defaults. Rewritten in today's form.
+                atomic_write(&self.layout.scenario(), resolved.as_bytes())?
+            }
             Ok(_) => bail!(
                 "{} holds a campaign of a different scenario (its campaign.json); \
                  continue it with the scenario it was started with, or use a fresh --out",
@@ -497,5 +504,43 @@ fn die_with_parent(cmd: &mut Command) {
                 Ok(())
             });
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A campaign started by an older segactl (its campaign.json lacks keys added since, at
+    /// their defaults) continues; one of other settings is still refused.
+    #[test]
+    fn a_campaign_json_missing_only_new_default_keys_is_the_same_scenario() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+        let scenario = Scenario::load(&dir.join("smoke.toml")).unwrap();
+        let root = std::env::temp_dir().join(format!("segactl-prepare-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let runner = Runner {
+            variants: scenario.variants.clone(),
+            scenario: scenario.clone(),
+            layout: Layout { root: root.clone() },
+            exe: PathBuf::from("segactl"),
+            quiet: true,
+        };
+        let mut old = serde_json::to_value(&scenario).unwrap();
+        for round in old["rounds"].as_array_mut().unwrap() {
+            round["grpo"].as_object_mut().unwrap().remove("mode");
+        }
+        let file = runner.layout.scenario();
+        std::fs::write(&file, serde_json::to_string_pretty(&old).unwrap()).unwrap();
+        runner.prepare().unwrap();
+        let now: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+        assert_eq!(now["rounds"][0]["grpo"]["mode"], "offline", "rewritten");
+        old["rounds"][0]["sft"]["steps"] = 99.into();
+        std::fs::write(&file, serde_json::to_string_pretty(&old).unwrap()).unwrap();
+        let err = runner.prepare().unwrap_err();
+        assert!(format!("{err:#}").contains("different scenario"), "{err:#}");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 }
