@@ -521,8 +521,9 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
     let o = segactl(&args);
     assert!(o.status.success(), "{}", text(&o));
     assert!(
-        stderr(&o)
-            .contains("(G 2, 1 context/step, ≤6 new tokens, lr 0.001, temperature 1, LoRA r4"),
+        stderr(&o).contains(
+            "(G 2, 1 context/step, ≤6 new tokens, lr 0.001, β 0.001, temperature 1, LoRA r4"
+        ),
         "the startup line shows the settings in force: {}",
         stderr(&o)
     );
@@ -578,6 +579,7 @@ fn rollout_learns_online_with_the_learn_flags_and_refuses_bad_ones() {
     assert_eq!(
         recorded,
         &serde_json::json!({
+            "beta": 0.001,
             "group_size": 2,
             "contexts_per_step": 1,
             "max_new_tokens": 6,
