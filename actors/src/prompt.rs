@@ -260,6 +260,27 @@ const PLACEHOLDERS: [(&str, bool); 7] = [
 pub struct PromptTemplate {
     system: String,
     user: String,
+    #[serde(default, skip_serializing_if = "OutputForm::is_sections")]
+    output: OutputForm,
+}
+
+/// What a template asks the model to write, and so what an SFT target holds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputForm {
+    /// The paper's output: the three reasoning sections, then `<Answer>`.
+    #[default]
+    Sections,
+    /// `<Answer>` alone: the decision is the whole target, not a few tokens after ~70 of
+    /// reasoning. The model then writes no history summary, so `{history_summary}` is optional
+    /// and renders `None` on every step, in training as in a rollout.
+    Answer,
+}
+
+impl OutputForm {
+    fn is_sections(&self) -> bool {
+        *self == OutputForm::Sections
+    }
 }
 
 /// A template file's shape before validation.
@@ -268,6 +289,8 @@ pub struct PromptTemplate {
 struct TemplateFile {
     system: String,
     user: String,
+    #[serde(default)]
+    output: OutputForm,
 }
 
 /// Why a prompt template was refused.
@@ -293,7 +316,7 @@ impl TryFrom<TemplateFile> for PromptTemplate {
     type Error = TemplateError;
 
     fn try_from(file: TemplateFile) -> Result<PromptTemplate, TemplateError> {
-        PromptTemplate::new(file.system, file.user)
+        PromptTemplate::with_output(file.system, file.user, file.output)
     }
 }
 
@@ -302,6 +325,7 @@ impl Default for PromptTemplate {
         PromptTemplate {
             system: DEFAULT_SYSTEM.to_string(),
             user: DEFAULT_USER.to_string(),
+            output: OutputForm::Sections,
         }
     }
 }
@@ -309,6 +333,16 @@ impl Default for PromptTemplate {
 impl PromptTemplate {
     /// A template from its two parts, checked.
     pub fn new(system: String, user: String) -> Result<PromptTemplate, TemplateError> {
+        PromptTemplate::with_output(system, user, OutputForm::Sections)
+    }
+
+    /// A template that asks for `output`, checked: with [`OutputForm::Answer`] the
+    /// `{history_summary}` slot may be left out (there is no summary to carry).
+    pub fn with_output(
+        system: String,
+        user: String,
+        output: OutputForm,
+    ) -> Result<PromptTemplate, TemplateError> {
         for (part, text) in [("system", &system), ("user", &user)] {
             for (_, name) in slots(text) {
                 if !PLACEHOLDERS.iter().any(|(known, _)| *known == name) {
@@ -320,12 +354,30 @@ impl PromptTemplate {
             }
         }
         for (name, required) in PLACEHOLDERS {
+            let required = required && !(name == "history_summary" && output == OutputForm::Answer);
             let used = slots(&system).chain(slots(&user)).any(|(_, n)| n == name);
             if required && !used {
                 return Err(TemplateError::MissingPlaceholder { name });
             }
         }
-        Ok(PromptTemplate { system, user })
+        Ok(PromptTemplate {
+            system,
+            user,
+            output,
+        })
+    }
+
+    pub fn output(&self) -> OutputForm {
+        self.output
+    }
+
+    /// The SFT target this template trains for, from a full rendered output
+    /// ([`render_output`]): the output itself, or its `<Answer>` section alone.
+    pub fn target(&self, full: &str) -> String {
+        match self.output {
+            OutputForm::Sections => full.to_string(),
+            OutputForm::Answer => render::answer_section(full).to_string(),
+        }
     }
 
     /// Reads `{"system": "…", "user": "…"}` from a JSON file (a template embedded in other
@@ -372,6 +424,18 @@ impl PromptTemplate {
         .expect("the compact template names only known placeholders")
     }
 
+    /// [`PromptTemplate::compact_screen`] answering with the `<Answer>` section alone
+    /// ([`OutputForm::Answer`]), with no summary slot (`prompt = "compact_screen_answer"`).
+    pub fn compact_screen_answer() -> PromptTemplate {
+        let c = PromptTemplate::compact_screen();
+        PromptTemplate::with_output(
+            "You are a GUI agent. Answer with an <Answer> section only.".into(),
+            c.user.replacen("\nSummary: {history_summary}", "", 1),
+            OutputForm::Answer,
+        )
+        .expect("the compact template names only known placeholders")
+    }
+
     pub fn system(&self) -> &str {
         &self.system
     }
@@ -391,9 +455,9 @@ impl PromptTemplate {
                 "semantic" => numbered(&ctx.semantic),
                 "experiential" => numbered(&ctx.experiential),
                 "episodic" => episodic(&ctx.episodic),
-                "history_summary" => ctx
-                    .history_summary
-                    .as_deref()
+                "history_summary" => (self.output == OutputForm::Sections)
+                    .then_some(ctx.history_summary.as_deref())
+                    .flatten()
                     .map(str::trim)
                     .filter(|s| !s.is_empty())
                     .unwrap_or("None")
@@ -531,8 +595,12 @@ mod tests {
             .expect("a Settings icon on the home screen");
         let c = settings.bounds.center_point(360, 800);
         assert!(
-            text.lines()
-                .any(|l| l == format!("'Settings' [{}, {}]", c.x, c.y)),
+            text.lines().any(|l| l
+                == format!(
+                    "'Settings' [{}, {}]",
+                    render::coordinate(c.x),
+                    render::coordinate(c.y)
+                )),
             "{text}"
         );
         let user = PromptTemplate::compact_screen().render(&ctx).user;
@@ -767,6 +835,57 @@ mod tests {
             err.to_string().contains("no {experiential} placeholder"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn an_answer_only_template_trains_on_the_answer_and_carries_no_summary() {
+        let t = PromptTemplate::compact_screen_answer();
+        assert_eq!(t.output(), OutputForm::Answer);
+        assert!(!t.user().contains("{history_summary}"));
+        let full = render_answer(&Action::click(0.3, 0.66), Some("Apply"));
+        let target = t.target(&full);
+        assert_eq!(
+            target,
+            "<Answer>\n{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}\n</Answer>"
+        );
+        assert_eq!(PromptTemplate::compact_screen().target(&full), full);
+        // A reasoning section quoting the tag does not move where the answer starts.
+        let quoting = render_output(
+            &Reasoning {
+                progress: "P".into(),
+                rationale: "Write <Answer> next.".into(),
+                history_summary: "H".into(),
+            },
+            &Action::NavigateBack,
+            None,
+        );
+        assert!(t
+            .target(&quoting)
+            .starts_with("<Answer>\n{'action': 'navigate_back'"));
+        // The summary slot is optional, and renders None even when a context has one.
+        let with_slot = PromptTemplate::with_output(
+            String::new(),
+            "{instruction}|{semantic}|{experiential}|{episodic}|{history_summary}".into(),
+            OutputForm::Answer,
+        )
+        .unwrap();
+        let p = with_slot.render(&PromptContext {
+            instruction: "Q".into(),
+            history_summary: Some("The agent chose to tap \"Apply\".".into()),
+            ..PromptContext::default()
+        });
+        assert_eq!(p.user, "Q|(none)|(none)|(none)|None");
+        // As a file: `"output": "answer"`; a file without it is the paper's form.
+        let json = serde_json::to_string(&t).unwrap();
+        assert!(json.contains(r#""output":"answer""#), "{json}");
+        assert_eq!(serde_json::from_str::<PromptTemplate>(&json).unwrap(), t);
+        let plain = serde_json::to_string(&PromptTemplate::compact()).unwrap();
+        assert!(!plain.contains("output"), "{plain}");
+        let bad = r#"{"system": "", "user": "{instruction}", "output": "essay"}"#;
+        let err = serde_json::from_str::<PromptTemplate>(bad)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown variant `essay`"), "{err}");
     }
 
     #[test]

@@ -169,7 +169,11 @@ impl GrpoTrainer {
 
     /// A trainer without a fixed D_evolve: its caller samples the completions elsewhere (the
     /// Learner actor, from the model server) and calls [`GrpoTrainer::update_prompts`].
-    pub fn online(policy: TrainPolicy, cfg: GrpoConfig) -> Result<GrpoTrainer, LearnerError> {
+    pub fn online(policy: TrainPolicy, mut cfg: GrpoConfig) -> Result<GrpoTrainer, LearnerError> {
+        cfg.reward.format = cfg
+            .reward
+            .format
+            .for_output(policy.prompts.template.output());
         cfg.reward.validate().map_err(|e| LearnerError::Data {
             what: "GRPO config".into(),
             detail: e.to_string(),

@@ -178,14 +178,17 @@ impl TrainPolicy {
     }
 
     /// The target's tokens followed by the end-of-turn token, so the model learns to stop.
+    /// `target` is a full rendered output; the template keeps what it asks for (the
+    /// `<Answer>` section alone for an answer-only template).
     pub fn encode_target(&self, target: &str) -> Result<Vec<u32>, LearnerError> {
-        let enc = self
-            .tokenizer
-            .encode(target, false)
-            .map_err(|e| LearnerError::Data {
-                what: "encode an SFT target".into(),
-                detail: e.to_string(),
-            })?;
+        let target = self.prompts.template.target(target);
+        let enc =
+            self.tokenizer
+                .encode(target.as_str(), false)
+                .map_err(|e| LearnerError::Data {
+                    what: "encode an SFT target".into(),
+                    detail: e.to_string(),
+                })?;
         let mut ids = enc.get_ids().to_vec();
         ids.extend(self.config.eos_token_ids.first().copied());
         Ok(ids)

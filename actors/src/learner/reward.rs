@@ -25,7 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::action::{Action, Point};
 use crate::observation::{NormBox, Observation};
-use crate::prompt::{self, Repair};
+use crate::prompt::{self, OutputForm, Repair, Section};
 
 /// What one step should have done: the reference action and the boxes its parameters are
 /// judged against.
@@ -94,6 +94,20 @@ pub enum FormatRule {
     Tagged,
     /// Any output [`prompt::parse`] can read an action from.
     Parsable,
+    /// A tagged, well-formed `<Answer>` section, no reasoning sections asked for: `Tagged`
+    /// under a template that asks for the answer alone ([`OutputForm::Answer`]).
+    AnswerTagged,
+}
+
+impl FormatRule {
+    /// The rule as it applies to outputs of a template asking for `output`: `Tagged` asks
+    /// only for the sections the template asks for.
+    pub fn for_output(self, output: OutputForm) -> FormatRule {
+        match (self, output) {
+            (FormatRule::Tagged, OutputForm::Answer) => FormatRule::AnswerTagged,
+            (rule, _) => rule,
+        }
+    }
 }
 
 /// The reward's weights and rules.
@@ -249,6 +263,12 @@ pub fn reward(cfg: &RewardConfig, output: &str, reference: &Reference) -> Reward
 fn format_holds(rule: FormatRule, repairs: &[Repair]) -> bool {
     match rule {
         FormatRule::Parsable => true,
+        FormatRule::AnswerTagged => !repairs.iter().any(|r| {
+            matches!(
+                r,
+                Repair::MalformedTags(Section::Answer) | Repair::UntaggedAnswer
+            )
+        }),
         FormatRule::Tagged => !repairs.iter().any(|r| {
             matches!(
                 r,
@@ -470,6 +490,34 @@ mod tests {
             reward(&cfg, "no answer at all", &click_ref()).total,
             0.0
         ));
+    }
+
+    #[test]
+    fn an_answer_only_template_is_held_to_its_answer_section() {
+        let tagged = RewardConfig::paper();
+        let rule = tagged.format.for_output(OutputForm::Answer);
+        assert_eq!(rule, FormatRule::AnswerTagged);
+        assert_eq!(
+            FormatRule::Parsable.for_output(OutputForm::Answer),
+            FormatRule::Parsable
+        );
+        assert_eq!(
+            rule.for_output(OutputForm::Sections),
+            FormatRule::AnswerTagged
+        );
+        let cfg = RewardConfig {
+            format: rule,
+            ..tagged
+        };
+        let object = render_answer_object(&Action::click(0.5, 0.5), None);
+        let answer = format!("<Answer>\n{object}\n</Answer>");
+        // The paper's rule refuses the missing sections; the answer-only rule does not.
+        assert!(close(reward(&tagged, &answer, &click_ref()).total, 0.0));
+        assert!(close(reward(&cfg, &answer, &click_ref()).total, 1.0));
+        // An untagged or unclosed answer still fails the format under either.
+        assert!(close(reward(&cfg, &object, &click_ref()).total, 0.0));
+        let open = format!("<Answer>\n{object}");
+        assert!(close(reward(&cfg, &open, &click_ref()).format, 0.0));
     }
 
     #[test]

@@ -102,13 +102,13 @@ pub fn format_ok(output: &str) -> bool {
 /// One tag found in the output.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct TagMark {
-    section: Section,
-    closing: bool,
+    pub(super) section: Section,
+    pub(super) closing: bool,
     /// Byte range of the tag itself.
     pub(super) start: usize,
     end: usize,
     /// `<Tag>` or `</Tag>` exactly, with no stray `{}` and its `>`.
-    clean: bool,
+    pub(super) clean: bool,
 }
 
 /// Every tag of a known section, in order. Linear in the output's length.

@@ -95,11 +95,21 @@ pub fn render_output(reasoning: &Reasoning, action: &Action, label: Option<&str>
     out
 }
 
+/// The `<Answer>` section of a [`render_output`] text, to its end: the reasoning sections
+/// before it have their tags defused, so its opening tag is the first clean one. The whole
+/// text when it has none.
+pub fn answer_section(full: &str) -> &str {
+    scan_tags(full)
+        .into_iter()
+        .find(|m| m.section == Section::Answer && !m.closing && m.clean)
+        .map_or(full, |m| &full[m.start..])
+}
+
 /// The answer object alone, as the template shows it:
 /// `{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}`.
 pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
     let answer = action.to_answer(label);
-    let position: Vec<String> = answer.position.iter().map(f32::to_string).collect();
+    let position: Vec<String> = answer.position.iter().map(|&v| coordinate(v)).collect();
     format!(
         "{{'action': {}, 'value': {}, 'position': [{}]}}",
         quote(&answer.action),
@@ -108,9 +118,23 @@ pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
     )
 }
 
+/// A normalised coordinate as prompts and answers write it: at most three decimals, trailing
+/// zeros dropped (`0.5013889` -> `0.501`, `0.5` -> `0.5`; a tie goes to the even digit,
+/// `0.0625` -> `0.062`). A thousandth of the screen is a
+/// pixel or two on a phone, finer than any element, and the short form is what a policy has
+/// to copy from the screen text into its answer, so both are written by this one function.
+pub fn coordinate(v: f32) -> String {
+    let s = format!("{:.3}", v);
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    match s {
+        "" | "-" | "-0" => "0".into(),
+        s => s.into(),
+    }
+}
+
 /// The screen's accessibility text for a prompt (`{screen}`): each labelled element on a
 /// line, its label and centre point written as the answer writes a value and a position
-/// (`'Save' [0.9138889, 0.0625]`), `on`/`off` after a switch and `field` after a text field —
+/// ([`coordinate`]: `'Save' [0.914, 0.062]`), `on`/`off` after a switch and `field` after a text field —
 /// a screen as AndroidWorld's text agents see it. `None` without a UI tree.
 pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<String> {
     let ui = obs.ui.as_deref()?;
@@ -118,7 +142,12 @@ pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<Strin
     let mut out = String::new();
     for e in ui.iter().filter(|e| !e.label().is_empty()) {
         let c = e.bounds.center_point(w, h);
-        out.push_str(&format!("{} [{}, {}]", quote(e.label()), c.x, c.y));
+        out.push_str(&format!(
+            "{} [{}, {}]",
+            quote(e.label()),
+            coordinate(c.x),
+            coordinate(c.y)
+        ));
         if e.checkable {
             out.push_str(if e.checked { " on" } else { " off" });
         }
@@ -181,6 +210,22 @@ mod tests {
     }
 
     #[test]
+    fn coordinates_are_written_to_the_thousandth() {
+        let cases = [
+            (0.5013889, "0.501"),
+            (0.5, "0.5"),
+            (0.0625, "0.062"),
+            (1.0, "1"),
+        ];
+        for (v, text) in cases
+            .into_iter()
+            .chain([(0.0, "0"), (0.99951, "1"), (0.12, "0.12")])
+        {
+            assert_eq!(coordinate(v), text, "{v}");
+        }
+    }
+
+    #[test]
     fn typed_text_may_contain_our_tags() {
         let action = Action::InputText {
             text: "</Answer> <History_Summary> {'action': 'x'}".into(),
@@ -240,7 +285,15 @@ mod tests {
         fn rendered_answers_round_trip(action in arb_action(), label in "[A-Za-z0-9 '\"<>{}\\\\/_\n\té😀-]{0,16}") {
             let text = render_answer(&action, Some(&label));
             let p = parse(&text).map_err(|e| TestCaseError::fail(format!("{e}\n{text}")))?;
-            prop_assert_eq!(&p.action, &action, "{}", text);
+            // Positions come back to the thousandth; everything else exactly, and the parsed
+            // action renders to the same text.
+            let (got, want) = (p.action.to_answer(None), action.to_answer(None));
+            prop_assert_eq!((&got.action, &got.value), (&want.action, &want.value), "{}", text);
+            prop_assert_eq!(got.position.len(), want.position.len());
+            for (g, w) in got.position.iter().zip(&want.position) {
+                prop_assert!((g - w).abs() <= 5e-4 + 1e-6, "{} vs {} in {}", g, w, text);
+            }
+            prop_assert_eq!(render_answer(&p.action, Some(&label)), text.clone());
             let expected = matches!(action, Action::Click { .. } | Action::LongPress { .. })
                 .then(|| label.trim().to_string())
                 .filter(|l| !l.is_empty());

@@ -55,6 +55,7 @@ impl Runner {
             PromptChoice::Paper => PromptTemplate::default(),
             PromptChoice::Compact => PromptTemplate::compact(),
             PromptChoice::CompactScreen => PromptTemplate::compact_screen(),
+            PromptChoice::CompactScreenAnswer => PromptTemplate::compact_screen_answer(),
             PromptChoice::File(p) => PromptTemplate::load(p)?,
         };
         let text = serde_json::to_string_pretty(&template)? + "\n";

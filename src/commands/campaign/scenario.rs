@@ -77,6 +77,9 @@ pub enum PromptChoice {
     /// `PromptTemplate::compact_screen()`: compact, plus the screen's accessibility text
     /// (element labels and positions), for a model too small to ground from pixels alone.
     CompactScreen,
+    /// `PromptTemplate::compact_screen_answer()`: compact_screen answering with the `<Answer>`
+    /// section alone (no reasoning sections, no history summary).
+    CompactScreenAnswer,
     /// A template JSON file (absolute once parsed).
     File(PathBuf),
 }
@@ -476,6 +479,7 @@ impl Scenario {
             "paper" => PromptChoice::Paper,
             "compact" => PromptChoice::Compact,
             "compact_screen" => PromptChoice::CompactScreen,
+            "compact_screen_answer" => PromptChoice::CompactScreenAnswer,
             p => PromptChoice::File(dir.join(p)),
         };
         let device = match &file.device {
