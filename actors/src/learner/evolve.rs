@@ -407,15 +407,11 @@ impl GrpoTrainer {
         weight: Weight,
         acc: &mut Accumulated,
     ) -> Result<f64, LearnerError> {
-        let batch: Vec<(Prompt, Vec<u32>)> = part
+        let scored: Vec<Scored> = part
             .iter()
-            .map(|(tokens, _, _)| (prompt.clone(), tokens.clone()))
-            .collect();
-        let scored: Vec<Scored> = batch
-            .iter()
-            .map(|(p, t)| Scored {
-                prompt: p.clone(),
-                completion: t.clone(),
+            .map(|(tokens, _, _)| Scored {
+                prompt: prompt.clone(),
+                completion: tokens.clone(),
             })
             .collect();
         let ref_lp = completion_logprobs(&self.reference, &scored, Kernels::Differentiable)
@@ -424,7 +420,7 @@ impl GrpoTrainer {
             .map(|t| t.to_vec1::<f32>())
             .collect::<candle_core::Result<Vec<_>>>()
             .map_err(LearnerError::candle("reference log-probs"))?;
-        let logps = self.policy.logprobs(&batch)?;
+        let logps = self.policy.logprobs(&scored)?;
         let completions: Vec<Completion> = logps
             .iter()
             .zip(part)

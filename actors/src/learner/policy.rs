@@ -195,15 +195,8 @@ impl TrainPolicy {
     }
 
     /// log π_θ of each completion token, on the graph.
-    pub fn logprobs(&self, batch: &[(Prompt, Vec<u32>)]) -> Result<Vec<Tensor>, LearnerError> {
-        let scored: Vec<Scored> = batch
-            .iter()
-            .map(|(p, c)| Scored {
-                prompt: p.clone(),
-                completion: c.clone(),
-            })
-            .collect();
-        completion_logprobs(&self.model, &scored, Kernels::Differentiable)
+    pub fn logprobs(&self, scored: &[Scored]) -> Result<Vec<Tensor>, LearnerError> {
+        completion_logprobs(&self.model, scored, Kernels::Differentiable)
             .map_err(LearnerError::model("score completions"))
     }
 

@@ -24,6 +24,7 @@ use super::optim::{accumulate, AdamW};
 use super::policy::TrainPolicy;
 use super::LearnerError;
 use crate::inference::model::sampling::SamplingParams;
+use crate::inference::model::train::Scored;
 use crate::inference::model::vlm::Prompt;
 use crate::prompt;
 use crate::task::splitmix64;
@@ -61,6 +62,16 @@ impl Default for SftConfig {
 pub struct Encoded {
     pub prompt: Prompt,
     pub target: Vec<u32>,
+}
+
+impl Encoded {
+    /// The example as the model scores it: its target as the completion.
+    fn scored(&self) -> Scored {
+        Scored {
+            prompt: self.prompt.clone(),
+            completion: self.target.clone(),
+        }
+    }
 }
 
 /// What one optimizer step did.
@@ -190,11 +201,8 @@ impl SftTrainer {
         let mut loss_sum = 0.0;
         let mut tokens = 0;
         for chunk in indices.chunks(self.cfg.micro_batch) {
-            let batch: Vec<(Prompt, Vec<u32>)> = chunk
-                .iter()
-                .map(|&i| (self.data[i].prompt.clone(), self.data[i].target.clone()))
-                .collect();
-            tokens += batch.iter().map(|b| b.1.len()).sum::<usize>();
+            let batch: Vec<Scored> = chunk.iter().map(|&i| self.data[i].scored()).collect();
+            tokens += batch.iter().map(|b| b.completion.len()).sum::<usize>();
             let (loss, value) = batch_nll(&self.policy, &batch)?;
             loss_sum += value;
             let loss = (loss / global).map_err(LearnerError::candle("SFT loss"))?;
@@ -228,10 +236,7 @@ impl SftTrainer {
         let enc = encode_all(&self.policy, examples)?;
         let mut loss = 0.0;
         for chunk in enc.chunks(self.cfg.micro_batch.max(1)) {
-            let batch: Vec<_> = chunk
-                .iter()
-                .map(|e| (e.prompt.clone(), e.target.clone()))
-                .collect();
+            let batch: Vec<Scored> = chunk.iter().map(Encoded::scored).collect();
             loss += batch_nll(&self.policy, &batch)?.1;
         }
         let prompts: Vec<Prompt> = enc.iter().map(|e| e.prompt.clone()).collect();
@@ -269,10 +274,7 @@ impl SftTrainer {
 }
 
 /// Σ over the batch of each sample's mean target NLL, on the graph, and its value.
-pub fn batch_nll(
-    policy: &TrainPolicy,
-    batch: &[(Prompt, Vec<u32>)],
-) -> Result<(Tensor, f64), LearnerError> {
+pub fn batch_nll(policy: &TrainPolicy, batch: &[Scored]) -> Result<(Tensor, f64), LearnerError> {
     let logps = policy.logprobs(batch)?;
     let mut per_sample = Vec::with_capacity(logps.len());
     for lp in &logps {

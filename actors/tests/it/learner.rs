@@ -8,6 +8,8 @@ use std::sync::OnceLock;
 use sega_actors::emulator::sim::tasks;
 use sega_actors::inference::model::lora::LoraConfig;
 use sega_actors::inference::model::tiny::{create, TinySpec};
+use sega_actors::inference::model::train::Scored;
+use sega_actors::inference::model::vlm::Prompt;
 use sega_actors::learner::checkpoint::{self, TrainerState};
 use sega_actors::learner::dataset::{from_simworld, DemoConfig, Example};
 use sega_actors::learner::evolve::{GrpoConfig, GrpoTrainer};
@@ -24,6 +26,14 @@ pub(crate) fn scratch(name: &str) -> PathBuf {
 }
 
 /// One sega-tiny for all tests of this file (2k vocabulary: small logits for two cores).
+/// A completion to score under a prompt.
+fn scored(prompt: &Prompt, completion: &[u32]) -> Scored {
+    Scored {
+        prompt: prompt.clone(),
+        completion: completion.to_vec(),
+    }
+}
+
 pub(crate) fn tiny() -> PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
@@ -557,7 +567,7 @@ fn grpo_update_moves_probability_towards_higher_reward() {
         .map(|y| t.policy.encode_target(y).unwrap())
         .collect();
     let mean_logp = |t: &GrpoTrainer| -> Vec<f64> {
-        let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
+        let batch: Vec<Scored> = tokens.iter().map(|c| scored(&prompt, c)).collect();
         t.policy
             .logprobs(&batch)
             .unwrap()
@@ -569,7 +579,7 @@ fn grpo_update_moves_probability_towards_higher_reward() {
     let mut last = None;
     for _ in 0..4 {
         // On-policy: π_old is the current weights.
-        let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
+        let batch: Vec<Scored> = tokens.iter().map(|c| scored(&prompt, c)).collect();
         let old: Vec<Vec<f32>> = t
             .policy
             .logprobs(&batch)
@@ -643,7 +653,7 @@ fn a_group_split_into_micro_batches_takes_the_same_step() {
         .iter()
         .map(|y| whole.policy.encode_target(y).unwrap())
         .collect();
-    let batch: Vec<_> = tokens.iter().map(|c| (prompt.clone(), c.clone())).collect();
+    let batch: Vec<Scored> = tokens.iter().map(|c| scored(&prompt, c)).collect();
     let old: Vec<Vec<f32>> = whole
         .policy
         .logprobs(&batch)
@@ -776,8 +786,8 @@ fn the_learner_encodes_a_step_exactly_as_the_rollout_prompter_does() {
         .unwrap();
     assert!(plain.images.is_empty() && plain.ids.len() < learner.ids.len());
     let completion = policy.encode_target("<Answer>wait</Answer>").unwrap();
-    let score = |p: &sega_actors::inference::model::vlm::Prompt| -> Vec<f32> {
-        policy.logprobs(&[(p.clone(), completion.clone())]).unwrap()[0]
+    let score = |p: &Prompt| -> Vec<f32> {
+        policy.logprobs(&[scored(p, &completion)]).unwrap()[0]
             .to_vec1()
             .unwrap()
     };

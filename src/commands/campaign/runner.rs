@@ -280,9 +280,9 @@ impl Runner {
         let dir = self.layout.round(&ctx.variant.name, ctx.round);
         let out = dir.join(phase.as_str());
         let m = self.phase(ctx, phase, size, || {
-            let mut summary = json!({});
+            let mut rollout = None;
             if online {
-                summary["rollout"] = self.learn_online(ctx, &out)?;
+                rollout = Some(self.learn_online(ctx, &out)?);
             } else {
                 let args = if phase == Phase::Sft {
                     ctx.sft()
@@ -306,8 +306,8 @@ impl Runner {
                 self.merge(ctx, &ckpt, &dir.join(format!("{}-merged", phase.as_str())))?
             };
             let mut trained = train_summary(&out.join("metrics.jsonl"), phase)?;
-            if let (Some(t), Some(s)) = (trained.as_object_mut(), summary.as_object()) {
-                t.extend(s.clone());
+            if let Some(rollout) = rollout {
+                trained["rollout"] = rollout;
             }
             Ok((Some(model), trained))
         })?;
