@@ -133,9 +133,11 @@ pub fn coordinate(v: f32) -> String {
 }
 
 /// The screen's accessibility text for a prompt (`{screen}`): each labelled element on a
-/// line, its label and centre point written as the answer writes a value and a position
-/// ([`coordinate`]: `'Save' [0.914, 0.062]`), `on`/`off` after a switch and `field` after a text field —
-/// a screen as AndroidWorld's text agents see it. `None` without a UI tree.
+/// line, its label and centre point written exactly as the answer object writes a value and a
+/// position (`'value': 'Save', 'position': [0.914, 0.062]`, [`coordinate`]), `on`/`off` after a
+/// switch and `field` after a text field: a screen as AndroidWorld's text agents see it. A
+/// click's answer is then the `'action'` key and a verbatim copy of one line, a copy even a
+/// small transformer learns to make. `None` without a UI tree.
 pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<String> {
     let ui = obs.ui.as_deref()?;
     let (w, h) = (obs.width(), obs.height());
@@ -143,7 +145,7 @@ pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<Strin
     for e in ui.iter().filter(|e| !e.label().is_empty()) {
         let c = e.bounds.center_point(w, h);
         out.push_str(&format!(
-            "{} [{}, {}]",
+            "'value': {}, 'position': [{}, {}]",
             quote(e.label()),
             coordinate(c.x),
             coordinate(c.y)
