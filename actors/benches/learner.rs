@@ -26,6 +26,7 @@ use sega_actors::inference::model::lora::LoraConfig;
 use sega_actors::inference::model::sampling::SamplingParams;
 use sega_actors::inference::model::server::{ModelServer, Scheduling, ServeConfig};
 use sega_actors::inference::model::tiny::{create, TinySpec};
+use sega_actors::inference::model::train::Scored;
 use sega_actors::inference::model::vlm::Prompt;
 use sega_actors::inference::model::weights::Checkpoint;
 use sega_actors::learner::dataset::{from_simworld, DemoConfig};
@@ -201,11 +202,14 @@ fn bench(c: &mut Criterion) {
     // forward of their prompt (as the learner runs it) against each scored alone (the baseline:
     // G prompt forwards, what packing every sequence whole costs), on the same completions.
     let (groups, _) = sample(&batched, &prompts[..1], g, steps);
-    let group: Vec<(Prompt, Vec<u32>)> = groups[0]
+    let group: Vec<Scored> = groups[0]
         .iter()
-        .map(|(t, _, _)| (prompts[0].clone(), t.clone()))
+        .map(|(t, _, _)| Scored {
+            prompt: prompts[0].clone(),
+            completion: t.clone(),
+        })
         .collect();
-    let score = |batches: Vec<&[(Prompt, Vec<u32>)]>| {
+    let score = |batches: Vec<&[Scored]>| {
         let t = Instant::now();
         let mut total: Option<Tensor> = None;
         for b in batches {

@@ -772,6 +772,12 @@ ablate = ["no_ttme"]
         assert_eq!(s.rounds[1].sft.lr, Sft::default().lr, "other keys stay");
         assert_eq!(s.rounds[2].rollout.workers, 1);
         assert_eq!(s.prompt, PromptChoice::Compact);
+        let answer = parse(&OK.replace(
+            r#"prompt = "compact""#,
+            r#"prompt = "compact_screen_answer""#,
+        ))
+        .unwrap();
+        assert_eq!(answer.prompt, PromptChoice::CompactScreenAnswer);
         assert_eq!(s.variants.len(), 2);
         let v = &s.variants[1];
         assert!(!v.round(&s, 1).rollout.ttme);
