@@ -415,8 +415,11 @@ impl PromptTemplate {
         let c = PromptTemplate::compact();
         PromptTemplate::new(
             c.system,
-            c.user
-                .replacen("\nRules:", "\nScreen elements:\n{screen}\nRules:", 1),
+            c.user.replacen(
+                "\nRules:",
+                "\nScreen elements (label [x, y]):\n{screen}\nRules:",
+                1,
+            ),
         )
         .expect("the compact template names only known placeholders")
     }
@@ -591,15 +594,11 @@ mod tests {
             .find(|e| e.label() == "Settings")
             .expect("a Settings icon on the home screen");
         let c = settings.bounds.center_point(360, 800);
-        let line = format!(
-            "'value': 'Settings', 'position': [{}, {}]",
-            render::coordinate(c.x),
-            render::coordinate(c.y)
+        assert!(
+            text.lines()
+                .any(|l| l == format!("'Settings' [{}, {}]", c.x, c.y)),
+            "{text}"
         );
-        assert!(text.lines().any(|l| l == line), "{text}");
-        // A click on it is the action key and a verbatim copy of its line.
-        let answer = render_answer_object(&Action::click(c.x, c.y), Some("Settings"));
-        assert_eq!(answer, format!("{{'action': 'click', {line}}}"));
         let user = PromptTemplate::compact_screen().render(&ctx).user;
         assert!(user.contains(&text), "{user}");
         assert!(!PromptTemplate::compact().render(&ctx).user.contains(&text));

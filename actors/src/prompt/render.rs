@@ -109,7 +109,7 @@ pub fn answer_section(full: &str) -> &str {
 /// `{'action': 'click', 'value': 'Apply', 'position': [0.3, 0.66]}`.
 pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
     let answer = action.to_answer(label);
-    let position: Vec<String> = answer.position.iter().map(|&v| coordinate(v)).collect();
+    let position: Vec<String> = answer.position.iter().map(f32::to_string).collect();
     format!(
         "{{'action': {}, 'value': {}, 'position': [{}]}}",
         quote(&answer.action),
@@ -118,38 +118,17 @@ pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
     )
 }
 
-/// A normalised coordinate as prompts and answers write it: at most three decimals, trailing
-/// zeros dropped (`0.5013889` -> `0.501`, `0.5` -> `0.5`; a tie goes to the even digit,
-/// `0.0625` -> `0.062`). A thousandth of the screen is a
-/// pixel or two on a phone, finer than any element, and the short form is what a policy has
-/// to copy from the screen text into its answer, so both are written by this one function.
-pub fn coordinate(v: f32) -> String {
-    let s = format!("{:.3}", v);
-    let s = s.trim_end_matches('0').trim_end_matches('.');
-    match s {
-        "" | "-" | "-0" => "0".into(),
-        s => s.into(),
-    }
-}
-
 /// The screen's accessibility text for a prompt (`{screen}`): each labelled element on a
-/// line, its label and centre point written exactly as the answer object writes a value and a
-/// position (`'value': 'Save', 'position': [0.914, 0.062]`, [`coordinate`]), `on`/`off` after a
-/// switch and `field` after a text field: a screen as AndroidWorld's text agents see it. A
-/// click's answer is then the `'action'` key and a verbatim copy of one line, a copy even a
-/// small transformer learns to make. `None` without a UI tree.
+/// line, its label and centre point written as the answer writes a value and a position
+/// (`'Save' [0.9138889, 0.0625]`), `on`/`off` after a switch and `field` after a text field —
+/// a screen as AndroidWorld's text agents see it. `None` without a UI tree.
 pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<String> {
     let ui = obs.ui.as_deref()?;
     let (w, h) = (obs.width(), obs.height());
     let mut out = String::new();
     for e in ui.iter().filter(|e| !e.label().is_empty()) {
         let c = e.bounds.center_point(w, h);
-        out.push_str(&format!(
-            "'value': {}, 'position': [{}, {}]",
-            quote(e.label()),
-            coordinate(c.x),
-            coordinate(c.y)
-        ));
+        out.push_str(&format!("{} [{}, {}]", quote(e.label()), c.x, c.y));
         if e.checkable {
             out.push_str(if e.checked { " on" } else { " off" });
         }
@@ -212,22 +191,6 @@ mod tests {
     }
 
     #[test]
-    fn coordinates_are_written_to_the_thousandth() {
-        let cases = [
-            (0.5013889, "0.501"),
-            (0.5, "0.5"),
-            (0.0625, "0.062"),
-            (1.0, "1"),
-        ];
-        for (v, text) in cases
-            .into_iter()
-            .chain([(0.0, "0"), (0.99951, "1"), (0.12, "0.12")])
-        {
-            assert_eq!(coordinate(v), text, "{v}");
-        }
-    }
-
-    #[test]
     fn typed_text_may_contain_our_tags() {
         let action = Action::InputText {
             text: "</Answer> <History_Summary> {'action': 'x'}".into(),
@@ -287,15 +250,7 @@ mod tests {
         fn rendered_answers_round_trip(action in arb_action(), label in "[A-Za-z0-9 '\"<>{}\\\\/_\n\té😀-]{0,16}") {
             let text = render_answer(&action, Some(&label));
             let p = parse(&text).map_err(|e| TestCaseError::fail(format!("{e}\n{text}")))?;
-            // Positions come back to the thousandth; everything else exactly, and the parsed
-            // action renders to the same text.
-            let (got, want) = (p.action.to_answer(None), action.to_answer(None));
-            prop_assert_eq!((&got.action, &got.value), (&want.action, &want.value), "{}", text);
-            prop_assert_eq!(got.position.len(), want.position.len());
-            for (g, w) in got.position.iter().zip(&want.position) {
-                prop_assert!((g - w).abs() <= 5e-4 + 1e-6, "{} vs {} in {}", g, w, text);
-            }
-            prop_assert_eq!(render_answer(&p.action, Some(&label)), text.clone());
+            prop_assert_eq!(&p.action, &action, "{}", text);
             let expected = matches!(action, Action::Click { .. } | Action::LongPress { .. })
                 .then(|| label.trim().to_string())
                 .filter(|l| !l.is_empty());
