@@ -373,10 +373,10 @@ impl PromptTemplate {
 
     /// The SFT target this template trains for, from a full rendered output
     /// ([`render_output`]): the output itself, or its `<Answer>` section alone.
-    pub fn target(&self, full: &str) -> String {
+    pub fn target<'a>(&self, full: &'a str) -> &'a str {
         match self.output {
-            OutputForm::Sections => full.to_string(),
-            OutputForm::Answer => render::answer_section(full).to_string(),
+            OutputForm::Sections => full,
+            OutputForm::Answer => render::answer_section(full),
         }
     }
 

@@ -182,13 +182,13 @@ impl TrainPolicy {
     /// `<Answer>` section alone for an answer-only template).
     pub fn encode_target(&self, target: &str) -> Result<Vec<u32>, LearnerError> {
         let target = self.prompts.template.target(target);
-        let enc =
-            self.tokenizer
-                .encode(target.as_str(), false)
-                .map_err(|e| LearnerError::Data {
-                    what: "encode an SFT target".into(),
-                    detail: e.to_string(),
-                })?;
+        let enc = self
+            .tokenizer
+            .encode(target, false)
+            .map_err(|e| LearnerError::Data {
+                what: "encode an SFT target".into(),
+                detail: e.to_string(),
+            })?;
         let mut ids = enc.get_ids().to_vec();
         ids.extend(self.config.eos_token_ids.first().copied());
         Ok(ids)
