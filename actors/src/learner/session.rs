@@ -118,7 +118,10 @@ fn state_of<S: Stage>(s: &mut S) -> TrainerState {
 
 /// Resumes from the newest checkpoint under `out` (if any); returns the step resumed at.
 pub fn resume<S: Stage>(stage: &mut S, out: &Path) -> Result<u64, LearnerError> {
+    let metrics = out.join("metrics.jsonl");
     let Some(dir) = checkpoint::latest(out)? else {
+        // Killed before the first checkpoint: the steps it logged are trained again from 0.
+        truncate_metrics(&metrics, 0)?;
         return Ok(0);
     };
     let state = checkpoint::read_state(&dir)?;
@@ -147,7 +150,7 @@ pub fn resume<S: Stage>(stage: &mut S, out: &Path) -> Result<u64, LearnerError> 
     let (policy, opt) = stage.parts();
     let state = checkpoint::restore(&dir, policy, opt)?;
     stage.set_step(state.step);
-    truncate_metrics(&out.join("metrics.jsonl"), state.step)?;
+    truncate_metrics(&metrics, state.step)?;
     Ok(state.step)
 }
 
@@ -205,11 +208,14 @@ pub fn run<S: Stage>(
         })?;
     while stage.step() < steps {
         let m = stage.train_step()?;
-        writeln!(file, "{m}").map_err(|e| LearnerError::Checkpoint {
-            op: "write metrics",
-            path: metrics.clone(),
-            detail: e.to_string(),
-        })?;
+        // One write per line: a kill leaves whole lines and at most one cut tail, which
+        // `resume` drops.
+        file.write_all(format!("{m}\n").as_bytes())
+            .map_err(|e| LearnerError::Checkpoint {
+                op: "write metrics",
+                path: metrics.clone(),
+                detail: e.to_string(),
+            })?;
         on_step(&m);
         let step = stage.step();
         if step.is_multiple_of(every.max(1)) || step == steps {

@@ -15,6 +15,7 @@ use sega_actors::learner::dataset::{from_simworld, DemoConfig, Example};
 use sega_actors::learner::evolve::{GrpoConfig, GrpoTrainer};
 use sega_actors::learner::policy::{TrainPolicy, Trainable};
 use sega_actors::learner::schedule::CosineSchedule;
+use sega_actors::learner::session;
 use sega_actors::learner::sft::{SftConfig, SftEval, SftTrainer};
 use sega_actors::prompt::PromptTemplate;
 
@@ -272,6 +273,42 @@ fn resumed_sft_is_bit_identical_to_an_uninterrupted_run() {
 /// `prune` keeps the newest `keep` complete checkpoints, clears what a killed deletion left
 /// (`step-N.old`), and touches nothing else: not a checkpoint being written (`.tmp`), not a
 /// `step-N` directory without a state file, not other files.
+/// The `step` of each line of a run's `metrics.jsonl`.
+fn logged_steps(root: &std::path::Path) -> Vec<u64> {
+    std::fs::read_to_string(root.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_logs_each_step_once_even_when_killed_before_its_first_checkpoint() {
+    let root = scratch("resume-metrics");
+    let metrics = root.join("metrics.jsonl");
+    // Killed after logging two steps and part of a third, before any checkpoint: all three
+    // are trained again, so none of their lines may stay.
+    std::fs::write(&metrics, "{\"step\":1}\n{\"step\":2}\n{\"step\":3,\"lo").unwrap();
+    let mut t = lora_sft(3);
+    assert_eq!(session::resume(&mut t, &root).unwrap(), 0);
+    assert_eq!(std::fs::read_to_string(&metrics).unwrap(), "");
+    session::run(&mut t, &root, 1, 1, 0, |_| {}).unwrap();
+    assert_eq!(logged_steps(&root), [1]);
+    // Killed after the checkpoint of step 1 and the log line of step 2.
+    let mut text = std::fs::read_to_string(&metrics).unwrap();
+    text += "{\"step\":2}\n{\"st";
+    std::fs::write(&metrics, text).unwrap();
+    let mut t = lora_sft(3);
+    assert_eq!(session::resume(&mut t, &root).unwrap(), 1);
+    assert_eq!(logged_steps(&root), [1]);
+    session::run(&mut t, &root, 2, 1, 0, |_| {}).unwrap();
+    assert_eq!(logged_steps(&root), [1, 2]);
+}
+
 #[test]
 fn pruning_keeps_the_newest_checkpoints_and_nothing_half_deleted() {
     let root = scratch("prune");
