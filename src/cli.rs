@@ -297,6 +297,9 @@ pub struct BenchArgs {
     /// Skip (a)-(d), the scripted-policy parts.
     #[arg(long)]
     pub model_only: bool,
+    /// Run (a) alone, the orchestration efficiency (repeated runs of it are quick).
+    #[arg(long, conflicts_with = "model_only")]
+    pub efficiency_only: bool,
 }
 
 /// The policy model of `--policy model`.

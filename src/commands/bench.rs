@@ -38,12 +38,28 @@ pub mod soak;
 struct Measured {
     steps: u64,
     secs: f64,
+    /// The process's CPU time (user + system) over the run, s.
+    cpu: f64,
 }
 
 impl Measured {
     fn rate(&self) -> f64 {
         self.steps as f64 / self.secs.max(1e-9)
     }
+
+    /// CPU time per step, ms: with `rate`, whether a slower side does more work or waits more.
+    fn cpu_ms_per_step(&self) -> f64 {
+        1e3 * self.cpu / self.steps.max(1) as f64
+    }
+}
+
+/// The process's CPU time so far (user + system, every thread), s.
+fn cpu_secs() -> f64 {
+    // SAFETY: getrusage writes one plain struct it is handed.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
 }
 
 fn env(sim: &SimConfig, delay_ms: u64) -> Arc<dyn EnvFactory> {
@@ -67,7 +83,7 @@ fn threads(
             replica: 0,
         })
         .collect();
-    let started = Instant::now();
+    let (started, cpu) = (Instant::now(), cpu_secs());
     let rx = baseline::run(Arc::new(Factories { env, policy }), assignments, workers);
     let mut steps = 0;
     for report in rx {
@@ -79,6 +95,7 @@ fn threads(
     Ok(Measured {
         steps,
         secs: started.elapsed().as_secs_f64(),
+        cpu: cpu_secs() - cpu,
     })
 }
 
@@ -110,16 +127,16 @@ fn actors(
         batch: BatchConfig::default(),
         learner: None,
     };
-    let started = Instant::now();
+    let (started, cpu) = (Instant::now(), cpu_secs());
     rt.block_on(async {
         let handle = rollout::start(cfg).await?;
         handle.wait().await
     })?;
-    let secs = started.elapsed().as_secs_f64();
+    let (secs, cpu) = (started.elapsed().as_secs_f64(), cpu_secs() - cpu);
     let log = read_episodes(&dir.join("episodes.jsonl"))?;
     let steps = log.records.iter().map(|r| r.steps.len() as u64).sum();
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(Measured { steps, secs })
+    Ok(Measured { steps, secs, cpu })
 }
 
 fn batch_sizes(snap: &Snapshotter) -> BTreeMap<u64, u64> {
@@ -277,18 +294,23 @@ fn scripted(
     let act = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
     let ratio = act.rate() / base.rate();
     outln!(
-        "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
+        "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
         base.steps,
         base.secs,
-        base.rate()
+        base.rate(),
+        base.cpu_ms_per_step()
     )?;
     outln!(
-        "    actor runtime    : {:>6} steps in {:>6.2} s = {:>7.1} steps/s",
+        "    actor runtime    : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
         act.steps,
         act.secs,
-        act.rate()
+        act.rate(),
+        act.cpu_ms_per_step()
     )?;
     outln!("    ratio            : {ratio:.3} (target >= 0.9)")?;
+    if args.efficiency_only {
+        return Ok(());
+    }
     let sizes = batch_sizes(snap);
 
     outln!(

@@ -19,7 +19,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::action::{Action, Point, ScrollDirection};
 use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
-use crate::observation::{Observation, UiElement};
+use crate::observation::{Observation, Screenshot, UiElement};
 use crate::task::{splitmix64, StateProbe, TaskInstance, Verdict};
 
 pub mod apps;
@@ -73,7 +73,13 @@ pub struct SimWorld {
     episode: Option<Episode>,
     /// The composed current screen, until the next step changes it.
     screen: Option<Arc<Screen>>,
+    /// The last screenshots handed out: one its holders have all dropped is drawn over again.
+    shots: Vec<Screenshot>,
 }
+
+/// How many handed-out screenshots SimWorld watches for reuse: the one being acted on and the
+/// one before it, which a worker drops as it renders the next.
+const RECYCLED_SHOTS: usize = 2;
 
 impl SimWorld {
     pub fn new(cfg: SimConfig) -> SimWorld {
@@ -82,6 +88,7 @@ impl SimWorld {
             painter: Painter::new(),
             episode: None,
             screen: None,
+            shots: Vec::new(),
         }
     }
 
@@ -164,6 +171,18 @@ impl SimWorld {
             .iter()
             .map(|w| w.element.clone())
             .collect())
+    }
+
+    /// The pixels of a handed-out screenshot no one holds any more, if there is one.
+    fn free_buffer(&mut self) -> Vec<u8> {
+        let Some(i) = self
+            .shots
+            .iter()
+            .position(|s| Arc::strong_count(s) == 1 && Arc::weak_count(s) == 0)
+        else {
+            return Vec::new();
+        };
+        Arc::try_unwrap(self.shots.remove(i)).map_or_else(|_| Vec::new(), |img| img.into_raw())
     }
 
     /// Renders the current screen.
@@ -305,15 +324,22 @@ impl Env for SimWorld {
 
     fn observe(&mut self) -> Result<Observation, EmulatorError> {
         let screen = self.current_screen()?;
-        let image = self.painter.render(
+        let buffer = self.free_buffer();
+        let image = self.painter.render_into(
+            buffer,
             self.cfg.width,
             self.cfg.height,
             screen.background,
             &screen.cmds,
         );
+        let screenshot = Arc::new(image);
+        self.shots.push(screenshot.clone());
+        if self.shots.len() > RECYCLED_SHOTS {
+            self.shots.remove(0);
+        }
         let ep = self.episode()?;
         Ok(Observation {
-            screenshot: Arc::new(image),
+            screenshot,
             ui: Some(Arc::new(
                 screen.widgets.iter().map(|w| w.element.clone()).collect(),
             )),
@@ -376,6 +402,7 @@ impl Env for SimWorld {
     fn close(&mut self) -> Result<(), EmulatorError> {
         self.episode = None;
         self.screen = None;
+        self.shots.clear();
         Ok(())
     }
 }

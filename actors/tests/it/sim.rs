@@ -301,3 +301,43 @@ fn ui_tree_matches_what_is_drawn() {
     }
     assert!(checked > 50, "checked {checked} elements");
 }
+
+#[test]
+fn a_dropped_screenshot_is_drawn_over_and_a_held_one_never_is() {
+    let task = tasks::suite(5, 1, &["settings".to_string()])[0].clone();
+    let mut world = SimWorld::new(SimConfig {
+        width: 270,
+        height: 600,
+        ..SimConfig::default()
+    });
+    let a = world.reset(&task).unwrap().screenshot;
+    let b = world.observe().unwrap().screenshot;
+    assert_ne!(
+        a.as_ptr(),
+        b.as_ptr(),
+        "a held screenshot's pixels were reused"
+    );
+    let b_pixels = (*b).clone();
+    // Dropped: its allocation is reused, and the frame is the same screen's pixels.
+    let a_ptr = a.as_ptr();
+    drop(a);
+    // Without reuse, the allocator would hand the freed pixels to this block, not the frame.
+    let block = vec![1u8; 270 * 600 * 4];
+    let c = world.observe().unwrap();
+    assert_ne!(block.as_ptr(), a_ptr);
+    assert!(
+        std::ptr::eq(c.screenshot.as_ptr(), a_ptr),
+        "the free buffer was not reused"
+    );
+    assert_eq!(*c.screenshot, b_pixels, "same screen, same pixels");
+    // After a step, with every earlier frame still held, nothing is drawn over.
+    let mut oracle = OraclePolicy::new();
+    oracle.begin(&task).unwrap();
+    world.step(&oracle.act(&c).unwrap()).unwrap();
+    let c_pixels = (*c.screenshot).clone();
+    let d = world.observe().unwrap().screenshot;
+    assert!(d.as_ptr() != c.screenshot.as_ptr() && d.as_ptr() != b.as_ptr());
+    assert_eq!(*c.screenshot, c_pixels);
+    assert_eq!(*b, b_pixels);
+    assert_ne!(*d, c_pixels, "the step changed the screen");
+}

@@ -538,7 +538,27 @@ impl Painter {
         background: Color,
         cmds: &[DrawCmd],
     ) -> image::RgbaImage {
-        let Some(mut pixmap) = Pixmap::new(width, height) else {
+        self.render_into(Vec::new(), width, height, background, cmds)
+    }
+
+    /// [`Painter::render`] into `buffer`'s allocation when it is the right size (a screenshot
+    /// nobody holds any more): a 1080x2400 frame is 10 MB, and a fresh one per step costs the
+    /// allocator's zeroing and, across the threads of a pool, page faults.
+    pub fn render_into(
+        &mut self,
+        mut buffer: Vec<u8>,
+        width: u32,
+        height: u32,
+        background: Color,
+        cmds: &[DrawCmd],
+    ) -> image::RgbaImage {
+        let len = width as usize * height as usize * 4;
+        if buffer.len() != len {
+            buffer = vec![0; len];
+        }
+        let Some(mut pixmap) =
+            IntSize::from_wh(width, height).and_then(|s| Pixmap::from_vec(buffer, s))
+        else {
             let Color(r, g, b) = background;
             return image::RgbaImage::from_pixel(width, height, image::Rgba([r, g, b, 255]));
         };
