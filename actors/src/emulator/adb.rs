@@ -19,11 +19,11 @@ use std::time::{Duration, Instant};
 use adb_client::server::ADBServer;
 use adb_client::server_device::ADBServerDevice;
 use adb_client::tcp::ADBTcpDevice;
-use adb_client::ADBDeviceExt;
+use adb_client::{ADBDeviceExt, RustADBError};
 
 use crate::action::{Action, Point, ScrollDirection};
 use crate::emulator::chaos::{ChaosConfig, ChaosEnv};
-use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
+use crate::emulator::env::{BoxError, EmulatorError, Env, StepOutcome, TaskJudge};
 use crate::emulator::sim::apps::{App, Realism};
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
 use crate::observation::{Bounds, Observation, UiElement};
@@ -113,10 +113,41 @@ impl AdbConfig {
 
 type Device = Arc<dyn ADBDeviceExt + Send + Sync>;
 
-fn dev_err(op: &'static str, e: impl std::fmt::Display) -> EmulatorError {
-    EmulatorError::Device {
-        op,
-        detail: e.to_string(),
+fn dev_err(op: &'static str, detail: impl Into<String>) -> EmulatorError {
+    EmulatorError::device(op, detail)
+}
+
+/// What a call on an adb thread reports: what failed, and adb_client's error beneath it.
+struct Failure {
+    detail: String,
+    source: Option<BoxError>,
+}
+
+impl Failure {
+    /// `e` in `context`: the message quotes it and the error keeps it as its source.
+    fn of(context: impl std::fmt::Display, e: RustADBError) -> Failure {
+        Failure {
+            detail: format!("{context}: {e}"),
+            source: Some(Box::new(e)),
+        }
+    }
+}
+
+impl From<String> for Failure {
+    fn from(detail: String) -> Failure {
+        Failure {
+            detail,
+            source: None,
+        }
+    }
+}
+
+impl From<RustADBError> for Failure {
+    fn from(e: RustADBError) -> Failure {
+        Failure {
+            detail: e.to_string(),
+            source: Some(Box::new(e)),
+        }
     }
 }
 
@@ -125,7 +156,7 @@ fn dev_err(op: &'static str, e: impl std::fmt::Display) -> EmulatorError {
 fn with_deadline<T: Send + 'static>(
     op: &'static str,
     timeout: Duration,
-    f: impl FnOnce() -> Result<T, String> + Send + 'static,
+    f: impl FnOnce() -> Result<T, Failure> + Send + 'static,
 ) -> Result<T, EmulatorError> {
     let (tx, rx) = std::sync::mpsc::sync_channel(1);
     std::thread::Builder::new()
@@ -133,10 +164,14 @@ fn with_deadline<T: Send + 'static>(
         .spawn(move || {
             let _ = tx.send(f());
         })
-        .map_err(|e| dev_err(op, e))?;
+        .map_err(|e| EmulatorError::Device {
+            op,
+            detail: format!("spawning its thread: {e}"),
+            source: Some(Box::new(e)),
+        })?;
     match rx.recv_timeout(timeout) {
         Ok(Ok(t)) => Ok(t),
-        Ok(Err(e)) => Err(EmulatorError::Device { op, detail: e }),
+        Ok(Err(Failure { detail, source })) => Err(EmulatorError::Device { op, detail, source }),
         Err(_) => Err(EmulatorError::Timeout {
             op,
             ms: timeout.as_millis() as u64,
@@ -168,7 +203,7 @@ fn connect(
             let mut s = ADBServer::new(server);
             let listed = s
                 .devices()
-                .map_err(|e| format!("adb server {server} does not answer: {e}"))?;
+                .map_err(|e| Failure::of(format_args!("adb server {server} does not answer"), e))?;
             let state = listed
                 .iter()
                 .find(|d| d.identifier == serial)
@@ -182,28 +217,32 @@ fn connect(
                         }
                         s.connect_device(addr).map_err(|e| {
                             if e.to_string().contains("failed to authenticate") {
-                                unauthorized(&serial, server)
+                                Failure {
+                                    detail: unauthorized(&serial, server),
+                                    source: Some(Box::new(e)),
+                                }
                             } else {
-                                format!("adb connect {addr}: {e}")
+                                Failure::of(format_args!("adb connect {addr}"), e)
                             }
                         })?;
-                        let now = s
-                            .devices()
-                            .map_err(|e| format!("adb server {server} does not answer: {e}"))?;
+                        let now = s.devices().map_err(|e| {
+                            Failure::of(format_args!("adb server {server} does not answer"), e)
+                        })?;
                         if now.iter().any(|d| {
                             d.identifier == serial && d.state.to_string() == "unauthorized"
                         }) {
-                            return Err(unauthorized(&serial, server));
+                            return Err(unauthorized(&serial, server).into());
                         }
                     }
                     Err(_) if state.as_deref() == Some("unauthorized") => {
-                        return Err(unauthorized(&serial, server))
+                        return Err(unauthorized(&serial, server).into())
                     }
                     Err(_) => {
                         return Err(format!(
                             "device {serial} is {} on adb server {server}",
                             state.as_deref().unwrap_or("not listed")
-                        ))
+                        )
+                        .into())
                     }
                 }
             }
@@ -215,7 +254,7 @@ fn connect(
                 Some(k) => ADBTcpDevice::new_with_custom_private_key(addr, k),
                 None => ADBTcpDevice::new(addr),
             }
-            .map_err(|e| format!("{addr}: {e}"))?;
+            .map_err(|e| Failure::of(addr, e))?;
             let d: Device = Arc::new(d);
             Ok(d)
         }
@@ -223,12 +262,12 @@ fn connect(
     match (opened, direct) {
         // adb_client waits for a CNXN that a device asking for AUTH never sends to an unknown
         // key, so from here an unauthorized device looks like a slow one.
-        (Err(EmulatorError::Timeout { ms, .. }), Some(addr)) => Err(EmulatorError::Device {
-            op: "connect",
-            detail: format!(
+        (Err(EmulatorError::Timeout { ms, .. }), Some(addr)) => Err(dev_err(
+            "connect",
+            format!(
                 "{addr} did not complete the adb handshake in {ms} ms: a device that asks for AUTH and does not know this host's key (~/.android/adbkey) leaves it unauthorized; {UNAUTHORIZED_HINT}"
             ),
-        }),
+        )),
         (r, _) => r,
     }
 }
@@ -310,7 +349,7 @@ impl AdbEnv {
         let seen = self.current()?;
         let out = self.shell("probe", &probe::script(), true)?;
         let device = probe::parse(&out, &seen.tree, seen.obs.time_ms)
-            .map_err(|e| dev_err("probe", e))?
+            .map_err(|e| EmulatorError::device_from("probe", "the state probe's output", e))?
             .device;
         let off = reset::settings_mismatch(&device.settings, &initial.settings);
         if !off.is_empty() {
@@ -335,10 +374,9 @@ impl AdbEnv {
             let mut emu = adb_client::emulator::ADBEmulatorDevice::new(
                 format!("emulator-{}", console.port()),
                 Some(*console.ip()),
-            )
-            .map_err(|e| e.to_string())?;
+            )?;
             emu.send_raw_command(&cmd).map_err(|e| {
-                format!("emulator console {console} (token from ~/.emulator_console_auth_token): `{cmd}`: {}", e.to_string().trim())
+                Failure::of(format_args!("emulator console {console} (token from ~/.emulator_console_auth_token): `{cmd}`"), e)
             })
         })?;
         Ok(())
@@ -378,7 +416,7 @@ impl AdbEnv {
         &mut self,
         op: &'static str,
         idempotent: bool,
-        f: impl Fn(&Device) -> Result<T, String> + Send + Sync + Clone + 'static,
+        f: impl Fn(&Device) -> Result<T, Failure> + Send + Sync + Clone + 'static,
     ) -> Result<T, EmulatorError> {
         for attempt in 0..2 {
             if self.device.is_none() {
@@ -413,8 +451,7 @@ impl AdbEnv {
         let line = format!("{cmd}; echo @@rc=$?");
         let out = self.call(op, idempotent, move |d| {
             let mut buf = Vec::new();
-            d.shell_command(&line, Some(&mut buf), None)
-                .map_err(|e| e.to_string())?;
+            d.shell_command(&line, Some(&mut buf), None)?;
             Ok(buf)
         })?;
         let text = String::from_utf8_lossy(&out).replace("\r\n", "\n");
@@ -437,9 +474,7 @@ impl AdbEnv {
 
     fn frame(&mut self) -> Result<image::RgbaImage, EmulatorError> {
         if !self.framebuffer_broken {
-            match self.call("framebuffer", true, |d| {
-                d.framebuffer_inner().map_err(|e| e.to_string())
-            }) {
+            match self.call("framebuffer", true, |d| Ok(d.framebuffer_inner()?)) {
                 Ok(img) => return Ok(img),
                 Err(e @ EmulatorError::Unavailable(_)) => return Err(e),
                 Err(e) => {
@@ -461,17 +496,21 @@ impl AdbEnv {
         let b64: String = text.chars().filter(|c| !c.is_whitespace()).collect();
         let png =
             base64::Engine::decode(&base64::engine::general_purpose::STANDARD, b64.as_bytes())
-                .map_err(|e| dev_err("screencap", format!("not base64: {e}")))?;
+                .map_err(|e| EmulatorError::device_from("screencap", "not base64", e))?;
         image::load_from_memory_with_format(&png, image::ImageFormat::Png)
             .map(|i| i.to_rgba8())
-            .map_err(|e| dev_err("screencap", format!("not a PNG ({} bytes): {e}", png.len())))
+            .map_err(|e| {
+                EmulatorError::device_from(
+                    "screencap",
+                    format_args!("not a PNG ({} bytes)", png.len()),
+                    e,
+                )
+            })
     }
 
     /// The framebuffer service once (for the benchmark).
     pub fn framebuffer(&mut self) -> Result<image::RgbaImage, EmulatorError> {
-        self.call("framebuffer", true, |d| {
-            d.framebuffer_inner().map_err(|e| e.to_string())
-        })
+        self.call("framebuffer", true, |d| Ok(d.framebuffer_inner()?))
     }
 
     /// A frame once the screen stops changing (at most `settle_frames` extra frames).
@@ -502,7 +541,8 @@ impl AdbEnv {
             true,
         )?;
         let (dump, focus) = out.split_once("@@focus").unwrap_or((&out, ""));
-        let tree = uitree::parse(dump).map_err(|e| dev_err("uiautomator dump", e))?;
+        let tree = uitree::parse(dump)
+            .map_err(|e| EmulatorError::device_from("uiautomator dump", "the window dump", e))?;
         let foreground = probe::parse_focus(focus).and_then(|(p, _)| probe::foreground_of(&p));
         let obs = Observation {
             screenshot: Arc::new(frame),
@@ -669,7 +709,8 @@ impl Env for AdbEnv {
     fn probe(&mut self) -> Result<StateProbe, EmulatorError> {
         let seen = self.current()?;
         let out = self.shell("probe", &probe::script(), true)?;
-        probe::parse(&out, &seen.tree, seen.obs.time_ms).map_err(|e| dev_err("probe", e))
+        probe::parse(&out, &seen.tree, seen.obs.time_ms)
+            .map_err(|e| EmulatorError::device_from("probe", "the state probe's output", e))
     }
 
     fn close(&mut self) -> Result<(), EmulatorError> {
@@ -702,13 +743,13 @@ impl TaskJudge for AdbJudge {
         answer: Option<&str>,
     ) -> Result<Verdict, EmulatorError> {
         if !probe::is_supported(&task.template) {
-            return Err(EmulatorError::Device {
-                op: "judge",
-                detail: format!(
+            return Err(dev_err(
+                "judge",
+                format!(
                     "task {} is unsupported on adb: its check reads app data adb cannot probe",
                     task.template
                 ),
-            });
+            ));
         }
         self.sim.judge(task, before, after, answer)
     }
@@ -779,5 +820,30 @@ mod tests {
             Some((1080, 2340))
         );
         assert_eq!(parse_wm_size("wm: not found"), None);
+    }
+
+    #[test]
+    fn a_failed_connect_keeps_adb_clients_error_as_its_source() {
+        // A port nothing listens on: the adb server "does not answer".
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let t = Transport::Server {
+            server: SocketAddrV4::new(std::net::Ipv4Addr::LOCALHOST, port),
+            serial: "emulator-5554".into(),
+        };
+        let err = connect(&t, None, Duration::from_secs(10))
+            .err()
+            .expect("nothing listens there");
+        assert!(err.to_string().contains("does not answer"), "{err}");
+        let source = std::error::Error::source(&err).expect("the cause is kept");
+        assert!(
+            source.downcast_ref::<RustADBError>().is_some(),
+            "{source:?}"
+        );
+        // A failure with nothing underneath has no source.
+        assert!(std::error::Error::source(&dev_err("judge", "unsupported")).is_none());
     }
 }

@@ -207,10 +207,10 @@ impl<E: Env> ChaosEnv<E> {
                 std::thread::sleep(self.cfg.slow_for);
                 Ok(())
             }
-            Fault::Error => Err(EmulatorError::Device {
-                op: "step",
-                detail: format!("chaos: injected environment error at step {at}"),
-            }),
+            Fault::Error => Err(EmulatorError::device(
+                "step",
+                format!("chaos: injected environment error at step {at}"),
+            )),
         }
     }
 }

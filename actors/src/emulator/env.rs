@@ -23,11 +23,43 @@ pub enum EmulatorError {
     Unavailable(String),
     #[error("{op} timed out after {ms} ms")]
     Timeout { op: &'static str, ms: u64 },
+    /// `detail` says what failed, quoting `source` (the device library's or the parser's
+    /// error) when there is one, which stays reachable through `Error::source`.
     #[error("{op} failed: {detail}")]
-    Device { op: &'static str, detail: String },
+    Device {
+        op: &'static str,
+        detail: String,
+        #[source]
+        source: Option<BoxError>,
+    },
 }
 
+/// An error from a library underneath a backend (adb_client, a parser), kept as a source.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
 impl EmulatorError {
+    /// A device failure with nothing underneath it (a refused check, an exit status).
+    pub fn device(op: &'static str, detail: impl Into<String>) -> EmulatorError {
+        EmulatorError::Device {
+            op,
+            detail: detail.into(),
+            source: None,
+        }
+    }
+
+    /// A device failure caused by `e`, which the message quotes and `source()` returns.
+    pub fn device_from(
+        op: &'static str,
+        context: impl std::fmt::Display,
+        e: impl std::error::Error + Send + Sync + 'static,
+    ) -> EmulatorError {
+        EmulatorError::Device {
+            op,
+            detail: format!("{context}: {e}"),
+            source: Some(Box::new(e)),
+        }
+    }
+
     /// A low-cardinality label for metrics.
     pub fn kind(&self) -> &'static str {
         match self {
