@@ -186,6 +186,60 @@ fn unauthorized(serial: &str, server: SocketAddrV4) -> String {
     format!("device {serial} is unauthorized: it refused adb server {server}'s key (the server's ~/.android/adbkey.pub); {UNAUTHORIZED_HINT}")
 }
 
+/// Opens `serial` through the adb server at `server`, `adb connect`ing a `host:port` serial
+/// the server does not list as a device yet.
+fn open_server(server: SocketAddrV4, serial: String) -> Result<Device, Failure> {
+    let mut s = ADBServer::new(server);
+    let listed = s
+        .devices()
+        .map_err(|e| Failure::of(format_args!("adb server {server} does not answer"), e))?;
+    let state = listed
+        .iter()
+        .find(|d| d.identifier == serial)
+        .map(|d| d.state.to_string());
+    if state.as_deref() != Some("device") {
+        match serial.parse::<SocketAddrV4>() {
+            Ok(addr) => {
+                // A stale offline entry would keep the reconnect from happening.
+                if state.is_some() {
+                    let _ = s.disconnect_device(addr);
+                }
+                s.connect_device(addr).map_err(|e| {
+                    if e.to_string().contains("failed to authenticate") {
+                        Failure {
+                            detail: unauthorized(&serial, server),
+                            source: Some(Box::new(e)),
+                        }
+                    } else {
+                        Failure::of(format_args!("adb connect {addr}"), e)
+                    }
+                })?;
+                let now = s.devices().map_err(|e| {
+                    Failure::of(format_args!("adb server {server} does not answer"), e)
+                })?;
+                if now
+                    .iter()
+                    .any(|d| d.identifier == serial && d.state.to_string() == "unauthorized")
+                {
+                    return Err(unauthorized(&serial, server).into());
+                }
+            }
+            Err(_) if state.as_deref() == Some("unauthorized") => {
+                return Err(unauthorized(&serial, server).into())
+            }
+            Err(_) => {
+                return Err(format!(
+                    "device {serial} is {} on adb server {server}",
+                    state.as_deref().unwrap_or("not listed")
+                )
+                .into())
+            }
+        }
+    }
+    let d: Device = Arc::new(ADBServerDevice::new(serial, Some(server)));
+    Ok(d)
+}
+
 /// Opens the device (and for a server transport, `adb connect`s a `host:port` serial).
 fn connect(
     t: &Transport,
@@ -199,56 +253,7 @@ fn connect(
     };
     let t = t.clone();
     let opened = with_deadline("connect", timeout, move || match t {
-        Transport::Server { server, serial } => {
-            let mut s = ADBServer::new(server);
-            let listed = s
-                .devices()
-                .map_err(|e| Failure::of(format_args!("adb server {server} does not answer"), e))?;
-            let state = listed
-                .iter()
-                .find(|d| d.identifier == serial)
-                .map(|d| d.state.to_string());
-            if state.as_deref() != Some("device") {
-                match serial.parse::<SocketAddrV4>() {
-                    Ok(addr) => {
-                        // A stale offline entry would keep the reconnect from happening.
-                        if state.is_some() {
-                            let _ = s.disconnect_device(addr);
-                        }
-                        s.connect_device(addr).map_err(|e| {
-                            if e.to_string().contains("failed to authenticate") {
-                                Failure {
-                                    detail: unauthorized(&serial, server),
-                                    source: Some(Box::new(e)),
-                                }
-                            } else {
-                                Failure::of(format_args!("adb connect {addr}"), e)
-                            }
-                        })?;
-                        let now = s.devices().map_err(|e| {
-                            Failure::of(format_args!("adb server {server} does not answer"), e)
-                        })?;
-                        if now.iter().any(|d| {
-                            d.identifier == serial && d.state.to_string() == "unauthorized"
-                        }) {
-                            return Err(unauthorized(&serial, server).into());
-                        }
-                    }
-                    Err(_) if state.as_deref() == Some("unauthorized") => {
-                        return Err(unauthorized(&serial, server).into())
-                    }
-                    Err(_) => {
-                        return Err(format!(
-                            "device {serial} is {} on adb server {server}",
-                            state.as_deref().unwrap_or("not listed")
-                        )
-                        .into())
-                    }
-                }
-            }
-            let d: Device = Arc::new(ADBServerDevice::new(serial, Some(server)));
-            Ok(d)
-        }
+        Transport::Server { server, serial } => open_server(server, serial),
         Transport::Direct { addr } => {
             let d = match key {
                 Some(k) => ADBTcpDevice::new_with_custom_private_key(addr, k),

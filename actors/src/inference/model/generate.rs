@@ -156,8 +156,36 @@ impl<K> Batch<K> {
         model: &Qwen25Vl,
         tokenizer: Option<&Tokenizer>,
     ) -> Result<Vec<(K, Generation)>, ModelError> {
+        let mut done = self.retire_zero_budgets();
+        if self.running.is_empty() {
+            return Ok(done);
+        }
+        let input = self.gather(model)?;
+        let text = model.text();
+        let packed =
+            candle_core::Tensor::cat(&input.embeds, 0).map_err(ModelError::candle(STEP))?;
+        let copies = &input.copies;
+        let mut caches: Vec<&mut KvCache> = self
+            .running
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| copies.iter().all(|(f, _)| f != i))
+            .map(|(_, r)| &mut r.cache)
+            .collect();
+        let logits = text
+            .forward(&packed, &input.segments, &mut caches, Kernels::Fused)
+            .and_then(|h| TextModel::last_rows(&h, &input.segments))
+            .and_then(|h| text.logits(&h))
+            .and_then(|l| l.to_vec2::<f32>())
+            .map_err(ModelError::candle(STEP))?;
+        self.fork_followers(copies)?;
+        self.sample(&logits, &input.row, tokenizer, &mut done)?;
+        Ok(done)
+    }
+
+    /// Sequences with a zero budget finish before any compute.
+    fn retire_zero_budgets(&mut self) -> Vec<(K, Generation)> {
         let mut done = Vec::new();
-        // A zero budget finishes before any compute.
         let mut i = 0;
         while i < self.running.len() {
             if self.running[i].request.max_new_tokens == 0 {
@@ -167,23 +195,27 @@ impl<K> Batch<K> {
                 i += 1;
             }
         }
-        if self.running.is_empty() {
-            return Ok(done);
-        }
+        done
+    }
+
+    /// This step's input: a prompt for each sequence joining, the last token for each one
+    /// decoding. Sequences joining with one prompt (a GRPO group's G clones of it, or `n`
+    /// samples of one request) are prefilled once, image and all: the first one of them (the
+    /// leader) runs it, the others start from clones of its cache and sample their own first
+    /// token from its logits.
+    fn gather(&mut self, model: &Qwen25Vl) -> Result<StepInput, ModelError> {
         let text = model.text();
-        let err = ModelError::candle(STEP);
-        let mut embeds = Vec::with_capacity(self.running.len());
-        let mut segments: Vec<Segment> = Vec::with_capacity(self.running.len());
-        // Sequences joining with one prompt (a GRPO group's G clones of it, or `n` samples of
-        // one request) are prefilled once, image and all: the first one of them (the leader)
-        // runs it, the others start from clones of its cache and sample their own first token
-        // from its logits. `row[i]`: sequence i's row of the logits; `copies`: (follower, leader).
-        let mut row = Vec::with_capacity(self.running.len());
-        let mut copies = Vec::new();
+        let n = self.running.len();
+        let mut input = StepInput {
+            embeds: Vec::with_capacity(n),
+            segments: Vec::with_capacity(n),
+            row: Vec::with_capacity(n),
+            copies: Vec::new(),
+        };
         for r in &mut self.running {
             r.joined = false;
         }
-        for i in 0..self.running.len() {
+        for i in 0..n {
             let leader = (!self.running[i].prefilled)
                 .then(|| {
                     (0..i).find(|&j| self.running[j].prefilled_now(&self.running[i].request.prompt))
@@ -191,10 +223,10 @@ impl<K> Batch<K> {
                 .flatten();
             match leader {
                 Some(j) => {
-                    copies.push((i, j));
-                    row.push(row[j]);
+                    input.copies.push((i, j));
+                    input.row.push(input.row[j]);
                 }
-                None => row.push(segments.len()),
+                None => input.row.push(input.segments.len()),
             }
             let r = &mut self.running[i];
             if leader.is_some() {
@@ -204,8 +236,10 @@ impl<K> Batch<K> {
                     .tokens
                     .last()
                     .expect("a prefilled sequence has sampled a token");
-                embeds.push(text.embed(&[last]).map_err(ModelError::candle(STEP))?);
-                segments.push(
+                input
+                    .embeds
+                    .push(text.embed(&[last]).map_err(ModelError::candle(STEP))?);
+                input.segments.push(
                     text.segment(&Positions::text(r.next_position, 1))
                         .map_err(ModelError::candle(STEP))?,
                 );
@@ -213,30 +247,22 @@ impl<K> Batch<K> {
             } else {
                 let (e, pos, next) = model.embed_prompt(&r.request.prompt, Kernels::Fused)?;
                 self.prefilled_tokens += r.request.prompt.ids.len();
-                embeds.push(e);
-                segments.push(text.segment(&pos).map_err(ModelError::candle(STEP))?);
+                input.embeds.push(e);
+                input
+                    .segments
+                    .push(text.segment(&pos).map_err(ModelError::candle(STEP))?);
                 r.next_position = next;
                 r.prefilled = true;
                 r.joined = true;
             }
         }
-        let packed = candle_core::Tensor::cat(&embeds, 0).map_err(err)?;
-        let mut caches: Vec<&mut KvCache> = self
-            .running
-            .iter_mut()
-            .enumerate()
-            .filter(|(i, _)| copies.iter().all(|(f, _)| f != i))
-            .map(|(_, r)| &mut r.cache)
-            .collect();
-        let logits = text
-            .forward(&packed, &segments, &mut caches, Kernels::Fused)
-            .and_then(|h| TextModel::last_rows(&h, &segments))
-            .and_then(|h| text.logits(&h))
-            .and_then(|l| l.to_vec2::<f32>())
-            .map_err(ModelError::candle(STEP))?;
-        for &(f, j) in &copies {
-            // A copy of the prompt's keys and values (each sequence writes its own in place),
-            // limited to the follower's own budget.
+        Ok(input)
+    }
+
+    /// Gives each follower a copy of its leader's prompt keys and values (each sequence
+    /// writes its own in place), limited to the follower's own budget.
+    fn fork_followers(&mut self, copies: &[(usize, usize)]) -> Result<(), ModelError> {
+        for &(f, j) in copies {
             let mut cache = self.running[j]
                 .cache
                 .try_clone()
@@ -245,8 +271,20 @@ impl<K> Batch<K> {
             self.running[f].cache = cache;
             self.running[f].next_position = self.running[j].next_position;
         }
+        Ok(())
+    }
+
+    /// Samples each sequence's next token from its row of `logits`; the finished ones move
+    /// to `done`.
+    fn sample(
+        &mut self,
+        logits: &[Vec<f32>],
+        row: &[usize],
+        tokenizer: Option<&Tokenizer>,
+        done: &mut Vec<(K, Generation)>,
+    ) -> Result<(), ModelError> {
         let mut finished = vec![None; self.running.len()];
-        for ((r, i), slot) in self.running.iter_mut().zip(row).zip(&mut finished) {
+        for ((r, &i), slot) in self.running.iter_mut().zip(row).zip(&mut finished) {
             let (token, lp) = r.sampler.sample(&logits[i]);
             r.tokens.push(token);
             r.logprobs.push(lp);
@@ -260,8 +298,18 @@ impl<K> Batch<K> {
             }
         }
         self.running = kept;
-        Ok(done)
+        Ok(())
     }
+}
+
+/// What one step of a running batch feeds the model.
+struct StepInput {
+    embeds: Vec<candle_core::Tensor>,
+    segments: Vec<Segment>,
+    /// `row[i]`: sequence i's row of the logits (a follower shares its leader's).
+    row: Vec<usize>,
+    /// (follower, leader): sequences that start from a leader's prefill this step.
+    copies: Vec<(usize, usize)>,
 }
 
 fn finish(tokens: Vec<u32>, logprobs: Vec<f32>, finish: FinishReason) -> Generation {

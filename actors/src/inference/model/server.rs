@@ -214,39 +214,11 @@ fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut v
         while let Ok(m) = rx.try_recv() {
             enqueue(m, &mut queue);
         }
-        // An idle batch waits (up to max_wait after its oldest request) for company.
-        if batch.is_empty() && open {
-            if let Some(Queued::Generate { at, .. }) = queue.front() {
-                let deadline = *at + cfg.max_wait;
-                while before_barrier(&queue) == queue.len() && queue.len() < cfg.max_batch.max(1) {
-                    match rx.recv_deadline(deadline) {
-                        Ok(m) => enqueue(m, &mut queue),
-                        Err(RecvTimeoutError::Timeout) => break,
-                        Err(RecvTimeoutError::Disconnected) => {
-                            open = false;
-                            break;
-                        }
-                    }
-                }
-            }
-        }
         if batch.is_empty() {
-            while let Some(Queued::Update { .. }) = queue.front() {
-                let Some(Queued::Update {
-                    version: v,
-                    adapter,
-                    reply,
-                }) = queue.pop_front()
-                else {
-                    unreachable!("the front was just matched as an update")
-                };
-                let result = swap_adapter(&mut ck.model, adapter.as_deref()).map(|()| {
-                    version = v;
-                    metrics::gauge!(crate::telemetry::POLICY_VERSION).set(version as f64);
-                    version
-                });
-                let _ = reply.send(result);
+            if open {
+                open = wait_for_company(&rx, &mut queue, &cfg);
             }
+            apply_updates(&mut queue, &mut ck, &mut version);
         }
         for (request, reply) in admit(&cfg, &ck.model, &batch, &mut queue) {
             replies.insert(next_key, reply);
@@ -256,27 +228,80 @@ fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut v
         if batch.is_empty() {
             continue;
         }
-        match batch.step(&ck.model, Some(&ck.tokenizer)) {
-            Ok(done) => {
-                for (key, generation) in done {
-                    if let Some(reply) = replies.remove(&key) {
-                        let _ = reply.send(Ok(Completion {
-                            generation,
-                            version,
-                        }));
-                    }
-                }
-            }
-            Err(e) => {
-                // The step failed for everyone in it: answer them all, keep serving.
-                let detail = e.to_string();
-                batch = Batch::new();
-                for (_, reply) in replies.drain() {
-                    let _ = reply.send(Err(ModelError::Input {
-                        op: "generation step",
-                        detail: detail.clone(),
+        let stepped = batch.step(&ck.model, Some(&ck.tokenizer));
+        answer(stepped, &mut batch, &mut replies, version);
+    }
+}
+
+/// An idle batch waits (up to max_wait after its oldest request) for company; false once
+/// every sender is gone.
+fn wait_for_company(
+    rx: &Receiver<ServeRequest>,
+    queue: &mut VecDeque<Queued>,
+    cfg: &ServeConfig,
+) -> bool {
+    let Some(Queued::Generate { at, .. }) = queue.front() else {
+        return true;
+    };
+    let deadline = *at + cfg.max_wait;
+    while before_barrier(queue) == queue.len() && queue.len() < cfg.max_batch.max(1) {
+        match rx.recv_deadline(deadline) {
+            Ok(m) => enqueue(m, queue),
+            Err(RecvTimeoutError::Timeout) => break,
+            Err(RecvTimeoutError::Disconnected) => return false,
+        }
+    }
+    true
+}
+
+/// Swaps in the adapters queued at the front, in order (only between batches: a running
+/// sequence keeps the weights it started with).
+fn apply_updates(queue: &mut VecDeque<Queued>, ck: &mut Checkpoint, version: &mut u64) {
+    while let Some(Queued::Update { .. }) = queue.front() {
+        let Some(Queued::Update {
+            version: v,
+            adapter,
+            reply,
+        }) = queue.pop_front()
+        else {
+            unreachable!("the front was just matched as an update")
+        };
+        let result = swap_adapter(&mut ck.model, adapter.as_deref()).map(|()| {
+            *version = v;
+            metrics::gauge!(crate::telemetry::POLICY_VERSION).set(*version as f64);
+            *version
+        });
+        let _ = reply.send(result);
+    }
+}
+
+/// Answers the sequences a step finished; a step that failed fails everyone in it, and the
+/// server goes on with an empty batch.
+fn answer(
+    stepped: Result<Vec<(u64, Generation)>, ModelError>,
+    batch: &mut Batch<u64>,
+    replies: &mut HashMap<u64, Reply<Completion>>,
+    version: u64,
+) {
+    match stepped {
+        Ok(done) => {
+            for (key, generation) in done {
+                if let Some(reply) = replies.remove(&key) {
+                    let _ = reply.send(Ok(Completion {
+                        generation,
+                        version,
                     }));
                 }
+            }
+        }
+        Err(e) => {
+            let detail = e.to_string();
+            *batch = Batch::new();
+            for (_, reply) in replies.drain() {
+                let _ = reply.send(Err(ModelError::Input {
+                    op: "generation step",
+                    detail: detail.clone(),
+                }));
             }
         }
     }
