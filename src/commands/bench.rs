@@ -139,31 +139,56 @@ fn actors(
     Ok(Measured { steps, secs, cpu })
 }
 
-fn batch_sizes(snap: &Snapshotter) -> BTreeMap<u64, u64> {
-    let mut out = BTreeMap::new();
-    for (key, _, _, value) in snap.snapshot().into_vec() {
-        if key.key().name() == telemetry::BATCH_SIZE {
-            if let DebugValue::Histogram(values) = value {
-                for v in values {
-                    *out.entry(v.into_inner() as u64).or_default() += 1;
-                }
-            }
-        }
-    }
-    out
-}
+/// Every histogram's values since the last snapshot (a snapshot drains them, so take one and
+/// read all of it), by metric name and label values.
+struct Histograms(BTreeMap<(String, Vec<String>), Vec<f64>>);
 
-fn memory_latencies(snap: &Snapshotter, op: &str) -> Vec<f64> {
-    let mut out = Vec::new();
-    for (key, _, _, value) in snap.snapshot().into_vec() {
-        let k = key.key();
-        if k.name() == telemetry::MEMORY_LATENCY && k.labels().any(|l| l.value() == op) {
+impl Histograms {
+    fn take(snap: &Snapshotter) -> Histograms {
+        let mut out: BTreeMap<(String, Vec<String>), Vec<f64>> = BTreeMap::new();
+        for (key, _, _, value) in snap.snapshot().into_vec() {
             if let DebugValue::Histogram(values) = value {
-                out.extend(values.into_iter().map(|v| v.into_inner()));
+                let k = key.key();
+                let labels = k.labels().map(|l| l.value().to_string()).collect();
+                out.entry((k.name().to_string(), labels))
+                    .or_default()
+                    .extend(values.into_iter().map(|v| v.into_inner()));
             }
         }
+        Histograms(out)
     }
-    out
+
+    /// The values of the histograms named `name`, by label values.
+    fn named<'a>(&'a self, name: &'a str) -> impl Iterator<Item = (&'a [String], &'a [f64])> {
+        self.0
+            .iter()
+            .filter(move |((n, _), _)| n == name)
+            .map(|((_, labels), v)| (labels.as_slice(), v.as_slice()))
+    }
+
+    fn batch_sizes(&self) -> BTreeMap<u64, u64> {
+        let mut out = BTreeMap::new();
+        for v in self.named(telemetry::BATCH_SIZE).flat_map(|(_, v)| v) {
+            *out.entry(*v as u64).or_default() += 1;
+        }
+        out
+    }
+
+    /// Where the workers' time went in a run of `secs` with `workers` workers: each step
+    /// phase's summed latency as a share of the workers' total time.
+    fn phase_shares(&self, workers: usize, secs: f64) -> Vec<(String, f64)> {
+        let total = workers as f64 * secs.max(1e-9);
+        self.named(telemetry::STEP_LATENCY)
+            .map(|(labels, v)| (labels.join(","), v.iter().sum::<f64>() / total))
+            .collect()
+    }
+
+    fn memory_latencies(&self, op: &str) -> Vec<f64> {
+        self.named(telemetry::MEMORY_LATENCY)
+            .filter(|(labels, _)| labels.iter().any(|l| l == op))
+            .flat_map(|(_, v)| v.iter().copied())
+            .collect()
+    }
 }
 
 pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
@@ -308,10 +333,22 @@ fn scripted(
         act.cpu_ms_per_step()
     )?;
     outln!("    ratio            : {ratio:.3} (target >= 0.9)")?;
+    let histograms = Histograms::take(snap);
+    let sizes = histograms.batch_sizes();
+    let shares = histograms.phase_shares(w, act.secs);
+    let listed: Vec<String> = shares
+        .iter()
+        .map(|(p, x)| format!("{p} {:.1}%", 100.0 * x))
+        .collect();
+    let rest = 1.0 - shares.iter().map(|(_, x)| x).sum::<f64>();
+    outln!(
+        "    worker time      : {}, the rest (messages, scheduling, episode ends) {:.1}%",
+        listed.join(", "),
+        100.0 * rest
+    )?;
     if args.efficiency_only {
         return Ok(());
     }
-    let sizes = batch_sizes(snap);
 
     outln!(
         "\n(b) latency hiding: {} ms simulated device latency per step",
@@ -394,7 +431,7 @@ fn scripted(
         "    ratio            : {:.3} of the memory-less throughput",
         with.rate() / without.rate()
     )?;
-    let mut retrieve = memory_latencies(snap, "retrieve");
+    let mut retrieve = Histograms::take(snap).memory_latencies("retrieve");
     retrieve.sort_by(f64::total_cmp);
     if !retrieve.is_empty() {
         let q = |p: f64| retrieve[((retrieve.len() - 1) as f64 * p).round() as usize] * 1e3;
