@@ -31,8 +31,15 @@ use crate::inference::model::ModelError;
 /// Why a learner operation failed.
 #[derive(Debug, thiserror::Error)]
 pub enum LearnerError {
+    /// `detail` says what is wrong, quoting `source` when there is one (a parser's, the
+    /// environment's), which stays reachable through `Error::source`.
     #[error("{what}: {detail}")]
-    Data { what: String, detail: String },
+    Data {
+        what: String,
+        detail: String,
+        #[source]
+        source: Option<BoxError>,
+    },
     #[error("{op}: {source}")]
     Model {
         op: &'static str,
@@ -45,13 +52,19 @@ pub enum LearnerError {
         #[source]
         source: candle_core::Error,
     },
+    /// As `Data`: the io, serde or safetensors error underneath is `source`.
     #[error("{op} {path}: {detail}")]
     Checkpoint {
         op: &'static str,
         path: PathBuf,
         detail: String,
+        #[source]
+        source: Option<BoxError>,
     },
 }
+
+/// An error from a library underneath the learner, kept as a source.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 impl LearnerError {
     /// A low-cardinality label for metrics.
@@ -61,6 +74,51 @@ impl LearnerError {
             LearnerError::Model { .. } => "model",
             LearnerError::Candle { .. } => "candle",
             LearnerError::Checkpoint { .. } => "checkpoint",
+        }
+    }
+
+    /// Bad data or settings, with nothing underneath.
+    pub fn data(what: String, detail: String) -> LearnerError {
+        LearnerError::Data {
+            what,
+            detail,
+            source: None,
+        }
+    }
+
+    /// Bad data that `e` found, which the message quotes and `source()` returns.
+    pub fn data_from(
+        what: String,
+        e: impl std::error::Error + Send + Sync + 'static,
+    ) -> LearnerError {
+        LearnerError::Data {
+            what,
+            detail: e.to_string(),
+            source: Some(Box::new(e)),
+        }
+    }
+
+    /// A checkpoint or run-directory failure with nothing underneath (a mismatch, a missing file).
+    pub fn checkpoint(op: &'static str, path: PathBuf, detail: String) -> LearnerError {
+        LearnerError::Checkpoint {
+            op,
+            path,
+            detail,
+            source: None,
+        }
+    }
+
+    /// A checkpoint or run-directory failure caused by `e` (io, serde, safetensors).
+    pub fn checkpoint_from(
+        op: &'static str,
+        path: PathBuf,
+        e: impl std::error::Error + Send + Sync + 'static,
+    ) -> LearnerError {
+        LearnerError::Checkpoint {
+            op,
+            path,
+            detail: e.to_string(),
+            source: Some(Box::new(e)),
         }
     }
 

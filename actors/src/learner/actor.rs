@@ -82,20 +82,14 @@ struct Worker {
 
 fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError {
     let path = path.to_path_buf();
-    move |e| LearnerError::Checkpoint {
-        op,
-        path,
-        detail: e.to_string(),
-    }
+    move |e| LearnerError::checkpoint_from(op, path, e)
 }
 
 /// One learner per directory: a replacement waits for the learner it replaces to finish its
 /// step and let go, so two never write checkpoints side by side.
 fn lock_dir(dir: &Path, wait: Duration) -> Result<std::fs::File, LearnerError> {
-    crate::dirlock::lock_dir(dir, wait).map_err(|e| LearnerError::Checkpoint {
-        op: "lock the learner directory",
-        path: dir.join("LOCK"),
-        detail: e.to_string(),
+    crate::dirlock::lock_dir(dir, wait).map_err(|e| {
+        LearnerError::checkpoint_from("lock the learner directory", dir.join("LOCK"), e)
     })
 }
 
@@ -122,14 +116,14 @@ impl Worker {
         if let Some(dir) = checkpoint::latest(&cfg.out)? {
             let state = checkpoint::read_state(&dir)?;
             if state.stage != STAGE || state.seed != cfg.grpo.seed {
-                return Err(LearnerError::Checkpoint {
-                    op: "resume the learner",
-                    path: dir.join("trainer_state.json"),
-                    detail: format!(
+                return Err(LearnerError::checkpoint(
+                    "resume the learner",
+                    dir.join("trainer_state.json"),
+                    format!(
                         "stage {} seed {} but this learner is stage {STAGE} seed {}",
                         state.stage, state.seed, cfg.grpo.seed
                     ),
-                });
+                ));
             }
             let state = checkpoint::restore(&dir, &trainer.policy, &mut trainer.opt)?;
             trainer.step = state.step;
@@ -361,13 +355,13 @@ impl Worker {
                     }
                     Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return Ok(None),
                     Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
-                        return Err(LearnerError::Data {
-                            what: "sample a GRPO group".into(),
-                            detail: format!(
+                        return Err(LearnerError::data(
+                            "sample a GRPO group".into(),
+                            format!(
                                 "the model server did not answer within {:?}",
                                 self.cfg.server_timeout
                             ),
-                        })
+                        ))
                     }
                 };
                 oldest = oldest.min(done.version);

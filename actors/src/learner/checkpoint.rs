@@ -48,11 +48,7 @@ const LOAD: &str = "load checkpoint";
 
 fn io(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError {
     let path = path.to_path_buf();
-    move |e| LearnerError::Checkpoint {
-        op,
-        path,
-        detail: e.to_string(),
-    }
+    move |e| LearnerError::checkpoint_from(op, path, e)
 }
 
 /// The directory of step `step` under `root`.
@@ -75,11 +71,7 @@ pub fn save(
     std::fs::create_dir_all(&tmp).map_err(io(SAVE, &tmp))?;
     let candle_err = |path: &Path| {
         let path = path.to_path_buf();
-        move |e: candle_core::Error| LearnerError::Checkpoint {
-            op: SAVE,
-            path,
-            detail: e.to_string(),
-        }
+        move |e: candle_core::Error| LearnerError::checkpoint_from(SAVE, path, e)
     };
     if let Some(lora) = policy.lora() {
         lora.save(&tmp, &policy.dir.display().to_string())
@@ -195,26 +187,19 @@ pub fn prune(root: &Path, keep: usize) -> Result<(), LearnerError> {
 pub fn read_state(dir: &Path) -> Result<TrainerState, LearnerError> {
     let path = dir.join("trainer_state.json");
     let text = std::fs::read_to_string(&path).map_err(io(LOAD, &path))?;
-    serde_json::from_str(&text).map_err(|e| LearnerError::Checkpoint {
-        op: LOAD,
-        path,
-        detail: e.to_string(),
-    })
+    serde_json::from_str(&text).map_err(|e| LearnerError::checkpoint_from(LOAD, path, e))
 }
 
 fn read_tensors(path: &Path) -> Result<HashMap<String, Tensor>, LearnerError> {
     if !path.is_file() {
-        return Err(LearnerError::Checkpoint {
-            op: LOAD,
-            path: path.to_path_buf(),
-            detail: "missing".into(),
-        });
+        return Err(LearnerError::checkpoint(
+            LOAD,
+            path.to_path_buf(),
+            "missing".into(),
+        ));
     }
-    candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| LearnerError::Checkpoint {
-        op: LOAD,
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    })
+    candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| LearnerError::checkpoint_from(LOAD, path.to_path_buf(), e))
 }
 
 /// Restores weights and optimizer state from `dir` into `policy` and `opt`; returns the state.
@@ -224,13 +209,7 @@ pub fn restore(
     opt: &mut AdamW,
 ) -> Result<TrainerState, LearnerError> {
     let state = read_state(dir)?;
-    let bad = |path: PathBuf| {
-        move |detail: String| LearnerError::Checkpoint {
-            op: LOAD,
-            path,
-            detail,
-        }
-    };
+    let bad = |path: PathBuf| move |detail: String| LearnerError::checkpoint(LOAD, path, detail);
     let weights = if policy.lora().is_some() {
         let path = dir.join("adapter_model.safetensors");
         let t = read_tensors(&path)?;
@@ -253,4 +232,26 @@ pub fn restore(
     opt.restore(&moments, state.optimizer_step)
         .map_err(bad(opath))?;
     Ok(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::error::Error as _;
+
+    #[test]
+    fn a_broken_state_file_is_refused_with_the_parsers_error_as_its_source() {
+        let dir = std::env::temp_dir().join(format!("sega-ckpt-state-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let err = read_state(&dir).unwrap_err();
+        let io = err.source().and_then(|s| s.downcast_ref::<std::io::Error>());
+        assert_eq!(io.map(|e| e.kind()), Some(std::io::ErrorKind::NotFound), "{err}");
+
+        std::fs::write(dir.join("trainer_state.json"), "{\"step\": ").unwrap();
+        let err = read_state(&dir).unwrap_err();
+        assert!(err.to_string().contains("trainer_state.json"), "{err}");
+        let source = err.source().expect("the parser's error is kept");
+        assert!(source.downcast_ref::<serde_json::Error>().is_some(), "{source}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -142,16 +142,14 @@ pub fn from_simworld(
 ) -> Result<Vec<Example>, LearnerError> {
     let mut env = SimWorld::new(cfg.screen.clone());
     let mut out = Vec::new();
-    let sim = |e: crate::emulator::env::EmulatorError| LearnerError::Data {
-        what: "oracle demonstrations".into(),
-        detail: e.to_string(),
+    let sim = |e: crate::emulator::env::EmulatorError| {
+        LearnerError::data_from("oracle demonstrations".into(), e)
     };
     for task in tasks {
         let mut oracle = OraclePolicy::new();
-        oracle.begin(task).map_err(|e| LearnerError::Data {
-            what: "oracle demonstrations".into(),
-            detail: e.to_string(),
-        })?;
+        oracle
+            .begin(task)
+            .map_err(|e| LearnerError::data_from("oracle demonstrations".into(), e))?;
         let mut obs = env.reset(task).map_err(sim)?;
         let mut window = EpisodicWindow::new(cfg.horizon);
         let mut b = EpisodeBuilder {
@@ -252,9 +250,7 @@ pub fn from_trajectories(
 }
 
 fn read_screenshot(path: &Path) -> Result<Screenshot, LearnerError> {
-    let img = image::open(path).map_err(|e| LearnerError::Data {
-        what: format!("screenshot {}", path.display()),
-        detail: e.to_string(),
-    })?;
+    let img = image::open(path)
+        .map_err(|e| LearnerError::data_from(format!("screenshot {}", path.display()), e))?;
     Ok(Arc::new(img.to_rgba8()))
 }

@@ -154,10 +154,10 @@ impl GrpoTrainer {
         cfg: GrpoConfig,
     ) -> Result<GrpoTrainer, LearnerError> {
         if examples.is_empty() {
-            return Err(LearnerError::Data {
-                what: "GRPO config".into(),
-                detail: "D_evolve has no contexts".into(),
-            });
+            return Err(LearnerError::data(
+                "GRPO config".into(),
+                "D_evolve has no contexts".into(),
+            ));
         }
         let mut t = GrpoTrainer::online(policy, cfg)?;
         t.contexts = examples
@@ -174,15 +174,14 @@ impl GrpoTrainer {
             .reward
             .format
             .for_output(policy.prompts.template.output());
-        cfg.reward.validate().map_err(|e| LearnerError::Data {
-            what: "GRPO config".into(),
-            detail: e.to_string(),
-        })?;
+        cfg.reward
+            .validate()
+            .map_err(|e| LearnerError::data_from("GRPO config".into(), e))?;
         if cfg.group_size < 2 || cfg.contexts_per_step == 0 {
-            return Err(LearnerError::Data {
-                what: "GRPO config".into(),
-                detail: "needs `group_size` >= 2 and `contexts_per_step` >= 1".into(),
-            });
+            return Err(LearnerError::data(
+                "GRPO config".into(),
+                "needs `group_size` >= 2 and `contexts_per_step` >= 1".into(),
+            ));
         }
         let op = "load the reference policy";
         let config =
@@ -320,10 +319,10 @@ impl GrpoTrainer {
         groups: &[Vec<Sampled>],
     ) -> Result<GrpoStep, LearnerError> {
         if prompts.len() != groups.len() {
-            return Err(LearnerError::Data {
-                what: "GRPO update".into(),
-                detail: format!("{} prompts for {} groups", prompts.len(), groups.len()),
-            });
+            return Err(LearnerError::data(
+                "GRPO update".into(),
+                format!("{} prompts for {} groups", prompts.len(), groups.len()),
+            ));
         }
         let step = self.step;
         let sample_s = 0.0;

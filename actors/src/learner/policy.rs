@@ -188,6 +188,7 @@ impl TrainPolicy {
             .map_err(|e| LearnerError::Data {
                 what: "encode an SFT target".into(),
                 detail: e.to_string(),
+                source: Some(e),
             })?;
         let mut ids = enc.get_ids().to_vec();
         ids.extend(self.config.eos_token_ids.first().copied());

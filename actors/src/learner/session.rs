@@ -125,10 +125,12 @@ pub fn resume<S: Stage>(stage: &mut S, out: &Path) -> Result<u64, LearnerError> 
         return Ok(0);
     };
     let state = checkpoint::read_state(&dir)?;
-    let mismatch = |what: &str, got: String, want: String| LearnerError::Checkpoint {
-        op: "resume",
-        path: dir.join("trainer_state.json"),
-        detail: format!("{what} is {got} but this run has {want}"),
+    let mismatch = |what: &str, got: String, want: String| {
+        LearnerError::checkpoint(
+            "resume",
+            dir.join("trainer_state.json"),
+            format!("{what} is {got} but this run has {want}"),
+        )
     };
     if state.stage != stage.name() {
         return Err(mismatch("stage", state.stage, stage.name().into()));
@@ -159,11 +161,8 @@ fn truncate_metrics(path: &Path, step: u64) -> Result<(), LearnerError> {
     if !path.is_file() {
         return Ok(());
     }
-    let err = |e: std::io::Error| LearnerError::Checkpoint {
-        op: "resume metrics",
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    };
+    let err =
+        |e: std::io::Error| LearnerError::checkpoint_from("resume metrics", path.to_path_buf(), e);
     let text = std::fs::read_to_string(path).map_err(err)?;
     let kept: String = text
         .lines()
@@ -191,31 +190,21 @@ pub fn run<S: Stage>(
     keep: usize,
     mut on_step: impl FnMut(&serde_json::Value),
 ) -> Result<(), LearnerError> {
-    std::fs::create_dir_all(out).map_err(|e| LearnerError::Checkpoint {
-        op: "create the run directory",
-        path: out.to_path_buf(),
-        detail: e.to_string(),
+    std::fs::create_dir_all(out).map_err(|e| {
+        LearnerError::checkpoint_from("create the run directory", out.to_path_buf(), e)
     })?;
     let metrics = out.join("metrics.jsonl");
     let mut file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&metrics)
-        .map_err(|e| LearnerError::Checkpoint {
-            op: "open metrics",
-            path: metrics.clone(),
-            detail: e.to_string(),
-        })?;
+        .map_err(|e| LearnerError::checkpoint_from("open metrics", metrics.clone(), e))?;
     while stage.step() < steps {
         let m = stage.train_step()?;
         // One write per line: a kill leaves whole lines and at most one cut tail, which
         // `resume` drops.
         file.write_all(format!("{m}\n").as_bytes())
-            .map_err(|e| LearnerError::Checkpoint {
-                op: "write metrics",
-                path: metrics.clone(),
-                detail: e.to_string(),
-            })?;
+            .map_err(|e| LearnerError::checkpoint_from("write metrics", metrics.clone(), e))?;
         on_step(&m);
         let step = stage.step();
         if step.is_multiple_of(every.max(1)) || step == steps {

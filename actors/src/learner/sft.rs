@@ -129,16 +129,16 @@ impl SftTrainer {
         cfg: SftConfig,
     ) -> Result<SftTrainer, LearnerError> {
         if examples.is_empty() {
-            return Err(LearnerError::Data {
-                what: "SFT dataset".into(),
-                detail: "no examples".into(),
-            });
+            return Err(LearnerError::data(
+                "SFT dataset".into(),
+                "no examples".into(),
+            ));
         }
         if cfg.global_batch == 0 || cfg.micro_batch == 0 {
-            return Err(LearnerError::Data {
-                what: "SFT config".into(),
-                detail: "`global_batch` and `micro_batch` must be positive".into(),
-            });
+            return Err(LearnerError::data(
+                "SFT config".into(),
+                "`global_batch` and `micro_batch` must be positive".into(),
+            ));
         }
         let data = encode_all(&policy, examples)?;
         let opt = AdamW::new(

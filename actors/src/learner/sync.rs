@@ -55,22 +55,23 @@ pub fn publish(
     version: u64,
     timeout: Duration,
 ) -> Result<(PathBuf, Duration), LearnerError> {
-    let lora = policy.lora().ok_or_else(|| LearnerError::Data {
-        what: "publish weights".into(),
-        detail: "only LoRA adapters are published (full weights would be a checkpoint reload)"
-            .into(),
+    let lora = policy.lora().ok_or_else(|| {
+        LearnerError::data(
+            "publish weights".into(),
+            "only LoRA adapters are published (full weights would be a checkpoint reload)".into(),
+        )
     })?;
     let started = Instant::now();
     let dir = root.join(format!("v{version:06}"));
     lora.save(&dir, &policy.dir.display().to_string())
         .map_err(LearnerError::model("publish weights"))?;
     let reply = server.update_weights(version, Some(dir.clone()));
-    let answered = reply
-        .recv_timeout(timeout)
-        .map_err(|e| LearnerError::Data {
-            what: "publish weights".into(),
-            detail: format!("the model server did not answer: {e}"),
-        })?;
+    let answered = reply.recv_timeout(timeout).map_err(|e| {
+        LearnerError::data(
+            "publish weights".into(),
+            format!("the model server did not answer: {e}"),
+        )
+    })?;
     answered.map_err(LearnerError::model("publish weights"))?;
     let took = started.elapsed();
     metrics::histogram!(crate::telemetry::WEIGHT_SYNC).record(took.as_secs_f64());
