@@ -244,14 +244,23 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("sega-ckpt-state-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let err = read_state(&dir).unwrap_err();
-        let io = err.source().and_then(|s| s.downcast_ref::<std::io::Error>());
-        assert_eq!(io.map(|e| e.kind()), Some(std::io::ErrorKind::NotFound), "{err}");
+        let io = err
+            .source()
+            .and_then(|s| s.downcast_ref::<std::io::Error>());
+        assert_eq!(
+            io.map(|e| e.kind()),
+            Some(std::io::ErrorKind::NotFound),
+            "{err}"
+        );
 
         std::fs::write(dir.join("trainer_state.json"), "{\"step\": ").unwrap();
         let err = read_state(&dir).unwrap_err();
         assert!(err.to_string().contains("trainer_state.json"), "{err}");
         let source = err.source().expect("the parser's error is kept");
-        assert!(source.downcast_ref::<serde_json::Error>().is_some(), "{source}");
+        assert!(
+            source.downcast_ref::<serde_json::Error>().is_some(),
+            "{source}"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
