@@ -19,7 +19,7 @@ use sega_actors::learner::dataset::{
 use sega_actors::learner::evolve::{GrpoConfig, GrpoTrainer};
 use sega_actors::learner::policy::{TrainPolicy, Trainable};
 use sega_actors::learner::reward::RewardConfig;
-use sega_actors::learner::schedule::CosineSchedule;
+use sega_actors::learner::schedule::{CosineSchedule, LrDecay, LrSchedule};
 use sega_actors::learner::session;
 use sega_actors::learner::sft::{SftConfig, SftTrainer};
 use sega_actors::prompt::PromptTemplate;
@@ -34,6 +34,15 @@ pub enum TrainCommand {
         /// Samples per forward (the global batch is accumulated over micro-batches).
         #[arg(long, default_value_t = 4)]
         micro_batch: usize,
+        /// Optimizer steps of linear learning-rate warm-up.
+        #[arg(long, default_value_t = 0)]
+        warmup_steps: u64,
+        /// After the warm-up: `constant` (the peak, --lr) or `cosine` (down to
+        /// --lr-min-ratio × --lr at --steps).
+        #[arg(long, default_value = "constant")]
+        lr_decay: LrDecay,
+        #[arg(long, default_value_t = 0.1)]
+        lr_min_ratio: f64,
     },
     /// Stage II: self-evolution GRPO (groups of G, token-level clipped objective, KL to the base).
     Grpo {
@@ -229,6 +238,9 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
         TrainCommand::Sft {
             common: a,
             micro_batch,
+            warmup_steps,
+            lr_decay,
+            lr_min_ratio,
         } => {
             let data = examples(&a)?;
             let cfg = SftConfig {
@@ -236,6 +248,12 @@ pub fn run(cmd: TrainCommand) -> anyhow::Result<()> {
                 global_batch: a.global_batch,
                 micro_batch,
                 seed: a.seed,
+                lr_schedule: LrSchedule {
+                    warmup_steps,
+                    decay: lr_decay,
+                    min_ratio: lr_min_ratio,
+                    total_steps: a.steps,
+                },
                 ..SftConfig::default()
             };
             let mut t = SftTrainer::new(policy(&a, 0)?, &data, cfg)?;

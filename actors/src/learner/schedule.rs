@@ -39,6 +39,89 @@ impl CosineSchedule {
     }
 }
 
+/// How the learning rate decays after its warm-up.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrDecay {
+    /// The peak learning rate throughout (the paper's runs state no schedule).
+    #[default]
+    Constant,
+    /// A half cosine from the peak down to `min_ratio` × peak at the run's last step.
+    Cosine,
+}
+
+impl LrDecay {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LrDecay::Constant => "constant",
+            LrDecay::Cosine => "cosine",
+        }
+    }
+}
+
+impl std::str::FromStr for LrDecay {
+    type Err = String;
+    fn from_str(s: &str) -> Result<LrDecay, String> {
+        match s {
+            "constant" => Ok(LrDecay::Constant),
+            "cosine" => Ok(LrDecay::Cosine),
+            other => Err(format!("{other:?} is not `constant` or `cosine`")),
+        }
+    }
+}
+
+/// The learning rate along a run, as a factor of the peak: a linear warm-up over
+/// `warmup_steps` (from 1/(warm-up + 1) of the peak), then [`LrDecay`] until `total_steps`.
+/// A function of the step alone, so a resumed run uses exactly the rates the uninterrupted one
+/// used.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LrSchedule {
+    pub warmup_steps: u64,
+    pub decay: LrDecay,
+    /// The floor of the cosine, as a share of the peak.
+    pub min_ratio: f64,
+    /// The run's length in optimizer steps (the cosine reaches its floor there).
+    pub total_steps: u64,
+}
+
+impl Default for LrSchedule {
+    fn default() -> LrSchedule {
+        LrSchedule {
+            warmup_steps: 0,
+            decay: LrDecay::Constant,
+            min_ratio: 0.1,
+            total_steps: 0,
+        }
+    }
+}
+
+impl LrSchedule {
+    /// The factor on the peak learning rate at optimizer step `k` (0-based).
+    pub fn factor(&self, k: u64) -> f64 {
+        if k < self.warmup_steps {
+            return (k + 1) as f64 / (self.warmup_steps + 1) as f64;
+        }
+        match self.decay {
+            LrDecay::Constant => 1.0,
+            LrDecay::Cosine => {
+                let span = self.total_steps.saturating_sub(self.warmup_steps).max(1);
+                let progress = ((k - self.warmup_steps) as f64 / span as f64).min(1.0);
+                let floor = self.min_ratio.clamp(0.0, 1.0);
+                floor + 0.5 * (1.0 - floor) * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
+    }
+
+    /// Refuses a floor outside 0..=1.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(0.0..=1.0).contains(&self.min_ratio) {
+            return Err(format!("min_ratio {} is not in 0..=1", self.min_ratio));
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -67,5 +150,39 @@ mod tests {
             proptest::prop_assert!(s.at(lo) >= s.at(hi) - 1e-15);
             proptest::prop_assert!((0.2 - 1e-12..=0.3 + 1e-12).contains(&s.at(a)));
         }
+    }
+
+    #[test]
+    fn the_learning_rate_warms_up_linearly_then_follows_its_cosine_to_the_floor() {
+        let s = LrSchedule {
+            warmup_steps: 4,
+            decay: LrDecay::Cosine,
+            min_ratio: 0.1,
+            total_steps: 104,
+        };
+        // Warm-up: (k + 1) / 5 of the peak, never zero.
+        assert!((s.factor(0) - 0.2).abs() < 1e-12);
+        assert!((s.factor(3) - 0.8).abs() < 1e-12);
+        // The peak right after the warm-up, the midpoint halfway down, the floor at the end.
+        assert!((s.factor(4) - 1.0).abs() < 1e-12);
+        assert!((s.factor(54) - 0.55).abs() < 1e-12);
+        assert!((s.factor(104) - 0.1).abs() < 1e-12);
+        assert!((s.factor(500) - 0.1).abs() < 1e-12);
+        // Constant holds the peak after its warm-up; the default is the plain constant rate.
+        let c = LrSchedule {
+            decay: LrDecay::Constant,
+            ..s
+        };
+        assert!((c.factor(2) - 0.6).abs() < 1e-12);
+        assert!((c.factor(90) - 1.0).abs() < 1e-12);
+        assert_eq!(LrSchedule::default().factor(0), 1.0);
+        assert!(LrSchedule {
+            min_ratio: 1.5,
+            ..s
+        }
+        .validate()
+        .is_err());
+        assert_eq!("cosine".parse::<LrDecay>(), Ok(LrDecay::Cosine));
+        assert!("linear".parse::<LrDecay>().unwrap_err().contains("linear"));
     }
 }

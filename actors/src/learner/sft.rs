@@ -22,6 +22,7 @@ use serde::{Deserialize, Serialize};
 use super::dataset::Example;
 use super::optim::{accumulate, AdamW};
 use super::policy::TrainPolicy;
+use super::schedule::LrSchedule;
 use super::LearnerError;
 use crate::inference::model::sampling::SamplingParams;
 use crate::inference::model::train::Scored;
@@ -43,6 +44,9 @@ pub struct SftConfig {
     pub micro_batch: usize,
     pub weight_decay: f64,
     pub seed: u64,
+    /// The learning rate along the run: `lr` is its peak.
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
 }
 
 impl Default for SftConfig {
@@ -53,6 +57,7 @@ impl Default for SftConfig {
             micro_batch: 4,
             weight_decay: 0.0,
             seed: 0,
+            lr_schedule: LrSchedule::default(),
         }
     }
 }
@@ -82,6 +87,9 @@ pub struct SftStep {
     pub loss: f64,
     pub target_tokens: usize,
     pub tokens_per_s: f64,
+    /// The learning rate this step's update used.
+    #[serde(default)]
+    pub lr: f64,
 }
 
 /// Held-out figures.
@@ -139,6 +147,9 @@ impl SftTrainer {
                 "SFT config".into(),
                 "`global_batch` and `micro_batch` must be positive".into(),
             ));
+        }
+        if let Err(e) = cfg.lr_schedule.validate() {
+            return Err(LearnerError::data("SFT config".into(), e));
         }
         let data = encode_all(&policy, examples)?;
         let opt = AdamW::new(
@@ -213,6 +224,8 @@ impl SftTrainer {
                 .map_err(LearnerError::candle("accumulate gradients"))?;
         }
         let grads = grads.expect("a global batch has at least one micro-batch");
+        let lr = self.cfg.lr * self.cfg.lr_schedule.factor(self.step);
+        self.opt.set_learning_rate(lr);
         self.opt
             .step(&grads)
             .map_err(LearnerError::candle("SFT optimizer step"))?;
@@ -224,6 +237,7 @@ impl SftTrainer {
             loss: loss_sum / global,
             target_tokens: tokens,
             tokens_per_s: tokens as f64 / secs.max(1e-9),
+            lr,
         })
     }
 

@@ -415,7 +415,14 @@ impl Ctx<'_> {
             s.lora_rank,
             s.checkpoint_every,
         );
-        a.extend(["--micro-batch".into(), s.micro_batch.to_string()]);
+        a.extend([
+            "--micro-batch".into(),
+            s.micro_batch.to_string(),
+            "--warmup-steps".into(),
+            s.warmup_steps.to_string(),
+            "--lr-decay".into(),
+            s.lr_decay.as_str().into(),
+        ]);
         os(&a)
     }
 
@@ -499,6 +506,24 @@ mod tests {
         args[i + 1].to_string_lossy().into_owned()
     }
 
+    /// Round `round` of the full variant, from the model at `/model`.
+    fn ctx<'a>(
+        scenario: &'a Scenario,
+        layout: &'a Layout,
+        full: &'a Variant,
+        round: u32,
+    ) -> Ctx<'a> {
+        Ctx {
+            scenario,
+            layout,
+            variant: full,
+            round,
+            settings: full.round(scenario, round),
+            model: PathBuf::from("/model"),
+            quiet: true,
+        }
+    }
+
     /// The memory qualifies episode ids by the run directory's name: rounds sharing a carried
     /// memory must not share it, or the later rounds' experiences are skipped as held.
     #[test]
@@ -510,17 +535,8 @@ mod tests {
         };
         let full = Variant::full();
         let args = |round: u32| {
-            let ctx = Ctx {
-                scenario: &scenario,
-                layout: &layout,
-                variant: &full,
-                round,
-                settings: full.round(&scenario, round),
-                model: PathBuf::from("/model"),
-                quiet: true,
-            };
             let run = layout.rollout(&full.name, round);
-            (ctx.rollout(), run)
+            (ctx(&scenario, &layout, &full, round).rollout(), run)
         };
         let (one, run_one) = args(1);
         let (two, run_two) = args(2);
@@ -533,6 +549,26 @@ mod tests {
             assert_eq!(Path::new(&flag(a, "--out")).join(flag(a, "--run-id")), *run);
         }
         assert_ne!(run_one.file_name(), run_two.file_name());
+    }
+
+    /// The scenario's learning-rate schedule reaches `segactl train sft`, a round's override
+    /// included.
+    #[test]
+    fn the_sft_schedule_of_each_round_reaches_the_trainer() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios");
+        let mut scenario = Scenario::load(&dir.join("smoke.toml")).unwrap();
+        scenario.rounds[0].sft.warmup_steps = 7;
+        scenario.rounds[0].sft.lr_decay = sega_actors::learner::schedule::LrDecay::Cosine;
+        let layout = Layout {
+            root: PathBuf::from("/campaign"),
+        };
+        let full = Variant::full();
+        let args = |round: u32| ctx(&scenario, &layout, &full, round).sft();
+        let (one, two) = (args(1), args(2));
+        assert_eq!(flag(&one, "--warmup-steps"), "7");
+        assert_eq!(flag(&one, "--lr-decay"), "cosine");
+        assert_eq!(flag(&two, "--warmup-steps"), "0");
+        assert_eq!(flag(&two, "--lr-decay"), "constant");
     }
 
     /// Online Stage II plays the round's tasks again with the SFT model and the learner beside

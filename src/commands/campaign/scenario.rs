@@ -10,6 +10,7 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, ensure, Context};
+use sega_actors::learner::schedule::LrDecay;
 use serde::{Deserialize, Serialize};
 
 /// A parsed and checked scenario: everything a campaign needs, per round already merged.
@@ -194,6 +195,9 @@ pub struct Sft {
     /// 0 trains every weight; r > 0 trains a LoRA adapter that is merged into the round's model.
     pub lora_rank: usize,
     pub checkpoint_every: u64,
+    /// Linear learning-rate warm-up steps, then `lr_decay` (`constant` or `cosine`).
+    pub warmup_steps: u64,
+    pub lr_decay: LrDecay,
 }
 
 impl Default for Sft {
@@ -206,6 +210,8 @@ impl Default for Sft {
             micro_batch: 4,
             lora_rank: 0,
             checkpoint_every: 10,
+            warmup_steps: 0,
+            lr_decay: LrDecay::Constant,
         }
     }
 }
@@ -822,6 +828,7 @@ ablate = ["no_ttme"]
                 "[sft]\nmicro_batch = 99\n[grpo]",
                 "sft.micro_batch",
             ),
+            ("[grpo]", "[sft]\nlr_decay = \"linear\"\n[grpo]", "lr_decay"),
             (
                 "prompt = \"compact\"",
                 "prompt = \"missing.json\"",
