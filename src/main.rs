@@ -11,6 +11,9 @@ fn main() {
     // candle's CPU thread count, fixed while no other thread can read the environment.
     sega_actors::inference::model::device::fix_cpu_threads();
     let cli = cli::Cli::parse();
+    if matches!(cli.command, cli::Command::Train { .. }) {
+        keep_freed_heap();
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("SEGACTL_LOG")
@@ -46,6 +49,34 @@ fn cap_malloc_arenas() {
         // SAFETY: mallopt only sets an allocator parameter; no other thread runs yet.
         unsafe {
             libc::mallopt(libc::M_ARENA_MAX, 2);
+        }
+    }
+}
+
+/// Training frees and allocates the same tens of megabytes of activations and gradients many
+/// times a step. With glibc's defaults each free above the heap's top gives the pages back to
+/// the kernel and the next allocation faults them in again, zeroed: a third of the trainer's CPU
+/// time was the kernel's (README, "Training speed"). A fixed mmap threshold at glibc's ceiling
+/// (32 MiB) keeps those buffers in the heap, and a trim threshold of 1 GiB and 64 MiB of top
+/// pad keep its pages mapped; the price is a resident set that stays at its peak.
+/// `SEGACTL_MALLOC_TUNING=0` (or any `MALLOC_*_` setting of these) leaves glibc's defaults.
+fn keep_freed_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let set = |var: &str| std::env::var_os(var).is_some();
+        let off = std::env::var("SEGACTL_MALLOC_TUNING").is_ok_and(|v| v == "0");
+        if off
+            || set("MALLOC_MMAP_THRESHOLD_")
+            || set("MALLOC_TRIM_THRESHOLD_")
+            || set("MALLOC_TOP_PAD_")
+        {
+            return;
+        }
+        // SAFETY: mallopt only sets allocator parameters; no other thread runs yet.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+            libc::mallopt(libc::M_TOP_PAD, 64 << 20);
         }
     }
 }
