@@ -24,8 +24,9 @@ pub mod session;
 pub mod sft;
 pub mod sync;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
+use crate::error::BoxError;
 use crate::inference::model::ModelError;
 
 /// Why a learner operation failed.
@@ -62,9 +63,6 @@ pub enum LearnerError {
         source: Option<BoxError>,
     },
 }
-
-/// An error from a library underneath the learner, kept as a source.
-pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 impl LearnerError {
     /// A low-cardinality label for metrics.
@@ -106,6 +104,12 @@ impl LearnerError {
             detail,
             source: None,
         }
+    }
+
+    /// For `map_err`: an io failure of `op` on `path`, as [`LearnerError::checkpoint_from`].
+    pub fn io(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError {
+        let path = path.to_path_buf();
+        move |e| LearnerError::checkpoint_from(op, path, e)
     }
 
     /// A checkpoint or run-directory failure caused by `e` (io, serde, safetensors).

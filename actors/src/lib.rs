@@ -25,6 +25,7 @@ pub mod data;
 pub mod dirlock;
 pub mod dispatcher;
 pub mod emulator;
+pub mod error;
 pub mod eval;
 pub mod inference;
 pub mod learner;

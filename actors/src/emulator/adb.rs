@@ -23,9 +23,10 @@ use adb_client::{ADBDeviceExt, RustADBError};
 
 use crate::action::{Action, Point, ScrollDirection};
 use crate::emulator::chaos::{ChaosConfig, ChaosEnv};
-use crate::emulator::env::{BoxError, EmulatorError, Env, StepOutcome, TaskJudge};
+use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
 use crate::emulator::sim::apps::{App, Realism};
 use crate::emulator::sim::{tasks, SimConfig, SimWorld};
+use crate::error::BoxError;
 use crate::observation::{Bounds, Observation, UiElement};
 use crate::rollout::EnvFactory;
 use crate::task::{StateProbe, TaskInstance, Verdict};

@@ -7,6 +7,7 @@
 use thiserror::Error;
 
 use crate::action::Action;
+use crate::error::BoxError;
 use crate::observation::Observation;
 use crate::task::{StateProbe, TaskInstance, Verdict};
 
@@ -33,9 +34,6 @@ pub enum EmulatorError {
         source: Option<BoxError>,
     },
 }
-
-/// An error from a library underneath a backend (adb_client, a parser), kept as a source.
-pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 impl EmulatorError {
     /// A device failure with nothing underneath it (a refused check, an exit status).

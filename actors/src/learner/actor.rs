@@ -80,11 +80,6 @@ struct Worker {
     _lock: std::fs::File,
 }
 
-fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError {
-    let path = path.to_path_buf();
-    move |e| LearnerError::checkpoint_from(op, path, e)
-}
-
 /// One learner per directory: a replacement waits for the learner it replaces to finish its
 /// step and let go, so two never write checkpoints side by side.
 fn lock_dir(dir: &Path, wait: Duration) -> Result<std::fs::File, LearnerError> {
@@ -100,7 +95,8 @@ impl Worker {
         source: ServerSource,
         status: Arc<Mutex<LearnerStatus>>,
     ) -> Result<Worker, LearnerError> {
-        std::fs::create_dir_all(&cfg.out).map_err(io_err("create the learner dir", &cfg.out))?;
+        std::fs::create_dir_all(&cfg.out)
+            .map_err(LearnerError::io("create the learner dir", &cfg.out))?;
         let lock = lock_dir(&cfg.out, cfg.lock_wait)?;
         let policy = TrainPolicy::load_on(
             &cfg.model,
@@ -135,7 +131,7 @@ impl Worker {
             .create(true)
             .append(true)
             .open(&path)
-            .map_err(io_err("open metrics", &path))?;
+            .map_err(LearnerError::io("open metrics", &path))?;
         {
             let mut s = status.lock().expect("status lock is not poisoned");
             s.step = trainer.step;
@@ -281,7 +277,7 @@ impl Worker {
         }
         let line = serde_json::to_string(&s).expect("step metrics serialise");
         let path = self.cfg.out.join("metrics.jsonl");
-        writeln!(self.metrics, "{line}").map_err(io_err("write metrics", &path))?;
+        writeln!(self.metrics, "{line}").map_err(LearnerError::io("write metrics", &path))?;
         self.status
             .lock()
             .expect("status lock is not poisoned")

@@ -46,11 +46,6 @@ pub struct TrainerState {
 const SAVE: &str = "save checkpoint";
 const LOAD: &str = "load checkpoint";
 
-fn io(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError {
-    let path = path.to_path_buf();
-    move |e| LearnerError::checkpoint_from(op, path, e)
-}
-
 /// The directory of step `step` under `root`.
 pub fn step_dir(root: &Path, step: u64) -> PathBuf {
     root.join(format!("step-{step:08}"))
@@ -66,9 +61,9 @@ pub fn save(
     let fin = step_dir(root, state.step);
     let tmp = fin.with_extension("tmp");
     if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io(SAVE, &tmp))?;
+        std::fs::remove_dir_all(&tmp).map_err(LearnerError::io(SAVE, &tmp))?;
     }
-    std::fs::create_dir_all(&tmp).map_err(io(SAVE, &tmp))?;
+    std::fs::create_dir_all(&tmp).map_err(LearnerError::io(SAVE, &tmp))?;
     let candle_err = |path: &Path| {
         let path = path.to_path_buf();
         move |e: candle_core::Error| LearnerError::checkpoint_from(SAVE, path, e)
@@ -83,7 +78,7 @@ pub fn save(
         for f in ["config.json", "tokenizer.json", "preprocessor_config.json"] {
             let src = policy.dir.join(f);
             if src.is_file() {
-                std::fs::copy(&src, tmp.join(f)).map_err(io(SAVE, &src))?;
+                std::fs::copy(&src, tmp.join(f)).map_err(LearnerError::io(SAVE, &src))?;
             }
         }
     }
@@ -92,26 +87,26 @@ pub fn save(
         .map_err(candle_err(&path))?;
     let path = tmp.join("trainer_state.json");
     let json = serde_json::to_string_pretty(state).expect("trainer state serialises");
-    std::fs::write(&path, json + "\n").map_err(io(SAVE, &path))?;
+    std::fs::write(&path, json + "\n").map_err(LearnerError::io(SAVE, &path))?;
     // On disk before it is named: a power cut after the rename must not leave a complete-looking
     // checkpoint of empty or partial files.
     sync_files(&tmp)?;
     if fin.exists() {
-        std::fs::remove_dir_all(&fin).map_err(io(SAVE, &fin))?;
+        std::fs::remove_dir_all(&fin).map_err(LearnerError::io(SAVE, &fin))?;
     }
-    std::fs::rename(&tmp, &fin).map_err(io(SAVE, &fin))?;
+    std::fs::rename(&tmp, &fin).map_err(LearnerError::io(SAVE, &fin))?;
     sync_dir(root)?;
     Ok(fin)
 }
 
 /// fsyncs every file in `dir` (flat), then `dir` itself.
 fn sync_files(dir: &Path) -> Result<(), LearnerError> {
-    for entry in std::fs::read_dir(dir).map_err(io(SAVE, dir))? {
-        let path = entry.map_err(io(SAVE, dir))?.path();
+    for entry in std::fs::read_dir(dir).map_err(LearnerError::io(SAVE, dir))? {
+        let path = entry.map_err(LearnerError::io(SAVE, dir))?.path();
         if path.is_file() {
             std::fs::File::open(&path)
                 .and_then(|f| f.sync_all())
-                .map_err(io(SAVE, &path))?;
+                .map_err(LearnerError::io(SAVE, &path))?;
         }
     }
     sync_dir(dir)
@@ -121,7 +116,7 @@ fn sync_files(dir: &Path) -> Result<(), LearnerError> {
 fn sync_dir(dir: &Path) -> Result<(), LearnerError> {
     std::fs::File::open(dir)
         .and_then(|f| f.sync_all())
-        .map_err(io(SAVE, dir))
+        .map_err(LearnerError::io(SAVE, dir))
 }
 
 /// The newest complete checkpoint under `root`, if any (`*.tmp` directories are ignored).
@@ -130,8 +125,8 @@ pub fn latest(root: &Path) -> Result<Option<PathBuf>, LearnerError> {
         return Ok(None);
     }
     let mut best: Option<(u64, PathBuf)> = None;
-    for entry in std::fs::read_dir(root).map_err(io(LOAD, root))? {
-        let path = entry.map_err(io(LOAD, root))?.path();
+    for entry in std::fs::read_dir(root).map_err(LearnerError::io(LOAD, root))? {
+        let path = entry.map_err(LearnerError::io(LOAD, root))?.path();
         let Some(step) = path
             .file_name()
             .and_then(|n| n.to_str())
@@ -155,8 +150,8 @@ pub fn latest(root: &Path) -> Result<Option<PathBuf>, LearnerError> {
 pub fn prune(root: &Path, keep: usize) -> Result<(), LearnerError> {
     const PRUNE: &str = "prune checkpoints";
     let mut complete = Vec::new();
-    for entry in std::fs::read_dir(root).map_err(io(PRUNE, root))? {
-        let path = entry.map_err(io(PRUNE, root))?.path();
+    for entry in std::fs::read_dir(root).map_err(LearnerError::io(PRUNE, root))? {
+        let path = entry.map_err(LearnerError::io(PRUNE, root))?.path();
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
             continue;
         };
@@ -164,7 +159,7 @@ pub fn prune(root: &Path, keep: usize) -> Result<(), LearnerError> {
             continue;
         };
         if rest.ends_with(".old") {
-            std::fs::remove_dir_all(&path).map_err(io(PRUNE, &path))?;
+            std::fs::remove_dir_all(&path).map_err(LearnerError::io(PRUNE, &path))?;
         } else if let Ok(step) = rest.parse::<u64>() {
             if path.join("trainer_state.json").is_file() {
                 complete.push((step, path));
@@ -177,8 +172,8 @@ pub fn prune(root: &Path, keep: usize) -> Result<(), LearnerError> {
     complete.sort();
     for (_, path) in &complete[..complete.len() - keep] {
         let old = path.with_extension("old");
-        std::fs::rename(path, &old).map_err(io(PRUNE, path))?;
-        std::fs::remove_dir_all(&old).map_err(io(PRUNE, &old))?;
+        std::fs::rename(path, &old).map_err(LearnerError::io(PRUNE, path))?;
+        std::fs::remove_dir_all(&old).map_err(LearnerError::io(PRUNE, &old))?;
     }
     Ok(())
 }
@@ -186,7 +181,7 @@ pub fn prune(root: &Path, keep: usize) -> Result<(), LearnerError> {
 /// Reads a checkpoint's state file.
 pub fn read_state(dir: &Path) -> Result<TrainerState, LearnerError> {
     let path = dir.join("trainer_state.json");
-    let text = std::fs::read_to_string(&path).map_err(io(LOAD, &path))?;
+    let text = std::fs::read_to_string(&path).map_err(LearnerError::io(LOAD, &path))?;
     serde_json::from_str(&text).map_err(|e| LearnerError::checkpoint_from(LOAD, path, e))
 }
 
