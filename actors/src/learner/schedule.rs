@@ -62,11 +62,10 @@ impl LrDecay {
 impl std::str::FromStr for LrDecay {
     type Err = String;
     fn from_str(s: &str) -> Result<LrDecay, String> {
-        match s {
-            "constant" => Ok(LrDecay::Constant),
-            "cosine" => Ok(LrDecay::Cosine),
-            other => Err(format!("{other:?} is not `constant` or `cosine`")),
-        }
+        [LrDecay::Constant, LrDecay::Cosine]
+            .into_iter()
+            .find(|d| d.as_str() == s)
+            .ok_or_else(|| format!("{s:?} is not `constant` or `cosine`"))
     }
 }
 

@@ -422,6 +422,8 @@ impl Ctx<'_> {
             s.warmup_steps.to_string(),
             "--lr-decay".into(),
             s.lr_decay.as_str().into(),
+            "--lr-min-ratio".into(),
+            s.lr_min_ratio.to_string(),
         ]);
         os(&a)
     }
@@ -567,6 +569,7 @@ mod tests {
         let (one, two) = (args(1), args(2));
         assert_eq!(flag(&one, "--warmup-steps"), "7");
         assert_eq!(flag(&one, "--lr-decay"), "cosine");
+        assert_eq!(flag(&one, "--lr-min-ratio"), "0.1");
         assert_eq!(flag(&two, "--warmup-steps"), "0");
         assert_eq!(flag(&two, "--lr-decay"), "constant");
     }

@@ -195,9 +195,11 @@ pub struct Sft {
     /// 0 trains every weight; r > 0 trains a LoRA adapter that is merged into the round's model.
     pub lora_rank: usize,
     pub checkpoint_every: u64,
-    /// Linear learning-rate warm-up steps, then `lr_decay` (`constant` or `cosine`).
+    /// Linear learning-rate warm-up steps, then `lr_decay` (`constant` or `cosine`, down to
+    /// `lr_min_ratio` × `lr` at the last step).
     pub warmup_steps: u64,
     pub lr_decay: LrDecay,
+    pub lr_min_ratio: f64,
 }
 
 impl Default for Sft {
@@ -212,6 +214,7 @@ impl Default for Sft {
             checkpoint_every: 10,
             warmup_steps: 0,
             lr_decay: LrDecay::Constant,
+            lr_min_ratio: 0.1,
         }
     }
 }
@@ -658,6 +661,11 @@ fn check_round(mut s: RoundSettings, dir: &Path) -> anyhow::Result<RoundSettings
             (1..=t.global_batch).contains(&t.micro_batch),
             "sft.micro_batch must be within 1..=sft.global_batch"
         );
+        ensure!(
+            (0.0..=1.0).contains(&t.lr_min_ratio),
+            "sft.lr_min_ratio {} is not within 0..1",
+            t.lr_min_ratio
+        );
     }
     let g = &s.grpo;
     if g.enabled {
@@ -829,6 +837,11 @@ ablate = ["no_ttme"]
                 "sft.micro_batch",
             ),
             ("[grpo]", "[sft]\nlr_decay = \"linear\"\n[grpo]", "lr_decay"),
+            (
+                "[grpo]",
+                "[sft]\nlr_min_ratio = 2.0\n[grpo]",
+                "sft.lr_min_ratio",
+            ),
             (
                 "prompt = \"compact\"",
                 "prompt = \"missing.json\"",
