@@ -46,14 +46,16 @@ pub mod format;
 mod literal;
 pub mod parse;
 pub mod render;
+pub mod screen;
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use parse::{format_ok, parse, FormatError, ParsedOutput, Repair, Section};
+pub use parse::{format_ok, parse, parse_on, FormatError, ParsedOutput, Repair, Section};
 pub use render::{render_answer, render_answer_object, render_output, Reasoning};
+pub use screen::Grounding;
 
 /// One rendered transition m_k = ⟨o_k, a_k, o_{k+1}⟩ of the episodic window (the worker's
 /// [`EpisodicWindow`](crate::memory::episodic::EpisodicWindow) produces them).
@@ -262,6 +264,8 @@ pub struct PromptTemplate {
     user: String,
     #[serde(default, skip_serializing_if = "OutputForm::is_sections")]
     output: OutputForm,
+    #[serde(default, skip_serializing_if = "Grounding::is_position")]
+    ground: Grounding,
 }
 
 /// What a template asks the model to write, and so what an SFT target holds.
@@ -291,6 +295,8 @@ struct TemplateFile {
     user: String,
     #[serde(default)]
     output: OutputForm,
+    #[serde(default)]
+    ground: Grounding,
 }
 
 /// Why a prompt template was refused.
@@ -316,7 +322,7 @@ impl TryFrom<TemplateFile> for PromptTemplate {
     type Error = TemplateError;
 
     fn try_from(file: TemplateFile) -> Result<PromptTemplate, TemplateError> {
-        PromptTemplate::with_output(file.system, file.user, file.output)
+        Ok(PromptTemplate::with_output(file.system, file.user, file.output)?.grounded(file.ground))
     }
 }
 
@@ -326,6 +332,7 @@ impl Default for PromptTemplate {
             system: DEFAULT_SYSTEM.to_string(),
             user: DEFAULT_USER.to_string(),
             output: OutputForm::Sections,
+            ground: Grounding::Position,
         }
     }
 }
@@ -364,11 +371,30 @@ impl PromptTemplate {
             system,
             user,
             output,
+            ground: Grounding::Position,
         })
+    }
+
+    /// This template with its answers grounded by `ground` ([`Grounding`]).
+    pub fn grounded(mut self, ground: Grounding) -> PromptTemplate {
+        self.ground = ground;
+        self
     }
 
     pub fn output(&self) -> OutputForm {
         self.output
+    }
+
+    pub fn grounding(&self) -> Grounding {
+        self.ground
+    }
+
+    /// The screen text a label-grounded answer of a step resolves against (`None` for a
+    /// position-grounded template, whose answers need none).
+    pub fn label_screen<'a>(&self, ctx: &'a PromptContext) -> Option<&'a str> {
+        (self.ground == Grounding::Label)
+            .then_some(ctx.screen.as_deref())
+            .flatten()
     }
 
     /// The SFT target this template trains for, from a full rendered output
@@ -377,6 +403,31 @@ impl PromptTemplate {
         match self.output {
             OutputForm::Sections => full,
             OutputForm::Answer => render::answer_section(full),
+        }
+    }
+
+    /// Reads a policy output of a step on `obs` as this template asks for it: a label-grounded
+    /// template's taps resolve against `obs`'s elements ([`parse_on`]).
+    pub fn read(
+        &self,
+        output: &str,
+        obs: &crate::observation::Observation,
+    ) -> Result<ParsedOutput, FormatError> {
+        let screen = match self.ground {
+            Grounding::Label => render::accessibility_text(obs),
+            Grounding::Position => None,
+        };
+        parse_on(output, screen.as_deref())
+    }
+
+    /// [`PromptTemplate::target`] for the step `ctx` describes: under [`Grounding::Label`] a tap
+    /// that its label reaches on this screen ([`screen::label_reaches`]) is written with the
+    /// label alone, as the model is to answer it.
+    pub fn target_for(&self, full: &str, ctx: &PromptContext) -> String {
+        let kept = self.target(full);
+        match self.label_screen(ctx) {
+            Some(screen) => render::ground_by_label(kept, screen),
+            None => kept.to_string(),
         }
     }
 
@@ -436,6 +487,22 @@ impl PromptTemplate {
         .expect("the compact template names only known placeholders")
     }
 
+    /// An answer-only template grounded by label ([`Grounding::Label`]): the screen's elements
+    /// listed by label alone, taps answered with the label they name, and the task last, right
+    /// before the answer (`prompt = "compact_labels_answer"` in a campaign; the CPU figures'
+    /// template).
+    pub fn compact_labels_answer() -> PromptTemplate {
+        PromptTemplate::with_output(
+            "You are a GUI agent. Answer with an <Answer> section only.".into(),
+            "Screen elements:\n{screen}\nRules: {semantic}\nExperiences: {experiential}\n\
+             Recent: {episodic}\nTask: {instruction}"
+                .into(),
+            OutputForm::Answer,
+        )
+        .expect("the compact template names only known placeholders")
+        .grounded(Grounding::Label)
+    }
+
     pub fn system(&self) -> &str {
         &self.system
     }
@@ -463,10 +530,11 @@ impl PromptTemplate {
                     .unwrap_or("None")
                     .to_string(),
                 "action_space" => return ACTION_SPACE.to_string(),
-                "screen" => ctx
-                    .screen
-                    .clone()
-                    .unwrap_or_else(|| "(no accessibility tree)".into()),
+                "screen" => match (&ctx.screen, self.ground) {
+                    (Some(text), Grounding::Label) => screen::labels_only(text),
+                    (Some(text), Grounding::Position) => text.clone(),
+                    (None, _) => "(no accessibility tree)".into(),
+                },
                 other => unreachable!("placeholder {other} passed validation"),
             };
             defuse(&v)
@@ -882,6 +950,84 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("unknown variant `essay`"), "{err}");
+    }
+
+    #[test]
+    fn a_label_grounded_template_lists_labels_and_teaches_taps_by_label() {
+        let t = PromptTemplate::compact_labels_answer();
+        assert_eq!(t.grounding(), Grounding::Label);
+        let ctx = PromptContext {
+            instruction: "Turn Wi-Fi on.".into(),
+            screen: Some("'Network' [0.5, 0.1]\n'Wi-Fi' [0.5, 0.2] off\n'Level' [0.5, 0.3]".into()),
+            ..PromptContext::default()
+        };
+        let p = t.render(&ctx);
+        assert!(
+            p.user
+                .contains("Screen elements:\n'Network'\n'Wi-Fi' off\n'Level'\n"),
+            "{}",
+            p.user
+        );
+        // A tap at the label's centre (to the pixel) is taught as the label alone...
+        let tap = render_answer(&Action::click(0.501, 0.2), Some("Wi-Fi"));
+        let target = t.target_for(&tap, &ctx);
+        assert_eq!(
+            target,
+            "<Answer>\n{'action': 'click', 'value': 'Wi-Fi'}\n</Answer>"
+        );
+        // ...and reads back, on that screen, as a tap at the centre.
+        let back = parse_on(&target, t.label_screen(&ctx)).unwrap();
+        assert_eq!(back.action, Action::click(0.5, 0.2));
+        assert!(back.repairs.contains(&Repair::LabelGrounded));
+        // A tap elsewhere on a labelled element keeps its position; other actions are as before.
+        let slider = render_answer(&Action::click(0.06, 0.3), Some("Level"));
+        assert_eq!(t.target_for(&slider, &ctx), t.target(&slider));
+        let back = render_answer(&Action::NavigateBack, None);
+        assert_eq!(t.target_for(&back, &ctx), t.target(&back));
+        // A label the screen lacks is a format error naming it; without the screen, as before.
+        let err = parse_on(
+            "<Answer>{'action': 'click', 'value': 'Bluetooth'}</Answer>",
+            t.label_screen(&ctx),
+        )
+        .unwrap_err();
+        assert_eq!(err.kind(), "unknown_element");
+        assert!(err.to_string().contains("\"Bluetooth\""), "{err}");
+        assert_eq!(parse(&target).unwrap_err().kind(), "bad_position");
+        // A position-grounded template neither strips positions nor rewrites targets.
+        let plain = PromptTemplate::compact_screen_answer();
+        assert!(plain.render(&ctx).user.contains("'Wi-Fi' [0.5, 0.2] off"));
+        assert_eq!(plain.target_for(&tap, &ctx), plain.target(&tap));
+        assert_eq!(plain.label_screen(&ctx), None);
+        // As a file: `"ground": "label"`.
+        let json = serde_json::to_string(&t).unwrap();
+        assert!(json.contains(r#""ground":"label""#), "{json}");
+        assert_eq!(serde_json::from_str::<PromptTemplate>(&json).unwrap(), t);
+    }
+
+    #[test]
+    fn a_step_is_read_against_its_own_screen() {
+        use crate::observation::{Observation, UiElement};
+        let element: UiElement = serde_json::from_value(serde_json::json!({
+            "text": "OK", "class": "android.widget.Button",
+            "bounds": {"left": 40, "top": 90, "right": 60, "bottom": 110}, "clickable": true
+        }))
+        .unwrap();
+        let obs = Observation {
+            screenshot: std::sync::Arc::new(image::RgbaImage::new(100, 200)),
+            ui: Some(std::sync::Arc::new(vec![element])),
+            foreground: None,
+            time_ms: 0,
+        };
+        let output = "<Answer>\n{'action': 'click', 'value': 'OK'}\n</Answer>";
+        let p = PromptTemplate::compact_labels_answer()
+            .read(output, &obs)
+            .unwrap();
+        // The element's centre pixel (50, 100), as the screen text writes it.
+        assert_eq!(p.action, Action::click(0.505, 0.5025));
+        let err = PromptTemplate::compact_screen_answer()
+            .read(output, &obs)
+            .unwrap_err();
+        assert_eq!(err.kind(), "bad_position");
     }
 
     #[test]

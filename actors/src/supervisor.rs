@@ -106,7 +106,11 @@ fn worker_args(state: &SupervisorState, slot: usize, incarnation: u32) -> EnvWor
         timeouts: cfg.timeouts.clone(),
         screenshots: cfg.screenshots,
         policy: cfg.policy.name(),
-        horizon: cfg.memory.as_ref().map(|m| m.cfg.horizon),
+        horizon: cfg
+            .memory
+            .as_ref()
+            .map_or(crate::memory::episodic::DEFAULT_HORIZON, |m| m.cfg.horizon),
+        memory: cfg.memory.is_some(),
         run_id: run_id(cfg),
     }
 }

@@ -33,8 +33,13 @@ pub struct Playthrough {
     /// SimWorld's replay is checked against them).
     pub before: StateProbe,
     pub states: Vec<StateProbe>,
-    /// TTME's episodic window, when the rollout has a memory.
-    window: Option<EpisodicWindow>,
+    /// The episodic window C^epi of this episode: kept by the worker whether or not the
+    /// rollout has TTME's Memory actor, since every training example carries one (the
+    /// dataset builders rebuild it from the recorded steps) and a prompt without it would be
+    /// one the model never saw in training.
+    window: EpisodicWindow,
+    /// Whether each step retrieves C^sem and C^exp from the Memory actor first.
+    memory: bool,
     /// Σ ψ(o_t) over the episode: k^task of the experience it leaves.
     screen_sum: Vec<f32>,
     /// The model's own summary of its progress, fed back at the next step.
@@ -52,12 +57,14 @@ pub struct StepMemoryContext {
 }
 
 impl Playthrough {
-    /// An episode of `a` starting from `before`; `horizon` is H of the episodic window when the
-    /// rollout has a memory, `learning` whether a learner takes its contexts.
+    /// An episode of `a` starting from `before`; `horizon` is H of the episodic window,
+    /// `memory` whether the rollout has TTME's Memory actor to retrieve from, `learning`
+    /// whether a learner takes its contexts.
     pub fn new(
         a: &Assignment,
         before: StateProbe,
-        horizon: Option<usize>,
+        horizon: usize,
+        memory: bool,
         learning: bool,
     ) -> Playthrough {
         Playthrough {
@@ -67,7 +74,8 @@ impl Playthrough {
             steps: Vec::new(),
             before,
             states: Vec::new(),
-            window: horizon.map(EpisodicWindow::new),
+            window: EpisodicWindow::new(horizon),
+            memory,
             screen_sum: Vec::new(),
             history: None,
             learn: learning.then(Vec::new),
@@ -77,7 +85,15 @@ impl Playthrough {
 
     /// Whether the episode reads TTME's memory (each step then retrieves first).
     pub fn has_memory(&self) -> bool {
-        self.window.is_some()
+        self.memory
+    }
+
+    /// The contexts of a step without a memory: the episodic window alone.
+    pub fn window_context(&self) -> Arc<StepContext> {
+        Arc::new(StepContext {
+            episodic: self.window.context(),
+            memory: Default::default(),
+        })
     }
 
     /// The probe after the last step (the start's before any).
@@ -97,9 +113,8 @@ impl Playthrough {
             semantic: crate::memory::bank::ids(&r.context.semantic),
             experiential: crate::memory::bank::ids(&r.context.experiential),
         };
-        let episodic = self.window.as_ref().map(EpisodicWindow::context);
         let context = Arc::new(StepContext {
-            episodic: episodic.unwrap_or_default(),
+            episodic: self.window.context(),
             memory: r.context,
         });
         StepMemoryContext { context, ids }
@@ -165,10 +180,8 @@ impl Playthrough {
         });
         self.states.push(probe);
         let n = next.filter(|_| !outcome.done)?;
-        if let Some(w) = &mut self.window {
-            let action: &Action = &self.steps[self.steps.len() - 1].action;
-            w.push(&obs, action, &n);
-        }
+        let action: &Action = &self.steps[self.steps.len() - 1].action;
+        self.window.push(&obs, action, &n);
         Some(n)
     }
 
@@ -209,7 +222,7 @@ impl Playthrough {
 
     /// Whether the episode leaves a lesson in memory (the rollout has one).
     pub fn remembers(&self) -> bool {
-        self.window.is_some()
+        self.memory
     }
 
     /// The chat (system, user) a model policy writes this episode's reflection g(τ) from.
@@ -228,7 +241,9 @@ impl Playthrough {
         run_id: &str,
         reflection: Result<Option<String>, String>,
     ) -> Option<Lesson> {
-        self.window.as_ref()?;
+        if !self.memory {
+            return None;
+        }
         let mut key = self.screen_sum.clone();
         l2_normalize(&mut key);
         let (mut experience, fallback) =
@@ -263,10 +278,12 @@ mod tests {
     use super::*;
     use crate::emulator::env::Env;
     use crate::emulator::sim::{tasks, SimConfig, SimWorld};
+    use crate::memory::episodic::DEFAULT_HORIZON;
     use crate::memory::{MemoryContext, Retrieved};
     use crate::trajectory::Outcome;
 
     fn start(horizon: Option<usize>, learning: bool) -> (SimWorld, Playthrough, Observation) {
+        let (h, memory) = (horizon.unwrap_or(DEFAULT_HORIZON), horizon.is_some());
         let task = tasks::suite(7, 1, &["contacts.".to_string()]).remove(0);
         let mut sim = SimWorld::new(SimConfig::default());
         let obs = sim.reset(&task).unwrap();
@@ -279,7 +296,7 @@ mod tests {
             generation: 0,
             attempt: 1,
         };
-        (sim, Playthrough::new(&a, before, horizon, learning), obs)
+        (sim, Playthrough::new(&a, before, h, memory, learning), obs)
     }
 
     fn decision(action: Action, format_error: Option<&str>, version: u64) -> Decision {
@@ -415,6 +432,29 @@ mod tests {
             .map(|c| c.policy_version)
             .collect();
         assert_eq!(versions, vec![5, 4]);
+    }
+
+    #[test]
+    fn without_a_memory_the_episodic_window_is_still_kept() {
+        // Training examples always carry the window (the dataset builders rebuild it), so a
+        // memory-less rollout or evaluation must prompt with it too.
+        let (mut sim, mut play, obs) = start(None, false);
+        assert!(play.window_context().episodic.is_empty());
+        let open = decision(
+            Action::OpenApp {
+                app: "Contacts".into(),
+            },
+            None,
+            0,
+        );
+        act(&mut sim, &mut play, 0, obs, open, None).unwrap();
+        let context = play.window_context();
+        assert_eq!(context.episodic.len(), 1);
+        assert!(
+            context.episodic[0].action.contains("Contacts"),
+            "{context:?}"
+        );
+        assert_eq!(context.memory, MemoryContext::default());
     }
 
     #[test]

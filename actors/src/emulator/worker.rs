@@ -37,8 +37,10 @@ pub struct EnvWorkerArgs {
     pub timeouts: Timeouts,
     pub screenshots: bool,
     pub policy: &'static str,
-    /// H of the episodic window when the rollout has a memory.
-    pub horizon: Option<usize>,
+    /// H of the episodic window (kept with or without a memory).
+    pub horizon: usize,
+    /// Whether the rollout has TTME's Memory actor (each step retrieves from it).
+    pub memory: bool,
     /// Qualifies episode ids in the memory, which outlives runs (`<run>/<episode>`).
     pub run_id: Arc<str>,
 }
@@ -52,7 +54,8 @@ pub struct EnvWorkerState {
     timeouts: Timeouts,
     screenshots: bool,
     policy: &'static str,
-    horizon: Option<usize>,
+    horizon: usize,
+    memory: bool,
     run_id: Arc<str>,
 }
 
@@ -179,7 +182,7 @@ impl EnvWorkerActor {
         .await?;
         phase("env", t0);
         let learning = state.peers.get().learner.is_some();
-        let mut play = Playthrough::new(&a, before, state.horizon, learning);
+        let mut play = Playthrough::new(&a, before, state.horizon, state.memory, learning);
         for index in 0..a.task.step_budget {
             match self.step(state, &mut play, &session, index, obs).await? {
                 Some(next) => obs = next,
@@ -223,7 +226,10 @@ impl EnvWorkerActor {
             phase("retrieval", t0);
             memory = Some(play.retrieved(r));
         }
-        let context = memory.as_ref().map(|m| m.context.clone());
+        let context = Some(match &memory {
+            Some(m) => m.context.clone(),
+            None => play.window_context(),
+        });
         let t0 = Instant::now();
         // Asked again of a restarted Inference: a model keeps no per-episode state, and a
         // scripted policy's successor refuses a session it never began (the episode is then
@@ -407,6 +413,7 @@ impl Actor for EnvWorkerActor {
             screenshots: args.screenshots,
             policy: args.policy,
             horizon: args.horizon,
+            memory: args.memory,
             run_id: args.run_id,
         })
     }

@@ -258,7 +258,7 @@ fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: Infer
                     seed: model_policy::step_seed(seed, &episode, step),
                 };
                 let answer = complete(&server, prompter.request(&input))
-                    .map(|completion| prompter.decide(&completion));
+                    .map(|completion| prompter.decide(&completion, &obs));
                 metrics::histogram!(telemetry::GENERATION_LATENCY)
                     .record(started.elapsed().as_secs_f64());
                 let _ = reply.send(answer);

@@ -31,7 +31,7 @@ use super::policy::{Decision, Policy, PolicyError};
 use crate::action::Action;
 use crate::memory::StepContext;
 use crate::observation::Observation;
-use crate::prompt::{self, PromptContext, PromptTemplate};
+use crate::prompt::{PromptContext, PromptTemplate};
 use crate::task::{splitmix64, TaskInstance};
 use crate::telemetry;
 
@@ -198,10 +198,11 @@ impl Prompter {
         self.tokenizer.decode(&ids, true).unwrap_or_default()
     }
 
-    /// Reads a completion: the parsed action, or a recorded format failure.
-    pub fn decide(&self, completion: &Completion) -> Decision {
+    /// Reads a completion of a step on `obs`: the parsed action, or a recorded format failure.
+    /// A label-grounded template's taps resolve against `obs`'s elements.
+    pub fn decide(&self, completion: &Completion, obs: &Observation) -> Decision {
         let output = self.text(&completion.generation);
-        match prompt::parse(&output) {
+        match self.encoder.template.read(&output, obs) {
             Ok(parsed) => Decision {
                 action: parsed.action,
                 output: Some(output),
@@ -404,7 +405,7 @@ impl Policy for ModelSession {
             .recv()
             .map_err(|_| PolicyError::Model("the model thread is gone".into()))?
             .map_err(|e| PolicyError::Model(e.to_string()))?;
-        let decision = served.prompter.decide(&completion);
+        let decision = served.prompter.decide(&completion, obs);
         ep.step += 1;
         ep.history = decision.summary;
         Ok(decision.action)

@@ -35,7 +35,7 @@ use ractor::{Actor, ActorProcessingErr, ActorRef};
 use super::checkpoint::{self, TrainerState};
 use super::evolve::{GrpoStep, GrpoTrainer, Sampled};
 use super::policy::{TrainPolicy, Trainable};
-use super::reward::reward;
+use super::reward::reward_on;
 use super::sync::{publish, StalenessGate};
 use super::LearnerError;
 use crate::inference::model::generate::GenerationRequest;
@@ -362,7 +362,8 @@ impl Worker {
                 };
                 oldest = oldest.min(done.version);
                 let text = policy.decode(&done.generation.tokens);
-                let r = reward(&cfg.reward, &text, &c.example.reference);
+                let screen = policy.prompts.template.label_screen(&c.example.context);
+                let r = reward_on(&cfg.reward, &text, &c.example.reference, screen);
                 group.push((done.generation.tokens, done.generation.logprobs, r));
             }
             if let Some(e) = failed {

@@ -17,7 +17,7 @@ use super::dataset::Example;
 use super::grpo::{group_advantages, group_loss, ClipRange, Completion, LossStats};
 use super::optim::{accumulate, AdamW};
 use super::policy::TrainPolicy;
-use super::reward::{reward, Reference, RewardBreakdown, RewardConfig};
+use super::reward::{reward_on, Reference, RewardBreakdown, RewardConfig};
 use super::schedule::CosineSchedule;
 use super::LearnerError;
 use crate::inference::model::config::Config;
@@ -141,7 +141,9 @@ pub struct GrpoTrainer {
     reference: Qwen25Vl,
     pub opt: AdamW,
     pub cfg: GrpoConfig,
-    contexts: Vec<(Prompt, Reference)>,
+    /// Each context's prompt, reference, and the screen its label-grounded taps resolve
+    /// against ([`PromptTemplate::label_screen`](crate::prompt::PromptTemplate::label_screen)).
+    contexts: Vec<(Prompt, Reference, Option<String>)>,
     pub step: u64,
 }
 
@@ -162,7 +164,14 @@ impl GrpoTrainer {
         let mut t = GrpoTrainer::online(policy, cfg)?;
         t.contexts = examples
             .iter()
-            .map(|e| Ok((t.policy.encode_example(e)?, e.reference.clone())))
+            .map(|e| {
+                let screen = t.policy.prompts.template.label_screen(&e.context);
+                Ok((
+                    t.policy.encode_example(e)?,
+                    e.reference.clone(),
+                    screen.map(str::to_string),
+                ))
+            })
             .collect::<Result<Vec<_>, LearnerError>>()?;
         Ok(t)
     }
@@ -249,7 +258,8 @@ impl GrpoTrainer {
         for (k, gen) in gens.into_iter().enumerate() {
             let c = contexts[k / g];
             let text = self.policy.decode(&gen.tokens);
-            let r = reward(&self.cfg.reward, &text, &self.contexts[c].1);
+            let (_, reference, screen) = &self.contexts[c];
+            let r = reward_on(&self.cfg.reward, &text, reference, screen.as_deref());
             out[k / g].push((gen.tokens, gen.logprobs, r));
         }
         Ok(out)
@@ -269,12 +279,9 @@ impl GrpoTrainer {
             .iter()
             .zip(contexts)
             .map(|(g, &c)| {
-                reward(
-                    &self.cfg.reward,
-                    &self.policy.decode(&g.tokens),
-                    &self.contexts[c].1,
-                )
-                .total
+                let (_, reference, screen) = &self.contexts[c];
+                let text = self.policy.decode(&g.tokens);
+                reward_on(&self.cfg.reward, &text, reference, screen.as_deref()).total
             })
             .sum();
         Ok(total / contexts.len().max(1) as f64)

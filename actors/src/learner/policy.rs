@@ -181,7 +181,18 @@ impl TrainPolicy {
     /// `target` is a full rendered output; the template keeps what it asks for (the
     /// `<Answer>` section alone for an answer-only template).
     pub fn encode_target(&self, target: &str) -> Result<Vec<u32>, LearnerError> {
-        let target = self.prompts.template.target(target);
+        self.tokenize_target(self.prompts.template.target(target))
+    }
+
+    /// [`TrainPolicy::encode_target`] of an example, written for its screen: a label-grounded
+    /// template's taps name their label ([`PromptTemplate::target_for`]).
+    ///
+    /// [`PromptTemplate::target_for`]: crate::prompt::PromptTemplate::target_for
+    pub fn encode_example_target(&self, e: &Example) -> Result<Vec<u32>, LearnerError> {
+        self.tokenize_target(&self.prompts.template.target_for(&e.target, &e.context))
+    }
+
+    fn tokenize_target(&self, target: &str) -> Result<Vec<u32>, LearnerError> {
         let enc = self
             .tokenizer
             .encode(target, false)

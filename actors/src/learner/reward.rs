@@ -232,6 +232,17 @@ pub struct RewardBreakdown {
 
 /// R(y, x) of one output against its reference.
 pub fn reward(cfg: &RewardConfig, output: &str, reference: &Reference) -> RewardBreakdown {
+    reward_on(cfg, output, reference, None)
+}
+
+/// [`reward`] of an output of a label-grounded template, whose taps resolve against `screen`
+/// (the step's accessibility text, [`prompt::parse_on`]); `None` is [`reward`].
+pub fn reward_on(
+    cfg: &RewardConfig,
+    output: &str,
+    reference: &Reference,
+    screen: Option<&str>,
+) -> RewardBreakdown {
     let skipped = |format: f64| RewardBreakdown {
         format,
         type_match: 0.0,
@@ -240,7 +251,7 @@ pub fn reward(cfg: &RewardConfig, output: &str, reference: &Reference) -> Reward
         acc: 0.0,
         total: cfg.w_format * format,
     };
-    let parsed = match prompt::parse(output) {
+    let parsed = match prompt::parse_on(output, screen) {
         Ok(p) if format_holds(cfg.format, &p.repairs) => p,
         _ => return skipped(0.0),
     };
@@ -461,6 +472,31 @@ mod tests {
             &click_ref(),
         );
         assert!(close(r.total, 0.75));
+    }
+
+    #[test]
+    fn a_tap_by_label_is_judged_where_its_element_is() {
+        let cfg = RewardConfig::paper();
+        let rule = FormatRule::Tagged.for_output(OutputForm::Answer);
+        let cfg = RewardConfig {
+            format: rule,
+            ..cfg
+        };
+        let screen = "'Cancel' [0.2, 0.5]\n'OK' [0.5, 0.5]";
+        let ok = "<Answer>\n{'action': 'click', 'value': 'OK'}\n</Answer>";
+        let r = reward_on(&cfg, ok, &click_ref(), Some(screen));
+        assert_eq!(r.param_kind, ParamKind::Point);
+        assert!(close(r.total, 1.0), "{r:?}");
+        let wrong = ok.replace("OK", "Cancel");
+        let r = reward_on(&cfg, &wrong, &click_ref(), Some(screen));
+        assert!(close(r.param, 0.0) && close(r.total, 0.75), "{r:?}");
+        // A label the screen lacks, or no screen to resolve against: no format reward.
+        let absent = ok.replace("OK", "Apply");
+        assert!(close(
+            reward_on(&cfg, &absent, &click_ref(), Some(screen)).total,
+            0.0
+        ));
+        assert!(close(reward(&cfg, ok, &click_ref()).total, 0.0));
     }
 
     #[test]

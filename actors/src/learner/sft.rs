@@ -124,7 +124,7 @@ pub fn encode_all(
         .map(|e| {
             Ok(Encoded {
                 prompt: policy.encode_example(e)?,
-                target: policy.encode_target(&e.target)?,
+                target: policy.encode_example_target(e)?,
             })
         })
         .collect()
@@ -269,9 +269,11 @@ impl SftTrainer {
                 .iter()
                 .enumerate()
             {
-                if let Ok(p) = prompt::parse(&self.policy.decode(&g.tokens)) {
+                let e = &examples[start + k];
+                let screen = self.policy.prompts.template.label_screen(&e.context);
+                if let Ok(p) = prompt::parse_on(&self.policy.decode(&g.tokens), screen) {
                     parsed += 1;
-                    if p.action.kind() == examples[start + k].kind() {
+                    if p.action.kind() == e.kind() {
                         right += 1;
                     }
                 }

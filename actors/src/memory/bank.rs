@@ -60,7 +60,7 @@ impl Default for MemoryConfig {
     fn default() -> MemoryConfig {
         MemoryConfig {
             dir: PathBuf::from("memory"),
-            horizon: 10,
+            horizon: super::episodic::DEFAULT_HORIZON,
             semantic_k: 3,
             experiential_k: 3,
             lambda: 0.7,

@@ -29,6 +29,9 @@ pub struct Transition {
     pub after: String,
 }
 
+/// H of the episodic window unless a memory configures it: the released SE-GA code's 10.
+pub const DEFAULT_HORIZON: usize = 10;
+
 /// The sliding window of the last `horizon` transitions of one episode.
 #[derive(Clone, Debug)]
 pub struct EpisodicWindow {

@@ -12,6 +12,7 @@ fn field<'a>(object: &'a Literal, names: &[&str]) -> Option<&'a Literal> {
 /// Turns the answer object into an action and the label of the element it taps.
 pub(super) fn answer_to_action(
     object: &Literal,
+    screen: Option<&str>,
     repairs: &mut Vec<Repair>,
 ) -> Result<(Action, Option<String>), FormatError> {
     if !matches!(object, Literal::Dict(_)) {
@@ -45,18 +46,23 @@ pub(super) fn answer_to_action(
             })
         }
     };
+    let label = matches!(kind, ActionKind::Click | ActionKind::LongPress)
+        .then(|| value.trim().to_string())
+        .filter(|l| !l.is_empty());
     let position = match kind {
         ActionKind::Click | ActionKind::LongPress | ActionKind::Scroll => {
             // AndroidWorld-style answers put the point's `x` and `y` beside the action.
             let raw = field(object, &["position", "point", "coordinate", "coordinates"])
                 .or_else(|| object.get("x").map(|_| object));
-            read_position(kind, raw, repairs)?
+            match (screen, &label) {
+                (Some(screen), Some(l)) if is_empty_position(raw) => {
+                    ground_label(screen, l, repairs)?
+                }
+                _ => read_position(kind, raw, repairs)?,
+            }
         }
         _ => Vec::new(),
     };
-    let label = matches!(kind, ActionKind::Click | ActionKind::LongPress)
-        .then(|| value.trim().to_string())
-        .filter(|l| !l.is_empty());
     let answer = Answer {
         action: name,
         value,
@@ -67,6 +73,29 @@ pub(super) fn answer_to_action(
         other => FormatError::InvalidAction(other),
     })?;
     Ok((action, label))
+}
+
+fn is_empty_position(raw: Option<&Literal>) -> bool {
+    match raw {
+        None | Some(Literal::Null) => true,
+        Some(Literal::List(items)) => items.is_empty(),
+        Some(Literal::Str(s)) => s.trim().trim_matches(['[', ']']).trim().is_empty(),
+        Some(_) => false,
+    }
+}
+
+/// The position of a tap named by label alone: its element's centre on `screen`.
+fn ground_label(
+    screen: &str,
+    label: &str,
+    repairs: &mut Vec<Repair>,
+) -> Result<Vec<f32>, FormatError> {
+    let p =
+        super::screen::label_point(screen, label).ok_or_else(|| FormatError::UnknownElement {
+            label: label.to_string(),
+        })?;
+    repairs.push(Repair::LabelGrounded);
+    Ok(vec![p.x, p.y])
 }
 
 /// Reads a position into normalised coordinates (module doc: the 0..1 / 0..1000 rule).

@@ -68,6 +68,9 @@ pub enum Repair {
     ThousandthsPosition,
     /// The position (or one of its coordinates) was written as a string.
     StringPosition,
+    /// A tap named its element by label alone and was resolved against the screen
+    /// ([`parse_on`](super::parse::parse_on)): the answer a label-grounded template asks for.
+    LabelGrounded,
 }
 
 /// Why an output earns no format reward. Snippets are cut to a few dozen characters.
@@ -100,6 +103,8 @@ pub enum FormatError {
     },
     #[error("invalid answer: {0}")]
     InvalidAction(#[source] ActionError),
+    #[error("the answer taps {label:?}, which no element on this screen is labelled")]
+    UnknownElement { label: String },
 }
 
 impl FormatError {
@@ -116,6 +121,7 @@ impl FormatError {
             FormatError::UnknownAction(_) => "unknown_action",
             FormatError::BadPosition { .. } => "bad_position",
             FormatError::InvalidAction(_) => "invalid_action",
+            FormatError::UnknownElement { .. } => "unknown_element",
         }
     }
 }

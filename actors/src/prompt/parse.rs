@@ -59,6 +59,16 @@ pub struct ParsedOutput {
 
 /// Reads a policy output; see the module doc for what it forgives.
 pub fn parse(output: &str) -> Result<ParsedOutput, FormatError> {
+    parse_on(output, None)
+}
+
+/// [`parse`] for a label-grounded template ([`Grounding::Label`](super::Grounding::Label)): a
+/// click or long press that names an element (`value`) and gives no position taps the centre
+/// of that element on `screen`, the step's accessibility text
+/// ([`label_point`](super::screen::label_point); repair [`Repair::LabelGrounded`]); a label
+/// the screen does not show is [`FormatError::UnknownElement`]. With `screen` `None` it is
+/// [`parse`].
+pub fn parse_on(output: &str, screen: Option<&str>) -> Result<ParsedOutput, FormatError> {
     if output.len() > MAX_OUTPUT_BYTES {
         return Err(FormatError::TooLong {
             bytes: output.len(),
@@ -83,7 +93,7 @@ pub fn parse(output: &str) -> Result<ParsedOutput, FormatError> {
     let rationale = text_of(Section::DecisionRationale);
     let history_summary = text_of(Section::HistorySummary);
     let object = find_answer(output, &marks, &mut repairs)?;
-    let (action, answer_label) = answer_to_action(&object, &mut repairs)?;
+    let (action, answer_label) = answer_to_action(&object, screen, &mut repairs)?;
     Ok(ParsedOutput {
         progress,
         rationale,

@@ -140,8 +140,36 @@ pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<Strin
     Some(out.trim_end().to_string())
 }
 
+/// The answer object of a tap named by its label alone: `{'action': 'click', 'value': 'Wi-Fi'}`.
+pub fn render_label_answer(action: &Action, label: &str) -> String {
+    let answer = action.to_answer(Some(label));
+    format!(
+        "{{'action': {}, 'value': {}}}",
+        quote(&answer.action),
+        quote(&answer.value)
+    )
+}
+
+/// `text` (a rendered output or its answer section) with a tap's answer object rewritten to
+/// name its label alone, where that label reaches the tapped point on `screen`
+/// ([`super::screen::label_reaches`]); otherwise `text` unchanged.
+pub fn ground_by_label(text: &str, screen: &str) -> String {
+    let Ok(parsed) = super::parse(text) else {
+        return text.to_string();
+    };
+    match parsed.answer_label.as_deref() {
+        Some(label) if super::screen::label_reaches(screen, label, &parsed.action) => text
+            .replacen(
+                &render_answer_object(&parsed.action, Some(label)),
+                &render_label_answer(&parsed.action, label),
+                1,
+            ),
+        _ => text.to_string(),
+    }
+}
+
 /// A single-quoted literal that the reader turns back into `s` exactly.
-fn quote(s: &str) -> String {
+pub(super) fn quote(s: &str) -> String {
     let mut out = String::with_capacity(s.len() + 2);
     out.push('\'');
     for c in s.chars() {

@@ -56,6 +56,7 @@ impl Runner {
             PromptChoice::Compact => PromptTemplate::compact(),
             PromptChoice::CompactScreen => PromptTemplate::compact_screen(),
             PromptChoice::CompactScreenAnswer => PromptTemplate::compact_screen_answer(),
+            PromptChoice::CompactLabelsAnswer => PromptTemplate::compact_labels_answer(),
             PromptChoice::File(p) => PromptTemplate::load(p)?,
         };
         let text = serde_json::to_string_pretty(&template)? + "\n";

@@ -81,6 +81,9 @@ pub enum PromptChoice {
     /// `PromptTemplate::compact_screen_answer()`: compact_screen answering with the `<Answer>`
     /// section alone (no reasoning sections, no history summary).
     CompactScreenAnswer,
+    /// `PromptTemplate::compact_labels_answer()`: compact_screen_answer grounded by label (the
+    /// elements listed by label alone; a tap answers with the label it names).
+    CompactLabelsAnswer,
     /// A template JSON file (absolute once parsed).
     File(PathBuf),
 }
@@ -489,6 +492,7 @@ impl Scenario {
             "compact" => PromptChoice::Compact,
             "compact_screen" => PromptChoice::CompactScreen,
             "compact_screen_answer" => PromptChoice::CompactScreenAnswer,
+            "compact_labels_answer" => PromptChoice::CompactLabelsAnswer,
             p => PromptChoice::File(dir.join(p)),
         };
         let device = match &file.device {
@@ -792,6 +796,12 @@ ablate = ["no_ttme"]
         ))
         .unwrap();
         assert_eq!(answer.prompt, PromptChoice::CompactScreenAnswer);
+        let labels = parse(&OK.replace(
+            r#"prompt = "compact""#,
+            r#"prompt = "compact_labels_answer""#,
+        ))
+        .unwrap();
+        assert_eq!(labels.prompt, PromptChoice::CompactLabelsAnswer);
         assert_eq!(s.variants.len(), 2);
         let v = &s.variants[1];
         assert!(!v.round(&s, 1).rollout.ttme);

@@ -115,13 +115,49 @@ fn a_step_prompt_holds_the_template_the_screenshot_and_the_summary() {
 }
 
 #[test]
+fn a_label_grounded_answer_taps_the_named_element_of_its_own_screen() {
+    let ck = Checkpoint::load(&tiny(), &Device::Cpu, DType::F32).unwrap();
+    let prompter = Prompter::new(
+        &ck,
+        PromptTemplate::compact_labels_answer(),
+        Decoding::default(),
+    );
+    let (_, obs) = first_observation();
+    let element = obs
+        .elements()
+        .iter()
+        .find(|e| !e.label().is_empty())
+        .expect("the home screen has labelled elements")
+        .clone();
+    let answer = format!(
+        "<Answer>\n{{'action': 'click', 'value': '{}'}}\n</Answer>",
+        element.label()
+    );
+    let d = prompter.decide(&completion(&ck, &answer), &obs);
+    assert_eq!(d.format_error, None, "{answer}");
+    let at = element.bounds.center_point(obs.width(), obs.height());
+    assert_eq!(d.action, Action::click(at.x, at.y));
+    let absent = "<Answer>\n{'action': 'click', 'value': 'No such element'}\n</Answer>";
+    let d = prompter.decide(&completion(&ck, absent), &obs);
+    assert_eq!(d.action, Action::Wait);
+    assert!(
+        d.format_error
+            .as_deref()
+            .is_some_and(|e| e.contains("No such element")),
+        "{:?}",
+        d.format_error
+    );
+}
+
+#[test]
 fn answers_become_actions_and_malformed_ones_are_recorded_failures() {
     let ck = Checkpoint::load(&tiny(), &Device::Cpu, DType::F32).unwrap();
     let prompter = Prompter::new(&ck, PromptTemplate::default(), Decoding::default());
     let action = Action::click(0.25, 0.5);
     let reasoning = Reasoning::scripted(None, &action, Some("Alarm"));
     let text = render_output(&reasoning, &action, Some("Alarm"));
-    let d = prompter.decide(&completion(&ck, &text));
+    let (_, obs) = first_observation();
+    let d = prompter.decide(&completion(&ck, &text), &obs);
     assert_eq!(d.format_error, None, "{text}");
     assert_eq!(d.version, 3);
     assert_eq!(
@@ -133,7 +169,7 @@ fn answers_become_actions_and_malformed_ones_are_recorded_failures() {
         other => panic!("expected a click, got {other:?}"),
     }
     for bad in ["the weather is nice", "<Answer>{'action': 'fly'}</Answer>"] {
-        let d = prompter.decide(&completion(&ck, bad));
+        let d = prompter.decide(&completion(&ck, bad), &obs);
         assert_eq!(
             d.action,
             Action::Wait,
