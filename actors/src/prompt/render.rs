@@ -118,13 +118,6 @@ pub fn render_answer_object(action: &Action, label: Option<&str>) -> String {
     )
 }
 
-/// What [`accessibility_text`] writes after an element's position: a switch's state, a text
-/// field's mark (read back by `prompt::screen`).
-pub(super) const SCREEN_FLAGS: [&str; 3] = [FLAG_ON, FLAG_OFF, FLAG_FIELD];
-const FLAG_ON: &str = " on";
-const FLAG_OFF: &str = " off";
-const FLAG_FIELD: &str = " field";
-
 /// The screen's accessibility text for a prompt (`{screen}`): each labelled element on a
 /// line, its label and centre point written as the answer writes a value and a position
 /// (`'Save' [0.9138889, 0.0625]`), `on`/`off` after a switch and `field` after a text field —
@@ -137,10 +130,10 @@ pub fn accessibility_text(obs: &crate::observation::Observation) -> Option<Strin
         let c = e.bounds.center_point(w, h);
         out.push_str(&format!("{} [{}, {}]", quote(e.label()), c.x, c.y));
         if e.checkable {
-            out.push_str(if e.checked { FLAG_ON } else { FLAG_OFF });
+            out.push_str(if e.checked { " on" } else { " off" });
         }
         if e.editable {
-            out.push_str(FLAG_FIELD);
+            out.push_str(" field");
         }
         out.push('\n');
     }

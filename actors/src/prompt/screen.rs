@@ -49,15 +49,16 @@ pub fn screen_lines(text: &str) -> Vec<ScreenLine> {
     text.lines().filter_map(screen_line).collect()
 }
 
+/// The flags [`render::accessibility_text`](super::render::accessibility_text) writes after a
+/// position.
+const FLAGS: [&str; 3] = [" on", " off", " field"];
+
 /// Reads one line from its end, where the writer's format is fixed (`[x, y]` then the flags),
 /// so a label holding brackets or quotes cannot confuse it.
 fn screen_line(line: &str) -> Option<ScreenLine> {
     let mut body = line.trim_end();
     let mut rest = String::new();
-    while let Some(flag) = super::render::SCREEN_FLAGS
-        .iter()
-        .find(|f| body.ends_with(*f))
-    {
+    while let Some(flag) = FLAGS.iter().find(|f| body.ends_with(*f)) {
         rest.insert_str(0, flag);
         body = &body[..body.len() - flag.len()];
     }
