@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::action::Action;
-use crate::trajectory::{Step, Trajectory};
+use crate::trajectory::{Step, StepMemory, Trajectory};
 
 pub mod evolve;
 pub mod ground;
@@ -87,6 +87,12 @@ pub struct Row {
     /// The screen's accessibility text (a `{screen}` prompt slot), when known.
     #[serde(default)]
     pub screen_text: Option<String>,
+    /// C^sem: the rules the step's prompt showed, best first (empty without TTME).
+    #[serde(default)]
+    pub rules: Vec<String>,
+    /// C^exp: the experience summaries the step's prompt showed, best first.
+    #[serde(default)]
+    pub experiences: Vec<String>,
     /// Grounding rows: the target element's box, normalised (left, top, right, bottom).
     pub bbox: Option<[f32; 4]>,
     /// The task instance the trajectory comes from.
@@ -245,6 +251,11 @@ pub fn trajectories(rows: &[Row]) -> Result<Vec<(String, Trajectory)>, DataError
             target: r.target.clone(),
             screen: r.screen.clone(),
             screen_text: r.screen_text.clone(),
+            memory: (!r.rules.is_empty() || !r.experiences.is_empty()).then(|| StepMemory {
+                rules: r.rules.clone(),
+                experiences: r.experiences.clone(),
+                ..StepMemory::default()
+            }),
             ..Step::of_action(r.step, action)
         };
         match out.last_mut() {
@@ -476,6 +487,13 @@ mod tests {
             let rel = RunDir::shot_relative(&self.episode, step.index);
             crate::recorder::write_png(&self.run.root.join(&rel), &obs.screenshot).unwrap();
             step.screenshot = Some(rel);
+            // What a TTME prompt showed at the step (the oracle's steps have none of their own).
+            step.memory = Some(StepMemory {
+                semantic: vec![7],
+                experiential: vec![],
+                rules: vec![format!("rule for step {}", step.index)],
+                experiences: vec!["an experience".into()],
+            });
         }
     }
 
@@ -603,6 +621,21 @@ mod tests {
             .all(|r| !r.instruction.is_empty() && r.template == "cross_app.note_share_sms"));
         let t = trajectories(&ds.evolve).unwrap();
         assert_eq!(t.len(), card.evolve.trajectories);
+        // Each recorded step's C^sem and C^exp reach its row, and the row's training example.
+        for r in &ds.evolve {
+            assert_eq!(r.rules.len(), 1, "{}", r.id);
+            if r.source == Source::Episode {
+                assert_eq!(r.rules, [format!("rule for step {}", r.step)], "{}", r.id);
+            }
+            assert_eq!(r.experiences, ["an experience"], "{}", r.id);
+        }
+        let examples = crate::learner::dataset::from_trajectories(&t, 10, Some(&out)).unwrap();
+        assert_eq!(examples.len(), ds.evolve.len());
+        for (e, r) in examples.iter().zip(&ds.evolve) {
+            assert_eq!(e.context.semantic, r.rules, "{}", r.id);
+            assert_eq!(e.context.experiential, r.experiences, "{}", r.id);
+        }
+        assert!(ds.ground.iter().all(|r| r.rules.is_empty()));
         // Same seed, same dataset.
         let again = root.join("ds2");
         build(&config(vec![run.root.clone()], again.clone(), false)).unwrap();

@@ -35,6 +35,11 @@ pub struct Retrieved {
     pub success: Option<bool>,
 }
 
+/// The texts of retrieved memories, in their order (what a prompt shows of them).
+pub fn texts(retrieved: &[Retrieved]) -> Vec<String> {
+    retrieved.iter().map(|r| r.text.clone()).collect()
+}
+
 /// C^sem and C^exp for one step.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct MemoryContext {

@@ -117,18 +117,8 @@ impl PromptContext {
             instruction: instruction.to_string(),
             history_summary,
             episodic: step.episodic.clone(),
-            semantic: step
-                .memory
-                .semantic
-                .iter()
-                .map(|r| r.text.clone())
-                .collect(),
-            experiential: step
-                .memory
-                .experiential
-                .iter()
-                .map(|r| r.text.clone())
-                .collect(),
+            semantic: crate::memory::texts(&step.memory.semantic),
+            experiential: crate::memory::texts(&step.memory.experiential),
             screen: None,
         }
     }

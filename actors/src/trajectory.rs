@@ -63,11 +63,17 @@ pub struct Step {
     pub memory: Option<StepMemory>,
 }
 
-/// Which long-term memories a step saw: ids of semantic and experiential entries.
+/// Which long-term memories a step saw: ids of semantic and experiential entries, and their
+/// texts as the prompt showed them (C^sem's rules, C^exp's summaries, best first), so that a
+/// dataset built from the step trains on the prompt the policy was given.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StepMemory {
     pub semantic: Vec<u64>,
     pub experiential: Vec<u64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rules: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub experiences: Vec<String>,
 }
 
 fn yes() -> bool {

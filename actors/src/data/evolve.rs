@@ -365,6 +365,14 @@ pub fn build(runs: &[RunInput], cfg: &EvolveConfig, out: &Path) -> Result<Evolve
                 target: s.target.clone(),
                 screen: s.screen.clone(),
                 screen_text: s.screen_text.clone(),
+                rules: s
+                    .memory
+                    .as_ref()
+                    .map(|m| m.rules.clone())
+                    .unwrap_or_default(),
+                experiences: (s.memory.as_ref())
+                    .map(|m| m.experiences.clone())
+                    .unwrap_or_default(),
                 bbox: None,
                 template: c.task.template.clone(),
                 seed: c.task.seed,

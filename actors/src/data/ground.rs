@@ -174,6 +174,8 @@ pub fn build(
                 target,
                 screen: Some(describe_screen(obs)),
                 screen_text: crate::prompt::render::accessibility_text(obs),
+                rules: Vec::new(),
+                experiences: Vec::new(),
                 bbox,
                 template: task.template.clone(),
                 seed: task.seed,

@@ -112,6 +112,8 @@ impl Playthrough {
         let ids = StepMemory {
             semantic: crate::memory::bank::ids(&r.context.semantic),
             experiential: crate::memory::bank::ids(&r.context.experiential),
+            rules: crate::memory::texts(&r.context.semantic),
+            experiences: crate::memory::texts(&r.context.experiential),
         };
         let context = Arc::new(StepContext {
             episodic: self.window.context(),
@@ -390,6 +392,11 @@ mod tests {
         assert_eq!(
             (ids.semantic.clone(), ids.experiential.clone()),
             (vec![2], vec![2])
+        );
+        // The texts the prompt showed, for datasets built from the step.
+        assert_eq!(
+            (ids.rules.as_slice(), ids.experiences.as_slice()),
+            (&["a rule".to_string()][..], &["a rule".to_string()][..])
         );
         assert_eq!(play.after(), play.states.last().unwrap());
     }

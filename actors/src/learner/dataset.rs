@@ -228,7 +228,13 @@ pub fn from_trajectories(
                 _ => None,
             };
             let screen = s.screen_text.clone();
-            out.push(b.example(&s.action, s.target.as_deref(), reference, shot, screen));
+            let mut ex = b.example(&s.action, s.target.as_deref(), reference, shot, screen);
+            // C^sem and C^exp as the step's prompt showed them (none for scripted play).
+            if let Some(m) = &s.memory {
+                ex.context.semantic = m.rules.clone();
+                ex.context.experiential = m.experiences.clone();
+            }
+            out.push(ex);
             let after = t
                 .steps
                 .get(k + 1)
