@@ -23,6 +23,12 @@
 //! an SFT/GRPO trainer rebuilds each trajectory's episodic context from consecutive rows.
 //! The directory is built under a temporary name beside DIR and renamed into place: a failed
 //! or killed build leaves nothing half written.
+//!
+//! A row carries the C^sem rules and C^exp summaries its step's prompt showed. Rows that no
+//! TTME prompt produced (D_ground's oracle demonstrations) get them from a [`Recall`] when the
+//! build is given one (`data build --memory DIR`): what a rollout on that memory would retrieve
+//! for the row's instruction and screen, so a model trained on D_ground meets TTME prompts in
+//! training before it meets them in a rollout.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -143,6 +149,47 @@ pub struct Card {
     pub config: serde_json::Value,
 }
 
+/// C^sem and C^exp for a step no TTME prompt recorded them for: what a rollout's retrieval on
+/// a memory would give for this instruction and screen (`segactl data build --memory DIR`
+/// recalls from a memory directory).
+pub trait Recall {
+    /// The rule texts and the experience summaries, each best first.
+    fn recall(
+        &mut self,
+        instruction: &str,
+        screenshot: &image::RgbaImage,
+    ) -> Result<(Vec<String>, Vec<String>), Box<dyn std::error::Error + Send + Sync>>;
+}
+
+/// Fills the rules and experiences of D_ground's oracle rows from `recall` (element-grounding
+/// rows keep none: no rollout is told "Tap 'X'."). Screenshots are read back from `root`.
+fn recall_ground(
+    rows: &mut [Row],
+    root: &Path,
+    recall: &mut dyn Recall,
+) -> Result<usize, DataError> {
+    let mut filled = 0;
+    for r in rows.iter_mut().filter(|r| r.source == Source::Oracle) {
+        let path = root.join(&r.image);
+        let shot = image::open(&path)
+            .map_err(|e| DataError::Recall {
+                row: r.id.clone(),
+                source: Box::new(e),
+            })?
+            .to_rgba8();
+        let (rules, experiences) =
+            recall
+                .recall(&r.instruction, &shot)
+                .map_err(|source| DataError::Recall {
+                    row: r.id.clone(),
+                    source,
+                })?;
+        filled += usize::from(!rules.is_empty() || !experiences.is_empty());
+        (r.rules, r.experiences) = (rules, experiences);
+    }
+    Ok(filled)
+}
+
 /// Errors building or reading a dataset.
 #[derive(Debug, Error)]
 pub enum DataError {
@@ -161,6 +208,12 @@ pub enum DataError {
     },
     #[error("{what}: {detail}")]
     Input { what: String, detail: String },
+    #[error("recalling C^sem / C^exp for row {row}")]
+    Recall {
+        row: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
 }
 
 pub(crate) fn io_err(op: &'static str, path: &Path) -> impl FnOnce(std::io::Error) -> DataError {
@@ -390,6 +443,11 @@ fn suite_seed(cfg: &BuildConfig) -> Result<u64, DataError> {
 
 /// Builds D_ground and D_evolve from run directories into `cfg.out` (see the module doc).
 pub fn build(cfg: &BuildConfig) -> Result<Card, DataError> {
+    build_with(cfg, None)
+}
+
+/// [`build`], with D_ground's oracle rows given C^sem / C^exp by `recall` when there is one.
+pub fn build_with(cfg: &BuildConfig, recall: Option<&mut dyn Recall>) -> Result<Card, DataError> {
     let suite = suite_seed(cfg)?;
     let mut skipped = BTreeMap::new();
     let mut runs = Vec::new();
@@ -414,7 +472,11 @@ pub fn build(cfg: &BuildConfig) -> Result<Card, DataError> {
         .collect();
     let mut card = None;
     atomically(&cfg.out, |tmp| {
-        let ground = ground::build(&instances, &cfg.ground, tmp)?;
+        let mut ground = ground::build(&instances, &cfg.ground, tmp)?;
+        let recalled = match recall {
+            Some(r) => Some(recall_ground(&mut ground, tmp, r)?),
+            None => None,
+        };
         let ev = evolve::build(&runs, &cfg.evolve, tmp)?;
         write_rows(&tmp.join("ground.jsonl"), &ground)?;
         write_rows(&tmp.join("evolve.jsonl"), &ev.rows)?;
@@ -441,6 +503,7 @@ pub fn build(cfg: &BuildConfig) -> Result<Card, DataError> {
                 "evolve_size": cfg.evolve.size,
                 "include_gs": cfg.evolve.include_gs,
                 "skip_bad": cfg.evolve.skip_bad,
+                "recalled_ground_rows": recalled,
             }),
         };
         let path = tmp.join("dataset.json");
@@ -692,6 +755,73 @@ mod tests {
                 "{f}"
             );
         }
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    /// Recalls a rule naming the instruction and the screen's width; fails when told to.
+    struct ByInstruction {
+        calls: usize,
+        fail_at: Option<usize>,
+    }
+
+    impl Recall for ByInstruction {
+        fn recall(
+            &mut self,
+            instruction: &str,
+            shot: &image::RgbaImage,
+        ) -> Result<(Vec<String>, Vec<String>), Box<dyn std::error::Error + Send + Sync>> {
+            self.calls += 1;
+            if self.fail_at == Some(self.calls) {
+                return Err("the memory is locked".into());
+            }
+            Ok((vec![format!("{instruction} @{}", shot.width())], vec![]))
+        }
+    }
+
+    #[test]
+    fn a_recall_gives_the_oracle_rows_what_a_rollout_would_retrieve() {
+        let root = scratch("recall");
+        let run = make_run(&root.join("run"));
+        let out = root.join("ds");
+        let cfg = config(vec![run.root.clone()], out.clone(), false);
+        let mut recall = ByInstruction {
+            calls: 0,
+            fail_at: None,
+        };
+        let card = build_with(&cfg, Some(&mut recall)).unwrap();
+        let ds = read_dataset(&out).unwrap();
+        let oracle: Vec<&Row> = ds
+            .ground
+            .iter()
+            .filter(|r| r.source == Source::Oracle)
+            .collect();
+        assert!(!oracle.is_empty() && recall.calls == oracle.len());
+        for r in &oracle {
+            assert_eq!(r.rules, [format!("{} @360", r.instruction)], "{}", r.id);
+        }
+        assert!(ds
+            .ground
+            .iter()
+            .filter(|r| r.source == Source::Grounding)
+            .all(|r| r.rules.is_empty()));
+        assert_eq!(card.config["recalled_ground_rows"], oracle.len());
+        // A failing recall names the row and its cause, and leaves no dataset.
+        let again = root.join("ds2");
+        let mut failing = ByInstruction {
+            calls: 0,
+            fail_at: Some(2),
+        };
+        let err = build_with(
+            &config(vec![run.root.clone()], again.clone(), false),
+            Some(&mut failing),
+        )
+        .unwrap_err();
+        let chain = format!("{err}: {}", std::error::Error::source(&err).unwrap());
+        assert!(
+            chain.contains("row ") && chain.contains("the memory is locked"),
+            "{chain}"
+        );
+        assert!(!again.exists());
         let _ = std::fs::remove_dir_all(&root);
     }
 

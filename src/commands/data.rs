@@ -8,7 +8,11 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use sega_actors::data::evolve::EvolveConfig;
 use sega_actors::data::ground::GroundConfig;
-use sega_actors::data::{build, BuildConfig};
+use sega_actors::data::{build_with, BuildConfig, Recall};
+use sega_actors::inference::model::device::DeviceSpec;
+use sega_actors::memory::bank::MemoryBank;
+
+use super::memory::MemorySettings;
 
 use crate::cli::SimArgs;
 
@@ -53,6 +57,15 @@ pub struct BuildArgs {
     /// The suite the runs must be of (default: the seed their manifests record).
     #[arg(long)]
     suite_seed: Option<u64>,
+    /// A memory directory (a rollout's `--memory`) to recall C^sem / C^exp from for D_ground's
+    /// oracle rows, as a rollout on it would retrieve them (K, λ and strategy at the rollout's
+    /// defaults); without it those rows' prompts hold none.
+    #[arg(long, value_name = "DIR")]
+    memory: Option<PathBuf>,
+    /// φ for `--memory`: the MiniLM directory its rollouts used (default: the hashed n-gram
+    /// fallback). The memory refuses an encoder other than the one it was written with.
+    #[arg(long, value_name = "DIR", requires = "memory")]
+    text_encoder: Option<PathBuf>,
     /// The screen D_ground's oracle demonstrations are rendered at.
     #[command(flatten)]
     sim: SimArgs,
@@ -84,7 +97,13 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
                     seed: a.seed,
                 },
             };
-            let card = build(&cfg).with_context(|| format!("building {}", a.out.display()))?;
+            let mut recall = a
+                .memory
+                .as_deref()
+                .map(|d| open_recall(d, a.text_encoder.clone()))
+                .transpose()?;
+            let card = build_with(&cfg, recall.as_mut().map(|r| r as &mut dyn Recall))
+                .with_context(|| format!("building {}", a.out.display()))?;
             outln!("wrote {}", a.out.display())?;
             outln!(
                 "D_ground: {} rows {:?}; D_evolve: {} rows {:?} (D_GS share {:.3}); {} duplicates removed; skipped {:?}",
@@ -99,4 +118,40 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The memory a rollout wrote, recalled from as the rollout retrieves.
+struct BankRecall(MemoryBank);
+
+impl Recall for BankRecall {
+    fn recall(
+        &mut self,
+        instruction: &str,
+        screenshot: &image::RgbaImage,
+    ) -> Result<(Vec<String>, Vec<String>), Box<dyn std::error::Error + Send + Sync>> {
+        let (context, _) = self.0.retrieve(instruction, screenshot)?;
+        Ok((
+            sega_actors::memory::texts(&context.semantic),
+            sega_actors::memory::texts(&context.experiential),
+        ))
+    }
+}
+
+fn open_recall(dir: &std::path::Path, text_encoder: Option<PathBuf>) -> anyhow::Result<BankRecall> {
+    anyhow::ensure!(
+        sega_actors::memory::bank::is_memory_dir(dir),
+        "--memory {}: not a memory directory (no memory.json)",
+        dir.display()
+    );
+    let settings = MemorySettings {
+        dir: dir.display().to_string(),
+        text_encoder,
+        ..MemorySettings::default()
+    };
+    let setup = settings
+        .setup(dir, None, DeviceSpec::Cpu)?
+        .context("--memory names a directory, not off")?;
+    let bank = MemoryBank::open(setup.cfg, setup.text, setup.image)
+        .with_context(|| format!("opening memory {}", dir.display()))?;
+    Ok(BankRecall(bank))
 }

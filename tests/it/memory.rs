@@ -181,3 +181,90 @@ fn rebuild_switches_the_text_encoder() {
     assert!(!log.contains("hashed-ngram"), "{log}");
     assert!(dir.join("memory.before-rebuild").exists());
 }
+
+/// A dataset trains on the prompts TTME gave: rows of a rollout's steps carry the rules and
+/// experiences those prompts showed, and `data build --memory` recalls them for D_ground's
+/// oracle rows, which no prompt produced. A directory that is not a memory is refused before
+/// anything is written.
+#[test]
+fn datasets_carry_what_ttme_showed_and_recall_it_for_oracle_rows() {
+    let dir = scratch("mem", "recall");
+    let shots_rollout = |run: &str, seed: &str| {
+        ok(&segactl(&[
+            "rollout",
+            "--workers",
+            "2",
+            "--tasks",
+            "settings",
+            "--per-template",
+            "1",
+            "--seed",
+            seed,
+            "--out",
+            dir.to_str().unwrap(),
+            "--run-id",
+            run,
+            "--metrics-addr",
+            "off",
+            "--width",
+            "360",
+            "--height",
+            "800",
+            "--quiet",
+        ]))
+    };
+    shots_rollout("first", "0");
+    // The second run's prompts hold the first run's experiences.
+    shots_rollout("second", "1");
+    let (mem, data) = (dir.join("memory"), dir.join("ds"));
+    let build = |out: &Path, memory: &Path| {
+        segactl(&[
+            "data",
+            "build",
+            "--run",
+            dir.join("second").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--ground",
+            "40",
+            "--evolve",
+            "1000",
+            "--width",
+            "360",
+            "--height",
+            "800",
+            "--memory",
+            memory.to_str().unwrap(),
+        ])
+    };
+    ok(&build(&data, &mem));
+    let rows = |split: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(data.join(split))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let nonempty = |r: &serde_json::Value, k: &str| r[k].as_array().is_some_and(|a| !a.is_empty());
+    let evolve = rows("evolve.jsonl");
+    assert!(
+        evolve.iter().any(|r| nonempty(r, "experiences")),
+        "the rollout's rows keep what its prompts showed"
+    );
+    let ground = rows("ground.jsonl");
+    let oracle: Vec<_> = ground.iter().filter(|r| r["source"] == "oracle").collect();
+    assert!(!oracle.is_empty() && oracle.iter().all(|r| nonempty(r, "experiences")));
+    assert!(ground
+        .iter()
+        .filter(|r| r["source"] == "grounding")
+        .all(|r| !nonempty(r, "rules") && !nonempty(r, "experiences")));
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(card["config"]["recalled_ground_rows"], oracle.len());
+
+    let refused = dir.join("refused");
+    let o = build(&refused, &dir.join("second"));
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a memory directory"));
+    assert!(!refused.exists());
+}

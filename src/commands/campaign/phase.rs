@@ -358,6 +358,11 @@ impl Ctx<'_> {
         if !self.settings.goal_shift.enabled {
             a.push("--no-gs".into());
         }
+        let r = &self.settings.rollout;
+        if d.recall && r.ttme {
+            let memory = self.layout.memory(&self.variant.name, self.round, r.memory);
+            a.extend(["--memory".into(), path(&memory)]);
+        }
         a.extend(self.screen());
         os(&a)
     }
@@ -551,6 +556,15 @@ mod tests {
             assert_eq!(Path::new(&flag(a, "--out")).join(flag(a, "--run-id")), *run);
         }
         assert_ne!(run_one.file_name(), run_two.file_name());
+        // The round's dataset recalls C^sem / C^exp from the memory its rollout grew.
+        let data = ctx(&scenario, &layout, &full, 2).data();
+        assert_eq!(flag(&data, "--memory"), flag(&two, "--memory"));
+        let mut off = scenario.clone();
+        for r in &mut off.rounds {
+            r.data.recall = false;
+        }
+        let data = ctx(&off, &layout, &full, 2).data();
+        assert!(!data.iter().any(|a| a == "--memory"), "{data:?}");
     }
 
     /// The scenario's learning-rate schedule reaches `segactl train sft`, a round's override

@@ -166,6 +166,10 @@ pub struct Data {
     pub per_screen: usize,
     /// `round`: this round's rollout only; `all`: every round's so far.
     pub runs: RunScope,
+    /// With TTME on, D_ground's oracle rows recall C^sem / C^exp from the rollout's memory
+    /// (`data build --memory`), so the next round's model has met TTME prompts in training;
+    /// `false` leaves them empty there.
+    pub recall: bool,
 }
 
 impl Default for Data {
@@ -176,6 +180,7 @@ impl Default for Data {
             grounding_share: 0.5,
             per_screen: 3,
             runs: RunScope::Round,
+            recall: true,
         }
     }
 }
