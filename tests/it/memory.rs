@@ -25,6 +25,14 @@ fn stats(dir: &Path, encoder: Option<&str>) -> serde_json::Value {
 }
 
 fn rollout(out: &Path, run: &str, extra: &[&str]) -> String {
+    let mut args = vec!["--no-screenshots"];
+    args.extend_from_slice(extra);
+    rollout_recording(out, run, &args)
+}
+
+/// A two-worker oracle rollout of the Settings templates, screenshots recorded unless `extra`
+/// says `--no-screenshots`.
+fn rollout_recording(out: &Path, run: &str, extra: &[&str]) -> String {
     let mut args = vec![
         "rollout",
         "--workers",
@@ -37,7 +45,6 @@ fn rollout(out: &Path, run: &str, extra: &[&str]) -> String {
         out.to_str().unwrap(),
         "--run-id",
         run,
-        "--no-screenshots",
         "--metrics-addr",
         "off",
         "--width",
@@ -189,33 +196,9 @@ fn rebuild_switches_the_text_encoder() {
 #[test]
 fn datasets_carry_what_ttme_showed_and_recall_it_for_oracle_rows() {
     let dir = scratch("mem", "recall");
-    let shots_rollout = |run: &str, seed: &str| {
-        ok(&segactl(&[
-            "rollout",
-            "--workers",
-            "2",
-            "--tasks",
-            "settings",
-            "--per-template",
-            "1",
-            "--seed",
-            seed,
-            "--out",
-            dir.to_str().unwrap(),
-            "--run-id",
-            run,
-            "--metrics-addr",
-            "off",
-            "--width",
-            "360",
-            "--height",
-            "800",
-            "--quiet",
-        ]))
-    };
-    shots_rollout("first", "0");
+    rollout_recording(&dir, "first", &[]);
     // The second run's prompts hold the first run's experiences.
-    shots_rollout("second", "1");
+    rollout_recording(&dir, "second", &["--seed", "1"]);
     let (mem, data) = (dir.join("memory"), dir.join("ds"));
     let build = |out: &Path, memory: &Path| {
         segactl(&[
