@@ -121,6 +121,13 @@ fn campaign_smoke_killed_in_every_phase_ends_as_an_uninterrupted_run() {
             row["screen_text"].as_str().is_some_and(|t| t.contains('[')),
             "{line}"
         );
+        // With TTME on, the oracle rows recalled C^sem from the round's memory (`[data] recall`).
+        if row["source"] == "oracle" {
+            assert!(
+                row["rules"].as_array().is_some_and(|r| !r.is_empty()),
+                "{line}"
+            );
+        }
     }
     let episodes =
         std::fs::read_to_string(clean.join("full/round-1/rollout-r1/episodes.jsonl")).unwrap();

@@ -556,15 +556,16 @@ mod tests {
             assert_eq!(Path::new(&flag(a, "--out")).join(flag(a, "--run-id")), *run);
         }
         assert_ne!(run_one.file_name(), run_two.file_name());
-        // The round's dataset recalls C^sem / C^exp from the memory its rollout grew.
+        // With `recall`, the round's dataset recalls C^sem / C^exp from the memory its rollout
+        // grew; cpu.toml turns it off (its SFT budget).
         let data = ctx(&scenario, &layout, &full, 2).data();
-        assert_eq!(flag(&data, "--memory"), flag(&two, "--memory"));
-        let mut off = scenario.clone();
-        for r in &mut off.rounds {
-            r.data.recall = false;
-        }
-        let data = ctx(&off, &layout, &full, 2).data();
         assert!(!data.iter().any(|a| a == "--memory"), "{data:?}");
+        let mut on = scenario.clone();
+        for r in &mut on.rounds {
+            r.data.recall = true;
+        }
+        let data = ctx(&on, &layout, &full, 2).data();
+        assert_eq!(flag(&data, "--memory"), flag(&two, "--memory"));
     }
 
     /// The scenario's learning-rate schedule reaches `segactl train sft`, a round's override
