@@ -354,6 +354,11 @@ pub fn build(runs: &[RunInput], cfg: &EvolveConfig, out: &Path) -> Result<Evolve
                     image
                 }
             };
+            let (rules, experiences) = s
+                .memory
+                .as_ref()
+                .map(|m| (m.rules.clone(), m.experiences.clone()))
+                .unwrap_or_default();
             rows.push(Row {
                 id: format!("{}/{j}", c.group),
                 source: c.source,
@@ -365,14 +370,8 @@ pub fn build(runs: &[RunInput], cfg: &EvolveConfig, out: &Path) -> Result<Evolve
                 target: s.target.clone(),
                 screen: s.screen.clone(),
                 screen_text: s.screen_text.clone(),
-                rules: s
-                    .memory
-                    .as_ref()
-                    .map(|m| m.rules.clone())
-                    .unwrap_or_default(),
-                experiences: (s.memory.as_ref())
-                    .map(|m| m.experiences.clone())
-                    .unwrap_or_default(),
+                rules,
+                experiences,
                 bbox: None,
                 template: c.task.template.clone(),
                 seed: c.task.seed,

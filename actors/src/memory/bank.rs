@@ -477,6 +477,7 @@ pub fn ids(items: &[Retrieved]) -> Vec<u64> {
 mod tests {
     use super::*;
     use crate::memory::encoders::{HashedNgramEncoder, ScreenDescriptorEncoder};
+    use std::collections::HashSet;
 
     fn bank(name: &str) -> MemoryBank {
         let dir = std::env::temp_dir().join(format!("sega-bank-{}-{name}", std::process::id()));
@@ -523,6 +524,38 @@ mod tests {
         assert!(held[512..]
             .iter()
             .all(|q| bank.query_cache.contains(q.as_str())));
+        let _ = std::fs::remove_dir_all(&bank.cfg.dir);
+    }
+
+    #[test]
+    fn experiences_retrieved_are_distinct_texts() {
+        let mut bank = bank("distinct");
+        let screen = RgbaImage::from_pixel(36, 80, image::Rgba([200, 200, 200, 255]));
+        let key = bank.embed_screens(&[&screen]).expect("embeds").remove(0);
+        let draft = |i: usize, summary: &str| ExperienceDraft {
+            episode_id: format!("e{i}"),
+            template: "settings.wifi".into(),
+            instruction: "Turn on Wi-Fi".into(),
+            success: false,
+            score: 0.0,
+            summary: summary.into(),
+            trajectory: Vec::new(),
+            policy: "model".into(),
+            task_key: key.clone(),
+            written_by: Default::default(),
+        };
+        // Five episodes that went the same way, then two that did not.
+        let mut drafts: Vec<ExperienceDraft> = (0..5)
+            .map(|i| draft(i, "wait, wait, wait: failed"))
+            .collect();
+        drafts.push(draft(5, "opened Settings, then waited: failed"));
+        drafts.push(draft(6, "tapped Bluetooth instead of Wi-Fi: failed"));
+        bank.remember(drafts).expect("remembers");
+        let (got, _) = bank.retrieve("Turn on Wi-Fi", &screen).expect("retrieves");
+        let texts = crate::memory::texts(&got.experiential);
+        assert_eq!(texts.len(), 3, "{texts:?}");
+        let distinct: HashSet<&String> = texts.iter().collect();
+        assert_eq!(distinct.len(), 3, "{texts:?}");
         let _ = std::fs::remove_dir_all(&bank.cfg.dir);
     }
 }

@@ -313,7 +313,10 @@ impl ExperientialTier {
             if n == 0 {
                 return Ok(Vec::new());
             }
-            let hits = match side.search_hybrid(&self.layout, q_text, q_image, lambda, n) {
+            // Over-fetch: episodes that went the same way share one summary, and K copies of
+            // one text tell the agent no more than one does.
+            let fetch = n.saturating_mul(DISTINCT_OVERFETCH);
+            let hits = match side.search_hybrid(&self.layout, q_text, q_image, lambda, fetch) {
                 Ok(h) => h,
                 Err(IndexError::Degenerate { .. }) => return Ok(Vec::new()),
                 Err(e) => return Err(MemoryError::Index(e)),
@@ -328,7 +331,12 @@ impl ExperientialTier {
                         success: Some(e.success),
                     })
                 })
-                .collect())
+                .collect::<Vec<_>>())
+            .map(|mut v| {
+                sort_best_first(&mut v);
+                distinct(&mut v, n);
+                v
+            })
         };
         let mut out = match strategy {
             Strategy::SuccessOnly => search(&self.successes, k)?,
@@ -336,7 +344,7 @@ impl ExperientialTier {
                 let mut all = search(&self.successes, k)?;
                 all.extend(search(&self.failures, k)?);
                 sort_best_first(&mut all);
-                all.truncate(k);
+                distinct(&mut all, k);
                 all
             }
             Strategy::Mixed { success_share } => {
@@ -359,6 +367,16 @@ impl ExperientialTier {
 
 fn sort_best_first(v: &mut [Retrieved]) {
     v.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.id.cmp(&b.id)));
+}
+
+/// How many hits a side fetches per slot, so that `k` distinct texts survive [`distinct`].
+const DISTINCT_OVERFETCH: usize = 4;
+
+/// Keeps the first (best) entry of each text, at most `k` of them, in order.
+fn distinct(v: &mut Vec<Retrieved>, k: usize) {
+    let mut seen = HashSet::new();
+    v.retain(|r| seen.insert(r.text.clone()));
+    v.truncate(k);
 }
 
 #[cfg(test)]
