@@ -110,7 +110,8 @@ pub struct RolloutArgs {
     /// Environment workers, one SimWorld device each [default: 8].
     #[arg(long, short = 'w', env = "SEGACTL_WORKERS")]
     pub workers: Option<usize>,
-    /// The policy [default: oracle, until a trained checkpoint ships with the project].
+    /// The policy [default: model, the trained checkpoint shipped in models/sega-tiny-settings
+    /// with its rollout.toml; `oracle` is the scripted ceiling, `random` the floor].
     #[arg(long, value_enum)]
     pub policy: Option<PolicyKind>,
     /// Task instances per template [default: 2].

@@ -21,6 +21,8 @@ pub struct Chart<'a> {
     pub x_label: &'a str,
     pub y_label: &'a str,
     pub series: Vec<Series>,
+    /// An x axis of whole numbers (rounds): a tick and a marker at each, none between.
+    pub integer_x: bool,
 }
 
 const SIZE: (u32, u32) = (960, 540);
@@ -77,11 +79,16 @@ fn draw(root: &Area, chart: &Chart) -> Result<(), Box<dyn std::error::Error>> {
         .x_label_area_size(40)
         .y_label_area_size(64)
         .build_cartesian_2d(x0..x1, y0..y1)?;
-    ctx.configure_mesh()
-        .x_desc(chart.x_label)
+    let whole = |x: &f64| format!("{x:.0}");
+    let mut mesh = ctx.configure_mesh();
+    mesh.x_desc(chart.x_label)
         .y_desc(chart.y_label)
-        .label_style(("sans-serif", 14))
-        .draw()?;
+        .label_style(("sans-serif", 14));
+    if chart.integer_x {
+        mesh.x_labels((x1 - x0).round() as usize + 1)
+            .x_label_formatter(&whole);
+    }
+    mesh.draw()?;
     for s in &chart.series {
         let color = s.color;
         ctx.draw_series(LineSeries::new(
@@ -90,6 +97,10 @@ fn draw(root: &Area, chart: &Chart) -> Result<(), Box<dyn std::error::Error>> {
         ))?
         .label(s.label.as_str())
         .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+        if chart.integer_x {
+            let dot = |p: (f64, f64)| Circle::new(p, 4, color.filled());
+            ctx.draw_series(s.points.iter().copied().map(dot))?;
+        }
     }
     ctx.configure_series_labels()
         .background_style(WHITE.mix(0.8))
@@ -116,6 +127,7 @@ mod tests {
                 points: (0..50).map(|i| (i as f64, (i * i) as f64)).collect(),
                 color: RED,
             }],
+            integer_x: false,
         };
         line_chart(&path, &chart).unwrap();
         let img = image::open(&path).unwrap().to_rgb8();

@@ -171,6 +171,38 @@ fn load_manifest(dir: &Path) -> anyhow::Result<Settings> {
         .with_context(|| format!("cannot resume: {} has no valid settings", path.display()))
 }
 
+/// The checkpoint `segactl rollout` plays when no policy, model or config file is named: the
+/// CPU campaign's final model, shipped in the repository (README: The trained default).
+pub const DEFAULT_POLICY_DIR: &str =
+    concat!(env!("CARGO_MANIFEST_DIR"), "/models/sega-tiny-settings");
+
+/// The default policy's directory: `SEGA_DEFAULT_POLICY`, else [`DEFAULT_POLICY_DIR`].
+pub fn default_policy_dir() -> PathBuf {
+    std::env::var_os("SEGA_DEFAULT_POLICY")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(DEFAULT_POLICY_DIR))
+}
+
+/// The settings of the default policy: its directory's `rollout.toml` (the tasks, screen and
+/// decoding it was trained and evaluated with), the checkpoint itself, and its `prompt.json`.
+fn default_policy() -> anyhow::Result<Settings> {
+    let dir = default_policy_dir();
+    let mut s = load_toml(&dir.join("rollout.toml")).with_context(|| {
+        format!(
+            "the default policy {} cannot be used; name one: --policy oracle (the scripted \
+             ceiling), --policy random (the floor) or --model DIR",
+            dir.display()
+        )
+    })?;
+    s.policy = PolicyKind::Model;
+    let template = dir.join("prompt.json");
+    if template.is_file() {
+        s.model.prompt_template = Some(template);
+    }
+    s.model.dir = Some(dir);
+    Ok(s)
+}
+
 /// Installs the Prometheus exporter on `addr` (`off`: none) for this process; `segactl train`
 /// serves through it too, so both stages' histograms get the same buckets.
 pub(crate) fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> {
@@ -240,6 +272,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let mut settings = match (&args.resume, &args.config) {
         (Some(dir), _) => load_manifest(dir)?,
         (None, Some(file)) => load_toml(file)?,
+        (None, None) if args.policy.is_none() && args.model.model.is_none() => default_policy()?,
         (None, None) => Settings::default(),
     };
     if args.resume.is_some() {

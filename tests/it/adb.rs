@@ -286,6 +286,8 @@ fn unsupported_tasks_are_reported_not_faked() {
     let dir = scratch("adb", "unsupported");
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--env",
         "adb",
         "--serial",
@@ -308,6 +310,8 @@ fn unsupported_tasks_are_reported_not_faked() {
     );
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--env",
         "adb",
         "--serial",
@@ -342,6 +346,8 @@ fn simdevice_and_adb_flags_are_checked() {
     assert!(text(&o).contains("5555–5585"), "{}", text(&o));
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--env",
         "adb",
         "--metrics-addr",
@@ -356,6 +362,8 @@ fn simdevice_and_adb_flags_are_checked() {
     );
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--env",
         "adb",
         "--serial",

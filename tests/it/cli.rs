@@ -1,6 +1,70 @@
 //! `segactl sim`, `segactl rollout` and `segactl train`'s flags as a user runs them.
 
+use std::process::Command;
+
 use crate::common::{scratch, segactl, stderr, stdout, text, TINY_LEARNER};
+
+/// With no policy named, `segactl rollout` plays the trained checkpoint the project ships
+/// (`models/sega-tiny-settings`) with the settings its `rollout.toml` gives, and completes tasks
+/// with it; a missing one is refused naming the policies that can be asked for instead.
+#[test]
+fn rollout_plays_the_shipped_checkpoint_by_default() {
+    let dir = scratch("it", "default-policy");
+    let o = segactl(&[
+        "rollout",
+        "--tasks",
+        DEFAULT_POLICY_TASKS,
+        "--workers",
+        "2",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        "d",
+        "--metrics-addr",
+        "off",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let run = dir.join("d");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["policy"], "model", "{manifest}");
+    let shipped =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/sega-tiny-settings");
+    let s = &manifest["settings"];
+    assert_eq!(
+        s["model"]["dir"],
+        shipped.display().to_string(),
+        "{manifest}"
+    );
+    assert_eq!(s["model"]["decoding"]["image"], false, "{manifest}");
+    assert_eq!(s["model"]["decoding"]["temperature"], 0.0, "{manifest}");
+    assert_eq!(s["memory"]["dir"], "off", "{manifest}");
+    let tasks: Vec<&str> = DEFAULT_POLICY_TASKS.split(',').collect();
+    assert_eq!(s["tasks"], serde_json::json!(tasks), "flags still win");
+    let episodes: Vec<serde_json::Value> = std::fs::read_to_string(run.join("episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(episodes.len(), 4);
+    let won = episodes
+        .iter()
+        .filter(|e| e["outcome"] == "success")
+        .count();
+    assert!(won >= 2, "the shipped model won {won} of 4: {}", text(&o));
+    let o = Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args(["rollout", "--metrics-addr", "off", "--quiet"])
+        .env("SEGA_DEFAULT_POLICY", dir.join("nowhere"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(text(&o).contains("--policy oracle"), "{}", text(&o));
+}
+
+/// Two templates the shipped model completes on held-out instances (README: The trained
+/// default), two instances each at the rollout's default seed.
+const DEFAULT_POLICY_TASKS: &str = "settings.verify_wifi,settings.airplane";
 
 #[test]
 fn sim_tasks_lists_the_suite() {
@@ -64,6 +128,8 @@ fn rollout_records_every_episode() {
     let dir = scratch("it", "rollout");
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--workers",
         "3",
         "--per-template",
@@ -105,6 +171,8 @@ fn rollout_records_every_episode() {
     // The same run id again refuses to overwrite.
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--per-template",
         "1",
         "--tasks",
@@ -125,11 +193,13 @@ fn rollout_records_every_episode() {
 
 #[test]
 fn rollout_bad_input_is_a_clear_error() {
-    let o = segactl(&["rollout", "--workers", "zero"]);
+    let o = segactl(&["rollout", "--policy", "oracle", "--workers", "zero"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("invalid value"), "{}", stderr(&o));
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--tasks",
         "nope.",
         "--quiet",
@@ -148,6 +218,8 @@ fn rollout_bad_input_is_a_clear_error() {
     std::fs::write(&file, b"x").unwrap();
     let o = segactl(&[
         "rollout",
+        "--policy",
+        "oracle",
         "--tasks",
         "settings.wifi",
         "--per-template",
@@ -240,7 +312,15 @@ fn rollout_config_file_is_validated() {
         "{}",
         stderr(&o)
     );
-    let o = segactl(&["rollout", "--chaos", "boom=1", "--metrics-addr", "off"]);
+    let o = segactl(&[
+        "rollout",
+        "--policy",
+        "oracle",
+        "--chaos",
+        "boom=1",
+        "--metrics-addr",
+        "off",
+    ]);
     assert!(stderr(&o).contains("unknown chaos kind"), "{}", stderr(&o));
 }
 

@@ -11,6 +11,7 @@ pub fn segactl(args: &[&str]) -> Output {
         .args(args)
         .env_remove("SEGA_TEXT_ENCODER")
         .env_remove("SEGACTL_MODEL")
+        .env_remove("SEGA_DEFAULT_POLICY")
         .output()
         .expect("running segactl")
 }

@@ -35,6 +35,8 @@ fn rollout(out: &Path, run: &str, extra: &[&str]) -> String {
 fn rollout_recording(out: &Path, run: &str, extra: &[&str]) -> String {
     let mut args = vec![
         "rollout",
+        "--policy",
+        "oracle",
         "--workers",
         "2",
         "--tasks",

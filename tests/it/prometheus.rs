@@ -271,6 +271,8 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
         "segactl",
         Command::new(env!("CARGO_BIN_EXE_segactl")).args([
             "rollout",
+            "--policy",
+            "oracle",
             "--quiet",
             "--workers",
             "4",

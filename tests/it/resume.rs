@@ -32,6 +32,8 @@ fn sigkill_then_resume_loses_and_duplicates_nothing() {
     let mut child = Command::new(bin)
         .args([
             "rollout",
+            "--policy",
+            "oracle",
             "--per-template",
             "2",
             "--step-delay-ms",

@@ -24,6 +24,8 @@ fn a_short_soak_under_chaos_passes_its_checks() {
         "--max-growth-pct",
         "15",
         "--",
+        "--policy",
+        "oracle",
         "--workers",
         "4",
         "--per-template",

@@ -22,6 +22,8 @@ use crate::plot::{self, Chart, Series};
 
 /// The soak of the README: 9,900 episodes (150 of each template), chaos on every kind.
 const DEFAULT_ROLLOUT: &[&str] = &[
+    "--policy",
+    "oracle",
     "--workers",
     "8",
     "--per-template",
@@ -556,6 +558,7 @@ fn draw(path: &Path, samples: &[Sample], report: &Report) -> anyhow::Result<()> 
             x_label: "episodes recorded",
             y_label: "MB",
             series,
+            integer_x: false,
         },
     )
 }

@@ -307,6 +307,7 @@ pub fn write(layout: &Layout, scenario: &Scenario) -> anyhow::Result<Vec<std::pa
             x_label: "round",
             y_label: "success (%)",
             series,
+            integer_x: true,
         },
     )?;
     Ok(vec![csv_path, md_path, png_path])
