@@ -372,11 +372,19 @@ fn sort_best_first(v: &mut [Retrieved]) {
 /// How many hits a side fetches per slot, so that `k` distinct texts survive [`distinct`].
 const DISTINCT_OVERFETCH: usize = 4;
 
-/// Keeps the first (best) entry of each text, at most `k` of them, in order.
+/// Keeps the first (best) entry of each text, at most `k` of them, in order. `k` is a prompt's
+/// handful, so a scan of what is kept beats hashing (and cloning) every text.
 fn distinct(v: &mut Vec<Retrieved>, k: usize) {
-    let mut seen = HashSet::new();
-    v.retain(|r| seen.insert(r.text.clone()));
-    v.truncate(k);
+    let mut kept: Vec<Retrieved> = Vec::with_capacity(k.min(v.len()));
+    for r in v.drain(..) {
+        if kept.len() == k {
+            break;
+        }
+        if !kept.iter().any(|x| x.text == r.text) {
+            kept.push(r);
+        }
+    }
+    *v = kept;
 }
 
 #[cfg(test)]
