@@ -272,6 +272,10 @@ pub struct BenchArgs {
     /// Episodes for the efficiency comparison.
     #[arg(long, default_value_t = 160)]
     pub episodes: usize,
+    /// Rounds of the efficiency comparison, each one plain-threads run then one actor run, so
+    /// the machine's drift falls on both sides alike.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    pub rounds: u32,
     /// Episodes for the latency-hiding comparison (the 1-worker run plays 1/workers of them).
     #[arg(long, default_value_t = 48)]
     pub latency_episodes: usize,

@@ -5,6 +5,7 @@
 pub mod adb;
 pub mod chaos;
 pub mod env;
+pub mod env_thread;
 pub mod episode;
 pub mod factory;
 pub mod playthrough;

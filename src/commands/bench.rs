@@ -1,7 +1,7 @@
 //! `segactl bench rollout`: the actor runtime measured against baselines in the same run.
 //!
 //! (a) orchestration efficiency: steps/s of the actor runtime with N workers over N plain
-//!     threads driving the same environments and policy;
+//!     threads driving the same environments and policy, in alternating rounds (`--rounds`);
 //! (b) latency hiding: with a simulated per-step device latency (an emulator is slow), N
 //!     workers against 1 worker;
 //! (c) the inference batch-size distribution with N workers;
@@ -35,6 +35,7 @@ use crate::cli::BenchArgs;
 pub mod adb;
 pub mod soak;
 
+#[derive(Default)]
 struct Measured {
     steps: u64,
     secs: f64,
@@ -43,6 +44,13 @@ struct Measured {
 }
 
 impl Measured {
+    /// Adds another run's steps, time and CPU (rounds of one comparison).
+    fn add(&mut self, other: &Measured) {
+        self.steps += other.steps;
+        self.secs += other.secs;
+        self.cpu += other.cpu;
+    }
+
     fn rate(&self) -> f64 {
         self.steps as f64 / self.secs.max(1e-9)
     }
@@ -313,10 +321,32 @@ fn scripted(
     )?;
 
     outln!("\n(a) orchestration efficiency: actor runtime vs plain threads, same envs and policy")?;
-    // Warm up fonts and caches so neither side pays for them.
+    // Warm up fonts, caches and the runtime's threads so neither side pays for them.
     threads(env(&sim, 0), policy.clone(), &suite[..w.min(n)], w)?;
-    let base = threads(env(&sim, 0), policy.clone(), &suite, w)?;
-    let act = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
+    actors(
+        rt,
+        env(&sim, 0),
+        policy.clone(),
+        &suite[..w.min(n)],
+        w,
+        None,
+    )?;
+    Histograms::take(snap);
+    let (mut base, mut act) = (Measured::default(), Measured::default());
+    for round in 1..=args.rounds {
+        let b = threads(env(&sim, 0), policy.clone(), &suite, w)?;
+        let a = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
+        outln!(
+            "    round {round}: {w} plain threads {:>7.1} steps/s (CPU {:.2} ms/step), actor runtime {:>7.1} steps/s (CPU {:.2} ms/step): {:.3}",
+            b.rate(),
+            b.cpu_ms_per_step(),
+            a.rate(),
+            a.cpu_ms_per_step(),
+            a.rate() / b.rate()
+        )?;
+        base.add(&b);
+        act.add(&a);
+    }
     let ratio = act.rate() / base.rate();
     outln!(
         "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
@@ -332,7 +362,10 @@ fn scripted(
         act.rate(),
         act.cpu_ms_per_step()
     )?;
-    outln!("    ratio            : {ratio:.3} (target >= 0.9)")?;
+    outln!(
+        "    ratio            : {ratio:.3} over {} rounds (target >= 0.95)",
+        args.rounds
+    )?;
     let histograms = Histograms::take(snap);
     let sizes = histograms.batch_sizes();
     let shares = histograms.phase_shares(w, act.secs);

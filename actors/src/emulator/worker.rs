@@ -1,10 +1,11 @@
 //! The EnvWorker actor: owns one environment and plays the episodes the dispatcher hands it.
 //!
-//! Env calls block (rendering, adb round trips), so each runs on the blocking pool with the env
-//! moved into the call and back; a call past the step timeout marks the worker hung — the env
-//! stays with the stuck thread, the worker fails, and the supervisor starts a fresh one. A
-//! panic inside the env resurfaces as the worker's own panic. Either way the dispatcher retries
-//! the episode on a fresh env, and the recorder's ledger keeps it from being recorded twice.
+//! Env calls block (rendering, adb round trips), so the env lives on a thread of its own
+//! ([`EnvThread`]) and each call is awaited with the step timeout; a call past it marks the
+//! worker hung — the env stays with the stuck thread, the worker fails, and the supervisor
+//! starts a fresh one. A panic inside the env resurfaces as the worker's own panic. Either way
+//! the dispatcher retries the episode on a fresh env, and the recorder's ledger keeps it from
+//! being recorded twice.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -15,6 +16,7 @@ use ractor::{Actor, ActorProcessingErr, ActorRef};
 use crate::config::Timeouts;
 use crate::dispatcher::ledger::Assignment;
 use crate::emulator::env::{EmulatorError, Env, StepOutcome};
+use crate::emulator::env_thread::{EnvThread, Ran};
 use crate::emulator::factory::EnvFactory;
 use crate::emulator::playthrough::{Lesson, Playthrough, REFLECTION_TOKENS};
 use crate::memory::encoders::MemoryError;
@@ -49,7 +51,8 @@ pub struct EnvWorkerActor;
 
 pub struct EnvWorkerState {
     slot: usize,
-    env: Option<Box<dyn Env>>,
+    /// None once a call on it hung: the env stays with its stuck thread.
+    env: Option<EnvThread>,
     peers: Peers,
     timeouts: Timeouts,
     screenshots: bool,
@@ -126,31 +129,30 @@ async fn ask_memory<T: Send + 'static>(
     })
 }
 
-/// Runs `f` on the env on the blocking pool, with a timeout.
+/// Runs `f` on the env's thread, with a timeout; a call that hangs gives the env up.
 async fn blocking<T: Send + 'static>(
-    env: &mut Option<Box<dyn Env>>,
+    env: &mut Option<EnvThread>,
     timeout: Duration,
     op: &'static str,
-    f: impl FnOnce(&mut Box<dyn Env>) -> Result<T, EmulatorError> + Send + 'static,
+    f: impl FnOnce(&mut dyn Env) -> Result<T, EmulatorError> + Send + 'static,
 ) -> Result<T, WorkerFailure> {
-    let mut e = env.take().ok_or(WorkerFailure::NoEnv { op })?;
-    let handle = tokio::task::spawn_blocking(move || {
-        let r = f(&mut e);
-        (e, r)
-    });
-    match tokio::time::timeout(timeout, handle).await {
-        Err(_) => Err(WorkerFailure::Hang {
-            op,
-            ms: timeout.as_millis() as u64,
-        }),
-        Ok(Err(join)) if join.is_panic() => std::panic::resume_unwind(join.into_panic()),
-        Ok(Err(join)) => Err(WorkerFailure::Peer {
-            peer: "blocking pool",
-            detail: join.to_string(),
-        }),
-        Ok(Ok((e, r))) => {
-            *env = Some(e);
-            r.map_err(|source| WorkerFailure::Env { op, source })
+    let thread = env.as_ref().ok_or(WorkerFailure::NoEnv { op })?;
+    match thread.run(timeout, f).await {
+        Ran::Done(r) => r.map_err(|source| WorkerFailure::Env { op, source }),
+        Ran::Panicked(payload) => std::panic::resume_unwind(payload),
+        Ran::TimedOut => {
+            *env = None;
+            Err(WorkerFailure::Hang {
+                op,
+                ms: timeout.as_millis() as u64,
+            })
+        }
+        Ran::Gone => {
+            *env = None;
+            Err(WorkerFailure::Peer {
+                peer: "env thread",
+                detail: format!("gone before {op} answered"),
+            })
         }
     }
 }
@@ -404,7 +406,8 @@ impl Actor for EnvWorkerActor {
     ) -> Result<EnvWorkerState, ActorProcessingErr> {
         // Opening a device blocks (an adb connection, waiting for a rebooting phone).
         let (factory, slot, incarnation) = (args.env.clone(), args.slot, args.incarnation);
-        let env = tokio::task::spawn_blocking(move || factory.env(slot, incarnation)).await??;
+        let name = format!("env-{slot}.{incarnation}");
+        let env = EnvThread::open(&name, move || factory.env(slot, incarnation)).await?;
         Ok(EnvWorkerState {
             slot: args.slot,
             env: Some(env),
@@ -423,11 +426,8 @@ impl Actor for EnvWorkerActor {
         _myself: ActorRef<Self::Msg>,
         state: &mut EnvWorkerState,
     ) -> Result<(), ActorProcessingErr> {
-        if let Some(mut env) = state.env.take() {
-            tokio::task::spawn_blocking(move || {
-                let _ = env.close();
-            });
-        }
+        // Its thread closes the env once it has served what it holds.
+        drop(state.env.take());
         Ok(())
     }
 
