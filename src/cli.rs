@@ -339,6 +339,11 @@ pub struct ModelFlags {
     /// (prompt + new tokens x the model's KV bytes per token) [default: 2048].
     #[arg(long)]
     pub kv_budget_mib: Option<u64>,
+    /// Prefill every prompt whole: no reuse of the keys and values of prompt blocks shared
+    /// across requests (the SE-GA system text, a group's context). The prefix cache gives the
+    /// same tokens; turning it off is for measuring it.
+    #[arg(long)]
+    pub no_prefix_cache: bool,
 }
 
 /// TTME settings of a rollout (paper §4.1; defaults are the released SE-GA code's).

@@ -48,6 +48,7 @@ fn server(ck: Checkpoint, max_batch: usize) -> ModelServer {
         max_wait: Duration::from_millis(1),
         scheduling: Scheduling::Continuous,
         kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+        prefix_cache: true,
     };
     ModelServer::spawn(ck, cfg, 0)
         .expect("spawn the model server")

@@ -64,6 +64,7 @@ fn schedule(max_batch: usize, scheduling: Scheduling) -> ServeConfig {
         max_wait: Duration::ZERO,
         scheduling,
         kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+        prefix_cache: false,
     }
 }
 

@@ -46,6 +46,16 @@ pub const GENERATED_TOKENS: &str = "sega_inference_generated_tokens_total";
 pub const WEIGHT_SWAP: &str = "sega_inference_weight_swap_seconds";
 /// Wall time of one model answer, queue to last token.
 pub const GENERATION_LATENCY: &str = "sega_inference_generation_seconds";
+/// Prompts looked up in the model thread's prefix cache.
+pub const PREFIX_LOOKUPS: &str = "sega_inference_prefix_cache_lookups_total";
+/// Prompts that reused at least one cached block (hit rate = hits / lookups).
+pub const PREFIX_HITS: &str = "sega_inference_prefix_cache_hits_total";
+/// Prompt tokens whose keys and values came from the prefix cache instead of a prefill.
+pub const PREFIX_REUSED_TOKENS: &str = "sega_inference_prefix_cache_reused_tokens_total";
+/// Cached prompt blocks evicted (least recently used, under the KV budget).
+pub const PREFIX_EVICTIONS: &str = "sega_inference_prefix_cache_evictions_total";
+/// Prompt tokens the prefix cache holds now.
+pub const PREFIX_CACHED_TOKENS: &str = "sega_inference_prefix_cache_tokens";
 pub const RECORDED: &str = "sega_recorder_episodes_total";
 /// Duplicate episode reports the recorder refused (exactly-once at work).
 pub const DUPLICATES: &str = "sega_recorder_duplicates_total";
@@ -193,6 +203,31 @@ pub fn describe() {
         GENERATION_LATENCY,
         Unit::Seconds,
         "Time from a step's request to the model's full answer (prompt build, queue, decode)."
+    );
+    describe_counter!(
+        PREFIX_LOOKUPS,
+        Unit::Count,
+        "Prompts looked up in the model thread's prefix cache."
+    );
+    describe_counter!(
+        PREFIX_HITS,
+        Unit::Count,
+        "Prompts that reused at least one cached prefix block (hit rate: hits / lookups)."
+    );
+    describe_counter!(
+        PREFIX_REUSED_TOKENS,
+        Unit::Count,
+        "Prompt tokens whose keys and values came from the prefix cache, not a prefill."
+    );
+    describe_counter!(
+        PREFIX_EVICTIONS,
+        Unit::Count,
+        "Cached prefix blocks evicted (least recently used, under the KV budget)."
+    );
+    describe_gauge!(
+        PREFIX_CACHED_TOKENS,
+        Unit::Count,
+        "Prompt tokens the prefix cache holds now."
     );
     describe_counter!(RECORDED, Unit::Count, "Episodes persisted by the recorder.");
     describe_counter!(

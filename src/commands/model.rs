@@ -30,6 +30,8 @@ pub struct ModelSettings {
     pub device: DeviceSpec,
     /// The KV cache's budget in MiB (`--kv-budget-mib`; 2 GiB when unset).
     pub kv_budget_mib: Option<u64>,
+    /// Prompts prefilled whole, without the prefix cache (`--no-prefix-cache`).
+    pub no_prefix_cache: bool,
 }
 
 impl ModelSettings {
@@ -49,6 +51,9 @@ impl ModelSettings {
         }
         if let Some(m) = f.kv_budget_mib {
             self.kv_budget_mib = Some(m);
+        }
+        if f.no_prefix_cache {
+            self.no_prefix_cache = true;
         }
         let d = &mut self.decoding;
         if let Some(t) = f.temperature {
@@ -125,6 +130,7 @@ impl ModelSettings {
                     .map_or(ServeConfig::DEFAULT_KV_BUDGET_BYTES, |m| {
                         usize::try_from(m << 20).unwrap_or(usize::MAX)
                     }),
+                prefix_cache: !self.no_prefix_cache,
             },
             seed,
             device: self.device,

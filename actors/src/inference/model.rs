@@ -26,6 +26,7 @@ pub mod device;
 pub mod encoder;
 pub mod generate;
 pub mod lora;
+pub mod prefix;
 pub mod processor;
 pub mod sampling;
 pub mod server;

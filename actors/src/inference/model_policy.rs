@@ -90,6 +90,7 @@ impl ModelSpec {
                 max_wait: Duration::from_millis(2),
                 scheduling: Scheduling::Continuous,
                 kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+                prefix_cache: true,
             },
             seed: 0,
             device: DeviceSpec::Cpu,

@@ -745,6 +745,7 @@ fn published_adapter_reaches_the_model_server_and_staleness_is_bounded() {
         max_wait: Duration::from_millis(5),
         scheduling: Scheduling::Continuous,
         kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+        prefix_cache: true,
     };
     let (server, thread) = ModelServer::spawn(ck, serve, 0).unwrap();
     let mut t = lora_sft(4);

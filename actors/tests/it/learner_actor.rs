@@ -31,6 +31,7 @@ fn server() -> (ModelServer, std::thread::JoinHandle<()>) {
         max_wait: Duration::from_millis(2),
         scheduling: Scheduling::Continuous,
         kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+        prefix_cache: true,
     };
     ModelServer::spawn(ck, serve, 0).unwrap()
 }

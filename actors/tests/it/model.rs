@@ -6,6 +6,7 @@
 mod cache;
 mod parity;
 mod policy;
+mod prefix;
 mod serve;
 mod tiny;
 mod train;

@@ -6,6 +6,7 @@
 
 use tokenizers::Tokenizer;
 
+use super::prefix::{block_keys, BlockKey, PrefixCache, PrefixStats};
 use super::sampling::{Sampler, SamplingParams};
 use super::text::{KvCache, Positions, Segment, TextModel};
 use super::vlm::{Prompt, Qwen25Vl};
@@ -60,6 +61,10 @@ struct Running<K> {
     prefilled: bool,
     /// Prefilled in the step under way (a sequence joining with the same prompt copies it).
     joined: bool,
+    /// The prompt's prefix-cache keys (while it is being prefilled, with a prefix cache).
+    prefix_keys: Vec<BlockKey>,
+    /// Prompt tokens that came from the prefix cache.
+    reused: usize,
 }
 
 impl<K> Running<K> {
@@ -78,10 +83,16 @@ impl<K> Running<K> {
     }
 }
 
+/// One cached prompt block: every layer's (keys, values), (block, kv_heads, head_dim) each.
+pub type PrefixBlock = std::sync::Arc<Vec<(candle_core::Tensor, candle_core::Tensor)>>;
+
 /// The sequences being generated; `K` is the caller's key for each.
 pub struct Batch<K> {
     running: Vec<Running<K>>,
     prefilled_tokens: usize,
+    /// Prompt blocks shared across sequences and steps ([`super::prefix`]); `None` runs the
+    /// reference path, every prompt prefilled whole.
+    prefix: Option<PrefixCache<PrefixBlock>>,
 }
 
 impl<K> Default for Batch<K> {
@@ -89,6 +100,7 @@ impl<K> Default for Batch<K> {
         Batch {
             running: Vec::new(),
             prefilled_tokens: 0,
+            prefix: None,
         }
     }
 }
@@ -96,6 +108,45 @@ impl<K> Default for Batch<K> {
 impl<K> Batch<K> {
     pub fn new() -> Batch<K> {
         Batch::default()
+    }
+
+    /// A batch whose prompts reuse the keys and values of blocks cached in `prefix`.
+    pub fn with_prefix_cache(prefix: PrefixCache<PrefixBlock>) -> Batch<K> {
+        Batch {
+            prefix: Some(prefix),
+            ..Batch::default()
+        }
+    }
+
+    /// The prefix cache's counters, if the batch has one.
+    pub fn prefix_stats(&self) -> Option<PrefixStats> {
+        self.prefix.as_ref().map(PrefixCache::stats)
+    }
+
+    /// Tokens the prefix cache holds now (0 without one).
+    pub fn prefix_cached_tokens(&self) -> usize {
+        self.prefix.as_ref().map_or(0, PrefixCache::cached_tokens)
+    }
+
+    /// Caps the prefix cache at `tokens` (what the KV budget leaves after the running
+    /// sequences' reservations), evicting the least recently used blocks beyond it.
+    pub fn set_prefix_capacity(&mut self, tokens: usize) {
+        if let Some(p) = &mut self.prefix {
+            p.set_capacity(tokens);
+        }
+    }
+
+    /// Serves weights `version` from now on: cached prefixes of any other version are dropped.
+    pub fn set_weights_version(&mut self, version: u64) {
+        if let Some(p) = &mut self.prefix {
+            p.set_version(version);
+        }
+    }
+
+    /// Drops the running sequences (after a failed step), keeping the prefix cache: what it
+    /// holds came from steps that succeeded.
+    pub fn clear_running(&mut self) {
+        self.running.clear();
     }
 
     /// Joins a sequence; it is prefilled at the next step.
@@ -111,6 +162,8 @@ impl<K> Batch<K> {
             logprobs: Vec::new(),
             prefilled: false,
             joined: false,
+            prefix_keys: Vec::new(),
+            reused: 0,
         });
     }
 
@@ -178,6 +231,7 @@ impl<K> Batch<K> {
             .and_then(|h| text.logits(&h))
             .and_then(|l| l.to_vec2::<f32>())
             .map_err(ModelError::candle(STEP))?;
+        self.remember_prefixes()?;
         self.fork_followers(copies)?;
         self.sample(&logits, &input.row, tokenizer, &mut done)?;
         Ok(done)
@@ -245,18 +299,69 @@ impl<K> Batch<K> {
                 );
                 r.next_position += 1;
             } else {
-                let (e, pos, next) = model.embed_prompt(&r.request.prompt, Kernels::Fused)?;
-                self.prefilled_tokens += r.request.prompt.ids.len();
+                let (e, seg) = Self::prefill(model, r, self.prefix.as_mut())?;
+                self.prefilled_tokens += seg.len;
                 input.embeds.push(e);
-                input
-                    .segments
-                    .push(text.segment(&pos).map_err(ModelError::candle(STEP))?);
-                r.next_position = next;
-                r.prefilled = true;
-                r.joined = true;
+                input.segments.push(seg);
             }
         }
         Ok(input)
+    }
+
+    /// A joining sequence's prompt input: the blocks found in the prefix cache go straight
+    /// into its KV cache, the rest of the prompt (at least its last token, whose logits give
+    /// the first sample) is fed to the model.
+    fn prefill(
+        model: &Qwen25Vl,
+        r: &mut Running<K>,
+        prefix: Option<&mut PrefixCache<PrefixBlock>>,
+    ) -> Result<(candle_core::Tensor, Segment), ModelError> {
+        let prompt = &r.request.prompt;
+        r.reused = 0;
+        if let Some(cache) = prefix {
+            let salts = model.prefix_salts(prompt)?;
+            r.prefix_keys = block_keys(&prompt.ids, &salts, cache.block());
+            let most = prompt.ids.len().saturating_sub(1) / cache.block();
+            let found = cache.lookup(&r.prefix_keys, most);
+            if !found.is_empty() {
+                let blocks: Vec<&[_]> = found.iter().map(|b| b.as_slice()).collect();
+                r.cache
+                    .load_prefix(&blocks, prompt.ids.len())
+                    .map_err(ModelError::candle("load a cached prompt prefix"))?;
+                r.reused = found.len() * cache.block();
+            }
+        }
+        let (e, pos, next) = model.embed_prompt_from(prompt, r.reused, Kernels::Fused)?;
+        let seg = model
+            .text()
+            .segment(&pos)
+            .map_err(ModelError::candle(STEP))?;
+        r.next_position = next;
+        r.prefilled = true;
+        r.joined = true;
+        Ok((e, seg))
+    }
+
+    /// Caches the full prompt blocks that the sequences prefilled in this step computed.
+    fn remember_prefixes(&mut self) -> Result<(), ModelError> {
+        let Some(cache) = self.prefix.as_mut() else {
+            return Ok(());
+        };
+        let block = cache.block();
+        for r in self.running.iter_mut().filter(|r| r.joined) {
+            let keys = std::mem::take(&mut r.prefix_keys);
+            let first = r.reused / block;
+            let values = (first..keys.len())
+                .map(|b| {
+                    r.cache
+                        .copy_block(b * block, block)
+                        .map(std::sync::Arc::new)
+                })
+                .collect::<candle_core::Result<Vec<_>>>()
+                .map_err(ModelError::candle("cache a prompt block"))?;
+            cache.insert(&keys, first, values);
+        }
+        Ok(())
     }
 
     /// Gives each follower a copy of its leader's prompt keys and values (each sequence

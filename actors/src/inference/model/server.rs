@@ -17,6 +17,7 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
 use tokenizers::Tokenizer;
 
 use super::generate::{Batch, Generation, GenerationRequest};
+use super::prefix::{PrefixCache, PrefixStats, PREFIX_BLOCK};
 use super::vlm::Qwen25Vl;
 use super::weights::Checkpoint;
 use super::ModelError;
@@ -38,6 +39,9 @@ pub struct ServeConfig {
     /// and its whole token budget, [`GenerationRequest::kv_tokens`]); a request that does not
     /// fit waits in the queue, one that would not fit in an empty batch is refused.
     pub kv_budget_bytes: usize,
+    /// Reuse the keys and values of prompt blocks shared across requests
+    /// ([`super::prefix`]); what the running sequences leave of the budget holds them.
+    pub prefix_cache: bool,
 }
 
 impl ServeConfig {
@@ -47,6 +51,17 @@ impl ServeConfig {
     /// The budget in tokens of `model`'s cache.
     pub fn kv_budget_tokens(&self, model: &Qwen25Vl) -> usize {
         self.kv_budget_bytes / model.text().kv_bytes_per_token().max(1)
+    }
+
+    /// An empty batch for this configuration: with a prefix cache when it is on.
+    pub fn new_batch<K>(&self, model: &Qwen25Vl) -> Batch<K> {
+        match self.prefix_cache {
+            true => Batch::with_prefix_cache(PrefixCache::new(
+                PREFIX_BLOCK,
+                self.kv_budget_tokens(model),
+            )),
+            false => Batch::new(),
+        }
     }
 }
 
@@ -200,9 +215,13 @@ fn before_barrier(queue: &VecDeque<Queued>) -> usize {
 fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut version: u64) {
     let mut queue: VecDeque<Queued> = VecDeque::new();
     let mut replies: HashMap<u64, Reply<Completion>> = HashMap::new();
-    let mut batch: Batch<u64> = Batch::new();
+    let mut batch: Batch<u64> = cfg.new_batch(&ck.model);
     let mut next_key = 0u64;
     let mut open = true;
+    // Weight swaps so far: the prefix cache's version (a swap to the same policy version
+    // number still invalidates it).
+    let mut swaps = 0u64;
+    let mut reported = PrefixStats::default();
     metrics::gauge!(crate::telemetry::POLICY_VERSION).set(version as f64);
     loop {
         if batch.is_empty() && queue.is_empty() {
@@ -218,7 +237,10 @@ fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut v
             if open {
                 open = wait_for_company(&rx, &mut queue, &cfg);
             }
-            apply_updates(&mut queue, &mut ck, &mut version);
+            if apply_updates(&mut queue, &mut ck, &mut version) > 0 {
+                swaps += 1;
+                batch.set_weights_version(swaps);
+            }
         }
         for (request, reply) in admit(&cfg, &ck.model, &batch, &mut queue) {
             replies.insert(next_key, reply);
@@ -228,9 +250,29 @@ fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut v
         if batch.is_empty() {
             continue;
         }
+        batch.set_prefix_capacity(
+            cfg.kv_budget_tokens(&ck.model)
+                .saturating_sub(batch.reserved_tokens()),
+        );
         let stepped = batch.step(&ck.model, Some(&ck.tokenizer));
+        report_prefix_cache(&batch, &mut reported);
         answer(stepped, &mut batch, &mut replies, version);
     }
+}
+
+/// The prefix cache's work since the last report, as counters, and what it holds now.
+fn report_prefix_cache<K>(batch: &Batch<K>, reported: &mut PrefixStats) {
+    use crate::telemetry as t;
+    let Some(now) = batch.prefix_stats() else {
+        return;
+    };
+    metrics::counter!(t::PREFIX_LOOKUPS).increment(now.lookups - reported.lookups);
+    metrics::counter!(t::PREFIX_HITS).increment(now.hits - reported.hits);
+    metrics::counter!(t::PREFIX_REUSED_TOKENS)
+        .increment(now.reused_tokens - reported.reused_tokens);
+    metrics::counter!(t::PREFIX_EVICTIONS).increment(now.evicted_blocks - reported.evicted_blocks);
+    metrics::gauge!(t::PREFIX_CACHED_TOKENS).set(batch.prefix_cached_tokens() as f64);
+    *reported = now;
 }
 
 /// An idle batch waits (up to max_wait after its oldest request) for company; false once
@@ -255,8 +297,10 @@ fn wait_for_company(
 }
 
 /// Swaps in the adapters queued at the front, in order (only between batches: a running
-/// sequence keeps the weights it started with).
-fn apply_updates(queue: &mut VecDeque<Queued>, ck: &mut Checkpoint, version: &mut u64) {
+/// sequence keeps the weights it started with); returns how many were tried (a failed swap
+/// may have left some layers changed, so it counts too).
+fn apply_updates(queue: &mut VecDeque<Queued>, ck: &mut Checkpoint, version: &mut u64) -> usize {
+    let mut tried = 0;
     while let Some(Queued::Update { .. }) = queue.front() {
         let Some(Queued::Update {
             version: v,
@@ -272,7 +316,9 @@ fn apply_updates(queue: &mut VecDeque<Queued>, ck: &mut Checkpoint, version: &mu
             *version
         });
         let _ = reply.send(result);
+        tried += 1;
     }
+    tried
 }
 
 /// Answers the sequences a step finished; a step that failed fails everyone in it, and the
@@ -296,7 +342,7 @@ fn answer(
         }
         Err(e) => {
             let detail = e.to_string();
-            *batch = Batch::new();
+            batch.clear_running();
             for (_, reply) in replies.drain() {
                 let _ = reply.send(Err(ModelError::Input {
                     op: "generation step",
@@ -377,7 +423,7 @@ pub fn run_offline(
     let mut queue: VecDeque<(usize, GenerationRequest)> =
         requests.into_iter().enumerate().collect();
     let mut out: Vec<Option<Generation>> = vec![None; n];
-    let mut batch = Batch::new();
+    let mut batch = cfg.new_batch(model);
     let mut steps = 0;
     let budget = cfg.kv_budget_tokens(model);
     while !queue.is_empty() || !batch.is_empty() {
@@ -392,6 +438,7 @@ pub fn run_offline(
                 .expect("admissions never exceed the queue");
             batch.add(model, i, r);
         }
+        batch.set_prefix_capacity(budget.saturating_sub(batch.reserved_tokens()));
         for (i, g) in batch.step(model, tokenizer)? {
             out[i] = Some(g);
         }
@@ -415,6 +462,7 @@ mod tests {
             max_wait: Duration::from_millis(5),
             scheduling,
             kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+            prefix_cache: true,
         }
     }
 
@@ -466,6 +514,7 @@ mod tests {
                 max_wait: Duration::ZERO,
                 scheduling: if cont { Scheduling::Continuous } else { Scheduling::Dynamic },
                 kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+                prefix_cache: true,
             };
             let a = admissions(&c, running.min(max), queued, false);
             proptest::prop_assert!(a <= queued);

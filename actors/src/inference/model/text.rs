@@ -126,6 +126,70 @@ impl KvCache {
             .unwrap_or(0)
     }
 
+    /// Every layer's keys and values of tokens `start..start + len`, (len, kv_heads, head_dim)
+    /// each, copied out of the cache (a prefix block to keep after this sequence is gone).
+    pub fn copy_block(
+        &self,
+        start: usize,
+        len: usize,
+    ) -> candle_core::Result<Vec<(Tensor, Tensor)>> {
+        if start + len > self.tokens {
+            candle_core::bail!(
+                "block {start}..{} of a {}-token cache",
+                start + len,
+                self.tokens
+            );
+        }
+        self.layers
+            .iter()
+            .map(|l| match l.valid(self.tokens)? {
+                Some((k, v)) => Ok((
+                    k.narrow(0, start, len)?.copy()?,
+                    v.narrow(0, start, len)?.copy()?,
+                )),
+                None => candle_core::bail!("copy a block of an empty layer"),
+            })
+            .collect()
+    }
+
+    /// Fills an empty cache with `blocks` (consecutive, from token 0; per layer (k, v), each
+    /// (block, kv_heads, head_dim)), with room for `room` tokens before it grows again.
+    pub fn load_prefix(
+        &mut self,
+        blocks: &[&[(Tensor, Tensor)]],
+        room: usize,
+    ) -> candle_core::Result<()> {
+        if self.tokens != 0 {
+            candle_core::bail!("a prefix loads only into an empty cache");
+        }
+        let Some(first) = blocks.first() else {
+            return Ok(());
+        };
+        let lens = blocks
+            .iter()
+            .map(|b| b.first().map_or(Ok(0), |(k, _)| k.dim(0)));
+        let total: usize = lens.collect::<candle_core::Result<Vec<_>>>()?.iter().sum();
+        for layer in 0..self.layers.len() {
+            let like = &first
+                .get(layer)
+                .ok_or_else(|| candle_core::Error::msg("a block lacks a layer"))?
+                .0;
+            let (sk, sv) = self.grow(&LayerKv::Empty, 0, room.max(total), like)?;
+            let mut at = 0;
+            for block in blocks {
+                let (k, v) = block
+                    .get(layer)
+                    .ok_or_else(|| candle_core::Error::msg("a block lacks a layer"))?;
+                sk.slice_set(k, 0, at)?;
+                sv.slice_set(v, 0, at)?;
+                at += k.dim(0)?;
+            }
+            self.layers[layer] = LayerKv::Slab { k: sk, v: sv };
+        }
+        self.tokens = total;
+        Ok(())
+    }
+
     /// Appends `k` and `v`, (new, kv_heads, head_dim), to `layer`; returns the layer's keys and
     /// values so far, (past + new, kv_heads, head_dim).
     fn append(
@@ -203,6 +267,11 @@ impl Positions {
 
     pub fn is_empty(&self) -> bool {
         self.0[0].is_empty()
+    }
+
+    /// The positions from token `start` on.
+    pub fn tail(&self, start: usize) -> Positions {
+        Positions(self.0.clone().map(|p| p[start.min(p.len())..].to_vec()))
     }
 }
 

@@ -7,6 +7,7 @@ use candle_nn::VarBuilder;
 use super::chat::rope_positions;
 use super::config::Config;
 use super::lora::{merge_all, LoraAdapters, LoraConfig, Proj};
+use super::prefix::{image_salt, Salt};
 use super::processor::PreparedImage;
 use super::text::{KvCache, Positions, TextModel};
 use super::vision::VisionModel;
@@ -237,6 +238,64 @@ impl Qwen25Vl {
         .and_then(|t| t.index_select(&index, 0))
         .map_err(ModelError::candle(FORWARD))?;
         Ok((all, pos, next))
+    }
+
+    /// [`Qwen25Vl::embed_prompt`] from token `start` on (the tokens before it are cached):
+    /// the embeddings and positions of the rest of the prompt, and the next free position.
+    /// The vision tower runs only if an image token is among the rest.
+    pub fn embed_prompt_from(
+        &self,
+        prompt: &Prompt,
+        start: usize,
+        kernels: Kernels,
+    ) -> Result<(Tensor, Positions, u32), ModelError> {
+        let n = prompt.ids.len();
+        if start == 0 || start > n {
+            return self.embed_prompt(prompt, kernels);
+        }
+        let rest = &prompt.ids[start..];
+        if !rest.contains(&self.config.image_token_id) {
+            let grids: Vec<_> = prompt.images.iter().map(|i| i.grid).collect();
+            let (pos, next) = rope_positions(&self.config, &prompt.ids, &grids)?;
+            let e = self.text.embed(rest).map_err(ModelError::candle(FORWARD))?;
+            return Ok((e, pos.tail(start), next));
+        }
+        let (all, pos, next) = self.embed_prompt(prompt, kernels)?;
+        let rest = all
+            .narrow(0, start, n - start)
+            .map_err(ModelError::candle(FORWARD))?;
+        Ok((rest, pos.tail(start), next))
+    }
+
+    /// The prompt's salts for prefix-cache keys: at each image's first token, the hash of
+    /// that image's grid and pixels (image tokens share one id, so the ids alone cannot tell
+    /// two screenshots apart).
+    pub fn prefix_salts(&self, prompt: &Prompt) -> Result<Vec<Salt>, ModelError> {
+        let merge = self.config.vision.spatial_merge_size;
+        let mut images = prompt.images.iter();
+        let mut left = 0usize;
+        let mut salts = Vec::with_capacity(prompt.images.len());
+        for (index, &id) in prompt.ids.iter().enumerate() {
+            if id != self.config.image_token_id {
+                continue;
+            }
+            if left == 0 {
+                let Some(img) = images.next() else {
+                    break; // more image tokens than images: embed_prompt refuses the prompt
+                };
+                let pixels = img
+                    .pixels
+                    .to_dtype(candle_core::DType::F32)
+                    .and_then(|p| p.flatten_all())
+                    .and_then(|p| p.to_vec1::<f32>())
+                    .map_err(ModelError::candle("hash an image for the prefix cache"))?;
+                let value = image_salt(&img.grid, &pixels);
+                salts.push(Salt { index, value });
+                left = img.tokens(merge);
+            }
+            left = left.saturating_sub(1);
+        }
+        Ok(salts)
     }
 
     /// Logits at every position of one prompt, (tokens, vocab), from a fresh cache.

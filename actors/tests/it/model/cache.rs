@@ -133,6 +133,7 @@ fn sequences_taking_finished_ones_slots_match_a_full_recompute() {
         max_wait: std::time::Duration::ZERO,
         scheduling: Scheduling::Continuous,
         kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+        prefix_cache: true,
     };
     let (out, steps) = run_offline(&ck.model, None, mixed_requests(&ck, &budgets), &cfg).unwrap();
     // Two slots: every sequence after the first two joined a running batch.
@@ -227,6 +228,7 @@ fn requests_beyond_the_kv_budget_wait_and_one_larger_than_it_is_refused() {
         max_wait: std::time::Duration::ZERO,
         scheduling: Scheduling::Continuous,
         kv_budget_bytes: tokens * per_token,
+        prefix_cache: true,
     };
     let roomy = run_offline(&ck.model, None, reqs(), &cfg(need.iter().sum())).unwrap();
     // Room for the largest request alone: the others wait in the queue, none is failed.

@@ -16,6 +16,7 @@ fn cfg(scheduling: Scheduling) -> ServeConfig {
         max_wait: Duration::from_millis(20),
         scheduling,
         kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+        prefix_cache: true,
     }
 }
 
