@@ -235,8 +235,8 @@ impl Module for Proj {
             Some(mask) => (x * mask)?,
             None => x.clone(),
         };
-        let low = x.broadcast_matmul(&ad.a.t()?)?;
-        y + (low.broadcast_matmul(&ad.b.t()?)? * ad.scale)?
+        let low = x.broadcast_matmul(&ad.a.t()?.contiguous()?)?;
+        y + (low.broadcast_matmul(&ad.b.t()?.contiguous()?)? * ad.scale)?
     }
 }
 

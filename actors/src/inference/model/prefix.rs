@@ -276,10 +276,10 @@ mod tests {
 
     #[test]
     fn image_salts_tell_screenshots_with_the_same_placeholders_apart() {
-        let ids = [1, 2, 9, 9, 9, 9, 9, 9, 3, 4];
+        let ids = [1, 2, 3, 4, 9, 9, 9, 9, 9, 9, 3, 4];
         let shot = |v: f32| {
             vec![Salt {
-                index: 2,
+                index: 4,
                 value: image_salt(&[1, 2, 2], &[v; 8]),
             }]
         };
@@ -290,9 +290,11 @@ mod tests {
         assert_eq!(a[0], b[0]); // the block before the image is shared
         assert_ne!(a[1].hash, b[1].hash);
         let mut cache = PrefixCache::new(B, 1000);
-        cache.insert(&a, 0, vec![0, 1]);
+        assert_eq!(a[2].ids, b[2].ids);
+        assert_ne!(a[2].hash, b[2].hash, "the salt chains into later blocks");
+        cache.insert(&a, 0, vec![0, 1, 2]);
         assert_eq!(cache.lookup(&b, usize::MAX), vec![0]);
-        assert_eq!(cache.lookup(&a, usize::MAX), vec![0, 1]);
+        assert_eq!(cache.lookup(&a, usize::MAX), vec![0, 1, 2]);
         // The grid is part of the image's hash too.
         assert_ne!(
             image_salt(&[1, 2, 4], &[0.5; 8]),

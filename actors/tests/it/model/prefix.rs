@@ -15,6 +15,8 @@ use sega_actors::inference::model::server::{ModelServer, Scheduling, ServeConfig
 use sega_actors::inference::model::vlm::Prompt;
 use sega_actors::inference::model::weights::Checkpoint;
 
+use sega_actors::task::splitmix64;
+
 use super::{fixture_dir, fixture_prompt, load_tiny, request, sampled};
 
 /// f32 log-probs of a cache hit against the reference.
@@ -240,15 +242,24 @@ fn a_tiny_capacity_evicts_and_still_gives_the_reference() {
     assert_eq!(roomy.prefix_stats().unwrap().hits, 1);
 }
 
+const B_SCALE: f32 = 0.5;
+
 #[test]
 fn a_weight_swap_never_serves_a_prefix_cached_under_the_old_weights() {
     let mut ck = load_tiny();
     let mut lcfg = LoraConfig::paper();
     lcfg.r = 2;
     let adapters = ck.model.init_lora(lcfg, 9).unwrap();
+    // B seeded uniform in ±B_SCALE (the paper's alpha / r = 32 multiplies it).
     for (name, var) in adapters.vars() {
         if name.ends_with("lora_B.weight") {
-            var.set(&Tensor::randn(0f32, 0.5, var.shape(), &Device::Cpu).unwrap())
+            let n = var.shape().elem_count();
+            let i = name.bytes().fold(0u64, |h, c| splitmix64(h ^ c as u64));
+            let b: Vec<f32> = (0..n as u64)
+                .map(|j| splitmix64(j ^ i) as f32 / u64::MAX as f32)
+                .map(|u| (2.0 * u - 1.0) * B_SCALE)
+                .collect();
+            var.set(&Tensor::from_vec(b, var.shape(), &Device::Cpu).unwrap())
                 .unwrap();
         }
     }
