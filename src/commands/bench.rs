@@ -8,9 +8,10 @@
 //! (d) TTME's cost: the actor runtime with a memory (retrieval at every step, experiences and
 //!     rules remembered after every episode) against the same run without one, and the
 //!     retrieval latency on the memory thread;
-//! (e) with `--model DIR`: the model policy's rollout steps/s with N workers (every worker's
-//!     step joins the model thread's running batch) against 1 worker, and against N workers
-//!     under dynamic batching, same episodes and sampling seeds.
+//! (e) with `--model DIR`: the model policy's rollout steps/s with and without the prefix
+//!     cache, with N workers (every worker's step joins the model thread's running batch)
+//!     against 1 worker, and against N workers under dynamic batching, same episodes and
+//!     sampling seeds.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -213,7 +214,8 @@ pub fn rollout(args: BenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// (e): the model policy, N workers against 1, continuous against dynamic batching.
+/// (e): the model policy with and without the prefix cache, N workers against 1, continuous
+/// against dynamic batching.
 fn model(args: &BenchArgs, rt: &tokio::runtime::Runtime, sim: &SimConfig) -> anyhow::Result<()> {
     use sega_actors::inference::model::server::Scheduling;
     use sega_actors::inference::model_policy::ModelPolicy;
@@ -222,9 +224,10 @@ fn model(args: &BenchArgs, rt: &tokio::runtime::Runtime, sim: &SimConfig) -> any
     settings.apply(&args.model);
     let w = args.workers;
     let base = settings.policy(args.seed, 16.max(w), Duration::from_millis(2))?;
-    let with = |scheduling| -> Arc<dyn PolicyFactory> {
+    let with = |scheduling, prefix_cache| -> Arc<dyn PolicyFactory> {
         let mut spec = base.spec.clone();
         spec.serve.scheduling = scheduling;
+        spec.serve.prefix_cache = prefix_cache;
         Arc::new(ModelPolicy::new(spec))
     };
     let mut suite = tasks::suite(args.seed, 8, &[]);
@@ -242,48 +245,50 @@ fn model(args: &BenchArgs, rt: &tokio::runtime::Runtime, sim: &SimConfig) -> any
         d.max_new_tokens,
         d.temperature
     )?;
+    let run = |scheduling, prefix, tasks: &[TaskInstance], workers| {
+        actors(
+            rt,
+            env(sim, 0),
+            with(scheduling, prefix),
+            tasks,
+            workers,
+            None,
+        )
+    };
     // Warm the page cache and the allocator.
-    actors(
-        rt,
-        env(sim, 0),
-        with(Scheduling::Continuous),
-        &suite[..1],
-        1,
-        None,
-    )?;
-    let one = actors(
-        rt,
-        env(sim, 0),
-        with(Scheduling::Continuous),
-        &suite[..suite.len().div_ceil(w).max(1)],
-        1,
-        None,
-    )?;
-    let dynamic = actors(rt, env(sim, 0), with(Scheduling::Dynamic), &suite, w, None)?;
-    let many = actors(
-        rt,
-        env(sim, 0),
-        with(Scheduling::Continuous),
-        &suite,
-        w,
-        None,
-    )?;
-    for (name, m) in [
-        ("1 worker              ", &one),
-        (&format!("{w} workers, dynamic    ") as &str, &dynamic),
-        (&format!("{w} workers, continuous ") as &str, &many),
-    ] {
+    run(Scheduling::Continuous, false, &suite[..1], 1)?;
+    let share = &suite[..suite.len().div_ceil(w).max(1)];
+    let one_off = run(Scheduling::Continuous, false, share, 1)?;
+    let one = run(Scheduling::Continuous, true, share, 1)?;
+    let many_off = run(Scheduling::Continuous, false, &suite, w)?;
+    let many = run(Scheduling::Continuous, true, &suite, w)?;
+    let dynamic = run(Scheduling::Dynamic, true, &suite, w)?;
+    let rows = [
+        ("1 worker, no prefix cache (baseline)", &one_off),
+        ("1 worker, prefix cache", &one),
+        (
+            &format!("{w} workers, continuous, no prefix cache") as &str,
+            &many_off,
+        ),
+        (&format!("{w} workers, continuous, prefix cache"), &many),
+        (&format!("{w} workers, dynamic, prefix cache"), &dynamic),
+    ];
+    for (name, m) in rows {
         outln!(
-            "    {name}: {:>5} steps in {:>7.2} s = {:>6.2} steps/s",
+            "    {name:<40}: {:>5} steps in {:>7.2} s = {:>6.2} steps/s ({:.2}x)",
             m.steps,
             m.secs,
-            m.rate()
+            m.rate(),
+            m.rate() / one_off.rate()
         )?;
     }
     outln!(
-        "    speed-up of {w} workers over 1: {:.2}x continuous, {:.2}x dynamic; continuous/dynamic {:.2}",
+        "    prefix cache on/off: {:.2}x with 1 worker, {:.2}x with {w}; {w} workers over 1: \
+         {:.2}x with the cache ({:.2}x without); continuous/dynamic {:.2}",
+        one.rate() / one_off.rate(),
+        many.rate() / many_off.rate(),
         many.rate() / one.rate(),
-        dynamic.rate() / one.rate(),
+        many_off.rate() / one_off.rate(),
         many.rate() / dynamic.rate()
     )?;
     Ok(())

@@ -30,7 +30,7 @@ const DATA_DEADLINE: Duration = Duration::from_secs(60);
 /// Metrics the test's processes may well never emit; the dashboard wraps them in
 /// `or vector(0)`. Everything else, the Learner actor's staleness, dropped data, weight sync
 /// and published version included, must return data by name.
-const RARE: [&str; 6] = [
+const RARE: [&str; 9] = [
     telemetry::DUPLICATES,
     // The test's rollout plays the oracle, whose recorded episodes succeed: nothing to relabel
     // (a random-policy rollout writes them; tests/it/hindsight.rs in sega-actors checks those).
@@ -43,6 +43,11 @@ const RARE: [&str; 6] = [
     telemetry::WEIGHT_SWAP,
     // Counted only when the learner thread fails.
     telemetry::LEARNER_ERRORS,
+    // The test's model prompts may be too short or too different to share a cached block,
+    // and its cache too roomy to evict (lookups and the tokens held are always there).
+    telemetry::PREFIX_HITS,
+    telemetry::PREFIX_REUSED_TOKENS,
+    telemetry::PREFIX_EVICTIONS,
 ];
 
 /// Whether the test's processes may never emit `name` (a series name or a metric).
@@ -133,7 +138,7 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 51] = [
+const DECLARED: [&str; 56] = [
     telemetry::EPISODES,
     telemetry::MEMORY_ENTRIES,
     telemetry::MEMORY_LATENCY,
@@ -160,6 +165,11 @@ const DECLARED: [&str; 51] = [
     telemetry::GENERATED_TOKENS,
     telemetry::WEIGHT_SWAP,
     telemetry::GENERATION_LATENCY,
+    telemetry::PREFIX_LOOKUPS,
+    telemetry::PREFIX_HITS,
+    telemetry::PREFIX_REUSED_TOKENS,
+    telemetry::PREFIX_EVICTIONS,
+    telemetry::PREFIX_CACHED_TOKENS,
     telemetry::LEARNER_STEPS,
     telemetry::LEARNER_LOSS,
     telemetry::LEARNER_KL,

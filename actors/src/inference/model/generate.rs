@@ -2,7 +2,9 @@
 //! time: sequences that have just joined are prefilled and running ones decode one token, all
 //! in a single packed forward; a sequence leaves as soon as it meets its own end (a stop token,
 //! a stop string, or its token budget). Adding sequences between steps is iteration-level
-//! continuous batching; filling a batch once and stepping it empty is static batching.
+//! continuous batching; filling a batch once and stepping it empty is static batching. A batch
+//! made with a prefix cache ([`Batch::with_prefix_cache`]) loads the cached blocks a joining
+//! prompt starts with into its KV cache and prefills only the rest.
 
 use tokenizers::Tokenizer;
 
@@ -182,7 +184,7 @@ impl<K> Batch<K> {
     }
 
     /// Prompt tokens run through the model so far (a prompt shared by sequences joining
-    /// together counts once).
+    /// together counts once; blocks loaded from the prefix cache do not count).
     pub fn prefilled_tokens(&self) -> usize {
         self.prefilled_tokens
     }
