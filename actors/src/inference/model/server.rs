@@ -262,16 +262,21 @@ fn serve(rx: Receiver<ServeRequest>, mut ck: Checkpoint, cfg: ServeConfig, mut v
 
 /// The prefix cache's work since the last report, as counters, and what it holds now.
 fn report_prefix_cache<K>(batch: &Batch<K>, reported: &mut PrefixStats) {
+    if let Some(now) = batch.prefix_stats() {
+        record_prefix_cache(now, batch.prefix_cached_tokens(), reported);
+    }
+}
+
+fn record_prefix_cache(now: PrefixStats, cached_tokens: usize, reported: &mut PrefixStats) {
     use crate::telemetry as t;
-    let Some(now) = batch.prefix_stats() else {
-        return;
-    };
-    metrics::counter!(t::PREFIX_LOOKUPS).increment(now.lookups - reported.lookups);
-    metrics::counter!(t::PREFIX_HITS).increment(now.hits - reported.hits);
-    metrics::counter!(t::PREFIX_REUSED_TOKENS)
-        .increment(now.reused_tokens - reported.reused_tokens);
-    metrics::counter!(t::PREFIX_EVICTIONS).increment(now.evicted_blocks - reported.evicted_blocks);
-    metrics::gauge!(t::PREFIX_CACHED_TOKENS).set(batch.prefix_cached_tokens() as f64);
+    let delta = |a: u64, b: u64| a.saturating_sub(b);
+    metrics::counter!(t::PREFIX_LOOKUPS).increment(delta(now.lookups, reported.lookups));
+    metrics::counter!(t::PREFIX_HITS).increment(delta(now.hits, reported.hits));
+    let reused = delta(now.reused_tokens, reported.reused_tokens);
+    metrics::counter!(t::PREFIX_REUSED_TOKENS).increment(reused);
+    let evicted = delta(now.evicted_blocks, reported.evicted_blocks);
+    metrics::counter!(t::PREFIX_EVICTIONS).increment(evicted);
+    metrics::gauge!(t::PREFIX_CACHED_TOKENS).set(cached_tokens as f64);
     *reported = now;
 }
 
@@ -490,6 +495,45 @@ mod tests {
         assert_eq!(within_budget(100, 40, [70, 1, 1]), 0);
         assert_eq!(within_budget(100, 120, [1]), 0);
         assert_eq!(within_budget(100, 0, []), 0);
+    }
+
+    #[test]
+    fn prefix_cache_metrics_count_the_work_since_the_last_report() {
+        use crate::telemetry as t;
+        use metrics_util::debugging::{DebugValue, DebuggingRecorder};
+        let recorder = DebuggingRecorder::new();
+        let snap = recorder.snapshotter();
+        let mut reported = PrefixStats::default();
+        let stats = |lookups, hits, reused_tokens, evicted_blocks| PrefixStats {
+            lookups,
+            hits,
+            reused_tokens,
+            evicted_blocks,
+        };
+        metrics::with_local_recorder(&recorder, || {
+            t::describe();
+            record_prefix_cache(stats(3, 2, 64, 1), 96, &mut reported);
+            record_prefix_cache(stats(5, 2, 64, 4), 32, &mut reported);
+        });
+        let got = snap.snapshot().into_hashmap();
+        let value = |name: &str| {
+            let (_, (_, help, v)) = got
+                .iter()
+                .find(|(k, _)| k.key().name() == name)
+                .unwrap_or_else(|| panic!("{name} not emitted"));
+            assert!(help.is_some(), "{name} has no description");
+            match v {
+                DebugValue::Counter(c) => *c as f64,
+                DebugValue::Gauge(g) => g.into_inner(),
+                DebugValue::Histogram(_) => panic!("{name} is a histogram"),
+            }
+        };
+        assert_eq!(value(t::PREFIX_LOOKUPS), 5.0);
+        assert_eq!(value(t::PREFIX_HITS), 2.0);
+        assert_eq!(value(t::PREFIX_REUSED_TOKENS), 64.0);
+        assert_eq!(value(t::PREFIX_EVICTIONS), 4.0);
+        assert_eq!(value(t::PREFIX_CACHED_TOKENS), 32.0);
+        assert_eq!(reported, stats(5, 2, 64, 4));
     }
 
     proptest::proptest! {
