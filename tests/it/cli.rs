@@ -409,6 +409,8 @@ fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
         6
     );
     assert_eq!(manifest["settings"]["model"]["kv_budget_mib"], 64);
+    // The prefix cache is on unless --no-prefix-cache says otherwise, and the run records it.
+    assert_eq!(manifest["settings"]["model"]["no_prefix_cache"], false);
     let text_log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
     let recs: Vec<serde_json::Value> = text_log
         .lines()
