@@ -4,8 +4,10 @@
 
 pub mod actor;
 pub mod batcher;
+pub mod engine;
 pub mod factory;
 pub mod model;
 pub mod model_policy;
+pub mod openai;
 pub mod policy;
 pub mod sessions;

@@ -46,6 +46,19 @@ pub const GENERATED_TOKENS: &str = "sega_inference_generated_tokens_total";
 pub const WEIGHT_SWAP: &str = "sega_inference_weight_swap_seconds";
 /// Wall time of one model answer, queue to last token.
 pub const GENERATION_LATENCY: &str = "sega_inference_generation_seconds";
+/// Requests to an OpenAI-compatible engine, by `op` (chat, load_adapter), retries included once.
+pub const ENGINE_REQUESTS: &str = "sega_inference_engine_requests_total";
+/// Attempts retried after a transient engine failure, by `kind`.
+pub const ENGINE_RETRIES: &str = "sega_inference_engine_retries_total";
+/// Engine requests that failed for good, by `op` and `kind` (a failed adapter load among them:
+/// the previous adapter keeps serving).
+pub const ENGINE_ERRORS: &str = "sega_inference_engine_errors_total";
+/// Time of one engine request, retries and backoff included, by `op`.
+pub const ENGINE_LATENCY: &str = "sega_inference_engine_request_seconds";
+/// Requests `segactl serve` refused or failed, by `kind` (OpenAI's error type).
+pub const SERVE_ERRORS: &str = "sega_serve_errors_total";
+/// Time `segactl serve` took to answer a chat completion.
+pub const SERVE_LATENCY: &str = "sega_serve_request_seconds";
 pub const RECORDED: &str = "sega_recorder_episodes_total";
 /// Duplicate episode reports the recorder refused (exactly-once at work).
 pub const DUPLICATES: &str = "sega_recorder_duplicates_total";
@@ -194,6 +207,28 @@ pub fn describe() {
         Unit::Seconds,
         "Time from a step's request to the model's full answer (prompt build, queue, decode)."
     );
+    describe_counter!(
+        ENGINE_REQUESTS,
+        Unit::Count,
+        "Requests to the OpenAI-compatible engine, by op."
+    );
+    describe_counter!(
+        ENGINE_RETRIES,
+        Unit::Count,
+        "Engine attempts retried after a transient failure, by kind."
+    );
+    describe_counter!(
+        ENGINE_ERRORS,
+        Unit::Count,
+        "Engine requests that failed after their retries, by op and kind."
+    );
+    describe_histogram!(
+        ENGINE_LATENCY,
+        Unit::Seconds,
+        "One engine request, retries and backoff included, by op."
+    );
+    describe_counter!(SERVE_ERRORS, Unit::Count, "Requests segactl serve refused or failed, by kind.");
+    describe_histogram!(SERVE_LATENCY, Unit::Seconds, "Time segactl serve took to answer a chat completion.");
     describe_counter!(RECORDED, Unit::Count, "Episodes persisted by the recorder.");
     describe_counter!(
         DUPLICATES,

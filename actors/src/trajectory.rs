@@ -61,6 +61,10 @@ pub struct Step {
     /// The memories the step's prompt held (ids in the memory directory).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub memory: Option<StepMemory>,
+    /// Each generated token's log-probability under the policy that chose the step (GRPO's
+    /// π_old), when the policy is a model, in-process or behind an engine.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub logprobs: Option<Vec<f32>>,
 }
 
 /// Which long-term memories a step saw: ids of semantic and experiential entries, and their
@@ -99,6 +103,7 @@ impl Step {
             screen: None,
             screen_text: None,
             memory: None,
+            logprobs: None,
         }
     }
 }
@@ -449,6 +454,7 @@ mod tests {
                 screen: None,
                 screen_text: None,
                 memory: None,
+                logprobs: None,
             }],
             outcome: Outcome::Success,
             score: 1.0,

@@ -71,6 +71,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
             screen: Some(crate::memory::episodic::describe_screen(&obs)),
             screen_text: None,
             memory: None,
+            logprobs: None,
         };
         after = env.probe()?;
         hook.on_step(&mut step, &obs, &after);

@@ -176,6 +176,7 @@ impl Playthrough {
             screen: Some(describe_screen(&obs)),
             screen_text: crate::prompt::render::accessibility_text(&obs),
             memory,
+            logprobs: decision.logprobs,
             output: decision.output,
             format_error: decision.format_error,
             action: decision.action,
@@ -308,6 +309,7 @@ mod tests {
             version,
             format_error: format_error.map(String::from),
             summary: Some(format!("summary after v{version}")),
+            logprobs: Some(vec![-0.5, -0.25]),
         }
     }
 

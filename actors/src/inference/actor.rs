@@ -19,6 +19,7 @@ use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
 use crate::config::BatchConfig;
 use crate::inference::batcher::next_batch;
+use crate::inference::engine::policy::{EnginePolicy, EngineStep};
 use crate::inference::factory::PolicyFactory;
 use crate::inference::model::generate::GenerationRequest;
 use crate::inference::model::server::{Completion, ModelServer};
@@ -61,6 +62,10 @@ pub struct InferenceState {
 enum Backend {
     Scripted {
         shell: ThreadShell<Request>,
+    },
+    /// An OpenAI-compatible engine: each request is a task on the executor, awaiting HTTP.
+    Engine {
+        policy: Arc<dyn PolicyFactory>,
     },
     Model {
         policy: Arc<dyn PolicyFactory>,
@@ -117,6 +122,13 @@ impl Actor for InferenceActor {
         _myself: ActorRef<Self::Msg>,
         args: InferenceArgs,
     ) -> Result<InferenceState, ActorProcessingErr> {
+        if args.policy.engine().is_some() {
+            return Ok(InferenceState {
+                backend: Backend::Engine {
+                    policy: args.policy,
+                },
+            });
+        }
         if args.policy.model().is_some() {
             let policy = args.policy.clone();
             let served = tokio::task::spawn_blocking(move || {
@@ -150,6 +162,7 @@ impl Actor for InferenceActor {
         match &mut state.backend {
             // The thread ends once it has answered what it holds.
             Backend::Scripted { shell } => shell.stop().await,
+            Backend::Engine { .. } => {}
             Backend::Model { served, policy } => {
                 // The model thread ends when the last handle goes: answers in flight still
                 // arrive (their tasks hold a handle), then it exits. Not joined: a stopping
@@ -206,6 +219,11 @@ impl Actor for InferenceActor {
                     return Err("the inference thread is gone".into());
                 }
             }
+            Backend::Engine { policy } => {
+                if let Some(engine) = policy.engine() {
+                    handle_engine(engine.clone(), message);
+                }
+            }
             Backend::Model { policy, served } => {
                 let Some(served) = served.as_ref() else {
                     return Err("the model thread is gone".into());
@@ -232,6 +250,73 @@ fn complete(
     metrics::counter!(telemetry::GENERATED_TOKENS)
         .increment(completion.generation.tokens.len() as u64);
     Ok(completion)
+}
+
+/// Sends a message's work to the engine, each request a task of its own.
+fn handle_engine(engine: EnginePolicy, message: InferenceMessage) {
+    match message {
+        InferenceMessage::Generate {
+            episode,
+            task,
+            obs,
+            context,
+            step,
+            history,
+            reply,
+        } => {
+            tokio::spawn(async move {
+                let started = Instant::now();
+                let step = EngineStep {
+                    episode,
+                    task,
+                    obs,
+                    context,
+                    step,
+                    history,
+                };
+                let answer = engine.act(step).await.map_err(InferenceError::Engine);
+                metrics::histogram!(telemetry::GENERATION_LATENCY)
+                    .record(started.elapsed().as_secs_f64());
+                let _ = reply.send(answer);
+            });
+        }
+        InferenceMessage::End { .. } => {}
+        InferenceMessage::UpdateWeights {
+            version,
+            adapter,
+            reply,
+        } => {
+            tokio::spawn(async move {
+                let started = Instant::now();
+                let answer = engine.publish(version, adapter).await;
+                if answer.is_ok() {
+                    metrics::histogram!(telemetry::WEIGHT_SWAP)
+                        .record(started.elapsed().as_secs_f64());
+                    metrics::gauge!(telemetry::POLICY_VERSION).set(version as f64);
+                }
+                let _ = reply.send(answer.map_err(InferenceError::Engine));
+            });
+        }
+        // The learner samples through a model thread; an engine has none here.
+        InferenceMessage::Server { reply } => {
+            let _ = reply.send(None);
+        }
+        InferenceMessage::Reflect {
+            system,
+            user,
+            max_new_tokens,
+            reply,
+        } => {
+            tokio::spawn(async move {
+                let answer = engine
+                    .reflect(&system, &user, max_new_tokens)
+                    .await
+                    .map(Some)
+                    .map_err(InferenceError::Engine);
+                let _ = reply.send(answer);
+            });
+        }
+    }
 }
 
 /// Routes a message to the model thread; the waiting happens on the blocking pool.

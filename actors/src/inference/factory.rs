@@ -14,6 +14,11 @@ pub trait PolicyFactory: Send + Sync + 'static {
     fn model(&self) -> Option<&ModelPolicy> {
         None
     }
+    /// A policy served by an OpenAI-compatible engine: the Inference actor then sends each
+    /// step to it (the engine batches) instead of running a session per episode.
+    fn engine(&self) -> Option<&crate::inference::engine::policy::EnginePolicy> {
+        None
+    }
 }
 
 /// The scripted policies, by name.
@@ -49,6 +54,22 @@ impl PolicyFactory for ModelPolicy {
     }
 
     fn model(&self) -> Option<&ModelPolicy> {
+        Some(self)
+    }
+}
+
+impl PolicyFactory for crate::inference::engine::policy::EnginePolicy {
+    fn name(&self) -> &'static str {
+        "engine"
+    }
+
+    fn create(&self, _stream: u64) -> Box<dyn Policy> {
+        Box::new(crate::inference::engine::policy::EngineSession::new(
+            self.clone(),
+        ))
+    }
+
+    fn engine(&self) -> Option<&crate::inference::engine::policy::EnginePolicy> {
         Some(self)
     }
 }

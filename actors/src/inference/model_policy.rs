@@ -123,6 +123,14 @@ pub struct StepInput<'a> {
     pub seed: u64,
 }
 
+impl StepInput<'_> {
+    /// The prompt context of the step (what the template fills).
+    pub fn context(&self) -> PromptContext {
+        PromptContext::of_step(self.instruction, self.history.clone(), self.context)
+            .on_screen(self.obs)
+    }
+}
+
 impl Prompter {
     pub fn new(ck: &Checkpoint, template: PromptTemplate, decoding: Decoding) -> Prompter {
         let config = &ck.model.config;
@@ -143,10 +151,8 @@ impl Prompter {
 
     /// The chat-templated prompt of a step, its screenshot preprocessed.
     pub fn prompt(&self, step: &StepInput) -> Result<Prompt, ModelError> {
-        let ctx = PromptContext::of_step(step.instruction, step.history.clone(), step.context)
-            .on_screen(step.obs);
         self.encoder
-            .encode(&ctx, Some(step.obs.screenshot.as_ref()))
+            .encode(&step.context(), Some(step.obs.screenshot.as_ref()))
     }
 
     /// The generation request of a step.
@@ -201,24 +207,44 @@ impl Prompter {
     /// Reads a completion of a step on `obs`: the parsed action, or a recorded format failure.
     /// A label-grounded template's taps resolve against `obs`'s elements.
     pub fn decide(&self, completion: &Completion, obs: &Observation) -> Decision {
-        let output = self.text(&completion.generation);
-        match self.encoder.template.read(&output, obs) {
-            Ok(parsed) => Decision {
-                action: parsed.action,
+        read_decision(
+            &self.encoder.template,
+            self.text(&completion.generation),
+            obs,
+            completion.version,
+            Some(completion.generation.logprobs.clone()),
+        )
+    }
+}
+
+/// Reads a model's answer on `obs` into a [`Decision`]: the parsed action, or a recorded format
+/// failure (a `wait`), with the version and token log-probabilities that produced it. The
+/// in-process prompter and the engine backend both read answers so.
+pub fn read_decision(
+    template: &PromptTemplate,
+    output: String,
+    obs: &Observation,
+    version: u64,
+    logprobs: Option<Vec<f32>>,
+) -> Decision {
+    match template.read(&output, obs) {
+        Ok(parsed) => Decision {
+            action: parsed.action,
+            output: Some(output),
+            version,
+            format_error: None,
+            summary: parsed.history_summary,
+            logprobs,
+        },
+        Err(e) => {
+            metrics::counter!(telemetry::FORMAT_FAILURES, "kind" => e.kind()).increment(1);
+            Decision {
+                action: Action::Wait,
                 output: Some(output),
-                version: completion.version,
-                format_error: None,
-                summary: parsed.history_summary,
-            },
-            Err(e) => {
-                metrics::counter!(telemetry::FORMAT_FAILURES, "kind" => e.kind()).increment(1);
-                Decision {
-                    action: Action::Wait,
-                    output: Some(output),
-                    version: completion.version,
-                    format_error: Some(e.to_string()),
-                    summary: None,
-                }
+                version,
+                format_error: Some(e.to_string()),
+                summary: None,
+                logprobs,
             }
         }
     }
@@ -242,11 +268,7 @@ pub struct Served {
 /// Loads the checkpoint with the adapter `published` names and starts the model thread.
 pub fn serve(spec: &ModelSpec, published: &Published) -> Result<Served, ModelError> {
     let device = spec.device.open()?;
-    let mut ck = Checkpoint::load(&spec.dir, &device, default_dtype(&device))?;
-    if let Some(adapter) = published.adapter.as_deref() {
-        let adapters = ck.model.load_lora(adapter)?;
-        ck.model.attach_lora(&adapters)?;
-    }
+    let ck = load_checkpoint(&spec.dir, published.adapter.as_deref(), &device)?;
     let prompter = Arc::new(Prompter::new(
         &ck,
         spec.template.clone(),
@@ -265,6 +287,20 @@ pub fn serve(spec: &ModelSpec, published: &Published) -> Result<Served, ModelErr
         prompter,
         thread,
     })
+}
+
+/// A checkpoint on `device` in its default dtype, with `adapter` attached when given.
+pub fn load_checkpoint(
+    dir: &Path,
+    adapter: Option<&Path>,
+    device: &candle_core::Device,
+) -> Result<Checkpoint, ModelError> {
+    let mut ck = Checkpoint::load(dir, device, default_dtype(device))?;
+    if let Some(adapter) = adapter {
+        let adapters = ck.model.load_lora(adapter)?;
+        ck.model.attach_lora(&adapters)?;
+    }
+    Ok(ck)
 }
 
 /// The model policy: a [`PolicyFactory`] whose Inference actor serves a checkpoint.

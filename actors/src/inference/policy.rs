@@ -156,6 +156,8 @@ pub enum InferenceError {
     Model(String),
     #[error("policy {0} has no weights to update (only a model policy does)")]
     NoWeights(&'static str),
+    #[error("the inference engine: {0}")]
+    Engine(#[source] crate::inference::engine::EngineError),
 }
 
 /// A policy's answer.
@@ -169,6 +171,9 @@ pub struct Decision {
     pub format_error: Option<String>,
     /// The model's `<History_Summary>`: the next step's "Previous History Summary".
     pub summary: Option<String>,
+    /// Each generated token's log-probability under the policy that sampled it (GRPO's π_old),
+    /// when the policy is a model.
+    pub logprobs: Option<Vec<f32>>,
 }
 
 impl Decision {
@@ -180,6 +185,7 @@ impl Decision {
             version,
             format_error: None,
             summary: None,
+            logprobs: None,
         }
     }
 }

@@ -31,6 +31,25 @@ pub struct PromptEncoder {
 
 const PROMPT: &str = "build a model prompt";
 
+/// The chat of one step: the template's system turn, and its user turn with the screenshot's
+/// placeholder first when `image`. The in-process encoder renders exactly these, and the engine
+/// backend sends them as OpenAI messages, so both feed the model the same prompt.
+pub fn step_messages(template: &PromptTemplate, ctx: &PromptContext, image: bool) -> Vec<Message> {
+    let p = template.render(ctx);
+    let mut user = Vec::with_capacity(2);
+    if image {
+        user.push(Content::Image);
+    }
+    user.push(Content::Text(p.user));
+    vec![
+        Message::text("system", &p.system),
+        Message {
+            role: "user".into(),
+            content: user,
+        },
+    ]
+}
+
 impl PromptEncoder {
     pub fn new(
         tokenizer: Tokenizer,
@@ -62,25 +81,13 @@ impl PromptEncoder {
         ctx: &PromptContext,
         screenshot: Option<&RgbaImage>,
     ) -> Result<Prompt, ModelError> {
-        let p = self.template.render(ctx);
-        let mut user = Vec::with_capacity(2);
         let mut images = Vec::new();
-        if let Some(shot) = screenshot.filter(|_| self.image) {
+        let shot = screenshot.filter(|_| self.image);
+        if let Some(shot) = shot {
             let rgb: RgbImage = shot.convert();
             images.push(self.processor.preprocess(&rgb, &self.device)?);
-            user.push(Content::Image);
         }
-        user.push(Content::Text(p.user));
-        let text = chat::render(
-            &[
-                Message::text("system", &p.system),
-                Message {
-                    role: "user".into(),
-                    content: user,
-                },
-            ],
-            true,
-        );
+        let text = chat::render(&step_messages(&self.template, ctx, shot.is_some()), true);
         self.finish(&text, images)
     }
 

@@ -1,0 +1,279 @@
+//! The engine backend: the policy's steps sent to an OpenAI-compatible chat-completions server
+//! (vLLM, SGLang, llama.cpp's server, `segactl serve`) instead of the embedded model. The
+//! prompt is the one [`PromptEncoder`](crate::inference::model::encoder) builds, sent as chat
+//! messages with the screenshot as an image part; the per-token log-probabilities come back
+//! with the answer (GRPO's π_old). The batching is the engine's; this side bounds the requests
+//! in flight, times each out and retries transient failures with backoff ([`retry`]).
+
+pub mod policy;
+pub mod retry;
+
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use thiserror::Error;
+use tokio::sync::Semaphore;
+
+use crate::inference::openai::wire::{ChatCompletion, ChatRequest, LoadLora};
+use crate::telemetry;
+pub use retry::RetryPolicy;
+
+/// Why a request to the engine failed.
+#[derive(Debug, Error)]
+pub enum EngineError {
+    #[error("{op}: cannot reach the engine at {url}: {source}")]
+    Unreachable {
+        op: &'static str,
+        url: String,
+        #[source]
+        source: reqwest::Error,
+    },
+    #[error("{op}: the engine did not answer in time")]
+    Timeout { op: &'static str },
+    #[error("{op}: the engine answered HTTP {code}: {body}")]
+    Status {
+        op: &'static str,
+        code: u16,
+        body: String,
+    },
+    #[error("the engine's answer is not a usable completion: {0}")]
+    Malformed(String),
+    #[error("{op}: gave up after {attempts} attempts")]
+    Exhausted {
+        op: &'static str,
+        attempts: u32,
+        #[source]
+        last: Box<EngineError>,
+    },
+    #[error("building the step's request: {0}")]
+    Prompt(String),
+    #[error("the engine client cannot be built: {0}")]
+    Client(String),
+}
+
+impl EngineError {
+    /// A low-cardinality label for metrics.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            EngineError::Unreachable { .. } => "unreachable",
+            EngineError::Timeout { .. } => "timeout",
+            EngineError::Status { code, .. } if *code >= 500 => "status_5xx",
+            EngineError::Status { .. } => "status_4xx",
+            EngineError::Malformed(_) => "malformed",
+            EngineError::Exhausted { .. } => "exhausted",
+            EngineError::Prompt(_) => "prompt",
+            EngineError::Client(_) => "client",
+        }
+    }
+
+    /// Whether trying again may help: the engine was away, slow, overloaded or garbled.
+    pub fn retryable(&self) -> bool {
+        match self {
+            EngineError::Unreachable { .. }
+            | EngineError::Timeout { .. }
+            | EngineError::Malformed(_) => true,
+            EngineError::Status { code, .. } => *code >= 500 || *code == 429,
+            _ => false,
+        }
+    }
+}
+
+/// Where the engine is and how to talk to it.
+#[derive(Clone, Debug)]
+pub struct EngineConfig {
+    /// The API's base, ending in `/v1`.
+    pub base_url: String,
+    /// The served model's name (the base; adapters are named as they are loaded).
+    pub model: String,
+    pub api_key: Option<String>,
+    /// One attempt's limit.
+    pub timeout: Duration,
+    pub retry: RetryPolicy,
+    /// Requests in flight at once (the engine batches them).
+    pub max_in_flight: usize,
+}
+
+impl EngineConfig {
+    /// The base URL of an `--inference openai:http://HOST:PORT/v1` spec.
+    pub fn parse_spec(spec: &str) -> Result<String, String> {
+        let url = spec
+            .strip_prefix("openai:")
+            .ok_or_else(|| format!("{spec:?}: expected openai:http://HOST:PORT/v1"))?;
+        if !(url.starts_with("http://") || url.starts_with("https://")) {
+            return Err(format!("{url:?} is not an http(s) URL"));
+        }
+        Ok(url.trim_end_matches('/').to_string())
+    }
+}
+
+/// An HTTP client of one engine.
+pub struct EngineClient {
+    pub cfg: EngineConfig,
+    http: reqwest::Client,
+    slots: Semaphore,
+}
+
+impl EngineClient {
+    pub fn new(cfg: EngineConfig) -> Result<EngineClient, EngineError> {
+        let http = reqwest::Client::builder()
+            .timeout(cfg.timeout)
+            .build()
+            .map_err(|e| EngineError::Client(e.to_string()))?;
+        let slots = Semaphore::new(cfg.max_in_flight.max(1));
+        Ok(EngineClient { cfg, http, slots })
+    }
+
+    /// One attempt: POSTs `body` to `path`; the answer's body on a 2xx.
+    async fn post(
+        &self,
+        op: &'static str,
+        path: &str,
+        body: &impl Serialize,
+    ) -> Result<Vec<u8>, EngineError> {
+        let url = format!("{}{path}", self.cfg.base_url);
+        let mut req = self.http.post(&url).json(body);
+        if let Some(key) = &self.cfg.api_key {
+            req = req.bearer_auth(key);
+        }
+        let fail = |source: reqwest::Error| {
+            if source.is_timeout() {
+                EngineError::Timeout { op }
+            } else {
+                EngineError::Unreachable {
+                    op,
+                    url: url.clone(),
+                    source,
+                }
+            }
+        };
+        let resp = req.send().await.map_err(fail)?;
+        let code = resp.status().as_u16();
+        let bytes = resp.bytes().await.map_err(fail)?;
+        if !(200..300).contains(&code) {
+            let body = String::from_utf8_lossy(&bytes[..bytes.len().min(500)]).into_owned();
+            return Err(EngineError::Status { op, code, body });
+        }
+        Ok(bytes.to_vec())
+    }
+
+    /// A chat completion, retried as [`RetryPolicy`] says; counted by outcome and timed.
+    pub async fn chat(&self, request: &ChatRequest) -> Result<ChatCompletion, EngineError> {
+        let _slot = self
+            .slots
+            .acquire()
+            .await
+            .map_err(|_| EngineError::Client("the client is closed".into()))?;
+        let started = Instant::now();
+        let answer = self
+            .cfg
+            .retry
+            .run("chat completion", |_| async {
+                let bytes = self
+                    .post("chat completion", "/chat/completions", request)
+                    .await?;
+                check_completion(&bytes, request.logprobs == Some(true))
+            })
+            .await;
+        record("chat", &answer, started);
+        answer
+    }
+
+    /// Loads a PEFT adapter into the engine as `name` (vLLM's `/v1/load_lora_adapter`;
+    /// `segactl serve` answers the same).
+    pub async fn load_adapter(&self, name: &str, path: &str) -> Result<(), EngineError> {
+        let body = LoadLora {
+            lora_name: name.to_string(),
+            lora_path: path.to_string(),
+        };
+        let started = Instant::now();
+        let answer = self
+            .cfg
+            .retry
+            .run("load adapter", |_| async {
+                self.post("load adapter", "/load_lora_adapter", &body)
+                    .await
+                    .map(drop)
+            })
+            .await;
+        record("load_adapter", &answer, started);
+        answer
+    }
+}
+
+fn record<T>(op: &'static str, answer: &Result<T, EngineError>, started: Instant) {
+    metrics::counter!(telemetry::ENGINE_REQUESTS, "op" => op).increment(1);
+    metrics::histogram!(telemetry::ENGINE_LATENCY, "op" => op)
+        .record(started.elapsed().as_secs_f64());
+    if let Err(e) = answer {
+        metrics::counter!(telemetry::ENGINE_ERRORS, "op" => op, "kind" => e.kind()).increment(1);
+    }
+}
+
+/// A completion body that can be used: JSON of the right shape, one choice with text, and
+/// per-token log-probabilities when they were asked for.
+pub fn check_completion(bytes: &[u8], logprobs: bool) -> Result<ChatCompletion, EngineError> {
+    let c: ChatCompletion = serde_json::from_slice(bytes).map_err(|e| {
+        let head = String::from_utf8_lossy(&bytes[..bytes.len().min(120)]).into_owned();
+        EngineError::Malformed(format!("{e} (body starts {head:?})"))
+    })?;
+    let choice = c
+        .choices
+        .first()
+        .ok_or_else(|| EngineError::Malformed("no choices".into()))?;
+    if choice.message.content.is_none() {
+        return Err(EngineError::Malformed("the choice has no text".into()));
+    }
+    if logprobs && choice.logprobs.as_ref().is_none_or(|l| l.content.is_empty()) {
+        return Err(EngineError::Malformed(
+            "log-probabilities were asked for and not returned (vLLM and SGLang need \
+             `logprobs: true` support; llama.cpp's server needs a recent build)"
+                .into(),
+        ));
+    }
+    Ok(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn specs_name_an_http_base() {
+        assert_eq!(
+            EngineConfig::parse_spec("openai:http://127.0.0.1:8000/v1/").unwrap(),
+            "http://127.0.0.1:8000/v1"
+        );
+        assert!(EngineConfig::parse_spec("http://x/v1").is_err());
+        assert!(EngineConfig::parse_spec("openai:ftp://x").is_err());
+    }
+
+    #[test]
+    fn garbage_and_partial_answers_are_malformed_and_retryable() {
+        for (body, lp) in [
+            (&b"<html>502</html>"[..], false),
+            (br#"{"choices":[]}"#, false),
+            (br#"{"choices":[{"message":{"role":"assistant"}}]}"#, false),
+            (br#"{"choices":[{"message":{"content":"x"}}]}"#, true),
+        ] {
+            let e = check_completion(body, lp).unwrap_err();
+            assert_eq!(e.kind(), "malformed");
+            assert!(e.retryable());
+        }
+        let ok = br#"{"choices":[{"message":{"content":"x"},"logprobs":{"content":[{"token":"x","logprob":-0.5}]}}]}"#;
+        let c = check_completion(ok, true).unwrap();
+        assert_eq!(c.choices[0].logprobs.as_ref().unwrap().content[0].logprob, -0.5);
+    }
+
+    #[test]
+    fn only_transient_failures_are_retryable() {
+        let status = |code| EngineError::Status {
+            op: "x",
+            code,
+            body: String::new(),
+        };
+        assert!(status(503).retryable() && status(429).retryable());
+        assert!(!status(400).retryable() && !status(401).retryable());
+        assert!(EngineError::Timeout { op: "x" }.retryable());
+        assert!(!EngineError::Prompt("x".into()).retryable());
+    }
+}

@@ -1,0 +1,270 @@
+//! The engine as a rollout policy: a step becomes a chat-completions request (the SE-GA prompt
+//! from [`step_messages`], the screenshot as a PNG image part, the step's sampling seed), and
+//! the answer is read exactly as the in-process model's is ([`read_decision`]), its per-token
+//! log-probabilities kept. Publishing weights loads the adapter into the engine under a name of
+//! its version; later requests name it, and a failed load keeps the previous one serving.
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use image::{buffer::ConvertBuffer, RgbImage};
+
+use super::{EngineClient, EngineError};
+use crate::inference::model::chat::{Content, Message};
+use crate::inference::model::encoder::step_messages;
+use crate::inference::model_policy::{read_decision, step_seed, Decoding, StepInput};
+use crate::inference::openai::request::png_data_url;
+use crate::inference::openai::wire::{
+    ChatCompletion, ChatRequest, ImageUrl, Part, Stop, WireContent, WireMessage,
+};
+use crate::inference::policy::{Decision, Policy, PolicyError};
+use crate::memory::StepContext;
+use crate::observation::Observation;
+use crate::prompt::PromptTemplate;
+use crate::task::TaskInstance;
+use crate::telemetry;
+
+/// The stop string of an SE-GA answer (kept in the text: the parser reads the closing tag).
+const ANSWER_END: &str = "</Answer>";
+
+/// What the engine serves now: a model name and the policy version it stands for.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct EngineWeights {
+    pub name: String,
+    pub version: u64,
+}
+
+/// A policy served by an OpenAI-compatible engine (clones share the client and the weights).
+#[derive(Clone)]
+pub struct EnginePolicy {
+    pub client: Arc<EngineClient>,
+    pub template: PromptTemplate,
+    pub decoding: Decoding,
+    /// Base of every step's sampling seed, as in-process.
+    pub seed: u64,
+    current: Arc<Mutex<EngineWeights>>,
+}
+
+/// One step, owned (it crosses onto the blocking pool to be encoded).
+pub struct EngineStep {
+    pub episode: String,
+    pub task: Arc<TaskInstance>,
+    pub obs: Observation,
+    pub context: Option<Arc<StepContext>>,
+    pub step: u32,
+    pub history: Option<String>,
+}
+
+impl EnginePolicy {
+    pub fn new(client: EngineClient, template: PromptTemplate, decoding: Decoding, seed: u64) -> Self {
+        let current = EngineWeights {
+            name: client.cfg.model.clone(),
+            version: 0,
+        };
+        EnginePolicy {
+            client: Arc::new(client),
+            template,
+            decoding,
+            seed,
+            current: Arc::new(Mutex::new(current)),
+        }
+    }
+
+    /// The weights requests name now.
+    pub fn current(&self) -> EngineWeights {
+        self.current
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
+    }
+
+    /// The chat-completions request of a step, for the weights `model` names.
+    pub fn request(&self, step: &StepInput, model: &str) -> Result<ChatRequest, EngineError> {
+        let ctx = step.context();
+        let messages = step_messages(&self.template, &ctx, self.decoding.image);
+        let rgb: RgbImage = step.obs.screenshot.as_ref().convert();
+        let url = png_data_url(&rgb).map_err(|e| EngineError::Prompt(e.to_string()))?;
+        let d = &self.decoding;
+        Ok(ChatRequest {
+            model: model.to_string(),
+            messages: messages.iter().map(|m| wire_message(m, &url)).collect(),
+            temperature: Some(d.temperature),
+            top_p: Some(d.top_p),
+            top_k: (d.top_k > 0).then_some(d.top_k as i64),
+            max_tokens: Some(d.max_new_tokens),
+            seed: Some(step.seed),
+            stop: Some(Stop::Many(vec![ANSWER_END.into()])),
+            logprobs: Some(true),
+            include_stop_str_in_output: Some(true),
+            no_stop_trim: Some(true),
+            ..ChatRequest::default()
+        })
+    }
+
+    /// The step's decision from the engine's answer.
+    pub fn decide(&self, answer: &ChatCompletion, obs: &Observation, version: u64) -> Decision {
+        let choice = &answer.choices[0];
+        let mut text = choice.message.content.clone().unwrap_or_default();
+        // An engine that trims stop strings regardless: the answer ended at the closing tag.
+        if choice.finish_reason.as_deref() == Some("stop")
+            && text.contains("<Answer>")
+            && !text.contains(ANSWER_END)
+        {
+            text.push_str(ANSWER_END);
+        }
+        let logprobs = choice
+            .logprobs
+            .as_ref()
+            .map(|l| l.content.iter().map(|t| t.logprob).collect());
+        read_decision(&self.template, text, obs, version, logprobs)
+    }
+
+    /// Plays one step through the engine: encoded off the executor, sent, read.
+    pub async fn act(&self, s: EngineStep) -> Result<Decision, EngineError> {
+        let weights = self.current();
+        let this = self.clone();
+        let (request, obs) = tokio::task::spawn_blocking(move || {
+            let input = StepInput {
+                instruction: &s.task.instruction,
+                obs: &s.obs,
+                context: s.context.as_deref(),
+                history: s.history.clone(),
+                seed: step_seed(this.seed, &s.episode, s.step),
+            };
+            this.request(&input, &weights.name).map(|r| (r, s.obs.clone()))
+        })
+        .await
+        .map_err(|e| EngineError::Prompt(e.to_string()))??;
+        let answer = self.client.chat(&request).await?;
+        metrics::counter!(telemetry::GENERATED_TOKENS).increment(
+            answer.usage.as_ref().map_or(0, |u| u.completion_tokens) as u64,
+        );
+        Ok(self.decide(&answer, &obs, weights.version))
+    }
+
+    /// Serves `adapter` as `version` from the next request on (`None`: the base model). A
+    /// failed load leaves the previous weights serving.
+    pub async fn publish(&self, version: u64, adapter: Option<PathBuf>) -> Result<u64, EngineError> {
+        let name = match &adapter {
+            None => self.client.cfg.model.clone(),
+            Some(dir) => {
+                let name = format!("{}-v{version}", self.client.cfg.model);
+                let path = dir
+                    .canonicalize()
+                    .unwrap_or_else(|_| dir.clone())
+                    .to_string_lossy()
+                    .into_owned();
+                self.client.load_adapter(&name, &path).await?;
+                name
+            }
+        };
+        *self
+            .current
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = EngineWeights { name, version };
+        Ok(version)
+    }
+
+    /// A greedy text-only completion (a reflection g(τ)).
+    pub async fn reflect(
+        &self,
+        system: &str,
+        user: &str,
+        max_new_tokens: usize,
+    ) -> Result<String, EngineError> {
+        let text = |role: &str, t: &str| WireMessage {
+            role: role.into(),
+            content: WireContent::Text(t.into()),
+        };
+        let request = ChatRequest {
+            model: self.current().name,
+            messages: vec![text("system", system), text("user", user)],
+            temperature: Some(0.0),
+            max_tokens: Some(max_new_tokens),
+            stop: Some(Stop::One("\n\n".into())),
+            ..ChatRequest::default()
+        };
+        let answer = self.client.chat(&request).await?;
+        Ok(answer.choices[0].message.content.clone().unwrap_or_default())
+    }
+}
+
+/// A chat message as OpenAI parts, each image placeholder carrying the screenshot.
+fn wire_message(m: &Message, image_url: &str) -> WireMessage {
+    let parts = m
+        .content
+        .iter()
+        .map(|c| match c {
+            Content::Text(text) => Part::Text { text: text.clone() },
+            Content::Image => Part::ImageUrl {
+                image_url: ImageUrl {
+                    url: image_url.to_string(),
+                },
+            },
+        })
+        .collect();
+    WireMessage {
+        role: m.role.clone(),
+        content: WireContent::Parts(parts),
+    }
+}
+
+/// One episode played synchronously through the engine (callers of
+/// [`PolicyFactory::create`](crate::inference::factory::PolicyFactory::create), such as the
+/// thread-per-worker baseline); each session drives its requests on a runtime of its own.
+pub struct EngineSession {
+    policy: EnginePolicy,
+    runtime: Result<tokio::runtime::Runtime, String>,
+    episode: Option<(Arc<TaskInstance>, String, u32, Option<String>)>,
+}
+
+impl EngineSession {
+    pub fn new(policy: EnginePolicy) -> EngineSession {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| e.to_string());
+        EngineSession {
+            policy,
+            runtime,
+            episode: None,
+        }
+    }
+}
+
+impl Policy for EngineSession {
+    fn name(&self) -> &'static str {
+        "engine"
+    }
+
+    fn begin(&mut self, task: &TaskInstance) -> Result<(), PolicyError> {
+        let id = format!("{}#{}", task.template, task.seed);
+        self.episode = Some((Arc::new(task.clone()), id, 0, None));
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<crate::action::Action, PolicyError> {
+        let rt = self
+            .runtime
+            .as_ref()
+            .map_err(|e| PolicyError::Model(e.clone()))?;
+        let (task, id, step, history) = self
+            .episode
+            .as_mut()
+            .ok_or(PolicyError::NoEpisode("engine"))?;
+        let s = EngineStep {
+            episode: id.clone(),
+            task: task.clone(),
+            obs: obs.clone(),
+            context: None,
+            step: *step,
+            history: history.take(),
+        };
+        let d = rt
+            .block_on(self.policy.act(s))
+            .map_err(|e| PolicyError::Model(e.to_string()))?;
+        *step += 1;
+        *history = d.summary;
+        Ok(d.action)
+    }
+}
