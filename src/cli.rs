@@ -55,6 +55,9 @@ pub enum Command {
         #[command(subcommand)]
         command: crate::commands::model::ModelCommand,
     },
+    /// Serve the policy model behind an OpenAI-compatible API (chat completions with images and
+    /// log-probabilities, LoRA adapters loaded at run time) on loopback.
+    Serve(Box<crate::commands::serve::ServeArgs>),
     /// Serve a SimWorld phone over the ADB protocol (`adb connect 127.0.0.1:7555`).
     Simdevice(crate::commands::simdevice::SimdeviceArgs),
 }
@@ -184,6 +187,8 @@ pub struct RolloutArgs {
     #[command(flatten)]
     pub model: ModelFlags,
     #[command(flatten)]
+    pub engine: EngineFlags,
+    #[command(flatten)]
     pub learner: crate::commands::learner::LearnerFlags,
     /// No progress bar (logs and the summary only).
     #[arg(long)]
@@ -301,6 +306,31 @@ pub struct BenchArgs {
     /// Run (a) alone, the orchestration efficiency (repeated runs of it are quick).
     #[arg(long, conflicts_with = "model_only")]
     pub efficiency_only: bool,
+}
+
+/// Where the model policy is served: in-process, or by an OpenAI-compatible engine.
+#[derive(Debug, Default, Args)]
+pub struct EngineFlags {
+    /// `local` (the embedded model) or `openai:http://HOST:PORT/v1` (vLLM, SGLang, llama.cpp's
+    /// server, `segactl serve`); the bearer token comes from SEGA_API_KEY or --api-key-file
+    /// [default: local].
+    #[arg(long)]
+    pub inference: Option<String>,
+    /// The engine's name of the base model (`--served-model-name`) [default: sega].
+    #[arg(long)]
+    pub engine_model: Option<String>,
+    /// A file holding the engine's bearer token (else SEGA_API_KEY).
+    #[arg(long)]
+    pub api_key_file: Option<PathBuf>,
+    /// One engine attempt's limit, ms [default: 60000].
+    #[arg(long)]
+    pub engine_timeout_ms: Option<u64>,
+    /// Retries of a transient engine failure, with exponential backoff [default: 3].
+    #[arg(long)]
+    pub engine_retries: Option<u32>,
+    /// Engine requests in flight at once [default: 64].
+    #[arg(long)]
+    pub engine_max_in_flight: Option<usize>,
 }
 
 /// The policy model of `--policy model`.

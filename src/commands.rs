@@ -26,6 +26,7 @@ pub(crate) mod learner;
 mod memory;
 pub(crate) mod model;
 mod rollout;
+pub(crate) mod serve;
 mod sim;
 pub mod simdevice;
 pub(crate) mod train;
@@ -42,6 +43,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Memory { command } => memory::run(command),
         Command::Model { command } => model::run(command),
         Command::Simdevice(args) => simdevice::run(args),
+        Command::Serve(args) => serve::run(*args),
         Command::Eval(args) => eval::run(*args),
         Command::Train { command } => train::run(command),
         Command::Data { command } => data::run(command),

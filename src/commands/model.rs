@@ -68,6 +68,27 @@ impl ModelSettings {
         }
     }
 
+    /// The sampling settings are in range.
+    pub fn check_decoding(&self) -> anyhow::Result<()> {
+        let d = &self.decoding;
+        anyhow::ensure!(
+            d.temperature >= 0.0 && d.temperature.is_finite(),
+            "--temperature must be 0 or more"
+        );
+        anyhow::ensure!(d.top_p > 0.0 && d.top_p <= 1.0, "--top-p must be in (0, 1]");
+        anyhow::ensure!(d.max_new_tokens >= 1, "--max-new-tokens must be at least 1");
+        Ok(())
+    }
+
+    /// The prompt template: `--prompt-template`'s, else the paper's.
+    pub fn template(&self) -> anyhow::Result<PromptTemplate> {
+        Ok(match &self.prompt_template {
+            Some(p) => PromptTemplate::load(p)
+                .with_context(|| format!("--prompt-template {}", p.display()))?,
+            None => PromptTemplate::default(),
+        })
+    }
+
     /// The model policy, checked before any actor starts: the directory holds a checkpoint,
     /// the adapter and template exist, the sampling settings are in range.
     pub fn policy(
@@ -95,22 +116,13 @@ impl ModelSettings {
                 a.display()
             );
         }
-        let d = &self.decoding;
-        anyhow::ensure!(
-            d.temperature >= 0.0 && d.temperature.is_finite(),
-            "--temperature must be 0 or more"
-        );
-        anyhow::ensure!(d.top_p > 0.0 && d.top_p <= 1.0, "--top-p must be in (0, 1]");
-        anyhow::ensure!(d.max_new_tokens >= 1, "--max-new-tokens must be at least 1");
+        self.check_decoding()?;
         anyhow::ensure!(
             self.kv_budget_mib != Some(0),
             "--kv-budget-mib must be at least 1"
         );
-        let template = match &self.prompt_template {
-            Some(p) => PromptTemplate::load(p)
-                .with_context(|| format!("--prompt-template {}", p.display()))?,
-            None => PromptTemplate::default(),
-        };
+        let template = self.template()?;
+        let d = &self.decoding;
         Ok(ModelPolicy::new(ModelSpec {
             dir: dir.clone(),
             adapter: self.adapter.clone(),

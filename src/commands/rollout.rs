@@ -51,6 +51,7 @@ pub struct Settings {
     pub memory: super::memory::MemorySettings,
     pub model: super::model::ModelSettings,
     pub learner: super::learner::LearnerSettings,
+    pub engine: super::serve::EngineSettings,
     pub env: EnvKind,
     pub serial: Vec<String>,
     pub adb_server: String,
@@ -84,6 +85,7 @@ impl Default for Settings {
             memory: Default::default(),
             model: Default::default(),
             learner: Default::default(),
+            engine: Default::default(),
             env: EnvKind::Sim,
             serial: Vec::new(),
             adb_server: sega_actors::emulator::adb::DEFAULT_SERVER.into(),
@@ -133,6 +135,7 @@ impl Settings {
         self.memory.apply(&a.memory);
         self.model.apply(&a.model);
         self.learner.apply(&a.learner);
+        self.engine.apply(&a.engine);
         if a.model.model.is_some() && a.policy.is_none() {
             // A checkpoint given is a checkpoint meant to play.
             self.policy = PolicyKind::Model;
@@ -377,6 +380,29 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         PolicyKind::Random => Arc::new(ScriptedPolicy::Random {
             seed: settings.seed,
         }),
+        PolicyKind::Model if settings.engine.inference.is_some() => {
+            anyhow::ensure!(
+                settings.learn.is_none(),
+                "--learn with --inference openai:… is not supported yet: the online learner \
+                 samples its groups on the in-process model thread"
+            );
+            let e = settings
+                .engine
+                .policy(&settings.model, settings.seed)?
+                .context("an engine was named")?;
+            eprintln!(
+                "policy: engine {} model {:?} (temperature {}, top-p {}, ≤{} tokens; {} retries, \
+                 {} in flight)",
+                e.client.cfg.base_url,
+                e.client.cfg.model,
+                e.decoding.temperature,
+                e.decoding.top_p,
+                e.decoding.max_new_tokens,
+                e.client.cfg.retry.retries,
+                e.client.cfg.max_in_flight
+            );
+            Arc::new(e)
+        }
         PolicyKind::Model => {
             let m = settings.model.policy(
                 settings.seed,

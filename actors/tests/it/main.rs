@@ -1,5 +1,6 @@
 //! Integration tests of `sega-actors`.
 
+mod engine;
 mod eval;
 mod hindsight;
 mod learner;
