@@ -12,4 +12,5 @@ mod eval;
 mod memory;
 mod prometheus;
 mod resume;
+mod serve;
 mod soak;

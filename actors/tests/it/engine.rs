@@ -76,7 +76,9 @@ fn random_adapter(model: &Path) -> PathBuf {
 fn template() -> PromptTemplate {
     PromptTemplate::new(
         "You are a GUI agent. Answer with <History_Summary> and <Answer> sections.".into(),
-        "Task: {instruction}\nRecent: {episodic}\nSummary: {history_summary}".into(),
+        "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\nRecent: {episodic}\n\
+         Summary: {history_summary}"
+            .into(),
     )
     .unwrap()
 }

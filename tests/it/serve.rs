@@ -1,0 +1,121 @@
+//! `segactl serve` as a process on 127.0.0.1:0 and `segactl rollout --inference openai:URL`
+//! against it: a seeded greedy rollout over HTTP records the episodes (actions, outputs and
+//! log-probabilities) the in-process model records, with the bearer token read from a file by
+//! both sides.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+use crate::common::{scratch, segactl, text};
+
+/// A `segactl serve` child, killed when dropped.
+struct Server {
+    child: Child,
+    url: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(model: &Path, key_file: &Path) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_segactl"))
+        .args(["serve", "--model", model.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args(["--api-key-file", key_file.to_str().unwrap()])
+        .env_remove("SEGA_API_KEY")
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("starting segactl serve");
+    let stdout = child.stdout.take().unwrap();
+    // The first line names the bound address, once the model is loaded and the port open.
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).unwrap();
+    let url = line
+        .split_whitespace()
+        .find(|w| w.starts_with("http://"))
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    Server { child, url }
+}
+
+fn episodes(run: &Path) -> Vec<serde_json::Value> {
+    let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let mut recs: Vec<serde_json::Value> =
+        log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    recs.sort_by_key(|r| r["episode_id"].as_str().unwrap().to_string());
+    recs
+}
+
+#[test]
+fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
+    let dir = scratch("it", "serve");
+    let model = dir.join("sega-tiny");
+    let o = segactl(&["model", "init", "--out", model.to_str().unwrap(), "--vocab-size", "2048"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let template = dir.join("template.json");
+    let t = serde_json::json!({
+        "system": "You are a GUI agent. Answer with <History_Summary> and <Answer>.",
+        "user": "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\nRecent: {episodic}\nSummary: {history_summary}",
+    });
+    std::fs::write(&template, t.to_string()).unwrap();
+    let key = dir.join("key");
+    std::fs::write(&key, "s3cret\n").unwrap();
+    let server = serve(&model, &key);
+    let rollout = |run_id: &str, engine: &[&str]| {
+        let mut args = vec![
+            "rollout", "--model", model.to_str().unwrap(), "--prompt-template",
+            template.to_str().unwrap(), "--temperature", "0", "--max-new-tokens", "6",
+            "--max-steps", "3", "--workers", "1", "--per-template", "1", "--tasks",
+            "settings.wifi,clock.alarm", "--width", "360", "--height", "800",
+            "--metrics-addr", "off", "--out", dir.to_str().unwrap(), "--run-id", run_id, "--quiet",
+        ];
+        args.extend_from_slice(engine);
+        let o = segactl(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        o
+    };
+    let spec = format!("openai:{}", server.url);
+    let o = rollout("remote", &["--inference", &spec, "--api-key-file", key.to_str().unwrap()]);
+    assert!(text(&o).contains("policy: engine"), "{}", text(&o));
+    rollout("local", &[]);
+    let (local, remote) = (episodes(&dir.join("local")), episodes(&dir.join("remote")));
+    assert_eq!(local.len(), 2);
+    assert_eq!(local.len(), remote.len());
+    for (a, b) in local.iter().zip(&remote) {
+        assert_eq!(a["episode_id"], b["episode_id"]);
+        assert_eq!(b["policy"], "engine");
+        let (sa, sb) = (a["steps"].as_array().unwrap(), b["steps"].as_array().unwrap());
+        assert_eq!(sa.len(), sb.len());
+        for (x, y) in sa.iter().zip(sb) {
+            assert_eq!((&x["action"], &x["output"]), (&y["action"], &y["output"]));
+            let (lx, ly) = (x["logprobs"].as_array().unwrap(), y["logprobs"].as_array().unwrap());
+            assert!(!lx.is_empty() && lx.len() == ly.len());
+            for (p, q) in lx.iter().zip(ly) {
+                let (p, q) = (p.as_f64().unwrap(), q.as_f64().unwrap());
+                assert!((p - q).abs() < 1e-4, "log-prob {p} vs {q}");
+            }
+        }
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("remote/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["settings"]["engine"]["inference"], spec);
+    assert!(!manifest.to_string().contains("s3cret"), "the key is never recorded");
+    // Without the token the engine refuses, and the rollout says why.
+    let o = segactl(&[
+        "rollout", "--model", model.to_str().unwrap(), "--inference", &spec, "--max-steps", "1",
+        "--per-template", "1", "--tasks", "settings.wifi", "--workers", "1", "--width", "360",
+        "--height", "800", "--metrics-addr", "off", "--out", dir.to_str().unwrap(), "--run-id",
+        "nokey", "--quiet", "--max-new-tokens", "2", "--prompt-template", template.to_str().unwrap(),
+    ]);
+    let recs = episodes(&dir.join("nokey"));
+    assert_eq!(recs.len(), 1, "the episode is recorded (as given up): {}", text(&o));
+    assert!(
+        recs[0]["error"].as_str().unwrap_or_default().contains("inference"),
+        "{}",
+        recs[0]
+    );
+}
