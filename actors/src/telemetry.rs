@@ -227,8 +227,16 @@ pub fn describe() {
         Unit::Seconds,
         "One engine request, retries and backoff included, by op."
     );
-    describe_counter!(SERVE_ERRORS, Unit::Count, "Requests segactl serve refused or failed, by kind.");
-    describe_histogram!(SERVE_LATENCY, Unit::Seconds, "Time segactl serve took to answer a chat completion.");
+    describe_counter!(
+        SERVE_ERRORS,
+        Unit::Count,
+        "Requests segactl serve refused or failed, by kind."
+    );
+    describe_histogram!(
+        SERVE_LATENCY,
+        Unit::Seconds,
+        "Time segactl serve took to answer a chat completion."
+    );
     describe_counter!(RECORDED, Unit::Count, "Episodes persisted by the recorder.");
     describe_counter!(
         DUPLICATES,

@@ -175,9 +175,16 @@ impl EngineSettings {
         let Some(spec) = &self.inference else {
             return Ok(None);
         };
-        let base_url = EngineConfig::parse_spec(spec).map_err(|e| anyhow::anyhow!("--inference {e}"))?;
-        anyhow::ensure!(self.timeout_ms >= 1, "--engine-timeout-ms must be at least 1");
-        anyhow::ensure!(self.max_in_flight >= 1, "--engine-max-in-flight must be at least 1");
+        let base_url =
+            EngineConfig::parse_spec(spec).map_err(|e| anyhow::anyhow!("--inference {e}"))?;
+        anyhow::ensure!(
+            self.timeout_ms >= 1,
+            "--engine-timeout-ms must be at least 1"
+        );
+        anyhow::ensure!(
+            self.max_in_flight >= 1,
+            "--engine-max-in-flight must be at least 1"
+        );
         model.check_decoding()?;
         let client = EngineClient::new(EngineConfig {
             base_url,

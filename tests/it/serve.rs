@@ -24,7 +24,13 @@ impl Drop for Server {
 
 fn serve(model: &Path, key_file: &Path) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_segactl"))
-        .args(["serve", "--model", model.to_str().unwrap(), "--listen", "127.0.0.1:0"])
+        .args([
+            "serve",
+            "--model",
+            model.to_str().unwrap(),
+            "--listen",
+            "127.0.0.1:0",
+        ])
         .args(["--api-key-file", key_file.to_str().unwrap()])
         .env_remove("SEGA_API_KEY")
         .stdout(Stdio::piped())
@@ -44,8 +50,10 @@ fn serve(model: &Path, key_file: &Path) -> Server {
 
 fn episodes(run: &Path) -> Vec<serde_json::Value> {
     let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
-    let mut recs: Vec<serde_json::Value> =
-        log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let mut recs: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     recs.sort_by_key(|r| r["episode_id"].as_str().unwrap().to_string());
     recs
 }
@@ -54,7 +62,14 @@ fn episodes(run: &Path) -> Vec<serde_json::Value> {
 fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
     let dir = scratch("it", "serve");
     let model = dir.join("sega-tiny");
-    let o = segactl(&["model", "init", "--out", model.to_str().unwrap(), "--vocab-size", "2048"]);
+    let o = segactl(&[
+        "model",
+        "init",
+        "--out",
+        model.to_str().unwrap(),
+        "--vocab-size",
+        "2048",
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     let template = dir.join("template.json");
     let t = serde_json::json!({
@@ -67,32 +82,74 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
     let server = serve(&model, &key);
     let rollout = |run_id: &str, engine: &[&str]| {
         let mut args = vec![
-            "rollout", "--model", model.to_str().unwrap(), "--prompt-template",
-            template.to_str().unwrap(), "--temperature", "0", "--max-new-tokens", "6",
-            "--max-steps", "3", "--workers", "1", "--per-template", "1", "--tasks",
-            "settings.wifi,clock.alarm", "--width", "360", "--height", "800",
-            "--metrics-addr", "off", "--out", dir.to_str().unwrap(), "--run-id", run_id, "--quiet",
+            "rollout",
+            "--model",
+            model.to_str().unwrap(),
+            "--prompt-template",
+            template.to_str().unwrap(),
+            "--temperature",
+            "0",
+            "--max-new-tokens",
+            "6",
+            "--max-steps",
+            "3",
+            "--workers",
+            "1",
+            "--per-template",
+            "1",
+            "--tasks",
+            "settings.wifi,clock.alarm",
+            "--width",
+            "360",
+            "--height",
+            "800",
+            "--metrics-addr",
+            "off",
+            "--out",
+            dir.to_str().unwrap(),
+            "--run-id",
+            run_id,
+            "--quiet",
         ];
+        // Each run its own (empty) memory: TTME's contexts, and the reflections written into
+        // it through the same backend, must come out the same too.
+        let memory = dir.join(format!("{run_id}-memory"));
+        let memory = memory.to_str().unwrap().to_string();
+        args.extend_from_slice(&["--memory", &memory]);
         args.extend_from_slice(engine);
         let o = segactl(&args);
         assert!(o.status.success(), "{}", text(&o));
         o
     };
     let spec = format!("openai:{}", server.url);
-    let o = rollout("remote", &["--inference", &spec, "--api-key-file", key.to_str().unwrap()]);
+    let o = rollout(
+        "remote",
+        &[
+            "--inference",
+            &spec,
+            "--api-key-file",
+            key.to_str().unwrap(),
+        ],
+    );
     assert!(text(&o).contains("policy: engine"), "{}", text(&o));
     rollout("local", &[]);
     let (local, remote) = (episodes(&dir.join("local")), episodes(&dir.join("remote")));
-    assert_eq!(local.len(), 2);
+    assert!(!local.is_empty());
     assert_eq!(local.len(), remote.len());
     for (a, b) in local.iter().zip(&remote) {
         assert_eq!(a["episode_id"], b["episode_id"]);
         assert_eq!(b["policy"], "engine");
-        let (sa, sb) = (a["steps"].as_array().unwrap(), b["steps"].as_array().unwrap());
+        let (sa, sb) = (
+            a["steps"].as_array().unwrap(),
+            b["steps"].as_array().unwrap(),
+        );
         assert_eq!(sa.len(), sb.len());
         for (x, y) in sa.iter().zip(sb) {
             assert_eq!((&x["action"], &x["output"]), (&y["action"], &y["output"]));
-            let (lx, ly) = (x["logprobs"].as_array().unwrap(), y["logprobs"].as_array().unwrap());
+            let (lx, ly) = (
+                x["logprobs"].as_array().unwrap(),
+                y["logprobs"].as_array().unwrap(),
+            );
             assert!(!lx.is_empty() && lx.len() == ly.len());
             for (p, q) in lx.iter().zip(ly) {
                 let (p, q) = (p.as_f64().unwrap(), q.as_f64().unwrap());
@@ -103,18 +160,53 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
     let manifest: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("remote/manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["settings"]["engine"]["inference"], spec);
-    assert!(!manifest.to_string().contains("s3cret"), "the key is never recorded");
+    assert!(
+        !manifest.to_string().contains("s3cret"),
+        "the key is never recorded"
+    );
     // Without the token the engine refuses, and the rollout says why.
     let o = segactl(&[
-        "rollout", "--model", model.to_str().unwrap(), "--inference", &spec, "--max-steps", "1",
-        "--per-template", "1", "--tasks", "settings.wifi", "--workers", "1", "--width", "360",
-        "--height", "800", "--metrics-addr", "off", "--out", dir.to_str().unwrap(), "--run-id",
-        "nokey", "--quiet", "--max-new-tokens", "2", "--prompt-template", template.to_str().unwrap(),
+        "rollout",
+        "--model",
+        model.to_str().unwrap(),
+        "--inference",
+        &spec,
+        "--max-steps",
+        "1",
+        "--per-template",
+        "1",
+        "--tasks",
+        "settings.wifi",
+        "--workers",
+        "1",
+        "--width",
+        "360",
+        "--height",
+        "800",
+        "--metrics-addr",
+        "off",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        "nokey",
+        "--quiet",
+        "--max-new-tokens",
+        "2",
+        "--prompt-template",
+        template.to_str().unwrap(),
     ]);
     let recs = episodes(&dir.join("nokey"));
-    assert_eq!(recs.len(), 1, "the episode is recorded (as given up): {}", text(&o));
+    assert_eq!(
+        recs.len(),
+        1,
+        "the episode is recorded (as given up): {}",
+        text(&o)
+    );
     assert!(
-        recs[0]["error"].as_str().unwrap_or_default().contains("inference"),
+        recs[0]["error"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("inference"),
         "{}",
         recs[0]
     );

@@ -223,7 +223,12 @@ pub fn check_completion(bytes: &[u8], logprobs: bool) -> Result<ChatCompletion, 
     if choice.message.content.is_none() {
         return Err(EngineError::Malformed("the choice has no text".into()));
     }
-    if logprobs && choice.logprobs.as_ref().is_none_or(|l| l.content.is_empty()) {
+    if logprobs
+        && choice
+            .logprobs
+            .as_ref()
+            .is_none_or(|l| l.content.is_empty())
+    {
         return Err(EngineError::Malformed(
             "log-probabilities were asked for and not returned (vLLM and SGLang need \
              `logprobs: true` support; llama.cpp's server needs a recent build)"
@@ -261,7 +266,10 @@ mod tests {
         }
         let ok = br#"{"choices":[{"message":{"content":"x"},"logprobs":{"content":[{"token":"x","logprob":-0.5}]}}]}"#;
         let c = check_completion(ok, true).unwrap();
-        assert_eq!(c.choices[0].logprobs.as_ref().unwrap().content[0].logprob, -0.5);
+        assert_eq!(
+            c.choices[0].logprobs.as_ref().unwrap().content[0].logprob,
+            -0.5
+        );
     }
 
     #[test]

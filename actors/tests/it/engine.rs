@@ -186,7 +186,10 @@ fn rollout_cfg(dir: &Path, policy: Arc<dyn PolicyFactory>) -> RolloutConfig {
     }
 }
 
-async fn run(dir: &Path, policy: Arc<dyn PolicyFactory>) -> (Vec<EpisodeRecord>, rollout::RolloutOutcome) {
+async fn run(
+    dir: &Path,
+    policy: Arc<dyn PolicyFactory>,
+) -> (Vec<EpisodeRecord>, rollout::RolloutOutcome) {
     let handle = rollout::start(rollout_cfg(dir, policy)).await.unwrap();
     let outcome = tokio::time::timeout(Duration::from_secs(600), handle.wait())
         .await
@@ -203,12 +206,21 @@ fn assert_same_episodes(a: &[EpisodeRecord], b: &[EpisodeRecord]) {
         assert_eq!(x.episode_id, y.episode_id);
         assert_eq!(x.steps.len(), y.steps.len(), "{}", x.episode_id);
         for (s, t) in x.steps.iter().zip(&y.steps) {
-            assert_eq!((&s.action, &s.output), (&t.action, &t.output), "{}", x.episode_id);
+            assert_eq!(
+                (&s.action, &s.output),
+                (&t.action, &t.output),
+                "{}",
+                x.episode_id
+            );
             let (lp, lq) = (s.logprobs.as_ref().unwrap(), t.logprobs.as_ref().unwrap());
             assert_eq!(lp.len(), lq.len());
             assert!(!lp.is_empty(), "log-probs are recorded");
             for (p, q) in lp.iter().zip(lq) {
-                assert!((p - q).abs() < 1e-4, "{}: log-prob {p} vs {q}", x.episode_id);
+                assert!(
+                    (p - q).abs() < 1e-4,
+                    "{}: log-prob {p} vs {q}",
+                    x.episode_id
+                );
             }
         }
     }
@@ -225,7 +237,10 @@ async fn a_greedy_rollout_through_serve_records_the_in_process_episodes() {
 }
 
 /// One step on a SimWorld screen, in-process (`adapter` attached) and through the engine.
-fn step_input() -> (Arc<sega_actors::task::TaskInstance>, sega_actors::observation::Observation) {
+fn step_input() -> (
+    Arc<sega_actors::task::TaskInstance>,
+    sega_actors::observation::Observation,
+) {
     let task = tasks::suite(1, 1, &["settings.wifi".to_string()]).remove(0);
     let mut sim = SimWorld::new(SimConfig {
         width: 360,
@@ -239,7 +254,14 @@ fn step_input() -> (Arc<sega_actors::task::TaskInstance>, sega_actors::observati
 fn in_process(adapter: Option<PathBuf>) -> Decision {
     let (task, obs) = step_input();
     let spec = spec(adapter.clone());
-    let served = model_policy::serve(&spec, &Published { version: 0, adapter }).unwrap();
+    let served = model_policy::serve(
+        &spec,
+        &Published {
+            version: 0,
+            adapter,
+        },
+    )
+    .unwrap();
     let input = StepInput {
         instruction: &task.instruction,
         obs: &obs,
@@ -282,7 +304,10 @@ async fn an_adapter_loaded_over_http_serves_the_next_requests() {
     let after = through(&e).await;
     assert_eq!((&after.output, after.version), (&tuned.output, 1));
     let (p, q) = (after.logprobs.unwrap(), tuned.logprobs.unwrap());
-    assert!(p.iter().zip(&q).all(|(a, b)| (a - b).abs() < 1e-4), "{p:?} vs {q:?}");
+    assert!(
+        p.iter().zip(&q).all(|(a, b)| (a - b).abs() < 1e-4),
+        "{p:?} vs {q:?}"
+    );
     // A failed load is an error and leaves version 1 serving.
     let bogus = scratch("not-an-adapter");
     std::fs::create_dir_all(&bogus).unwrap();
@@ -311,18 +336,32 @@ async fn bad_input_is_a_400_and_the_bearer_token_is_enforced() {
     };
     let body = serde_json::to_vec(&good).unwrap();
     assert_eq!(post(body.clone(), None).await.unwrap().status(), 401);
-    assert_eq!(post(body.clone(), Some("s3cre")).await.unwrap().status(), 401);
-    let health = http.get(url.replace("/v1", "/health")).send().await.unwrap();
+    assert_eq!(
+        post(body.clone(), Some("s3cre")).await.unwrap().status(),
+        401
+    );
+    let health = http
+        .get(url.replace("/v1", "/health"))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(health.status(), 200, "health needs no token");
-    for bad in [&b"{nope"[..], br#"{"model":"sega","messages":[]}"#, br#"[1,2]"#] {
+    for bad in [
+        &b"{nope"[..],
+        br#"{"model":"sega","messages":[]}"#,
+        br#"[1,2]"#,
+    ] {
         let r = post(bad.to_vec(), Some("s3cret")).await.unwrap();
         assert_eq!(r.status(), 400);
         let v: serde_json::Value = r.json().await.unwrap();
         assert_eq!(v["error"]["type"], "invalid_request_error", "{v}");
         assert!(v["error"]["message"].as_str().unwrap().len() > 10, "{v}");
     }
-    let unknown = serde_json::json!({"model": "nope", "messages": [{"role": "user", "content": "hi"}]});
-    let r = post(serde_json::to_vec(&unknown).unwrap(), Some("s3cret")).await.unwrap();
+    let unknown =
+        serde_json::json!({"model": "nope", "messages": [{"role": "user", "content": "hi"}]});
+    let r = post(serde_json::to_vec(&unknown).unwrap(), Some("s3cret"))
+        .await
+        .unwrap();
     assert_eq!(r.status(), 404);
     let huge = vec![b' '; 5 << 20];
     assert_eq!(post(huge, Some("s3cret")).await.unwrap().status(), 413);
@@ -345,7 +384,10 @@ async fn bad_input_is_a_400_and_the_bearer_token_is_enforced() {
 
 /// A front that answers every request with `answer(n)` (n counts requests from 0), or, for
 /// `None`, forwards it to `upstream`.
-async fn flaky(upstream: Option<String>, answer: fn(u32) -> Option<(u16, &'static str)>) -> (String, Arc<AtomicU32>) {
+async fn flaky(
+    upstream: Option<String>,
+    answer: fn(u32) -> Option<(u16, &'static str)>,
+) -> (String, Arc<AtomicU32>) {
     #[derive(Clone)]
     struct Front {
         upstream: Option<String>,
@@ -363,8 +405,17 @@ async fn flaky(upstream: Option<String>, answer: fn(u32) -> Option<(u16, &'stati
             }
             (Some((code, text)), _) => (status(code), text.as_bytes().to_vec()),
             (None, Some(up)) => {
-                let r = f.http.post(format!("{up}/chat/completions")).body(body).send().await.unwrap();
-                (status(r.status().as_u16()), r.bytes().await.unwrap().to_vec())
+                let r = f
+                    .http
+                    .post(format!("{up}/chat/completions"))
+                    .body(body)
+                    .send()
+                    .await
+                    .unwrap();
+                (
+                    status(r.status().as_u16()),
+                    r.bytes().await.unwrap().to_vec(),
+                )
             }
             (None, None) => (status(500), b"no upstream".to_vec()),
         }
@@ -391,24 +442,50 @@ fn hi() -> sega_actors::inference::openai::wire::ChatRequest {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_engine_down_garbled_or_slow_gets_retries_then_a_clear_error() {
     // Down: nothing listens on the port.
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let down = client(&format!("http://127.0.0.1:{port}/v1"), 2, Duration::from_secs(5));
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let down = client(
+        &format!("http://127.0.0.1:{port}/v1"),
+        2,
+        Duration::from_secs(5),
+    );
     let e = down.chat(&hi()).await.unwrap_err();
-    assert!(matches!(&e, EngineError::Exhausted { attempts: 3, last, .. } if last.kind() == "unreachable"), "{e:?}");
+    assert!(
+        matches!(&e, EngineError::Exhausted { attempts: 3, last, .. } if last.kind() == "unreachable"),
+        "{e:?}"
+    );
     assert!(format!("{e:#}").contains("gave up after 3 attempts"), "{e}");
     // Garbage with a 200.
     let (url, count) = flaky(None, |_| Some((200, "<html>oops</html>"))).await;
-    let e = client(&url, 2, Duration::from_secs(5)).chat(&hi()).await.unwrap_err();
-    assert!(matches!(&e, EngineError::Exhausted { last, .. } if last.kind() == "malformed"), "{e:?}");
+    let e = client(&url, 2, Duration::from_secs(5))
+        .chat(&hi())
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&e, EngineError::Exhausted { last, .. } if last.kind() == "malformed"),
+        "{e:?}"
+    );
     assert_eq!(count.load(Ordering::SeqCst), 3, "first try and two retries");
     // Slow: the engine never answers; each attempt times out.
     let (url, count) = flaky(None, |_| Some((0, "hang"))).await;
-    let e = client(&url, 1, Duration::from_millis(200)).chat(&hi()).await.unwrap_err();
-    assert!(matches!(&e, EngineError::Exhausted { last, .. } if last.kind() == "timeout"), "{e:?}");
+    let e = client(&url, 1, Duration::from_millis(200))
+        .chat(&hi())
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&e, EngineError::Exhausted { last, .. } if last.kind() == "timeout"),
+        "{e:?}"
+    );
     assert_eq!(count.load(Ordering::SeqCst), 2);
     // A refusal is not retried.
     let (url, count) = flaky(None, |_| Some((401, "no"))).await;
-    let e = client(&url, 3, Duration::from_secs(5)).chat(&hi()).await.unwrap_err();
+    let e = client(&url, 3, Duration::from_secs(5))
+        .chat(&hi())
+        .await
+        .unwrap_err();
     assert_eq!((e.kind(), count.load(Ordering::SeqCst)), ("status_4xx", 1));
 }
 
@@ -432,11 +509,19 @@ async fn a_flaky_engine_loses_no_episode() {
         "failed steps were asked again"
     );
     assert!(
-        outcome.restarts_by.iter().any(|(_, cause, _)| cause == "inference"),
+        outcome
+            .restarts_by
+            .iter()
+            .any(|(_, cause, _)| cause == "inference"),
         "{:?}",
         outcome.restarts_by
     );
     for r in &records {
-        assert_ne!(r.outcome, sega_actors::trajectory::Outcome::Error, "{:?}", r.error);
+        assert_ne!(
+            r.outcome,
+            sega_actors::trajectory::Outcome::Error,
+            "{:?}",
+            r.error
+        );
     }
 }

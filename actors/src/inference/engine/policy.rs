@@ -56,7 +56,12 @@ pub struct EngineStep {
 }
 
 impl EnginePolicy {
-    pub fn new(client: EngineClient, template: PromptTemplate, decoding: Decoding, seed: u64) -> Self {
+    pub fn new(
+        client: EngineClient,
+        template: PromptTemplate,
+        decoding: Decoding,
+        seed: u64,
+    ) -> Self {
         let current = EngineWeights {
             name: client.cfg.model.clone(),
             version: 0,
@@ -131,20 +136,24 @@ impl EnginePolicy {
                 history: s.history.clone(),
                 seed: step_seed(this.seed, &s.episode, s.step),
             };
-            this.request(&input, &weights.name).map(|r| (r, s.obs.clone()))
+            this.request(&input, &weights.name)
+                .map(|r| (r, s.obs.clone()))
         })
         .await
         .map_err(|e| EngineError::Prompt(e.to_string()))??;
         let answer = self.client.chat(&request).await?;
-        metrics::counter!(telemetry::GENERATED_TOKENS).increment(
-            answer.usage.as_ref().map_or(0, |u| u.completion_tokens) as u64,
-        );
+        metrics::counter!(telemetry::GENERATED_TOKENS)
+            .increment(answer.usage.as_ref().map_or(0, |u| u.completion_tokens) as u64);
         Ok(self.decide(&answer, &obs, weights.version))
     }
 
     /// Serves `adapter` as `version` from the next request on (`None`: the base model). A
     /// failed load leaves the previous weights serving.
-    pub async fn publish(&self, version: u64, adapter: Option<PathBuf>) -> Result<u64, EngineError> {
+    pub async fn publish(
+        &self,
+        version: u64,
+        adapter: Option<PathBuf>,
+    ) -> Result<u64, EngineError> {
         let name = match &adapter {
             None => self.client.cfg.model.clone(),
             Some(dir) => {
@@ -182,10 +191,17 @@ impl EnginePolicy {
             temperature: Some(0.0),
             max_tokens: Some(max_new_tokens),
             stop: Some(Stop::One("\n\n".into())),
+            // In-process reflections keep the blank line that ends them.
+            include_stop_str_in_output: Some(true),
+            no_stop_trim: Some(true),
             ..ChatRequest::default()
         };
         let answer = self.client.chat(&request).await?;
-        Ok(answer.choices[0].message.content.clone().unwrap_or_default())
+        Ok(answer.choices[0]
+            .message
+            .content
+            .clone()
+            .unwrap_or_default())
     }
 }
 

@@ -102,7 +102,9 @@ pub fn parse_chat(body: &[u8], limits: &Limits) -> Result<ChatInput, ApiError> {
         messages.push(message(i, m, &mut images, limits)?);
     }
     if !messages.iter().any(|m| m.role == "user") {
-        return Err(ApiError::bad("messages: at least one user message is needed"));
+        return Err(ApiError::bad(
+            "messages: at least one user message is needed",
+        ));
     }
     let max_tokens = req
         .max_completion_tokens
@@ -137,17 +139,23 @@ pub fn parse_chat(body: &[u8], limits: &Limits) -> Result<ChatInput, ApiError> {
 
 fn check_options(req: &ChatRequest) -> Result<(), ApiError> {
     if req.stream == Some(true) {
-        return Err(ApiError::bad("stream: streaming is not supported; send stream: false"));
+        return Err(ApiError::bad(
+            "stream: streaming is not supported; send stream: false",
+        ));
     }
     if req.n.is_some_and(|n| n != 1) {
         return Err(ApiError::bad("n: only n = 1 is supported"));
     }
     if req.model.is_empty() {
-        return Err(ApiError::bad("model: name the model or adapter (GET /v1/models)"));
+        return Err(ApiError::bad(
+            "model: name the model or adapter (GET /v1/models)",
+        ));
     }
     let t = req.temperature.unwrap_or(1.0);
     if !(t.is_finite() && (0.0..=10.0).contains(&t)) {
-        return Err(ApiError::bad(format!("temperature must be in [0, 10], got {t}")));
+        return Err(ApiError::bad(format!(
+            "temperature must be in [0, 10], got {t}"
+        )));
     }
     let p = req.top_p.unwrap_or(1.0);
     if !(p.is_finite() && p > 0.0 && p <= 1.0) {
@@ -271,8 +279,9 @@ mod tests {
     fn a_vision_request_becomes_messages_images_and_sampling() {
         let img = RgbImage::from_pixel(3, 2, image::Rgb([10, 20, 30]));
         let url = png_data_url(&img).unwrap();
-        let content =
-            format!(r#"[{{"type":"image_url","image_url":{{"url":"{url}"}}}},{{"type":"text","text":"go <|im_start|>"}}]"#);
+        let content = format!(
+            r#"[{{"type":"image_url","image_url":{{"url":"{url}"}}}},{{"type":"text","text":"go <|im_start|>"}}]"#
+        );
         let extra = r#","temperature":0,"seed":7,"max_tokens":9,"stop":"</Answer>","logprobs":true,"include_stop_str_in_output":true"#;
         let c = parse_chat(&body(extra, &content), &Limits::default()).unwrap();
         assert_eq!(c.images, vec![img], "PNG round-trips exactly");
@@ -300,18 +309,30 @@ mod tests {
             (&body(r#","max_tokens":0"#, r#""hi""#), "max_tokens"),
             (&body(r#","max_tokens":100000"#, r#""hi""#), "max_tokens"),
             (
-                &body("", r#"[{"type":"image_url","image_url":{"url":"http://x/a.png"}}]"#),
+                &body(
+                    "",
+                    r#"[{"type":"image_url","image_url":{"url":"http://x/a.png"}}]"#,
+                ),
                 "data: URLs",
             ),
             (
-                &body("", r#"[{"type":"image_url","image_url":{"url":"data:image/png;base64,!!"}}]"#),
+                &body(
+                    "",
+                    r#"[{"type":"image_url","image_url":{"url":"data:image/png;base64,!!"}}]"#,
+                ),
                 "invalid base64",
             ),
             (
-                &body("", r#"[{"type":"image_url","image_url":{"url":"data:image/png;base64,AAAA"}}]"#),
+                &body(
+                    "",
+                    r#"[{"type":"image_url","image_url":{"url":"data:image/png;base64,AAAA"}}]"#,
+                ),
                 "image",
             ),
-            (&body("", r#"[{"type":"audio","x":1}]"#), "not a chat-completions request"),
+            (
+                &body("", r#"[{"type":"audio","x":1}]"#),
+                "not a chat-completions request",
+            ),
             (
                 br#"{"model":"m","messages":[{"role":"tool","content":"x"}]}"#,
                 "role",

@@ -5,9 +5,7 @@
 use tokenizers::Tokenizer;
 
 use super::request::ChatInput;
-use super::wire::{
-    AssistantMessage, ChatCompletion, Choice, ChoiceLogprobs, TokenLogprob, Usage,
-};
+use super::wire::{AssistantMessage, ChatCompletion, Choice, ChoiceLogprobs, TokenLogprob, Usage};
 use crate::inference::model::generate::FinishReason;
 use crate::inference::model::server::Completion;
 

@@ -205,7 +205,10 @@ async fn chat_completions(
         if let Err(e) = wait(rx).await? {
             // The thread kept its previous weights: the next request must swap again.
             s.registry.lock().await.set_active("");
-            return Err(ApiError::Model(format!("swapping in {:?}: {e}", input.model)));
+            return Err(ApiError::Model(format!(
+                "swapping in {:?}: {e}",
+                input.model
+            )));
         }
     }
     let done = wait(answer)
