@@ -330,30 +330,10 @@ fn rollout_config_file_is_validated() {
 #[test]
 fn rollout_with_the_model_policy_records_outputs_and_format_failures() {
     let dir = scratch("it", "rollout-model");
-    let model = dir.join("sega-tiny");
-    let o = segactl(&[
-        "model",
-        "init",
-        "--out",
-        model.to_str().unwrap(),
-        "--vocab-size",
-        "2048",
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
+    let (model, template) = crate::common::tiny_model_and_template(&dir);
     let o = segactl(&["rollout", "--policy", "model", "--metrics-addr", "off"]);
     assert!(!o.status.success());
     assert!(text(&o).contains("needs --model DIR"), "{}", text(&o));
-    // The paper's system text is long for two cores; a template file replaces it.
-    let template = dir.join("template.json");
-    std::fs::write(
-        &template,
-        serde_json::json!({
-            "system": "You are a GUI agent. Answer with <History_Summary> and <Answer>.",
-            "user": "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\nRecent: {episodic}\nSummary: {history_summary}",
-        })
-        .to_string(),
-    )
-    .unwrap();
     let o = segactl(&[
         "rollout",
         "--model",

@@ -12,6 +12,7 @@ pub fn segactl(args: &[&str]) -> Output {
         .env_remove("SEGA_TEXT_ENCODER")
         .env_remove("SEGACTL_MODEL")
         .env_remove("SEGA_DEFAULT_POLICY")
+        .env_remove("SEGA_API_KEY")
         .output()
         .expect("running segactl")
 }
@@ -50,4 +51,30 @@ pub fn stderr(o: &Output) -> String {
 /// stdout, then stderr.
 pub fn text(o: &Output) -> String {
     format!("{}\n{}", stdout(o), stderr(o))
+}
+
+/// `segactl model init` of sega-tiny (2k vocabulary) into `dir/sega-tiny`, and a short prompt
+/// template beside it (the paper's system text is long for two cores): (model, template).
+pub fn tiny_model_and_template(dir: &std::path::Path) -> (PathBuf, PathBuf) {
+    let model = dir.join("sega-tiny");
+    let o = segactl(&[
+        "model",
+        "init",
+        "--out",
+        model.to_str().unwrap(),
+        "--vocab-size",
+        "2048",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let template = dir.join("template.json");
+    std::fs::write(
+        &template,
+        serde_json::json!({
+            "system": "You are a GUI agent. Answer with <History_Summary> and <Answer>.",
+            "user": "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\nRecent: {episodic}\nSummary: {history_summary}",
+        })
+        .to_string(),
+    )
+    .unwrap();
+    (model, template)
 }

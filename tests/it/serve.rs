@@ -61,22 +61,7 @@ fn episodes(run: &Path) -> Vec<serde_json::Value> {
 #[test]
 fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
     let dir = scratch("it", "serve");
-    let model = dir.join("sega-tiny");
-    let o = segactl(&[
-        "model",
-        "init",
-        "--out",
-        model.to_str().unwrap(),
-        "--vocab-size",
-        "2048",
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
-    let template = dir.join("template.json");
-    let t = serde_json::json!({
-        "system": "You are a GUI agent. Answer with <History_Summary> and <Answer>.",
-        "user": "Task: {instruction}\nRules: {semantic}\nExperiences: {experiential}\nRecent: {episodic}\nSummary: {history_summary}",
-    });
-    std::fs::write(&template, t.to_string()).unwrap();
+    let (model, template) = crate::common::tiny_model_and_template(&dir);
     let key = dir.join("key");
     std::fs::write(&key, "s3cret\n").unwrap();
     let server = serve(&model, &key);
@@ -117,9 +102,7 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
         let memory = memory.to_str().unwrap().to_string();
         args.extend_from_slice(&["--memory", &memory]);
         args.extend_from_slice(engine);
-        let o = segactl(&args);
-        assert!(o.status.success(), "{}", text(&o));
-        o
+        segactl(&args)
     };
     let spec = format!("openai:{}", server.url);
     let o = rollout(
@@ -131,8 +114,10 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
             key.to_str().unwrap(),
         ],
     );
+    assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("policy: engine"), "{}", text(&o));
-    rollout("local", &[]);
+    let o = rollout("local", &[]);
+    assert!(o.status.success(), "{}", text(&o));
     let (local, remote) = (episodes(&dir.join("local")), episodes(&dir.join("remote")));
     assert!(!local.is_empty());
     assert_eq!(local.len(), remote.len());
@@ -164,50 +149,18 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
         !manifest.to_string().contains("s3cret"),
         "the key is never recorded"
     );
-    // Without the token the engine refuses, and the rollout says why.
-    let o = segactl(&[
-        "rollout",
-        "--model",
-        model.to_str().unwrap(),
-        "--inference",
-        &spec,
-        "--max-steps",
-        "1",
-        "--per-template",
-        "1",
-        "--tasks",
-        "settings.wifi",
-        "--workers",
-        "1",
-        "--width",
-        "360",
-        "--height",
-        "800",
-        "--metrics-addr",
-        "off",
-        "--out",
-        dir.to_str().unwrap(),
-        "--run-id",
-        "nokey",
-        "--quiet",
-        "--max-new-tokens",
-        "2",
-        "--prompt-template",
-        template.to_str().unwrap(),
-    ]);
+    // Without the token the engine refuses (401, not retried): each episode fails its
+    // attempts and is recorded as given up, naming inference as the cause.
+    let o = rollout("nokey", &["--inference", &spec]);
     let recs = episodes(&dir.join("nokey"));
     assert_eq!(
         recs.len(),
-        1,
-        "the episode is recorded (as given up): {}",
+        local.len(),
+        "every episode recorded: {}",
         text(&o)
     );
-    assert!(
-        recs[0]["error"]
-            .as_str()
-            .unwrap_or_default()
-            .contains("inference"),
-        "{}",
-        recs[0]
-    );
+    for r in &recs {
+        let error = r["error"].as_str().unwrap_or_default();
+        assert!(error.contains("inference"), "{r}");
+    }
 }

@@ -252,6 +252,16 @@ fn complete(
     Ok(completion)
 }
 
+/// Replies to a step, timing it from `started`.
+fn answered(
+    started: Instant,
+    reply: RpcReplyPort<Result<Decision, InferenceError>>,
+    answer: Result<Decision, InferenceError>,
+) {
+    metrics::histogram!(telemetry::GENERATION_LATENCY).record(started.elapsed().as_secs_f64());
+    let _ = reply.send(answer);
+}
+
 /// Sends a message's work to the engine, each request a task of its own.
 fn handle_engine(engine: EnginePolicy, message: InferenceMessage) {
     match message {
@@ -275,9 +285,7 @@ fn handle_engine(engine: EnginePolicy, message: InferenceMessage) {
                     history,
                 };
                 let answer = engine.act(step).await.map_err(InferenceError::Engine);
-                metrics::histogram!(telemetry::GENERATION_LATENCY)
-                    .record(started.elapsed().as_secs_f64());
-                let _ = reply.send(answer);
+                answered(started, reply, answer);
             });
         }
         InferenceMessage::End { .. } => {}
@@ -344,9 +352,7 @@ fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: Infer
                 };
                 let answer = complete(&server, prompter.request(&input))
                     .map(|completion| prompter.decide(&completion, &obs));
-                metrics::histogram!(telemetry::GENERATION_LATENCY)
-                    .record(started.elapsed().as_secs_f64());
-                let _ = reply.send(answer);
+                answered(started, reply, answer);
             });
         }
         // The model keeps no per-episode state: the worker carries the history summary.

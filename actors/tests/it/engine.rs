@@ -15,7 +15,6 @@ use axum::body::Bytes;
 use axum::extract::State;
 use axum::routing::post;
 use candle_core::{DType, Device, Tensor};
-use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::env::Env;
 use sega_actors::emulator::sim::{tasks, SimConfig, SimWorld};
 use sega_actors::inference::engine::policy::{EnginePolicy, EngineStep};
@@ -32,7 +31,7 @@ use sega_actors::inference::openai::serve::{self, ServeOptions};
 use sega_actors::inference::policy::Decision;
 use sega_actors::prompt::PromptTemplate;
 use sega_actors::rollout::{
-    self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, SimFactory, Timeouts,
+    self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts,
 };
 use sega_actors::trajectory::{read_episodes, EpisodeRecord};
 
@@ -166,15 +165,7 @@ fn rollout_cfg(dir: &Path, policy: Arc<dyn PolicyFactory>) -> RolloutConfig {
         group_size: 1,
         workers: 1,
         screenshots: false,
-        env: Arc::new(SimFactory {
-            sim: SimConfig {
-                width: 360,
-                height: 800,
-                ..SimConfig::default()
-            },
-            chaos: ChaosConfig::default(),
-            step_delay: Duration::ZERO,
-        }),
+        env: crate::small_sim(),
         policy,
         timeouts: Timeouts {
             inference: Duration::from_secs(120),

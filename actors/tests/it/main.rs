@@ -9,3 +9,17 @@ mod memory;
 mod model;
 mod rollout;
 mod sim;
+
+/// SimWorld at 360x800, no chaos, no delay: the env of the model-policy rollouts (small screens
+/// keep the vision tower's share of two cores small).
+pub fn small_sim() -> std::sync::Arc<sega_actors::rollout::SimFactory> {
+    std::sync::Arc::new(sega_actors::rollout::SimFactory {
+        sim: sega_actors::emulator::sim::SimConfig {
+            width: 360,
+            height: 800,
+            ..Default::default()
+        },
+        chaos: sega_actors::emulator::chaos::ChaosConfig::default(),
+        step_delay: std::time::Duration::ZERO,
+    })
+}

@@ -9,7 +9,6 @@ use std::time::Duration;
 
 use candle_core::{DType, Device, Tensor};
 use sega_actors::action::Action;
-use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::env::Env;
 use sega_actors::emulator::sim::{tasks, SimConfig, SimWorld};
 use sega_actors::inference::actor::InferenceMessage;
@@ -23,7 +22,7 @@ use sega_actors::inference::model_policy::{
 };
 use sega_actors::prompt::{render_output, PromptTemplate, Reasoning};
 use sega_actors::rollout::{
-    self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, SimFactory, Timeouts,
+    self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts,
 };
 use sega_actors::trajectory::{read_episodes, Outcome};
 
@@ -232,15 +231,7 @@ async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
         group_size: 1,
         workers: 3,
         screenshots: false,
-        env: Arc::new(SimFactory {
-            sim: SimConfig {
-                width: 360,
-                height: 800,
-                ..SimConfig::default()
-            },
-            chaos: ChaosConfig::default(),
-            step_delay: Duration::ZERO,
-        }),
+        env: crate::small_sim(),
         policy: policy.clone(),
         timeouts: Timeouts {
             inference: Duration::from_secs(60),
@@ -447,15 +438,7 @@ async fn the_learner_trains_beside_a_model_rollout_and_its_versions_reach_the_wo
         group_size: 1,
         workers: 1,
         screenshots: false,
-        env: Arc::new(SimFactory {
-            sim: SimConfig {
-                width: 360,
-                height: 800,
-                ..SimConfig::default()
-            },
-            chaos: ChaosConfig::default(),
-            step_delay: Duration::ZERO,
-        }),
+        env: crate::small_sim(),
         policy: policy.clone(),
         timeouts: Timeouts {
             inference: Duration::from_secs(120),
