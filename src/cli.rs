@@ -300,6 +300,10 @@ pub struct BenchArgs {
     /// Steps per episode of the model-policy comparison (random weights never finish).
     #[arg(long, default_value_t = 4)]
     pub model_steps: u32,
+    /// With `--model DIR`: also (f), the same N-worker model rollout through `segactl serve`'s
+    /// HTTP API on loopback against in-process, in this run (the HTTP overhead as a ratio).
+    #[arg(long)]
+    pub through_serve: bool,
     /// Skip (a)-(d), the scripted-policy parts.
     #[arg(long)]
     pub model_only: bool,

@@ -286,6 +286,65 @@ fn model(args: &BenchArgs, rt: &tokio::runtime::Runtime, sim: &SimConfig) -> any
         dynamic.rate() / one.rate(),
         many.rate() / dynamic.rate()
     )?;
+    if args.through_serve {
+        through_serve(rt, sim, &base.spec, &suite, w, &many)?;
+    }
+    Ok(())
+}
+
+/// (f): the N-worker rollout of (e) with its steps sent over loopback HTTP to `segactl serve`'s
+/// API (started here, on 127.0.0.1:0, over a model thread of the same settings).
+fn through_serve(
+    rt: &tokio::runtime::Runtime,
+    sim: &SimConfig,
+    spec: &sega_actors::inference::model_policy::ModelSpec,
+    suite: &[TaskInstance],
+    w: usize,
+    in_process: &Measured,
+) -> anyhow::Result<()> {
+    use sega_actors::inference::engine::policy::EnginePolicy;
+    use sega_actors::inference::engine::{EngineClient, EngineConfig, RetryPolicy};
+    use sega_actors::inference::openai::serve::{self, ServeOptions};
+    let opts = ServeOptions {
+        name: "sega".into(),
+        adapter: spec.adapter.clone(),
+        api_key: None,
+        limits: Default::default(),
+        body_limit: 32 << 20,
+        serve: spec.serve.clone(),
+    };
+    let device = spec.device.open()?;
+    let (state, _thread) = serve::start(&spec.dir, &device, &opts)?;
+    let url = rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let url = format!("http://{}/v1", listener.local_addr()?);
+        let router = serve::router(state, opts.body_limit);
+        tokio::spawn(async move { axum::serve(listener, router).await });
+        anyhow::Ok(url)
+    })?;
+    let client = EngineClient::new(EngineConfig {
+        base_url: url,
+        model: "sega".into(),
+        api_key: None,
+        timeout: Duration::from_secs(600),
+        retry: RetryPolicy::default(),
+        max_in_flight: 64,
+    })?;
+    let policy = EnginePolicy::new(
+        client,
+        spec.template.clone(),
+        spec.decoding.clone(),
+        spec.seed,
+    );
+    let http = actors(rt, env(sim, 0), Arc::new(policy), suite, w, None)?;
+    outln!(
+        "(f) {w} workers through segactl serve (HTTP on loopback): {:>5} steps in {:>7.2} s = {:>6.2} steps/s; \
+         in-process/HTTP {:.2}",
+        http.steps,
+        http.secs,
+        http.rate(),
+        in_process.rate() / http.rate()
+    )?;
     Ok(())
 }
 
