@@ -265,6 +265,14 @@ pub(crate) fn install_metrics(addr: &str) -> anyhow::Result<Option<SocketAddr>> 
             Matcher::Full(telemetry::WEIGHT_SYNC.into()),
             telemetry::LATENCY_BUCKETS,
         )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::ENGINE_LATENCY.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
+        .set_buckets_for_metric(
+            Matcher::Full(telemetry::SERVE_LATENCY.into()),
+            telemetry::LATENCY_BUCKETS,
+        )?
         .install()
         .with_context(|| format!("cannot serve metrics on {addr}"))?;
     telemetry::describe();

@@ -149,16 +149,13 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
         !manifest.to_string().contains("s3cret"),
         "the key is never recorded"
     );
-    // Without the token the engine refuses (401, not retried): each episode fails its
-    // attempts and is recorded as given up, naming inference as the cause.
+    // Without the token the engine refuses (401, not retried): the error names it, and an
+    // episode that fails its attempts is recorded as given up, naming inference as the cause
+    // (its worker retires after 8 failures in a row, leaving the rest to `--resume`).
     let o = rollout("nokey", &["--inference", &spec]);
+    assert!(text(&o).contains("HTTP 401"), "{}", text(&o));
     let recs = episodes(&dir.join("nokey"));
-    assert_eq!(
-        recs.len(),
-        local.len(),
-        "every episode recorded: {}",
-        text(&o)
-    );
+    assert!(!recs.is_empty(), "{}", text(&o));
     for r in &recs {
         let error = r["error"].as_str().unwrap_or_default();
         assert!(error.contains("inference"), "{r}");

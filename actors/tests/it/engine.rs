@@ -291,6 +291,17 @@ async fn an_adapter_loaded_over_http_serves_the_next_requests() {
     assert_ne!(base.output, tuned.output, "the adapter changes the answer");
     let before = through(&e).await;
     assert_eq!(before.output, base.output);
+    // A synchronous session (the thread-per-worker baseline's way) plays the same step.
+    let factory: Arc<dyn PolicyFactory> = Arc::new(e.clone());
+    let action = std::thread::spawn(move || {
+        let (task, obs) = step_input();
+        let mut session = factory.create(0);
+        session.begin(&task).unwrap();
+        session.act(&obs).unwrap()
+    })
+    .join()
+    .unwrap();
+    assert_eq!(action, base.action);
     assert_eq!(e.publish(1, Some(adapter.clone())).await.unwrap(), 1);
     let after = through(&e).await;
     assert_eq!((&after.output, after.version), (&tuned.output, 1));

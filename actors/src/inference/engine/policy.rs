@@ -15,7 +15,7 @@ use crate::inference::model::encoder::step_messages;
 use crate::inference::model_policy::{read_decision, step_seed, Decoding, StepInput};
 use crate::inference::openai::request::png_data_url;
 use crate::inference::openai::wire::{
-    ChatCompletion, ChatRequest, ImageUrl, Part, Stop, WireContent, WireMessage,
+    ChatCompletion, ChatRequest, Choice, ImageUrl, Part, Stop, WireContent, WireMessage,
 };
 use crate::inference::policy::{Decision, Policy, PolicyError};
 use crate::memory::StepContext;
@@ -107,8 +107,7 @@ impl EnginePolicy {
     }
 
     /// The step's decision from the engine's answer.
-    pub fn decide(&self, answer: &ChatCompletion, obs: &Observation, version: u64) -> Decision {
-        let choice = &answer.choices[0];
+    pub fn decide(&self, choice: &Choice, obs: &Observation, version: u64) -> Decision {
         let mut text = choice.message.content.clone().unwrap_or_default();
         // An engine that trims stop strings regardless: the answer ended at the closing tag.
         if choice.finish_reason.as_deref() == Some("stop")
@@ -144,7 +143,7 @@ impl EnginePolicy {
         let answer = self.client.chat(&request).await?;
         metrics::counter!(telemetry::GENERATED_TOKENS)
             .increment(answer.usage.as_ref().map_or(0, |u| u.completion_tokens) as u64);
-        Ok(self.decide(&answer, &obs, weights.version))
+        Ok(self.decide(first(&answer)?, &obs, weights.version))
     }
 
     /// Serves `adapter` as `version` from the next request on (`None`: the base model). A
@@ -197,12 +196,16 @@ impl EnginePolicy {
             ..ChatRequest::default()
         };
         let answer = self.client.chat(&request).await?;
-        Ok(answer.choices[0]
-            .message
-            .content
-            .clone()
-            .unwrap_or_default())
+        Ok(first(&answer)?.message.content.clone().unwrap_or_default())
     }
+}
+
+/// The answer's first choice ([`check_completion`](super::check_completion) guarantees one).
+fn first(answer: &ChatCompletion) -> Result<&Choice, EngineError> {
+    answer
+        .choices
+        .first()
+        .ok_or_else(|| EngineError::Malformed("no choices".into()))
 }
 
 /// A chat message as OpenAI parts, each image placeholder carrying the screenshot.
@@ -227,22 +230,30 @@ fn wire_message(m: &Message, image_url: &str) -> WireMessage {
 
 /// One episode played synchronously through the engine (callers of
 /// [`PolicyFactory::create`](crate::inference::factory::PolicyFactory::create), such as the
-/// thread-per-worker baseline); each session drives its requests on a runtime of its own.
+/// thread-per-worker baseline); each session drives its requests on a runtime of its own, with
+/// a client of its own (pooled connections belong to the runtime that opened them). It must be
+/// driven from a plain thread, not from inside an async runtime.
 pub struct EngineSession {
-    policy: EnginePolicy,
-    runtime: Result<tokio::runtime::Runtime, String>,
+    session: Result<(EnginePolicy, tokio::runtime::Runtime), String>,
     episode: Option<(Arc<TaskInstance>, String, u32, Option<String>)>,
 }
 
 impl EngineSession {
     pub fn new(policy: EnginePolicy) -> EngineSession {
-        let runtime = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .map_err(|e| e.to_string());
+        let session = (|| {
+            let client = EngineClient::new(policy.client.cfg.clone()).map_err(|e| e.to_string())?;
+            let runtime = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| e.to_string())?;
+            let own = EnginePolicy {
+                client: Arc::new(client),
+                ..policy
+            };
+            Ok((own, runtime))
+        })();
         EngineSession {
-            policy,
-            runtime,
+            session,
             episode: None,
         }
     }
@@ -260,8 +271,8 @@ impl Policy for EngineSession {
     }
 
     fn act(&mut self, obs: &Observation) -> Result<crate::action::Action, PolicyError> {
-        let rt = self
-            .runtime
+        let (policy, rt) = self
+            .session
             .as_ref()
             .map_err(|e| PolicyError::Model(e.clone()))?;
         let (task, id, step, history) = self
@@ -277,7 +288,7 @@ impl Policy for EngineSession {
             history: history.take(),
         };
         let d = rt
-            .block_on(self.policy.act(s))
+            .block_on(policy.act(s))
             .map_err(|e| PolicyError::Model(e.to_string()))?;
         *step += 1;
         *history = d.summary;
