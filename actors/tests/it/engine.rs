@@ -527,3 +527,73 @@ async fn a_flaky_engine_loses_no_episode() {
         );
     }
 }
+
+/// The error counter of failed adapter loads, summed over its kinds.
+fn failed_loads(snap: &metrics_util::debugging::Snapshotter) -> u64 {
+    use metrics_util::debugging::DebugValue;
+    snap.snapshot()
+        .into_vec()
+        .into_iter()
+        .filter(|(k, ..)| k.key().name() == sega_actors::telemetry::ENGINE_ERRORS)
+        .filter(|(k, ..)| {
+            k.key()
+                .labels()
+                .any(|l| l.key() == "op" && l.value() == "load_adapter")
+        })
+        .map(|(.., v)| match v {
+            DebugValue::Counter(n) => n,
+            _ => 0,
+        })
+        .sum()
+}
+
+/// The learner's way of publishing (`UpdateWeights` to the Inference actor) loads the adapter
+/// into the engine; a failed load is an error reply and an error metric, and the previous
+/// version keeps serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn weights_published_to_inference_load_into_the_engine() {
+    use sega_actors::inference::actor::InferenceMessage;
+    let snap = crate::rollout::snapshotter();
+    let adapter = random_adapter(&tiny());
+    let url = start_server(None).await;
+    let policy = Arc::new(engine(&url, 0));
+    let dir = scratch("publish");
+    let handle = rollout::start(rollout_cfg(&dir, policy.clone()))
+        .await
+        .unwrap();
+    let inference = tokio::time::timeout(Duration::from_secs(60), async {
+        loop {
+            if let Some(i) = handle.peers.get().inference {
+                break i;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    })
+    .await
+    .expect("the Inference actor starts");
+    let publish = |adapter: PathBuf, version: u64| {
+        inference.call(
+            move |reply| InferenceMessage::UpdateWeights {
+                version,
+                adapter: Some(adapter),
+                reply,
+            },
+            Some(Duration::from_secs(120)),
+        )
+    };
+    let v = publish(adapter.clone(), 1).await.unwrap().unwrap().unwrap();
+    assert_eq!((v, policy.current().version), (1, 1));
+    assert_eq!(policy.current().name, "sega-v1");
+    let before = failed_loads(snap);
+    let bogus = scratch("bogus-adapter");
+    let e = publish(bogus, 2).await.unwrap().unwrap().unwrap_err();
+    assert!(e.to_string().contains("load adapter"), "{e}");
+    assert_eq!(policy.current().version, 1, "version 1 keeps serving");
+    assert_eq!(failed_loads(snap), before + 1);
+    tokio::time::timeout(Duration::from_secs(600), handle.wait())
+        .await
+        .expect("the rollout finishes")
+        .unwrap();
+    let records = read_episodes(&dir.join("episodes.jsonl")).unwrap().records;
+    assert_eq!(records.len(), 3);
+}
