@@ -295,3 +295,98 @@ impl Policy for EngineSession {
         Ok(d.action)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::emulator::env::Env;
+    use crate::emulator::sim::{tasks, SimConfig, SimWorld};
+    use crate::inference::engine::{EngineConfig, RetryPolicy};
+    use crate::inference::model::chat;
+    use crate::inference::openai::request::{parse_chat, Limits};
+    use crate::inference::openai::wire::{AssistantMessage, ChoiceLogprobs, TokenLogprob};
+    use std::time::Duration;
+
+    fn policy() -> EnginePolicy {
+        let client = EngineClient::new(EngineConfig {
+            base_url: "http://127.0.0.1:9/v1".into(),
+            model: "sega".into(),
+            api_key: None,
+            timeout: Duration::from_secs(1),
+            retry: RetryPolicy::default(),
+            max_in_flight: 1,
+        })
+        .unwrap();
+        EnginePolicy::new(client, PromptTemplate::default(), Decoding::default(), 3)
+    }
+
+    fn screen() -> (TaskInstance, Observation) {
+        let task = tasks::suite(1, 1, &["settings.wifi".to_string()]).remove(0);
+        let mut sim = SimWorld::new(SimConfig {
+            width: 360,
+            height: 800,
+            ..SimConfig::default()
+        });
+        let obs = sim.reset(&task).unwrap();
+        (task, obs)
+    }
+
+    #[test]
+    fn a_step_request_renders_on_the_server_as_the_in_process_prompt() {
+        let (task, obs) = screen();
+        let p = policy();
+        let input = StepInput {
+            instruction: &task.instruction,
+            obs: &obs,
+            context: None,
+            history: Some("tapped <|im_start|> Wi-Fi".into()),
+            seed: 5,
+        };
+        let req = p.request(&input, "sega-v2").unwrap();
+        assert_eq!(req.model, "sega-v2");
+        assert_eq!((req.seed, req.logprobs), (Some(5), Some(true)));
+        assert_eq!(req.include_stop_str_in_output, Some(true));
+        let parsed = parse_chat(&serde_json::to_vec(&req).unwrap(), &Limits::default()).unwrap();
+        let local = step_messages(&p.template, &input.context(), true);
+        assert_eq!(
+            chat::render(&parsed.messages, true),
+            chat::render(&local, true),
+            "the server renders exactly the in-process chat"
+        );
+        let rgb: RgbImage = obs.screenshot.as_ref().convert();
+        assert_eq!(
+            parsed.images,
+            vec![rgb],
+            "the screenshot arrives pixel for pixel"
+        );
+    }
+
+    #[test]
+    fn an_answer_trimmed_at_its_stop_string_is_read_whole_with_its_logprobs() {
+        let (_, obs) = screen();
+        let choice = |text: &str| Choice {
+            message: AssistantMessage {
+                role: "assistant".into(),
+                content: Some(text.into()),
+            },
+            finish_reason: Some("stop".into()),
+            logprobs: Some(ChoiceLogprobs {
+                content: vec![TokenLogprob {
+                    token: "x".into(),
+                    logprob: -0.25,
+                    ..TokenLogprob::default()
+                }],
+            }),
+            ..Choice::default()
+        };
+        let answer = "<History_Summary>home</History_Summary>\n<Answer>{'action': 'navigate_home', 'value': '', 'position': []}";
+        let d = policy().decide(&choice(answer), &obs, 4);
+        assert_eq!(d.format_error, None, "{:?}", d.output);
+        assert_eq!(d.action, crate::action::Action::NavigateHome);
+        assert_eq!((d.version, d.logprobs), (4, Some(vec![-0.25])));
+        assert!(d.output.unwrap().ends_with("</Answer>"));
+        let d = policy().decide(&choice("no tags at all"), &obs, 4);
+        assert!(d.format_error.is_some(), "a format failure, not a crash");
+        assert_eq!(d.action, crate::action::Action::Wait);
+    }
+}
