@@ -15,8 +15,7 @@ use axum::body::Bytes;
 use axum::extract::State;
 use axum::routing::post;
 use candle_core::{DType, Device, Tensor};
-use sega_actors::emulator::env::Env;
-use sega_actors::emulator::sim::{tasks, SimConfig, SimWorld};
+use sega_actors::emulator::sim::tasks;
 use sega_actors::inference::engine::policy::{EnginePolicy, EngineStep};
 use sega_actors::inference::engine::{EngineClient, EngineConfig, EngineError, RetryPolicy};
 use sega_actors::inference::model::lora::LoraConfig;
@@ -232,13 +231,7 @@ fn step_input() -> (
     Arc<sega_actors::task::TaskInstance>,
     sega_actors::observation::Observation,
 ) {
-    let task = tasks::suite(1, 1, &["settings.wifi".to_string()]).remove(0);
-    let mut sim = SimWorld::new(SimConfig {
-        width: 360,
-        height: 800,
-        ..SimConfig::default()
-    });
-    let obs = sim.reset(&task).unwrap();
+    let (task, obs) = crate::small_first_screen(1, "settings.wifi");
     (Arc::new(task), obs)
 }
 

@@ -23,3 +23,23 @@ pub fn small_sim() -> std::sync::Arc<sega_actors::rollout::SimFactory> {
         step_delay: std::time::Duration::ZERO,
     })
 }
+
+/// The first screen of the first `prefix` task of suite `seed`, at 360x800.
+pub fn small_first_screen(
+    seed: u64,
+    prefix: &str,
+) -> (
+    sega_actors::task::TaskInstance,
+    sega_actors::observation::Observation,
+) {
+    use sega_actors::emulator::env::Env;
+    let task = sega_actors::emulator::sim::tasks::suite(seed, 1, &[prefix.to_string()]).remove(0);
+    let mut sim =
+        sega_actors::emulator::sim::SimWorld::new(sega_actors::emulator::sim::SimConfig {
+            width: 360,
+            height: 800,
+            ..Default::default()
+        });
+    let obs = sim.reset(&task).unwrap();
+    (task, obs)
+}

@@ -49,14 +49,7 @@ fn first_observation() -> (
     sega_actors::task::TaskInstance,
     sega_actors::observation::Observation,
 ) {
-    let task = tasks::suite(3, 1, &["clock.".to_string()]).remove(0);
-    let mut sim = SimWorld::new(SimConfig {
-        width: 360,
-        height: 800,
-        ..SimConfig::default()
-    });
-    let obs = sim.reset(&task).unwrap();
-    (task, obs)
+    crate::small_first_screen(3, "clock.")
 }
 
 /// What the model thread would answer had it generated `text`.
