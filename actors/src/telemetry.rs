@@ -56,6 +56,19 @@ pub const PREFIX_REUSED_TOKENS: &str = "sega_inference_prefix_cache_reused_token
 pub const PREFIX_EVICTIONS: &str = "sega_inference_prefix_cache_evictions_total";
 /// Prompt tokens the prefix cache holds now.
 pub const PREFIX_CACHED_TOKENS: &str = "sega_inference_prefix_cache_tokens";
+/// Requests to an OpenAI-compatible engine, by `op` (chat, load_adapter), retries included once.
+pub const ENGINE_REQUESTS: &str = "sega_inference_engine_requests_total";
+/// Attempts retried after a transient engine failure, by `kind`.
+pub const ENGINE_RETRIES: &str = "sega_inference_engine_retries_total";
+/// Engine requests that failed for good, by `op` and `kind` (a failed adapter load among them:
+/// the previous adapter keeps serving).
+pub const ENGINE_ERRORS: &str = "sega_inference_engine_errors_total";
+/// Time of one engine request, retries and backoff included, by `op`.
+pub const ENGINE_LATENCY: &str = "sega_inference_engine_request_seconds";
+/// Requests `segactl serve` refused or failed, by `kind` (OpenAI's error type).
+pub const SERVE_ERRORS: &str = "sega_serve_errors_total";
+/// Time `segactl serve` took to answer a chat completion.
+pub const SERVE_LATENCY: &str = "sega_serve_request_seconds";
 pub const RECORDED: &str = "sega_recorder_episodes_total";
 /// Duplicate episode reports the recorder refused (exactly-once at work).
 pub const DUPLICATES: &str = "sega_recorder_duplicates_total";
@@ -228,6 +241,36 @@ pub fn describe() {
         PREFIX_CACHED_TOKENS,
         Unit::Count,
         "Prompt tokens the prefix cache holds now."
+    );
+    describe_counter!(
+        ENGINE_REQUESTS,
+        Unit::Count,
+        "Requests to the OpenAI-compatible engine, by op."
+    );
+    describe_counter!(
+        ENGINE_RETRIES,
+        Unit::Count,
+        "Engine attempts retried after a transient failure, by kind."
+    );
+    describe_counter!(
+        ENGINE_ERRORS,
+        Unit::Count,
+        "Engine requests that failed after their retries, by op and kind."
+    );
+    describe_histogram!(
+        ENGINE_LATENCY,
+        Unit::Seconds,
+        "One engine request, retries and backoff included, by op."
+    );
+    describe_counter!(
+        SERVE_ERRORS,
+        Unit::Count,
+        "Requests segactl serve refused or failed, by kind."
+    );
+    describe_histogram!(
+        SERVE_LATENCY,
+        Unit::Seconds,
+        "Time segactl serve took to answer a chat completion."
     );
     describe_counter!(RECORDED, Unit::Count, "Episodes persisted by the recorder.");
     describe_counter!(
