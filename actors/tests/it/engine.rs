@@ -111,6 +111,7 @@ async fn start_server(api_key: Option<&str>) -> String {
             max_wait: Duration::from_millis(2),
             scheduling: Scheduling::Continuous,
             kv_budget_bytes: ServeConfig::DEFAULT_KV_BUDGET_BYTES,
+            prefix_cache: true,
         },
     };
     let (state, _thread) = serve::start(&tiny(), &Device::Cpu, &opts).unwrap();
