@@ -21,6 +21,7 @@ use anyhow::Context;
 use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
 use sega_actors::baseline::{self, Assignment, Factories, Report};
 use sega_actors::emulator::chaos::ChaosConfig;
+use sega_actors::emulator::env::{EmulatorError, Env, TaskJudge};
 use sega_actors::emulator::sim::{tasks, SimConfig};
 use sega_actors::memory::bank::MemoryConfig;
 use sega_actors::rollout::{
@@ -69,6 +70,21 @@ fn cpu_secs() -> f64 {
     unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
     let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
     t(u.ru_utime) + t(u.ru_stime)
+}
+
+/// The same environments with goal-shifting's replay off. The plain threads verify no
+/// sub-goals, so against them this isolates what the runtime itself costs from the Verifier's
+/// replay of every episode (work the shipped runtime does and the baseline does not).
+struct WithoutHindsight(Arc<dyn EnvFactory>);
+
+impl EnvFactory for WithoutHindsight {
+    fn env(&self, slot: usize, incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
+        self.0.env(slot, incarnation)
+    }
+
+    fn judge(&self) -> Box<dyn TaskJudge + Send> {
+        self.0.judge()
+    }
 }
 
 fn env(sim: &SimConfig, delay_ms: u64) -> Arc<dyn EnvFactory> {
@@ -153,6 +169,12 @@ fn actors(
 struct Histograms(BTreeMap<(String, Vec<String>), Vec<f64>>);
 
 impl Histograms {
+    fn merge(&mut self, other: Histograms) {
+        for (k, v) in other.0 {
+            self.0.entry(k).or_default().extend(v);
+        }
+    }
+
     fn take(snap: &Snapshotter) -> Histograms {
         let mut out: BTreeMap<(String, Vec<String>), Vec<f64>> = BTreeMap::new();
         for (key, _, _, value) in snap.snapshot().into_vec() {
@@ -396,21 +418,32 @@ fn scripted(
         None,
     )?;
     Histograms::take(snap);
-    let (mut base, mut act) = (Measured::default(), Measured::default());
+    let (mut base, mut act, mut bare) = Default::default();
+    // The phase shares and batch sizes below are the shipped runtime's, not the replay-less one's.
+    let mut shipped = Histograms(BTreeMap::new());
     for round in 1..=args.rounds {
         let b = threads(env(&sim, 0), policy.clone(), &suite, w)?;
         let a = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
+        shipped.merge(Histograms::take(snap));
+        let without = Arc::new(WithoutHindsight(env(&sim, 0)));
+        let o = actors(rt, without, policy.clone(), &suite, w, None)?;
+        Histograms::take(snap);
         outln!(
-            "    round {round}: {w} plain threads {:>7.1} steps/s (CPU {:.2} ms/step), actor runtime {:>7.1} steps/s (CPU {:.2} ms/step): {:.3}",
+            "    round {round}: {w} plain threads {:>6.1} steps/s (CPU {:.2} ms/step), actor runtime {:>6.1} (CPU {:.2}): {:.3}, without hindsight replay {:>6.1} (CPU {:.2}): {:.3}",
             b.rate(),
             b.cpu_ms_per_step(),
             a.rate(),
             a.cpu_ms_per_step(),
-            a.rate() / b.rate()
+            a.rate() / b.rate(),
+            o.rate(),
+            o.cpu_ms_per_step(),
+            o.rate() / b.rate()
         )?;
-        base.add(&b);
-        act.add(&a);
+        Measured::add(&mut base, &b);
+        Measured::add(&mut act, &a);
+        Measured::add(&mut bare, &o);
     }
+    let (base, act, bare): (Measured, Measured, Measured) = (base, act, bare);
     let ratio = act.rate() / base.rate();
     outln!(
         "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
@@ -427,10 +460,18 @@ fn scripted(
         act.cpu_ms_per_step()
     )?;
     outln!(
-        "    ratio            : {ratio:.3} over {} rounds (target >= 0.95)",
-        args.rounds
+        "    without replay   : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
+        bare.steps,
+        bare.secs,
+        bare.rate(),
+        bare.cpu_ms_per_step()
     )?;
-    let histograms = Histograms::take(snap);
+    outln!(
+        "    ratio            : {ratio:.3} over {} rounds (target >= 0.95); without the Verifier's hindsight replay {:.3}",
+        args.rounds,
+        bare.rate() / base.rate()
+    )?;
+    let histograms = shipped;
     let sizes = histograms.batch_sizes();
     let shares = histograms.phase_shares(w, act.secs);
     let listed: Vec<String> = shares
