@@ -143,16 +143,17 @@ fn campaign_smoke_killed_in_every_phase_ends_as_an_uninterrupted_run() {
     );
 
     let killed = dir.join("killed");
-    let phases = [
-        ("rollout", 3000),
-        ("data", 50),
-        ("sft", 6000),
-        ("grpo", 3000),
-        ("eval", 3000),
-    ];
+    // Each kill lands halfway through its phase as long as the clean run took for it (a fixed
+    // delay missed phases that later changes made faster).
+    let halfway = |phase: &str| {
+        let marker = clean.join(format!("full/round-1/{phase}.done.json"));
+        let done: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(marker).unwrap()).unwrap();
+        Duration::from_secs_f64(done["wall_s"].as_f64().expect("wall_s") / 2.0)
+    };
     let mut interrupted = 0;
-    for (phase, ms) in phases {
-        if kill_during(&killed, phase, Duration::from_millis(ms)) {
+    for phase in ["rollout", "data", "sft", "grpo", "eval"] {
+        if kill_during(&killed, phase, halfway(phase)) {
             interrupted += 1;
         }
         let o = segactl(&["campaign", "status", killed.to_str().unwrap()]);
