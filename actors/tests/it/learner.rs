@@ -478,8 +478,10 @@ fn grpo_raises_the_mean_reward_on_fixed_contexts() {
         }
     }
     let greedy_after = t.greedy_reward(&all).unwrap();
-    // Whole cycles through D_evolve, so both windows see every context equally often.
-    let window = steps / 10 / GRPO_CONTEXTS * GRPO_CONTEXTS;
+    // A fifth of the run each (a tenth, 20 steps of a 0/1 reward at G = 4, moved by ±0.05
+    // whenever the numerics did), in whole cycles through D_evolve, so both windows see every
+    // context equally often.
+    let window = steps / 5 / GRPO_CONTEXTS * GRPO_CONTEXTS;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&rewards[..window]), mean(&rewards[steps - window..]));
     println!(
