@@ -28,6 +28,7 @@ pub mod generate;
 pub mod lora;
 pub mod prefix;
 pub mod processor;
+pub mod rows;
 pub mod sampling;
 pub mod server;
 pub mod tensors;

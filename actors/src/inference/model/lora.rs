@@ -16,7 +16,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::ModelError;
+use super::{rows, ModelError};
 
 const SAVE: &str = "save LoRA adapter";
 const LOAD: &str = "load LoRA adapter";
@@ -220,7 +220,11 @@ impl Module for Proj {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let y = match (&self.inference_wt, x.rank()) {
             (Some(wt), 2) => {
-                let y = x.matmul(wt)?;
+                let y = if rows::suits(x, wt) {
+                    rows::linear(x, self.base.weight())?
+                } else {
+                    x.matmul(wt)?
+                };
                 match self.base.bias() {
                     Some(b) => y.broadcast_add(b)?,
                     None => y,
