@@ -267,6 +267,9 @@ pub enum BenchCommand {
     /// A long rollout under chaos watched from outside: RSS, threads and open files over
     /// episodes (growth net of the memory's entries), restarts by cause, exactly-once, panics.
     Soak(crate::commands::bench::soak::BenchSoakArgs),
+    /// The same self-evolution work (episodes at a simulated device latency feeding GRPO steps)
+    /// lock-step (collect, stop, train, publish, resume) and asynchronously (`rollout --learn`).
+    Evolve(Box<crate::commands::bench::evolve::BenchEvolveArgs>),
 }
 
 #[derive(Debug, Args)]

@@ -57,6 +57,9 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench {
             command: BenchCommand::Soak(args),
         } => bench::soak::run(args),
+        Command::Bench {
+            command: BenchCommand::Evolve(args),
+        } => bench::evolve::run(*args),
     }
 }
 

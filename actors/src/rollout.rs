@@ -82,6 +82,28 @@ impl RolloutHandle {
         reached.unwrap_or_else(|_| *rx.borrow())
     }
 
+    /// Ends the run before its episodes are all played and waits for it: what is recorded is
+    /// flushed, then every child stops after the message it is handling (the Learner after its
+    /// step) and the supervisor waits for them. Episodes in flight are not recorded; a resumed
+    /// run plays them.
+    pub async fn stop(self) -> Result<RolloutOutcome, RolloutError> {
+        // The waiter is registered before the stop is asked for: a supervisor that has stopped
+        // answers nothing more.
+        let (tx, rx) = ractor::concurrency::oneshot();
+        let send = |m| {
+            self.supervisor
+                .cast(m)
+                .map_err(|e| RolloutError::Aborted(e.to_string()))
+        };
+        send(SupervisorMessage::WaitFinished { reply: tx.into() })?;
+        send(SupervisorMessage::Stop)?;
+        let outcome = rx
+            .await
+            .map_err(|e| RolloutError::Aborted(format!("the supervisor did not answer: {e}")))?;
+        let _ = self.join.await;
+        outcome.map_err(RolloutError::Aborted)
+    }
+
     /// Waits for the supervisor to stop (all episodes recorded, or the run aborted).
     pub async fn wait(self) -> Result<RolloutOutcome, RolloutError> {
         let sup = self.supervisor.clone();

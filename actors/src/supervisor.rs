@@ -267,7 +267,9 @@ impl RolloutSupervisor {
             .collect();
         by.sort();
         RolloutOutcome {
-            recorded: state.recorded,
+            // The log's length once the Recorder has flushed: a stopped worker's last episode
+            // may be in the log without its EpisodeRecorded having arrived.
+            recorded: state.recorded.max(*state.lines.borrow()),
             restarts: state.restarts.values().sum(),
             restarts_by: by,
             retired_workers: state.retired.len(),
@@ -377,6 +379,20 @@ impl Actor for RolloutSupervisor {
             SupervisorMessage::EpisodeRecorded { slot } => {
                 state.recorded += 1;
                 state.streak.remove(&Child::Worker(slot));
+            }
+            SupervisorMessage::Stop => {
+                // A worker's handler plays a whole episode, whose calls to the services would
+                // wait out their timeouts once those stop: end the workers first, then finish
+                // as below. Forgotten first, they are neither counted nor restarted.
+                for child in myself.get_children() {
+                    let id = child.get_id();
+                    if matches!(state.children.get(&id), Some(Child::Worker(_))) {
+                        state.children.remove(&id);
+                        child.kill();
+                    }
+                }
+                self.report_workers(state);
+                myself.cast(SupervisorMessage::Finished)?;
             }
             SupervisorMessage::Finished => {
                 // Everything sent to the recorder before this point is persisted first.

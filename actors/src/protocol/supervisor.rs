@@ -36,6 +36,9 @@ pub enum SupervisorMessage {
     EpisodeRecorded { slot: usize },
     /// The dispatcher has every episode recorded.
     Finished,
+    /// End the run now, as if it had finished: what is recorded stays, episodes in flight are
+    /// not recorded (a resumed run plays them).
+    Stop,
     /// Answered when the run ends.
     WaitFinished {
         reply: RpcReplyPort<Result<RolloutOutcome, String>>,

@@ -13,6 +13,13 @@ mod sim;
 /// SimWorld at 360x800, no chaos, no delay: the env of the model-policy rollouts (small screens
 /// keep the vision tower's share of two cores small).
 pub fn small_sim() -> std::sync::Arc<sega_actors::rollout::SimFactory> {
+    small_sim_with_delay(std::time::Duration::ZERO)
+}
+
+/// SimWorld at 360x800, no chaos, each step taking at least `step_delay`.
+pub fn small_sim_with_delay(
+    step_delay: std::time::Duration,
+) -> std::sync::Arc<sega_actors::rollout::SimFactory> {
     std::sync::Arc::new(sega_actors::rollout::SimFactory {
         sim: sega_actors::emulator::sim::SimConfig {
             width: 360,
@@ -20,7 +27,7 @@ pub fn small_sim() -> std::sync::Arc<sega_actors::rollout::SimFactory> {
             ..Default::default()
         },
         chaos: sega_actors::emulator::chaos::ChaosConfig::default(),
-        step_delay: std::time::Duration::ZERO,
+        step_delay,
     })
 }
 

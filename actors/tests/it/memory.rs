@@ -11,8 +11,7 @@ use image::{Rgba, RgbaImage};
 use proptest::prelude::*;
 use ractor::Actor;
 use sega_actors::action::Action;
-use sega_actors::emulator::chaos::ChaosConfig;
-use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::emulator::sim::tasks;
 use sega_actors::memory::actor::{MemoryActor, MemoryArgs, MemoryMessage};
 use sega_actors::memory::bank::{MemoryBank, MemoryConfig};
 use sega_actors::memory::encoders::{
@@ -23,8 +22,7 @@ use sega_actors::memory::experiential::{ExperienceDraft, Strategy};
 use sega_actors::memory::MemoryContext;
 use sega_actors::observation::Observation;
 use sega_actors::rollout::{
-    self, BatchConfig, MemorySetup, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory,
-    Timeouts,
+    self, BatchConfig, MemorySetup, RestartPolicy, RolloutConfig, ScriptedPolicy, Timeouts,
 };
 use sega_actors::trajectory::read_episodes;
 
@@ -536,15 +534,7 @@ async fn a_rollout_survives_its_memory_being_killed() {
         group_size: 1,
         workers: 4,
         screenshots: false,
-        env: Arc::new(SimFactory {
-            sim: SimConfig {
-                width: 360,
-                height: 800,
-                ..SimConfig::default()
-            },
-            chaos: ChaosConfig::default(),
-            step_delay: Duration::ZERO,
-        }),
+        env: crate::small_sim(),
         policy: Arc::new(ScriptedPolicy::Oracle),
         timeouts: Timeouts::default(),
         restart: RestartPolicy::default(),

@@ -150,15 +150,7 @@ async fn singleton_actors_are_restarted() {
         group_size: 1,
         workers: 4,
         screenshots: false,
-        env: Arc::new(SimFactory {
-            sim: SimConfig {
-                width: 360,
-                height: 800,
-                ..SimConfig::default()
-            },
-            chaos: ChaosConfig::default(),
-            step_delay: Duration::from_millis(5),
-        }),
+        env: crate::small_sim_with_delay(Duration::from_millis(5)),
         policy: Arc::new(ScriptedPolicy::Oracle),
         timeouts: Timeouts {
             inference: Duration::from_secs(2),
@@ -273,5 +265,59 @@ async fn two_recorders_of_one_log_write_an_episode_once() {
     assert_eq!(log.records.len(), 20);
     a.stop(None);
     b.stop(None);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A rollout stopped part-way ends at once, restarts nothing, keeps every episode it recorded
+/// (each once) and can be resumed to play the rest.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stopped_rollout_keeps_what_it_recorded_and_restarts_nothing() {
+    let _ = snapshotter();
+    let suite = tasks::suite(6, 1, &[]);
+    let n = suite.len();
+    let dir = scratch("stopped");
+    let cfg = |tasks| RolloutConfig {
+        memory: None,
+        run_dir: dir.clone(),
+        tasks,
+        group_size: 1,
+        workers: 2,
+        screenshots: false,
+        // ~20 ms a step: the whole suite takes seconds, so the stop lands part-way.
+        env: crate::small_sim_with_delay(Duration::from_millis(20)),
+        policy: Arc::new(ScriptedPolicy::Oracle),
+        timeouts: Timeouts::default(),
+        restart: RestartPolicy::default(),
+        batch: BatchConfig::default(),
+        learner: None,
+    };
+    let handle = rollout::start(cfg(suite.clone())).await.unwrap();
+    tokio::time::timeout(Duration::from_secs(120), handle.logged(5))
+        .await
+        .expect("no progress");
+    let outcome = tokio::time::timeout(Duration::from_secs(60), handle.stop())
+        .await
+        .expect("a stop ends the run promptly")
+        .unwrap();
+    assert_eq!(outcome.restarts, 0, "a stop is not a failure: {outcome:?}");
+    let log = read_episodes(&dir.join("episodes.jsonl")).unwrap();
+    let ids: BTreeSet<_> = log.records.iter().map(|r| r.episode_id.clone()).collect();
+    assert_eq!(outcome.recorded, log.records.len());
+    assert_eq!(ids.len(), log.records.len(), "each recorded once");
+    assert!(
+        (5..n).contains(&log.records.len()),
+        "stopped part-way: {} of {n}",
+        log.records.len()
+    );
+    // Resumed, the run plays only what is left.
+    let handle = rollout::start(cfg(suite)).await.unwrap();
+    assert_eq!(handle.resumed, log.records.len());
+    let outcome = tokio::time::timeout(Duration::from_secs(300), handle.wait())
+        .await
+        .expect("the resumed rollout finishes")
+        .unwrap();
+    let log = read_episodes(&dir.join("episodes.jsonl")).unwrap();
+    let ids: BTreeSet<_> = log.records.iter().map(|r| r.episode_id.clone()).collect();
+    assert_eq!((outcome.recorded, ids.len(), log.records.len()), (n, n, n));
     let _ = std::fs::remove_dir_all(&dir);
 }
