@@ -60,6 +60,9 @@ pub enum Command {
     Serve(Box<crate::commands::serve::ServeArgs>),
     /// Serve a SimWorld phone over the ADB protocol (`adb connect 127.0.0.1:7555`).
     Simdevice(crate::commands::simdevice::SimdeviceArgs),
+    /// Host environments for a rollout head on another process or machine: N devices join the
+    /// head (`segactl rollout --listen-nodes`) over ractor_cluster and play its episodes.
+    Node(Box<crate::commands::node::NodeArgs>),
 }
 
 /// Which policy chooses actions.
@@ -193,6 +196,15 @@ pub struct RolloutArgs {
     /// No progress bar (logs and the summary only).
     #[arg(long)]
     pub quiet: bool,
+    /// Make this rollout a cluster head: nodes (`segactl node --join`) connect here and their
+    /// devices play its episodes. Port 0 picks a free port (printed). Bind a non-loopback
+    /// address only on a network you trust: nodes authenticate with the cookie, but the
+    /// traffic is not encrypted. With it, `--workers 0` runs no local device.
+    #[arg(long, requires = "cookie_file")]
+    pub listen_nodes: Option<std::net::SocketAddr>,
+    /// The cluster cookie: the first line of this file (every node must read the same).
+    #[arg(long)]
+    pub cookie_file: Option<PathBuf>,
     /// Where episodes run: `sim` (SimWorld in-process) or `adb` (devices) [default: sim].
     #[arg(long, value_enum)]
     pub env: Option<EnvKind>,

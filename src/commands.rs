@@ -25,6 +25,7 @@ pub(crate) mod eval;
 pub(crate) mod learner;
 mod memory;
 pub(crate) mod model;
+pub(crate) mod node;
 mod rollout;
 pub(crate) mod serve;
 mod sim;
@@ -43,6 +44,7 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Memory { command } => memory::run(command),
         Command::Model { command } => model::run(command),
         Command::Simdevice(args) => simdevice::run(args),
+        Command::Node(args) => node::run(*args),
         Command::Serve(args) => serve::run(*args),
         Command::Eval(args) => eval::run(*args),
         Command::Train { command } => train::run(command),

@@ -20,6 +20,7 @@
 
 pub mod action;
 pub mod baseline;
+pub mod cluster;
 pub mod config;
 pub mod data;
 pub mod dirlock;

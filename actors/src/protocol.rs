@@ -12,6 +12,7 @@ use ractor::rpc::CallResult;
 use ractor::{ActorRef, ActorStatus, RpcReplyPort};
 use tokio::time::Instant;
 
+pub mod cluster;
 pub mod dispatcher;
 pub mod inference;
 pub mod learner;
@@ -28,7 +29,7 @@ pub use learner::{
 };
 pub use memory::{MemoryMessage, Remembered, Retrieval};
 pub use recorder::{Appended, RecorderError, RecorderMessage};
-pub use supervisor::{Child, RolloutOutcome, SupervisorMessage};
+pub use supervisor::{Child, NodeEnv, RolloutOutcome, SupervisorMessage};
 pub use verifier::{VerifierError, VerifierMessage};
 pub use worker::{EnvWorkerMessage, WorkerFailure};
 

@@ -20,8 +20,8 @@ use crate::inference::actor::{InferenceActor, InferenceArgs};
 use crate::learner::actor::{LearnerActor, LearnerArgs};
 use crate::memory::actor::{MemoryActor, MemoryArgs};
 use crate::protocol::{
-    server_from_inference, DispatcherMessage, EnvWorkerMessage, PeerRefs, Peers, RecorderMessage,
-    RolloutOutcome, WorkerFailure,
+    server_from_inference, DispatcherMessage, EnvWorkerMessage, NodeEnv, PeerRefs, Peers,
+    RecorderMessage, RolloutOutcome, WorkerFailure,
 };
 use crate::recorder::{RecorderActor, RecorderArgs};
 use crate::telemetry;
@@ -58,6 +58,11 @@ pub struct SupervisorState {
     waiters: Vec<RpcReplyPort<Result<RolloutOutcome, String>>>,
     ended: Option<Result<RolloutOutcome, String>>,
     recorded: usize,
+    /// Worker slots on node env hosts (slots from `cfg.workers` up).
+    remote: HashMap<usize, NodeEnv>,
+    /// Slots whose node left: not respawned, not counted.
+    departed: BTreeSet<usize>,
+    next_slot: usize,
 }
 
 /// The restart backoff after `failures` consecutive failures.
@@ -101,7 +106,11 @@ fn worker_args(state: &SupervisorState, slot: usize, incarnation: u32) -> EnvWor
     EnvWorkerArgs {
         slot,
         incarnation,
-        env: cfg.env.clone(),
+        env: state
+            .remote
+            .get(&slot)
+            .map_or_else(|| cfg.env.clone(), |r| r.factory.clone()),
+        node: state.remote.get(&slot).map(|r| r.node.clone()),
         peers: state.peers.clone(),
         timeouts: cfg.timeouts.clone(),
         screenshots: cfg.screenshots,
@@ -259,6 +268,60 @@ impl RolloutSupervisor {
         myself.stop(None);
     }
 
+    /// Node env hosts joined: each gets a fresh worker slot.
+    async fn envs_joined(
+        &self,
+        myself: &ActorRef<SupervisorMessage>,
+        state: &mut SupervisorState,
+        envs: Vec<NodeEnv>,
+    ) {
+        if state.ended.is_some() {
+            return;
+        }
+        for env in envs {
+            let slot = state.next_slot;
+            state.next_slot += 1;
+            tracing::info!(
+                "worker {slot} plays on node {} (host {})",
+                env.node,
+                env.host
+            );
+            state.remote.insert(slot, env);
+            if let Err(e) = self.spawn(myself, state, Child::Worker(slot)).await {
+                tracing::error!("starting worker {slot} failed: {e}");
+                let delay = state.cfg.restart.max_backoff;
+                myself.send_after(delay, move || {
+                    SupervisorMessage::Respawn(Child::Worker(slot))
+                });
+            }
+        }
+    }
+
+    /// Node env hosts left: their workers are stopped at once (what they held goes back to
+    /// the queue through the usual `WorkerLost`) and their slots are not respawned.
+    fn envs_left(
+        &self,
+        myself: &ActorRef<SupervisorMessage>,
+        state: &mut SupervisorState,
+        hosts: &[ActorId],
+    ) {
+        let slots: Vec<usize> = state
+            .remote
+            .iter()
+            .filter(|(_, r)| hosts.contains(&r.host))
+            .map(|(s, _)| *s)
+            .collect();
+        for slot in slots {
+            state.departed.insert(slot);
+            for cell in myself.get_children() {
+                if state.children.get(&cell.get_id()) == Some(&Child::Worker(slot)) {
+                    cell.kill();
+                }
+            }
+        }
+        self.report_workers(state);
+    }
+
     fn outcome(&self, state: &SupervisorState) -> RolloutOutcome {
         let mut by: Vec<(String, String, u64)> = state
             .restarts
@@ -306,6 +369,9 @@ impl Actor for RolloutSupervisor {
             restarts: HashMap::new(),
             waiters: Vec::new(),
             ended: None,
+            remote: HashMap::new(),
+            departed: BTreeSet::new(),
+            next_slot: 0,
         };
         for child in [
             Child::Recorder,
@@ -317,9 +383,11 @@ impl Actor for RolloutSupervisor {
         ] {
             self.spawn(&myself, &mut state, child).await?;
         }
-        for slot in 0..state.cfg.workers.max(1) {
+        // No local worker at all is a head that waits for its nodes' env hosts.
+        for slot in 0..state.cfg.workers {
             self.spawn(&myself, &mut state, Child::Worker(slot)).await?;
         }
+        state.next_slot = state.cfg.workers;
         Ok(state)
     }
 
@@ -365,7 +433,8 @@ impl Actor for RolloutSupervisor {
     ) -> Result<(), ActorProcessingErr> {
         match message {
             SupervisorMessage::Respawn(child) => {
-                if state.ended.is_none() {
+                let departed = matches!(child, Child::Worker(s) if state.departed.contains(&s));
+                if state.ended.is_none() && !departed {
                     if let Err(e) = self.spawn(&myself, state, child).await {
                         tracing::error!("restarting {child:?} failed: {e}");
                         myself.send_after(state.cfg.restart.max_backoff, move || {
@@ -397,6 +466,8 @@ impl Actor for RolloutSupervisor {
                 }
                 None => state.waiters.push(reply),
             },
+            SupervisorMessage::EnvsJoined(envs) => self.envs_joined(&myself, state, envs).await,
+            SupervisorMessage::EnvsLeft(hosts) => self.envs_left(&myself, state, &hosts),
             SupervisorMessage::Restarts { reply } => {
                 let mut v: Vec<(String, String, u64)> = state
                     .restarts
@@ -452,13 +523,19 @@ impl Actor for RolloutSupervisor {
                     cause,
                 });
             }
+            if state.departed.contains(&slot) {
+                tracing::warn!("worker {slot} stopped: its node left ({cause}: {detail})");
+                return Ok(());
+            }
             if streak >= state.cfg.restart.retire_after {
                 tracing::error!(
                     "worker {slot} retired after {streak} consecutive failures (last: {cause}: {detail}); the run goes on with the other workers"
                 );
                 state.retired.insert(slot);
                 self.report_workers(state);
-                if state.retired.len() >= state.cfg.workers.max(1) {
+                let slots = state.next_slot - state.departed.len();
+                // A head of nodes only waits for more nodes rather than ending.
+                if state.cfg.workers > 0 && state.retired.len() >= slots {
                     self.end(&myself, state, Err("every worker was retired".into()));
                 }
                 return Ok(());

@@ -29,6 +29,13 @@ pub const RESTARTS: &str = "sega_supervisor_restarts_total";
 pub const RETIRED: &str = "sega_supervisor_retired_workers";
 /// Workers alive now.
 pub const WORKERS: &str = "sega_supervisor_workers";
+/// Bytes of env calls on the cluster wire, by `node` and `direction` (out: head to node, in:
+/// node to head; the frames' payloads, not ractor_cluster's framing).
+pub const CLUSTER_BYTES: &str = "sega_cluster_wire_bytes_total";
+/// Node env hosts serving the head now.
+pub const CLUSTER_HOSTS: &str = "sega_cluster_env_hosts";
+/// Node sessions on the head, by `event` (joined, left, refused).
+pub const CLUSTER_SESSIONS: &str = "sega_cluster_sessions_total";
 /// Requests per inference batch.
 pub const BATCH_SIZE: &str = "sega_inference_batch_size";
 /// Time a request waited in the batcher before its batch ran.
@@ -183,6 +190,21 @@ pub fn describe() {
         "Workers retired after failing too often."
     );
     describe_gauge!(WORKERS, Unit::Count, "Environment workers alive.");
+    describe_counter!(
+        CLUSTER_BYTES,
+        Unit::Bytes,
+        "Bytes of env calls on the cluster wire, by node and direction."
+    );
+    describe_gauge!(
+        CLUSTER_HOSTS,
+        Unit::Count,
+        "Node env hosts serving the head."
+    );
+    describe_counter!(
+        CLUSTER_SESSIONS,
+        Unit::Count,
+        "Node sessions on the head, by event (joined, left, refused)."
+    );
     describe_histogram!(BATCH_SIZE, Unit::Count, "Requests per inference batch.");
     describe_histogram!(
         BATCH_WAIT,

@@ -188,6 +188,9 @@ pub struct EpisodeRecord {
     /// Wall-clock duration of the episode.
     #[serde(default)]
     pub wall_ms: u64,
+    /// The cluster node whose device played it; absent for the head's own devices.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub node: Option<String>,
 }
 
 /// A sub-goal an episode reached: the prefix `steps[0..=step]` left the device in a state
@@ -228,6 +231,7 @@ impl EpisodeRecord {
             subgoals: Vec::new(),
             error: None,
             wall_ms: 0,
+            node: None,
         }
     }
 
@@ -465,6 +469,7 @@ mod tests {
             subgoals: vec![],
             error: None,
             wall_ms: 3,
+            node: None,
         }
     }
 

@@ -142,8 +142,12 @@ impl Settings {
         }
     }
 
-    fn validate(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(self.workers >= 1, "workers must be at least 1");
+    /// `nodes`: the rollout is a cluster head, whose nodes' devices may be its only ones.
+    fn validate(&self, nodes: bool) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.workers >= 1 || nodes,
+            "workers must be at least 1 (0 only with --listen-nodes)"
+        );
         anyhow::ensure!(self.group_size >= 1, "group_size must be at least 1");
         anyhow::ensure!(self.per_template >= 1, "per_template must be at least 1");
         anyhow::ensure!(self.max_batch >= 1, "max_batch must be at least 1");
@@ -306,7 +310,16 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     if let (None, Some(flag)) = (&settings.learn, args.learner.first_given()) {
         anyhow::bail!("{flag} needs --learn DIR (the online learner it configures)");
     }
-    settings.validate()?;
+    settings.validate(args.listen_nodes.is_some())?;
+    let cluster = match (&args.listen_nodes, &args.cookie_file) {
+        (Some(addr), Some(file)) => {
+            let cookie = sega_actors::cluster::read_cookie(file)
+                .with_context(|| format!("reading the cookie file {}", file.display()))?;
+            Some((*addr, cookie))
+        }
+        (None, Some(_)) => anyhow::bail!("--cookie-file is for --listen-nodes"),
+        _ => None,
+    };
     let chaos: ChaosConfig = if settings.chaos.is_empty() {
         ChaosConfig::default()
     } else {
@@ -510,6 +523,8 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             })
         }
     };
+    let local_env = env.clone();
+    let step_timeout = Duration::from_millis(settings.step_timeout_ms);
     let cfg = RolloutConfig {
         run_dir: run_dir.clone(),
         tasks: suite,
@@ -534,6 +549,22 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let result = runtime.block_on(async move {
         let handle = rollout::start(cfg).await?;
+        let head = match cluster {
+            Some((listen, cookie)) => {
+                let cfg = sega_actors::cluster::head::HeadConfig {
+                    listen,
+                    cookie,
+                    timeout: step_timeout,
+                };
+                let head =
+                    sega_actors::cluster::head::listen(cfg, handle.supervisor.clone(), local_env)
+                        .await
+                        .context("listening for nodes")?;
+                eprintln!("cluster: listening for nodes on {}", head.addr);
+                Some(head)
+            }
+            None => None,
+        };
         if handle.torn_tail {
             eprintln!("resume: discarded a torn last line of episodes.jsonl");
         }
@@ -581,6 +612,9 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("waiting for the rollout: {e}"))?
             .map_err(|e| anyhow::anyhow!("the rollout supervisor is gone: {e}"))?;
         let _ = handle.join.await;
+        if let Some(head) = head {
+            head.stop();
+        }
         match outcome {
             ractor::rpc::CallResult::Success(r) => r.map_err(|e| anyhow::anyhow!(e)),
             other => Err(anyhow::anyhow!(

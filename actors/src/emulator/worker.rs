@@ -35,6 +35,8 @@ pub struct EnvWorkerArgs {
     pub slot: usize,
     pub incarnation: u32,
     pub env: Arc<dyn EnvFactory>,
+    /// The cluster node whose device this worker plays on; None for the head's own.
+    pub node: Option<Arc<str>>,
     pub peers: Peers,
     pub timeouts: Timeouts,
     pub screenshots: bool,
@@ -53,6 +55,7 @@ pub struct EnvWorkerState {
     slot: usize,
     /// None once a call on it hung: the env stays with its stuck thread.
     env: Option<EnvThread>,
+    node: Option<Arc<str>>,
     peers: Peers,
     timeouts: Timeouts,
     screenshots: bool,
@@ -157,6 +160,11 @@ async fn blocking<T: Send + 'static>(
     }
 }
 
+/// The `node` metric label: the node's name, or `head` for the head's own devices.
+fn node_label(node: &Option<Arc<str>>) -> String {
+    node.as_deref().unwrap_or("head").to_string()
+}
+
 fn phase(name: &'static str, since: Instant) {
     metrics::histogram!(telemetry::STEP_LATENCY, "phase" => name)
         .record(since.elapsed().as_secs_f64());
@@ -201,6 +209,7 @@ impl EnvWorkerActor {
         }
         let mut record = self.verify(state, &mut play).await?;
         record.wall_ms = started.elapsed().as_millis() as u64;
+        record.node = state.node.as_ref().map(|n| n.to_string());
         self.record(state, play, record).await
     }
 
@@ -267,7 +276,7 @@ impl EnvWorkerActor {
             })
             .await?;
         phase("env", t0);
-        metrics::counter!(telemetry::STEPS).increment(1);
+        metrics::counter!(telemetry::STEPS, "node" => node_label(&state.node)).increment(1);
         let ids = memory.map(|m| m.ids);
         Ok(play.stepped(index, obs, decision, &outcome, probe, next, screenshot, ids))
     }
@@ -411,6 +420,7 @@ impl Actor for EnvWorkerActor {
         Ok(EnvWorkerState {
             slot: args.slot,
             env: Some(env),
+            node: args.node,
             peers: args.peers,
             timeouts: args.timeouts,
             screenshots: args.screenshots,

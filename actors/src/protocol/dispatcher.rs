@@ -52,3 +52,6 @@ pub struct Progress {
     /// Episodes recorded by this run.
     pub recorded: u64,
 }
+
+// ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
+impl ractor::Message for DispatcherMessage {}

@@ -49,3 +49,6 @@ pub enum InferenceMessage {
         reply: RpcReplyPort<Option<ModelServer>>,
     },
 }
+
+// ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
+impl ractor::Message for InferenceMessage {}

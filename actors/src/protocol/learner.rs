@@ -77,3 +77,6 @@ pub fn server_from_inference(
         }
     })
 }
+
+// ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
+impl ractor::Message for LearnerMessage {}

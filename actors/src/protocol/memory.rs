@@ -44,3 +44,6 @@ pub enum MemoryMessage {
         reply: RpcReplyPort<MemoryStats>,
     },
 }
+
+// ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
+impl ractor::Message for MemoryMessage {}

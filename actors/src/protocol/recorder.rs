@@ -40,3 +40,6 @@ pub enum RecorderMessage {
     /// Answered once everything sent before it is persisted.
     Flush { reply: RpcReplyPort<()> },
 }
+
+// ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
+impl ractor::Message for RecorderMessage {}

@@ -1,6 +1,21 @@
 //! The supervisor's messages, the children it supervises, and how a rollout ended.
 
-use ractor::RpcReplyPort;
+use std::sync::Arc;
+
+use ractor::{ActorId, RpcReplyPort};
+
+use crate::emulator::factory::EnvFactory;
+
+/// A node's env host, as the head's supervisor gives it a worker slot.
+#[derive(Clone)]
+pub struct NodeEnv {
+    /// The host actor (remote): its leaving retires the slot.
+    pub host: ActorId,
+    /// The node's name (the `node` label of metrics and of recorded episodes).
+    pub node: Arc<str>,
+    /// Builds the slot's env on that host.
+    pub factory: Arc<dyn EnvFactory>,
+}
 
 /// The supervised children.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -44,7 +59,14 @@ pub enum SupervisorMessage {
     Restarts {
         reply: RpcReplyPort<Vec<(String, String, u64)>>,
     },
+    /// Node env hosts joined the cluster: each gets a worker slot of its own.
+    EnvsJoined(Vec<NodeEnv>),
+    /// Node env hosts left (their node disconnected or died): their workers stop, what they
+    /// held is requeued, and their slots are not counted any more.
+    EnvsLeft(Vec<ActorId>),
 }
+
+impl ractor::Message for SupervisorMessage {}
 
 /// How a finished rollout ended (`segactl rollout` writes it to the run's `outcome.json`).
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]

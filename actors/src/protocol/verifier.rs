@@ -41,3 +41,6 @@ pub enum VerifierMessage {
         reply: RpcReplyPort<Result<Box<EpisodeRecord>, VerifierError>>,
     },
 }
+
+// ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
+impl ractor::Message for VerifierMessage {}

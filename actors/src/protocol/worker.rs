@@ -49,3 +49,6 @@ pub enum EnvWorkerMessage {
     /// Ask the dispatcher for work and play it.
     Pull,
 }
+
+// ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
+impl ractor::Message for EnvWorkerMessage {}

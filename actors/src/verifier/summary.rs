@@ -326,6 +326,7 @@ mod tests {
             subgoals: vec![],
             error: None,
             wall_ms: 0,
+            node: None,
         }
     }
 

@@ -1,0 +1,154 @@
+//! A node (`segactl node --join`): N env hosts that join the head's cluster and serve its
+//! workers until the head closes the session.
+
+use std::net::{IpAddr, SocketAddr};
+use std::sync::Arc;
+use std::time::Duration;
+
+use ractor::{pg, Actor, ActorRef};
+use ractor_cluster::node::NodeServerSessionInformation;
+use ractor_cluster::{NodeEventSubscription, NodeServer};
+use tokio::sync::mpsc;
+
+use crate::cluster::host::{EnvHostActor, EnvHostArgs};
+use crate::cluster::{free_port, ClusterError};
+use crate::emulator::factory::EnvFactory;
+use crate::protocol::cluster::{EnvHostMessage, ENV_HOSTS};
+
+/// What a node runs.
+#[derive(Clone, Debug)]
+pub struct NodeConfig {
+    /// The head's cluster address (`segactl rollout --listen-nodes`).
+    pub head: SocketAddr,
+    pub cookie: String,
+    /// Unique in the cluster; labels this node's episodes and metrics on the head.
+    pub name: String,
+    pub workers: usize,
+    /// Where this node's own node server listens (loopback unless told otherwise).
+    pub listen: IpAddr,
+    /// How long one env call may take on the device.
+    pub timeout: Duration,
+    /// How long the head has to admit this node.
+    pub admit_timeout: Duration,
+}
+
+/// A session event, as the node waits on it.
+#[derive(Debug)]
+enum Event {
+    Ready,
+    Closed { authenticated: bool },
+}
+
+struct Events {
+    tx: mpsc::UnboundedSender<Event>,
+    authenticated: std::sync::atomic::AtomicBool,
+}
+
+impl NodeEventSubscription for Events {
+    fn node_session_opened(&self, _ses: NodeServerSessionInformation) {}
+
+    fn node_session_disconnected(&self, _ses: NodeServerSessionInformation) {
+        let authenticated = self.authenticated.load(std::sync::atomic::Ordering::SeqCst);
+        let _ = self.tx.send(Event::Closed { authenticated });
+    }
+
+    fn node_session_authenticated(&self, _ses: NodeServerSessionInformation) {
+        self.authenticated
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    fn node_session_ready(&self, _ses: NodeServerSessionInformation) {
+        let _ = self.tx.send(Event::Ready);
+    }
+}
+
+/// A node admitted by its head.
+pub struct Node {
+    events: mpsc::UnboundedReceiver<Event>,
+    hosts: Vec<ActorRef<EnvHostMessage>>,
+    server: ActorRef<ractor_cluster::NodeServerMessage>,
+}
+
+impl Node {
+    /// Waits until the head closes the session (its rollout ended, or it died).
+    pub async fn serve(mut self) {
+        while let Some(e) = self.events.recv().await {
+            if matches!(e, Event::Closed { .. }) {
+                break;
+            }
+        }
+        for h in &self.hosts {
+            h.stop(None);
+        }
+        self.server.stop(None);
+    }
+}
+
+/// Starts the node's server and env hosts and connects to the head; returns once the head
+/// admitted it (authenticated and exchanged groups), or why it did not.
+pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node, ClusterError> {
+    let own = free_port(SocketAddr::new(cfg.listen, 0))?;
+    let server = NodeServer::new(
+        own.port(),
+        cfg.cookie.clone(),
+        cfg.name.clone(),
+        own.ip().to_string(),
+        None,
+        Some(ractor_cluster::node::NodeConnectionMode::Isolated),
+    )
+    .with_listen_addr(own.ip());
+    let (server, _) = Actor::spawn(None, server, ())
+        .await
+        .map_err(|e| ClusterError::Spawn("the node server", e))?;
+    let (tx, mut events) = mpsc::unbounded_channel();
+    let subscription = Events {
+        tx,
+        authenticated: false.into(),
+    };
+    server
+        .cast(ractor_cluster::NodeServerMessage::SubscribeToEvents {
+            id: "segactl-node".into(),
+            subscription: Box::new(subscription),
+        })
+        .map_err(|e| ClusterError::Send(e.to_string()))?;
+    let node: Arc<str> = cfg.name.clone().into();
+    let mut hosts = Vec::with_capacity(cfg.workers);
+    for slot in 0..cfg.workers {
+        let args = EnvHostArgs {
+            node: node.clone(),
+            slot,
+            factory: factory.clone(),
+            timeout: cfg.timeout,
+        };
+        let (h, _) = Actor::spawn(None, EnvHostActor, args)
+            .await
+            .map_err(|e| ClusterError::Spawn("an env host", e))?;
+        hosts.push(h);
+    }
+    pg::join(
+        ENV_HOSTS.to_string(),
+        hosts.iter().map(|h| h.get_cell()).collect(),
+    );
+    ractor_cluster::client_connect(&server, cfg.head)
+        .await
+        .map_err(|e| ClusterError::Connect(cfg.head, e.to_string()))?;
+    let admitted = tokio::time::timeout(cfg.admit_timeout, events.recv()).await;
+    match admitted {
+        Ok(Some(Event::Ready)) => Ok(Node {
+            events,
+            hosts,
+            server,
+        }),
+        Ok(Some(Event::Closed {
+            authenticated: false,
+        })) => Err(ClusterError::Refused(cfg.head)),
+        Ok(Some(Event::Closed { .. })) | Ok(None) => Err(ClusterError::Connect(
+            cfg.head,
+            "the session closed before it was ready".into(),
+        )),
+        Err(_) => Err(ClusterError::Connect(
+            cfg.head,
+            format!("not admitted within {:?}", cfg.admit_timeout),
+        )),
+    }
+}

@@ -1,0 +1,185 @@
+//! The head's side of a node's env host: an [`Env`] whose calls go over ractor_cluster to an
+//! [`EnvHostMessage`] actor, and the [`EnvFactory`] a worker slot of that host is built from.
+//!
+//! A worker runs its env on a thread of its own, so these calls block that thread on the
+//! runtime (`Handle::block_on`), never the executor. A step is one round trip: the host answers
+//! with the probe and the next observation, which the following `probe` and `observe` take
+//! without asking again.
+
+use std::time::Duration;
+
+use ractor::rpc::CallResult;
+use ractor::{ActorRef, ActorStatus};
+
+use crate::action::Action;
+use crate::emulator::env::{EmulatorError, Env, StepOutcome, TaskJudge};
+use crate::emulator::factory::EnvFactory;
+use crate::observation::Observation;
+use crate::protocol::cluster::{
+    decode_reply, encode_request, EnvHostMessage, EnvReply, EnvRequest, WireError,
+};
+use crate::task::{StateProbe, TaskInstance};
+use crate::telemetry;
+use crate::verifier::hindsight::Hindsight;
+
+/// One remote call: encodes, sends, waits at most `timeout`, decodes and checks the answer.
+pub async fn call(
+    host: &ActorRef<EnvHostMessage>,
+    node: &str,
+    request: &EnvRequest,
+    timeout: Duration,
+) -> Result<EnvReply, EmulatorError> {
+    let op = request.op();
+    let bytes = encode_request(request);
+    metrics::counter!(telemetry::CLUSTER_BYTES, "node" => node.to_string(), "direction" => "out")
+        .increment(bytes.len() as u64);
+    let answered = host
+        .call(|reply| EnvHostMessage::Call(bytes, reply), Some(timeout))
+        .await;
+    let bytes = match answered {
+        Ok(CallResult::Success(b)) => b,
+        Ok(CallResult::Timeout) => {
+            return Err(EmulatorError::Timeout {
+                op,
+                ms: timeout.as_millis() as u64,
+            })
+        }
+        Ok(CallResult::SenderError) => {
+            return Err(EmulatorError::Unavailable(format!(
+                "node {node} dropped the {op} call (it left the cluster)"
+            )))
+        }
+        Err(e) => {
+            return Err(EmulatorError::Unavailable(format!(
+                "node {node}: sending {op}: {e}"
+            )))
+        }
+    };
+    metrics::counter!(telemetry::CLUSTER_BYTES, "node" => node.to_string(), "direction" => "in")
+        .increment(bytes.len() as u64);
+    decode_reply(&bytes)
+        .and_then(|r| r.expect(request))
+        .map_err(|e: WireError| e.into_env(op))
+}
+
+/// A node's env, driven from a worker's env thread on the head.
+pub struct RemoteEnv {
+    host: ActorRef<EnvHostMessage>,
+    node: String,
+    runtime: tokio::runtime::Handle,
+    timeout: Duration,
+    /// What the last reset or step answered beyond its own result.
+    probe: Option<StateProbe>,
+    next: Option<Observation>,
+}
+
+impl RemoteEnv {
+    fn ask(&self, request: EnvRequest) -> Result<EnvReply, EmulatorError> {
+        self.runtime
+            .block_on(call(&self.host, &self.node, &request, self.timeout))
+    }
+}
+
+fn unexpected(op: &'static str) -> EmulatorError {
+    EmulatorError::device(op, "the node's reply does not fit the request")
+}
+
+impl Env for RemoteEnv {
+    fn reset(&mut self, task: &TaskInstance) -> Result<Observation, EmulatorError> {
+        self.next = None;
+        let request = EnvRequest::Reset {
+            task: Box::new(task.clone()),
+        };
+        match self.ask(request)? {
+            EnvReply::Reset { obs, probe } => {
+                self.probe = Some(probe);
+                Ok(obs)
+            }
+            _ => Err(unexpected("reset")),
+        }
+    }
+
+    fn observe(&mut self) -> Result<Observation, EmulatorError> {
+        if let Some(obs) = self.next.take() {
+            return Ok(obs);
+        }
+        match self.ask(EnvRequest::Observe)? {
+            EnvReply::Observed(obs) => Ok(obs),
+            _ => Err(unexpected("observe")),
+        }
+    }
+
+    fn step(&mut self, action: &Action) -> Result<StepOutcome, EmulatorError> {
+        let request = EnvRequest::Step {
+            action: action.clone(),
+        };
+        match self.ask(request)? {
+            EnvReply::Stepped {
+                outcome,
+                probe,
+                next,
+            } => {
+                self.probe = Some(probe);
+                self.next = next;
+                Ok(outcome)
+            }
+            _ => Err(unexpected("step")),
+        }
+    }
+
+    fn probe(&mut self) -> Result<StateProbe, EmulatorError> {
+        if let Some(p) = self.probe.take() {
+            return Ok(p);
+        }
+        match self.ask(EnvRequest::Probe)? {
+            EnvReply::Probed(p) => Ok(p),
+            _ => Err(unexpected("probe")),
+        }
+    }
+
+    fn close(&mut self) -> Result<(), EmulatorError> {
+        Ok(())
+    }
+}
+
+/// Builds a worker slot's env on a node's host; judging stays with the head's own factory
+/// (the head's Verifier checks what the node's device reported).
+pub struct RemoteFactory {
+    pub host: ActorRef<EnvHostMessage>,
+    pub node: String,
+    pub runtime: tokio::runtime::Handle,
+    pub timeout: Duration,
+    pub local: std::sync::Arc<dyn EnvFactory>,
+}
+
+impl EnvFactory for RemoteFactory {
+    fn env(&self, _slot: usize, incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
+        if self.host.get_status() != ActorStatus::Running {
+            return Err(EmulatorError::Unavailable(format!(
+                "node {} left the cluster",
+                self.node
+            )));
+        }
+        let env = RemoteEnv {
+            host: self.host.clone(),
+            node: self.node.clone(),
+            runtime: self.runtime.clone(),
+            timeout: self.timeout,
+            probe: None,
+            next: None,
+        };
+        // A restarted worker gets a fresh device, as a local one would.
+        match env.ask(EnvRequest::Open { incarnation })? {
+            EnvReply::Opened => Ok(Box::new(env)),
+            _ => Err(unexpected("open")),
+        }
+    }
+
+    fn judge(&self) -> Box<dyn TaskJudge + Send> {
+        self.local.judge()
+    }
+
+    fn hindsight(&self) -> Hindsight {
+        self.local.hindsight()
+    }
+}

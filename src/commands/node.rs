@@ -1,0 +1,122 @@
+//! `segactl node`: host devices for a rollout head on another process or machine.
+
+use std::net::{IpAddr, Ipv4Addr, SocketAddr, ToSocketAddrs};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Args;
+use sega_actors::cluster::node::{join, NodeConfig};
+use sega_actors::emulator::chaos::ChaosConfig;
+use sega_actors::emulator::factory::{EnvFactory, SimFactory};
+
+use crate::cli::{EnvKind, SimArgs};
+
+#[derive(Debug, Args)]
+pub struct NodeArgs {
+    /// The head's cluster address (`segactl rollout --listen-nodes HOST:PORT`).
+    #[arg(long)]
+    pub join: String,
+    /// The cluster cookie: the first line of this file (the head's must match).
+    #[arg(long)]
+    pub cookie_file: PathBuf,
+    /// Devices this node hosts, one worker slot on the head each.
+    #[arg(long, short = 'w', default_value_t = 2)]
+    pub workers: usize,
+    /// Where episodes run: `sim` (SimWorld devices in this process) or `adb` (`--serial`).
+    #[arg(long, value_enum, default_value_t = EnvKind::Sim)]
+    pub env: EnvKind,
+    /// adb devices, one each (`emulator-5554,127.0.0.1:7555`); sets --workers.
+    #[arg(long, value_delimiter = ',')]
+    pub serial: Option<Vec<String>>,
+    /// The adb server, or `direct` for adb_client's own TCP transport.
+    #[arg(long, default_value = "127.0.0.1:5037")]
+    pub adb_server: String,
+    /// How adb devices are reset before each episode (see `segactl rollout --adb-reset`).
+    #[arg(long, default_value = "auto")]
+    pub adb_reset: String,
+    /// This node's name in the cluster (labels its episodes and metrics) [default: node-<pid>].
+    #[arg(long)]
+    pub name: Option<String>,
+    /// The address this node's own node server listens on (loopback unless told otherwise).
+    #[arg(long, default_value_t = IpAddr::V4(Ipv4Addr::LOCALHOST))]
+    pub listen: IpAddr,
+    /// Extra simulated device latency per step, like a slow emulator.
+    #[arg(long, default_value_t = 0)]
+    pub step_delay_ms: u64,
+    /// A device call taking longer than this fails (the head's worker is then restarted).
+    #[arg(long, default_value_t = 30_000)]
+    pub step_timeout_ms: u64,
+    /// How long the head has to admit this node.
+    #[arg(long, default_value_t = 10_000)]
+    pub admit_timeout_ms: u64,
+    #[command(flatten)]
+    pub sim: SimArgs,
+}
+
+fn factory(args: &NodeArgs) -> anyhow::Result<(Arc<dyn EnvFactory>, usize)> {
+    let sim = super::sim_config(&args.sim)?;
+    Ok(match args.env {
+        EnvKind::Sim => {
+            anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
+            let f = SimFactory {
+                sim,
+                chaos: ChaosConfig::default(),
+                step_delay: Duration::from_millis(args.step_delay_ms),
+            };
+            (Arc::new(f), args.workers)
+        }
+        EnvKind::Adb => {
+            let serials = args.serial.clone().unwrap_or_default();
+            let devices = super::adb_devices(&serials, &args.adb_server, &args.adb_reset)?;
+            let n = devices.len();
+            let f = sega_actors::emulator::adb::AdbFactory {
+                devices,
+                sim,
+                wait_for_device: Duration::from_secs(10),
+                chaos: ChaosConfig::default(),
+            };
+            (Arc::new(f), n)
+        }
+    })
+}
+
+pub fn run(args: NodeArgs) -> anyhow::Result<()> {
+    let head: SocketAddr = args
+        .join
+        .to_socket_addrs()
+        .with_context(|| format!("--join {:?}", args.join))?
+        .next()
+        .with_context(|| format!("--join {:?} resolves to no address", args.join))?;
+    let cookie = sega_actors::cluster::read_cookie(&args.cookie_file)
+        .with_context(|| format!("reading the cookie file {}", args.cookie_file.display()))?;
+    let (factory, workers) = factory(&args)?;
+    let name = args
+        .name
+        .clone()
+        .unwrap_or_else(|| format!("node-{}", std::process::id()));
+    let cfg = NodeConfig {
+        head,
+        cookie,
+        name: name.clone(),
+        workers,
+        listen: args.listen,
+        timeout: Duration::from_millis(args.step_timeout_ms),
+        admit_timeout: Duration::from_millis(args.admit_timeout_ms),
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let result = runtime.block_on(async move {
+        let node = join(cfg, factory).await?;
+        eprintln!("node {name}: serving {workers} devices for the head at {head}");
+        node.serve().await;
+        eprintln!("node {name}: the head closed the session");
+        Ok::<_, sega_actors::cluster::ClusterError>(())
+    });
+    // A device call still running on its thread must not hold the process.
+    runtime.shutdown_timeout(Duration::from_millis(500));
+    result.context("serving the head")
+}
