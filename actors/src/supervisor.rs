@@ -504,6 +504,19 @@ impl Actor for RolloutSupervisor {
         if state.ended.is_some() {
             return Ok(());
         }
+        if let Child::Worker(slot) = child {
+            if state.departed.contains(&slot) {
+                // Not a restart: the slot is gone with its node. What it held is requeued.
+                tracing::warn!("worker {slot} stopped: its node left ({detail})");
+                if let Some(d) = state.peers.get().dispatcher {
+                    let _ = d.cast(DispatcherMessage::WorkerLost {
+                        worker: slot,
+                        cause: "node_left",
+                    });
+                }
+                return Ok(());
+            }
+        }
         *state
             .restarts
             .entry((child.label().to_string(), cause.to_string()))
@@ -522,10 +535,6 @@ impl Actor for RolloutSupervisor {
                     worker: slot,
                     cause,
                 });
-            }
-            if state.departed.contains(&slot) {
-                tracing::warn!("worker {slot} stopped: its node left ({cause}: {detail})");
-                return Ok(());
             }
             if streak >= state.cfg.restart.retire_after {
                 tracing::error!(

@@ -7,6 +7,7 @@ mod adb_reset;
 mod adb_sync;
 mod campaign;
 mod cli;
+mod cluster;
 mod common;
 mod eval;
 mod memory;
