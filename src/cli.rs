@@ -279,6 +279,9 @@ pub enum BenchCommand {
     /// A long rollout under chaos watched from outside: RSS, threads and open files over
     /// episodes (growth net of the memory's entries), restarts by cause, exactly-once, panics.
     Soak(crate::commands::bench::soak::BenchSoakArgs),
+    /// One head and N nodes (processes on loopback) against one process with the same total
+    /// workers at a simulated device latency: throughput ratio and bytes per step on the wire.
+    Cluster(crate::commands::bench::cluster::BenchClusterArgs),
 }
 
 #[derive(Debug, Args)]

@@ -59,6 +59,9 @@ pub fn dispatch(cli: Cli) -> anyhow::Result<()> {
         Command::Bench {
             command: BenchCommand::Soak(args),
         } => bench::soak::run(args),
+        Command::Bench {
+            command: BenchCommand::Cluster(args),
+        } => bench::cluster::run(args),
     }
 }
 

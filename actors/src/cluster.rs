@@ -9,6 +9,9 @@
 
 use std::net::{SocketAddr, TcpListener};
 
+use ractor::{Actor, ActorRef};
+use ractor_cluster::node::NodeConnectionMode;
+use ractor_cluster::{NodeEventSubscription, NodeServer, NodeServerMessage};
 use thiserror::Error;
 
 pub mod head;
@@ -46,6 +49,37 @@ pub fn free_port(addr: SocketAddr) -> Result<SocketAddr, ClusterError> {
     let l = TcpListener::bind(addr).map_err(|source| ClusterError::Bind { addr, source })?;
     l.local_addr()
         .map_err(|source| ClusterError::Bind { addr, source })
+}
+
+/// Starts a node server named `name` on `addr` (port 0: a free one), in isolated mode (it
+/// connects to no peer of its peers), with `events` subscribed; returns the address it listens
+/// on.
+pub async fn node_server(
+    addr: SocketAddr,
+    cookie: &str,
+    name: &str,
+    events: impl NodeEventSubscription,
+) -> Result<(SocketAddr, ActorRef<NodeServerMessage>), ClusterError> {
+    let addr = free_port(addr)?;
+    let server = NodeServer::new(
+        addr.port(),
+        cookie.to_string(),
+        name.to_string(),
+        addr.ip().to_string(),
+        None,
+        Some(NodeConnectionMode::Isolated),
+    )
+    .with_listen_addr(addr.ip());
+    let (server, _) = Actor::spawn(None, server, ())
+        .await
+        .map_err(|e| ClusterError::Spawn("the node server", e))?;
+    server
+        .cast(NodeServerMessage::SubscribeToEvents {
+            id: name.to_string(),
+            subscription: Box::new(events),
+        })
+        .map_err(|e| ClusterError::Send(e.to_string()))?;
+    Ok((addr, server))
 }
 
 /// A cookie file's contents: the first line, trimmed; an empty one is refused.

@@ -177,6 +177,7 @@ impl RecorderActor {
         let path = state.run.episodes();
         let relabel_path = state.run.relabels();
         let outcome = record.outcome;
+        let node = record.node.clone().unwrap_or_else(|| "head".into());
         let rec = record;
         let id = episode.clone();
         let log = state.log.clone();
@@ -216,7 +217,8 @@ impl RecorderActor {
             state.successes += 1;
         }
         metrics::counter!(telemetry::RECORDED).increment(1);
-        metrics::counter!(telemetry::EPISODES, "outcome" => outcome.as_str()).increment(1);
+        metrics::counter!(telemetry::EPISODES, "outcome" => outcome.as_str(), "node" => node)
+            .increment(1);
         metrics::gauge!(telemetry::SUCCESS_RATE)
             .set(state.successes as f64 / state.finished.max(1) as f64);
         Ok(Appended::Recorded)

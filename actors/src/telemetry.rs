@@ -6,9 +6,10 @@
 
 use metrics::{describe_counter, describe_gauge, describe_histogram, Unit};
 
-/// Episodes finished, by `outcome` (success, failure, budget_exhausted, error).
+/// Episodes finished, by `outcome` (success, failure, budget_exhausted, error) and `node` (the
+/// cluster node that played it, `head` for the head's own devices).
 pub const EPISODES: &str = "sega_rollout_episodes_total";
-/// Environment steps taken.
+/// Environment steps taken, by `node` (as for [`EPISODES`]).
 pub const STEPS: &str = "sega_rollout_steps_total";
 /// Fraction of finished episodes that succeeded, over the run so far.
 pub const SUCCESS_RATE: &str = "sega_rollout_success_ratio";

@@ -35,6 +35,7 @@ use sega_actors::trajectory::read_episodes;
 use crate::cli::BenchArgs;
 
 pub mod adb;
+pub mod cluster;
 pub mod soak;
 
 #[derive(Default)]

@@ -613,6 +613,11 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("the rollout supervisor is gone: {e}"))?;
         let _ = handle.join.await;
         if let Some(head) = head {
+            let (calls, out, inn) = head.wire.totals();
+            eprintln!(
+                "cluster: {calls} env calls, {out} bytes to nodes, {inn} bytes from nodes ({:.0} bytes a call)",
+                (out + inn) as f64 / calls.max(1) as f64
+            );
             head.stop();
         }
         match outcome {
@@ -650,6 +655,7 @@ fn summarize(
     let log = read_episodes(&run.episodes())?;
     let mut by_family: BTreeMap<&str, (u64, u64)> = BTreeMap::new();
     let mut by_outcome: BTreeMap<&str, u64> = BTreeMap::new();
+    let mut by_node: BTreeMap<&str, u64> = BTreeMap::new();
     let mut steps = 0u64;
     let mut malformed = 0u64;
     for r in &log.records {
@@ -660,6 +666,9 @@ fn summarize(
             f.0 += 1;
         }
         *by_outcome.entry(r.outcome.as_str()).or_default() += 1;
+        *by_node
+            .entry(r.node.as_deref().unwrap_or("head"))
+            .or_default() += 1;
         steps += r.steps.len() as u64;
     }
     let n = log.records.len() as u64;
@@ -689,6 +698,10 @@ fn summarize(
     )?;
     let outcomes: Vec<String> = by_outcome.iter().map(|(k, v)| format!("{k} {v}")).collect();
     outln!("outcomes: {}", outcomes.join(", "))?;
+    if by_node.keys().any(|n| *n != "head") {
+        let nodes: Vec<String> = by_node.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        outln!("episodes by node: {}", nodes.join(", "))?;
+    }
     if malformed > 0 {
         outln!(
             "format failures: {malformed} of {steps} steps ({:.1}%) did not parse; each played a wait \

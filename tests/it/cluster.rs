@@ -14,7 +14,7 @@ use crate::common::scratch;
 /// Long enough for a debug build on a loaded 2-core machine; the runs take seconds.
 const DEADLINE: Duration = Duration::from_secs(120);
 
-/// A running `segactl` whose stderr is collected as it comes.
+/// A running `segactl` whose stdout and stderr are collected, line by line, as they come.
 struct Proc {
     child: Child,
     stderr: Arc<Mutex<String>>,
@@ -29,20 +29,26 @@ impl Proc {
             .env_remove("SEGACTL_MODEL")
             .env_remove("SEGA_DEFAULT_POLICY")
             .env("SEGACTL_LOG", "warn")
-            .stdout(Stdio::null())
+            .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .expect("spawning segactl");
         let stderr = Arc::new(Mutex::new(String::new()));
-        let pipe = child.stderr.take().expect("piped stderr");
-        let sink = stderr.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                let mut s = sink.lock().unwrap();
-                s.push_str(&line);
-                s.push('\n');
-            }
-        });
+        let out = child.stdout.take().expect("piped stdout");
+        let err = child.stderr.take().expect("piped stderr");
+        for pipe in [
+            Box::new(out) as Box<dyn std::io::Read + Send>,
+            Box::new(err),
+        ] {
+            let sink = stderr.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+                    let mut s = sink.lock().unwrap();
+                    s.push_str(&line);
+                    s.push('\n');
+                }
+            });
+        }
         Proc {
             child,
             stderr,
@@ -258,6 +264,12 @@ fn a_head_and_two_nodes_record_exactly_the_episodes_asked_each_once() {
     let mut n2 = c.node("n2", 2, 40);
     n2.wait_line("serving 2 devices");
     let by_node = c.finish(3);
+    let summary = c.head.text();
+    let line = format!(
+        "episodes by node: n1 {}, n2 {}",
+        by_node["n1"], by_node["n2"]
+    );
+    assert!(summary.contains(&line), "{line:?} not in\n{summary}");
     assert!(by_node.get("n1").is_some_and(|n| *n > 0), "{by_node:?}");
     assert!(by_node.get("n2").is_some_and(|n| *n > 0), "{by_node:?}");
     // The nodes leave when their head closes the session.

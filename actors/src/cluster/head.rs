@@ -10,10 +10,10 @@ use std::time::Duration;
 use ractor::pg::{self, GroupChangeMessage};
 use ractor::{Actor, ActorCell, ActorId, ActorProcessingErr, ActorRef, SupervisionEvent};
 use ractor_cluster::node::NodeServerSessionInformation;
-use ractor_cluster::{NodeEventSubscription, NodeServer, NodeServerMessage};
+use ractor_cluster::{NodeEventSubscription, NodeServerMessage};
 
-use crate::cluster::remote_env::{call, RemoteFactory};
-use crate::cluster::{free_port, ClusterError};
+use crate::cluster::remote_env::{call, RemoteFactory, WireStats};
+use crate::cluster::{node_server, ClusterError};
 use crate::emulator::factory::EnvFactory;
 use crate::protocol::cluster::{EnvHostMessage, EnvReply, EnvRequest, MembershipMessage};
 use crate::protocol::cluster::{ENV_HOSTS, WIRE_VERSION};
@@ -35,6 +35,8 @@ pub struct Head {
     pub addr: SocketAddr,
     pub server: ActorRef<NodeServerMessage>,
     pub membership: ActorRef<MembershipMessage>,
+    /// What crossed the wire so far.
+    pub wire: Arc<WireStats>,
 }
 
 impl Head {
@@ -64,29 +66,14 @@ pub async fn listen(
     supervisor: ActorRef<SupervisorMessage>,
     local: Arc<dyn EnvFactory>,
 ) -> Result<Head, ClusterError> {
-    let addr = free_port(cfg.listen)?;
-    let server = NodeServer::new(
-        addr.port(),
-        cfg.cookie.clone(),
-        "segactl-head".into(),
-        addr.ip().to_string(),
-        None,
-        Some(ractor_cluster::node::NodeConnectionMode::Isolated),
-    )
-    .with_listen_addr(addr.ip());
-    let (server, _) = Actor::spawn(None, server, ())
-        .await
-        .map_err(|e| ClusterError::Spawn("the head's node server", e))?;
-    server
-        .cast(NodeServerMessage::SubscribeToEvents {
-            id: "segactl-head".into(),
-            subscription: Box::new(NodeLog::default()),
-        })
-        .map_err(|e| ClusterError::Send(e.to_string()))?;
+    let (addr, server) =
+        node_server(cfg.listen, &cfg.cookie, "segactl-head", NodeLog::default()).await?;
+    let wire = Arc::new(WireStats::default());
     let args = MembershipArgs {
         supervisor,
         runtime: tokio::runtime::Handle::current(),
         timeout: cfg.timeout,
+        wire: wire.clone(),
         local,
     };
     let (membership, _) = Actor::spawn(None, MembershipActor, args)
@@ -96,6 +83,7 @@ pub async fn listen(
         addr,
         server,
         membership,
+        wire,
     })
 }
 
@@ -150,6 +138,7 @@ pub struct MembershipArgs {
     pub supervisor: ActorRef<SupervisorMessage>,
     pub runtime: tokio::runtime::Handle,
     pub timeout: Duration,
+    pub wire: Arc<WireStats>,
     pub local: Arc<dyn EnvFactory>,
 }
 
@@ -171,7 +160,8 @@ impl MembershipState {
                 continue;
             }
             let host: ActorRef<EnvHostMessage> = cell.into();
-            let hello = call(&host, "?", &EnvRequest::Hello, self.args.timeout).await;
+            let (timeout, wire) = (self.args.timeout, &self.args.wire);
+            let hello = call(&host, "?", &EnvRequest::Hello, timeout, wire).await;
             let node: Arc<str> = match hello {
                 Ok(EnvReply::Hello { node, version }) if version == WIRE_VERSION => node.into(),
                 Ok(EnvReply::Hello { node, version }) => {
@@ -196,6 +186,7 @@ impl MembershipState {
                     node: node.to_string(),
                     runtime: self.args.runtime.clone(),
                     timeout: self.args.timeout,
+                    wire: self.args.wire.clone(),
                     local: self.args.local.clone(),
                 }),
             });

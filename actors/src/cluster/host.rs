@@ -35,7 +35,7 @@ pub struct EnvHostState {
 }
 
 impl EnvHostState {
-    /// Serves one request; the reply is already encoded (a screenshot is PNG-compressed on the
+    /// Serves one request; the reply is already encoded (a screenshot is compressed on the
     /// env's thread, off the executor).
     async fn serve(&mut self, request: EnvRequest) -> Vec<u8> {
         let op = request.op();

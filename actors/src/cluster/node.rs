@@ -7,11 +7,11 @@ use std::time::Duration;
 
 use ractor::{pg, Actor, ActorRef};
 use ractor_cluster::node::NodeServerSessionInformation;
-use ractor_cluster::{NodeEventSubscription, NodeServer};
+use ractor_cluster::NodeEventSubscription;
 use tokio::sync::mpsc;
 
 use crate::cluster::host::{EnvHostActor, EnvHostArgs};
-use crate::cluster::{free_port, ClusterError};
+use crate::cluster::{node_server, ClusterError};
 use crate::emulator::factory::EnvFactory;
 use crate::protocol::cluster::{EnvHostMessage, ENV_HOSTS};
 
@@ -77,40 +77,34 @@ impl Node {
                 break;
             }
         }
-        for h in &self.hosts {
-            h.stop(None);
-        }
-        self.server.stop(None);
+        shut_down(&self.server, &self.hosts).await;
     }
+}
+
+/// Stops the hosts and the node server and waits for the server (whose listener would
+/// otherwise be respawned, noisily, while the runtime shuts down).
+async fn shut_down(
+    server: &ActorRef<ractor_cluster::NodeServerMessage>,
+    hosts: &[ActorRef<EnvHostMessage>],
+) {
+    for h in hosts {
+        h.stop(None);
+    }
+    let _ = server
+        .stop_and_wait(None, Some(Duration::from_secs(2)))
+        .await;
 }
 
 /// Starts the node's server and env hosts and connects to the head; returns once the head
 /// admitted it (authenticated and exchanged groups), or why it did not.
 pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node, ClusterError> {
-    let own = free_port(SocketAddr::new(cfg.listen, 0))?;
-    let server = NodeServer::new(
-        own.port(),
-        cfg.cookie.clone(),
-        cfg.name.clone(),
-        own.ip().to_string(),
-        None,
-        Some(ractor_cluster::node::NodeConnectionMode::Isolated),
-    )
-    .with_listen_addr(own.ip());
-    let (server, _) = Actor::spawn(None, server, ())
-        .await
-        .map_err(|e| ClusterError::Spawn("the node server", e))?;
     let (tx, mut events) = mpsc::unbounded_channel();
     let subscription = Events {
         tx,
         authenticated: false.into(),
     };
-    server
-        .cast(ractor_cluster::NodeServerMessage::SubscribeToEvents {
-            id: "segactl-node".into(),
-            subscription: Box::new(subscription),
-        })
-        .map_err(|e| ClusterError::Send(e.to_string()))?;
+    let own = SocketAddr::new(cfg.listen, 0);
+    let (_, server) = node_server(own, &cfg.cookie, &cfg.name, subscription).await?;
     let node: Arc<str> = cfg.name.clone().into();
     let mut hosts = Vec::with_capacity(cfg.workers);
     for slot in 0..cfg.workers {
@@ -133,6 +127,9 @@ pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node,
         .await
         .map_err(|e| ClusterError::Connect(cfg.head, e.to_string()))?;
     let admitted = tokio::time::timeout(cfg.admit_timeout, events.recv()).await;
+    if !matches!(admitted, Ok(Some(Event::Ready))) {
+        shut_down(&server, &hosts).await;
+    }
     match admitted {
         Ok(Some(Event::Ready)) => Ok(Node {
             events,

@@ -6,6 +6,8 @@
 //! with the probe and the next observation, which the following `probe` and `observe` take
 //! without asking again.
 
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use ractor::rpc::CallResult;
@@ -22,15 +24,41 @@ use crate::task::{StateProbe, TaskInstance};
 use crate::telemetry;
 use crate::verifier::hindsight::Hindsight;
 
+/// What crossed the wire, for the run's summary and the cluster bench (payload bytes of the
+/// env calls, not ractor_cluster's own framing).
+#[derive(Debug, Default)]
+pub struct WireStats {
+    pub calls: AtomicU64,
+    /// Head to nodes.
+    pub bytes_out: AtomicU64,
+    /// Nodes to head.
+    pub bytes_in: AtomicU64,
+}
+
+impl WireStats {
+    /// (calls, bytes out, bytes in) so far.
+    pub fn totals(&self) -> (u64, u64, u64) {
+        (
+            self.calls.load(Ordering::Relaxed),
+            self.bytes_out.load(Ordering::Relaxed),
+            self.bytes_in.load(Ordering::Relaxed),
+        )
+    }
+}
+
 /// One remote call: encodes, sends, waits at most `timeout`, decodes and checks the answer.
 pub async fn call(
     host: &ActorRef<EnvHostMessage>,
     node: &str,
     request: &EnvRequest,
     timeout: Duration,
+    wire: &WireStats,
 ) -> Result<EnvReply, EmulatorError> {
     let op = request.op();
     let bytes = encode_request(request);
+    wire.calls.fetch_add(1, Ordering::Relaxed);
+    wire.bytes_out
+        .fetch_add(bytes.len() as u64, Ordering::Relaxed);
     metrics::counter!(telemetry::CLUSTER_BYTES, "node" => node.to_string(), "direction" => "out")
         .increment(bytes.len() as u64);
     let answered = host
@@ -57,6 +85,8 @@ pub async fn call(
     };
     metrics::counter!(telemetry::CLUSTER_BYTES, "node" => node.to_string(), "direction" => "in")
         .increment(bytes.len() as u64);
+    wire.bytes_in
+        .fetch_add(bytes.len() as u64, Ordering::Relaxed);
     decode_reply(&bytes)
         .and_then(|r| r.expect(request))
         .map_err(|e: WireError| e.into_env(op))
@@ -68,6 +98,7 @@ pub struct RemoteEnv {
     node: String,
     runtime: tokio::runtime::Handle,
     timeout: Duration,
+    wire: Arc<WireStats>,
     /// What the last reset or step answered beyond its own result.
     probe: Option<StateProbe>,
     next: Option<Observation>,
@@ -75,8 +106,13 @@ pub struct RemoteEnv {
 
 impl RemoteEnv {
     fn ask(&self, request: EnvRequest) -> Result<EnvReply, EmulatorError> {
-        self.runtime
-            .block_on(call(&self.host, &self.node, &request, self.timeout))
+        self.runtime.block_on(call(
+            &self.host,
+            &self.node,
+            &request,
+            self.timeout,
+            &self.wire,
+        ))
     }
 }
 
@@ -149,7 +185,8 @@ pub struct RemoteFactory {
     pub node: String,
     pub runtime: tokio::runtime::Handle,
     pub timeout: Duration,
-    pub local: std::sync::Arc<dyn EnvFactory>,
+    pub wire: Arc<WireStats>,
+    pub local: Arc<dyn EnvFactory>,
 }
 
 impl EnvFactory for RemoteFactory {
@@ -165,6 +202,7 @@ impl EnvFactory for RemoteFactory {
             node: self.node.clone(),
             runtime: self.runtime.clone(),
             timeout: self.timeout,
+            wire: self.wire.clone(),
             probe: None,
             next: None,
         };

@@ -20,14 +20,18 @@
 //!
 //! # Framing
 //!
-//! A frame is `[u32 LE: header length][header: JSON][PNG bytes]`: the header names the request or
-//! reply, and an observation's screenshot follows it once, PNG-compressed (never as JSON
-//! numbers, never again per hop: on the head it is decoded once into the shared `Arc` image).
+//! A frame is `[u32 LE: header length][header: JSON][screenshot]`: the header names the request
+//! or reply, and an observation's screenshot follows it once, compressed losslessly (never as
+//! JSON numbers, never again per hop: on the head it is decoded once into the shared `Arc`
+//! image). The codec is raw RGBA through deflate at level 1 (lossless): on a 1080x2400
+//! SimWorld screen a reply was 111 KB, encoded in 7 ms and decoded in 9 ms, where PNG (fast,
+//! Sub filter) was 174 KB and took 35-45 ms to encode, on the critical path of every step (the
+//! `screenshot_round_trip_of_a_sim_screen` measurement below, on a loaded 2-core machine).
 
+use std::io::{Read, Write};
 use std::sync::Arc;
 
-use image::codecs::png::{CompressionType, FilterType, PngEncoder};
-use image::{ImageEncoder, RgbaImage};
+use image::RgbaImage;
 use ractor::RpcReplyPort;
 use ractor_cluster::RactorClusterMessage;
 use serde::{Deserialize, Serialize};
@@ -99,10 +103,13 @@ impl EnvRequest {
     }
 }
 
-/// An observation without its screenshot, which travels as PNG after the header.
+/// An observation without its screenshot's pixels, which follow the header.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WireObservation {
+    /// The screenshot's size; its pixels follow the header.
+    pub width: u32,
+    pub height: u32,
     pub ui: Option<Vec<UiElement>>,
     pub foreground: Option<String>,
     pub time_ms: u64,
@@ -238,9 +245,16 @@ pub enum WireError {
     #[error("frame header: {0}")]
     Header(#[source] serde_json::Error),
     #[error("screenshot: {0}")]
-    Image(#[source] image::ImageError),
+    Image(#[source] std::io::Error),
     #[error("screenshot of {width}x{height} is over the {MAX_SIDE}-pixel limit")]
     TooLarge { width: u32, height: u32 },
+    #[error("screenshot: {got} bytes of pixels where {width}x{height} needs {want}")]
+    Pixels {
+        width: u32,
+        height: u32,
+        want: usize,
+        got: usize,
+    },
     #[error("a {answered} reply to a {asked} request")]
     Mismatch {
         asked: &'static str,
@@ -280,7 +294,7 @@ pub fn decode_request(bytes: &[u8]) -> Result<EnvRequest, WireError> {
     serde_json::from_slice(header).map_err(WireError::Header)
 }
 
-/// Encodes a reply (the node's side): at most one screenshot, as PNG.
+/// Encodes a reply (the node's side): at most one screenshot, compressed.
 pub fn encode_reply(r: &EnvReply) -> Result<Vec<u8>, WireError> {
     let (header, shot) = match r {
         EnvReply::Hello { node, version } => (
@@ -321,21 +335,21 @@ pub fn encode_reply(r: &EnvReply) -> Result<Vec<u8>, WireError> {
             None,
         ),
     };
-    let png = match shot {
-        Some(img) => png(img)?,
+    let pixels = match shot {
+        Some(img) => pack(img)?,
         None => Vec::new(),
     };
     let header = serde_json::to_vec(&header).map_err(WireError::Header)?;
-    Ok(frame(&header, &png))
+    Ok(frame(&header, &pixels))
 }
 
 /// Decodes a reply (the head's side), refusing oversized or malformed screenshots.
 pub fn decode_reply(bytes: &[u8]) -> Result<EnvReply, WireError> {
-    let (header, png) = unframe(bytes)?;
+    let (header, pixels) = unframe(bytes)?;
     let header: ReplyHeader = serde_json::from_slice(header).map_err(WireError::Header)?;
     let obs = |w: WireObservation| -> Result<Observation, WireError> {
         Ok(Observation {
-            screenshot: Arc::new(unpng(png)?),
+            screenshot: Arc::new(unpack(w.width, w.height, pixels)?),
             ui: w.ui.map(Arc::new),
             foreground: w.foreground,
             time_ms: w.time_ms,
@@ -365,6 +379,8 @@ pub fn decode_reply(bytes: &[u8]) -> Result<EnvReply, WireError> {
 
 fn wire_obs(o: &Observation) -> WireObservation {
     WireObservation {
+        width: o.screenshot.width(),
+        height: o.screenshot.height(),
         ui: o.ui.as_ref().map(|u| u.as_ref().clone()),
         foreground: o.foreground.clone(),
         time_ms: o.time_ms,
@@ -391,34 +407,33 @@ fn unframe(bytes: &[u8]) -> Result<(&[u8], &[u8]), WireError> {
     Ok((header, &bytes[end..]))
 }
 
-fn png(img: &RgbaImage) -> Result<Vec<u8>, WireError> {
-    let mut out = Vec::new();
-    PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub)
-        .write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            image::ExtendedColorType::Rgba8,
-        )
-        .map_err(WireError::Image)?;
-    Ok(out)
+fn pack(img: &RgbaImage) -> Result<Vec<u8>, WireError> {
+    let mut e = flate2::write::DeflateEncoder::new(Vec::new(), flate2::Compression::new(1));
+    e.write_all(img.as_raw()).map_err(WireError::Image)?;
+    e.finish().map_err(WireError::Image)
 }
 
-fn unpng(bytes: &[u8]) -> Result<RgbaImage, WireError> {
-    let mut reader =
-        image::ImageReader::with_format(std::io::Cursor::new(bytes), image::ImageFormat::Png);
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_SIDE);
-    limits.max_image_height = Some(MAX_SIDE);
-    reader.limits(limits);
-    let img = reader.decode().map_err(|e| match e {
-        image::ImageError::Limits(_) => WireError::TooLarge {
-            width: u32::MAX,
-            height: u32::MAX,
-        },
-        e => WireError::Image(e),
-    })?;
-    Ok(img.into_rgba8())
+/// The pixels of a `width` x `height` screenshot, refusing a size over the limit before
+/// inflating anything, and inflating no more than the size needs (a deflate bomb stops there).
+fn unpack(width: u32, height: u32, bytes: &[u8]) -> Result<RgbaImage, WireError> {
+    if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+        return Err(WireError::TooLarge { width, height });
+    }
+    let want = width as usize * height as usize * 4;
+    let mut raw = Vec::with_capacity(want);
+    flate2::read::DeflateDecoder::new(bytes)
+        .take(want as u64 + 1)
+        .read_to_end(&mut raw)
+        .map_err(WireError::Image)?;
+    let got = raw.len();
+    RgbaImage::from_raw(width, height, raw)
+        .filter(|_| got == want)
+        .ok_or(WireError::Pixels {
+            width,
+            height,
+            want,
+            got,
+        })
 }
 
 #[cfg(test)]
@@ -508,11 +523,33 @@ mod tests {
         ));
         let mut bytes = encode_reply(&EnvReply::Observed(obs(8, 8))).expect("encodes");
         bytes.truncate(bytes.len() - 10);
-        assert!(matches!(decode_reply(&bytes), Err(WireError::Image(_))));
+        assert!(matches!(
+            decode_reply(&bytes),
+            Err(WireError::Image(_) | WireError::Pixels { .. })
+        ));
         assert!(matches!(
             decode_request(&frame(br#"{"Launch":{}}"#, &[])),
             Err(WireError::Header(_))
         ));
+    }
+
+    #[test]
+    fn a_screenshot_larger_than_its_header_says_or_the_limit_is_refused() {
+        let img = obs(8, 8).screenshot;
+        let pixels = pack(&img).expect("packs");
+        assert!(matches!(
+            unpack(4, 4, &pixels),
+            Err(WireError::Pixels {
+                want: 64,
+                got: 65,
+                ..
+            })
+        ));
+        assert!(matches!(
+            unpack(MAX_SIDE + 1, 1, &pixels),
+            Err(WireError::TooLarge { .. })
+        ));
+        assert_eq!(unpack(8, 8, &pixels).expect("unpacks"), *img);
     }
 
     #[test]
@@ -525,5 +562,34 @@ mod tests {
         ] {
             assert_eq!(decode_request(&encode_request(&r)).expect("decodes"), r);
         }
+    }
+}
+
+#[cfg(test)]
+mod timing {
+    use super::*;
+    use crate::emulator::env::Env;
+    use crate::emulator::sim::{tasks, SimConfig, SimWorld};
+
+    /// How long a SimWorld screen's round trip through the codec takes (run with `--ignored --nocapture`).
+    #[test]
+    #[ignore = "a measurement, not a check"]
+    fn screenshot_round_trip_of_a_sim_screen() {
+        let mut sim = SimWorld::new(SimConfig::default());
+        let task = tasks::suite(0, 1, &["contacts.".to_string()])[0].clone();
+        let obs = sim.reset(&task).expect("reset");
+        let reply = EnvReply::Observed(obs);
+        let t0 = std::time::Instant::now();
+        let mut bytes = Vec::new();
+        for _ in 0..10 {
+            bytes = encode_reply(&reply).expect("encodes");
+        }
+        let enc = t0.elapsed() / 10;
+        let t0 = std::time::Instant::now();
+        for _ in 0..10 {
+            decode_reply(&bytes).expect("decodes");
+        }
+        let dec = t0.elapsed() / 10;
+        eprintln!("{} bytes; encode {enc:?}, decode {dec:?}", bytes.len());
     }
 }
