@@ -43,6 +43,8 @@ struct Side {
     steps: u64,
     wire_bytes: u64,
     calls: u64,
+    /// CPU seconds the process used (user + system): the head's cost, for the cluster side.
+    cpu_secs: f64,
 }
 
 fn rollout_args(a: &BenchClusterArgs, out: &Path, run: &str) -> Vec<String> {
@@ -110,12 +112,24 @@ fn collect(mut child: Child, rx: &mpsc::Receiver<String>, side: &mut Side) -> an
         text.push_str(&line);
         text.push('\n');
     }
-    let st = child.wait().context("waiting for segactl")?;
-    anyhow::ensure!(
-        st.success() && side.steps > 0,
-        "a run failed ({st}):\n{text}"
-    );
+    let (ok, cpu) = wait_with_cpu(&mut child)?;
+    side.cpu_secs = cpu;
+    anyhow::ensure!(ok && side.steps > 0, "a run failed:\n{text}");
     Ok(())
+}
+
+/// Waits for `child` and returns whether it succeeded and the CPU seconds it used.
+fn wait_with_cpu(child: &mut Child) -> anyhow::Result<(bool, f64)> {
+    let pid = child.id() as libc::pid_t;
+    let mut status = 0;
+    // SAFETY: rusage is plain data that wait4 fills; the pid is our own child's, not yet
+    // waited for.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    let r = unsafe { libc::wait4(pid, &mut status, 0, &mut usage) };
+    anyhow::ensure!(r == pid, "wait4: {}", std::io::Error::last_os_error());
+    let secs = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    let ok = libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0;
+    Ok((ok, secs(usage.ru_utime) + secs(usage.ru_stime)))
 }
 
 fn single(a: &BenchClusterArgs, round: u32) -> anyhow::Result<Side> {
@@ -189,23 +203,27 @@ pub fn run(a: BenchClusterArgs) -> anyhow::Result<()> {
         a.step_delay_ms
     )?;
     outln!(
-        "{:>5} {:>12} {:>12} {:>7} {:>14} {:>12}",
+        "{:>5} {:>11} {:>11} {:>6} {:>11} {:>10} {:>14} {:>15}",
         "round",
-        "one steps/s",
-        "cl. steps/s",
+        "one step/s",
+        "cl. step/s",
         "ratio",
         "wire B/step",
-        "B/env call"
+        "B/env call",
+        "one CPU ms/st",
+        "head CPU ms/st"
     )?;
     for round in 0..a.rounds {
         let s = single(&a, round)?;
         let c = cluster(&a, round, &cookie)?;
         let (rs, rc) = (s.steps as f64 / s.secs, c.steps as f64 / c.secs);
         outln!(
-            "{round:>5} {rs:>12.2} {rc:>12.2} {:>7.3} {:>14.0} {:>12.0}",
+            "{round:>5} {rs:>11.2} {rc:>11.2} {:>6.3} {:>11.0} {:>10.0} {:>14.2} {:>15.2}",
             rc / rs,
             c.wire_bytes as f64 / c.steps.max(1) as f64,
-            c.wire_bytes as f64 / c.calls.max(1) as f64
+            c.wire_bytes as f64 / c.calls.max(1) as f64,
+            1e3 * s.cpu_secs / s.steps as f64,
+            1e3 * c.cpu_secs / c.steps as f64
         )?;
     }
     Ok(())
