@@ -23,7 +23,21 @@ struct Proc {
 
 impl Proc {
     fn spawn(name: &'static str, args: &[&str]) -> Proc {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_segactl"))
+        Proc::spawn_in(None, name, args)
+    }
+
+    /// `segactl args`, in network namespace `netns` when given (`ip netns exec`).
+    fn spawn_in(netns: Option<&str>, name: &'static str, args: &[&str]) -> Proc {
+        let bin = env!("CARGO_BIN_EXE_segactl");
+        let mut cmd = match netns {
+            Some(ns) => {
+                let mut c = Command::new("ip");
+                c.args(["netns", "exec", ns, bin]);
+                c
+            }
+            None => Command::new(bin),
+        };
+        let mut child = cmd
             .args(args)
             .env_remove("SEGA_TEXT_ENCODER")
             .env_remove("SEGACTL_MODEL")
@@ -122,8 +136,15 @@ struct Cluster {
 const TASKS: &str = "contacts.";
 const TEMPLATES: usize = 6;
 
-/// A head with no device of its own, playing `per_template` instances of each contacts task.
+/// A head with no device of its own, playing `per_template` instances of each contacts task,
+/// recording no screenshots (their PNGs are most of a step's CPU on this 2-core machine; the
+/// first test records them).
 fn head(name: &str, per_template: u32) -> Cluster {
+    head_on(name, per_template, "127.0.0.1:0", &["--no-screenshots"])
+}
+
+/// [`head`] listening on `listen`, with `extra` rollout flags.
+fn head_on(name: &str, per_template: u32, listen: &str, extra: &[&str]) -> Cluster {
     let dir = scratch("cluster", name);
     let cookie = dir.join("cookie");
     std::fs::write(&cookie, "the-right-cookie\n").unwrap();
@@ -137,7 +158,7 @@ fn head(name: &str, per_template: u32) -> Cluster {
             "--workers",
             "0",
             "--listen-nodes",
-            "127.0.0.1:0",
+            listen,
             "--cookie-file",
             cookie.to_str().unwrap(),
             "--tasks",
@@ -151,7 +172,10 @@ fn head(name: &str, per_template: u32) -> Cluster {
             "--metrics-addr",
             "off",
             "--quiet",
-        ],
+        ]
+        .into_iter()
+        .chain(extra.iter().copied())
+        .collect::<Vec<_>>(),
     );
     let line = head.wait_line("cluster: listening for nodes on ");
     let addr = line.rsplit(' ').next().unwrap().to_string();
@@ -175,8 +199,22 @@ impl Cluster {
         delay_ms: u32,
         cookie: &Path,
     ) -> Proc {
+        self.node_in(None, name, workers, delay_ms, cookie, &[])
+    }
+
+    /// A node, in network namespace `netns` when given, with `extra` node flags.
+    fn node_in(
+        &self,
+        netns: Option<&str>,
+        name: &'static str,
+        workers: u32,
+        delay_ms: u32,
+        cookie: &Path,
+        extra: &[&str],
+    ) -> Proc {
         let (w, d) = (workers.to_string(), delay_ms.to_string());
-        Proc::spawn(
+        Proc::spawn_in(
+            netns,
             name,
             &[
                 "node",
@@ -190,7 +228,10 @@ impl Cluster {
                 &d,
                 "--name",
                 name,
-            ],
+            ]
+            .into_iter()
+            .chain(extra.iter().copied())
+            .collect::<Vec<_>>(),
         )
     }
 
@@ -250,15 +291,17 @@ impl Cluster {
             let node = e["node"].as_str().expect("a node played it").to_string();
             *by_node.entry(node).or_default() += 1;
         }
+        // segactl's panic hook logs `panic in <thread>`; ractor's "Actor panicked during
+        // startup" is a failed start (an unreachable node's device), not a panic.
         let summary = self.head.text();
-        assert!(!summary.contains("panic"), "{summary}");
+        assert!(!summary.contains("panic in "), "{summary}");
         by_node
     }
 }
 
 #[test]
 fn a_head_and_two_nodes_record_exactly_the_episodes_asked_each_once() {
-    let mut c = head("two", 3);
+    let mut c = head_on("two", 3, "127.0.0.1:0", &[]);
     let mut n1 = c.node("n1", 2, 40);
     n1.wait_line("serving 2 devices");
     let mut n2 = c.node("n2", 2, 40);
@@ -272,6 +315,14 @@ fn a_head_and_two_nodes_record_exactly_the_episodes_asked_each_once() {
     assert!(summary.contains(&line), "{line:?} not in\n{summary}");
     assert!(by_node.get("n1").is_some_and(|n| *n > 0), "{by_node:?}");
     assert!(by_node.get("n2").is_some_and(|n| *n > 0), "{by_node:?}");
+    // Every step's screenshot crossed the wire and was recorded on the head.
+    for e in c.episodes() {
+        for step in e["steps"].as_array().unwrap() {
+            let shot = step["screenshot"].as_str().expect("a screenshot path");
+            let png = image::open(c.dir.join("run").join(shot)).expect("a readable PNG");
+            assert_eq!((png.width(), png.height()), (1080, 2400));
+        }
+    }
     // The nodes leave when their head closes the session.
     assert!(n1.wait().success(), "{}", n1.text());
     assert!(n2.wait().success(), "{}", n2.text());
@@ -330,4 +381,107 @@ fn a_node_joining_mid_run_gets_work() {
     let by_node = c.finish(4);
     drop(late);
     assert!(by_node.get("late").is_some_and(|n| *n > 0), "{by_node:?}");
+}
+
+/// A network namespace joined to this one by a veth pair: the host side `10.222.N.1/30`, the
+/// namespace side `10.222.N.2/30` (addresses made here, for this test only). Removed on drop.
+struct Netns {
+    name: String,
+    host_if: String,
+    net: u32,
+}
+
+fn ip(args: &[&str]) -> bool {
+    Command::new("ip")
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+impl Netns {
+    /// None where namespaces cannot be made (not root, no `ip`).
+    fn new() -> Option<Netns> {
+        let pid = std::process::id();
+        let n = Netns {
+            name: format!("segactl-it-{pid}"),
+            host_if: format!("sgh{}", pid % 100_000),
+            net: pid % 250,
+        };
+        let peer = format!("sgn{}", pid % 100_000);
+        let (host, inner) = (n.host_addr() + "/30", n.inner_addr() + "/30");
+        let ok = ip(&["netns", "add", &n.name])
+            && ip(&[
+                "link", "add", &n.host_if, "type", "veth", "peer", "name", &peer,
+            ])
+            && ip(&["link", "set", &peer, "netns", &n.name])
+            && ip(&["addr", "add", &host, "dev", &n.host_if])
+            && ip(&["link", "set", &n.host_if, "up"])
+            && ip(&[
+                "netns", "exec", &n.name, "ip", "addr", "add", &inner, "dev", &peer,
+            ])
+            && ip(&["netns", "exec", &n.name, "ip", "link", "set", &peer, "up"])
+            && ip(&["netns", "exec", &n.name, "ip", "link", "set", "lo", "up"]);
+        ok.then_some(n)
+    }
+
+    fn host_addr(&self) -> String {
+        format!("10.222.{}.1", self.net)
+    }
+
+    fn inner_addr(&self) -> String {
+        format!("10.222.{}.2", self.net)
+    }
+
+    /// Cuts the link: no reset, no FIN, the packets just stop.
+    fn cut(&self) {
+        assert!(
+            ip(&["link", "set", &self.host_if, "down"]),
+            "ip link set down"
+        );
+    }
+}
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        ip(&["link", "del", &self.host_if]);
+        ip(&["netns", "del", &self.name]);
+    }
+}
+
+/// A node in its own network namespace loses its link mid-run (`ip link set down`): nothing is
+/// lost, nothing duplicated. No session event says so at once (ractor_cluster's ping has no
+/// timeout); the head's env calls to it time out (`--step-timeout-ms`), its workers fail, and
+/// what they held is replayed on the other node.
+#[test]
+fn a_node_whose_link_is_cut_mid_run_loses_nothing_and_duplicates_nothing() {
+    let Some(ns) = Netns::new() else {
+        eprintln!("skipped: network namespaces cannot be made here (needs root and `ip`)");
+        return;
+    };
+    let listen = format!("{}:0", ns.host_addr());
+    let flags = ["--step-timeout-ms", "3000", "--no-screenshots"];
+    let mut c = head_on("netns", 4, &listen, &flags);
+    let mut near = c.node("near", 2, 40);
+    near.wait_line("serving 2 devices");
+    let inner = ns.inner_addr();
+    let extra = ["--listen", inner.as_str(), "--step-timeout-ms", "3000"];
+    let cookie = c.cookie.clone();
+    let mut far = c.node_in(Some(&ns.name), "far", 2, 40, &cookie, &extra);
+    far.wait_line("serving 2 devices");
+    let t0 = Instant::now();
+    while !c.episodes().iter().any(|e| e["node"] == "far") {
+        assert!(t0.elapsed() < DEADLINE, "far never recorded an episode");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        c.episodes().len() < 20,
+        "the run was nearly over before the cut"
+    );
+    ns.cut();
+    let by_node = c.finish(4);
+    assert!(by_node["near"] > 0, "{by_node:?}");
+    let text = c.head.text();
+    assert!(text.contains("hung past 3000 ms"), "{text}");
 }
