@@ -10,6 +10,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder};
+use sega_actors::cluster::head::{Head, HeadConfig};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::{tasks, SimConfig};
@@ -311,15 +312,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         anyhow::bail!("{flag} needs --learn DIR (the online learner it configures)");
     }
     settings.validate(args.listen_nodes.is_some())?;
-    let cluster = match (&args.listen_nodes, &args.cookie_file) {
-        (Some(addr), Some(file)) => {
-            let cookie = sega_actors::cluster::read_cookie(file)
-                .with_context(|| format!("reading the cookie file {}", file.display()))?;
-            Some((*addr, cookie))
-        }
-        (None, Some(_)) => anyhow::bail!("--cookie-file is for --listen-nodes"),
-        _ => None,
-    };
+    let cluster = cluster_flags(&args)?;
     let chaos: ChaosConfig = if settings.chaos.is_empty() {
         ChaosConfig::default()
     } else {
@@ -551,17 +544,12 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         let handle = rollout::start(cfg).await?;
         let head = match cluster {
             Some((listen, cookie)) => {
-                let cfg = sega_actors::cluster::head::HeadConfig {
+                let cfg = HeadConfig {
                     listen,
                     cookie,
                     timeout: step_timeout,
                 };
-                let head =
-                    sega_actors::cluster::head::listen(cfg, handle.supervisor.clone(), local_env)
-                        .await
-                        .context("listening for nodes")?;
-                eprintln!("cluster: listening for nodes on {}", head.addr);
-                Some(head)
+                Some(start_head(cfg, &handle, local_env).await?)
             }
             None => None,
         };
@@ -613,12 +601,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("the rollout supervisor is gone: {e}"))?;
         let _ = handle.join.await;
         if let Some(head) = head {
-            let (calls, out, inn) = head.wire.totals();
-            eprintln!(
-                "cluster: {calls} env calls, {out} bytes to nodes, {inn} bytes from nodes ({:.0} bytes a call)",
-                (out + inn) as f64 / calls.max(1) as f64
-            );
-            head.stop();
+            stop_head(&head);
         }
         match outcome {
             ractor::rpc::CallResult::Success(r) => r.map_err(|e| anyhow::anyhow!(e)),
@@ -632,6 +615,42 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let outcome = result?;
     write_outcome(&run, &outcome)?;
     summarize(&run, started.elapsed().as_secs_f64(), &outcome)
+}
+
+/// `--listen-nodes` and its cookie, read from `--cookie-file` (never a flag's value).
+fn cluster_flags(args: &RolloutArgs) -> anyhow::Result<Option<(SocketAddr, String)>> {
+    match (&args.listen_nodes, &args.cookie_file) {
+        (Some(addr), Some(file)) => {
+            let cookie = sega_actors::cluster::read_cookie(file)
+                .with_context(|| format!("reading the cookie file {}", file.display()))?;
+            Ok(Some((*addr, cookie)))
+        }
+        (None, Some(_)) => anyhow::bail!("--cookie-file is for --listen-nodes"),
+        _ => Ok(None),
+    }
+}
+
+/// Makes the rollout a cluster head: nodes' devices become its workers.
+async fn start_head(
+    cfg: HeadConfig,
+    handle: &rollout::RolloutHandle,
+    local_env: Arc<dyn rollout::EnvFactory>,
+) -> anyhow::Result<Head> {
+    let head = sega_actors::cluster::head::listen(cfg, handle.supervisor.clone(), local_env)
+        .await
+        .context("listening for nodes")?;
+    eprintln!("cluster: listening for nodes on {}", head.addr);
+    Ok(head)
+}
+
+/// Prints what crossed the wire and closes the nodes' sessions.
+fn stop_head(head: &Head) {
+    let (calls, out, inn) = head.wire.totals();
+    eprintln!(
+        "cluster: {calls} env calls, {out} bytes to nodes, {inn} bytes from nodes ({:.0} bytes a call)",
+        (out + inn) as f64 / calls.max(1) as f64
+    );
+    head.stop();
 }
 
 /// `outcome.json`, replaced whole: this session's restarts by actor and cause, for tools that

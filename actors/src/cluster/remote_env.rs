@@ -190,6 +190,9 @@ pub struct RemoteFactory {
 }
 
 impl EnvFactory for RemoteFactory {
+    /// Opens the host's env before the worker takes any work, so a node that stopped answering
+    /// fails the worker's start (its slot takes no assignment and burns no attempt of one).
+    /// The price: the supervisor waits for that start, up to the call timeout.
     fn env(&self, _slot: usize, incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
         if self.host.get_status() != ActorStatus::Running {
             return Err(EmulatorError::Unavailable(format!(
