@@ -93,6 +93,44 @@ async fn spawn_child<A: Actor>(
     Ok(r)
 }
 
+/// Brings `child` back after `delay`. A worker on a node's host is brought back only once the
+/// host answers (asked off the supervisor, every `max_backoff`): a node behind a cut link must
+/// neither hold the supervisor in a start that waits out the call timeout nor take work it
+/// cannot play. The asking ends when the host leaves the cluster.
+fn schedule_respawn(
+    myself: &ActorRef<SupervisorMessage>,
+    state: &SupervisorState,
+    child: Child,
+    delay: Duration,
+) {
+    let remote = match child {
+        Child::Worker(slot) => state.remote.get(&slot).map(|r| r.factory.clone()),
+        _ => None,
+    };
+    let Some(factory) = remote else {
+        myself.send_after(delay, move || SupervisorMessage::Respawn(child));
+        return;
+    };
+    let (me, every) = (myself.clone(), state.cfg.restart.max_backoff);
+    tokio::spawn(async move {
+        tokio::time::sleep(delay).await;
+        while me.get_status() == ractor::ActorStatus::Running {
+            let f = factory.clone();
+            match tokio::task::spawn_blocking(move || f.reachable()).await {
+                Ok(Ok(())) => {
+                    let _ = me.cast(SupervisorMessage::Respawn(child));
+                    return;
+                }
+                Ok(Err(crate::emulator::env::EmulatorError::Unavailable(why))) => {
+                    tracing::warn!("{child:?} not restarted: {why}");
+                    return;
+                }
+                _ => tokio::time::sleep(every).await,
+            }
+        }
+    });
+}
+
 /// The run's id (its directory's name): it qualifies episode ids in the memory.
 fn run_id(cfg: &RolloutConfig) -> Arc<str> {
     cfg.run_dir
@@ -290,9 +328,7 @@ impl RolloutSupervisor {
             if let Err(e) = self.spawn(myself, state, Child::Worker(slot)).await {
                 tracing::error!("starting worker {slot} failed: {e}");
                 let delay = state.cfg.restart.max_backoff;
-                myself.send_after(delay, move || {
-                    SupervisorMessage::Respawn(Child::Worker(slot))
-                });
+                schedule_respawn(myself, state, Child::Worker(slot), delay);
             }
         }
     }
@@ -437,9 +473,8 @@ impl Actor for RolloutSupervisor {
                 if state.ended.is_none() && !departed {
                     if let Err(e) = self.spawn(&myself, state, child).await {
                         tracing::error!("restarting {child:?} failed: {e}");
-                        myself.send_after(state.cfg.restart.max_backoff, move || {
-                            SupervisorMessage::Respawn(child)
-                        });
+                        let delay = state.cfg.restart.max_backoff;
+                        schedule_respawn(&myself, state, child, delay);
                     }
                 }
             }
@@ -556,7 +591,7 @@ impl Actor for RolloutSupervisor {
             streak,
         );
         tracing::warn!("{child:?} failed ({cause}: {detail}); restarting in {delay:?}");
-        myself.send_after(delay, move || SupervisorMessage::Respawn(child));
+        schedule_respawn(&myself, state, child, delay);
         Ok(())
     }
 }

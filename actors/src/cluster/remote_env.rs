@@ -220,6 +220,31 @@ impl EnvFactory for RemoteFactory {
         self.local.judge()
     }
 
+    fn reachable(&self) -> Result<(), EmulatorError> {
+        if self.host.get_status() != ActorStatus::Running {
+            return Err(EmulatorError::Unavailable(format!(
+                "node {} left the cluster",
+                self.node
+            )));
+        }
+        let hello = self.runtime.block_on(call(
+            &self.host,
+            &self.node,
+            &EnvRequest::Hello,
+            self.timeout,
+            &self.wire,
+        ));
+        // Unavailable means the host left; a call that failed otherwise may be retried.
+        let hello = hello.map_err(|e| match e {
+            EmulatorError::Unavailable(why) => EmulatorError::device("hello", why),
+            e => e,
+        })?;
+        match hello {
+            EnvReply::Hello { .. } => Ok(()),
+            _ => Err(unexpected("hello")),
+        }
+    }
+
     fn hindsight(&self) -> Hindsight {
         self.local.hindsight()
     }

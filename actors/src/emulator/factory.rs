@@ -21,6 +21,11 @@ pub trait EnvFactory: Send + Sync + 'static {
     fn hindsight(&self) -> Hindsight {
         Hindsight::Off
     }
+    /// Whether a device can be opened now, asked (blocking) before a failed worker is started
+    /// again. A local device always says yes and is tried; a node's host answers a greeting.
+    fn reachable(&self) -> Result<(), EmulatorError> {
+        Ok(())
+    }
 }
 
 /// SimWorld devices, optionally with injected faults.
