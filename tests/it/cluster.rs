@@ -485,3 +485,22 @@ fn a_node_whose_link_is_cut_mid_run_loses_nothing_and_duplicates_nothing() {
     let text = c.head.text();
     assert!(text.contains("hung past 3000 ms"), "{text}");
 }
+
+/// The only node is killed mid-run and started again under the same name: it joins as new
+/// slots, the run goes on where it was, and every episode is recorded once.
+#[test]
+fn a_node_started_again_after_a_kill_resumes_the_run() {
+    let mut c = head("again", 3);
+    let mut first = c.node("n1", 2, 40);
+    first.wait_line("serving 2 devices");
+    c.wait_episodes(2);
+    first.child.kill().expect("SIGKILL n1");
+    c.head.wait_line("its node left");
+    let before = c.episodes().len();
+    assert!(before < 18, "the run was over before the kill");
+    let mut again = c.node("n1", 2, 40);
+    again.wait_line("serving 2 devices");
+    let by_node = c.finish(3);
+    assert_eq!(by_node["n1"], 18, "{by_node:?}");
+    assert!(again.wait().success(), "{}", again.text());
+}
