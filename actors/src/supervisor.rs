@@ -20,8 +20,8 @@ use crate::inference::actor::{InferenceActor, InferenceArgs};
 use crate::learner::actor::{LearnerActor, LearnerArgs};
 use crate::memory::actor::{MemoryActor, MemoryArgs};
 use crate::protocol::{
-    server_from_inference, DispatcherMessage, EnvWorkerMessage, PeerRefs, Peers, RecorderMessage,
-    RolloutOutcome, WorkerFailure,
+    server_from_inference, DispatcherMessage, EnvWorkerMessage, NodeEnv, PeerRefs, Peers,
+    RecorderMessage, RolloutOutcome, WorkerFailure,
 };
 use crate::recorder::{RecorderActor, RecorderArgs};
 use crate::telemetry;
@@ -58,6 +58,11 @@ pub struct SupervisorState {
     waiters: Vec<RpcReplyPort<Result<RolloutOutcome, String>>>,
     ended: Option<Result<RolloutOutcome, String>>,
     recorded: usize,
+    /// Worker slots on node env hosts (slots from `cfg.workers` up).
+    remote: HashMap<usize, NodeEnv>,
+    /// Slots whose node left: not respawned, not counted.
+    departed: BTreeSet<usize>,
+    next_slot: usize,
 }
 
 /// The restart backoff after `failures` consecutive failures.
@@ -88,6 +93,44 @@ async fn spawn_child<A: Actor>(
     Ok(r)
 }
 
+/// Brings `child` back after `delay`. A worker on a node's host is brought back only once the
+/// host answers (asked off the supervisor, every `max_backoff`): a node behind a cut link must
+/// neither hold the supervisor in a start that waits out the call timeout nor take work it
+/// cannot play. The asking ends when the host leaves the cluster.
+fn schedule_respawn(
+    myself: &ActorRef<SupervisorMessage>,
+    state: &SupervisorState,
+    child: Child,
+    delay: Duration,
+) {
+    let remote = match child {
+        Child::Worker(slot) => state.remote.get(&slot).map(|r| r.factory.clone()),
+        _ => None,
+    };
+    let Some(factory) = remote else {
+        myself.send_after(delay, move || SupervisorMessage::Respawn(child));
+        return;
+    };
+    let (me, every) = (myself.clone(), state.cfg.restart.max_backoff);
+    tokio::spawn(async move {
+        tokio::time::sleep(delay).await;
+        while me.get_status() == ractor::ActorStatus::Running {
+            let f = factory.clone();
+            match tokio::task::spawn_blocking(move || f.reachable()).await {
+                Ok(Ok(())) => {
+                    let _ = me.cast(SupervisorMessage::Respawn(child));
+                    return;
+                }
+                Ok(Err(crate::emulator::env::EmulatorError::Unavailable(why))) => {
+                    tracing::warn!("{child:?} not restarted: {why}");
+                    return;
+                }
+                _ => tokio::time::sleep(every).await,
+            }
+        }
+    });
+}
+
 /// The run's id (its directory's name): it qualifies episode ids in the memory.
 fn run_id(cfg: &RolloutConfig) -> Arc<str> {
     cfg.run_dir
@@ -101,7 +144,11 @@ fn worker_args(state: &SupervisorState, slot: usize, incarnation: u32) -> EnvWor
     EnvWorkerArgs {
         slot,
         incarnation,
-        env: cfg.env.clone(),
+        env: state
+            .remote
+            .get(&slot)
+            .map_or_else(|| cfg.env.clone(), |r| r.factory.clone()),
+        node: state.remote.get(&slot).map(|r| r.node.clone()),
         peers: state.peers.clone(),
         timeouts: cfg.timeouts.clone(),
         screenshots: cfg.screenshots,
@@ -259,6 +306,58 @@ impl RolloutSupervisor {
         myself.stop(None);
     }
 
+    /// Node env hosts joined: each gets a fresh worker slot.
+    async fn envs_joined(
+        &self,
+        myself: &ActorRef<SupervisorMessage>,
+        state: &mut SupervisorState,
+        envs: Vec<NodeEnv>,
+    ) {
+        if state.ended.is_some() {
+            return;
+        }
+        for env in envs {
+            let slot = state.next_slot;
+            state.next_slot += 1;
+            tracing::info!(
+                "worker {slot} plays on node {} (host {})",
+                env.node,
+                env.host
+            );
+            state.remote.insert(slot, env);
+            if let Err(e) = self.spawn(myself, state, Child::Worker(slot)).await {
+                tracing::error!("starting worker {slot} failed: {e}");
+                let delay = state.cfg.restart.max_backoff;
+                schedule_respawn(myself, state, Child::Worker(slot), delay);
+            }
+        }
+    }
+
+    /// Node env hosts left: their workers are stopped at once (what they held goes back to
+    /// the queue through the usual `WorkerLost`) and their slots are not respawned.
+    fn envs_left(
+        &self,
+        myself: &ActorRef<SupervisorMessage>,
+        state: &mut SupervisorState,
+        hosts: &[ActorId],
+    ) {
+        let slots: Vec<usize> = state
+            .remote
+            .iter()
+            .filter(|(_, r)| hosts.contains(&r.host))
+            .map(|(s, _)| *s)
+            .collect();
+        for slot in slots {
+            state.departed.insert(slot);
+            for cell in myself.get_children() {
+                if state.children.get(&cell.get_id()) == Some(&Child::Worker(slot)) {
+                    cell.kill();
+                }
+            }
+        }
+        self.report_workers(state);
+    }
+
     fn outcome(&self, state: &SupervisorState) -> RolloutOutcome {
         let mut by: Vec<(String, String, u64)> = state
             .restarts
@@ -308,6 +407,9 @@ impl Actor for RolloutSupervisor {
             restarts: HashMap::new(),
             waiters: Vec::new(),
             ended: None,
+            remote: HashMap::new(),
+            departed: BTreeSet::new(),
+            next_slot: 0,
         };
         for child in [
             Child::Recorder,
@@ -319,9 +421,11 @@ impl Actor for RolloutSupervisor {
         ] {
             self.spawn(&myself, &mut state, child).await?;
         }
-        for slot in 0..state.cfg.workers.max(1) {
+        // No local worker at all is a head that waits for its nodes' env hosts.
+        for slot in 0..state.cfg.workers {
             self.spawn(&myself, &mut state, Child::Worker(slot)).await?;
         }
+        state.next_slot = state.cfg.workers;
         Ok(state)
     }
 
@@ -367,12 +471,12 @@ impl Actor for RolloutSupervisor {
     ) -> Result<(), ActorProcessingErr> {
         match message {
             SupervisorMessage::Respawn(child) => {
-                if state.ended.is_none() {
+                let departed = matches!(child, Child::Worker(s) if state.departed.contains(&s));
+                if state.ended.is_none() && !departed {
                     if let Err(e) = self.spawn(&myself, state, child).await {
                         tracing::error!("restarting {child:?} failed: {e}");
-                        myself.send_after(state.cfg.restart.max_backoff, move || {
-                            SupervisorMessage::Respawn(child)
-                        });
+                        let delay = state.cfg.restart.max_backoff;
+                        schedule_respawn(&myself, state, child, delay);
                     }
                 }
             }
@@ -413,6 +517,8 @@ impl Actor for RolloutSupervisor {
                 }
                 None => state.waiters.push(reply),
             },
+            SupervisorMessage::EnvsJoined(envs) => self.envs_joined(&myself, state, envs).await,
+            SupervisorMessage::EnvsLeft(hosts) => self.envs_left(&myself, state, &hosts),
             SupervisorMessage::Restarts { reply } => {
                 let mut v: Vec<(String, String, u64)> = state
                     .restarts
@@ -449,6 +555,19 @@ impl Actor for RolloutSupervisor {
         if state.ended.is_some() {
             return Ok(());
         }
+        if let Child::Worker(slot) = child {
+            if state.departed.contains(&slot) {
+                // Not a restart: the slot is gone with its node. What it held is requeued.
+                tracing::warn!("worker {slot} stopped: its node left ({detail})");
+                if let Some(d) = state.peers.get().dispatcher {
+                    let _ = d.cast(DispatcherMessage::WorkerLost {
+                        worker: slot,
+                        cause: "node_left",
+                    });
+                }
+                return Ok(());
+            }
+        }
         *state
             .restarts
             .entry((child.label().to_string(), cause.to_string()))
@@ -474,7 +593,9 @@ impl Actor for RolloutSupervisor {
                 );
                 state.retired.insert(slot);
                 self.report_workers(state);
-                if state.retired.len() >= state.cfg.workers.max(1) {
+                let slots = state.next_slot - state.departed.len();
+                // A head of nodes only waits for more nodes rather than ending.
+                if state.cfg.workers > 0 && state.retired.len() >= slots {
                     self.end(&myself, state, Err("every worker was retired".into()));
                 }
                 return Ok(());
@@ -486,7 +607,7 @@ impl Actor for RolloutSupervisor {
             streak,
         );
         tracing::warn!("{child:?} failed ({cause}: {detail}); restarting in {delay:?}");
-        myself.send_after(delay, move || SupervisorMessage::Respawn(child));
+        schedule_respawn(&myself, state, child, delay);
         Ok(())
     }
 }

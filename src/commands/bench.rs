@@ -36,6 +36,7 @@ use crate::cli::BenchArgs;
 
 pub mod adb;
 pub mod evolve;
+pub mod cluster;
 pub mod soak;
 
 #[derive(Default)]

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder};
+use sega_actors::cluster::head::{Head, HeadConfig};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::{tasks, SimConfig};
@@ -142,8 +143,12 @@ impl Settings {
         }
     }
 
-    fn validate(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(self.workers >= 1, "workers must be at least 1");
+    /// `nodes`: the rollout is a cluster head, whose nodes' devices may be its only ones.
+    fn validate(&self, nodes: bool) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.workers >= 1 || nodes,
+            "workers must be at least 1 (0 only with --listen-nodes)"
+        );
         anyhow::ensure!(self.group_size >= 1, "group_size must be at least 1");
         anyhow::ensure!(self.per_template >= 1, "per_template must be at least 1");
         anyhow::ensure!(self.max_batch >= 1, "max_batch must be at least 1");
@@ -306,7 +311,8 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     if let (None, Some(flag)) = (&settings.learn, args.learner.first_given()) {
         anyhow::bail!("{flag} needs --learn DIR (the online learner it configures)");
     }
-    settings.validate()?;
+    settings.validate(args.listen_nodes.is_some())?;
+    let cluster = cluster_flags(&args)?;
     let chaos: ChaosConfig = if settings.chaos.is_empty() {
         ChaosConfig::default()
     } else {
@@ -510,6 +516,8 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             })
         }
     };
+    let local_env = env.clone();
+    let step_timeout = Duration::from_millis(settings.step_timeout_ms);
     let cfg = RolloutConfig {
         run_dir: run_dir.clone(),
         tasks: suite,
@@ -534,6 +542,17 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let result = runtime.block_on(async move {
         let handle = rollout::start(cfg).await?;
+        let head = match cluster {
+            Some((listen, cookie)) => {
+                let cfg = HeadConfig {
+                    listen,
+                    cookie,
+                    timeout: step_timeout,
+                };
+                Some(start_head(cfg, &handle, local_env).await?)
+            }
+            None => None,
+        };
         if handle.torn_tail {
             eprintln!("resume: discarded a torn last line of episodes.jsonl");
         }
@@ -581,6 +600,9 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("waiting for the rollout: {e}"))?
             .map_err(|e| anyhow::anyhow!("the rollout supervisor is gone: {e}"))?;
         let _ = handle.join.await;
+        if let Some(head) = head {
+            stop_head(&head);
+        }
         match outcome {
             ractor::rpc::CallResult::Success(r) => r.map_err(|e| anyhow::anyhow!(e)),
             other => Err(anyhow::anyhow!(
@@ -593,6 +615,42 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let outcome = result?;
     write_outcome(&run, &outcome)?;
     summarize(&run, started.elapsed().as_secs_f64(), &outcome)
+}
+
+/// `--listen-nodes` and its cookie, read from `--cookie-file` (never a flag's value).
+fn cluster_flags(args: &RolloutArgs) -> anyhow::Result<Option<(SocketAddr, String)>> {
+    match (&args.listen_nodes, &args.cookie_file) {
+        (Some(addr), Some(file)) => {
+            let cookie = sega_actors::cluster::read_cookie(file)
+                .with_context(|| format!("reading the cookie file {}", file.display()))?;
+            Ok(Some((*addr, cookie)))
+        }
+        (None, Some(_)) => anyhow::bail!("--cookie-file is for --listen-nodes"),
+        _ => Ok(None),
+    }
+}
+
+/// Makes the rollout a cluster head: nodes' devices become its workers.
+async fn start_head(
+    cfg: HeadConfig,
+    handle: &rollout::RolloutHandle,
+    local_env: Arc<dyn rollout::EnvFactory>,
+) -> anyhow::Result<Head> {
+    let head = sega_actors::cluster::head::listen(cfg, handle.supervisor.clone(), local_env)
+        .await
+        .context("listening for nodes")?;
+    eprintln!("cluster: listening for nodes on {}", head.addr);
+    Ok(head)
+}
+
+/// Prints what crossed the wire and closes the nodes' sessions.
+fn stop_head(head: &Head) {
+    let (calls, out, inn) = head.wire.totals();
+    eprintln!(
+        "cluster: {calls} env calls, {out} bytes to nodes, {inn} bytes from nodes ({:.0} bytes a call)",
+        (out + inn) as f64 / calls.max(1) as f64
+    );
+    head.stop();
 }
 
 /// `outcome.json`, replaced whole: this session's restarts by actor and cause, for tools that
@@ -616,6 +674,7 @@ fn summarize(
     let log = read_episodes(&run.episodes())?;
     let mut by_family: BTreeMap<&str, (u64, u64)> = BTreeMap::new();
     let mut by_outcome: BTreeMap<&str, u64> = BTreeMap::new();
+    let mut by_node: BTreeMap<&str, u64> = BTreeMap::new();
     let mut steps = 0u64;
     let mut malformed = 0u64;
     for r in &log.records {
@@ -626,6 +685,9 @@ fn summarize(
             f.0 += 1;
         }
         *by_outcome.entry(r.outcome.as_str()).or_default() += 1;
+        *by_node
+            .entry(r.node.as_deref().unwrap_or("head"))
+            .or_default() += 1;
         steps += r.steps.len() as u64;
     }
     let n = log.records.len() as u64;
@@ -655,6 +717,10 @@ fn summarize(
     )?;
     let outcomes: Vec<String> = by_outcome.iter().map(|(k, v)| format!("{k} {v}")).collect();
     outln!("outcomes: {}", outcomes.join(", "))?;
+    if by_node.keys().any(|n| *n != "head") {
+        let nodes: Vec<String> = by_node.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        outln!("episodes by node: {}", nodes.join(", "))?;
+    }
     if malformed > 0 {
         outln!(
             "format failures: {malformed} of {steps} steps ({:.1}%) did not parse; each played a wait \
