@@ -173,7 +173,7 @@ fn bench(c: &mut Criterion) {
         let u = t.elapsed().as_secs_f64();
         let (_, took) = publish(
             &trainer.policy,
-            &batched,
+            &sega_actors::protocol::SamplingServer::Model(batched.clone()),
             &root.join("published"),
             step as u64 + 1,
             Duration::from_secs(600),

@@ -15,6 +15,7 @@ pub mod actor;
 pub mod checkpoint;
 pub mod dataset;
 pub mod evolve;
+pub mod groups;
 pub mod grpo;
 pub mod optim;
 pub mod policy;

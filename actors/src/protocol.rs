@@ -24,7 +24,8 @@ pub mod worker;
 pub use dispatcher::{DispatcherMessage, Progress, Work};
 pub use inference::{Decision, InferenceError, InferenceMessage};
 pub use learner::{
-    server_from_inference, LearnerMessage, LearnerStatus, ServerSource, TrainingContext,
+    server_from_inference, LearnerMessage, LearnerStatus, SamplingServer, ServerSource,
+    TrainingContext,
 };
 pub use memory::{MemoryMessage, Remembered, Retrieval};
 pub use recorder::{Appended, RecorderError, RecorderMessage};

@@ -168,8 +168,8 @@ async fn spawn_service(
             let Some(learner) = &cfg.learner else {
                 return Ok(None);
             };
-            if cfg.policy.model().is_none() {
-                return Err("the learner needs a model policy to train".into());
+            if cfg.policy.model().is_none() && cfg.policy.engine().is_none() {
+                return Err("the learner needs a model policy (in-process or an engine)".into());
             }
             let runtime = tokio::runtime::Handle::current();
             let args = LearnerArgs {

@@ -65,6 +65,9 @@ pub const ENGINE_RETRIES: &str = "sega_inference_engine_retries_total";
 pub const ENGINE_ERRORS: &str = "sega_inference_engine_errors_total";
 /// Time of one engine request, retries and backoff included, by `op`.
 pub const ENGINE_LATENCY: &str = "sega_inference_engine_request_seconds";
+/// Engine answers whose prompt token ids (vLLM's `return_token_ids`) were compared with the
+/// in-process encoder's, by `result` (match, mismatch).
+pub const ENGINE_PROMPT_CHECKS: &str = "sega_inference_engine_prompt_checks_total";
 /// Requests `segactl serve` refused or failed, by `kind` (OpenAI's error type).
 pub const SERVE_ERRORS: &str = "sega_serve_errors_total";
 /// Time `segactl serve` took to answer a chat completion.
@@ -261,6 +264,11 @@ pub fn describe() {
         ENGINE_LATENCY,
         Unit::Seconds,
         "One engine request, retries and backoff included, by op."
+    );
+    describe_counter!(
+        ENGINE_PROMPT_CHECKS,
+        Unit::Count,
+        "Engine prompt token ids compared with the in-process encoder's, by result."
     );
     describe_counter!(
         SERVE_ERRORS,

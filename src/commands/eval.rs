@@ -1,7 +1,8 @@
 //! `segactl eval`: score a policy, or another system's predictions, on the paper's offline
 //! benchmarks (`--bench`), or play the held-out SimWorld suite through the rollout runtime
-//! (`--suite sim`); `segactl eval make-fixtures` writes small datasets in every released format
-//! from SimWorld screens.
+//! (`--suite sim`), the model in-process or through an OpenAI-compatible engine
+//! (`--inference openai:URL`, as `segactl rollout`); `segactl eval make-fixtures` writes small
+//! datasets in every released format from SimWorld screens.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -14,7 +15,6 @@ use sega_actors::emulator::sim::SimConfig;
 use sega_actors::eval::metrics::{ClickRule, Rules, TextRule};
 use sega_actors::eval::offline::{self, Agent, Predictions};
 use sega_actors::eval::{fixtures, online, Bench};
-use sega_actors::inference::model_policy::ModelPolicy;
 use sega_actors::inference::policy::RandomPolicy;
 use sega_actors::rollout::{PolicyFactory, ScriptedPolicy};
 
@@ -60,6 +60,8 @@ pub struct EvalArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub model: crate::cli::ModelFlags,
+    #[command(flatten)]
+    pub engine: crate::cli::EngineFlags,
     /// Seed of the random policy, and of the held-out suite.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -119,12 +121,22 @@ pub enum EvalPolicy {
     Model,
 }
 
-/// The model policy of `--policy model`; evaluation decodes greedily unless told otherwise.
-fn model_policy(args: &EvalArgs) -> anyhow::Result<ModelPolicy> {
+/// The policy of `--policy model` and its name in the report: the checkpoint in-process, or
+/// the engine `--inference openai:URL` names (built as `segactl rollout` builds it); evaluation
+/// decodes greedily unless told otherwise.
+fn model_policy(args: &EvalArgs) -> anyhow::Result<(Arc<dyn PolicyFactory>, String)> {
     let mut m = super::model::ModelSettings::default();
     m.decoding.temperature = 0.0;
     m.apply(&args.model);
-    m.policy(args.seed, 16, Duration::from_millis(2))
+    let mut e = super::serve::EngineSettings::default();
+    e.apply(&args.engine);
+    if let Some(engine) = e.policy(&m, args.seed)? {
+        let name = format!("engine:{}", engine.client.cfg.model);
+        return Ok((Arc::new(engine), name));
+    }
+    let model = m.policy(args.seed, 16, Duration::from_millis(2))?;
+    let name = format!("model:{}", file_name(&model.spec.dir));
+    Ok((Arc::new(model), name))
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
@@ -206,7 +218,6 @@ fn offline_bench(args: &EvalArgs, b: BenchName) -> anyhow::Result<()> {
     );
     let predictions;
     let mut random = RandomPolicy::new(args.seed);
-    let model;
     let mut model_session;
     let (agent, name) = match (&args.predictions, args.policy) {
         (Some(p), _) => {
@@ -219,12 +230,12 @@ fn offline_bench(args: &EvalArgs, b: BenchName) -> anyhow::Result<()> {
         (None, EvalPolicy::Oracle) => (Agent::Replay, "oracle (ground truth)".to_string()),
         (None, EvalPolicy::Random) => (Agent::Policy(&mut random), "random".to_string()),
         (None, EvalPolicy::Model) => {
-            model = model_policy(args)?;
-            model
-                .warm()
-                .map_err(|e| anyhow::anyhow!("loading --model: {e}"))?;
-            model_session = model.create(0);
-            let name = format!("model:{}", file_name(&model.spec.dir));
+            let (factory, name) = model_policy(args)?;
+            if let Some(m) = factory.model() {
+                m.warm()
+                    .map_err(|e| anyhow::anyhow!("loading --model: {e}"))?;
+            }
+            model_session = factory.create(0);
             (Agent::Policy(model_session.as_mut()), name)
         }
     };
@@ -255,7 +266,7 @@ fn online_suite(args: &EvalArgs) -> anyhow::Result<()> {
     let policy: Arc<dyn PolicyFactory> = match args.policy {
         EvalPolicy::Oracle => Arc::new(ScriptedPolicy::Oracle),
         EvalPolicy::Random => Arc::new(ScriptedPolicy::Random { seed: args.seed }),
-        EvalPolicy::Model => Arc::new(model_policy(args)?),
+        EvalPolicy::Model => model_policy(args)?.0,
     };
     anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
     anyhow::ensure!(args.per_template >= 1, "--per-template must be at least 1");

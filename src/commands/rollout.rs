@@ -389,11 +389,6 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             seed: settings.seed,
         }),
         PolicyKind::Model if settings.engine.inference.is_some() => {
-            anyhow::ensure!(
-                settings.learn.is_none(),
-                "--learn with --inference openai:… is not supported yet: the online learner \
-                 samples its groups on the in-process model thread"
-            );
             let e = settings
                 .engine
                 .policy(&settings.model, settings.seed)?
@@ -491,24 +486,9 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             step_delay: Duration::from_millis(settings.step_delay_ms),
         }),
     };
-    let learner = match (&settings.learn, policy.model()) {
-        (None, _) => None,
-        (Some(_), None) => {
-            anyhow::bail!("--learn trains a model: it needs --policy model --model DIR")
-        }
-        (Some(out), Some(m)) => {
-            eprintln!(
-                "learner: online GRPO into {} ({})",
-                out.display(),
-                settings.learner.describe()
-            );
-            Some(sega_actors::learner::actor::LearnerConfig {
-                template: m.spec.template.clone(),
-                image: m.spec.decoding.image,
-                device: m.spec.device,
-                ..settings.learner.config(m.spec.dir.clone(), out.clone())
-            })
-        }
+    let learner = match &settings.learn {
+        None => None,
+        Some(out) => Some(learner_config(&settings, policy.as_ref(), out)?),
     };
     let cfg = RolloutConfig {
         run_dir: run_dir.clone(),
@@ -593,6 +573,52 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let outcome = result?;
     write_outcome(&run, &outcome)?;
     summarize(&run, started.elapsed().as_secs_f64(), &outcome)
+}
+
+/// The online learner of `--learn OUT`: it trains its own copy of the policy's checkpoint,
+/// sampling its groups where the policy is served (the model thread, or the engine).
+fn learner_config(
+    settings: &Settings,
+    policy: &dyn sega_actors::rollout::PolicyFactory,
+    out: &Path,
+) -> anyhow::Result<sega_actors::learner::actor::LearnerConfig> {
+    let (dir, template, image, device, through) = match (policy.model(), policy.engine()) {
+        (Some(m), _) => (
+            m.spec.dir.clone(),
+            m.spec.template.clone(),
+            m.spec.decoding.image,
+            m.spec.device,
+            String::new(),
+        ),
+        (None, Some(e)) => {
+            let dir = settings.model.dir.clone().context(
+                "--learn with --inference openai:… needs --model DIR: the learner trains its \
+                 own copy of the checkpoint the engine serves",
+            )?;
+            let through = format!(", sampling through {}", e.client.cfg.base_url);
+            (
+                dir,
+                e.template.clone(),
+                e.decoding.image,
+                settings.model.device,
+                through,
+            )
+        }
+        (None, None) => {
+            anyhow::bail!("--learn trains a model: it needs --policy model --model DIR")
+        }
+    };
+    eprintln!(
+        "learner: online GRPO into {} ({}{through})",
+        out.display(),
+        settings.learner.describe()
+    );
+    Ok(sega_actors::learner::actor::LearnerConfig {
+        template,
+        image,
+        device,
+        ..settings.learner.config(dir, out.to_path_buf())
+    })
 }
 
 /// `outcome.json`, replaced whole: this session's restarts by actor and cause, for tools that

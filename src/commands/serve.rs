@@ -12,6 +12,7 @@ use anyhow::Context;
 use clap::Args;
 use sega_actors::inference::engine::policy::EnginePolicy;
 use sega_actors::inference::engine::{EngineClient, EngineConfig, RetryPolicy};
+use sega_actors::inference::model::encoder::PromptEncoder;
 use sega_actors::inference::model::server::{Scheduling, ServeConfig};
 use sega_actors::inference::openai::request::Limits;
 use sega_actors::inference::openai::serve::{self, ServeOptions};
@@ -197,11 +198,15 @@ impl EngineSettings {
             },
             max_in_flight: self.max_in_flight,
         })?;
-        Ok(Some(EnginePolicy::new(
-            client,
-            model.template()?,
-            model.decoding.clone(),
-            seed,
-        )))
+        let template = model.template()?;
+        let policy = EnginePolicy::new(client, template.clone(), model.decoding.clone(), seed);
+        // With the checkpoint here too, every answer's prompt token ids (where the engine
+        // returns them, as vLLM does) are checked against the in-process encoder's.
+        let Some(dir) = &model.dir else {
+            return Ok(Some(policy));
+        };
+        let encoder = PromptEncoder::from_dir(dir, template, model.decoding.image)
+            .with_context(|| format!("--model {}: its prompt encoder", dir.display()))?;
+        Ok(Some(policy.with_encoder(encoder)))
     }
 }

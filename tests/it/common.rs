@@ -78,3 +78,20 @@ pub fn tiny_model_and_template(dir: &std::path::Path) -> (PathBuf, PathBuf) {
     .unwrap();
     (model, template)
 }
+
+/// `segactl eval make-fixtures` of `tasks` (comma-separated) on 360x800 screens into `out`.
+pub fn make_fixtures(out: &std::path::Path, tasks: &str) {
+    let o = segactl(&[
+        "eval",
+        "make-fixtures",
+        "--out",
+        out.to_str().unwrap(),
+        "--tasks",
+        tasks,
+        "--width",
+        "360",
+        "--height",
+        "800",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+}

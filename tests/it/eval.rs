@@ -8,19 +8,7 @@ use crate::common::{scratch, segactl, text};
 fn eval_screenspot_oracle_model_and_predictions() {
     let dir = scratch("eval", "cli");
     let fx = dir.join("fixtures");
-    let o = segactl(&[
-        "eval",
-        "make-fixtures",
-        "--out",
-        fx.to_str().unwrap(),
-        "--tasks",
-        "settings.wifi,contacts.add",
-        "--width",
-        "360",
-        "--height",
-        "800",
-    ]);
-    assert!(o.status.success(), "{}", text(&o));
+    crate::common::make_fixtures(&fx, "settings.wifi,contacts.add");
     let data = fx.join("screenspot");
     let out = dir.join("out");
     let o = segactl(&[

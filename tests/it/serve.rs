@@ -7,7 +7,7 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
-use crate::common::{scratch, segactl, text};
+use crate::common::{scratch, segactl, text, TINY_LEARNER};
 
 /// A `segactl serve` child, killed when dropped.
 struct Server {
@@ -48,25 +48,46 @@ fn serve(model: &Path, key_file: &Path) -> Server {
     Server { child, url }
 }
 
-fn episodes(run: &Path) -> Vec<serde_json::Value> {
-    let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
-    let mut recs: Vec<serde_json::Value> = log
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    recs.sort_by_key(|r| r["episode_id"].as_str().unwrap().to_string());
-    recs
+/// One test's scratch directory, sega-tiny and a short template in it, and `segactl serve` over
+/// them with a bearer token read from a file (`s3cret`).
+struct Setup {
+    dir: std::path::PathBuf,
+    model: std::path::PathBuf,
+    template: std::path::PathBuf,
+    key: std::path::PathBuf,
+    server: Server,
 }
 
-#[test]
-fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
-    let dir = scratch("it", "serve");
+fn setup(name: &str) -> Setup {
+    let dir = scratch("it", name);
     let (model, template) = crate::common::tiny_model_and_template(&dir);
     let key = dir.join("key");
     std::fs::write(&key, "s3cret\n").unwrap();
     let server = serve(&model, &key);
-    let rollout = |run_id: &str, engine: &[&str]| {
-        let mut args = vec![
+    Setup {
+        dir,
+        model,
+        template,
+        key,
+        server,
+    }
+}
+
+impl Setup {
+    /// `--inference` at this server, with the token file.
+    fn engine_flags(&self) -> Vec<String> {
+        vec![
+            "--inference".into(),
+            format!("openai:{}", self.server.url),
+            "--api-key-file".into(),
+            self.key.to_str().unwrap().into(),
+        ]
+    }
+
+    /// A seeded greedy one-worker rollout of two short tasks into `dir/run_id`.
+    fn rollout_args(&self, run_id: &str) -> Vec<String> {
+        let (model, template) = (&self.model, &self.template);
+        [
             "rollout",
             "--model",
             model.to_str().unwrap(),
@@ -91,36 +112,39 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
             "--metrics-addr",
             "off",
             "--out",
-            dir.to_str().unwrap(),
+            self.dir.to_str().unwrap(),
             "--run-id",
             run_id,
             "--quiet",
-        ];
-        // Each run its own (empty) memory: TTME's contexts, and the reflections written into
-        // it through the same backend, must come out the same too.
-        let memory = dir.join(format!("{run_id}-memory"));
-        let memory = memory.to_str().unwrap().to_string();
-        args.extend_from_slice(&["--memory", &memory]);
-        args.extend_from_slice(engine);
-        segactl(&args)
-    };
-    let spec = format!("openai:{}", server.url);
-    let o = rollout(
-        "remote",
-        &[
-            "--inference",
-            &spec,
-            "--api-key-file",
-            key.to_str().unwrap(),
-        ],
-    );
-    assert!(o.status.success(), "{}", text(&o));
-    assert!(text(&o).contains("policy: engine"), "{}", text(&o));
-    let o = rollout("local", &[]);
-    assert!(o.status.success(), "{}", text(&o));
-    let (local, remote) = (episodes(&dir.join("local")), episodes(&dir.join("remote")));
+        ]
+        .iter()
+        .map(|a| a.to_string())
+        .collect()
+    }
+}
+
+/// `segactl` with owned arguments.
+fn segactl_owned(args: &[String]) -> std::process::Output {
+    segactl(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+fn episodes(run: &Path) -> Vec<serde_json::Value> {
+    let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let mut recs: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    recs.sort_by_key(|r| r["episode_id"].as_str().unwrap().to_string());
+    recs
+}
+
+/// The steps of two runs' episodes, paired, after checking that the runs recorded the same
+/// episodes with the same actions and outputs, the second through the engine.
+fn same_steps(local: &Path, remote: &Path) -> Vec<(serde_json::Value, serde_json::Value)> {
+    let (local, remote) = (episodes(local), episodes(remote));
     assert!(!local.is_empty());
     assert_eq!(local.len(), remote.len());
+    let mut pairs = Vec::new();
     for (a, b) in local.iter().zip(&remote) {
         assert_eq!(a["episode_id"], b["episode_id"]);
         assert_eq!(b["policy"], "engine");
@@ -131,15 +155,40 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
         assert_eq!(sa.len(), sb.len());
         for (x, y) in sa.iter().zip(sb) {
             assert_eq!((&x["action"], &x["output"]), (&y["action"], &y["output"]));
-            let (lx, ly) = (
-                x["logprobs"].as_array().unwrap(),
-                y["logprobs"].as_array().unwrap(),
-            );
-            assert!(!lx.is_empty() && lx.len() == ly.len());
-            for (p, q) in lx.iter().zip(ly) {
-                let (p, q) = (p.as_f64().unwrap(), q.as_f64().unwrap());
-                assert!((p - q).abs() < 1e-4, "log-prob {p} vs {q}");
-            }
+            pairs.push((x.clone(), y.clone()));
+        }
+    }
+    pairs
+}
+
+#[test]
+fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
+    let setup = setup("serve");
+    let (dir, server) = (&setup.dir, &setup.server);
+    let rollout = |run_id: &str, engine: &[String]| {
+        let mut args = setup.rollout_args(run_id);
+        // Each run its own (empty) memory: TTME's contexts, and the reflections written into
+        // it through the same backend, must come out the same too.
+        let memory = dir.join(format!("{run_id}-memory"));
+        args.extend(["--memory".into(), memory.to_str().unwrap().to_string()]);
+        args.extend_from_slice(engine);
+        segactl_owned(&args)
+    };
+    let spec = format!("openai:{}", server.url);
+    let o = rollout("remote", &setup.engine_flags());
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("policy: engine"), "{}", text(&o));
+    let o = rollout("local", &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    for (x, y) in same_steps(&dir.join("local"), &dir.join("remote")) {
+        let (lx, ly) = (
+            x["logprobs"].as_array().unwrap(),
+            y["logprobs"].as_array().unwrap(),
+        );
+        assert!(!lx.is_empty() && lx.len() == ly.len());
+        for (p, q) in lx.iter().zip(ly) {
+            let (p, q) = (p.as_f64().unwrap(), q.as_f64().unwrap());
+            assert!((p - q).abs() < 1e-4, "log-prob {p} vs {q}");
         }
     }
     let manifest: serde_json::Value =
@@ -152,7 +201,7 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
     // Without the token the engine refuses (401, not retried): the error names it, and an
     // episode that fails its attempts is recorded as given up, naming inference as the cause
     // (its worker retires after 8 failures in a row, leaving the rest to `--resume`).
-    let o = rollout("nokey", &["--inference", &spec]);
+    let o = rollout("nokey", &["--inference".into(), spec.clone()]);
     assert!(text(&o).contains("HTTP 401"), "{}", text(&o));
     let recs = episodes(&dir.join("nokey"));
     assert!(!recs.is_empty(), "{}", text(&o));
@@ -160,4 +209,171 @@ fn a_greedy_rollout_through_segactl_serve_records_the_in_process_episodes() {
         let error = r["error"].as_str().unwrap_or_default();
         assert!(error.contains("inference"), "{r}");
     }
+}
+
+/// `GET {url}/models` with the bearer token, over a plain socket: the served names.
+fn served_models(url: &str, key: &str) -> Vec<String> {
+    use std::io::{Read, Write};
+    let rest = url.strip_prefix("http://").unwrap();
+    let (host, base) = rest.split_once('/').unwrap();
+    let mut s = std::net::TcpStream::connect(host).unwrap();
+    write!(
+        s,
+        "GET /{base}/models HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer {key}\r\n\
+         Connection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut answer = String::new();
+    s.read_to_string(&mut answer).unwrap();
+    let body = answer.split_once("\r\n\r\n").unwrap().1;
+    let list: serde_json::Value = serde_json::from_str(body).unwrap();
+    list["data"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["id"].as_str().unwrap().to_string())
+        .collect()
+}
+
+/// The learner's metrics lines.
+fn learner_steps(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// `segactl rollout --learn` through `segactl serve`: the learner trains its own copy of the
+/// checkpoint, samples its GRPO groups from the engine (token ids and log-probabilities as the
+/// engine returned them) and loads each adapter it publishes into the engine, which serves the
+/// later steps under it. Seeded and greedy with one worker, it records the in-process `--learn`
+/// rollout's episodes and takes the same GRPO steps. The learning rate is tiny so that a
+/// published adapter cannot flip a greedy choice: which step first runs under a new version is
+/// a race in both runs, and the comparison must not depend on it.
+#[test]
+fn a_greedy_learn_rollout_through_segactl_serve_matches_in_process_and_serves_its_adapters() {
+    let setup = setup("serve-learn");
+    let (dir, server) = (&setup.dir, &setup.server);
+    // The smallest learner (TINY_LEARNER) at a tiny learning rate; nothing is dropped for
+    // staleness, so both learners train on every context.
+    let mut learner: Vec<String> = TINY_LEARNER.iter().map(|a| a.to_string()).collect();
+    let lr = learner.iter().position(|a| a == "--learn-lr").unwrap() + 1;
+    learner[lr] = "1e-7".into();
+    learner.extend(["--learn-max-staleness".into(), "1000".into()]);
+    let rollout = |run_id: &str, engine: &[String]| {
+        let mut args = setup.rollout_args(run_id);
+        let learn = dir.join(format!("{run_id}-learn"));
+        args.extend(["--memory".into(), "off".into(), "--learn".into()]);
+        args.push(learn.to_str().unwrap().into());
+        args.extend_from_slice(&learner);
+        args.extend_from_slice(engine);
+        let o = segactl_owned(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("; 0 restarts,"), "{}", text(&o));
+        o
+    };
+    let o = rollout("remote", &setup.engine_flags());
+    assert!(
+        text(&o).contains(&format!("sampling through {}", server.url)),
+        "{}",
+        text(&o)
+    );
+    rollout("local", &[]);
+
+    let versions: Vec<u64> = same_steps(&dir.join("local"), &dir.join("remote"))
+        .iter()
+        .map(|(_, y)| y["policy_version"].as_u64().unwrap())
+        .collect();
+    // The learner's adapters reached the engine and served the later steps: a step recorded
+    // under version v was answered by the engine as `sega-v<v>` (the backend refuses an answer
+    // from other weights), and the engine lists what the learner loaded.
+    let newest = *versions.iter().max().unwrap();
+    assert!(
+        newest > 0,
+        "no step ran under a published adapter: {versions:?}"
+    );
+    let models = served_models(&server.url, "s3cret");
+    assert!(
+        models.contains(&format!("sega-v{newest}")),
+        "{models:?} lacks sega-v{newest}"
+    );
+
+    // The same GRPO steps, as far as both learners got before their rollouts ended: the groups
+    // sampled through the engine are the in-process ones, token for token.
+    let (l, r) = (
+        learner_steps(&dir.join("local-learn")),
+        learner_steps(&dir.join("remote-learn")),
+    );
+    assert!(!l.is_empty() && !r.is_empty(), "{l:?} {r:?}");
+    for (a, b) in l.iter().zip(&r) {
+        assert_eq!(a["step"], b["step"]);
+        assert_eq!(a["completion_tokens"], b["completion_tokens"], "{a}\n{b}");
+        assert_eq!(a["reward"], b["reward"], "{a}\n{b}");
+        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
+        assert!((x - y).abs() < 1e-4, "loss {x} vs {y}");
+    }
+}
+
+/// `segactl eval --inference openai:URL` plays the model through `segactl serve`: greedy, it
+/// predicts every step of an offline benchmark as the in-process model does, and plays the
+/// online suite to the same episodes.
+#[test]
+fn eval_through_segactl_serve_scores_as_in_process() {
+    let setup = setup("serve-eval");
+    let (dir, model, template) = (&setup.dir, &setup.model, &setup.template);
+    let fx = dir.join("fixtures");
+    crate::common::make_fixtures(&fx, "settings.wifi");
+    let eval = |out: &str, what: &[&str], engine: &[String]| {
+        let out = dir.join(out);
+        let mut args = vec![
+            "eval",
+            "--policy",
+            "model",
+            "--model",
+            model.to_str().unwrap(),
+            "--prompt-template",
+            template.to_str().unwrap(),
+            "--max-new-tokens",
+            "6",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(what);
+        args.extend(engine.iter().map(String::as_str));
+        let o = segactl(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        (out, text(&o))
+    };
+    let remote_flags = setup.engine_flags();
+    let data = fx.join("screenspot");
+    let bench = ["--bench", "screenspot", "--data", data.to_str().unwrap()];
+    let (local, _) = eval("local", &bench, &[]);
+    let (remote, t) = eval("remote", &bench, &remote_flags);
+    assert!(t.lines().any(|l| l.starts_with("engine:sega")), "{t}");
+    let steps = |d: &Path| std::fs::read_to_string(d.join("screenspot/steps.csv")).unwrap();
+    assert!(steps(&local).lines().count() > 1);
+    assert_eq!(
+        steps(&local),
+        steps(&remote),
+        "the same prediction at every step"
+    );
+
+    let suite = [
+        "--suite",
+        "sim",
+        "--tasks",
+        "settings.wifi",
+        "--per-template",
+        "1",
+        "--workers",
+        "1",
+        "--width",
+        "360",
+        "--height",
+        "800",
+    ];
+    let (local, _) = eval("local-sim", &suite, &[]);
+    let (remote, _) = eval("remote-sim", &suite, &remote_flags);
+    same_steps(&local.join("online-run"), &remote.join("online-run"));
 }

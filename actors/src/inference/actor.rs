@@ -32,6 +32,7 @@ use crate::telemetry;
 use crate::thread_shell::ThreadShell;
 
 pub use crate::protocol::inference::{Decision, InferenceError, InferenceMessage};
+use crate::protocol::learner::SamplingServer;
 
 enum Request {
     Generate {
@@ -305,9 +306,12 @@ fn handle_engine(engine: EnginePolicy, message: InferenceMessage) {
                 let _ = reply.send(answer.map_err(InferenceError::Engine));
             });
         }
-        // The learner samples through a model thread; an engine has none here.
+        // The learner samples its groups through the same engine, from its own thread.
         InferenceMessage::Server { reply } => {
-            let _ = reply.send(None);
+            let _ = reply.send(Some(SamplingServer::Engine {
+                policy: engine,
+                runtime: tokio::runtime::Handle::current(),
+            }));
         }
         InferenceMessage::Reflect {
             system,
@@ -382,7 +386,7 @@ fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: Infer
             });
         }
         InferenceMessage::Server { reply } => {
-            let _ = reply.send(Some(served.server.clone()));
+            let _ = reply.send(Some(SamplingServer::Model(served.server.clone())));
         }
         InferenceMessage::Reflect {
             system,

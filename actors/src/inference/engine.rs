@@ -209,6 +209,33 @@ fn record<T>(op: &'static str, answer: &Result<T, EngineError>, started: Instant
     }
 }
 
+/// Whether the engine tokenized the prompt as the in-process encoder did (`local`), when it
+/// returned its prompt token ids (vLLM's `return_token_ids`; `None` when it did not). Counted
+/// by result; the first mismatch in a process is also a warning, since every later one is the
+/// same tokenizer or chat-template disagreement.
+pub fn check_prompt(local: &[u32], remote: Option<&[u32]>) -> Option<bool> {
+    static WARNED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    let remote = remote?;
+    let same = remote == local;
+    let result = if same { "match" } else { "mismatch" };
+    metrics::counter!(telemetry::ENGINE_PROMPT_CHECKS, "result" => result).increment(1);
+    if !same && !WARNED.swap(true, std::sync::atomic::Ordering::Relaxed) {
+        let at = local
+            .iter()
+            .zip(remote)
+            .position(|(a, b)| a != b)
+            .unwrap_or(local.len().min(remote.len()));
+        tracing::warn!(
+            local = local.len(),
+            engine = remote.len(),
+            first_difference = at,
+            "the engine tokenized the prompt differently from the in-process encoder: what it \
+             samples is not what the learner scores (checked on every answer, warned once)"
+        );
+    }
+    Some(same)
+}
+
 /// A completion body that can be used: JSON of the right shape, one choice with text, and
 /// per-token log-probabilities when they were asked for.
 pub fn check_completion(bytes: &[u8], logprobs: bool) -> Result<ChatCompletion, EngineError> {

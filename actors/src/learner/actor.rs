@@ -4,9 +4,9 @@
 //! and backward passes never run on the async executor. Verified steps arrive as
 //! [`LearnerMessage::Contexts`], each with the prompt context and screenshot the worker's
 //! policy was given and the policy version that produced it. Every `contexts_per_step` of them make one GRPO step: G
-//! completions of each context are sampled from the [`ModelServer`] (the same server rollouts
-//! use, so the group is batched with their requests and every answer carries the version that
-//! wrote it), scored with the hierarchical reward, and one AdamW update is taken against those
+//! completions of each context are sampled where the rollout's policy is served ([`groups`](super::groups): the
+//! model thread rollouts use, so the group is batched with their requests, or the engine they
+//! go through; every answer carries the version that wrote it), scored with the hierarchical reward, and one AdamW update is taken against those
 //! answers' log-probabilities as π_old.
 //!
 //! Versions and staleness. The learner's version is the number of adapters it has published.
@@ -34,19 +34,20 @@ use ractor::{Actor, ActorProcessingErr, ActorRef};
 
 use super::checkpoint::{self, TrainerState};
 use super::evolve::{GrpoStep, GrpoTrainer, Sampled};
+use super::groups::{sample_groups, GroupRequest, GroupSettings};
 use super::policy::{TrainPolicy, Trainable};
 use super::reward::reward_on;
 use super::sync::{publish, StalenessGate};
 use super::LearnerError;
-use crate::inference::model::generate::GenerationRequest;
 use crate::inference::model::sampling::SamplingParams;
-use crate::inference::model::server::ModelServer;
 use crate::inference::model::vlm::Prompt;
 use crate::telemetry;
 use crate::thread_shell::ThreadShell;
 
 pub use crate::config::LearnerConfig;
-pub use crate::protocol::learner::{LearnerMessage, LearnerStatus, ServerSource, TrainingContext};
+pub use crate::protocol::learner::{
+    LearnerMessage, LearnerStatus, SamplingServer, ServerSource, TrainingContext,
+};
 
 /// The `stage` a learner actor's checkpoints record.
 pub const STAGE: &str = "grpo-online";
@@ -69,7 +70,7 @@ struct Worker {
     trainer: GrpoTrainer,
     source: ServerSource,
     /// The server last used.
-    server: Option<ModelServer>,
+    server: Option<SamplingServer>,
     /// Whether `server` already serves `version`.
     synced: bool,
     version: u64,
@@ -211,16 +212,12 @@ impl Worker {
 
     /// The server the source names now, with this learner's weights on it: a server not seen
     /// before (a restarted Inference starts from the bare base) gets them republished first.
-    fn server(&mut self) -> Result<Option<ModelServer>, LearnerError> {
+    fn server(&mut self) -> Result<Option<SamplingServer>, LearnerError> {
         let Some(current) = (self.source)() else {
             self.server = None;
             return Ok(None);
         };
-        if !self
-            .server
-            .as_ref()
-            .is_some_and(|s| s.same_server(&current))
-        {
+        if !self.server.as_ref().is_some_and(|s| s.same(&current)) {
             self.server = Some(current.clone());
             self.synced = self.version == 0;
         }
@@ -297,79 +294,69 @@ impl Worker {
     #[allow(clippy::type_complexity)]
     fn sample(
         &self,
-        server: &ModelServer,
+        server: &SamplingServer,
         contexts: &[TrainingContext],
     ) -> Result<Option<Vec<(Prompt, Vec<Sampled>, u64)>>, LearnerError> {
         let cfg = &self.trainer.cfg;
         let policy = &self.trainer.policy;
         let g = cfg.group_size;
-        let mut waiting = Vec::with_capacity(contexts.len());
         let refused = |c: &TrainingContext, e: &dyn std::fmt::Display| {
             // The context cannot be sampled (its prompt does not encode, or the server
             // refuses it): dropped and counted, the step goes on with the others.
             tracing::warn!("{}: dropped from GRPO: {e}", c.example.episode);
             metrics::counter!(telemetry::LEARNER_DROPPED, "reason" => "generation").increment(1);
         };
+        let mut encoded = Vec::with_capacity(contexts.len());
         for (ci, c) in contexts.iter().enumerate() {
-            let prompt = match policy.encode_example(&c.example) {
-                Ok(prompt) => prompt,
+            match policy.encode_example(&c.example) {
+                Ok(prompt) => encoded.push((ci, prompt)),
+                Err(e) => refused(c, &e),
+            }
+        }
+        let requests: Vec<GroupRequest> = encoded
+            .iter()
+            .map(|(ci, prompt)| GroupRequest {
+                prompt,
+                context: &contexts[*ci].example.context,
+                screenshot: contexts[*ci].example.screenshot.as_deref(),
+                sampling: (0..g)
+                    .map(|i| SamplingParams {
+                        temperature: cfg.temperature,
+                        top_p: 1.0,
+                        top_k: 0,
+                        seed: self.trainer.sampling_seed(self.trainer.step, ci * g + i),
+                    })
+                    .collect(),
+            })
+            .collect();
+        let settings = GroupSettings {
+            max_new_tokens: cfg.max_new_tokens,
+            stop_tokens: policy.config.eos_token_ids.clone(),
+            timeout: self.cfg.server_timeout,
+        };
+        let Some(answers) = sample_groups(server, &requests, &settings)? else {
+            return Ok(None);
+        };
+        let mut out = Vec::with_capacity(encoded.len());
+        for ((ci, prompt), answers) in encoded.into_iter().zip(answers) {
+            let c = &contexts[ci];
+            let answers = match answers {
+                Ok(answers) => answers,
                 Err(e) => {
                     refused(c, &e);
                     continue;
                 }
             };
-            let replies: Vec<_> = (0..g)
-                .map(|i| {
-                    server.generate(GenerationRequest {
-                        prompt: prompt.clone(),
-                        sampling: SamplingParams {
-                            temperature: cfg.temperature,
-                            top_p: 1.0,
-                            top_k: 0,
-                            seed: self.trainer.sampling_seed(self.trainer.step, ci * g + i),
-                        },
-                        max_new_tokens: cfg.max_new_tokens,
-                        stop_tokens: policy.config.eos_token_ids.clone(),
-                        stop_strings: Vec::new(),
-                    })
+            let screen = policy.prompts.template.label_screen(&c.example.context);
+            let oldest = answers.iter().map(|a| a.version).min().unwrap_or(u64::MAX);
+            let group = answers
+                .into_iter()
+                .map(|a| {
+                    let text = policy.decode(&a.tokens);
+                    let r = reward_on(&cfg.reward, &text, &c.example.reference, screen);
+                    (a.tokens, a.logprobs, r)
                 })
                 .collect();
-            waiting.push((ci, prompt, replies));
-        }
-        let mut out = Vec::with_capacity(contexts.len());
-        for (ci, prompt, replies) in waiting {
-            let c = &contexts[ci];
-            let mut group = Vec::with_capacity(g);
-            let mut oldest = u64::MAX;
-            let mut failed = None;
-            for rx in replies {
-                let done = match rx.recv_timeout(self.cfg.server_timeout) {
-                    Ok(Ok(done)) => done,
-                    Ok(Err(e)) => {
-                        failed = Some(e);
-                        continue;
-                    }
-                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => return Ok(None),
-                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
-                        return Err(LearnerError::data(
-                            "sample a GRPO group".into(),
-                            format!(
-                                "the model server did not answer within {:?}",
-                                self.cfg.server_timeout
-                            ),
-                        ))
-                    }
-                };
-                oldest = oldest.min(done.version);
-                let text = policy.decode(&done.generation.tokens);
-                let screen = policy.prompts.template.label_screen(&c.example.context);
-                let r = reward_on(&cfg.reward, &text, &c.example.reference, screen);
-                group.push((done.generation.tokens, done.generation.logprobs, r));
-            }
-            if let Some(e) = failed {
-                refused(c, &e);
-                continue;
-            }
             out.push((prompt, group, oldest));
         }
         Ok(Some(out))
@@ -402,7 +389,7 @@ impl Worker {
         Ok(())
     }
 
-    fn publish(&mut self, server: &ModelServer, version: u64) -> Result<(), LearnerError> {
+    fn publish(&mut self, server: &SamplingServer, version: u64) -> Result<(), LearnerError> {
         let root = self.cfg.out.join("published");
         let (_, took) = publish(
             &self.trainer.policy,

@@ -1,6 +1,7 @@
 //! Weight sync between the Learner and Inference: the learner publishes its adapter as a new
 //! policy version every N steps (`UpdateWeights` on the model server, a barrier there: requests
-//! queued before it finish under the old weights), and admits training data only while its
+//! queued before it finish under the old weights; or a load into the engine, whose later
+//! requests name the new adapter), and admits training data only while its
 //! staleness — the learner's version minus the version that generated the data — is within the
 //! bound (default 1, as ARCHITECTURE.md sets).
 
@@ -9,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use super::policy::TrainPolicy;
 use super::LearnerError;
-use crate::inference::model::server::ModelServer;
+use crate::protocol::learner::SamplingServer;
 
 /// The staleness bound and what it has seen.
 #[derive(Clone, Debug, PartialEq)]
@@ -47,10 +48,11 @@ impl StalenessGate {
 }
 
 /// Publishes the policy's adapter as `version`: saved under `root/v<version>` in the PEFT
-/// layout, then swapped into the model server; returns the time until the server answered.
+/// layout, then swapped into the model server (or loaded into the engine); returns the time
+/// until the server answered.
 pub fn publish(
     policy: &TrainPolicy,
-    server: &ModelServer,
+    server: &SamplingServer,
     root: &Path,
     version: u64,
     timeout: Duration,
@@ -65,14 +67,30 @@ pub fn publish(
     let dir = root.join(format!("v{version:06}"));
     lora.save(&dir, &policy.dir.display().to_string())
         .map_err(LearnerError::model("publish weights"))?;
-    let reply = server.update_weights(version, Some(dir.clone()));
-    let answered = reply.recv_timeout(timeout).map_err(|e| {
-        LearnerError::data(
-            "publish weights".into(),
-            format!("the model server did not answer: {e}"),
-        )
-    })?;
-    answered.map_err(LearnerError::model("publish weights"))?;
+    match server {
+        SamplingServer::Model(server) => {
+            let reply = server.update_weights(version, Some(dir.clone()));
+            let answered = reply.recv_timeout(timeout).map_err(|e| {
+                LearnerError::data(
+                    "publish weights".into(),
+                    format!("the model server did not answer: {e}"),
+                )
+            })?;
+            answered.map_err(LearnerError::model("publish weights"))?;
+        }
+        SamplingServer::Engine { policy, runtime } => {
+            let load = policy.publish(version, Some(dir.clone()));
+            runtime
+                .block_on(async { tokio::time::timeout(timeout, load).await })
+                .map_err(|_| {
+                    LearnerError::data(
+                        "publish weights".into(),
+                        format!("the engine did not load the adapter within {timeout:?}"),
+                    )
+                })?
+                .map_err(|e| LearnerError::data_from("publish weights".into(), e))?;
+        }
+    }
     let took = started.elapsed();
     metrics::histogram!(crate::telemetry::WEIGHT_SYNC).record(took.as_secs_f64());
     Ok((dir, took))

@@ -4,7 +4,7 @@ use std::sync::Arc;
 
 use ractor::RpcReplyPort;
 
-use crate::inference::model::server::ModelServer;
+use super::learner::SamplingServer;
 use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::task::TaskInstance;
@@ -43,9 +43,10 @@ pub enum InferenceMessage {
         max_new_tokens: usize,
         reply: RpcReplyPort<Result<Option<String>, InferenceError>>,
     },
-    /// The model thread's handle, for callers that sample through it directly (the learner's
-    /// groups of G completions); `None` for scripted policies.
+    /// The server behind the policy, for callers that sample through it directly (the
+    /// learner's groups of G completions): the model thread, or the engine; `None` for
+    /// scripted policies.
     Server {
-        reply: RpcReplyPort<Option<ModelServer>>,
+        reply: RpcReplyPort<Option<SamplingServer>>,
     },
 }

@@ -8,6 +8,7 @@ use ractor::RpcReplyPort;
 use serde::Serialize;
 
 use super::{InferenceMessage, Peers};
+use crate::inference::engine::policy::EnginePolicy;
 use crate::inference::model::server::ModelServer;
 
 use crate::learner::dataset::Example;
@@ -55,9 +56,39 @@ pub enum LearnerMessage {
     Failed(String),
 }
 
-/// Gives the learner a model server to sample from and publish to; `None` while there is none
+/// Where the learner samples its GRPO groups and publishes its adapters.
+#[derive(Clone)]
+pub enum SamplingServer {
+    /// The in-process model thread: the groups join the rollout's continuous batch, and a
+    /// publication swaps the adapter in there.
+    Model(ModelServer),
+    /// An OpenAI-compatible engine (the rollout's): the groups are chat completions whose
+    /// token ids and log-probabilities come back with them, and a publication loads the
+    /// adapter into the engine. Driven on `runtime` from the learner's own thread.
+    Engine {
+        policy: EnginePolicy,
+        runtime: tokio::runtime::Handle,
+    },
+}
+
+impl SamplingServer {
+    /// Whether `self` and `other` are the same server (a new one starts from the bare base and
+    /// needs the learner's weights republished).
+    pub fn same(&self, other: &SamplingServer) -> bool {
+        match (self, other) {
+            (SamplingServer::Model(a), SamplingServer::Model(b)) => a.same_server(b),
+            (
+                SamplingServer::Engine { policy: a, .. },
+                SamplingServer::Engine { policy: b, .. },
+            ) => Arc::ptr_eq(&a.client, &b.client),
+            _ => false,
+        }
+    }
+}
+
+/// Gives the learner a server to sample from and publish to; `None` while there is none
 /// (Inference restarting). Asked again whenever the server held stops answering.
-pub type ServerSource = Arc<dyn Fn() -> Option<ModelServer> + Send + Sync>;
+pub type ServerSource = Arc<dyn Fn() -> Option<SamplingServer> + Send + Sync>;
 
 /// A [`ServerSource`] that asks the current Inference actor ([`InferenceMessage::Server`]).
 /// It blocks on `runtime`, so it is called from a thread of its own (the learner's), never

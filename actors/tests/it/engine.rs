@@ -18,7 +18,10 @@ use candle_core::{DType, Device, Tensor};
 use sega_actors::emulator::sim::tasks;
 use sega_actors::inference::engine::policy::{EnginePolicy, EngineStep};
 use sega_actors::inference::engine::{EngineClient, EngineConfig, EngineError, RetryPolicy};
+use sega_actors::inference::model::config::Config;
+use sega_actors::inference::model::encoder::PromptEncoder;
 use sega_actors::inference::model::lora::LoraConfig;
+use sega_actors::inference::model::sampling::SamplingParams;
 use sega_actors::inference::model::server::{Scheduling, ServeConfig};
 use sega_actors::inference::model::tiny::{create, TinySpec};
 use sega_actors::inference::model::weights::Checkpoint;
@@ -28,6 +31,8 @@ use sega_actors::inference::model_policy::{
 use sega_actors::inference::openai::request::Limits;
 use sega_actors::inference::openai::serve::{self, ServeOptions};
 use sega_actors::inference::policy::Decision;
+use sega_actors::learner::actor::SamplingServer;
+use sega_actors::learner::groups::{sample_groups, Answer, GroupRequest, GroupSettings};
 use sega_actors::prompt::PromptTemplate;
 use sega_actors::rollout::{
     self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts,
@@ -590,4 +595,109 @@ async fn weights_published_to_inference_load_into_the_engine() {
         .unwrap();
     let records = read_episodes(&dir.join("episodes.jsonl")).unwrap().records;
     assert_eq!(records.len(), 3);
+}
+
+/// G completions of a step's context, as the learner samples its GRPO groups (sampled at
+/// temperature 1 from seeds), on `server`.
+fn learner_group(server: SamplingServer) -> Vec<Answer> {
+    let (task, obs) = step_input();
+    let encoder = PromptEncoder::from_dir(&tiny(), template(), true).unwrap();
+    let input = StepInput {
+        instruction: &task.instruction,
+        obs: &obs,
+        context: None,
+        history: None,
+        seed: 0,
+    };
+    let context = input.context();
+    let prompt = encoder.encode(&context, Some(&obs.screenshot)).unwrap();
+    let request = GroupRequest {
+        prompt: &prompt,
+        context: &context,
+        screenshot: Some(&obs.screenshot),
+        sampling: (0..3)
+            .map(|i| SamplingParams {
+                temperature: 1.0,
+                top_p: 1.0,
+                top_k: 0,
+                seed: 40 + i,
+            })
+            .collect(),
+    };
+    let settings = GroupSettings {
+        max_new_tokens: 6,
+        stop_tokens: Config::from_file(&tiny().join("config.json"))
+            .unwrap()
+            .eos_token_ids,
+        timeout: Duration::from_secs(120),
+    };
+    let mut groups = sample_groups(&server, &[request], &settings)
+        .unwrap()
+        .expect("the server answers");
+    groups.remove(0).expect("the group is sampled")
+}
+
+/// The online learner's GRPO groups through the engine are the in-process groups, token for
+/// token, under the adapter it published to each (so a `--learn` rollout through an engine
+/// trains as in-process); and every engine answer's prompt token ids (vLLM's
+/// `return_token_ids`, which `segactl serve` answers) equal the in-process encoder's, while an
+/// encoder that builds another prompt is caught and counted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_learners_groups_through_the_engine_are_the_in_process_ones_token_for_token() {
+    let adapter = random_adapter(&tiny());
+    let url = start_server(None).await;
+    let encoder = PromptEncoder::from_dir(&tiny(), template(), true).unwrap();
+    let e = engine(&url, 0).with_encoder(encoder);
+    e.publish(1, Some(adapter.clone())).await.unwrap();
+    let served = model_policy::serve(&spec(None), &Published::default()).unwrap();
+    served
+        .server
+        .update_weights(1, Some(adapter))
+        .recv()
+        .unwrap()
+        .unwrap();
+
+    let (model, engine_side) = (
+        SamplingServer::Model(served.server.clone()),
+        SamplingServer::Engine {
+            policy: e.clone(),
+            runtime: tokio::runtime::Handle::current(),
+        },
+    );
+    let (local, remote) =
+        tokio::task::spawn_blocking(move || (learner_group(model), learner_group(engine_side)))
+            .await
+            .unwrap();
+    assert_eq!(local.len(), 3);
+    let distinct: BTreeSet<&Vec<u32>> = local.iter().map(|a| &a.tokens).collect();
+    assert!(distinct.len() > 1, "the seeds sample different completions");
+    for (a, b) in local.iter().zip(&remote) {
+        assert_eq!(a.tokens, b.tokens, "token for token");
+        assert_eq!(
+            (a.version, b.version),
+            (1, 1),
+            "under the published adapter"
+        );
+        assert_eq!(a.logprobs.len(), b.logprobs.len());
+        for (p, q) in a.logprobs.iter().zip(&b.logprobs) {
+            assert!((p - q).abs() < 1e-4, "log-prob {p} vs {q}");
+        }
+    }
+    assert_eq!(
+        e.prompt_checks(),
+        (3, 0),
+        "each group member's prompt checked"
+    );
+    through(&e).await;
+    assert_eq!(e.prompt_checks(), (4, 0), "and a rollout step's");
+
+    // An encoder that leaves the screenshot out tokenizes another prompt than the one sent.
+    let textual = PromptEncoder::from_dir(&tiny(), template(), false).unwrap();
+    let wrong = engine(&url, 0).with_encoder(textual);
+    through(&wrong).await;
+    assert_eq!(wrong.prompt_checks(), (0, 1));
+    // Without an encoder here, no token ids are asked for and nothing is checked.
+    let plain = engine(&url, 0);
+    through(&plain).await;
+    assert_eq!(plain.prompt_checks(), (0, 0));
 }

@@ -753,7 +753,11 @@ fn published_adapter_reaches_the_model_server_and_staleness_is_bounded() {
     let mut t = lora_sft(4);
     t.train_step().unwrap();
     let root = scratch("publish");
-    let (dir, took) = publish(&t.policy, &server, &root, 1, Duration::from_secs(60)).unwrap();
+    // The learner's handle on the server goes with the publication (the thread ends with the
+    // last handle, below).
+    let held = sega_actors::learner::actor::SamplingServer::Model(server.clone());
+    let (dir, took) = publish(&t.policy, &held, &root, 1, Duration::from_secs(60)).unwrap();
+    drop(held);
     println!("weight sync (save adapter + swap on the server): {took:?}");
     assert!(dir.join("adapter_model.safetensors").is_file());
     let prompt = t.policy.encode_example(&demos(11, 1)[0]).unwrap();

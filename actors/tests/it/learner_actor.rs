@@ -15,8 +15,8 @@ use sega_actors::inference::model::server::{ModelServer, Scheduling, ServeConfig
 use sega_actors::inference::model::vlm::Prompt;
 use sega_actors::inference::model::weights::Checkpoint;
 use sega_actors::learner::actor::{
-    LearnerActor, LearnerArgs, LearnerConfig, LearnerMessage, LearnerStatus, ServerSource,
-    TrainingContext,
+    LearnerActor, LearnerArgs, LearnerConfig, LearnerMessage, LearnerStatus, SamplingServer,
+    ServerSource, TrainingContext,
 };
 use sega_actors::learner::evolve::GrpoConfig;
 use sega_actors::learner::schedule::CosineSchedule;
@@ -117,7 +117,7 @@ async fn learner_publishes_versions_bounds_staleness_and_resumes_after_a_kill() 
     let out = scratch("actor");
     let (server, thread) = server();
     let held = server.clone();
-    let source: ServerSource = Arc::new(move || Some(held.clone()));
+    let source: ServerSource = Arc::new(move || Some(SamplingServer::Model(held.clone())));
     let args = || LearnerArgs {
         cfg: config(out.clone()),
         server: source.clone(),
@@ -230,7 +230,8 @@ async fn learner_republishes_to_a_restarted_server() {
     let (first, first_thread) = server();
     *slot.lock().unwrap() = Some(first.clone());
     let s2 = slot.clone();
-    let source: ServerSource = Arc::new(move || s2.lock().unwrap().clone());
+    let source: ServerSource =
+        Arc::new(move || s2.lock().unwrap().clone().map(SamplingServer::Model));
     let args = LearnerArgs {
         cfg: config(out),
         server: source,
@@ -268,7 +269,7 @@ async fn a_context_spelling_special_tokens_trains_and_the_learner_survives() {
     let out = scratch("actor-refused");
     let (server, thread) = server();
     let held = server.clone();
-    let source: ServerSource = Arc::new(move || Some(held.clone()));
+    let source: ServerSource = Arc::new(move || Some(SamplingServer::Model(held.clone())));
     let (learner, handle) = Actor::spawn(
         None,
         LearnerActor,

@@ -2,16 +2,20 @@
 //! from [`step_messages`], the screenshot as a PNG image part, the step's sampling seed), and
 //! the answer is read exactly as the in-process model's is ([`read_decision`]), its per-token
 //! log-probabilities kept. Publishing weights loads the adapter into the engine under a name of
-//! its version; later requests name it, and a failed load keeps the previous one serving.
+//! its version; later requests name it, and a failed load keeps the previous one serving. The
+//! learner samples its GRPO groups through the same policy ([`EnginePolicy::sample`]), the
+//! completions' token ids and log-probabilities as the engine returned them.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
-use image::{buffer::ConvertBuffer, RgbImage};
+use image::{buffer::ConvertBuffer, RgbImage, RgbaImage};
 
-use super::{EngineClient, EngineError};
+use super::{check_prompt, EngineClient, EngineError};
 use crate::inference::model::chat::{Content, Message};
-use crate::inference::model::encoder::step_messages;
+use crate::inference::model::encoder::{step_messages, PromptEncoder};
+use crate::inference::model::sampling::SamplingParams;
 use crate::inference::model_policy::{read_decision, step_seed, Decoding, StepInput};
 use crate::inference::openai::request::png_data_url;
 use crate::inference::openai::wire::{
@@ -20,7 +24,7 @@ use crate::inference::openai::wire::{
 use crate::inference::policy::{Decision, Policy, PolicyError};
 use crate::memory::StepContext;
 use crate::observation::Observation;
-use crate::prompt::PromptTemplate;
+use crate::prompt::{PromptContext, PromptTemplate};
 use crate::task::TaskInstance;
 use crate::telemetry;
 
@@ -43,6 +47,29 @@ pub struct EnginePolicy {
     /// Base of every step's sampling seed, as in-process.
     pub seed: u64,
     current: Arc<Mutex<EngineWeights>>,
+    /// The in-process encoder of the same checkpoint, when there is one here: every step then
+    /// asks for the prompt's token ids and checks the engine's against it.
+    encoder: Option<Arc<PromptEncoder>>,
+    checks: Arc<PromptChecks>,
+}
+
+/// Prompt token checks this policy made: (matched, mismatched).
+#[derive(Debug, Default)]
+struct PromptChecks {
+    matched: AtomicU64,
+    mismatched: AtomicU64,
+}
+
+/// One GRPO group member as the engine sampled it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EngineSample {
+    /// The completion's token ids, the end-of-turn token included when it ended the answer.
+    pub tokens: Vec<u32>,
+    pub logprobs: Vec<f32>,
+    /// The policy version of the weights the request named.
+    pub version: u64,
+    /// The prompt as the engine tokenized it, when it said.
+    pub prompt_ids: Option<Vec<u32>>,
 }
 
 /// One step, owned (it crosses onto the blocking pool to be encoded).
@@ -72,7 +99,34 @@ impl EnginePolicy {
             decoding,
             seed,
             current: Arc::new(Mutex::new(current)),
+            encoder: None,
+            checks: Arc::default(),
         }
+    }
+
+    /// The same policy checking every answer's prompt token ids against `encoder`'s (the
+    /// engine's checkpoint's tokenizer and image processor, present here).
+    pub fn with_encoder(mut self, encoder: PromptEncoder) -> Self {
+        self.encoder = Some(Arc::new(encoder));
+        self
+    }
+
+    /// Prompt token checks made so far: (matched, mismatched).
+    pub fn prompt_checks(&self) -> (u64, u64) {
+        (
+            self.checks.matched.load(Ordering::Relaxed),
+            self.checks.mismatched.load(Ordering::Relaxed),
+        )
+    }
+
+    /// Checks the engine's prompt token ids (`remote`, when it returned them) against the
+    /// in-process encoder's `local` (see [`check_prompt`]).
+    pub fn check(&self, local: &[u32], remote: Option<&[u32]>) {
+        match check_prompt(local, remote) {
+            Some(true) => self.checks.matched.fetch_add(1, Ordering::Relaxed),
+            Some(false) => self.checks.mismatched.fetch_add(1, Ordering::Relaxed),
+            None => 0,
+        };
     }
 
     /// The weights requests name now.
@@ -83,16 +137,31 @@ impl EnginePolicy {
             .clone()
     }
 
+    /// The chat of a context as OpenAI messages, the screenshot a PNG image part when the
+    /// policy takes images and there is one (as [`PromptEncoder::encode`] attaches it).
+    fn messages(
+        &self,
+        ctx: &PromptContext,
+        screenshot: Option<&RgbaImage>,
+    ) -> Result<Vec<WireMessage>, EngineError> {
+        let shot = screenshot.filter(|_| self.decoding.image);
+        let url = match shot {
+            Some(shot) => {
+                let rgb: RgbImage = shot.convert();
+                png_data_url(&rgb).map_err(|e| EngineError::Prompt(e.to_string()))?
+            }
+            None => String::new(),
+        };
+        let messages = step_messages(&self.template, ctx, shot.is_some());
+        Ok(messages.iter().map(|m| wire_message(m, &url)).collect())
+    }
+
     /// The chat-completions request of a step, for the weights `model` names.
     pub fn request(&self, step: &StepInput, model: &str) -> Result<ChatRequest, EngineError> {
-        let ctx = step.context();
-        let messages = step_messages(&self.template, &ctx, self.decoding.image);
-        let rgb: RgbImage = step.obs.screenshot.as_ref().convert();
-        let url = png_data_url(&rgb).map_err(|e| EngineError::Prompt(e.to_string()))?;
         let d = &self.decoding;
         Ok(ChatRequest {
             model: model.to_string(),
-            messages: messages.iter().map(|m| wire_message(m, &url)).collect(),
+            messages: self.messages(&step.context(), Some(step.obs.screenshot.as_ref()))?,
             temperature: Some(d.temperature),
             top_p: Some(d.top_p),
             top_k: (d.top_k > 0).then_some(d.top_k as i64),
@@ -102,7 +171,66 @@ impl EnginePolicy {
             logprobs: Some(true),
             include_stop_str_in_output: Some(true),
             no_stop_trim: Some(true),
+            return_token_ids: self.encoder.is_some().then_some(true),
             ..ChatRequest::default()
+        })
+    }
+
+    /// The request of one GRPO group member: the learner's context and screenshot, sampled
+    /// with `sampling`, ended only by the end-of-turn token (as the in-process learner
+    /// samples), with the token ids and log-probabilities asked for.
+    pub fn group_request(
+        &self,
+        ctx: &PromptContext,
+        screenshot: Option<&RgbaImage>,
+        sampling: &SamplingParams,
+        max_new_tokens: usize,
+    ) -> Result<ChatRequest, EngineError> {
+        Ok(ChatRequest {
+            messages: self.messages(ctx, screenshot)?,
+            temperature: Some(sampling.temperature),
+            top_p: Some(sampling.top_p),
+            top_k: (sampling.top_k > 0).then_some(sampling.top_k as i64),
+            max_tokens: Some(max_new_tokens),
+            seed: Some(sampling.seed),
+            logprobs: Some(true),
+            return_token_ids: Some(true),
+            ..ChatRequest::default()
+        })
+    }
+
+    /// Samples `request` (a [`EnginePolicy::group_request`]) from the weights served now:
+    /// the completion's token ids and log-probabilities, one each, and the version named.
+    pub async fn sample(&self, mut request: ChatRequest) -> Result<EngineSample, EngineError> {
+        let weights = self.current();
+        request.model = weights.name.clone();
+        let answer = self.client.chat(&request).await?;
+        served_as(&answer, &weights.name)?;
+        let choice = first(&answer)?;
+        let tokens = choice.token_ids.clone().ok_or_else(|| {
+            EngineError::Malformed(
+                "the engine returned no completion token ids: the learner trains on the tokens \
+                 it sampled (vLLM 0.10.2 or later returns them with return_token_ids)"
+                    .into(),
+            )
+        })?;
+        let logprobs: Vec<f32> = choice
+            .logprobs
+            .as_ref()
+            .map(|l| l.content.iter().map(|t| t.logprob).collect())
+            .unwrap_or_default();
+        if logprobs.len() != tokens.len() {
+            return Err(EngineError::Malformed(format!(
+                "{} token ids but {} log-probabilities",
+                tokens.len(),
+                logprobs.len()
+            )));
+        }
+        Ok(EngineSample {
+            tokens,
+            logprobs,
+            version: weights.version,
+            prompt_ids: answer.prompt_token_ids,
         })
     }
 
@@ -123,11 +251,13 @@ impl EnginePolicy {
         read_decision(&self.template, text, obs, version, logprobs)
     }
 
-    /// Plays one step through the engine: encoded off the executor, sent, read.
+    /// Plays one step through the engine: encoded off the executor, sent, read; the engine's
+    /// prompt token ids checked against the in-process encoder's when both are at hand.
     pub async fn act(&self, s: EngineStep) -> Result<Decision, EngineError> {
         let weights = self.current();
         let this = self.clone();
-        let (request, obs) = tokio::task::spawn_blocking(move || {
+        let name = weights.name.clone();
+        let (request, local, obs) = tokio::task::spawn_blocking(move || {
             let input = StepInput {
                 instruction: &s.task.instruction,
                 obs: &s.obs,
@@ -135,12 +265,24 @@ impl EnginePolicy {
                 history: s.history.clone(),
                 seed: step_seed(this.seed, &s.episode, s.step),
             };
-            this.request(&input, &weights.name)
-                .map(|r| (r, s.obs.clone()))
+            let request = this.request(&input, &name)?;
+            let local = match &this.encoder {
+                Some(enc) => Some(
+                    enc.encode(&input.context(), Some(s.obs.screenshot.as_ref()))
+                        .map_err(|e| EngineError::Prompt(e.to_string()))?
+                        .ids,
+                ),
+                None => None,
+            };
+            Ok::<_, EngineError>((request, local, s.obs.clone()))
         })
         .await
         .map_err(|e| EngineError::Prompt(e.to_string()))??;
         let answer = self.client.chat(&request).await?;
+        served_as(&answer, &weights.name)?;
+        if let Some(local) = &local {
+            self.check(local, answer.prompt_token_ids.as_deref());
+        }
         metrics::counter!(telemetry::GENERATED_TOKENS)
             .increment(answer.usage.as_ref().map_or(0, |u| u.completion_tokens) as u64);
         Ok(self.decide(first(&answer)?, &obs, weights.version))
@@ -198,6 +340,18 @@ impl EnginePolicy {
         let answer = self.client.chat(&request).await?;
         Ok(first(&answer)?.message.content.clone().unwrap_or_default())
     }
+}
+
+/// An answer must come from the weights asked for: an engine that names other weights in
+/// `model` (OpenAI-compatible servers echo the name requested) served another version.
+fn served_as(answer: &ChatCompletion, name: &str) -> Result<(), EngineError> {
+    if answer.model.is_empty() || answer.model == name {
+        return Ok(());
+    }
+    Err(EngineError::Malformed(format!(
+        "asked for {name:?} and the engine answered as {:?}",
+        answer.model
+    )))
 }
 
 /// The answer's first choice ([`check_completion`](super::check_completion) guarantees one).

@@ -68,6 +68,26 @@ impl PromptEncoder {
         }
     }
 
+    /// The encoder of the checkpoint in `dir` (its `config.json`, `tokenizer.json` and image
+    /// processor; no weights), on the CPU: what an engine serving that checkpoint should
+    /// tokenize a prompt into.
+    pub fn from_dir(
+        dir: &std::path::Path,
+        template: PromptTemplate,
+        image: bool,
+    ) -> Result<PromptEncoder, ModelError> {
+        let config = super::config::Config::from_file(&dir.join("config.json"))?;
+        let tokenizer = super::weights::load_tokenizer(&dir.join("tokenizer.json"))?;
+        let processor = ImageProcessor::from_dir(dir)?;
+        Ok(PromptEncoder::new(
+            tokenizer,
+            processor,
+            config.vision.spatial_merge_size,
+            template,
+            image,
+        ))
+    }
+
     /// The same encoder, preparing images on `device` (the model's).
     pub fn on(mut self, device: Device) -> PromptEncoder {
         self.device = device;

@@ -89,6 +89,8 @@ pub struct ChatInput {
     pub logprobs: bool,
     /// Keep the stop string in the answer's text (vLLM's `include_stop_str_in_output`).
     pub keep_stop: bool,
+    /// Answer with the prompt's and the completion's token ids (vLLM's `return_token_ids`).
+    pub token_ids: bool,
 }
 
 /// Parses and checks a request body.
@@ -134,6 +136,7 @@ pub fn parse_chat(body: &[u8], limits: &Limits) -> Result<ChatInput, ApiError> {
         stop,
         logprobs: req.logprobs.unwrap_or(false),
         keep_stop: req.include_stop_str_in_output.or(req.no_stop_trim) == Some(true),
+        token_ids: req.return_token_ids == Some(true),
     })
 }
 

@@ -1,6 +1,7 @@
 //! A finished generation as an OpenAI chat completion: the text (end-of-turn token dropped,
 //! the stop string trimmed unless asked to keep it), per-token log-probabilities, usage, and
-//! the policy version that produced it in `system_fingerprint`.
+//! the policy version that produced it in `system_fingerprint`, and the prompt's and answer's
+//! token ids when asked for (vLLM's `return_token_ids`).
 
 use tokenizers::Tokenizer;
 
@@ -15,9 +16,10 @@ pub fn completion(
     done: &Completion,
     tokenizer: &Tokenizer,
     stop_tokens: &[u32],
-    prompt_tokens: usize,
+    prompt_ids: &[u32],
     id: (u64, u64),
 ) -> ChatCompletion {
+    let prompt_tokens = prompt_ids.len();
     let g = &done.generation;
     let kept: Vec<u32> = g
         .tokens
@@ -68,6 +70,7 @@ pub fn completion(
             logprobs,
             finish_reason: Some(finish.into()),
             stop_reason,
+            token_ids: input.token_ids.then(|| g.tokens.clone()),
         }],
         usage: Some(Usage {
             prompt_tokens,
@@ -75,5 +78,6 @@ pub fn completion(
             total_tokens: prompt_tokens + g.tokens.len(),
         }),
         system_fingerprint: Some(format!("sega-v{}", done.version)),
+        prompt_token_ids: input.token_ids.then(|| prompt_ids.to_vec()),
     }
 }

@@ -182,7 +182,7 @@ async fn chat_completions(
     })
     .await
     .map_err(|_| ApiError::Closed)??;
-    let prompt_tokens = prompt.ids.len();
+    let prompt_ids = prompt.ids.clone();
     let request = GenerationRequest {
         prompt,
         sampling: input.sampling.clone(),
@@ -224,7 +224,7 @@ async fn chat_completions(
         &done,
         &s.tokenizer,
         &s.stop_tokens,
-        prompt_tokens,
+        &prompt_ids,
         (id, created),
     )))
 }

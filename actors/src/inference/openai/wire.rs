@@ -36,6 +36,10 @@ pub struct ChatRequest {
     /// SGLang's name for the same.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub no_stop_trim: Option<bool>,
+    /// vLLM's extension (0.10.2 on): answer with the prompt's token ids
+    /// ([`ChatCompletion::prompt_token_ids`]) and each choice's ([`Choice::token_ids`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub return_token_ids: Option<bool>,
 }
 
 /// `stop`: one string or several.
@@ -99,6 +103,9 @@ pub struct ChatCompletion {
     /// `segactl serve` writes the policy version that produced the answer here (`sega-v3`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub system_fingerprint: Option<String>,
+    /// The prompt as the engine tokenized it (vLLM's, with `return_token_ids`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prompt_token_ids: Option<Vec<u32>>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -113,6 +120,10 @@ pub struct Choice {
     /// vLLM's extension: the stop string (or token id) that ended the answer.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub stop_reason: Option<serde_json::Value>,
+    /// The generated token ids, the end-of-turn token included when it ended the answer
+    /// (vLLM's, with `return_token_ids`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub token_ids: Option<Vec<u32>>,
 }
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
