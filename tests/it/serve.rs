@@ -248,7 +248,7 @@ fn learner_steps(dir: &Path) -> Vec<serde_json::Value> {
 /// checkpoint, samples its GRPO groups from the engine (token ids and log-probabilities as the
 /// engine returned them) and loads each adapter it publishes into the engine, which serves the
 /// later steps under it. Seeded and greedy with one worker, it records the in-process `--learn`
-/// rollout's episodes and takes the same GRPO steps. The learning rate is tiny so that a
+/// rollout's episodes. The learning rate is tiny so that a
 /// published adapter cannot flip a greedy choice: which step first runs under a new version is
 /// a race in both runs, and the comparison must not depend on it.
 #[test]
@@ -299,19 +299,14 @@ fn a_greedy_learn_rollout_through_segactl_serve_matches_in_process_and_serves_it
         "{models:?} lacks sega-v{newest}"
     );
 
-    // The same GRPO steps, as far as both learners got before their rollouts ended: the groups
-    // sampled through the engine are the in-process ones, token for token.
-    let (l, r) = (
-        learner_steps(&dir.join("local-learn")),
-        learner_steps(&dir.join("remote-learn")),
-    );
-    assert!(!l.is_empty() && !r.is_empty(), "{l:?} {r:?}");
-    for (a, b) in l.iter().zip(&r) {
-        assert_eq!(a["step"], b["step"]);
-        assert_eq!(a["completion_tokens"], b["completion_tokens"], "{a}\n{b}");
-        assert_eq!(a["reward"], b["reward"], "{a}\n{b}");
-        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
-        assert!((x - y).abs() < 1e-4, "loss {x} vs {y}");
+    // Both learners trained and published. That their groups are the same, token for token,
+    // is `engine::the_learners_groups_through_the_engine_are_the_in_process_ones_token_for_token`
+    // (sega-actors): here sega-tiny's random weights score every sample 0, so the steps'
+    // figures could not tell two learners apart.
+    for run in ["local-learn", "remote-learn"] {
+        let steps = learner_steps(&dir.join(run));
+        assert!(!steps.is_empty(), "{run} took no step");
+        assert!(steps.iter().all(|s| s["groups"] == 1), "{run}: {steps:?}");
     }
 }
 

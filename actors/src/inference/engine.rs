@@ -300,6 +300,14 @@ mod tests {
     }
 
     #[test]
+    fn prompt_ids_are_checked_only_when_the_engine_returns_them() {
+        assert_eq!(check_prompt(&[1, 2, 3], None), None);
+        assert_eq!(check_prompt(&[1, 2, 3], Some(&[1, 2, 3])), Some(true));
+        assert_eq!(check_prompt(&[1, 2, 3], Some(&[1, 2])), Some(false));
+        assert_eq!(check_prompt(&[1, 2, 3], Some(&[1, 5, 3])), Some(false));
+    }
+
+    #[test]
     fn only_transient_failures_are_retryable() {
         let status = |code| EngineError::Status {
             op: "x",

@@ -516,6 +516,21 @@ mod tests {
     }
 
     #[test]
+    fn an_answer_from_other_weights_is_refused() {
+        let answer = |model: &str| ChatCompletion {
+            model: model.into(),
+            ..ChatCompletion::default()
+        };
+        assert!(served_as(&answer("sega-v2"), "sega-v2").is_ok());
+        assert!(
+            served_as(&answer(""), "sega-v2").is_ok(),
+            "an engine that names none"
+        );
+        let e = served_as(&answer("sega-v1"), "sega-v2").unwrap_err();
+        assert!(e.retryable() && e.to_string().contains("sega-v1"), "{e}");
+    }
+
+    #[test]
     fn an_answer_trimmed_at_its_stop_string_is_read_whole_with_its_logprobs() {
         let (_, obs) = screen();
         let choice = |text: &str| Choice {
