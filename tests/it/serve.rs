@@ -372,3 +372,29 @@ fn eval_through_segactl_serve_scores_as_in_process() {
     let (remote, _) = eval("remote-sim", &suite, &remote_flags);
     same_steps(&local.join("online-run"), &remote.join("online-run"));
 }
+
+/// `--learn` through an engine needs the checkpoint here: the learner trains its own copy.
+#[test]
+fn a_learn_rollout_through_an_engine_without_model_dir_is_refused() {
+    let dir = scratch("it", "serve-learn-nomodel");
+    let o = segactl(&[
+        "rollout",
+        "--policy",
+        "model",
+        "--inference",
+        "openai:http://127.0.0.1:9/v1",
+        "--learn",
+        dir.join("learn").to_str().unwrap(),
+        "--metrics-addr",
+        "off",
+        "--out",
+        dir.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o).contains("--learn with --inference openai:… needs --model DIR"),
+        "{}",
+        text(&o)
+    );
+}
