@@ -59,8 +59,9 @@ fn tiny() -> PathBuf {
     .clone()
 }
 
-/// A LoRA adapter with random B (so it changes the output), saved in the PEFT layout.
-fn random_adapter(model: &Path) -> PathBuf {
+/// A LoRA adapter with random B (so it changes the output), saved in the PEFT layout under a
+/// directory of `name` (each test its own: tests run side by side, and B is not seeded).
+fn random_adapter(model: &Path, name: &str) -> PathBuf {
     let ck = Checkpoint::load(model, &Device::Cpu, DType::F32).unwrap();
     let mut lcfg = LoraConfig::paper();
     lcfg.r = 2;
@@ -71,7 +72,7 @@ fn random_adapter(model: &Path) -> PathBuf {
                 .unwrap();
         }
     }
-    let out = scratch("adapter");
+    let out = scratch(&format!("adapter-{name}"));
     adapters.save(&out, "sega-tiny").unwrap();
     out
 }
@@ -283,7 +284,7 @@ async fn through(engine: &EnginePolicy) -> Decision {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_adapter_loaded_over_http_serves_the_next_requests() {
-    let adapter = random_adapter(&tiny());
+    let adapter = random_adapter(&tiny(), "loaded");
     let url = start_server(None).await;
     let e = engine(&url, 0);
     let (base, tuned) = (in_process(None), in_process(Some(adapter.clone())));
@@ -553,7 +554,7 @@ fn failed_loads(snap: &metrics_util::debugging::Snapshotter) -> u64 {
 async fn weights_published_to_inference_load_into_the_engine() {
     use sega_actors::inference::actor::InferenceMessage;
     let snap = crate::rollout::snapshotter();
-    let adapter = random_adapter(&tiny());
+    let adapter = random_adapter(&tiny(), "published");
     let url = start_server(None).await;
     let policy = Arc::new(engine(&url, 0));
     let dir = scratch("publish");
@@ -644,7 +645,7 @@ fn learner_group(server: SamplingServer) -> Vec<Answer> {
 /// encoder that builds another prompt is caught and counted.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_learners_groups_through_the_engine_are_the_in_process_ones_token_for_token() {
-    let adapter = random_adapter(&tiny());
+    let adapter = random_adapter(&tiny(), "groups");
     let url = start_server(None).await;
     let encoder = PromptEncoder::from_dir(&tiny(), template(), true).unwrap();
     let e = engine(&url, 0).with_encoder(encoder);
@@ -700,4 +701,61 @@ async fn the_learners_groups_through_the_engine_are_the_in_process_ones_token_fo
     let plain = engine(&url, 0);
     through(&plain).await;
     assert_eq!(plain.prompt_checks(), (0, 0));
+}
+
+/// A front for `/v1/chat/completions` and `/v1/load_lora_adapter` forwarding to whichever
+/// server `upstream` names now (a restart moves the engine to a fresh one).
+async fn switchable(upstream: Arc<std::sync::Mutex<String>>) -> String {
+    #[derive(Clone)]
+    struct Front {
+        upstream: Arc<std::sync::Mutex<String>>,
+        http: reqwest::Client,
+    }
+    async fn forward(
+        f: Front,
+        path: &'static str,
+        body: Bytes,
+    ) -> (axum::http::StatusCode, Vec<u8>) {
+        let up = f.upstream.lock().unwrap().clone();
+        let r = f
+            .http
+            .post(format!("{up}{path}"))
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        let code = axum::http::StatusCode::from_u16(r.status().as_u16()).unwrap();
+        (code, r.bytes().await.unwrap().to_vec())
+    }
+    let front = Front {
+        upstream,
+        http: reqwest::Client::new(),
+    };
+    let router = axum::Router::new()
+        .route(
+            "/v1/chat/completions",
+            post(|State(f): State<Front>, b: Bytes| forward(f, "/chat/completions", b)),
+        )
+        .route(
+            "/v1/load_lora_adapter",
+            post(|State(f): State<Front>, b: Bytes| forward(f, "/load_lora_adapter", b)),
+        )
+        .with_state(front);
+    listen(router).await
+}
+
+/// An engine that restarted has forgotten the adapters loaded at run time: the next request
+/// naming the current one is a 404, and the backend loads it again and is answered by it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_engine_that_restarted_gets_the_current_adapter_loaded_again() {
+    let adapter = random_adapter(&tiny(), "restarted");
+    let upstream = Arc::new(std::sync::Mutex::new(start_server(None).await));
+    let e = engine(&switchable(upstream.clone()).await, 0);
+    let tuned = in_process(Some(adapter.clone()));
+    e.publish(1, Some(adapter)).await.unwrap();
+    assert_eq!(through(&e).await.output, tuned.output);
+    *upstream.lock().unwrap() = start_server(None).await;
+    let after = through(&e).await;
+    assert_eq!((&after.output, after.version), (&tuned.output, 1));
 }

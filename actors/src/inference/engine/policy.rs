@@ -36,6 +36,9 @@ const ANSWER_END: &str = "</Answer>";
 pub struct EngineWeights {
     pub name: String,
     pub version: u64,
+    /// The adapter directory loaded under `name` (`None`: the base model), kept to load it
+    /// again into an engine that restarted and forgot it.
+    pub adapter: Option<String>,
 }
 
 /// A policy served by an OpenAI-compatible engine (clones share the client and the weights).
@@ -92,6 +95,7 @@ impl EnginePolicy {
         let current = EngineWeights {
             name: client.cfg.model.clone(),
             version: 0,
+            adapter: None,
         };
         EnginePolicy {
             client: Arc::new(client),
@@ -204,7 +208,7 @@ impl EnginePolicy {
     pub async fn sample(&self, mut request: ChatRequest) -> Result<EngineSample, EngineError> {
         let weights = self.current();
         request.model = weights.name.clone();
-        let answer = self.client.chat(&request).await?;
+        let answer = self.chat_as(&request, &weights).await?;
         served_as(&answer, &weights.name)?;
         let choice = first(&answer)?;
         let tokens = choice.token_ids.clone().ok_or_else(|| {
@@ -278,7 +282,7 @@ impl EnginePolicy {
         })
         .await
         .map_err(|e| EngineError::Prompt(e.to_string()))??;
-        let answer = self.client.chat(&request).await?;
+        let answer = self.chat_as(&request, &weights).await?;
         served_as(&answer, &weights.name)?;
         if let Some(local) = &local {
             self.check(local, answer.prompt_token_ids.as_deref());
@@ -288,6 +292,27 @@ impl EnginePolicy {
         Ok(self.decide(first(&answer)?, &obs, weights.version))
     }
 
+    /// A chat completion from `weights`. An engine that answers 404 for an adapter this policy
+    /// loaded has restarted and forgotten it (vLLM keeps run-time adapters in memory only):
+    /// the adapter is loaded again, once, and the request sent again.
+    async fn chat_as(
+        &self,
+        request: &ChatRequest,
+        weights: &EngineWeights,
+    ) -> Result<ChatCompletion, EngineError> {
+        let answer = self.client.chat(request).await;
+        let (Err(EngineError::Status { code: 404, .. }), Some(path)) = (&answer, &weights.adapter)
+        else {
+            return answer;
+        };
+        tracing::warn!(
+            adapter = %weights.name,
+            "the engine does not know the adapter it loaded (restarted?): loading it again"
+        );
+        self.client.load_adapter(&weights.name, path).await?;
+        self.client.chat(request).await
+    }
+
     /// Serves `adapter` as `version` from the next request on (`None`: the base model). A
     /// failed load leaves the previous weights serving.
     pub async fn publish(
@@ -295,8 +320,8 @@ impl EnginePolicy {
         version: u64,
         adapter: Option<PathBuf>,
     ) -> Result<u64, EngineError> {
-        let name = match &adapter {
-            None => self.client.cfg.model.clone(),
+        let (name, path) = match &adapter {
+            None => (self.client.cfg.model.clone(), None),
             Some(dir) => {
                 let name = format!("{}-v{version}", self.client.cfg.model);
                 let path = dir
@@ -305,13 +330,17 @@ impl EnginePolicy {
                     .to_string_lossy()
                     .into_owned();
                 self.client.load_adapter(&name, &path).await?;
-                name
+                (name, Some(path))
             }
         };
         *self
             .current
             .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner) = EngineWeights { name, version };
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = EngineWeights {
+            name,
+            version,
+            adapter: path,
+        };
         Ok(version)
     }
 
@@ -326,8 +355,9 @@ impl EnginePolicy {
             role: role.into(),
             content: WireContent::Text(t.into()),
         };
+        let weights = self.current();
         let request = ChatRequest {
-            model: self.current().name,
+            model: weights.name.clone(),
             messages: vec![text("system", system), text("user", user)],
             temperature: Some(0.0),
             max_tokens: Some(max_new_tokens),
@@ -337,7 +367,7 @@ impl EnginePolicy {
             no_stop_trim: Some(true),
             ..ChatRequest::default()
         };
-        let answer = self.client.chat(&request).await?;
+        let answer = self.chat_as(&request, &weights).await?;
         Ok(first(&answer)?.message.content.clone().unwrap_or_default())
     }
 }
