@@ -16,7 +16,7 @@ use axum::extract::State;
 use axum::routing::post;
 use candle_core::{DType, Device, Tensor};
 use sega_actors::emulator::sim::tasks;
-use sega_actors::inference::engine::policy::{EnginePolicy, EngineStep};
+use sega_actors::inference::engine::policy::{EnginePolicy, EngineStep, CHECK_EVERY};
 use sega_actors::inference::engine::{EngineClient, EngineConfig, EngineError, RetryPolicy};
 use sega_actors::inference::model::config::Config;
 use sega_actors::inference::model::encoder::PromptEncoder;
@@ -691,6 +691,13 @@ async fn the_learners_groups_through_the_engine_are_the_in_process_ones_token_fo
     );
     through(&e).await;
     assert_eq!(e.prompt_checks(), (4, 0), "and a rollout step's");
+    // Rollout steps are checked one in CHECK_EVERY (a second encode each, on this side).
+    for _ in 1..CHECK_EVERY {
+        through(&e).await;
+    }
+    assert_eq!(e.prompt_checks(), (4, 0));
+    through(&e).await;
+    assert_eq!(e.prompt_checks(), (5, 0));
 
     // An encoder that leaves the screenshot out tokenizes another prompt than the one sent.
     let textual = PromptEncoder::from_dir(&tiny(), template(), false).unwrap();

@@ -50,15 +50,21 @@ pub struct EnginePolicy {
     /// Base of every step's sampling seed, as in-process.
     pub seed: u64,
     current: Arc<Mutex<EngineWeights>>,
-    /// The in-process encoder of the same checkpoint, when there is one here: every step then
-    /// asks for the prompt's token ids and checks the engine's against it.
+    /// The in-process encoder of the same checkpoint, when there is one here: one step in
+    /// [`CHECK_EVERY`] (the first among them) then asks for the prompt's token ids and checks
+    /// the engine's against it.
     encoder: Option<Arc<PromptEncoder>>,
     checks: Arc<PromptChecks>,
 }
 
-/// Prompt token checks this policy made: (matched, mismatched).
+/// Rollout steps between two prompt token checks: a tokenizer or chat template that differs
+/// differs on every prompt, and a check encodes the prompt a second time, here.
+pub const CHECK_EVERY: u64 = 64;
+
+/// Prompt token checks this policy made: (matched, mismatched), and the steps played.
 #[derive(Debug, Default)]
 struct PromptChecks {
+    steps: AtomicU64,
     matched: AtomicU64,
     mismatched: AtomicU64,
 }
@@ -175,7 +181,6 @@ impl EnginePolicy {
             logprobs: Some(true),
             include_stop_str_in_output: Some(true),
             no_stop_trim: Some(true),
-            return_token_ids: self.encoder.is_some().then_some(true),
             ..ChatRequest::default()
         })
     }
@@ -256,11 +261,18 @@ impl EnginePolicy {
     }
 
     /// Plays one step through the engine: encoded off the executor, sent, read; the engine's
-    /// prompt token ids checked against the in-process encoder's when both are at hand.
+    /// prompt token ids checked against the in-process encoder's when both are at hand (one
+    /// step in [`CHECK_EVERY`]).
     pub async fn act(&self, s: EngineStep) -> Result<Decision, EngineError> {
         let weights = self.current();
         let this = self.clone();
         let name = weights.name.clone();
+        let checked = self.encoder.is_some()
+            && self
+                .checks
+                .steps
+                .fetch_add(1, Ordering::Relaxed)
+                .is_multiple_of(CHECK_EVERY);
         let (request, local, obs) = tokio::task::spawn_blocking(move || {
             let input = StepInput {
                 instruction: &s.task.instruction,
@@ -269,8 +281,9 @@ impl EnginePolicy {
                 history: s.history.clone(),
                 seed: step_seed(this.seed, &s.episode, s.step),
             };
-            let request = this.request(&input, &name)?;
-            let local = match &this.encoder {
+            let mut request = this.request(&input, &name)?;
+            request.return_token_ids = checked.then_some(true);
+            let local = match this.encoder.as_ref().filter(|_| checked) {
                 Some(enc) => Some(
                     enc.encode(&input.context(), Some(s.obs.screenshot.as_ref()))
                         .map_err(|e| EngineError::Prompt(e.to_string()))?
