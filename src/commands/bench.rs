@@ -35,8 +35,8 @@ use sega_actors::trajectory::read_episodes;
 use crate::cli::BenchArgs;
 
 pub mod adb;
-pub mod evolve;
 pub mod cluster;
+pub mod evolve;
 pub mod soak;
 
 #[derive(Default)]

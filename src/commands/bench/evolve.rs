@@ -37,7 +37,9 @@ use sega_actors::learner::evolve::GrpoConfig;
 use sega_actors::learner::schedule::CosineSchedule;
 use sega_actors::memory::episodic::DEFAULT_HORIZON;
 use sega_actors::prompt::PromptTemplate;
-use sega_actors::protocol::learner::{LearnerMessage, LearnerStatus, TrainingContext};
+use sega_actors::protocol::learner::{
+    LearnerMessage, LearnerStatus, SamplingServer, TrainingContext,
+};
 use sega_actors::rollout::{self, BatchConfig, RestartPolicy, RolloutConfig, Timeouts};
 use sega_actors::task::TaskInstance;
 use sega_actors::telemetry;
@@ -320,7 +322,7 @@ async fn lockstep(args: &BenchEvolveArgs, snap: &Snapshotter) -> anyhow::Result<
     let (server, thread) = ModelServer::spawn(checkpoint, spec(args, None).serve, 0)?;
     let source: sega_actors::protocol::learner::ServerSource = {
         let server = server.clone();
-        Arc::new(move || Some(server.clone()))
+        Arc::new(move || Some(SamplingServer::Model(server.clone())))
     };
     let (learner, join) = Actor::spawn(
         None,

@@ -2,16 +2,20 @@
 //! from [`step_messages`], the screenshot as a PNG image part, the step's sampling seed), and
 //! the answer is read exactly as the in-process model's is ([`read_decision`]), its per-token
 //! log-probabilities kept. Publishing weights loads the adapter into the engine under a name of
-//! its version; later requests name it, and a failed load keeps the previous one serving.
+//! its version; later requests name it, and a failed load keeps the previous one serving. The
+//! learner samples its GRPO groups through the same policy ([`EnginePolicy::sample`]), the
+//! completions' token ids and log-probabilities as the engine returned them.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
-use image::{buffer::ConvertBuffer, RgbImage};
+use image::{buffer::ConvertBuffer, RgbImage, RgbaImage};
 
-use super::{EngineClient, EngineError};
+use super::{check_prompt, EngineClient, EngineError};
 use crate::inference::model::chat::{Content, Message};
-use crate::inference::model::encoder::step_messages;
+use crate::inference::model::encoder::{step_messages, PromptEncoder};
+use crate::inference::model::sampling::SamplingParams;
 use crate::inference::model_policy::{read_decision, step_seed, Decoding, StepInput};
 use crate::inference::openai::request::png_data_url;
 use crate::inference::openai::wire::{
@@ -20,7 +24,7 @@ use crate::inference::openai::wire::{
 use crate::inference::policy::{Decision, Policy, PolicyError};
 use crate::memory::StepContext;
 use crate::observation::Observation;
-use crate::prompt::PromptTemplate;
+use crate::prompt::{PromptContext, PromptTemplate};
 use crate::task::TaskInstance;
 use crate::telemetry;
 
@@ -32,6 +36,9 @@ const ANSWER_END: &str = "</Answer>";
 pub struct EngineWeights {
     pub name: String,
     pub version: u64,
+    /// The adapter directory loaded under `name` (`None`: the base model), kept to load it
+    /// again into an engine that restarted and forgot it.
+    pub adapter: Option<String>,
 }
 
 /// A policy served by an OpenAI-compatible engine (clones share the client and the weights).
@@ -43,6 +50,35 @@ pub struct EnginePolicy {
     /// Base of every step's sampling seed, as in-process.
     pub seed: u64,
     current: Arc<Mutex<EngineWeights>>,
+    /// The in-process encoder of the same checkpoint, when there is one here: one step in
+    /// [`CHECK_EVERY`] (the first among them) then asks for the prompt's token ids and checks
+    /// the engine's against it.
+    encoder: Option<Arc<PromptEncoder>>,
+    checks: Arc<PromptChecks>,
+}
+
+/// Rollout steps between two prompt token checks: a tokenizer or chat template that differs
+/// differs on every prompt, and a check encodes the prompt a second time, here.
+pub const CHECK_EVERY: u64 = 64;
+
+/// Prompt token checks this policy made: (matched, mismatched), and the steps played.
+#[derive(Debug, Default)]
+struct PromptChecks {
+    steps: AtomicU64,
+    matched: AtomicU64,
+    mismatched: AtomicU64,
+}
+
+/// One GRPO group member as the engine sampled it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EngineSample {
+    /// The completion's token ids, the end-of-turn token included when it ended the answer.
+    pub tokens: Vec<u32>,
+    pub logprobs: Vec<f32>,
+    /// The policy version of the weights the request named.
+    pub version: u64,
+    /// The prompt as the engine tokenized it, when it said.
+    pub prompt_ids: Option<Vec<u32>>,
 }
 
 /// One step, owned (it crosses onto the blocking pool to be encoded).
@@ -65,6 +101,7 @@ impl EnginePolicy {
         let current = EngineWeights {
             name: client.cfg.model.clone(),
             version: 0,
+            adapter: None,
         };
         EnginePolicy {
             client: Arc::new(client),
@@ -72,7 +109,34 @@ impl EnginePolicy {
             decoding,
             seed,
             current: Arc::new(Mutex::new(current)),
+            encoder: None,
+            checks: Arc::default(),
         }
+    }
+
+    /// The same policy checking every answer's prompt token ids against `encoder`'s (the
+    /// engine's checkpoint's tokenizer and image processor, present here).
+    pub fn with_encoder(mut self, encoder: PromptEncoder) -> Self {
+        self.encoder = Some(Arc::new(encoder));
+        self
+    }
+
+    /// Prompt token checks made so far: (matched, mismatched).
+    pub fn prompt_checks(&self) -> (u64, u64) {
+        (
+            self.checks.matched.load(Ordering::Relaxed),
+            self.checks.mismatched.load(Ordering::Relaxed),
+        )
+    }
+
+    /// Checks the engine's prompt token ids (`remote`, when it returned them) against the
+    /// in-process encoder's `local` (see [`check_prompt`]).
+    pub fn check(&self, local: &[u32], remote: Option<&[u32]>) {
+        match check_prompt(local, remote) {
+            Some(true) => self.checks.matched.fetch_add(1, Ordering::Relaxed),
+            Some(false) => self.checks.mismatched.fetch_add(1, Ordering::Relaxed),
+            None => 0,
+        };
     }
 
     /// The weights requests name now.
@@ -83,16 +147,31 @@ impl EnginePolicy {
             .clone()
     }
 
+    /// The chat of a context as OpenAI messages, the screenshot a PNG image part when the
+    /// policy takes images and there is one (as [`PromptEncoder::encode`] attaches it).
+    fn messages(
+        &self,
+        ctx: &PromptContext,
+        screenshot: Option<&RgbaImage>,
+    ) -> Result<Vec<WireMessage>, EngineError> {
+        let shot = screenshot.filter(|_| self.decoding.image);
+        let url = match shot {
+            Some(shot) => {
+                let rgb: RgbImage = shot.convert();
+                png_data_url(&rgb).map_err(|e| EngineError::Prompt(e.to_string()))?
+            }
+            None => String::new(),
+        };
+        let messages = step_messages(&self.template, ctx, shot.is_some());
+        Ok(messages.iter().map(|m| wire_message(m, &url)).collect())
+    }
+
     /// The chat-completions request of a step, for the weights `model` names.
     pub fn request(&self, step: &StepInput, model: &str) -> Result<ChatRequest, EngineError> {
-        let ctx = step.context();
-        let messages = step_messages(&self.template, &ctx, self.decoding.image);
-        let rgb: RgbImage = step.obs.screenshot.as_ref().convert();
-        let url = png_data_url(&rgb).map_err(|e| EngineError::Prompt(e.to_string()))?;
         let d = &self.decoding;
         Ok(ChatRequest {
             model: model.to_string(),
-            messages: messages.iter().map(|m| wire_message(m, &url)).collect(),
+            messages: self.messages(&step.context(), Some(step.obs.screenshot.as_ref()))?,
             temperature: Some(d.temperature),
             top_p: Some(d.top_p),
             top_k: (d.top_k > 0).then_some(d.top_k as i64),
@@ -103,6 +182,64 @@ impl EnginePolicy {
             include_stop_str_in_output: Some(true),
             no_stop_trim: Some(true),
             ..ChatRequest::default()
+        })
+    }
+
+    /// The request of one GRPO group member: the learner's context and screenshot, sampled
+    /// with `sampling`, ended only by the end-of-turn token (as the in-process learner
+    /// samples), with the token ids and log-probabilities asked for.
+    pub fn group_request(
+        &self,
+        ctx: &PromptContext,
+        screenshot: Option<&RgbaImage>,
+        sampling: &SamplingParams,
+        max_new_tokens: usize,
+    ) -> Result<ChatRequest, EngineError> {
+        Ok(ChatRequest {
+            messages: self.messages(ctx, screenshot)?,
+            temperature: Some(sampling.temperature),
+            top_p: Some(sampling.top_p),
+            top_k: (sampling.top_k > 0).then_some(sampling.top_k as i64),
+            max_tokens: Some(max_new_tokens),
+            seed: Some(sampling.seed),
+            logprobs: Some(true),
+            return_token_ids: Some(true),
+            ..ChatRequest::default()
+        })
+    }
+
+    /// Samples `request` (a [`EnginePolicy::group_request`]) from the weights served now:
+    /// the completion's token ids and log-probabilities, one each, and the version named.
+    pub async fn sample(&self, mut request: ChatRequest) -> Result<EngineSample, EngineError> {
+        let weights = self.current();
+        request.model = weights.name.clone();
+        let answer = self.chat_as(&request, &weights).await?;
+        served_as(&answer, &weights.name)?;
+        let choice = first(&answer)?;
+        let tokens = choice.token_ids.clone().ok_or_else(|| {
+            EngineError::Malformed(
+                "the engine returned no completion token ids: the learner trains on the tokens \
+                 it sampled (vLLM 0.10.2 or later returns them with return_token_ids)"
+                    .into(),
+            )
+        })?;
+        let logprobs: Vec<f32> = choice
+            .logprobs
+            .as_ref()
+            .map(|l| l.content.iter().map(|t| t.logprob).collect())
+            .unwrap_or_default();
+        if logprobs.len() != tokens.len() {
+            return Err(EngineError::Malformed(format!(
+                "{} token ids but {} log-probabilities",
+                tokens.len(),
+                logprobs.len()
+            )));
+        }
+        Ok(EngineSample {
+            tokens,
+            logprobs,
+            version: weights.version,
+            prompt_ids: answer.prompt_token_ids,
         })
     }
 
@@ -123,11 +260,20 @@ impl EnginePolicy {
         read_decision(&self.template, text, obs, version, logprobs)
     }
 
-    /// Plays one step through the engine: encoded off the executor, sent, read.
+    /// Plays one step through the engine: encoded off the executor, sent, read; the engine's
+    /// prompt token ids checked against the in-process encoder's when both are at hand (one
+    /// step in [`CHECK_EVERY`]).
     pub async fn act(&self, s: EngineStep) -> Result<Decision, EngineError> {
         let weights = self.current();
         let this = self.clone();
-        let (request, obs) = tokio::task::spawn_blocking(move || {
+        let name = weights.name.clone();
+        let checked = self.encoder.is_some()
+            && self
+                .checks
+                .steps
+                .fetch_add(1, Ordering::Relaxed)
+                .is_multiple_of(CHECK_EVERY);
+        let (request, local, obs) = tokio::task::spawn_blocking(move || {
             let input = StepInput {
                 instruction: &s.task.instruction,
                 obs: &s.obs,
@@ -135,15 +281,49 @@ impl EnginePolicy {
                 history: s.history.clone(),
                 seed: step_seed(this.seed, &s.episode, s.step),
             };
-            this.request(&input, &weights.name)
-                .map(|r| (r, s.obs.clone()))
+            let mut request = this.request(&input, &name)?;
+            request.return_token_ids = checked.then_some(true);
+            let local = match this.encoder.as_ref().filter(|_| checked) {
+                Some(enc) => Some(
+                    enc.encode(&input.context(), Some(s.obs.screenshot.as_ref()))
+                        .map_err(|e| EngineError::Prompt(e.to_string()))?
+                        .ids,
+                ),
+                None => None,
+            };
+            Ok::<_, EngineError>((request, local, s.obs.clone()))
         })
         .await
         .map_err(|e| EngineError::Prompt(e.to_string()))??;
-        let answer = self.client.chat(&request).await?;
+        let answer = self.chat_as(&request, &weights).await?;
+        served_as(&answer, &weights.name)?;
+        if let Some(local) = &local {
+            self.check(local, answer.prompt_token_ids.as_deref());
+        }
         metrics::counter!(telemetry::GENERATED_TOKENS)
             .increment(answer.usage.as_ref().map_or(0, |u| u.completion_tokens) as u64);
         Ok(self.decide(first(&answer)?, &obs, weights.version))
+    }
+
+    /// A chat completion from `weights`. An engine that answers 404 for an adapter this policy
+    /// loaded has restarted and forgotten it (vLLM keeps run-time adapters in memory only):
+    /// the adapter is loaded again, once, and the request sent again.
+    async fn chat_as(
+        &self,
+        request: &ChatRequest,
+        weights: &EngineWeights,
+    ) -> Result<ChatCompletion, EngineError> {
+        let answer = self.client.chat(request).await;
+        let (Err(EngineError::Status { code: 404, .. }), Some(path)) = (&answer, &weights.adapter)
+        else {
+            return answer;
+        };
+        tracing::warn!(
+            adapter = %weights.name,
+            "the engine does not know the adapter it loaded (restarted?): loading it again"
+        );
+        self.client.load_adapter(&weights.name, path).await?;
+        self.client.chat(request).await
     }
 
     /// Serves `adapter` as `version` from the next request on (`None`: the base model). A
@@ -153,8 +333,8 @@ impl EnginePolicy {
         version: u64,
         adapter: Option<PathBuf>,
     ) -> Result<u64, EngineError> {
-        let name = match &adapter {
-            None => self.client.cfg.model.clone(),
+        let (name, path) = match &adapter {
+            None => (self.client.cfg.model.clone(), None),
             Some(dir) => {
                 let name = format!("{}-v{version}", self.client.cfg.model);
                 let path = dir
@@ -163,13 +343,17 @@ impl EnginePolicy {
                     .to_string_lossy()
                     .into_owned();
                 self.client.load_adapter(&name, &path).await?;
-                name
+                (name, Some(path))
             }
         };
         *self
             .current
             .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner) = EngineWeights { name, version };
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = EngineWeights {
+            name,
+            version,
+            adapter: path,
+        };
         Ok(version)
     }
 
@@ -184,8 +368,9 @@ impl EnginePolicy {
             role: role.into(),
             content: WireContent::Text(t.into()),
         };
+        let weights = self.current();
         let request = ChatRequest {
-            model: self.current().name,
+            model: weights.name.clone(),
             messages: vec![text("system", system), text("user", user)],
             temperature: Some(0.0),
             max_tokens: Some(max_new_tokens),
@@ -195,9 +380,21 @@ impl EnginePolicy {
             no_stop_trim: Some(true),
             ..ChatRequest::default()
         };
-        let answer = self.client.chat(&request).await?;
+        let answer = self.chat_as(&request, &weights).await?;
         Ok(first(&answer)?.message.content.clone().unwrap_or_default())
     }
+}
+
+/// An answer must come from the weights asked for: an engine that names other weights in
+/// `model` (OpenAI-compatible servers echo the name requested) served another version.
+fn served_as(answer: &ChatCompletion, name: &str) -> Result<(), EngineError> {
+    if answer.model.is_empty() || answer.model == name {
+        return Ok(());
+    }
+    Err(EngineError::Malformed(format!(
+        "asked for {name:?} and the engine answered as {:?}",
+        answer.model
+    )))
 }
 
 /// The answer's first choice ([`check_completion`](super::check_completion) guarantees one).
@@ -359,6 +556,21 @@ mod tests {
             vec![rgb],
             "the screenshot arrives pixel for pixel"
         );
+    }
+
+    #[test]
+    fn an_answer_from_other_weights_is_refused() {
+        let answer = |model: &str| ChatCompletion {
+            model: model.into(),
+            ..ChatCompletion::default()
+        };
+        assert!(served_as(&answer("sega-v2"), "sega-v2").is_ok());
+        assert!(
+            served_as(&answer(""), "sega-v2").is_ok(),
+            "an engine that names none"
+        );
+        let e = served_as(&answer("sega-v1"), "sega-v2").unwrap_err();
+        assert!(e.retryable() && e.to_string().contains("sega-v1"), "{e}");
     }
 
     #[test]
