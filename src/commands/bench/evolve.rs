@@ -15,8 +15,9 @@
 //!   trajectories/h).
 //!
 //! Printed for each: wall time to the same work, trajectories/h, GRPO steps/h and the mean
-//! staleness of the data the learner trained on (lock-step's is 0 by construction: a round
-//! trains exactly the version that collected it).
+//! staleness (learner version − data version) of what the learner admitted. Lock-step's first
+//! step of a round trains the version that collected the data and each later one a version
+//! further, so its bound is raised to `steps_per_round - 1`; the asynchronous run keeps 1.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -312,7 +313,12 @@ fn mean_staleness(snap: &Snapshotter) -> f64 {
 /// Collect a round, stop, train on it, publish, resume with the new adapter.
 async fn lockstep(args: &BenchEvolveArgs, snap: &Snapshotter) -> anyhow::Result<Side> {
     let dir = args.out.join("lockstep");
-    let cfg = learner_config(args, dir.join("learner"));
+    // A round's data trains all its steps: the last of them is `steps_per_round - 1` versions
+    // past the data, which the staleness bound must admit.
+    let cfg = LearnerConfig {
+        max_staleness: args.steps_per_round.saturating_sub(1).max(1),
+        ..learner_config(args, dir.join("learner"))
+    };
     let checkpoint = Checkpoint::load(
         &args.model,
         &candle_core::Device::Cpu,
@@ -411,6 +417,7 @@ async fn asynchronous(
     let learner = learner_config(args, dir.join("learner"));
     // Room to keep collecting while the learner catches up.
     let tasks = suite(args, 0, 4 * episodes);
+    let total = tasks.len();
     let cfg = rollout_config(
         args,
         dir.join("run"),
@@ -431,7 +438,24 @@ async fn asynchronous(
         recorded >= episodes,
         "the asynchronous rollout ended after {recorded} of {episodes} episodes"
     );
-    until_steps(&learner, steps, started + Duration::from_secs(3600)).await?;
+    let deadline = started + Duration::from_secs(3600);
+    let mut tick = tokio::time::interval(Duration::from_millis(20));
+    loop {
+        tick.tick().await;
+        let s = status(&learner).await?;
+        if s.step >= steps {
+            break;
+        }
+        let played = handle.logged(0).await;
+        anyhow::ensure!(
+            !(played >= total && s.pending < args.contexts_per_step) && Instant::now() < deadline,
+            "the asynchronous rollout played {played} episodes and its learner took {} of {steps} \
+             steps ({} contexts dropped as stale past the bound of 1): raise --episodes-per-round \
+             or lower --steps-per-round",
+            s.step,
+            s.dropped_stale
+        );
+    }
     let secs = started.elapsed().as_secs_f64();
     let episodes = handle.logged(0).await;
     let steps = status(&learner).await?.step;
