@@ -348,6 +348,10 @@ pub struct EngineFlags {
     /// A file holding the engine's bearer token (else SEGA_API_KEY).
     #[arg(long)]
     pub api_key_file: Option<PathBuf>,
+    /// Where published adapters are loaded: `vllm` (`/v1/load_lora_adapter`, also `segactl
+    /// serve`) or `sglang` (`/load_lora_adapter` at the server's root) [default: vllm].
+    #[arg(long)]
+    pub engine_flavor: Option<String>,
     /// One engine attempt's limit, ms [default: 60000].
     #[arg(long)]
     pub engine_timeout_ms: Option<u64>,

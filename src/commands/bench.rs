@@ -362,6 +362,7 @@ fn through_serve(
     let client = EngineClient::new(EngineConfig {
         base_url: url,
         model: "sega".into(),
+        flavor: Default::default(),
         api_key: None,
         timeout: Duration::from_secs(600),
         retry: RetryPolicy::default(),

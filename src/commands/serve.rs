@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Args;
 use sega_actors::inference::engine::policy::EnginePolicy;
-use sega_actors::inference::engine::{EngineClient, EngineConfig, RetryPolicy};
+use sega_actors::inference::engine::{EngineClient, EngineConfig, EngineFlavor, RetryPolicy};
 use sega_actors::inference::model::encoder::PromptEncoder;
 use sega_actors::inference::model::server::{Scheduling, ServeConfig};
 use sega_actors::inference::openai::request::Limits;
@@ -130,6 +130,8 @@ pub struct EngineSettings {
     pub inference: Option<String>,
     pub model: String,
     pub api_key_file: Option<PathBuf>,
+    /// `--engine-flavor`, checked when the engine policy is built.
+    pub flavor_name: Option<String>,
     pub timeout_ms: u64,
     pub retries: u32,
     pub max_in_flight: usize,
@@ -141,6 +143,7 @@ impl Default for EngineSettings {
             inference: None,
             model: "sega".into(),
             api_key_file: None,
+            flavor_name: None,
             timeout_ms: 60_000,
             retries: 3,
             max_in_flight: 64,
@@ -158,6 +161,9 @@ impl EngineSettings {
         }
         if let Some(p) = &f.api_key_file {
             self.api_key_file = Some(p.clone());
+        }
+        if let Some(v) = &f.engine_flavor {
+            self.flavor_name = Some(v.clone());
         }
         if let Some(t) = f.engine_timeout_ms {
             self.timeout_ms = t;
@@ -187,9 +193,16 @@ impl EngineSettings {
             "--engine-max-in-flight must be at least 1"
         );
         model.check_decoding()?;
+        let flavor = match &self.flavor_name {
+            Some(v) => {
+                EngineFlavor::parse(v).map_err(|e| anyhow::anyhow!("--engine-flavor {e}"))?
+            }
+            None => EngineFlavor::default(),
+        };
         let client = EngineClient::new(EngineConfig {
             base_url,
             model: self.model.clone(),
+            flavor,
             api_key: api_key(self.api_key_file.as_deref())?,
             timeout: Duration::from_millis(self.timeout_ms),
             retry: RetryPolicy {

@@ -85,6 +85,8 @@ pub struct EngineConfig {
     pub base_url: String,
     /// The served model's name (the base; adapters are named as they are loaded).
     pub model: String,
+    /// Where weight sync loads adapters.
+    pub flavor: EngineFlavor,
     pub api_key: Option<String>,
     /// One attempt's limit.
     pub timeout: Duration,
@@ -106,6 +108,38 @@ impl EngineConfig {
     }
 }
 
+/// Whose adapter-loading endpoint weight sync posts to. Both take vLLM's body
+/// (`{"lora_name", "lora_path"}`); they differ in where it lives.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum EngineFlavor {
+    /// vLLM (and `segactl serve`): `POST {base}/load_lora_adapter`, under `/v1`.
+    #[default]
+    Vllm,
+    /// SGLang: `POST /load_lora_adapter` at the server's root, with no `/v1` prefix.
+    Sglang,
+}
+
+impl EngineFlavor {
+    pub fn parse(s: &str) -> Result<EngineFlavor, String> {
+        match s {
+            "vllm" => Ok(EngineFlavor::Vllm),
+            "sglang" => Ok(EngineFlavor::Sglang),
+            other => Err(format!("{other:?}: expected vllm or sglang")),
+        }
+    }
+
+    /// The adapter-loading URL of an engine whose API base is `base_url` (ending in `/v1`).
+    pub fn load_url(self, base_url: &str) -> String {
+        match self {
+            EngineFlavor::Vllm => format!("{base_url}/load_lora_adapter"),
+            EngineFlavor::Sglang => {
+                let root = base_url.strip_suffix("/v1").unwrap_or(base_url);
+                format!("{root}/load_lora_adapter")
+            }
+        }
+    }
+}
+
 /// An HTTP client of one engine.
 pub struct EngineClient {
     pub cfg: EngineConfig,
@@ -123,14 +157,24 @@ impl EngineClient {
         Ok(EngineClient { cfg, http, slots })
     }
 
-    /// One attempt: POSTs `body` to `path`; the answer's body on a 2xx.
+    /// One attempt: POSTs `body` to `path` under the API base; the answer's body on a 2xx.
     async fn post(
         &self,
         op: &'static str,
         path: &str,
         body: &impl Serialize,
     ) -> Result<Vec<u8>, EngineError> {
-        let url = format!("{}{path}", self.cfg.base_url);
+        self.post_to(op, format!("{}{path}", self.cfg.base_url), body)
+            .await
+    }
+
+    /// One attempt: POSTs `body` to `url`; the answer's body on a 2xx.
+    async fn post_to(
+        &self,
+        op: &'static str,
+        url: String,
+        body: &impl Serialize,
+    ) -> Result<Vec<u8>, EngineError> {
         let mut req = self.http.post(&url).json(body);
         if let Some(key) = &self.cfg.api_key {
             req = req.bearer_auth(key);
@@ -178,26 +222,37 @@ impl EngineClient {
         answer
     }
 
-    /// Loads a PEFT adapter into the engine as `name` (vLLM's `/v1/load_lora_adapter`;
-    /// `segactl serve` answers the same).
+    /// Loads a PEFT adapter into the engine as `name`, at the flavor's endpoint (vLLM's
+    /// `/v1/load_lora_adapter` or SGLang's `/load_lora_adapter`; `segactl serve` answers
+    /// both). An answer saying `"success": false` (SGLang's way) is a failed load.
     pub async fn load_adapter(&self, name: &str, path: &str) -> Result<(), EngineError> {
         let body = LoadLora {
             lora_name: name.to_string(),
             lora_path: path.to_string(),
         };
+        let url = self.cfg.flavor.load_url(&self.cfg.base_url);
         let started = Instant::now();
         let answer = self
             .cfg
             .retry
             .run("load adapter", |_| async {
-                self.post("load adapter", "/load_lora_adapter", &body)
-                    .await
-                    .map(drop)
+                let bytes = self.post_to("load adapter", url.clone(), &body).await?;
+                refused_load(&bytes).map_or(Ok(()), Err)
             })
             .await;
         record("load_adapter", &answer, started);
         answer
     }
+}
+
+/// A 2xx answer to an adapter load that still says it failed: `{"success": false, ...}`.
+fn refused_load(bytes: &[u8]) -> Option<EngineError> {
+    let v: serde_json::Value = serde_json::from_slice(bytes).ok()?;
+    (v.get("success") == Some(&serde_json::Value::Bool(false))).then(|| EngineError::Status {
+        op: "load adapter",
+        code: 200,
+        body: String::from_utf8_lossy(&bytes[..bytes.len().min(500)]).into_owned(),
+    })
 }
 
 fn record<T>(op: &'static str, answer: &Result<T, EngineError>, started: Instant) {
@@ -277,6 +332,31 @@ mod tests {
         );
         assert!(EngineConfig::parse_spec("http://x/v1").is_err());
         assert!(EngineConfig::parse_spec("openai:ftp://x").is_err());
+    }
+
+    #[test]
+    fn each_flavor_loads_adapters_where_its_engine_listens() {
+        let base = "http://gpu:30000/v1";
+        assert_eq!(
+            EngineFlavor::Vllm.load_url(base),
+            "http://gpu:30000/v1/load_lora_adapter"
+        );
+        assert_eq!(
+            EngineFlavor::Sglang.load_url(base),
+            "http://gpu:30000/load_lora_adapter"
+        );
+        assert_eq!(EngineFlavor::parse("sglang"), Ok(EngineFlavor::Sglang));
+        assert!(EngineFlavor::parse("tgi").is_err());
+    }
+
+    #[test]
+    fn a_load_answered_200_with_success_false_is_refused_and_not_retried() {
+        let err = refused_load(br#"{"success": false, "error_message": "rank too large"}"#)
+            .expect("a refusal");
+        assert!(err.to_string().contains("rank too large"), "{err}");
+        assert!(!err.retryable());
+        assert!(refused_load(br#"{"success": true}"#).is_none());
+        assert!(refused_load(b"Success: LoRA adapter 'a' added successfully.").is_none());
     }
 
     #[test]

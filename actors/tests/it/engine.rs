@@ -17,7 +17,9 @@ use axum::routing::post;
 use candle_core::{DType, Device, Tensor};
 use sega_actors::emulator::sim::tasks;
 use sega_actors::inference::engine::policy::{EnginePolicy, EngineStep, CHECK_EVERY};
-use sega_actors::inference::engine::{EngineClient, EngineConfig, EngineError, RetryPolicy};
+use sega_actors::inference::engine::{
+    EngineClient, EngineConfig, EngineError, EngineFlavor, RetryPolicy,
+};
 use sega_actors::inference::model::config::Config;
 use sega_actors::inference::model::encoder::PromptEncoder;
 use sega_actors::inference::model::lora::LoraConfig;
@@ -135,6 +137,7 @@ fn client(base_url: &str, retries: u32, timeout: Duration) -> EngineClient {
     EngineClient::new(EngineConfig {
         base_url: base_url.into(),
         model: "sega".into(),
+        flavor: Default::default(),
         api_key: None,
         timeout,
         retry: RetryPolicy {
@@ -320,6 +323,33 @@ async fn an_adapter_loaded_over_http_serves_the_next_requests() {
     // The base model is one request away: its name swaps the adapter out again.
     assert_eq!(e.publish(0, None).await.unwrap(), 0);
     assert_eq!(through(&e).await.output, base.output);
+}
+
+/// SGLang loads adapters at `/load_lora_adapter` on the server's root: weight sync of that
+/// flavor posts there (segactl serve answers both paths) and the next requests are served by
+/// the adapter.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sglang_flavor_loads_adapters_at_the_servers_root() {
+    let adapter = random_adapter(&tiny(), "sglang");
+    let url = start_server(None).await;
+    let mut c = client(&url, 0, Duration::from_secs(120));
+    c.cfg.flavor = EngineFlavor::Sglang;
+    let e = EnginePolicy::new(c, template(), decoding(), 3);
+    let tuned = in_process(Some(adapter.clone()));
+    assert_eq!(e.publish(1, Some(adapter)).await.unwrap(), 1);
+    let after = through(&e).await;
+    assert_eq!((&after.output, after.version), (&tuned.output, 1));
+    // Against a server that has only the root path, SGLang's load lands and vLLM's does not.
+    let root_only = axum::Router::new().route(
+        "/load_lora_adapter",
+        axum::routing::post(|| async { r#"{"success": true}"# }),
+    );
+    let mut c = client(&listen(root_only).await, 0, Duration::from_secs(5));
+    c.cfg.flavor = EngineFlavor::Sglang;
+    c.load_adapter("x", "/adapters/x").await.unwrap();
+    c.cfg.flavor = EngineFlavor::Vllm;
+    let err = c.load_adapter("x", "/adapters/x").await.unwrap_err();
+    assert!(err.to_string().contains("404"), "{err}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -508,6 +508,7 @@ mod tests {
         let client = EngineClient::new(EngineConfig {
             base_url: "http://127.0.0.1:9/v1".into(),
             model: "sega".into(),
+            flavor: Default::default(),
             api_key: None,
             timeout: Duration::from_secs(1),
             retry: RetryPolicy::default(),

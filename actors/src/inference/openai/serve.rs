@@ -3,7 +3,8 @@
 //! the prompt work to the blocking pool, queue the request on the model thread (the same
 //! continuously batching [`ModelServer`] rollouts use) and wait for it off the executor.
 //!
-//! Routes: `POST /v1/chat/completions`, `GET /v1/models`, `POST /v1/load_lora_adapter`,
+//! Routes: `POST /v1/chat/completions`, `GET /v1/models`, `POST /v1/load_lora_adapter` (and
+//! SGLang's `POST /load_lora_adapter`),
 //! `GET /health` (the only one without the token).
 
 use std::path::PathBuf;
@@ -108,6 +109,8 @@ pub fn router(state: Arc<ServeState>, body_limit: usize) -> Router {
         .route("/v1/models", get(models))
         .route("/v1/chat/completions", post(chat_completions))
         .route("/v1/load_lora_adapter", post(load_lora_adapter))
+        // SGLang's path for the same request, so `--engine-flavor sglang` is tested here.
+        .route("/load_lora_adapter", post(load_lora_adapter))
         .layer(DefaultBodyLimit::max(body_limit))
         .with_state(state)
 }
