@@ -4,7 +4,8 @@ use std::sync::Arc;
 
 use ractor::RpcReplyPort;
 
-use super::learner::SamplingServer;
+use crate::inference::engine::policy::EnginePolicy;
+use crate::inference::model::server::ModelServer;
 use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::task::TaskInstance;
@@ -53,3 +54,34 @@ pub enum InferenceMessage {
 
 // ractor_cluster switches on ractor's `cluster` feature: local messages say so explicitly.
 impl ractor::Message for InferenceMessage {}
+
+/// Where the learner samples its GRPO groups and publishes its adapters: what the Inference
+/// actor serves (`InferenceMessage::Server`), so it lives here (`protocol::learner` re-exports it).
+#[derive(Clone)]
+pub enum SamplingServer {
+    /// The in-process model thread: the groups join the rollout's continuous batch, and a
+    /// publication swaps the adapter in there.
+    Model(ModelServer),
+    /// An OpenAI-compatible engine (the rollout's): the groups are chat completions whose
+    /// token ids and log-probabilities come back with them, and a publication loads the
+    /// adapter into the engine. Driven on `runtime` from the learner's own thread.
+    Engine {
+        policy: EnginePolicy,
+        runtime: tokio::runtime::Handle,
+    },
+}
+
+impl SamplingServer {
+    /// Whether `self` and `other` are the same server (a new one starts from the bare base and
+    /// needs the learner's weights republished).
+    pub fn same(&self, other: &SamplingServer) -> bool {
+        match (self, other) {
+            (SamplingServer::Model(a), SamplingServer::Model(b)) => a.same_server(b),
+            (
+                SamplingServer::Engine { policy: a, .. },
+                SamplingServer::Engine { policy: b, .. },
+            ) => Arc::ptr_eq(&a.client, &b.client),
+            _ => false,
+        }
+    }
+}

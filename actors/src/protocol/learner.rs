@@ -7,9 +7,8 @@ use ractor::rpc::CallResult;
 use ractor::RpcReplyPort;
 use serde::Serialize;
 
+pub use super::inference::SamplingServer;
 use super::{InferenceMessage, Peers};
-use crate::inference::engine::policy::EnginePolicy;
-use crate::inference::model::server::ModelServer;
 
 use crate::learner::dataset::Example;
 use crate::learner::evolve::GrpoStep;
@@ -54,36 +53,6 @@ pub enum LearnerMessage {
     },
     /// The learner thread failed: the actor stops with the error for its supervisor.
     Failed(String),
-}
-
-/// Where the learner samples its GRPO groups and publishes its adapters.
-#[derive(Clone)]
-pub enum SamplingServer {
-    /// The in-process model thread: the groups join the rollout's continuous batch, and a
-    /// publication swaps the adapter in there.
-    Model(ModelServer),
-    /// An OpenAI-compatible engine (the rollout's): the groups are chat completions whose
-    /// token ids and log-probabilities come back with them, and a publication loads the
-    /// adapter into the engine. Driven on `runtime` from the learner's own thread.
-    Engine {
-        policy: EnginePolicy,
-        runtime: tokio::runtime::Handle,
-    },
-}
-
-impl SamplingServer {
-    /// Whether `self` and `other` are the same server (a new one starts from the bare base and
-    /// needs the learner's weights republished).
-    pub fn same(&self, other: &SamplingServer) -> bool {
-        match (self, other) {
-            (SamplingServer::Model(a), SamplingServer::Model(b)) => a.same_server(b),
-            (
-                SamplingServer::Engine { policy: a, .. },
-                SamplingServer::Engine { policy: b, .. },
-            ) => Arc::ptr_eq(&a.client, &b.client),
-            _ => false,
-        }
-    }
 }
 
 /// Gives the learner a server to sample from and publish to; `None` while there is none
