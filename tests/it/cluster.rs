@@ -482,8 +482,13 @@ fn a_node_whose_link_is_cut_mid_run_loses_nothing_and_duplicates_nothing() {
     ns.cut();
     let by_node = c.finish(4);
     assert!(by_node["near"] > 0, "{by_node:?}");
+    // The step timeout fired on the cut node's calls: as the worker's hang check or as the
+    // remote env's own call timeout, whichever of the two 3 s limits came first.
     let text = c.head.text();
-    assert!(text.contains("hung past 3000 ms"), "{text}");
+    assert!(
+        text.contains("hung past 3000 ms") || text.contains("timed out after 3000 ms"),
+        "{text}"
+    );
 }
 
 /// The only node is killed mid-run and started again under the same name: it joins as new
