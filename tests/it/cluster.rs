@@ -76,16 +76,27 @@ impl Proc {
 
     /// Waits until stderr holds a line containing `needle`; returns that line.
     fn wait_line(&mut self, needle: &str) -> String {
+        self.wait_line_any(&[needle])
+    }
+
+    /// Waits until stderr holds a line containing one of `needles`; returns that line.
+    fn wait_line_any(&mut self, needles: &[&str]) -> String {
         let t0 = Instant::now();
+        let needle = needles.join("\" or \"");
+        let found = |text: String| {
+            text.lines()
+                .find(|l| needles.iter().any(|n| l.contains(n)))
+                .map(str::to_string)
+        };
         loop {
-            if let Some(l) = self.text().lines().find(|l| l.contains(needle)) {
-                return l.to_string();
+            if let Some(l) = found(self.text()) {
+                return l;
             }
             if let Ok(Some(st)) = self.child.try_wait() {
                 // The reader may still be draining the pipe.
                 std::thread::sleep(Duration::from_millis(100));
-                if let Some(l) = self.text().lines().find(|l| l.contains(needle)) {
-                    return l.to_string();
+                if let Some(l) = found(self.text()) {
+                    return l;
                 }
                 panic!(
                     "{} exited ({st}) before {needle:?}:\n{}",
@@ -328,6 +339,14 @@ fn a_head_and_two_nodes_record_exactly_the_episodes_asked_each_once() {
     assert!(n2.wait().success(), "{}", n2.text());
 }
 
+/// What the head says of a worker whose node left: stopped by the membership news, or failed
+/// first (its call dropped) and then not restarted; the two race.
+const LEFT: [&str; 2] = ["its node left", "left the cluster"];
+
+fn left(text: &str, node: &str) -> bool {
+    text.contains(LEFT[0]) || text.contains(&format!("node {node} {}", LEFT[1]))
+}
+
 #[test]
 fn a_node_killed_mid_run_loses_nothing_and_duplicates_nothing() {
     let mut c = head("kill", 4);
@@ -350,7 +369,7 @@ fn a_node_killed_mid_run_loses_nothing_and_duplicates_nothing() {
     let by_node = c.finish(4);
     let text = c.head.text();
     assert!(text.contains("cluster: node n2"), "{text}");
-    assert!(text.contains("its node left"), "{text}");
+    assert!(left(&text, "n2"), "{text}");
     assert!(by_node["n1"] > 0, "{by_node:?}");
 }
 
@@ -500,7 +519,7 @@ fn a_node_started_again_after_a_kill_resumes_the_run() {
     first.wait_line("serving 2 devices");
     c.wait_episodes(2);
     first.child.kill().expect("SIGKILL n1");
-    c.head.wait_line("its node left");
+    c.head.wait_line_any(&LEFT);
     let before = c.episodes().len();
     assert!(before < 18, "the run was over before the kill");
     let mut again = c.node("n1", 2, 40);
