@@ -355,7 +355,13 @@ async fn the_sglang_flavor_loads_adapters_at_the_servers_root() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_is_a_400_and_the_bearer_token_is_enforced() {
     let url = start_server(Some("s3cret")).await;
-    let http = reqwest::Client::new();
+    // A connection of its own for every request: the server answers the oversized body's 413
+    // before reading it and closes that connection, which a pooled client would reuse for the
+    // next request (hyper's IncompleteMessage; CI saw it).
+    let http = reqwest::Client::builder()
+        .pool_max_idle_per_host(0)
+        .build()
+        .unwrap();
     let chat = format!("{url}/chat/completions");
     let good = serde_json::json!({"model": "sega", "max_tokens": 2,
         "messages": [{"role": "user", "content": "hi"}]});
