@@ -274,11 +274,13 @@ async fn status(learner: &ractor::ActorRef<LearnerMessage>) -> anyhow::Result<Le
 }
 
 /// Waits until the learner has taken `steps` steps (it has no event for it, so ask every 20 ms:
-/// a step takes seconds).
+/// a step takes seconds); gives up at `deadline`, or as soon as `stuck` explains why the steps
+/// cannot come.
 async fn until_steps(
     learner: &ractor::ActorRef<LearnerMessage>,
     steps: u64,
     deadline: Instant,
+    stuck: impl AsyncFn(&LearnerStatus) -> Option<String>,
 ) -> anyhow::Result<LearnerStatus> {
     let mut tick = tokio::time::interval(Duration::from_millis(20));
     loop {
@@ -286,6 +288,9 @@ async fn until_steps(
         let s = status(learner).await?;
         if s.step >= steps {
             return Ok(s);
+        }
+        if let Some(why) = stuck(&s).await {
+            anyhow::bail!(why);
         }
         anyhow::ensure!(
             Instant::now() < deadline,
@@ -358,7 +363,9 @@ async fn lockstep(args: &BenchEvolveArgs, snap: &Snapshotter) -> anyhow::Result<
         episodes += args.episodes_per_round;
         learner.cast(LearnerMessage::Contexts(contexts))?;
         let target = (round as u64 + 1) * args.steps_per_round;
-        version = until_steps(&learner, target, deadline).await?.version;
+        version = until_steps(&learner, target, deadline, async |_| None)
+            .await?
+            .version;
     }
     let secs = started.elapsed().as_secs_f64();
     let steps = status(&learner).await?.step;
@@ -439,23 +446,18 @@ async fn asynchronous(
         "the asynchronous rollout ended after {recorded} of {episodes} episodes"
     );
     let deadline = started + Duration::from_secs(3600);
-    let mut tick = tokio::time::interval(Duration::from_millis(20));
-    loop {
-        tick.tick().await;
-        let s = status(&learner).await?;
-        if s.step >= steps {
-            break;
-        }
+    let starved = async |s: &LearnerStatus| {
         let played = handle.logged(0).await;
-        anyhow::ensure!(
-            !(played >= total && s.pending < args.contexts_per_step) && Instant::now() < deadline,
-            "the asynchronous rollout played {played} episodes and its learner took {} of {steps} \
-             steps ({} contexts dropped as stale past the bound of 1): raise --episodes-per-round \
-             or lower --steps-per-round",
-            s.step,
-            s.dropped_stale
-        );
-    }
+        (played >= total && s.pending < args.contexts_per_step).then(|| {
+            format!(
+                "the asynchronous rollout played {played} episodes and its learner took {} of \
+                 {steps} steps ({} contexts dropped as stale past the bound of 1): raise \
+                 --episodes-per-round or lower --steps-per-round",
+                s.step, s.dropped_stale
+            )
+        })
+    };
+    until_steps(&learner, steps, deadline, starved).await?;
     let secs = started.elapsed().as_secs_f64();
     let episodes = handle.logged(0).await;
     let steps = status(&learner).await?.step;
