@@ -348,8 +348,10 @@ pub struct EngineFlags {
     /// A file holding the engine's bearer token (else SEGA_API_KEY).
     #[arg(long)]
     pub api_key_file: Option<PathBuf>,
-    /// Where published adapters are loaded: `vllm` (`/v1/load_lora_adapter`, also `segactl
-    /// serve`) or `sglang` (`/load_lora_adapter` at the server's root) [default: vllm].
+    /// The engine's dialect: `vllm` (adapters load at `/v1/load_lora_adapter`, also `segactl
+    /// serve`), `sglang` (`/load_lora_adapter` at the server's root) or `llama-cpp` (llama.cpp's
+    /// server: log-probabilities through `top_logprobs`, its default sampling filters turned
+    /// off; no adapters, no `--learn`) [default: vllm].
     #[arg(long)]
     pub engine_flavor: Option<String>,
     /// One engine attempt's limit, ms [default: 60000].

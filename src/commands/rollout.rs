@@ -14,6 +14,7 @@ use sega_actors::cluster::head::{Head, HeadConfig};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::inference::engine::EngineFlavor;
 use sega_actors::rollout::{
     self, BatchConfig, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
 };
@@ -649,6 +650,12 @@ fn learner_config(
             String::new(),
         ),
         (None, Some(e)) => {
+            anyhow::ensure!(
+                e.client.cfg.flavor != EngineFlavor::LlamaCpp,
+                "--learn cannot sample through llama.cpp's server (--engine-flavor llama-cpp): \
+                 it returns no token ids, and the learner trains on the tokens it sampled, nor \
+                 does it load adapters at run time"
+            );
             let dir = settings.model.dir.clone().context(
                 "--learn with --inference openai:… needs --model DIR: the learner trains its \
                  own copy of the checkpoint the engine serves",

@@ -10,6 +10,7 @@ mod cli;
 mod cluster;
 mod common;
 mod eval;
+mod llama;
 mod memory;
 mod prometheus;
 mod resume;

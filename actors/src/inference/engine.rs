@@ -49,6 +49,8 @@ pub enum EngineError {
     Prompt(String),
     #[error("the engine client cannot be built: {0}")]
     Client(String),
+    #[error("{op}: {why}")]
+    Unsupported { op: &'static str, why: &'static str },
 }
 
 impl EngineError {
@@ -63,6 +65,7 @@ impl EngineError {
             EngineError::Exhausted { .. } => "exhausted",
             EngineError::Prompt(_) => "prompt",
             EngineError::Client(_) => "client",
+            EngineError::Unsupported { .. } => "unsupported",
         }
     }
 
@@ -108,8 +111,10 @@ impl EngineConfig {
     }
 }
 
-/// Whose adapter-loading endpoint weight sync posts to. Both take vLLM's body
-/// (`{"lora_name", "lora_path"}`); they differ in where it lives.
+/// Which engine's dialect of the API to speak: where weight sync loads adapters (vLLM's and
+/// SGLang's take the same `{"lora_name", "lora_path"}` body at different paths), and what a
+/// request must say for the engine to sample the policy's distribution and return its
+/// log-probabilities.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum EngineFlavor {
     /// vLLM (and `segactl serve`): `POST {base}/load_lora_adapter`, under `/v1`.
@@ -117,26 +122,56 @@ pub enum EngineFlavor {
     Vllm,
     /// SGLang: `POST /load_lora_adapter` at the server's root, with no `/v1` prefix.
     Sglang,
+    /// llama.cpp's server as `llama-cpp-python[server]` runs it: no run-time adapter loading,
+    /// log-probabilities only with `top_logprobs`, and sampling filters on by default
+    /// (`top_k` 40, `min_p` 0.05, `repeat_penalty` 1.1) that requests turn off.
+    LlamaCpp,
 }
+
+/// Why weight sync cannot go through llama.cpp's server.
+const LLAMA_CPP_NO_ADAPTERS: &str = "llama.cpp's server loads no adapters at run time (serve \
+                                     a merged GGUF instead, or use vLLM, SGLang or segactl serve)";
 
 impl EngineFlavor {
     pub fn parse(s: &str) -> Result<EngineFlavor, String> {
         match s {
             "vllm" => Ok(EngineFlavor::Vllm),
             "sglang" => Ok(EngineFlavor::Sglang),
-            other => Err(format!("{other:?}: expected vllm or sglang")),
+            "llama-cpp" => Ok(EngineFlavor::LlamaCpp),
+            other => Err(format!("{other:?}: expected vllm, sglang or llama-cpp")),
         }
     }
 
-    /// The adapter-loading URL of an engine whose API base is `base_url` (ending in `/v1`).
-    pub fn load_url(self, base_url: &str) -> String {
+    /// The adapter-loading URL of an engine whose API base is `base_url` (ending in `/v1`),
+    /// or why the engine has none.
+    pub fn load_url(self, base_url: &str) -> Result<String, EngineError> {
         match self {
-            EngineFlavor::Vllm => format!("{base_url}/load_lora_adapter"),
+            EngineFlavor::Vllm => Ok(format!("{base_url}/load_lora_adapter")),
             EngineFlavor::Sglang => {
                 let root = base_url.strip_suffix("/v1").unwrap_or(base_url);
-                format!("{root}/load_lora_adapter")
+                Ok(format!("{root}/load_lora_adapter"))
             }
+            EngineFlavor::LlamaCpp => Err(EngineError::Unsupported {
+                op: "load adapter",
+                why: LLAMA_CPP_NO_ADAPTERS,
+            }),
         }
+    }
+
+    /// `request` as this engine must read it. llama.cpp's server returns log-probabilities
+    /// only when `top_logprobs` is set, and filters what it samples unless told not to: the
+    /// policy's temperature, top-p and top-k alone, as in-process (the log-probabilities it
+    /// returns are the model's, unfiltered, so filtered samples would not be π_old's).
+    pub fn dialect(self, mut request: ChatRequest) -> ChatRequest {
+        if self == EngineFlavor::LlamaCpp {
+            if request.logprobs == Some(true) {
+                request.top_logprobs.get_or_insert(0);
+            }
+            request.top_k.get_or_insert(0);
+            request.min_p.get_or_insert(0.0);
+            request.repeat_penalty.get_or_insert(1.0);
+        }
+        request
     }
 }
 
@@ -230,8 +265,15 @@ impl EngineClient {
             lora_name: name.to_string(),
             lora_path: path.to_string(),
         };
-        let url = self.cfg.flavor.load_url(&self.cfg.base_url);
         let started = Instant::now();
+        let url = match self.cfg.flavor.load_url(&self.cfg.base_url) {
+            Ok(url) => url,
+            Err(e) => {
+                let answer = Err(e);
+                record("load_adapter", &answer, started);
+                return answer;
+            }
+        };
         let answer = self
             .cfg
             .retry
@@ -312,8 +354,8 @@ pub fn check_completion(bytes: &[u8], logprobs: bool) -> Result<ChatCompletion, 
             .is_none_or(|l| l.content.is_empty())
     {
         return Err(EngineError::Malformed(
-            "log-probabilities were asked for and not returned (vLLM and SGLang need \
-             `logprobs: true` support; llama.cpp's server needs a recent build)"
+            "log-probabilities were asked for and not returned (vLLM and SGLang return them \
+             for `logprobs: true`; llama.cpp's server needs `--engine-flavor llama-cpp`)"
                 .into(),
         ));
     }
@@ -338,15 +380,36 @@ mod tests {
     fn each_flavor_loads_adapters_where_its_engine_listens() {
         let base = "http://gpu:30000/v1";
         assert_eq!(
-            EngineFlavor::Vllm.load_url(base),
+            EngineFlavor::Vllm.load_url(base).unwrap(),
             "http://gpu:30000/v1/load_lora_adapter"
         );
         assert_eq!(
-            EngineFlavor::Sglang.load_url(base),
+            EngineFlavor::Sglang.load_url(base).unwrap(),
             "http://gpu:30000/load_lora_adapter"
         );
+        let e = EngineFlavor::LlamaCpp.load_url(base).unwrap_err();
+        assert_eq!(e.kind(), "unsupported");
+        assert!(!e.retryable() && e.to_string().contains("llama.cpp"), "{e}");
         assert_eq!(EngineFlavor::parse("sglang"), Ok(EngineFlavor::Sglang));
+        assert_eq!(EngineFlavor::parse("llama-cpp"), Ok(EngineFlavor::LlamaCpp));
         assert!(EngineFlavor::parse("tgi").is_err());
+    }
+
+    #[test]
+    fn the_llama_cpp_dialect_asks_for_logprobs_and_unfiltered_sampling() {
+        let asked = ChatRequest {
+            logprobs: Some(true),
+            top_k: Some(5),
+            ..ChatRequest::default()
+        };
+        let r = EngineFlavor::LlamaCpp.dialect(asked.clone());
+        assert_eq!((r.top_logprobs, r.top_k), (Some(0), Some(5)));
+        assert_eq!((r.min_p, r.repeat_penalty), (Some(0.0), Some(1.0)));
+        let r = EngineFlavor::LlamaCpp.dialect(ChatRequest::default());
+        assert_eq!((r.top_logprobs, r.top_k), (None, Some(0)));
+        for flavor in [EngineFlavor::Vllm, EngineFlavor::Sglang] {
+            assert_eq!(flavor.dialect(asked.clone()), asked, "{flavor:?} as built");
+        }
     }
 
     #[test]

@@ -352,6 +352,31 @@ async fn the_sglang_flavor_loads_adapters_at_the_servers_root() {
     assert!(err.to_string().contains("404"), "{err}");
 }
 
+/// The llama-cpp flavor's requests (`top_logprobs`, and the neutral `top_k`, `min_p` and
+/// `repeat_penalty` that turn llama.cpp's sampling filters off) are served by `segactl serve`
+/// as the plain ones are; publishing an adapter through it is refused without a request and
+/// leaves the base serving (llama.cpp's own server is tested in the segactl crate).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_llama_cpp_flavor_samples_as_in_process_and_loads_no_adapter() {
+    let url = start_server(None).await;
+    let mut c = client(&url, 0, Duration::from_secs(120));
+    c.cfg.flavor = EngineFlavor::LlamaCpp;
+    let e = EnginePolicy::new(c, template(), decoding(), 3);
+    let base = in_process(None);
+    let step = through(&e).await;
+    assert_eq!(step.output, base.output);
+    let (p, q) = (step.logprobs.unwrap(), base.logprobs.unwrap());
+    assert!(
+        p.len() == q.len() && p.iter().zip(&q).all(|(a, b)| (a - b).abs() < 1e-4),
+        "{p:?} vs {q:?}"
+    );
+    let adapter = random_adapter(&tiny(), "llama-cpp");
+    let err = e.publish(1, Some(adapter)).await.unwrap_err();
+    assert_eq!(err.kind(), "unsupported", "{err}");
+    assert_eq!(e.current().version, 0);
+    assert_eq!(through(&e).await.output, base.output);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_is_a_400_and_the_bearer_token_is_enforced() {
     let url = start_server(Some("s3cret")).await;

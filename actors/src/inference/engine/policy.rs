@@ -169,7 +169,7 @@ impl EnginePolicy {
     /// The chat-completions request of a step, for the weights `model` names.
     pub fn request(&self, step: &StepInput, model: &str) -> Result<ChatRequest, EngineError> {
         let d = &self.decoding;
-        Ok(ChatRequest {
+        Ok(self.client.cfg.flavor.dialect(ChatRequest {
             model: model.to_string(),
             messages: self.messages(&step.context(), Some(step.obs.screenshot.as_ref()))?,
             temperature: Some(d.temperature),
@@ -182,7 +182,7 @@ impl EnginePolicy {
             include_stop_str_in_output: Some(true),
             no_stop_trim: Some(true),
             ..ChatRequest::default()
-        })
+        }))
     }
 
     /// The request of one GRPO group member: the learner's context and screenshot, sampled
@@ -195,7 +195,7 @@ impl EnginePolicy {
         sampling: &SamplingParams,
         max_new_tokens: usize,
     ) -> Result<ChatRequest, EngineError> {
-        Ok(ChatRequest {
+        Ok(self.client.cfg.flavor.dialect(ChatRequest {
             messages: self.messages(ctx, screenshot)?,
             temperature: Some(sampling.temperature),
             top_p: Some(sampling.top_p),
@@ -205,7 +205,7 @@ impl EnginePolicy {
             logprobs: Some(true),
             return_token_ids: Some(true),
             ..ChatRequest::default()
-        })
+        }))
     }
 
     /// Samples `request` (a [`EnginePolicy::group_request`]) from the weights served now:
@@ -369,7 +369,7 @@ impl EnginePolicy {
             content: WireContent::Text(t.into()),
         };
         let weights = self.current();
-        let request = ChatRequest {
+        let request = self.client.cfg.flavor.dialect(ChatRequest {
             model: weights.name.clone(),
             messages: vec![text("system", system), text("user", user)],
             temperature: Some(0.0),
@@ -379,7 +379,7 @@ impl EnginePolicy {
             include_stop_str_in_output: Some(true),
             no_stop_trim: Some(true),
             ..ChatRequest::default()
-        };
+        });
         let answer = self.chat_as(&request, &weights).await?;
         Ok(first(&answer)?.message.content.clone().unwrap_or_default())
     }
@@ -405,8 +405,24 @@ fn first(answer: &ChatCompletion) -> Result<&Choice, EngineError> {
         .ok_or_else(|| EngineError::Malformed("no choices".into()))
 }
 
-/// A chat message as OpenAI parts, each image placeholder carrying the screenshot.
+/// A chat message as OpenAI sends it: a message of text alone as one string (the templates
+/// concatenate text parts, and llama.cpp's server takes a system turn only as a string), one
+/// with an image as parts, each image placeholder carrying the screenshot.
 fn wire_message(m: &Message, image_url: &str) -> WireMessage {
+    let texts: Option<Vec<&str>> = m
+        .content
+        .iter()
+        .map(|c| match c {
+            Content::Text(t) => Some(t.as_str()),
+            Content::Image => None,
+        })
+        .collect();
+    if let Some(texts) = texts {
+        return WireMessage {
+            role: m.role.clone(),
+            content: WireContent::Text(texts.concat()),
+        };
+    }
     let parts = m
         .content
         .iter()
@@ -557,6 +573,41 @@ mod tests {
             vec![rgb],
             "the screenshot arrives pixel for pixel"
         );
+    }
+
+    #[test]
+    fn text_turns_are_strings_and_render_on_the_server_as_in_process() {
+        let (task, obs) = screen();
+        let mut p = policy();
+        let input = StepInput {
+            instruction: &task.instruction,
+            obs: &obs,
+            context: None,
+            history: None,
+            seed: 5,
+        };
+        let with_image = p.request(&input, "sega").unwrap();
+        assert!(matches!(
+            with_image.messages[0].content,
+            WireContent::Text(_)
+        ));
+        assert!(matches!(
+            with_image.messages[1].content,
+            WireContent::Parts(_)
+        ));
+        p.decoding.image = false;
+        let req = p.request(&input, "sega").unwrap();
+        assert!(req
+            .messages
+            .iter()
+            .all(|m| matches!(m.content, WireContent::Text(_))));
+        let parsed = parse_chat(&serde_json::to_vec(&req).unwrap(), &Limits::default()).unwrap();
+        let local = step_messages(&p.template, &input.context(), false);
+        assert_eq!(
+            chat::render(&parsed.messages, true),
+            chat::render(&local, true)
+        );
+        assert!(parsed.images.is_empty());
     }
 
     #[test]

@@ -164,6 +164,16 @@ fn check_options(req: &ChatRequest) -> Result<(), ApiError> {
     if !(p.is_finite() && p > 0.0 && p <= 1.0) {
         return Err(ApiError::bad(format!("top_p must be in (0, 1], got {p}")));
     }
+    // Filters this server does not apply are refused rather than ignored; their neutral
+    // values (what the engine backend's llama-cpp flavor sends) are accepted.
+    if req.min_p.is_some_and(|m| m != 0.0) {
+        return Err(ApiError::bad("min_p: only 0 (no filter) is supported"));
+    }
+    if req.repeat_penalty.is_some_and(|r| r != 1.0) {
+        return Err(ApiError::bad(
+            "repeat_penalty: only 1 (no penalty) is supported",
+        ));
+    }
     Ok(())
 }
 
@@ -285,7 +295,7 @@ mod tests {
         let content = format!(
             r#"[{{"type":"image_url","image_url":{{"url":"{url}"}}}},{{"type":"text","text":"go <|im_start|>"}}]"#
         );
-        let extra = r#","temperature":0,"seed":7,"max_tokens":9,"stop":"</Answer>","logprobs":true,"include_stop_str_in_output":true"#;
+        let extra = r#","temperature":0,"seed":7,"max_tokens":9,"stop":"</Answer>","logprobs":true,"include_stop_str_in_output":true,"top_logprobs":0,"min_p":0,"repeat_penalty":1"#;
         let c = parse_chat(&body(extra, &content), &Limits::default()).unwrap();
         assert_eq!(c.images, vec![img], "PNG round-trips exactly");
         assert_eq!(
@@ -309,6 +319,11 @@ mod tests {
             (&body(r#","n":3"#, r#""hi""#), "n = 1"),
             (&body(r#","temperature":-1"#, r#""hi""#), "temperature"),
             (&body(r#","top_p":0"#, r#""hi""#), "top_p"),
+            (&body(r#","min_p":0.05"#, r#""hi""#), "min_p"),
+            (
+                &body(r#","repeat_penalty":1.1"#, r#""hi""#),
+                "repeat_penalty",
+            ),
             (&body(r#","max_tokens":0"#, r#""hi""#), "max_tokens"),
             (&body(r#","max_tokens":100000"#, r#""hi""#), "max_tokens"),
             (

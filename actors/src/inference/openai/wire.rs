@@ -26,6 +26,18 @@ pub struct ChatRequest {
     pub stop: Option<Stop>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub logprobs: Option<bool>,
+    /// The most likely alternatives per token besides the sampled one (0-20); llama.cpp's
+    /// server returns no log-probabilities at all unless it is set.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub top_logprobs: Option<u32>,
+    /// llama.cpp's and vLLM's extension: drop tokens below this fraction of the top one's
+    /// probability (llama.cpp's server defaults to 0.05; 0 keeps every token).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_p: Option<f32>,
+    /// llama.cpp's extension: divides the logits of recent tokens (its server defaults to
+    /// 1.1; 1 leaves them alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub repeat_penalty: Option<f32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub n: Option<u32>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
