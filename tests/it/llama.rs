@@ -135,6 +135,34 @@ fn serve(py: &str, gguf: &Path, dir: &Path) -> LlamaServer {
     }
 }
 
+/// One test's scratch directory, sega-tiny and its template there, and llama.cpp's server over
+/// its GGUF; `None` (said as SKIPPED) without `SEGA_LLAMA_PYTHON`.
+struct Setup {
+    dir: PathBuf,
+    model: PathBuf,
+    template: PathBuf,
+    server: LlamaServer,
+}
+
+fn setup(name: &str) -> Option<Setup> {
+    let py = match python() {
+        Ok(py) => py,
+        Err(why) => {
+            eprintln!("SKIPPED: {why}; the engine backend is untested against llama.cpp here");
+            return None;
+        }
+    };
+    let dir = scratch("it", name);
+    let (model, template, gguf) = tiny_gguf(&py, &dir);
+    let server = serve(&py, &gguf, &dir);
+    Some(Setup {
+        dir,
+        model,
+        template,
+        server,
+    })
+}
+
 /// One HTTP/1.1 request on a fresh connection: the status and the JSON body.
 fn try_http(
     addr: &str,
@@ -189,16 +217,9 @@ fn chat_body(user: Value) -> Value {
 
 #[test]
 fn llama_cpp_tokenizes_as_in_process_and_returns_logprobs_but_no_token_ids() {
-    let py = match python() {
-        Ok(py) => py,
-        Err(why) => {
-            eprintln!("SKIPPED: {why}; the engine backend is untested against llama.cpp here");
-            return;
-        }
+    let Some(Setup { model, server, .. }) = setup("llama-api") else {
+        return;
     };
-    let dir = scratch("it", "llama-api");
-    let (model, _, gguf) = tiny_gguf(&py, &dir);
-    let server = serve(&py, &gguf, &dir);
     let (_, models) = try_http(&server.addr, "GET", "/v1/models", None).unwrap();
     assert_eq!(models["data"][0]["id"], ALIAS, "{models}");
 
@@ -304,16 +325,15 @@ fn episodes(run: &Path) -> Vec<Value> {
 
 #[test]
 fn a_greedy_rollout_through_llama_cpp_records_the_in_process_episodes() {
-    let py = match python() {
-        Ok(py) => py,
-        Err(why) => {
-            eprintln!("SKIPPED: {why}; the engine backend is untested against llama.cpp here");
-            return;
-        }
+    let Some(Setup {
+        dir,
+        model,
+        template,
+        server,
+    }) = setup("llama-rollout")
+    else {
+        return;
     };
-    let dir = scratch("it", "llama-rollout");
-    let (model, template, gguf) = tiny_gguf(&py, &dir);
-    let server = serve(&py, &gguf, &dir);
     let spec = server.spec();
     let engine = [
         "--inference",
