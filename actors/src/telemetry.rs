@@ -13,7 +13,8 @@ pub const EPISODES: &str = "sega_rollout_episodes_total";
 pub const STEPS: &str = "sega_rollout_steps_total";
 /// Fraction of finished episodes that succeeded, over the run so far.
 pub const SUCCESS_RATE: &str = "sega_rollout_success_ratio";
-/// Latency of one step's phases, by `phase` (env, retrieval, inference, verify, record).
+/// Latency of one step's phases, by `phase` (env, retrieval, inference, verify, record) and,
+/// for the worker's phases (all but verify), `node` (as for [`EPISODES`]).
 pub const STEP_LATENCY: &str = "sega_rollout_step_phase_seconds";
 /// Episodes waiting in the dispatcher's queue.
 pub const QUEUE_DEPTH: &str = "sega_dispatcher_queue_depth";

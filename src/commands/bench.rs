@@ -208,12 +208,16 @@ impl Histograms {
     }
 
     /// Where the workers' time went in a run of `secs` with `workers` workers: each step
-    /// phase's summed latency as a share of the workers' total time.
+    /// phase's summed latency (over every node) as a share of the workers' total time.
     fn phase_shares(&self, workers: usize, secs: f64) -> Vec<(String, f64)> {
         let total = workers as f64 * secs.max(1e-9);
-        self.named(telemetry::STEP_LATENCY)
-            .map(|(labels, v)| (labels.join(","), v.iter().sum::<f64>() / total))
-            .collect()
+        let mut by_phase: BTreeMap<String, f64> = BTreeMap::new();
+        for (labels, v) in self.named(telemetry::STEP_LATENCY) {
+            // `phase` is the first label; `node` follows it on the worker's phases.
+            let phase = labels.first().cloned().unwrap_or_default();
+            *by_phase.entry(phase).or_default() += v.iter().sum::<f64>() / total;
+        }
+        by_phase.into_iter().collect()
     }
 
     fn memory_latencies(&self, op: &str) -> Vec<f64> {

@@ -25,8 +25,10 @@ const SCRAPE_CONFIG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/dashboards/pro
 const RATE_INTERVAL: &str = "30s";
 /// How long Prometheus may take to scrape the rollouts and the trainer once.
 const UP_DEADLINE: Duration = Duration::from_secs(30);
-/// How long every expression may take to return data once scraping works.
-const DATA_DEADLINE: Duration = Duration::from_secs(60);
+/// How long every expression may take to return data once scraping works: the campaign's first
+/// round is the last to report, ~110 s after scraping began on a 2-core machine with other
+/// builds running (load average 13-20).
+const DATA_DEADLINE: Duration = Duration::from_secs(180);
 /// Metrics the test's processes may well never emit; the dashboard wraps them in
 /// `or vector(0)`. Everything else, the Learner actor's staleness, dropped data, weight sync
 /// and published version included, must return data by name.
@@ -89,11 +91,53 @@ fn panels(dash: &Value) -> Vec<&Value> {
     out
 }
 
-/// A dashboard expression as Prometheus evaluates it: Grafana's variables filled in.
+/// A dashboard expression as Prometheus evaluates it: Grafana's variables filled in (each
+/// picker's "All").
 fn promql(expr: &str) -> String {
     expr.replace("$__rate_interval", RATE_INTERVAL)
         .replace("${instance}", ".+")
         .replace("$instance", ".+")
+        .replace("${node}", ".*")
+        .replace("$node", ".*")
+}
+
+/// How every selector filters on the node picker: the nodes picked, or no `node` label at all
+/// (the head's own actors), so head-wide panels still show when a node is picked.
+const NODE_FILTER: &str = r#"node=~"($node)?""#;
+
+/// The label matchers of every `sega_*` selector in `expr` (`None` for a bare metric name).
+fn selectors(expr: &str) -> Vec<(String, Option<String>)> {
+    let mut out = Vec::new();
+    let mut rest = expr;
+    while let Some(i) = rest.find("sega_") {
+        let tail = &rest[i..];
+        let end = tail
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .unwrap_or(tail.len());
+        let matchers = tail[end..]
+            .strip_prefix('{')
+            .and_then(|m| m.split_once('}'))
+            .map(|(m, _)| m.to_owned());
+        out.push((tail[..end].to_owned(), matchers));
+        rest = &tail[end..];
+    }
+    out
+}
+
+/// The dashboard's template variable `name`.
+fn variable<'a>(dash: &'a Value, name: &str) -> &'a Value {
+    dash["templating"]["list"]
+        .as_array()
+        .and_then(|vars| vars.iter().find(|v| v["name"] == name))
+        .unwrap_or_else(|| panic!("no {name} variable"))
+}
+
+/// The selector of a `label_values(SELECTOR, label)` variable query.
+fn picker_selector<'a>(query: &'a str, label: &str) -> &'a str {
+    query
+        .strip_prefix("label_values(")
+        .and_then(|q| q.strip_suffix(&format!(", {label})")))
+        .unwrap_or_else(|| panic!("{query} is not label_values(SELECTOR, {label})"))
 }
 
 fn targets(dash: &Value) -> Vec<Target> {
@@ -117,17 +161,7 @@ fn targets(dash: &Value) -> Vec<Target> {
 
 /// The `sega_*` metric names an expression reads.
 fn metric_names(expr: &str) -> BTreeSet<String> {
-    let mut names = BTreeSet::new();
-    let mut rest = expr;
-    while let Some(i) = rest.find("sega_") {
-        let tail = &rest[i..];
-        let end = tail
-            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
-            .unwrap_or(tail.len());
-        names.insert(tail[..end].to_owned());
-        rest = &tail[end..];
-    }
-    names
+    selectors(expr).into_iter().map(|(name, _)| name).collect()
 }
 
 /// The metric a Prometheus series name belongs to (a histogram's `_bucket` is its histogram).
@@ -138,8 +172,11 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 56] = [
+const DECLARED: [&str; 59] = [
     telemetry::EPISODES,
+    telemetry::CLUSTER_BYTES,
+    telemetry::CLUSTER_HOSTS,
+    telemetry::CLUSTER_SESSIONS,
     telemetry::MEMORY_ENTRIES,
     telemetry::MEMORY_LATENCY,
     telemetry::MEMORY_BATCH,
@@ -210,6 +247,19 @@ fn dashboard_is_importable_and_reads_declared_metrics() {
             && v["query"] == "prometheus"),
         "a DS_PROMETHEUS datasource variable lets any Prometheus be chosen"
     );
+    let node = variable(&dash, "node");
+    assert_eq!(node["type"], "query");
+    assert_eq!(
+        node["allValue"], ".*",
+        "All must match series without a node label"
+    );
+    assert!(node["includeAll"] == true && node["multi"] == true);
+    let query = node["query"]["query"].as_str().expect("a node query");
+    assert_eq!(node["definition"], query);
+    assert!(
+        picker_selector(query, "node").contains(r#"instance=~"$instance""#),
+        "the node picker follows the instance picker: {query}"
+    );
     let mut ids = BTreeSet::new();
     for p in panels(&dash) {
         let title = p["title"].as_str().unwrap_or("?");
@@ -225,6 +275,15 @@ fn dashboard_is_importable_and_reads_declared_metrics() {
         assert!(!targets.is_empty(), "{title} has no query");
         for t in targets {
             assert_eq!(t["datasource"]["uid"], "${DS_PROMETHEUS}", "{title}");
+            let expr = t["expr"].as_str().expect("an expr");
+            let used = selectors(expr);
+            assert!(!used.is_empty(), "{title}: {expr} reads no sega_ metric");
+            for (metric, matchers) in used {
+                assert!(
+                    matchers.is_some_and(|m| m.contains(NODE_FILTER)),
+                    "{title}: {metric} in {expr} does not filter on {NODE_FILTER}"
+                );
+            }
         }
     }
     let read: BTreeSet<String> = targets(&dash)
@@ -274,8 +333,11 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
     promtool(&["check", "rules", rules_path.to_str().unwrap()]);
     promtool(&["check", "config", SCRAPE_CONFIG]);
 
-    // A rollout with chaos, sized to outlast the checks (killed once they pass).
+    // A rollout with chaos, sized to outlast the checks (killed once they pass), and a cluster
+    // head: a node's device plays beside its own, for the Cluster row and the node picker.
     let metrics = free_addr();
+    let cookie = dir.join("cookie");
+    std::fs::write(&cookie, "prometheus-test\n").unwrap();
     let mut children = Children::new(&dir);
     children.spawn(
         "segactl",
@@ -299,10 +361,33 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
             "30",
             "--metrics-addr",
             &metrics.to_string(),
+            "--listen-nodes",
+            "127.0.0.1:0",
+            "--cookie-file",
+            cookie.to_str().unwrap(),
             "--out",
             dir.join("runs").to_str().unwrap(),
             "--run-id",
             "prom",
+        ]),
+    );
+    let listening = children.wait_line("segactl", "cluster: listening for nodes on ");
+    let head = listening.rsplit(' ').next().unwrap().to_owned();
+    children.spawn(
+        "node",
+        Command::new(env!("CARGO_BIN_EXE_segactl")).args([
+            "node",
+            "--join",
+            &head,
+            "--cookie-file",
+            cookie.to_str().unwrap(),
+            "--name",
+            "n1",
+            "--workers",
+            "1",
+            // Slow, so the node's device leaves the cores to the others.
+            "--step-delay-ms",
+            "300",
         ]),
     );
 
@@ -546,27 +631,59 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
     // The dashboard's instance picker lists the trainer beside the rollouts, each once it has
     // stepped: the learning rollout's learner answers the step panels above on its own, so
     // this is where a trainer that never stepped would show.
-    let picker = dash["templating"]["list"]
-        .as_array()
-        .and_then(|vars| vars.iter().find(|v| v["name"] == "instance"))
-        .and_then(|v| v["query"]["query"].as_str())
-        .expect("an instance variable with a query");
-    let selector = picker
-        .strip_prefix("label_values(")
-        .and_then(|q| q.strip_suffix(", instance)"))
-        .unwrap_or_else(|| panic!("{picker} is not label_values(SELECTOR, instance)"));
-    let deadline = Instant::now() + DATA_DEADLINE;
     let expected = [
-        ("the rollout", metrics),
-        ("the trainer", train_metrics),
-        ("the learning rollout", learn_metrics),
+        ("the rollout", metrics.to_string()),
+        ("the trainer", train_metrics.to_string()),
+        ("the learning rollout", learn_metrics.to_string()),
     ];
+    wait_listed(&dash, &mut children, web, "instance", &expected);
+    // The node picker lists the node beside the head's own devices, and a node-filtered query
+    // (the picker set to that node) keeps its steps and drops the head's.
+    let expected = [
+        ("the head's own devices", "head".to_owned()),
+        ("the node", "n1".to_owned()),
+    ];
+    wait_listed(&dash, &mut children, web, "node", &expected);
+    let steps = |node: &str| {
+        let expr = format!(r#"sum by (node) (sega_rollout_steps_total{{node=~"({node})?"}})"#);
+        query(web, &expr)
+            .unwrap()
+            .iter()
+            .filter_map(|s| s["metric"]["node"].as_str().map(str::to_owned))
+            .collect::<BTreeSet<String>>()
+    };
+    assert_eq!(steps("n1"), BTreeSet::from(["n1".to_owned()]));
+    drop(children);
+    let _ = std::fs::remove_dir_all(&dir);
+    println!(
+        "{} dashboard expressions returned data: scraping after {:.1} s, all data after {:.1} s, \
+         every instance and node listed after {:.1} s",
+        targets.len(),
+        scraping.as_secs_f64(),
+        all_data.as_secs_f64(),
+        started.elapsed().as_secs_f64()
+    );
+}
+
+/// Waits until the dashboard's `label` picker lists every `expected` value.
+fn wait_listed(
+    dash: &Value,
+    children: &mut Children,
+    web: SocketAddr,
+    label: &str,
+    expected: &[(&str, String)],
+) {
+    let picker = variable(dash, label)["query"]["query"]
+        .as_str()
+        .expect("a variable with a query");
+    let selector = promql(picker_selector(picker, label));
+    let deadline = Instant::now() + DATA_DEADLINE;
     loop {
-        let listed = label_values(web, "instance", selector).unwrap();
+        let listed = label_values(web, label, &selector).unwrap();
         let missing: Vec<String> = expected
             .iter()
-            .filter(|(_, addr)| !listed.contains(&addr.to_string()))
-            .map(|(what, addr)| format!("{what} ({addr})"))
+            .filter(|(_, value)| !listed.contains(value))
+            .map(|(what, value)| format!("{what} ({value})"))
             .collect();
         if missing.is_empty() {
             break;
@@ -581,16 +698,6 @@ fn dashboard_queries_return_data_from_live_rollouts_a_trainer_and_a_learner() {
         );
         std::thread::sleep(Duration::from_millis(500));
     }
-    drop(children);
-    let _ = std::fs::remove_dir_all(&dir);
-    println!(
-        "{} dashboard expressions returned data: scraping after {:.1} s, all data after {:.1} s, \
-         every instance listed after {:.1} s",
-        targets.len(),
-        scraping.as_secs_f64(),
-        all_data.as_secs_f64(),
-        started.elapsed().as_secs_f64()
-    );
 }
 
 fn installed(tool: &str) -> bool {
@@ -650,6 +757,24 @@ impl Children {
             .spawn()
             .unwrap_or_else(|e| panic!("starting {name}: {e}"));
         self.running.push((name, child));
+    }
+
+    /// Waits until child `name`'s output holds a line containing `needle`; returns that line.
+    fn wait_line(&mut self, name: &str, needle: &str) -> String {
+        let deadline = Instant::now() + UP_DEADLINE;
+        loop {
+            let text = std::fs::read_to_string(self.log(name)).unwrap_or_default();
+            if let Some(line) = text.lines().find(|l| l.contains(needle)) {
+                return line.to_owned();
+            }
+            let exited = self.exited();
+            assert!(
+                Instant::now() < deadline && exited.is_none(),
+                "{name} never printed {needle:?} ({exited:?}){}",
+                self.logs()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
     }
 
     /// Which child has exited, if one has: its series go stale, so checks must end.

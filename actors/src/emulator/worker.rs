@@ -165,8 +165,8 @@ fn node_label(node: &Option<Arc<str>>) -> String {
     node.as_deref().unwrap_or("head").to_string()
 }
 
-fn phase(name: &'static str, since: Instant) {
-    metrics::histogram!(telemetry::STEP_LATENCY, "phase" => name)
+fn phase(name: &'static str, since: Instant, node: &Option<Arc<str>>) {
+    metrics::histogram!(telemetry::STEP_LATENCY, "phase" => name, "node" => node_label(node))
         .record(since.elapsed().as_secs_f64());
 }
 
@@ -190,7 +190,7 @@ impl EnvWorkerActor {
             Ok((obs, probe))
         })
         .await?;
-        phase("env", t0);
+        phase("env", t0, &state.node);
         let learning = state.peers.get().learner.is_some();
         let mut play = Playthrough::new(&a, before, state.horizon, state.memory, learning);
         for index in 0..a.task.step_budget {
@@ -234,7 +234,7 @@ impl EnvWorkerActor {
                 reply,
             })
             .await?;
-            phase("retrieval", t0);
+            phase("retrieval", t0, &state.node);
             memory = Some(play.retrieved(r));
         }
         let context = Some(match &memory {
@@ -262,7 +262,7 @@ impl EnvWorkerActor {
         )
         .await?
         .map_err(WorkerFailure::Inference)?;
-        phase("inference", t0);
+        phase("inference", t0, &state.node);
         play.decided(index, &obs, context.as_deref(), &decision);
         let screenshot = self.send_shot(state, &play.episode_id, index, &obs);
         let t0 = Instant::now();
@@ -275,7 +275,7 @@ impl EnvWorkerActor {
                 Ok((o, p, n))
             })
             .await?;
-        phase("env", t0);
+        phase("env", t0, &state.node);
         metrics::counter!(telemetry::STEPS, "node" => node_label(&state.node)).increment(1);
         let ids = memory.map(|m| m.ids);
         Ok(play.stepped(index, obs, decision, &outcome, probe, next, screenshot, ids))
@@ -357,7 +357,7 @@ impl EnvWorkerActor {
         )
         .await?
         .map_err(|e| WorkerFailure::peer("recorder", e))?;
-        phase("record", t0);
+        phase("record", t0, &state.node);
         if appended == Appended::Recorded {
             // Recorded once, trained on once: a retry's duplicate never reaches the learner.
             if let (Some(l), Some(contexts)) = (state.peers.get().learner, play.take_training()) {
