@@ -88,6 +88,44 @@ pub enum RealismKind {
     None,
 }
 
+/// Mutual TLS for the cluster's sessions (`segactl rollout --listen-nodes`, `segactl node`):
+/// all three files or none. Every member presents a certificate the CA signed and checks its
+/// peer's against it; the cookie still authenticates each node.
+#[derive(Debug, Args, Clone, Default)]
+pub struct TlsFlags {
+    /// This member's certificate chain (PEM). The head's must name the host nodes give
+    /// `--join` (an IP address or a DNS name).
+    #[arg(long, requires_all = ["tls_key", "tls_ca"])]
+    pub tls_cert: Option<PathBuf>,
+    /// Its private key (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, requires_all = ["tls_cert", "tls_ca"])]
+    pub tls_key: Option<PathBuf>,
+    /// The cluster's CA certificate (PEM).
+    #[arg(long, requires_all = ["tls_cert", "tls_key"])]
+    pub tls_ca: Option<PathBuf>,
+}
+
+impl TlsFlags {
+    /// Whether any TLS flag was given.
+    pub fn given(&self) -> bool {
+        self.tls_cert.is_some() || self.tls_key.is_some() || self.tls_ca.is_some()
+    }
+
+    /// The TLS settings, read and checked now (before any session), or `None` without flags.
+    pub fn load(&self) -> anyhow::Result<Option<sega_actors::cluster::tls::Tls>> {
+        let (Some(cert), Some(key), Some(ca)) = (&self.tls_cert, &self.tls_key, &self.tls_ca)
+        else {
+            return Ok(None);
+        };
+        let files = sega_actors::cluster::tls::TlsFiles {
+            cert: cert.clone(),
+            key: key.clone(),
+            ca: ca.clone(),
+        };
+        Ok(Some(sega_actors::cluster::tls::Tls::load(&files)?))
+    }
+}
+
 /// Options shared by commands that build SimWorld devices.
 #[derive(Debug, Args, Clone)]
 pub struct SimArgs {
@@ -197,14 +235,17 @@ pub struct RolloutArgs {
     #[arg(long)]
     pub quiet: bool,
     /// Make this rollout a cluster head: nodes (`segactl node --join`) connect here and their
-    /// devices play its episodes. Port 0 picks a free port (printed). Bind a non-loopback
-    /// address only on a network you trust: nodes authenticate with the cookie, but the
-    /// traffic is not encrypted. With it, `--workers 0` runs no local device.
+    /// devices play its episodes. Port 0 picks a free port (printed). Nodes authenticate with
+    /// the cookie; the traffic is encrypted only with `--tls-cert/--tls-key/--tls-ca`, so
+    /// without them bind a non-loopback address only on a network you trust. With it,
+    /// `--workers 0` runs no local device.
     #[arg(long, requires = "cookie_file")]
     pub listen_nodes: Option<std::net::SocketAddr>,
     /// The cluster cookie: the first line of this file (every node must read the same).
     #[arg(long)]
     pub cookie_file: Option<PathBuf>,
+    #[command(flatten)]
+    pub tls: TlsFlags,
     /// Where episodes run: `sim` (SimWorld in-process) or `adb` (devices) [default: sim].
     #[arg(long, value_enum)]
     pub env: Option<EnvKind>,

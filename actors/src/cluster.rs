@@ -5,19 +5,23 @@
 //! episodes, so the exactly-once ledger never hears a remote claim) are in
 //! [`crate::protocol::cluster`]. Here: [`head`] (the head's node server and the Membership
 //! actor that turns process-group events into worker slots), [`node`] (a node's server and its
-//! env hosts), [`host`] (the EnvHost actor) and [`remote_env`] (the head's `Env` over the wire).
+//! env hosts), [`host`] (the EnvHost actor), [`remote_env`] (the head's `Env` over the wire) and
+//! [`tls`] (optional mutual TLS under the cookie).
 
 use std::net::{SocketAddr, TcpListener};
 
 use ractor::{Actor, ActorRef};
 use ractor_cluster::node::NodeConnectionMode;
-use ractor_cluster::{NodeEventSubscription, NodeServer, NodeServerMessage};
+use ractor_cluster::{
+    IncomingEncryptionMode, NodeEventSubscription, NodeServer, NodeServerMessage,
+};
 use thiserror::Error;
 
 pub mod head;
 pub mod host;
 pub mod node;
 pub mod remote_env;
+pub mod tls;
 
 /// Why the cluster could not start or a node was not admitted.
 #[derive(Debug, Error)]
@@ -34,8 +38,18 @@ pub enum ClusterError {
     Send(String),
     #[error("connecting to the head at {0}: {1}")]
     Connect(SocketAddr, String),
-    #[error("the head at {0} refused this node: it closed the session during authentication (wrong cookie?)")]
+    #[error("connecting to the head at {head} ({what})")]
+    Dial {
+        head: SocketAddr,
+        /// The step that failed: the TCP connection or the TLS handshake.
+        what: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the head at {0} refused this node: it closed the session during authentication (a wrong cookie, or TLS on one side only: the head and every node need the same --tls-* settings)")]
     Refused(SocketAddr),
+    #[error("TLS")]
+    Tls(#[from] tls::TlsError),
 }
 
 /// `addr` with its port resolved: port 0 asks the OS for a free one. ractor_cluster's node
@@ -52,21 +66,23 @@ pub fn free_port(addr: SocketAddr) -> Result<SocketAddr, ClusterError> {
 }
 
 /// Starts a node server named `name` on `addr` (port 0: a free one), in isolated mode (it
-/// connects to no peer of its peers), with `events` subscribed; returns the address it listens
-/// on.
+/// connects to no peer of its peers), accepting only TLS when `tls` is given, with `events`
+/// subscribed; returns the address it listens on.
 pub async fn node_server(
     addr: SocketAddr,
     cookie: &str,
     name: &str,
+    tls: Option<&tls::Tls>,
     events: impl NodeEventSubscription,
 ) -> Result<(SocketAddr, ActorRef<NodeServerMessage>), ClusterError> {
     let addr = free_port(addr)?;
+    let encryption = tls.map(|t| IncomingEncryptionMode::Tls(t.acceptor.clone()));
     let server = NodeServer::new(
         addr.port(),
         cookie.to_string(),
         name.to_string(),
         addr.ip().to_string(),
-        None,
+        encryption,
         Some(NodeConnectionMode::Isolated),
     )
     .with_listen_addr(addr.ip());

@@ -11,7 +11,7 @@ use sega_actors::cluster::node::{join, NodeConfig};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::factory::{EnvFactory, SimFactory};
 
-use crate::cli::{EnvKind, SimArgs};
+use crate::cli::{EnvKind, SimArgs, TlsFlags};
 
 #[derive(Debug, Args)]
 pub struct NodeArgs {
@@ -53,6 +53,15 @@ pub struct NodeArgs {
     pub admit_timeout_ms: u64,
     #[command(flatten)]
     pub sim: SimArgs,
+    #[command(flatten)]
+    pub tls: TlsFlags,
+}
+
+/// The host part of `HOST:PORT` (brackets kept off an IPv6 address): the name the head's
+/// certificate must hold.
+fn host_of(join: &str) -> &str {
+    let host = join.rsplit_once(':').map_or(join, |(h, _)| h);
+    host.trim_start_matches('[').trim_end_matches(']')
 }
 
 fn factory(args: &NodeArgs) -> anyhow::Result<(Arc<dyn EnvFactory>, usize)> {
@@ -91,6 +100,7 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         .with_context(|| format!("--join {:?} resolves to no address", args.join))?;
     let cookie = sega_actors::cluster::read_cookie(&args.cookie_file)
         .with_context(|| format!("reading the cookie file {}", args.cookie_file.display()))?;
+    let tls = args.tls.load().context("--tls-cert/--tls-key/--tls-ca")?;
     let (factory, workers) = factory(&args)?;
     let name = args
         .name
@@ -104,6 +114,8 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         listen: args.listen,
         timeout: Duration::from_millis(args.step_timeout_ms),
         admit_timeout: Duration::from_millis(args.admit_timeout_ms),
+        tls,
+        head_name: host_of(&args.join).to_string(),
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -119,4 +131,16 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
     // A device call still running on its thread must not hold the process.
     runtime.shutdown_timeout(Duration::from_millis(500));
     result.context("serving the head")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::host_of;
+
+    #[test]
+    fn the_host_of_a_join_address_is_what_the_certificate_names() {
+        assert_eq!(host_of("10.0.0.1:7700"), "10.0.0.1");
+        assert_eq!(host_of("gpu-box.lan:7700"), "gpu-box.lan");
+        assert_eq!(host_of("[::1]:7700"), "::1");
+    }
 }

@@ -523,11 +523,12 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     let result = runtime.block_on(async move {
         let handle = rollout::start(cfg).await?;
         let head = match cluster {
-            Some((listen, cookie)) => {
+            Some(c) => {
                 let cfg = HeadConfig {
-                    listen,
-                    cookie,
+                    listen: c.listen,
+                    cookie: c.cookie,
                     timeout: step_timeout,
+                    tls: c.tls,
                 };
                 Some(start_head(cfg, &handle, local_env).await?)
             }
@@ -597,15 +598,30 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
     summarize(&run, started.elapsed().as_secs_f64(), &outcome)
 }
 
-/// `--listen-nodes` and its cookie, read from `--cookie-file` (never a flag's value).
-fn cluster_flags(args: &RolloutArgs) -> anyhow::Result<Option<(SocketAddr, String)>> {
+/// What `--listen-nodes` makes of the rollout: where it listens, the cookie (read from
+/// `--cookie-file`, never a flag's value) and the TLS settings, if any.
+struct ClusterFlags {
+    listen: SocketAddr,
+    cookie: String,
+    tls: Option<sega_actors::cluster::tls::Tls>,
+}
+
+fn cluster_flags(args: &RolloutArgs) -> anyhow::Result<Option<ClusterFlags>> {
     match (&args.listen_nodes, &args.cookie_file) {
         (Some(addr), Some(file)) => {
             let cookie = sega_actors::cluster::read_cookie(file)
                 .with_context(|| format!("reading the cookie file {}", file.display()))?;
-            Ok(Some((*addr, cookie)))
+            let tls = args.tls.load().context("--tls-cert/--tls-key/--tls-ca")?;
+            Ok(Some(ClusterFlags {
+                listen: *addr,
+                cookie,
+                tls,
+            }))
         }
         (None, Some(_)) => anyhow::bail!("--cookie-file is for --listen-nodes"),
+        _ if args.tls.given() => {
+            anyhow::bail!("--tls-cert/--tls-key/--tls-ca are for --listen-nodes")
+        }
         _ => Ok(None),
     }
 }
@@ -620,6 +636,9 @@ async fn start_head(
         .await
         .context("listening for nodes")?;
     eprintln!("cluster: listening for nodes on {}", head.addr);
+    if head.tls {
+        eprintln!("cluster: TLS required: nodes present a certificate of the cluster's CA");
+    }
     Ok(head)
 }
 

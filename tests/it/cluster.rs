@@ -528,3 +528,91 @@ fn a_node_started_again_after_a_kill_resumes_the_run() {
     assert_eq!(by_node["n1"], 18, "{by_node:?}");
     assert!(again.wait().success(), "{}", again.text());
 }
+
+/// A CA's PEM files in `dir`: `NAME-ca.pem`, and for each of `members`
+/// (`(file stem, subject alt names)`) `STEM.pem` and `STEM.key`, signed by that CA.
+fn pki(dir: &Path, name: &str, members: &[(&str, &[&str])]) {
+    use rcgen::{
+        BasicConstraints, CertificateParams, CertifiedIssuer, DnType, ExtendedKeyUsagePurpose,
+        IsCa, KeyPair,
+    };
+    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca.distinguished_name
+        .push(DnType::CommonName, format!("segactl test CA {name}"));
+    let ca = CertifiedIssuer::self_signed(ca, KeyPair::generate().unwrap()).unwrap();
+    std::fs::write(dir.join(format!("{name}-ca.pem")), ca.pem()).unwrap();
+    for (stem, sans) in members {
+        let key = KeyPair::generate().unwrap();
+        let sans: Vec<String> = sans.iter().map(|s| s.to_string()).collect();
+        let mut params = CertificateParams::new(sans).unwrap();
+        params.extended_key_usages = vec![
+            ExtendedKeyUsagePurpose::ServerAuth,
+            ExtendedKeyUsagePurpose::ClientAuth,
+        ];
+        let cert = params.signed_by(&key, &ca).unwrap();
+        std::fs::write(dir.join(format!("{stem}.pem")), cert.pem()).unwrap();
+        std::fs::write(dir.join(format!("{stem}.key")), key.serialize_pem()).unwrap();
+    }
+}
+
+/// `--tls-*` flags for the member `stem` of the CA `ca`, whose files are in `dir`.
+fn tls_flags(dir: &Path, stem: &str, ca: &str) -> Vec<String> {
+    let path = |f: String| dir.join(f).to_str().unwrap().to_string();
+    vec![
+        "--tls-cert".into(),
+        path(format!("{stem}.pem")),
+        "--tls-key".into(),
+        path(format!("{stem}.key")),
+        "--tls-ca".into(),
+        path(format!("{ca}-ca.pem")),
+    ]
+}
+
+/// A head that requires TLS: a plaintext node and a node whose certificate another CA signed
+/// are refused, each saying why, and a node with the cluster's certificate plays every episode.
+#[test]
+fn a_tls_head_refuses_a_plaintext_node_and_serves_a_tls_one() {
+    let pki_dir = scratch("cluster", "tls-pki");
+    pki(
+        &pki_dir,
+        "cluster",
+        &[("head", &["127.0.0.1", "localhost"]), ("node", &["node"])],
+    );
+    pki(&pki_dir, "other", &[("stranger", &["stranger"])]);
+    let head_tls = tls_flags(&pki_dir, "head", "cluster");
+    let mut extra: Vec<&str> = vec!["--no-screenshots"];
+    extra.extend(head_tls.iter().map(String::as_str));
+    let mut c = head_on("tls", 1, "127.0.0.1:0", &extra);
+    c.head.wait_line("cluster: TLS required");
+
+    let mut plain = c.node("plain", 1, 0);
+    assert!(!plain.wait().success(), "{}", plain.text());
+    assert!(
+        plain.text().contains("TLS on one side only"),
+        "{}",
+        plain.text()
+    );
+    c.head.wait_line("Error establishing secure socket");
+
+    let cookie = c.cookie.clone();
+    let stranger = tls_flags(&pki_dir, "stranger", "other");
+    let stranger: Vec<&str> = stranger.iter().map(String::as_str).collect();
+    let mut bad = c.node_in(None, "stranger", 1, 0, &cookie, &stranger);
+    assert!(!bad.wait().success(), "{}", bad.text());
+    assert!(
+        bad.text()
+            .contains("(TLS handshake): invalid peer certificate"),
+        "{}",
+        bad.text()
+    );
+    assert!(c.episodes().is_empty());
+
+    let node_tls = tls_flags(&pki_dir, "node", "cluster");
+    let node_tls: Vec<&str> = node_tls.iter().map(String::as_str).collect();
+    let mut good = c.node_in(None, "good", 2, 0, &cookie, &node_tls);
+    good.wait_line("serving 2 devices");
+    let by_node = c.finish(1);
+    assert_eq!(by_node.keys().collect::<Vec<_>>(), ["good"]);
+    assert!(good.wait().success(), "{}", good.text());
+}

@@ -28,6 +28,8 @@ pub struct HeadConfig {
     pub cookie: String,
     /// How long one env call on a node may take (the worker's step timeout).
     pub timeout: Duration,
+    /// Accept only TLS sessions from nodes with a certificate of the cluster's CA.
+    pub tls: Option<crate::cluster::tls::Tls>,
 }
 
 /// A listening head.
@@ -37,6 +39,8 @@ pub struct Head {
     pub membership: ActorRef<MembershipMessage>,
     /// What crossed the wire so far.
     pub wire: Arc<WireStats>,
+    /// Whether nodes must speak TLS.
+    pub tls: bool,
 }
 
 impl Head {
@@ -66,8 +70,9 @@ pub async fn listen(
     supervisor: ActorRef<SupervisorMessage>,
     local: Arc<dyn EnvFactory>,
 ) -> Result<Head, ClusterError> {
-    let (addr, server) =
-        node_server(cfg.listen, &cfg.cookie, "segactl-head", NodeLog::default()).await?;
+    let log = NodeLog::default();
+    let tls = cfg.tls.as_ref();
+    let (addr, server) = node_server(cfg.listen, &cfg.cookie, "segactl-head", tls, log).await?;
     let wire = Arc::new(WireStats::default());
     let args = MembershipArgs {
         supervisor,
@@ -84,6 +89,7 @@ pub async fn listen(
         server,
         membership,
         wire,
+        tls: cfg.tls.is_some(),
     })
 }
 

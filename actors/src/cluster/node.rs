@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use ractor::{pg, Actor, ActorRef};
 use ractor_cluster::node::NodeServerSessionInformation;
-use ractor_cluster::NodeEventSubscription;
+use ractor_cluster::{ClientConnectErr, NodeEventSubscription};
 use tokio::sync::mpsc;
 
 use crate::cluster::host::{EnvHostActor, EnvHostArgs};
@@ -30,6 +30,10 @@ pub struct NodeConfig {
     pub timeout: Duration,
     /// How long the head has to admit this node.
     pub admit_timeout: Duration,
+    /// Dial the head over TLS (and accept only TLS on this node's own server).
+    pub tls: Option<crate::cluster::tls::Tls>,
+    /// The name the head's certificate must hold: `--join`'s host (a name or an address).
+    pub head_name: String,
 }
 
 /// A session event, as the node waits on it.
@@ -95,6 +99,34 @@ async fn shut_down(
         .await;
 }
 
+/// Opens the session to the head, over TLS when configured.
+async fn dial(
+    server: &ActorRef<ractor_cluster::NodeServerMessage>,
+    cfg: &NodeConfig,
+) -> Result<(), ClusterError> {
+    let head = cfg.head;
+    let dialed = match &cfg.tls {
+        Some(tls) => {
+            let name = crate::cluster::tls::server_name(&cfg.head_name)?;
+            ractor_cluster::client_connect_enc(server, head, tls.connector.clone(), name).await
+        }
+        None => ractor_cluster::client_connect(server, head).await,
+    };
+    dialed.map_err(|e| match e {
+        ClientConnectErr::Socket(source) => ClusterError::Dial {
+            head,
+            what: "TCP",
+            source,
+        },
+        ClientConnectErr::Encryption(source) => ClusterError::Dial {
+            head,
+            what: "TLS handshake",
+            source,
+        },
+        ClientConnectErr::Messaging(e) => ClusterError::Send(e.to_string()),
+    })
+}
+
 /// Starts the node's server and env hosts and connects to the head; returns once the head
 /// admitted it (authenticated and exchanged groups), or why it did not.
 pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node, ClusterError> {
@@ -104,7 +136,8 @@ pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node,
         authenticated: false.into(),
     };
     let own = SocketAddr::new(cfg.listen, 0);
-    let (_, server) = node_server(own, &cfg.cookie, &cfg.name, subscription).await?;
+    let tls = cfg.tls.as_ref();
+    let (_, server) = node_server(own, &cfg.cookie, &cfg.name, tls, subscription).await?;
     let node: Arc<str> = cfg.name.clone().into();
     let mut hosts = Vec::with_capacity(cfg.workers);
     for slot in 0..cfg.workers {
@@ -123,9 +156,10 @@ pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node,
         ENV_HOSTS.to_string(),
         hosts.iter().map(|h| h.get_cell()).collect(),
     );
-    ractor_cluster::client_connect(&server, cfg.head)
-        .await
-        .map_err(|e| ClusterError::Connect(cfg.head, e.to_string()))?;
+    if let Err(e) = dial(&server, &cfg).await {
+        shut_down(&server, &hosts).await;
+        return Err(e);
+    }
     let admitted = tokio::time::timeout(cfg.admit_timeout, events.recv()).await;
     if !matches!(admitted, Ok(Some(Event::Ready))) {
         shut_down(&server, &hosts).await;
