@@ -76,6 +76,9 @@ pub enum PolicyKind {
     Random,
     /// A Qwen2.5-VL checkpoint (`--model DIR`) on the SE-GA prompt.
     Model,
+    /// Served by cluster nodes (`segactl node --serve-inference`): each step's request goes to
+    /// a node's Inference actor. Needs `--listen-nodes`.
+    Remote,
 }
 
 /// How much realism SimWorld adds (settle delays, pop-ups, jitter, permission prompts).

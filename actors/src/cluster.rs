@@ -19,6 +19,7 @@ use thiserror::Error;
 
 pub mod head;
 pub mod host;
+pub mod inference_host;
 pub mod node;
 pub mod remote_env;
 pub mod tls;

@@ -10,4 +10,5 @@ pub mod model;
 pub mod model_policy;
 pub mod openai;
 pub mod policy;
+pub mod remote;
 pub mod sessions;

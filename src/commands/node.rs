@@ -11,7 +11,12 @@ use sega_actors::cluster::node::{join, NodeConfig};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::factory::{EnvFactory, SimFactory};
 
-use crate::cli::{EnvKind, SimArgs, TlsFlags};
+use ractor::Actor;
+use sega_actors::config::BatchConfig;
+use sega_actors::inference::actor::{InferenceActor, InferenceArgs};
+use sega_actors::inference::factory::{PolicyFactory, ScriptedPolicy};
+
+use crate::cli::{EnvKind, ModelFlags, PolicyKind, SimArgs, TlsFlags};
 
 #[derive(Debug, Args)]
 pub struct NodeArgs {
@@ -55,6 +60,44 @@ pub struct NodeArgs {
     pub sim: SimArgs,
     #[command(flatten)]
     pub tls: TlsFlags,
+    /// Also host the Inference actor for the head's workers (the GPU box): the head runs
+    /// `segactl rollout --policy remote`. With it, `--workers 0` hosts no device.
+    #[arg(long)]
+    pub serve_inference: bool,
+    /// The policy it serves: oracle, random, or model (`--model DIR`) [default: model with
+    /// --model, else oracle].
+    #[arg(long, value_enum, requires = "serve_inference")]
+    pub policy: Option<PolicyKind>,
+    /// The seed of the random policy and of a model's sampling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// A decision taking longer than this on this node fails the head's step.
+    #[arg(long, default_value_t = 60_000)]
+    pub inference_timeout_ms: u64,
+    #[command(flatten)]
+    pub model: ModelFlags,
+}
+
+/// The policy `--serve-inference` serves, checked before the node joins.
+fn served_policy(args: &NodeArgs) -> anyhow::Result<Arc<dyn PolicyFactory>> {
+    let kind = args.policy.unwrap_or(if args.model.model.is_some() {
+        PolicyKind::Model
+    } else {
+        PolicyKind::Oracle
+    });
+    Ok(match kind {
+        PolicyKind::Oracle => Arc::new(ScriptedPolicy::Oracle),
+        PolicyKind::Random => Arc::new(ScriptedPolicy::Random { seed: args.seed }),
+        PolicyKind::Model => {
+            let mut settings = super::model::ModelSettings::default();
+            settings.apply(&args.model);
+            let batch = BatchConfig::default();
+            Arc::new(settings.policy(args.seed, batch.max_batch, batch.max_wait)?)
+        }
+        PolicyKind::Remote => {
+            anyhow::bail!("a node serves a policy of its own: oracle, random or model")
+        }
+    })
 }
 
 /// The host part of `HOST:PORT` (brackets kept off an IPv6 address): the name the head's
@@ -68,7 +111,10 @@ fn factory(args: &NodeArgs) -> anyhow::Result<(Arc<dyn EnvFactory>, usize)> {
     let sim = super::sim_config(&args.sim)?;
     Ok(match args.env {
         EnvKind::Sim => {
-            anyhow::ensure!(args.workers >= 1, "--workers must be at least 1");
+            anyhow::ensure!(
+                args.workers >= 1 || args.serve_inference,
+                "--workers must be at least 1 (0 only with --serve-inference)"
+            );
             let f = SimFactory {
                 sim,
                 chaos: ChaosConfig::default(),
@@ -102,6 +148,10 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         .with_context(|| format!("reading the cookie file {}", args.cookie_file.display()))?;
     let tls = args.tls.load().context("--tls-cert/--tls-key/--tls-ca")?;
     let (factory, workers) = factory(&args)?;
+    let policy = args
+        .serve_inference
+        .then(|| served_policy(&args))
+        .transpose()?;
     let name = args
         .name
         .clone()
@@ -116,21 +166,40 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         admit_timeout: Duration::from_millis(args.admit_timeout_ms),
         tls,
         head_name: host_of(&args.join).to_string(),
+        inference: None,
+        inference_timeout: Duration::from_millis(args.inference_timeout_ms),
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .context("starting the async runtime")?;
     let result = runtime.block_on(async move {
-        let node = join(cfg, factory).await?;
-        eprintln!("node {name}: serving {workers} devices for the head at {head}");
-        node.serve().await;
-        eprintln!("node {name}: the head closed the session");
-        Ok::<_, sega_actors::cluster::ClusterError>(())
+        let mut cfg = cfg;
+        let serving = match policy {
+            Some(policy) => {
+                let what = format!(" and inference ({})", policy.name());
+                let args = InferenceArgs {
+                    policy,
+                    batch: BatchConfig::default(),
+                    version: 0,
+                };
+                let (inference, _) = Actor::spawn(None, InferenceActor, args)
+                    .await
+                    .context("starting the Inference actor")?;
+                cfg.inference = Some(inference);
+                what
+            }
+            None => String::new(),
+        };
+        let node = join(cfg, factory).await.context("joining the head")?;
+        eprintln!("node {name}: serving {workers} devices{serving} for the head at {head}");
+        let served = node.serve().await;
+        eprintln!("node {name}: the head closed the session ({served} decisions served)");
+        anyhow::Ok(())
     });
     // A device call still running on its thread must not hold the process.
     runtime.shutdown_timeout(Duration::from_millis(500));
-    result.context("serving the head")
+    result
 }
 
 #[cfg(test)]

@@ -14,6 +14,7 @@ use sega_actors::cluster::head::{Head, HeadConfig};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::apps::Realism;
 use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::inference::remote::RemoteInference;
 use sega_actors::rollout::{
     self, BatchConfig, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
 };
@@ -158,6 +159,17 @@ impl Settings {
         );
         if self.learn.is_some() {
             self.learner.validate()?;
+        }
+        if self.policy == PolicyKind::Remote {
+            anyhow::ensure!(
+                nodes,
+                "--policy remote needs --listen-nodes: nodes started with `segactl node \
+                 --serve-inference` serve it"
+            );
+            anyhow::ensure!(
+                self.learn.is_none(),
+                "--learn trains the policy this process serves; with --policy remote a node serves it"
+            );
         }
         Ok(())
     }
@@ -394,6 +406,15 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         PolicyKind::Random => Arc::new(ScriptedPolicy::Random {
             seed: settings.seed,
         }),
+        PolicyKind::Remote => {
+            eprintln!(
+                "policy: remote (each step asks a node started with `segactl node --serve-inference`)"
+            );
+            Arc::new(RemoteInference::new(
+                REMOTE_INFERENCE_TIMEOUT,
+                REMOTE_INFERENCE_WAIT,
+            ))
+        }
         PolicyKind::Model if settings.engine.inference.is_some() => {
             let e = settings
                 .engine
@@ -497,6 +518,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
         Some(out) => Some(learner_config(&settings, policy.as_ref(), out)?),
     };
     let local_env = env.clone();
+    let served_by = policy.clone();
     let step_timeout = Duration::from_millis(settings.step_timeout_ms);
     let cfg = RolloutConfig {
         run_dir: run_dir.clone(),
@@ -582,7 +604,7 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("the rollout supervisor is gone: {e}"))?;
         let _ = handle.join.await;
         if let Some(head) = head {
-            stop_head(&head);
+            stop_head(&head, served_by.remote());
         }
         match outcome {
             ractor::rpc::CallResult::Success(r) => r.map_err(|e| anyhow::anyhow!(e)),
@@ -643,14 +665,34 @@ async fn start_head(
 }
 
 /// Prints what crossed the wire and closes the nodes' sessions.
-fn stop_head(head: &Head) {
+fn stop_head(head: &Head, remote: Option<&RemoteInference>) {
     let (calls, out, inn) = head.wire.totals();
     eprintln!(
         "cluster: {calls} env calls, {out} bytes to nodes, {inn} bytes from nodes ({:.0} bytes a call)",
         (out + inn) as f64 / calls.max(1) as f64
     );
+    if let Some(r) = remote {
+        let by_node: Vec<String> = r
+            .stats
+            .decisions()
+            .iter()
+            .map(|(node, n)| format!("{node} {n}"))
+            .collect();
+        let (out, inn) = r.stats.bytes();
+        eprintln!(
+            "cluster: decisions by node: {}; {out} bytes of steps to nodes, {inn} bytes of decisions back",
+            if by_node.is_empty() { "none".to_string() } else { by_node.join(", ") }
+        );
+    }
     head.stop();
 }
+
+/// How long one step's decision may take on a node (`--policy remote`); the worker's own
+/// inference timeout (60 s) is longer than this and the wait below together, so a slow node
+/// reads as the node's error, not as the worker's timeout.
+const REMOTE_INFERENCE_TIMEOUT: Duration = Duration::from_secs(30);
+/// How long a step waits for a node serving inference to join (or to come back).
+const REMOTE_INFERENCE_WAIT: Duration = Duration::from_secs(20);
 
 /// The online learner of `--learn OUT`: it trains its own copy of the policy's checkpoint,
 /// sampling its groups where the policy is served (the model thread, or the engine).

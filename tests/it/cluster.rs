@@ -156,18 +156,31 @@ fn head(name: &str, per_template: u32) -> Cluster {
 
 /// [`head`] listening on `listen`, with `extra` rollout flags.
 fn head_on(name: &str, per_template: u32, listen: &str, extra: &[&str]) -> Cluster {
+    head_full(name, per_template, listen, "oracle", 0, extra)
+}
+
+/// A head playing `policy` with `workers` devices of its own, listening on `listen`, with
+/// `extra` rollout flags.
+fn head_full(
+    name: &str,
+    per_template: u32,
+    listen: &str,
+    policy: &str,
+    workers: u32,
+    extra: &[&str],
+) -> Cluster {
     let dir = scratch("cluster", name);
     let cookie = dir.join("cookie");
     std::fs::write(&cookie, "the-right-cookie\n").unwrap();
-    let per = per_template.to_string();
+    let (per, workers) = (per_template.to_string(), workers.to_string());
     let mut head = Proc::spawn(
         "head",
         &[
             "rollout",
             "--policy",
-            "oracle",
+            policy,
             "--workers",
-            "0",
+            &workers,
             "--listen-nodes",
             listen,
             "--cookie-file",
@@ -299,7 +312,8 @@ impl Cluster {
         let mut by_node = BTreeMap::new();
         for e in &eps {
             assert!(e["error"].is_null(), "an episode failed: {e}");
-            let node = e["node"].as_str().expect("a node played it").to_string();
+            // The head's own devices record no node.
+            let node = e["node"].as_str().unwrap_or("head").to_string();
             *by_node.entry(node).or_default() += 1;
         }
         // segactl's panic hook logs `panic in <thread>`; ractor's "Actor panicked during
@@ -615,4 +629,84 @@ fn a_tls_head_refuses_a_plaintext_node_and_serves_a_tls_one() {
     let by_node = c.finish(1);
     assert_eq!(by_node.keys().collect::<Vec<_>>(), ["good"]);
     assert!(good.wait().success(), "{}", good.text());
+}
+
+/// Steps recorded in the run, over every episode.
+fn steps_recorded(c: &Cluster) -> usize {
+    c.episodes()
+        .iter()
+        .map(|e| e["steps"].as_array().map_or(0, Vec::len))
+        .sum()
+}
+
+/// The number after `prefix` in the first line of `text` holding it.
+fn count_after(text: &str, prefix: &str) -> Option<usize> {
+    let at = text.find(prefix)? + prefix.len();
+    let digits: String = text[at..]
+        .chars()
+        .take_while(char::is_ascii_digit)
+        .collect();
+    digits.parse().ok()
+}
+
+/// The roles swapped: the head runs the emulators (two local workers) and plays no policy of
+/// its own; a node serves the Inference actor (the oracle), and every step's decision comes
+/// from it. Every episode is recorded once and succeeds (the oracle's), and the head's count of
+/// the node's decisions, the node's own count and the steps recorded agree.
+#[test]
+fn a_node_serving_inference_decides_for_a_head_with_emulators() {
+    let mut c = head_full(
+        "infer",
+        2,
+        "127.0.0.1:0",
+        "remote",
+        2,
+        &["--no-screenshots"],
+    );
+    let cookie = c.cookie.clone();
+    let serve = ["--serve-inference", "--policy", "oracle"];
+    let mut gpu = c.node_in(None, "gpu", 0, 0, &cookie, &serve);
+    gpu.wait_line("serving 0 devices and inference (oracle)");
+    let by_node = c.finish(2);
+    assert_eq!(by_node.keys().collect::<Vec<_>>(), ["head"], "{by_node:?}");
+    for e in c.episodes() {
+        assert_eq!(e["outcome"], "success", "{e}");
+    }
+    let steps = steps_recorded(&c);
+    let head_says = count_after(&c.head.text(), "decisions by node: gpu ");
+    assert_eq!(head_says, Some(steps), "{}", c.head.text());
+    assert!(gpu.wait().success(), "{}", gpu.text());
+    let gpu_says = count_after(&gpu.text(), "the head closed the session (");
+    assert_eq!(gpu_says, Some(steps), "{}", gpu.text());
+}
+
+/// The node serving inference is SIGKILLed mid-run: the steps it held fail on the head as
+/// per-step errors naming it (no hang), their episodes are retried once another node serves
+/// inference, and every episode is still recorded once.
+#[test]
+fn a_node_serving_inference_killed_mid_run_loses_nothing() {
+    let flags = ["--no-screenshots", "--step-delay-ms", "40"];
+    let mut c = head_full("infer-kill", 3, "127.0.0.1:0", "remote", 2, &flags);
+    let cookie = c.cookie.clone();
+    let serve = ["--serve-inference", "--policy", "oracle"];
+    let mut first = c.node_in(None, "gpu1", 0, 0, &cookie, &serve);
+    first.wait_line("serving 0 devices and inference");
+    c.wait_episodes(2);
+    assert!(c.episodes().len() < 18, "the run was over before the kill");
+    first.child.kill().expect("SIGKILL gpu1");
+    // The session's end, at warn level; a step in flight then fails naming gpu1, the others
+    // wait for another node serving inference.
+    c.head.wait_line("cluster: node gpu1");
+    let mut second = c.node_in(None, "gpu2", 0, 0, &cookie, &serve);
+    second.wait_line("serving 0 devices and inference");
+    let by_node = c.finish(3);
+    assert_eq!(by_node["head"], 18, "{by_node:?}");
+    let text = c.head.text();
+    let line = text
+        .lines()
+        .find(|l| l.contains("decisions by node: "))
+        .unwrap_or_else(|| panic!("no decisions line in\n{text}"));
+    assert!(line.contains("decisions by node: gpu1 "), "{line}");
+    assert!(count_after(line, "gpu2 ").is_some_and(|n| n > 0), "{line}");
+    assert!(second.wait().success(), "{}", second.text());
 }

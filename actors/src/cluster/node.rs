@@ -1,7 +1,9 @@
-//! A node (`segactl node --join`): N env hosts that join the head's cluster and serve its
+//! A node (`segactl node --join`): N env hosts, and with `--serve-inference` an inference host
+//! in front of the node's own Inference actor, that join the head's cluster and serve its
 //! workers until the head closes the session.
 
 use std::net::{IpAddr, SocketAddr};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -11,9 +13,12 @@ use ractor_cluster::{ClientConnectErr, NodeEventSubscription};
 use tokio::sync::mpsc;
 
 use crate::cluster::host::{EnvHostActor, EnvHostArgs};
+use crate::cluster::inference_host::{InferenceHostActor, InferenceHostArgs};
 use crate::cluster::{node_server, ClusterError};
 use crate::emulator::factory::EnvFactory;
+use crate::protocol::cluster::inference::{InferenceHostMessage, INFERENCE_HOSTS};
 use crate::protocol::cluster::{EnvHostMessage, ENV_HOSTS};
+use crate::protocol::InferenceMessage;
 
 /// What a node runs.
 #[derive(Clone, Debug)]
@@ -34,6 +39,10 @@ pub struct NodeConfig {
     pub tls: Option<crate::cluster::tls::Tls>,
     /// The name the head's certificate must hold: `--join`'s host (a name or an address).
     pub head_name: String,
+    /// Serve this Inference actor to the head's workers (`--serve-inference`).
+    pub inference: Option<ActorRef<InferenceMessage>>,
+    /// How long one step's decision may take on it.
+    pub inference_timeout: Duration,
 }
 
 /// A session event, as the node waits on it.
@@ -66,37 +75,95 @@ impl NodeEventSubscription for Events {
     }
 }
 
+/// What a node hosts for its head.
+struct Hosted {
+    env: Vec<ActorRef<EnvHostMessage>>,
+    inference: Option<ActorRef<InferenceHostMessage>>,
+    /// Decisions the inference host answered.
+    served: Arc<AtomicU64>,
+}
+
 /// A node admitted by its head.
 pub struct Node {
     events: mpsc::UnboundedReceiver<Event>,
-    hosts: Vec<ActorRef<EnvHostMessage>>,
+    hosted: Hosted,
     server: ActorRef<ractor_cluster::NodeServerMessage>,
 }
 
 impl Node {
-    /// Waits until the head closes the session (its rollout ended, or it died).
-    pub async fn serve(mut self) {
+    /// Waits until the head closes the session (its rollout ended, or it died); returns how
+    /// many decisions the node's inference host answered.
+    pub async fn serve(mut self) -> u64 {
         while let Some(e) = self.events.recv().await {
             if matches!(e, Event::Closed { .. }) {
                 break;
             }
         }
-        shut_down(&self.server, &self.hosts).await;
+        shut_down(&self.server, &self.hosted).await;
+        self.hosted.served.load(Ordering::Relaxed)
     }
 }
 
 /// Stops the hosts and the node server and waits for the server (whose listener would
 /// otherwise be respawned, noisily, while the runtime shuts down).
-async fn shut_down(
-    server: &ActorRef<ractor_cluster::NodeServerMessage>,
-    hosts: &[ActorRef<EnvHostMessage>],
-) {
-    for h in hosts {
+async fn shut_down(server: &ActorRef<ractor_cluster::NodeServerMessage>, hosted: &Hosted) {
+    for h in &hosted.env {
+        h.stop(None);
+    }
+    if let Some(h) = &hosted.inference {
         h.stop(None);
     }
     let _ = server
         .stop_and_wait(None, Some(Duration::from_secs(2)))
         .await;
+}
+
+/// Spawns the env hosts (and the inference host) and joins them to their process groups,
+/// which the head sees once the session is up.
+async fn start_hosts(
+    cfg: &NodeConfig,
+    factory: Arc<dyn EnvFactory>,
+) -> Result<Hosted, ClusterError> {
+    let node: Arc<str> = cfg.name.clone().into();
+    let mut env = Vec::with_capacity(cfg.workers);
+    for slot in 0..cfg.workers {
+        let args = EnvHostArgs {
+            node: node.clone(),
+            slot,
+            factory: factory.clone(),
+            timeout: cfg.timeout,
+        };
+        let (h, _) = Actor::spawn(None, EnvHostActor, args)
+            .await
+            .map_err(|e| ClusterError::Spawn("an env host", e))?;
+        env.push(h);
+    }
+    if !env.is_empty() {
+        let cells = env.iter().map(|h| h.get_cell()).collect();
+        pg::join(ENV_HOSTS.to_string(), cells);
+    }
+    let served = Arc::new(AtomicU64::new(0));
+    let inference = match &cfg.inference {
+        None => None,
+        Some(actor) => {
+            let args = InferenceHostArgs {
+                node,
+                inference: actor.clone(),
+                timeout: cfg.inference_timeout,
+                served: served.clone(),
+            };
+            let (h, _) = Actor::spawn(None, InferenceHostActor, args)
+                .await
+                .map_err(|e| ClusterError::Spawn("the inference host", e))?;
+            pg::join(INFERENCE_HOSTS.to_string(), vec![h.get_cell()]);
+            Some(h)
+        }
+    };
+    Ok(Hosted {
+        env,
+        inference,
+        served,
+    })
 }
 
 /// Opens the session to the head, over TLS when configured.
@@ -127,7 +194,7 @@ async fn dial(
     })
 }
 
-/// Starts the node's server and env hosts and connects to the head; returns once the head
+/// Starts the node's server and hosts and connects to the head; returns once the head
 /// admitted it (authenticated and exchanged groups), or why it did not.
 pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node, ClusterError> {
     let (tx, mut events) = mpsc::unbounded_channel();
@@ -138,36 +205,19 @@ pub async fn join(cfg: NodeConfig, factory: Arc<dyn EnvFactory>) -> Result<Node,
     let own = SocketAddr::new(cfg.listen, 0);
     let tls = cfg.tls.as_ref();
     let (_, server) = node_server(own, &cfg.cookie, &cfg.name, tls, subscription).await?;
-    let node: Arc<str> = cfg.name.clone().into();
-    let mut hosts = Vec::with_capacity(cfg.workers);
-    for slot in 0..cfg.workers {
-        let args = EnvHostArgs {
-            node: node.clone(),
-            slot,
-            factory: factory.clone(),
-            timeout: cfg.timeout,
-        };
-        let (h, _) = Actor::spawn(None, EnvHostActor, args)
-            .await
-            .map_err(|e| ClusterError::Spawn("an env host", e))?;
-        hosts.push(h);
-    }
-    pg::join(
-        ENV_HOSTS.to_string(),
-        hosts.iter().map(|h| h.get_cell()).collect(),
-    );
+    let hosted = start_hosts(&cfg, factory).await?;
     if let Err(e) = dial(&server, &cfg).await {
-        shut_down(&server, &hosts).await;
+        shut_down(&server, &hosted).await;
         return Err(e);
     }
     let admitted = tokio::time::timeout(cfg.admit_timeout, events.recv()).await;
     if !matches!(admitted, Ok(Some(Event::Ready))) {
-        shut_down(&server, &hosts).await;
+        shut_down(&server, &hosted).await;
     }
     match admitted {
         Ok(Some(Event::Ready)) => Ok(Node {
             events,
-            hosts,
+            hosted,
             server,
         }),
         Ok(Some(Event::Closed {

@@ -6,6 +6,8 @@
 //!   session per episode and answers whatever is queued (up to `max_batch` requests) without
 //!   waiting for more: a scripted policy acts request by request, so a batching wait would only
 //!   hold every worker back (`max_wait` is the model's);
+//! - a remote policy (`--policy remote`) sends each step to a cluster node's inference host
+//!   ([`RemoteInference`]), each request a task on the executor;
 //! - a model policy ([`ModelPolicy`]) runs on its model thread ([`ModelServer`]), which admits
 //!   every worker's step into the running batch between decode steps (continuous batching).
 //!   Prompts are built and answers parsed off the executor, on the blocking pool, so the actor
@@ -25,12 +27,14 @@ use crate::inference::model::generate::GenerationRequest;
 use crate::inference::model::server::{Completion, ModelServer};
 use crate::inference::model::ModelError;
 use crate::inference::model_policy::{self, Published, Served, StepInput};
+use crate::inference::remote::RemoteInference;
 use crate::inference::sessions::ScriptedSessions;
 use crate::observation::Observation;
 use crate::task::TaskInstance;
 use crate::telemetry;
 use crate::thread_shell::ThreadShell;
 
+use crate::protocol::cluster::inference::StepRequest;
 pub use crate::protocol::inference::{Decision, InferenceError, InferenceMessage};
 use crate::protocol::learner::SamplingServer;
 
@@ -66,6 +70,11 @@ enum Backend {
     },
     /// An OpenAI-compatible engine: each request is a task on the executor, awaiting HTTP.
     Engine {
+        policy: Arc<dyn PolicyFactory>,
+    },
+    /// Cluster nodes serving inference: each request is a task on the executor, awaiting the
+    /// node.
+    Remote {
         policy: Arc<dyn PolicyFactory>,
     },
     Model {
@@ -123,6 +132,13 @@ impl Actor for InferenceActor {
         _myself: ActorRef<Self::Msg>,
         args: InferenceArgs,
     ) -> Result<InferenceState, ActorProcessingErr> {
+        if args.policy.remote().is_some() {
+            return Ok(InferenceState {
+                backend: Backend::Remote {
+                    policy: args.policy,
+                },
+            });
+        }
         if args.policy.engine().is_some() {
             return Ok(InferenceState {
                 backend: Backend::Engine {
@@ -163,7 +179,7 @@ impl Actor for InferenceActor {
         match &mut state.backend {
             // The thread ends once it has answered what it holds.
             Backend::Scripted { shell } => shell.stop().await,
-            Backend::Engine { .. } => {}
+            Backend::Engine { .. } | Backend::Remote { .. } => {}
             Backend::Model { served, policy } => {
                 // The model thread ends when the last handle goes: answers in flight still
                 // arrive (their tasks hold a handle), then it exits. Not joined: a stopping
@@ -225,6 +241,7 @@ impl Actor for InferenceActor {
                     handle_engine(engine.clone(), message);
                 }
             }
+            Backend::Remote { policy } => handle_remote(policy.clone(), message),
             Backend::Model { policy, served } => {
                 let Some(served) = served.as_ref() else {
                     return Err("the model thread is gone".into());
@@ -327,6 +344,43 @@ fn handle_engine(engine: EnginePolicy, message: InferenceMessage) {
                     .map_err(InferenceError::Engine);
                 let _ = reply.send(answer);
             });
+        }
+    }
+}
+
+/// The remote backend of `policy`, which the actor checked at its start.
+fn remote_of(policy: &Arc<dyn PolicyFactory>) -> &RemoteInference {
+    policy
+        .remote()
+        .expect("a Remote backend is built from a remote policy")
+}
+
+/// Sends a step to a node serving inference, each request a task of its own. The node's
+/// policy holds the weights: they are not updated, sampled or reflected with from here.
+fn handle_remote(policy: Arc<dyn PolicyFactory>, message: InferenceMessage) {
+    let message = match StepRequest::from_generate(message) {
+        Ok((step, reply)) => {
+            tokio::spawn(async move {
+                let started = Instant::now();
+                let answer = remote_of(&policy).act(step).await;
+                answered(started, reply, answer);
+            });
+            return;
+        }
+        Err(other) => *other,
+    };
+    match message {
+        // Taken above.
+        InferenceMessage::Generate { .. } => {}
+        InferenceMessage::End { episode } => remote_of(&policy).end(&episode),
+        InferenceMessage::UpdateWeights { reply, .. } => {
+            let _ = reply.send(Err(InferenceError::NoWeights("remote")));
+        }
+        InferenceMessage::Server { reply } => {
+            let _ = reply.send(None);
+        }
+        InferenceMessage::Reflect { reply, .. } => {
+            let _ = reply.send(Ok(None));
         }
     }
 }

@@ -1,8 +1,12 @@
 //! Policy factories: what the Inference actor builds its policies from (a scripted policy per
 //! episode, or a model served on its own thread).
 
+use crate::action::Action;
 use crate::inference::model_policy::ModelPolicy;
-use crate::inference::policy::{OraclePolicy, Policy, RandomPolicy};
+use crate::inference::policy::{OraclePolicy, Policy, PolicyError, RandomPolicy};
+use crate::inference::remote::RemoteInference;
+use crate::observation::Observation;
+use crate::task::TaskInstance;
 
 /// Builds policies for the inference actor (one per episode: scripted policies keep
 /// per-episode state).
@@ -17,6 +21,11 @@ pub trait PolicyFactory: Send + Sync + 'static {
     /// A policy served by an OpenAI-compatible engine: the Inference actor then sends each
     /// step to it (the engine batches) instead of running a session per episode.
     fn engine(&self) -> Option<&crate::inference::engine::policy::EnginePolicy> {
+        None
+    }
+    /// A policy served by cluster nodes (`--policy remote`): the Inference actor then sends
+    /// each step to a node's inference host.
+    fn remote(&self) -> Option<&RemoteInference> {
         None
     }
 }
@@ -54,6 +63,42 @@ impl PolicyFactory for ModelPolicy {
     }
 
     fn model(&self) -> Option<&ModelPolicy> {
+        Some(self)
+    }
+}
+
+/// What a remote policy's `create` gives: the policy lives on a node, so a session here (which
+/// nothing in a rollout asks for: the Inference actor routes every step to the node) refuses.
+struct OnNode;
+
+impl Policy for OnNode {
+    fn name(&self) -> &'static str {
+        "remote"
+    }
+
+    fn begin(&mut self, task: &TaskInstance) -> Result<(), PolicyError> {
+        Err(PolicyError::Unsupported {
+            policy: "remote",
+            task: task.template.clone(),
+            why: "the policy is served by a cluster node, not in this process".into(),
+        })
+    }
+
+    fn act(&mut self, _obs: &Observation) -> Result<Action, PolicyError> {
+        Err(PolicyError::NoEpisode("remote"))
+    }
+}
+
+impl PolicyFactory for RemoteInference {
+    fn name(&self) -> &'static str {
+        "remote"
+    }
+
+    fn create(&self, _stream: u64) -> Box<dyn Policy> {
+        Box::new(OnNode)
+    }
+
+    fn remote(&self) -> Option<&RemoteInference> {
         Some(self)
     }
 }

@@ -158,10 +158,20 @@ pub enum InferenceError {
     NoWeights(&'static str),
     #[error("the inference engine: {0}")]
     Engine(#[source] crate::inference::engine::EngineError),
+    /// A node serving inference (`segactl node --serve-inference`) failed the request, left,
+    /// or answered something a worker must not act on.
+    #[error("on node {node}: {detail}")]
+    Remote { node: String, detail: String },
+    /// No node serving inference joined (or came back) within the wait.
+    #[error(
+        "no node serves inference (`segactl node --serve-inference`) after waiting {waited_ms} ms"
+    )]
+    NoRemote { waited_ms: u64 },
 }
 
-/// A policy's answer.
-#[derive(Clone, Debug, PartialEq)]
+/// A policy's answer (serializable: a node serving inference sends it to the head).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Decision {
     pub action: Action,
     /// Raw model output, when the policy produces text.

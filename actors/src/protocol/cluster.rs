@@ -42,6 +42,8 @@ use crate::emulator::env::{EmulatorError, StepOutcome};
 use crate::observation::{Observation, UiElement};
 use crate::task::{StateProbe, TaskInstance};
 
+pub mod inference;
+
 /// The process group every node's env hosts join.
 pub const ENV_HOSTS: &str = "segactl.env_hosts";
 
@@ -260,6 +262,10 @@ pub enum WireError {
         asked: &'static str,
         answered: &'static str,
     },
+    #[error("the node's action: {0}")]
+    Action(#[source] crate::action::ActionError),
+    #[error("the node's answer: {0}")]
+    Invalid(String),
     #[error("the node's {op} failed ({kind}): {detail}")]
     Remote {
         op: String,
@@ -347,14 +353,7 @@ pub fn encode_reply(r: &EnvReply) -> Result<Vec<u8>, WireError> {
 pub fn decode_reply(bytes: &[u8]) -> Result<EnvReply, WireError> {
     let (header, pixels) = unframe(bytes)?;
     let header: ReplyHeader = serde_json::from_slice(header).map_err(WireError::Header)?;
-    let obs = |w: WireObservation| -> Result<Observation, WireError> {
-        Ok(Observation {
-            screenshot: Arc::new(unpack(w.width, w.height, pixels)?),
-            ui: w.ui.map(Arc::new),
-            foreground: w.foreground,
-            time_ms: w.time_ms,
-        })
-    };
+    let obs = |w: WireObservation| observation(w, pixels);
     Ok(match header {
         ReplyHeader::Hello { node, version } => EnvReply::Hello { node, version },
         ReplyHeader::Opened => EnvReply::Opened,
@@ -374,6 +373,16 @@ pub fn decode_reply(bytes: &[u8]) -> Result<EnvReply, WireError> {
         ReplyHeader::Observed(o) => EnvReply::Observed(obs(o)?),
         ReplyHeader::Probed(p) => EnvReply::Probed(p),
         ReplyHeader::Failed { op, kind, detail } => EnvReply::Failed { op, kind, detail },
+    })
+}
+
+/// An observation from its header and its screenshot's compressed pixels.
+fn observation(w: WireObservation, pixels: &[u8]) -> Result<Observation, WireError> {
+    Ok(Observation {
+        screenshot: Arc::new(unpack(w.width, w.height, pixels)?),
+        ui: w.ui.map(Arc::new),
+        foreground: w.foreground,
+        time_ms: w.time_ms,
     })
 }
 
