@@ -5,10 +5,12 @@ use std::path::PathBuf;
 use std::process::{Command, Output};
 
 /// Runs `segactl` with `args` (without a text encoder or model from the caller's environment, so
-/// every test sees the same defaults).
+/// every test sees the same defaults). A rollout serves its metrics on a free port unless the
+/// test names one: the default 127.0.0.1:9464 may be any other rollout's on this machine.
 pub fn segactl(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_segactl"))
         .args(args)
+        .env("SEGACTL_METRICS_ADDR", "127.0.0.1:0")
         .env_remove("SEGA_TEXT_ENCODER")
         .env_remove("SEGACTL_MODEL")
         .env_remove("SEGA_DEFAULT_POLICY")
