@@ -3,7 +3,10 @@
 //! - `step_tree`: one oracle step with the UI tree only (compose + hit test + state change);
 //! - `step_render`: the same step plus rendering the screenshot (what an observation costs);
 //! - `render`: rendering alone, for one screen of each kind the oracle visits;
-//! - `png_encode`: encoding that screenshot as PNG (what recording it costs).
+//! - `png_encode`: encoding that screenshot as PNG (what recording it costs);
+//! - `hindsight/replay`: the Verifier's goal-shifting replay of every episode (a fresh
+//!   SimWorld, the instance rebuilt, each action stepped and probed), and `hindsight/subgoals`,
+//!   building the instance's sub-goals alone.
 //!
 //! Each bench replays a fixed set of oracle episodes (seeded) so the figures cover the whole
 //! suite's screens rather than one.
@@ -14,6 +17,7 @@ use sega_actors::emulator::env::Env;
 use sega_actors::emulator::sim::{tasks, SimConfig, SimWorld};
 use sega_actors::inference::policy::{OraclePolicy, Policy};
 use sega_actors::task::TaskInstance;
+use sega_actors::verifier::hindsight;
 
 const SUITE_SEED: u64 = 2026;
 
@@ -66,6 +70,26 @@ fn bench(c: &mut Criterion) {
                     world.step(a).expect("step");
                     world.observe().expect("observe");
                 }
+            }
+        })
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("hindsight");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(steps as u64));
+    let cfg = SimConfig::default();
+    g.bench_function("replay", |b| {
+        b.iter(|| {
+            for (task, actions) in &eps {
+                hindsight::replay(&cfg, task, actions).expect("replay");
+            }
+        })
+    });
+    g.bench_function("subgoals", |b| {
+        b.iter(|| {
+            for (task, _) in &eps {
+                hindsight::subgoals(&cfg, task).expect("subgoals");
             }
         })
     });

@@ -7,13 +7,11 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Args;
-use sega_actors::cluster::node::{join, NodeConfig};
+use sega_actors::cluster::node::{join, NodeConfig, ServedInference};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::factory::{EnvFactory, SimFactory};
 
-use ractor::Actor;
 use sega_actors::config::BatchConfig;
-use sega_actors::inference::actor::{InferenceActor, InferenceArgs};
 use sega_actors::inference::factory::{PolicyFactory, ScriptedPolicy};
 
 use crate::cli::{EnvKind, ModelFlags, PolicyKind, SimArgs, TlsFlags};
@@ -178,15 +176,7 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         let serving = match policy {
             Some(policy) => {
                 let what = format!(" and inference ({})", policy.name());
-                let args = InferenceArgs {
-                    policy,
-                    batch: BatchConfig::default(),
-                    version: 0,
-                };
-                let (inference, _) = Actor::spawn(None, InferenceActor, args)
-                    .await
-                    .context("starting the Inference actor")?;
-                cfg.inference = Some(inference);
+                cfg.inference = Some(ServedInference::new(policy, BatchConfig::default()));
                 what
             }
             None => String::new(),
@@ -194,7 +184,19 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         let node = join(cfg, factory).await.context("joining the head")?;
         eprintln!("node {name}: serving {workers} devices{serving} for the head at {head}");
         let served = node.serve().await;
-        eprintln!("node {name}: the head closed the session ({served} decisions served)");
+        let restarts = match served.inference_restarts {
+            0 => String::new(),
+            n => format!(", its Inference actor restarted {n} times"),
+        };
+        anyhow::ensure!(
+            !served.inference_failed,
+            "node {name}: stopped serving: its Inference actor kept failing ({} decisions served{restarts})",
+            served.decisions
+        );
+        eprintln!(
+            "node {name}: the head closed the session ({} decisions served{restarts})",
+            served.decisions
+        );
         anyhow::Ok(())
     });
     // A device call still running on its thread must not hold the process.

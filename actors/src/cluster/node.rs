@@ -13,12 +13,14 @@ use ractor_cluster::{ClientConnectErr, NodeEventSubscription};
 use tokio::sync::mpsc;
 
 use crate::cluster::host::{EnvHostActor, EnvHostArgs};
-use crate::cluster::inference_host::{InferenceHostActor, InferenceHostArgs};
+use crate::cluster::inference_host::{InferenceHostActor, InferenceHostArgs, SpawnInference};
 use crate::cluster::{node_server, ClusterError};
+use crate::config::{BatchConfig, RestartPolicy};
 use crate::emulator::factory::EnvFactory;
+use crate::inference::actor::{InferenceActor, InferenceArgs};
+use crate::inference::factory::PolicyFactory;
 use crate::protocol::cluster::inference::{InferenceHostMessage, INFERENCE_HOSTS};
 use crate::protocol::cluster::{EnvHostMessage, ENV_HOSTS};
-use crate::protocol::InferenceMessage;
 
 /// What a node runs.
 #[derive(Clone, Debug)]
@@ -39,10 +41,64 @@ pub struct NodeConfig {
     pub tls: Option<crate::cluster::tls::Tls>,
     /// The name the head's certificate must hold: `--join`'s host (a name or an address).
     pub head_name: String,
-    /// Serve this Inference actor to the head's workers (`--serve-inference`).
-    pub inference: Option<ActorRef<InferenceMessage>>,
+    /// Serve an Inference actor to the head's workers (`--serve-inference`).
+    pub inference: Option<ServedInference>,
     /// How long one step's decision may take on it.
     pub inference_timeout: Duration,
+}
+
+/// The Inference actor a node serves: how its inference host starts it (again, after a
+/// failure), linked to the host.
+#[derive(Clone)]
+pub struct ServedInference {
+    pub name: &'static str,
+    pub spawn: SpawnInference,
+    pub restart: RestartPolicy,
+}
+
+impl std::fmt::Debug for ServedInference {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ServedInference")
+            .field("policy", &self.name)
+            .field("restart", &self.restart)
+            .finish_non_exhaustive()
+    }
+}
+
+impl ServedInference {
+    /// An Inference actor serving `policy`, batching as the head's would.
+    pub fn new(policy: Arc<dyn PolicyFactory>, batch: BatchConfig) -> ServedInference {
+        let name = policy.name();
+        let spawn: SpawnInference = Arc::new(move |supervisor| {
+            let args = InferenceArgs {
+                policy: policy.clone(),
+                batch: batch.clone(),
+                version: 0,
+            };
+            Box::pin(async move {
+                Actor::spawn_linked(None, InferenceActor, args, supervisor)
+                    .await
+                    .map(|(actor, _)| actor)
+            })
+        });
+        ServedInference {
+            name,
+            spawn,
+            restart: RestartPolicy::default(),
+        }
+    }
+}
+
+/// How a node's service ended.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Served {
+    /// Decisions the inference host answered.
+    pub decisions: u64,
+    /// Restarts of the node's Inference actor.
+    pub inference_restarts: u64,
+    /// The inference host gave up (its Inference actor kept failing) before the head closed
+    /// the session.
+    pub inference_failed: bool,
 }
 
 /// A session event, as the node waits on it.
@@ -79,8 +135,11 @@ impl NodeEventSubscription for Events {
 struct Hosted {
     env: Vec<ActorRef<EnvHostMessage>>,
     inference: Option<ActorRef<InferenceHostMessage>>,
+    /// Ends when the inference host stops.
+    inference_ended: Option<ractor::concurrency::JoinHandle<()>>,
     /// Decisions the inference host answered.
     served: Arc<AtomicU64>,
+    restarts: tokio::sync::watch::Receiver<u64>,
 }
 
 /// A node admitted by its head.
@@ -91,16 +150,34 @@ pub struct Node {
 }
 
 impl Node {
-    /// Waits until the head closes the session (its rollout ended, or it died); returns how
-    /// many decisions the node's inference host answered.
-    pub async fn serve(mut self) -> u64 {
-        while let Some(e) = self.events.recv().await {
-            if matches!(e, Event::Closed { .. }) {
-                break;
+    /// Waits until the head closes the session (its rollout ended, or it died), or until the
+    /// inference host gives up; says what the node served.
+    pub async fn serve(mut self) -> Served {
+        let mut ended = self.hosted.inference_ended.take();
+        let inference_failed = loop {
+            let host_ended = async {
+                match ended.as_mut() {
+                    Some(h) => {
+                        let _ = h.await;
+                    }
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                e = self.events.recv() => {
+                    if matches!(e, None | Some(Event::Closed { .. })) {
+                        break false;
+                    }
+                }
+                () = host_ended => break true,
             }
-        }
+        };
         shut_down(&self.server, &self.hosted).await;
-        self.hosted.served.load(Ordering::Relaxed)
+        Served {
+            decisions: self.hosted.served.load(Ordering::Relaxed),
+            inference_restarts: *self.hosted.restarts.borrow(),
+            inference_failed,
+        }
     }
 }
 
@@ -143,26 +220,31 @@ async fn start_hosts(
         pg::join(ENV_HOSTS.to_string(), cells);
     }
     let served = Arc::new(AtomicU64::new(0));
-    let inference = match &cfg.inference {
-        None => None,
-        Some(actor) => {
+    let (restarts_tx, restarts) = tokio::sync::watch::channel(0);
+    let (inference, inference_ended) = match &cfg.inference {
+        None => (None, None),
+        Some(s) => {
             let args = InferenceHostArgs {
                 node,
-                inference: actor.clone(),
+                spawn: s.spawn.clone(),
                 timeout: cfg.inference_timeout,
                 served: served.clone(),
+                restarts: restarts_tx,
+                restart: s.restart.clone(),
             };
-            let (h, _) = Actor::spawn(None, InferenceHostActor, args)
+            let (h, ended) = Actor::spawn(None, InferenceHostActor, args)
                 .await
                 .map_err(|e| ClusterError::Spawn("the inference host", e))?;
             pg::join(INFERENCE_HOSTS.to_string(), vec![h.get_cell()]);
-            Some(h)
+            (Some(h), Some(ended))
         }
     };
     Ok(Hosted {
         env,
         inference,
+        inference_ended,
         served,
+        restarts,
     })
 }
 
