@@ -86,6 +86,32 @@ fn bench(c: &mut Criterion) {
             }
         })
     });
+    g.bench_function("replay_one_world", |b| {
+        let mut world = SimWorld::new(SimConfig::default());
+        b.iter(|| {
+            for (task, actions) in &eps {
+                world.reset_without_render(task).expect("reset");
+                world.probe().expect("probe");
+                for a in actions {
+                    world.step(a).expect("step");
+                    world.probe().expect("probe");
+                }
+            }
+        })
+    });
+    g.bench_function("step_and_tree", |b| {
+        let mut world = SimWorld::new(SimConfig::default());
+        b.iter(|| {
+            for (task, actions) in &eps {
+                world.reset_without_render(task).expect("reset");
+                world.ui_tree().expect("tree");
+                for a in actions {
+                    world.step(a).expect("step");
+                    world.ui_tree().expect("tree");
+                }
+            }
+        })
+    });
     g.bench_function("subgoals", |b| {
         b.iter(|| {
             for (task, _) in &eps {

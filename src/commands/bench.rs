@@ -21,16 +21,17 @@ use anyhow::Context;
 use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
 use sega_actors::baseline::{self, Assignment, Factories, Report};
 use sega_actors::emulator::chaos::ChaosConfig;
-use sega_actors::emulator::env::{EmulatorError, Env, TaskJudge};
 use sega_actors::emulator::sim::{tasks, SimConfig};
 use sega_actors::memory::bank::MemoryConfig;
 use sega_actors::rollout::{
     self, BatchConfig, EnvFactory, MemorySetup, PolicyFactory, RestartPolicy, RolloutConfig,
     ScriptedPolicy, SimFactory, Timeouts,
 };
+use sega_actors::task::StateProbe;
 use sega_actors::task::TaskInstance;
 use sega_actors::telemetry;
-use sega_actors::trajectory::read_episodes;
+use sega_actors::trajectory::{append_jsonl, read_episodes};
+use sega_actors::verifier::hindsight;
 
 use crate::cli::BenchArgs;
 
@@ -74,21 +75,6 @@ fn cpu_secs() -> f64 {
     t(u.ru_utime) + t(u.ru_stime)
 }
 
-/// The same environments with goal-shifting's replay off. The plain threads verify no
-/// sub-goals, so against them this isolates what the runtime itself costs from the Verifier's
-/// replay of every episode (work the shipped runtime does and the baseline does not).
-struct WithoutHindsight(Arc<dyn EnvFactory>);
-
-impl EnvFactory for WithoutHindsight {
-    fn env(&self, slot: usize, incarnation: u32) -> Result<Box<dyn Env>, EmulatorError> {
-        self.0.env(slot, incarnation)
-    }
-
-    fn judge(&self) -> Box<dyn TaskJudge + Send> {
-        self.0.judge()
-    }
-}
-
 fn env(sim: &SimConfig, delay_ms: u64) -> Arc<dyn EnvFactory> {
     Arc::new(SimFactory {
         sim: sim.clone(),
@@ -97,11 +83,22 @@ fn env(sim: &SimConfig, delay_ms: u64) -> Arc<dyn EnvFactory> {
     })
 }
 
+/// What the plain threads do beside playing: nothing, or the work the actor runtime's Verifier
+/// and Recorder do with every episode (goal-shifting's replay of it, its line and its D_GS
+/// relabels' lines appended and fsynced), on the thread that collects the reports, beside the
+/// workers as those actors are.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Baseline {
+    PlayOnly,
+    SameWork,
+}
+
 fn threads(
     env: Arc<dyn EnvFactory>,
     policy: Arc<dyn PolicyFactory>,
     tasks: &[TaskInstance],
     workers: usize,
+    baseline: Baseline,
 ) -> anyhow::Result<Measured> {
     let assignments = tasks
         .iter()
@@ -110,20 +107,46 @@ fn threads(
             replica: 0,
         })
         .collect();
+    let dir = scratch_dir("baseline");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let how = env.hindsight();
     let (started, cpu) = (Instant::now(), cpu_secs());
     let rx = baseline::run(Arc::new(Factories { env, policy }), assignments, workers);
     let mut steps = 0;
     for report in rx {
-        match report {
-            Report::Done(rec) => steps += rec.steps.len() as u64,
+        let mut rec = match report {
+            Report::Done(rec) => rec,
             Report::Failed { error, .. } => anyhow::bail!("baseline episode failed: {error}"),
+        };
+        steps += rec.steps.len() as u64;
+        if baseline == Baseline::SameWork {
+            let actions: Vec<_> = rec.steps.iter().map(|s| s.action.clone()).collect();
+            let start = StateProbe::default();
+            rec.subgoals = hindsight::shift(&how, &rec.task, &actions, &start, &[])?.reached;
+            append_jsonl(&dir.join("episodes.jsonl"), &*rec)?;
+            for r in hindsight::relabels(&rec) {
+                append_jsonl(&dir.join("relabels.jsonl"), &r)?;
+            }
         }
     }
-    Ok(Measured {
+    let measured = Measured {
         steps,
         secs: started.elapsed().as_secs_f64(),
         cpu: cpu_secs() - cpu,
-    })
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(measured)
+}
+
+/// A fresh directory name under the system's temporary directory.
+fn scratch_dir(what: &str) -> std::path::PathBuf {
+    std::env::temp_dir().join(format!(
+        "segactl-bench-{what}-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos())
+    ))
 }
 
 fn actors(
@@ -134,12 +157,7 @@ fn actors(
     workers: usize,
     memory: Option<MemorySetup>,
 ) -> anyhow::Result<Measured> {
-    let dir = std::env::temp_dir().join(format!(
-        "segactl-bench-{}-{}",
-        std::process::id(),
-        Instant::now().elapsed().as_nanos()
-    ));
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = scratch_dir("actors");
     let cfg = RolloutConfig {
         memory,
         run_dir: dir.clone(),
@@ -415,68 +433,50 @@ fn scripted(
 
     outln!("\n(a) orchestration efficiency: actor runtime vs plain threads, same envs and policy")?;
     // Warm up fonts, caches and the runtime's threads so neither side pays for them.
-    threads(env(&sim, 0), policy.clone(), &suite[..w.min(n)], w)?;
-    actors(
-        rt,
-        env(&sim, 0),
-        policy.clone(),
-        &suite[..w.min(n)],
-        w,
-        None,
-    )?;
+    let warm = &suite[..w.min(n)];
+    threads(env(&sim, 0), policy.clone(), warm, w, Baseline::SameWork)?;
+    actors(rt, env(&sim, 0), policy.clone(), warm, w, None)?;
     Histograms::take(snap);
-    let (mut base, mut act, mut bare) = Default::default();
-    // The phase shares and batch sizes below are the shipped runtime's, not the replay-less one's.
+    let (mut same, mut play, mut act) = Default::default();
     let mut shipped = Histograms(BTreeMap::new());
     for round in 1..=args.rounds {
-        let b = threads(env(&sim, 0), policy.clone(), &suite, w)?;
+        let b = threads(env(&sim, 0), policy.clone(), &suite, w, Baseline::SameWork)?;
         let a = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
         shipped.merge(Histograms::take(snap));
-        let without = Arc::new(WithoutHindsight(env(&sim, 0)));
-        let o = actors(rt, without, policy.clone(), &suite, w, None)?;
-        Histograms::take(snap);
+        let p = threads(env(&sim, 0), policy.clone(), &suite, w, Baseline::PlayOnly)?;
         outln!(
-            "    round {round}: {w} plain threads {:>6.1} steps/s (CPU {:.2} ms/step), actor runtime {:>6.1} (CPU {:.2}): {:.3}, without hindsight replay {:>6.1} (CPU {:.2}): {:.3}",
+            "    round {round}: {w} plain threads, same work {:>6.1} steps/s (CPU {:.2} ms/step), actor runtime {:>6.1} (CPU {:.2}): {:.3}; plain threads playing only {:>6.1} (CPU {:.2}): {:.3}",
             b.rate(),
             b.cpu_ms_per_step(),
             a.rate(),
             a.cpu_ms_per_step(),
             a.rate() / b.rate(),
-            o.rate(),
-            o.cpu_ms_per_step(),
-            o.rate() / b.rate()
+            p.rate(),
+            p.cpu_ms_per_step(),
+            a.rate() / p.rate()
         )?;
-        Measured::add(&mut base, &b);
+        Measured::add(&mut same, &b);
         Measured::add(&mut act, &a);
-        Measured::add(&mut bare, &o);
+        Measured::add(&mut play, &p);
     }
-    let (base, act, bare): (Measured, Measured, Measured) = (base, act, bare);
-    let ratio = act.rate() / base.rate();
+    let (same, act, play): (Measured, Measured, Measured) = (same, act, play);
+    let side = |name: &str, m: &Measured| {
+        outln!(
+            "    {name:<25}: {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
+            m.steps,
+            m.secs,
+            m.rate(),
+            m.cpu_ms_per_step()
+        )
+    };
+    side(&format!("{w} plain threads, same work"), &same)?;
+    side("actor runtime", &act)?;
+    side(&format!("{w} plain threads, play only"), &play)?;
     outln!(
-        "    {w} plain threads : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
-        base.steps,
-        base.secs,
-        base.rate(),
-        base.cpu_ms_per_step()
-    )?;
-    outln!(
-        "    actor runtime    : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
-        act.steps,
-        act.secs,
-        act.rate(),
-        act.cpu_ms_per_step()
-    )?;
-    outln!(
-        "    without replay   : {:>6} steps in {:>6.2} s = {:>7.1} steps/s, CPU {:.2} ms/step",
-        bare.steps,
-        bare.secs,
-        bare.rate(),
-        bare.cpu_ms_per_step()
-    )?;
-    outln!(
-        "    ratio            : {ratio:.3} over {} rounds (target >= 0.95); without the Verifier's hindsight replay {:.3}",
+        "    ratio                    : {:.3} over {} rounds (target >= 0.95); against threads that only play {:.3}",
+        act.rate() / same.rate(),
         args.rounds,
-        bare.rate() / base.rate()
+        act.rate() / play.rate()
     )?;
     let histograms = shipped;
     let sizes = histograms.batch_sizes();
