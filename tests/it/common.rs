@@ -97,3 +97,64 @@ pub fn make_fixtures(out: &std::path::Path, tasks: &str) {
     ]);
     assert!(o.status.success(), "{}", text(&o));
 }
+
+/// The seeded greedy one-worker rollout the engine tests compare against the in-process model:
+/// six short tasks (`clock.alarm` names five templates), at most 3 steps of at most 6 new
+/// tokens each, a 360x800 screen, into `dir/run_id`. The caller adds the memory, the engine
+/// and any other flags.
+pub fn greedy_rollout_args(
+    dir: &std::path::Path,
+    model: &std::path::Path,
+    template: &std::path::Path,
+    run_id: &str,
+) -> Vec<String> {
+    [
+        "rollout",
+        "--model",
+        model.to_str().unwrap(),
+        "--prompt-template",
+        template.to_str().unwrap(),
+        "--temperature",
+        "0",
+        "--max-new-tokens",
+        "6",
+        "--max-steps",
+        "3",
+        "--workers",
+        "1",
+        "--per-template",
+        "1",
+        "--tasks",
+        "settings.wifi,clock.alarm",
+        "--width",
+        "360",
+        "--height",
+        "800",
+        "--metrics-addr",
+        "off",
+        "--out",
+        dir.to_str().unwrap(),
+        "--run-id",
+        run_id,
+        "--quiet",
+    ]
+    .iter()
+    .map(|a| a.to_string())
+    .collect()
+}
+
+/// `segactl` with owned arguments.
+pub fn segactl_owned(args: &[String]) -> Output {
+    segactl(&args.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// A run's episode records, sorted by episode id.
+pub fn sorted_episodes(run: &std::path::Path) -> Vec<serde_json::Value> {
+    let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
+    let mut recs: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    recs.sort_by_key(|r| r["episode_id"].as_str().unwrap().to_string());
+    recs
+}

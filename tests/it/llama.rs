@@ -20,7 +20,10 @@ use sega_actors::inference::model::chat::{render, Message};
 use sega_actors::inference::model::encoder::PromptEncoder;
 use sega_actors::prompt::PromptTemplate;
 
-use crate::common::{scratch, segactl, text, tiny_model_and_template};
+use crate::common::{
+    greedy_rollout_args, scratch, segactl_owned, sorted_episodes as episodes, text,
+    tiny_model_and_template,
+};
 
 /// The name the server answers as (`--model_alias`), and segactl asks for (`--engine-model`).
 const ALIAS: &str = "sega-tiny";
@@ -276,51 +279,12 @@ fn rollout(
     run_id: &str,
     extra: &[&str],
 ) -> std::process::Output {
-    let mut args = vec![
-        "rollout",
-        "--model",
-        model.to_str().unwrap(),
-        "--prompt-template",
-        template.to_str().unwrap(),
-        "--no-image",
-        "--temperature",
-        "0",
-        "--max-new-tokens",
-        "6",
-        "--max-steps",
-        "3",
-        "--workers",
-        "1",
-        "--per-template",
-        "1",
-        "--tasks",
-        "settings.wifi,clock.alarm",
-        "--width",
-        "360",
-        "--height",
-        "800",
-        "--metrics-addr",
-        "off",
-        "--out",
-        dir.to_str().unwrap(),
-        "--run-id",
-        run_id,
-        "--quiet",
-    ];
+    let mut args = greedy_rollout_args(dir, model, template, run_id);
     let memory = dir.join(format!("{run_id}-memory"));
-    args.extend(["--memory", memory.to_str().unwrap()]);
-    args.extend_from_slice(extra);
-    segactl(&args)
-}
-
-fn episodes(run: &Path) -> Vec<Value> {
-    let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
-    let mut recs: Vec<Value> = log
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    recs.sort_by_key(|r| r["episode_id"].as_str().unwrap().to_string());
-    recs
+    args.extend(["--no-image".into(), "--memory".into()]);
+    args.push(memory.to_str().unwrap().into());
+    args.extend(extra.iter().map(|a| a.to_string()));
+    segactl_owned(&args)
 }
 
 #[test]

@@ -7,7 +7,10 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
-use crate::common::{scratch, segactl, text, TINY_LEARNER};
+use crate::common::{
+    greedy_rollout_args, scratch, segactl, segactl_owned, sorted_episodes as episodes, text,
+    TINY_LEARNER,
+};
 
 /// A `segactl serve` child, killed when dropped.
 struct Server {
@@ -86,56 +89,8 @@ impl Setup {
 
     /// A seeded greedy one-worker rollout of two short tasks into `dir/run_id`.
     fn rollout_args(&self, run_id: &str) -> Vec<String> {
-        let (model, template) = (&self.model, &self.template);
-        [
-            "rollout",
-            "--model",
-            model.to_str().unwrap(),
-            "--prompt-template",
-            template.to_str().unwrap(),
-            "--temperature",
-            "0",
-            "--max-new-tokens",
-            "6",
-            "--max-steps",
-            "3",
-            "--workers",
-            "1",
-            "--per-template",
-            "1",
-            "--tasks",
-            "settings.wifi,clock.alarm",
-            "--width",
-            "360",
-            "--height",
-            "800",
-            "--metrics-addr",
-            "off",
-            "--out",
-            self.dir.to_str().unwrap(),
-            "--run-id",
-            run_id,
-            "--quiet",
-        ]
-        .iter()
-        .map(|a| a.to_string())
-        .collect()
+        greedy_rollout_args(&self.dir, &self.model, &self.template, run_id)
     }
-}
-
-/// `segactl` with owned arguments.
-fn segactl_owned(args: &[String]) -> std::process::Output {
-    segactl(&args.iter().map(String::as_str).collect::<Vec<_>>())
-}
-
-fn episodes(run: &Path) -> Vec<serde_json::Value> {
-    let log = std::fs::read_to_string(run.join("episodes.jsonl")).unwrap();
-    let mut recs: Vec<serde_json::Value> = log
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    recs.sort_by_key(|r| r["episode_id"].as_str().unwrap().to_string());
-    recs
 }
 
 /// The steps of two runs' episodes, paired, after checking that the runs recorded the same
