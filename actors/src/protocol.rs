@@ -18,6 +18,7 @@ pub mod inference;
 pub mod learner;
 pub mod memory;
 pub mod recorder;
+pub mod step;
 pub mod supervisor;
 pub mod verifier;
 pub mod worker;

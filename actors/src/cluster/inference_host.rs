@@ -121,7 +121,10 @@ async fn generate(
     s: StepRequest,
 ) -> InferenceReply {
     let asked = inference
-        .call(|reply| s.into_generate(reply), Some(args.timeout))
+        .call(
+            |reply| InferenceMessage::Generate { request: s, reply },
+            Some(args.timeout),
+        )
         .await;
     match asked {
         Ok(CallResult::Success(Ok(d))) => {

@@ -21,6 +21,7 @@ use crate::emulator::factory::EnvFactory;
 use crate::emulator::playthrough::{Lesson, Playthrough, REFLECTION_TOKENS};
 use crate::memory::encoders::MemoryError;
 use crate::observation::Observation;
+use crate::protocol::step::StepRequest;
 use crate::protocol::{
     call_again, live, Appended, DispatcherMessage, InferenceMessage, LearnerMessage, MemoryMessage,
     Peers, RecorderMessage, SupervisorMessage, VerifierMessage, Work,
@@ -251,12 +252,14 @@ impl EnvWorkerActor {
             t.inference,
             |p| p.inference,
             |reply| InferenceMessage::Generate {
-                episode: session.to_string(),
-                task: play.task.clone(),
-                obs: obs.clone(),
-                context: context.clone(),
-                step: index,
-                history: play.history.clone(),
+                request: StepRequest {
+                    episode: session.to_string(),
+                    task: play.task.clone(),
+                    obs: obs.clone(),
+                    context: context.clone(),
+                    step: index,
+                    history: play.history.clone(),
+                },
                 reply,
             },
         )

@@ -21,7 +21,7 @@ use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
 use crate::config::BatchConfig;
 use crate::inference::batcher::next_batch;
-use crate::inference::engine::policy::{EnginePolicy, EngineStep};
+use crate::inference::engine::policy::EnginePolicy;
 use crate::inference::factory::PolicyFactory;
 use crate::inference::model::generate::GenerationRequest;
 use crate::inference::model::server::{Completion, ModelServer};
@@ -34,7 +34,6 @@ use crate::task::TaskInstance;
 use crate::telemetry;
 use crate::thread_shell::ThreadShell;
 
-use crate::protocol::cluster::inference::StepRequest;
 pub use crate::protocol::inference::{Decision, InferenceError, InferenceMessage};
 use crate::protocol::learner::SamplingServer;
 
@@ -203,18 +202,11 @@ impl Actor for InferenceActor {
         match &mut state.backend {
             Backend::Scripted { shell } => {
                 let req = match message {
-                    InferenceMessage::Generate {
-                        episode,
-                        task,
-                        obs,
-                        step,
-                        reply,
-                        ..
-                    } => Request::Generate {
-                        episode,
-                        task,
-                        obs,
-                        step,
+                    InferenceMessage::Generate { request, reply } => Request::Generate {
+                        episode: request.episode,
+                        task: request.task,
+                        obs: request.obs,
+                        step: request.step,
                         reply,
                         queued: Instant::now(),
                     },
@@ -283,26 +275,10 @@ fn answered(
 /// Sends a message's work to the engine, each request a task of its own.
 fn handle_engine(engine: EnginePolicy, message: InferenceMessage) {
     match message {
-        InferenceMessage::Generate {
-            episode,
-            task,
-            obs,
-            context,
-            step,
-            history,
-            reply,
-        } => {
+        InferenceMessage::Generate { request, reply } => {
             tokio::spawn(async move {
                 let started = Instant::now();
-                let step = EngineStep {
-                    episode,
-                    task,
-                    obs,
-                    context,
-                    step,
-                    history,
-                };
-                let answer = engine.act(step).await.map_err(InferenceError::Engine);
+                let answer = engine.act(request).await.map_err(InferenceError::Engine);
                 answered(started, reply, answer);
             });
         }
@@ -358,20 +334,14 @@ fn remote_of(policy: &Arc<dyn PolicyFactory>) -> &RemoteInference {
 /// Sends a step to a node serving inference, each request a task of its own. The node's
 /// policy holds the weights: they are not updated, sampled or reflected with from here.
 fn handle_remote(policy: Arc<dyn PolicyFactory>, message: InferenceMessage) {
-    let message = match StepRequest::from_generate(message) {
-        Ok((step, reply)) => {
+    match message {
+        InferenceMessage::Generate { request, reply } => {
             tokio::spawn(async move {
                 let started = Instant::now();
-                let answer = remote_of(&policy).act(step).await;
+                let answer = remote_of(&policy).act(request).await;
                 answered(started, reply, answer);
             });
-            return;
         }
-        Err(other) => *other,
-    };
-    match message {
-        // Taken above.
-        InferenceMessage::Generate { .. } => {}
         InferenceMessage::End { episode } => remote_of(&policy).end(&episode),
         InferenceMessage::UpdateWeights { reply, .. } => {
             let _ = reply.send(Err(InferenceError::NoWeights("remote")));
@@ -388,28 +358,21 @@ fn handle_remote(policy: Arc<dyn PolicyFactory>, message: InferenceMessage) {
 /// Routes a message to the model thread; the waiting happens on the blocking pool.
 fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: InferenceMessage) {
     match message {
-        InferenceMessage::Generate {
-            episode,
-            task,
-            obs,
-            context,
-            step,
-            history,
-            reply,
-        } => {
+        InferenceMessage::Generate { request, reply } => {
             let (server, prompter) = (served.server.clone(), served.prompter.clone());
             let seed = policy.model().map_or(0, |m| m.spec.seed);
             tokio::task::spawn_blocking(move || {
                 let started = Instant::now();
+                let mut r = request;
                 let input = StepInput {
-                    instruction: &task.instruction,
-                    obs: &obs,
-                    context: context.as_deref(),
-                    history,
-                    seed: model_policy::step_seed(seed, &episode, step),
+                    instruction: &r.task.instruction,
+                    obs: &r.obs,
+                    context: r.context.as_deref(),
+                    history: r.history.take(),
+                    seed: model_policy::step_seed(seed, &r.episode, r.step),
                 };
                 let answer = complete(&server, prompter.request(&input))
-                    .map(|completion| prompter.decide(&completion, &obs));
+                    .map(|completion| prompter.decide(&completion, &r.obs));
                 answered(started, reply, answer);
             });
         }

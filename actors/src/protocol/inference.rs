@@ -6,24 +6,14 @@ use ractor::RpcReplyPort;
 
 use crate::inference::engine::policy::EnginePolicy;
 use crate::inference::model::server::ModelServer;
-use crate::memory::StepContext;
-use crate::observation::Observation;
-use crate::task::TaskInstance;
 
 pub use crate::inference::policy::{Decision, InferenceError};
+pub use crate::protocol::step::StepRequest;
 
 pub enum InferenceMessage {
     /// The next action for an episode's current observation.
     Generate {
-        episode: String,
-        task: Arc<TaskInstance>,
-        obs: Observation,
-        /// TTME's contexts for this step (scripted policies do not read them).
-        context: Option<Arc<StepContext>>,
-        /// The step's index in the episode (a model's sampling seed mixes it in).
-        step: u32,
-        /// The model's history summary from the previous step.
-        history: Option<String>,
+        request: StepRequest,
         reply: RpcReplyPort<Result<Decision, InferenceError>>,
     },
     /// The episode is over: drop its session.

@@ -16,7 +16,7 @@ use axum::extract::State;
 use axum::routing::post;
 use candle_core::{DType, Device, Tensor};
 use sega_actors::emulator::sim::tasks;
-use sega_actors::inference::engine::policy::{EnginePolicy, EngineStep, CHECK_EVERY};
+use sega_actors::inference::engine::policy::{EnginePolicy, CHECK_EVERY};
 use sega_actors::inference::engine::{
     EngineClient, EngineConfig, EngineError, EngineFlavor, RetryPolicy,
 };
@@ -36,6 +36,7 @@ use sega_actors::inference::policy::Decision;
 use sega_actors::learner::actor::SamplingServer;
 use sega_actors::learner::groups::{sample_groups, Answer, GroupRequest, GroupSettings};
 use sega_actors::prompt::PromptTemplate;
+use sega_actors::protocol::step::StepRequest;
 use sega_actors::rollout::{
     self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts,
 };
@@ -274,7 +275,7 @@ fn in_process(adapter: Option<PathBuf>) -> Decision {
 
 async fn through(engine: &EnginePolicy) -> Decision {
     let (task, obs) = step_input();
-    let step = EngineStep {
+    let step = StepRequest {
         episode: "e".into(),
         task,
         obs,

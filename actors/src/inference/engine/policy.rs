@@ -22,9 +22,9 @@ use crate::inference::openai::wire::{
     ChatCompletion, ChatRequest, Choice, ImageUrl, Part, Stop, WireContent, WireMessage,
 };
 use crate::inference::policy::{Decision, Policy, PolicyError};
-use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::prompt::{PromptContext, PromptTemplate};
+use crate::protocol::step::StepRequest;
 use crate::task::TaskInstance;
 use crate::telemetry;
 
@@ -79,16 +79,6 @@ pub struct EngineSample {
     pub version: u64,
     /// The prompt as the engine tokenized it, when it said.
     pub prompt_ids: Option<Vec<u32>>,
-}
-
-/// One step, owned (it crosses onto the blocking pool to be encoded).
-pub struct EngineStep {
-    pub episode: String,
-    pub task: Arc<TaskInstance>,
-    pub obs: Observation,
-    pub context: Option<Arc<StepContext>>,
-    pub step: u32,
-    pub history: Option<String>,
 }
 
 impl EnginePolicy {
@@ -263,7 +253,7 @@ impl EnginePolicy {
     /// Plays one step through the engine: encoded off the executor, sent, read; the engine's
     /// prompt token ids checked against the in-process encoder's when both are at hand (one
     /// step in [`CHECK_EVERY`]).
-    pub async fn act(&self, s: EngineStep) -> Result<Decision, EngineError> {
+    pub async fn act(&self, s: StepRequest) -> Result<Decision, EngineError> {
         let weights = self.current();
         let this = self.clone();
         let name = weights.name.clone();
@@ -492,7 +482,7 @@ impl Policy for EngineSession {
             .episode
             .as_mut()
             .ok_or(PolicyError::NoEpisode("engine"))?;
-        let s = EngineStep {
+        let s = StepRequest {
             episode: id.clone(),
             task: task.clone(),
             obs: obs.clone(),

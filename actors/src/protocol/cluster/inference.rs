@@ -20,8 +20,8 @@ use serde::{Deserialize, Serialize};
 
 use super::{frame, pack, unframe, wire_obs, WireError, WireObservation};
 use crate::memory::StepContext;
-use crate::observation::Observation;
-use crate::protocol::inference::{Decision, InferenceError, InferenceMessage};
+use crate::protocol::inference::{Decision, InferenceError};
+pub use crate::protocol::step::StepRequest;
 use crate::task::TaskInstance;
 
 /// The process group every node's inference host joins.
@@ -45,63 +45,8 @@ pub enum InferenceHostMessage {
     Tell(Vec<u8>),
 }
 
-/// One step's request, as the head's Inference actor received it from a worker.
-#[derive(Clone, Debug)]
-pub struct StepRequest {
-    pub episode: String,
-    pub task: Arc<TaskInstance>,
-    pub obs: Observation,
-    pub context: Option<Arc<StepContext>>,
-    pub step: u32,
-    pub history: Option<String>,
-}
-
 /// Where a step's decision goes.
 pub type DecisionPort = RpcReplyPort<Result<Decision, InferenceError>>;
-
-impl StepRequest {
-    /// A `Generate` message's step and reply port; any other message, as it was (boxed: it is
-    /// as large as a step).
-    pub fn from_generate(
-        m: InferenceMessage,
-    ) -> Result<(StepRequest, DecisionPort), Box<InferenceMessage>> {
-        match m {
-            InferenceMessage::Generate {
-                episode,
-                task,
-                obs,
-                context,
-                step,
-                history,
-                reply,
-            } => {
-                let s = StepRequest {
-                    episode,
-                    task,
-                    obs,
-                    context,
-                    step,
-                    history,
-                };
-                Ok((s, reply))
-            }
-            other => Err(Box::new(other)),
-        }
-    }
-
-    /// The Inference message that asks for this step's decision.
-    pub fn into_generate(self, reply: DecisionPort) -> InferenceMessage {
-        InferenceMessage::Generate {
-            episode: self.episode,
-            task: self.task,
-            obs: self.obs,
-            context: self.context,
-            step: self.step,
-            history: self.history,
-            reply,
-        }
-    }
-}
 
 /// What the head asks of a node's inference host.
 #[derive(Clone, Debug)]
@@ -299,6 +244,7 @@ pub fn decode_inference_reply(bytes: &[u8]) -> Result<InferenceReply, WireError>
 mod tests {
     use super::*;
     use crate::action::Action;
+    use crate::observation::Observation;
     use image::RgbaImage;
 
     fn step() -> StepRequest {
