@@ -372,8 +372,12 @@ fn through_serve(
         body_limit: 32 << 20,
         serve: spec.serve.clone(),
     };
+    // The in-process side loads its model inside its timed run (the Inference actor starts
+    // the model thread), so this side's time counts the server's load too.
+    let (load_started, load_cpu) = (Instant::now(), cpu_secs());
     let device = spec.device.open()?;
     let (state, _thread) = serve::start(&spec.dir, &device, &opts)?;
+    let (load_secs, load_cpu) = (load_started.elapsed().as_secs_f64(), cpu_secs() - load_cpu);
     let url = rt.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let url = format!("http://{}/v1", listener.local_addr()?);
@@ -396,10 +400,12 @@ fn through_serve(
         spec.decoding.clone(),
         spec.seed,
     );
-    let http = actors(rt, env(sim, 0), Arc::new(policy), suite, w, None)?;
+    let mut http = actors(rt, env(sim, 0), Arc::new(policy), suite, w, None)?;
+    http.secs += load_secs;
+    http.cpu += load_cpu;
     outln!(
-        "(f) {w} workers through segactl serve (HTTP on loopback): {:>5} steps in {:>7.2} s = {:>6.2} steps/s; \
-         in-process/HTTP {:.2}",
+        "(f) {w} workers through segactl serve (HTTP on loopback): {:>5} steps in {:>7.2} s = {:>6.2} steps/s \
+         (the server's model load, {load_secs:.2} s, counted as in-process counts its own); in-process/HTTP {:.2}",
         http.steps,
         http.secs,
         http.rate(),
