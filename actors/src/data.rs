@@ -607,9 +607,14 @@ mod tests {
     ) -> Vec<crate::trajectory::SubgoalReached> {
         let actions: Vec<Action> = rec.steps.iter().map(|s| s.action.clone()).collect();
         let (start, states) = hindsight::replay(&sim(), task, &actions).unwrap();
-        hindsight::shift(&Hindsight::Replay(sim()), task, &actions, &start, &states)
-            .unwrap()
-            .reached
+        hindsight::shift(
+            &Hindsight::Replay(sim()),
+            task,
+            &actions,
+            hindsight::Live::of_steps(&start, &states),
+        )
+        .unwrap()
+        .reached
     }
 
     fn config(runs: Vec<PathBuf>, out: PathBuf, skip_bad: bool) -> BuildConfig {

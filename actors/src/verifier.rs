@@ -17,7 +17,7 @@ pub use crate::protocol::verifier::{VerifierError, VerifierMessage};
 pub mod hindsight;
 pub mod summary;
 
-use hindsight::{Hindsight, Shift};
+use hindsight::{Hindsight, Live, Shift};
 
 pub struct VerifierArgs {
     pub judge: Box<dyn TaskJudge + Send>,
@@ -105,8 +105,17 @@ impl Actor for VerifierActor {
                         .map(|v| conclude(last, v))
                         .map_err(Failure::Judge)?;
                     drop(j);
-                    let s = hindsight::shift(&how, &task, &actions, &before, &states)
-                        .map_err(Failure::Hindsight)?;
+                    let s = hindsight::shift(
+                        &how,
+                        &task,
+                        &actions,
+                        Live {
+                            start: &before,
+                            end: &after,
+                            steps: &states,
+                        },
+                    )
+                    .map_err(Failure::Hindsight)?;
                     record_shift(&task, &s);
                     Ok((c, s))
                 })

@@ -19,10 +19,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
-use sega_actors::baseline::{self, Assignment, Factories, Report};
+use sega_actors::baseline::{self, Assignment, Factories, Judged, Report, WorkerFactory};
 use sega_actors::emulator::chaos::ChaosConfig;
+use sega_actors::emulator::env::EmulatorError;
+use sega_actors::emulator::episode::StepHook;
 use sega_actors::emulator::sim::{tasks, SimConfig};
+use sega_actors::inference::policy::Policy;
 use sega_actors::memory::bank::MemoryConfig;
+use sega_actors::observation::Observation;
+use sega_actors::prompt::render::accessibility_text;
 use sega_actors::rollout::{
     self, BatchConfig, EnvFactory, MemorySetup, PolicyFactory, RestartPolicy, RolloutConfig,
     ScriptedPolicy, SimFactory, Timeouts,
@@ -30,8 +35,8 @@ use sega_actors::rollout::{
 use sega_actors::task::StateProbe;
 use sega_actors::task::TaskInstance;
 use sega_actors::telemetry;
-use sega_actors::trajectory::{append_jsonl, read_episodes};
-use sega_actors::verifier::hindsight;
+use sega_actors::trajectory::{append_jsonl, read_episodes, EpisodeRecord, Step};
+use sega_actors::verifier::hindsight::{self, Hindsight, Live};
 
 use crate::cli::BenchArgs;
 
@@ -83,14 +88,63 @@ fn env(sim: &SimConfig, delay_ms: u64) -> Arc<dyn EnvFactory> {
     })
 }
 
-/// What the plain threads do beside playing: nothing, or the work the actor runtime's Verifier
-/// and Recorder do with every episode (goal-shifting's replay of it, its line and its D_GS
-/// relabels' lines appended and fsynced), on the thread that collects the reports, beside the
-/// workers as those actors are.
+/// What the plain threads do beside playing: nothing, or the work the actor runtime does with
+/// every step and episode besides orchestrating it: each step's accessibility text (the
+/// worker records it), the Verifier's goal-shifting (a replay checked against the episode's
+/// start and end, §4.2) on the thread that played the episode, and the Recorder's appending
+/// and fsyncing of its line and its D_GS relabels' lines on the thread that collects the
+/// reports.
 #[derive(Clone, Copy, PartialEq, Eq)]
 enum Baseline {
     PlayOnly,
     SameWork,
+}
+
+/// The plain threads' factories, with the Verifier's work done by each thread's step hook.
+struct SameWork {
+    plain: Factories,
+    how: Hindsight,
+}
+
+impl WorkerFactory for SameWork {
+    type Env = Judged;
+
+    fn env(&self, worker: usize) -> Judged {
+        self.plain.env(worker)
+    }
+
+    fn policy(&self, worker: usize) -> Box<dyn Policy> {
+        self.plain.policy(worker)
+    }
+
+    fn hook(&self, _worker: usize) -> Box<dyn StepHook + Send> {
+        Box::new(Verified(self.how.clone()))
+    }
+}
+
+/// What an EnvWorker and the Verifier add to a step and an episode.
+struct Verified(Hindsight);
+
+impl StepHook for Verified {
+    fn on_step(&mut self, step: &mut Step, obs: &Observation, _after: &StateProbe) {
+        step.screen_text = accessibility_text(obs);
+    }
+
+    fn end(
+        &mut self,
+        record: &mut EpisodeRecord,
+        before: &StateProbe,
+        after: &StateProbe,
+    ) -> Result<(), EmulatorError> {
+        let actions: Vec<_> = record.steps.iter().map(|s| s.action.clone()).collect();
+        let live = Live {
+            start: before,
+            end: after,
+            steps: &[],
+        };
+        record.subgoals = hindsight::shift(&self.0, &record.task, &actions, live)?.reached;
+        Ok(())
+    }
 }
 
 fn threads(
@@ -110,19 +164,22 @@ fn threads(
     let dir = scratch_dir("baseline");
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let how = env.hindsight();
+    let plain = Factories { env, policy };
     let (started, cpu) = (Instant::now(), cpu_secs());
-    let rx = baseline::run(Arc::new(Factories { env, policy }), assignments, workers);
+    let rx = match baseline {
+        Baseline::PlayOnly => baseline::run(Arc::new(plain), assignments, workers),
+        Baseline::SameWork => {
+            baseline::run(Arc::new(SameWork { plain, how }), assignments, workers)
+        }
+    };
     let mut steps = 0;
     for report in rx {
-        let mut rec = match report {
+        let rec = match report {
             Report::Done(rec) => rec,
             Report::Failed { error, .. } => anyhow::bail!("baseline episode failed: {error}"),
         };
         steps += rec.steps.len() as u64;
         if baseline == Baseline::SameWork {
-            let actions: Vec<_> = rec.steps.iter().map(|s| s.action.clone()).collect();
-            let start = StateProbe::default();
-            rec.subgoals = hindsight::shift(&how, &rec.task, &actions, &start, &[])?.reached;
             append_jsonl(&dir.join("episodes.jsonl"), &*rec)?;
             for r in hindsight::relabels(&rec) {
                 append_jsonl(&dir.join("relabels.jsonl"), &r)?;

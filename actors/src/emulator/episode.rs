@@ -30,6 +30,17 @@ pub trait StepHook {
     /// After every step, with the step (the hook may fill `screenshot`), the observation it was
     /// chosen on, and the probe after it.
     fn on_step(&mut self, step: &mut Step, obs: &Observation, after: &StateProbe);
+
+    /// The episode is judged: its record (the hook may fill in what a verifier would, such as
+    /// its sub-goals), and the probes at its start and after its last step.
+    fn end(
+        &mut self,
+        _record: &mut EpisodeRecord,
+        _before: &StateProbe,
+        _after: &StateProbe,
+    ) -> Result<(), EmulatorError> {
+        Ok(())
+    }
 }
 
 impl StepHook for () {
@@ -101,6 +112,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
     record.answer = c.answer;
     record.completed = c.completed;
     record.parts = c.parts;
+    hook.end(&mut record, &before, &after)?;
     record.wall_ms = started.elapsed().as_millis() as u64;
     Ok(record)
 }

@@ -29,10 +29,13 @@ pub struct Playthrough {
     pub task: Arc<TaskInstance>,
     pub replica: u32,
     pub steps: Vec<Step>,
-    /// The probe at the start, and after every step (adb sub-goals are judged on them,
-    /// SimWorld's replay is checked against them).
+    /// The probe at the start, and the one after the last step (SimWorld's replay is checked
+    /// against the two).
     pub before: StateProbe,
-    pub states: Vec<StateProbe>,
+    after: Option<StateProbe>,
+    /// The probe after every step, kept only where the Verifier judges sub-goals on them (adb
+    /// devices): a probe is the phone's whole state, and SimWorld replays instead.
+    states: Option<Vec<StateProbe>>,
     /// The episodic window C^epi of this episode: kept by the worker whether or not the
     /// rollout has TTME's Memory actor, since every training example carries one (the
     /// dataset builders rebuild it from the recorded steps) and a prompt without it would be
@@ -73,7 +76,8 @@ impl Playthrough {
             replica: a.replica,
             steps: Vec::new(),
             before,
-            states: Vec::new(),
+            after: None,
+            states: None,
             window: EpisodicWindow::new(horizon),
             memory,
             screen_sum: Vec::new(),
@@ -81,6 +85,13 @@ impl Playthrough {
             learn: learning.then(Vec::new),
             oldest: u64::MAX,
         }
+    }
+
+    /// Keeps the probe after every step for the Verifier (where it judges sub-goals on them),
+    /// not only the last.
+    pub fn keeping_every_probe(mut self, keep: bool) -> Playthrough {
+        self.states = keep.then(Vec::new);
+        self
     }
 
     /// Whether the episode reads TTME's memory (each step then retrieves first).
@@ -98,7 +109,8 @@ impl Playthrough {
 
     /// The probe after the last step (the start's before any).
     pub fn after(&self) -> &StateProbe {
-        self.states.last().unwrap_or(&self.before)
+        let kept = self.states.as_ref().and_then(|s| s.last());
+        kept.or(self.after.as_ref()).unwrap_or(&self.before)
     }
 
     /// Takes a step's retrieval: pools its ψ(o_t) and builds the policy's contexts.
@@ -181,7 +193,10 @@ impl Playthrough {
             format_error: decision.format_error,
             action: decision.action,
         });
-        self.states.push(probe);
+        match &mut self.states {
+            Some(all) => all.push(probe),
+            None => self.after = Some(probe),
+        }
         let n = next.filter(|_| !outcome.done)?;
         let action: &Action = &self.steps[self.steps.len() - 1].action;
         self.window.push(&obs, action, &n);
@@ -213,9 +228,10 @@ impl Playthrough {
         )
     }
 
-    /// The probes after every step, for the Verifier (moved out: the episode is over).
+    /// The probes after every step, for the Verifier (moved out: the episode is over); empty
+    /// where they were not kept.
     pub fn take_states(&mut self) -> Arc<Vec<StateProbe>> {
-        Arc::new(std::mem::take(&mut self.states))
+        Arc::new(self.states.take().unwrap_or_default())
     }
 
     /// The training contexts for the learner (none without one).
@@ -359,7 +375,11 @@ mod tests {
         assert_eq!(s.format_error.as_deref(), Some("no <Answer> tag"));
         assert_eq!((s.index, s.policy_version), (0, 3));
         assert_eq!(play.history.as_deref(), Some("summary after v3"));
-        assert_eq!(play.states.len(), 1);
+        assert!(
+            play.take_states().is_empty(),
+            "SimWorld keeps no per-step probe"
+        );
+        assert_eq!(play.after(), &sim.probe().unwrap(), "but the last one");
         assert!(play.take_training().is_none(), "no learner, no contexts");
     }
 
@@ -400,7 +420,24 @@ mod tests {
             (ids.rules.as_slice(), ids.experiences.as_slice()),
             (&["a rule".to_string()][..], &["a rule".to_string()][..])
         );
-        assert_eq!(play.after(), play.states.last().unwrap());
+        assert_eq!(play.after(), &sim.probe().unwrap());
+    }
+
+    /// Where the Verifier judges sub-goals on the episode's own probes, every step's is kept,
+    /// in order, and the last is the episode's end.
+    #[test]
+    fn keeping_every_probe_keeps_one_per_step() {
+        let (mut sim, play, mut obs) = start(None, false);
+        let mut play = play.keeping_every_probe(true);
+        let mut seen = Vec::new();
+        for i in 0..3 {
+            let d = decision(Action::Wait, None, 0);
+            play.decided(i, &obs, None, &d);
+            obs = act(&mut sim, &mut play, i, obs, d, None).unwrap();
+            seen.push(sim.probe().unwrap());
+        }
+        assert_eq!(play.after(), seen.last().unwrap());
+        assert_eq!(*play.take_states(), seen);
     }
 
     #[test]

@@ -29,6 +29,7 @@ use crate::protocol::{
 use crate::task::StateProbe;
 use crate::telemetry;
 use crate::trajectory::{EpisodeRecord, Outcome, RunDir};
+use crate::verifier::hindsight::Hindsight;
 
 pub use crate::protocol::worker::{EnvWorkerMessage, WorkerFailure};
 
@@ -64,6 +65,9 @@ pub struct EnvWorkerState {
     horizon: usize,
     memory: bool,
     run_id: Arc<str>,
+    /// Whether the Verifier judges sub-goals on every step's probe (adb devices), so the
+    /// worker keeps them all; SimWorld's replay needs the first and the last alone.
+    every_probe: bool,
 }
 
 /// Attempts of a memory request before the step fails (the Memory actor may be restarting).
@@ -193,7 +197,8 @@ impl EnvWorkerActor {
         .await?;
         phase("env", t0, &state.node);
         let learning = state.peers.get().learner.is_some();
-        let mut play = Playthrough::new(&a, before, state.horizon, state.memory, learning);
+        let mut play = Playthrough::new(&a, before, state.horizon, state.memory, learning)
+            .keeping_every_probe(state.every_probe);
         for index in 0..a.task.step_budget {
             match self.step(state, &mut play, &session, index, obs).await? {
                 Some(next) => obs = next,
@@ -420,6 +425,7 @@ impl Actor for EnvWorkerActor {
         let (factory, slot, incarnation) = (args.env.clone(), args.slot, args.incarnation);
         let name = format!("env-{slot}.{incarnation}");
         let env = EnvThread::open(&name, move || factory.env(slot, incarnation)).await?;
+        let every_probe = matches!(args.env.hindsight(), Hindsight::Probes(_));
         Ok(EnvWorkerState {
             slot: args.slot,
             env: Some(env),
@@ -431,6 +437,7 @@ impl Actor for EnvWorkerActor {
             horizon: args.horizon,
             memory: args.memory,
             run_id: args.run_id,
+            every_probe,
         })
     }
 

@@ -31,8 +31,8 @@ pub enum VerifierError {
 pub enum VerifierMessage {
     /// Judge an episode: `record` holds its steps; its outcome fields and `subgoals` are
     /// filled in. `before` is the probe at the start, `after` the one after the last step,
-    /// `states` the probe after every step (what adb sub-goals are judged on; SimWorld
-    /// replays instead and checks its replay against them).
+    /// `states` the probe after every step where the sub-goals are judged on them (adb
+    /// devices; empty for SimWorld, whose replay is checked against `before` and `after`).
     Verify {
         record: Box<EpisodeRecord>,
         before: Box<StateProbe>,

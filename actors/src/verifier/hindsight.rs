@@ -153,30 +153,41 @@ pub fn verify(
     Ok(!(g.check)(&start, &start) && (g.check)(&start, end))
 }
 
-/// Whether a replay reproduced the episode: the same device data at the start and after the
-/// last step (the live probes may be missing, e.g. for an episode with no steps).
-fn agrees(
-    start: &StateProbe,
-    states: &[StateProbe],
-    live: &[StateProbe],
-    live_start: &StateProbe,
-) -> bool {
-    start.device == live_start.device
-        && match (states.last(), live.last()) {
-            (Some(a), Some(b)) => a.device == b.device && states.len() == live.len(),
-            (None, None) => true,
-            _ => false,
-        }
+/// What the worker saw of an episode live: the probe at the start, the one after the last
+/// step (the start's, for an episode with no steps), and every step's where the sub-goals are
+/// judged on the episode's own probes (adb devices; empty otherwise: a replay is checked
+/// against the start and the end alone, so a SimWorld worker keeps no per-step probe).
+#[derive(Clone, Copy)]
+pub struct Live<'a> {
+    pub start: &'a StateProbe,
+    pub end: &'a StateProbe,
+    pub steps: &'a [StateProbe],
 }
 
-/// The sub-goals an episode reached: `actions` are its steps' actions, `live_start` and
-/// `live` the probes the worker took at the start and after each step.
+impl<'a> Live<'a> {
+    /// From every step's probe: the end is the last of them.
+    pub fn of_steps(start: &'a StateProbe, steps: &'a [StateProbe]) -> Live<'a> {
+        Live {
+            start,
+            end: steps.last().unwrap_or(start),
+            steps,
+        }
+    }
+}
+
+/// Whether a replay reproduced the episode: the same device data at the start and after the
+/// last step.
+fn agrees(start: &StateProbe, states: &[StateProbe], live: Live<'_>) -> bool {
+    start.device == live.start.device && states.last().unwrap_or(start).device == live.end.device
+}
+
+/// The sub-goals an episode reached: `actions` are its steps' actions, `live` the probes the
+/// worker took.
 pub fn shift(
     how: &Hindsight,
     task: &TaskInstance,
     actions: &[Action],
-    live_start: &StateProbe,
-    live: &[StateProbe],
+    live: Live<'_>,
 ) -> Result<Shift, EmulatorError> {
     match how {
         Hindsight::Off => Ok(Shift::none()),
@@ -185,7 +196,7 @@ pub fn shift(
             let t0 = Instant::now();
             let (start, states) = replay(cfg, task, actions)?;
             let replay = Some(t0.elapsed());
-            if !live.is_empty() && !agrees(&start, &states, live, live_start) {
+            if !agrees(&start, &states, live) {
                 return Ok(Shift {
                     reached: Vec::new(),
                     method: Method::Replay,
@@ -201,12 +212,12 @@ pub fn shift(
             })
         }
         Hindsight::Probes(cfg) => {
-            if !probe::is_supported(&task.template) || live.len() != actions.len() {
+            if !probe::is_supported(&task.template) || live.steps.len() != actions.len() {
                 return Ok(Shift::none());
             }
             let goals = subgoals(cfg, task)?;
             Ok(Shift {
-                reached: earliest(&goals, live_start, live),
+                reached: earliest(&goals, live.start, live.steps),
                 method: Method::Probes,
                 replay: None,
                 diverged: false,
@@ -376,7 +387,13 @@ mod tests {
         actions.extend([Action::NavigateHome, Action::Impossible]);
         let mut rec = record(&task, &actions, Outcome::Failure);
         let live = replay(&cfg(), &task, &actions).unwrap();
-        let s = shift(&Hindsight::Replay(cfg()), &task, &actions, &live.0, &live.1).unwrap();
+        let s = shift(
+            &Hindsight::Replay(cfg()),
+            &task,
+            &actions,
+            Live::of_steps(&live.0, &live.1),
+        )
+        .unwrap();
         assert!(!s.diverged);
         assert_eq!(s.method, Method::Replay);
         let names: Vec<&str> = s.reached.iter().map(|g| g.name.as_str()).collect();
@@ -418,7 +435,13 @@ mod tests {
         let task = instance("clock.alarm_create");
         let oracle = oracle_actions(&task);
         let live = replay(&cfg(), &task, &oracle).unwrap();
-        let s = shift(&Hindsight::Replay(cfg()), &task, &oracle, &live.0, &live.1).unwrap();
+        let s = shift(
+            &Hindsight::Replay(cfg()),
+            &task,
+            &oracle,
+            Live::of_steps(&live.0, &live.1),
+        )
+        .unwrap();
         assert!(!s.reached.is_empty());
         let mut rec = record(&task, &oracle, Outcome::Success);
         rec.subgoals = s.reached;
@@ -433,9 +456,36 @@ mod tests {
         let oracle = oracle_actions(&task);
         let (start, mut states) = replay(&cfg(), &task, &oracle).unwrap();
         states.last_mut().unwrap().device.clock.alarms.clear();
-        let s = shift(&Hindsight::Replay(cfg()), &task, &oracle, &start, &states).unwrap();
+        let s = shift(
+            &Hindsight::Replay(cfg()),
+            &task,
+            &oracle,
+            Live::of_steps(&start, &states),
+        )
+        .unwrap();
         assert!(s.diverged);
         assert!(s.reached.is_empty());
+    }
+
+    /// A SimWorld worker hands over only the start and the end: a replay that ends elsewhere is
+    /// still caught, and one that ends where the episode did is not flagged.
+    #[test]
+    fn a_replay_is_checked_against_the_live_end_without_per_step_probes() {
+        let task = instance("clock.alarm_create");
+        let oracle = oracle_actions(&task);
+        let (start, states) = replay(&cfg(), &task, &oracle).unwrap();
+        let mut wrong = states.last().unwrap().clone();
+        wrong.device.clock.alarms.clear();
+        let live = |end| Live {
+            start: &start,
+            end,
+            steps: &[],
+        };
+        let s = shift(&Hindsight::Replay(cfg()), &task, &oracle, live(&wrong)).unwrap();
+        assert!(s.diverged && s.reached.is_empty());
+        let end = states.last().unwrap();
+        let s = shift(&Hindsight::Replay(cfg()), &task, &oracle, live(end)).unwrap();
+        assert!(!s.diverged && !s.reached.is_empty());
     }
 
     #[test]
@@ -444,7 +494,13 @@ mod tests {
             let task = tasks::instance(t, 5, 0);
             let actions = vec![Action::Wait, Action::Wait];
             let (start, states) = replay(&cfg(), &task, &actions).unwrap();
-            let s = shift(&Hindsight::Replay(cfg()), &task, &actions, &start, &states).unwrap();
+            let s = shift(
+                &Hindsight::Replay(cfg()),
+                &task,
+                &actions,
+                Live::of_steps(&start, &states),
+            )
+            .unwrap();
             assert!(s.reached.is_empty(), "{}: {:?}", t.name, s.reached);
         }
     }
@@ -486,8 +542,7 @@ mod tests {
                 &Hindsight::Probes(cfg()),
                 &task,
                 &vec![Action::Wait; seen.len()],
-                &pstart,
-                &seen,
+                Live::of_steps(&pstart, &seen),
             )
             .unwrap();
             assert_eq!(live.method, Method::Probes);
