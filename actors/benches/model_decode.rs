@@ -121,7 +121,17 @@ fn bench(c: &mut Criterion) {
         let toks: Vec<Vec<u32>> = out.into_iter().map(|g| g.tokens).collect();
         match &reference {
             None => reference = Some(toks),
-            Some(r) => assert_eq!(r, &toks, "schedules must generate the same tokens"),
+            Some(r) => {
+                let differs = r.iter().zip(&toks).position(|(a, b)| a != b);
+                if let Some(i) = differs {
+                    let at = r[i]
+                        .iter()
+                        .zip(&toks[i])
+                        .take_while(|(a, b)| a == b)
+                        .count();
+                    panic!("schedules must generate the same tokens: {name} differs from batch 1 on request {i} at token {at}");
+                }
+            }
         }
     }
 

@@ -22,6 +22,7 @@
 
 pub mod chat;
 pub mod config;
+pub mod decode;
 pub mod device;
 pub mod encoder;
 pub mod generate;

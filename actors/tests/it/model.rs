@@ -383,12 +383,8 @@ pub fn check_batched_matches_one_by_one(name: &str) {
         let alone = generate(&ck.model, None, vec![req]).unwrap().remove(0);
         assert_eq!(batched[i].tokens, alone.tokens, "{name} sequence {i}");
         assert_eq!(batched[i].tokens.len(), budgets[i]);
-        for (a, b) in batched[i].logprobs.iter().zip(&alone.logprobs) {
-            assert!(
-                (a - b).abs() < 1e-4,
-                "{name} sequence {i}: log-probs {a} vs {b}"
-            );
-        }
+        // Bit for bit: each row takes the same matmul whatever else is in the batch.
+        assert_eq!(batched[i].logprobs, alone.logprobs, "{name} sequence {i}");
         assert!(alone.logprobs.iter().all(|&lp| lp <= 0.0 && lp.is_finite()));
     }
 }
@@ -487,6 +483,8 @@ fn sequences_joining_a_running_batch_generate_as_if_alone() {
         )
         .unwrap();
         assert_eq!(done[&i].tokens, alone[0].tokens, "sequence {i}");
+        // Bit for bit: a joining prompt's rows must not change how the others' are computed.
+        assert_eq!(done[&i].logprobs, alone[0].logprobs, "sequence {i}");
     }
 }
 

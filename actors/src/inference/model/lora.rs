@@ -153,6 +153,9 @@ pub struct Proj {
     /// The base weight transposed, contiguous and detached, for inference: candle's CPU matmul
     /// against a transposed view is much slower for batches of rows (DEPENDENCIES.md).
     inference_wt: Option<Tensor>,
+    /// Whether serving takes the few-rows kernel ([`rows`]) rather than candle's matmul, at any
+    /// row count (see [`Proj::serve_with_kernel`]).
+    kernel: bool,
 }
 
 impl Proj {
@@ -169,6 +172,7 @@ impl Proj {
             path,
             adapter: None,
             inference_wt: None,
+            kernel: false,
         })
     }
 
@@ -178,7 +182,19 @@ impl Proj {
             path,
             adapter: None,
             inference_wt: None,
+            kernel: false,
         }
+    }
+
+    /// Serves this projection with the few-rows kernel whatever the number of rows: the LM
+    /// head, whose rows are the ones sampled from, one a sequence. Each projection takes one
+    /// matmul for every row it is given because the kernel and candle's matmul sum in different
+    /// orders, while each alone gives a row the same result whatever other rows are in the
+    /// call: choosing by the call's row count made a decode row's logits depend on whether a
+    /// prompt joined the batch at that step.
+    pub fn serve_with_kernel(mut self) -> Proj {
+        self.kernel = true;
+        self
     }
 
     pub fn path(&self) -> &str {
@@ -220,7 +236,7 @@ impl Module for Proj {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let y = match (&self.inference_wt, x.rank()) {
             (Some(wt), 2) => {
-                let y = if rows::suits(x, wt) {
+                let y = if self.kernel && rows::suits(x, wt) {
                     rows::linear(x, self.base.weight())?
                 } else {
                     x.matmul(wt)?

@@ -10,7 +10,12 @@
 //!
 //! Every output element is summed in the same order whatever the number of rows, the tile it
 //! falls in or the thread that computes it, so a sequence's logits do not depend on what else
-//! is in its batch: prefix-cache hits and batch joins reproduce the reference bit for bit.
+//! is in its batch. candle's matmul has that property too (tested below), but sums in another
+//! order: a projection must take one or the other for every row it is ever given, never choose
+//! by the row count of the call, or a decode row's result changes on the step a prompt joins
+//! the batch. Serving gives the LM head, whose rows are the ones sampled from (one a sequence,
+//! a few at a time), to this kernel at any row count, and the decoder's layers to candle's
+//! matmul (`Proj::serve_with_kernel`).
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -22,19 +27,14 @@ const COLS: usize = 4;
 /// Multiply-adds below which a product runs on the calling thread.
 const PARALLEL_WORK: usize = 1 << 18;
 
-/// Rows up to which [`linear`] replaces candle's matmul against the contiguous transposed
-/// weight: on sega-tiny's LM head it is 1.7-2.2x as fast from 2 to 16 rows, on the smaller
-/// layers within 0.8-1.6x (`cargo run --profile bench -p sega-actors --example rows`); from 64
-/// rows on (prefill) the gemm crate's packing pays for itself and it is 1.2-1.5x faster.
-pub const MAX_ROWS: usize = 16;
-
-/// Whether `x` (rows, in) against a (in, out) weight should take [`linear`]: f32 on the CPU, at
-/// most [`MAX_ROWS`] rows.
+/// Whether `x` (rows, in) against a (in, out) weight can take [`linear`]: f32 on the CPU. On
+/// sega-tiny's LM head (4096 x 256) the kernel is 1.4-3.3x as fast as candle's matmul from 2 to
+/// 16 rows and 0.8-0.9x from 64 on; on the smaller layers it is 0.7-1.6x
+/// (`cargo run --profile bench -p sega-actors --example rows`).
 pub fn suits(x: &Tensor, wt: &Tensor) -> bool {
     x.device().is_cpu()
         && x.dtype() == candle_core::DType::F32
         && wt.dtype() == candle_core::DType::F32
-        && x.dims().first().is_some_and(|&m| m <= MAX_ROWS)
 }
 
 /// `x` (m, in) times `w`ᵀ, `w` (out, in): (m, out). Both f32 on the CPU; no backward (serving
@@ -229,11 +229,12 @@ fn hsum(v: std::arch::x86_64::__m256) -> f32 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::Device;
 
-    fn data(len: usize, seed: u32) -> Vec<f32> {
+    /// `len` values in [-1, 1] spread by `seed` (shared with the decode attention's tests).
+    pub(crate) fn data(len: usize, seed: u32) -> Vec<f32> {
         (0..len)
             .map(|i| {
                 ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) % 2001) as f32 / 1000.0
@@ -289,6 +290,35 @@ mod tests {
             .build()
             .unwrap();
         assert_eq!(pool.install(|| product(&x, &w, 9, k, n)), all);
+    }
+
+    /// What serving relies on for the decoder's layers: a row of candle's matmul gives the
+    /// same bits whatever rows are around it, from one row to many, on this machine's kernels.
+    #[test]
+    fn candles_matmul_gives_a_row_the_same_bits_whatever_rows_are_around_it() {
+        let d = Device::Cpu;
+        for (n, k) in [(768, 256), (256, 768), (256, 256)] {
+            let wt = Tensor::new(data(n * k, 9), &d)
+                .and_then(|w| w.reshape((k, n)))
+                .unwrap();
+            let x = Tensor::new(data(80 * k, 10), &d)
+                .and_then(|x| x.reshape((80, k)))
+                .unwrap();
+            let all: Vec<Vec<f32>> = x.matmul(&wt).unwrap().to_vec2().unwrap();
+            for (start, m) in [
+                (0, 1),
+                (79, 1),
+                (3, 2),
+                (5, 16),
+                (17, 17),
+                (0, 64),
+                (40, 40),
+            ] {
+                let part = x.narrow(0, start, m).unwrap().contiguous().unwrap();
+                let got: Vec<Vec<f32>> = part.matmul(&wt).unwrap().to_vec2().unwrap();
+                assert_eq!(got, all[start..start + m], "({n}, {k}): rows {start}..+{m}");
+            }
+        }
     }
 
     #[test]

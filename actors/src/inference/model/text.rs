@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{embedding, Activation, Embedding, Linear, VarBuilder};
 
 use super::config::TextConfig;
+use super::decode;
 use super::lora::Proj;
 use super::{Kernels, RmsNorm};
 
@@ -400,7 +401,10 @@ impl Attention {
         let v = self.v_proj.forward(x)?.reshape((t, self.kv_heads, hd))?;
         let q = kernels.rope_thd(&q, cos, sin)?.squeeze(0)?;
         let k = kernels.rope_thd(&k, cos, sin)?.squeeze(0)?;
+        // Serving's decode rows (one new token after a cached past) wait to be attended
+        // together, straight from their caches (`decode`); prompt rows take the candle ops.
         let mut outs = Vec::with_capacity(lens.len());
+        let mut decoding = Vec::new();
         let mut start = 0;
         for (&l, cache) in lens.iter().zip(caches.iter_mut()) {
             let past = cache.tokens;
@@ -410,14 +414,78 @@ impl Attention {
                 &v.narrow(0, start, l)?,
                 kernels,
             )?;
-            outs.push(self.attend(&q.narrow(0, start, l)?, &ks, &vs, past, kernels)?);
+            if kernels == Kernels::Fused && l == 1 && past > 0 {
+                decoding.push((outs.len(), start, ks, vs));
+                outs.push(None);
+            } else {
+                outs.push(Some(self.attend(
+                    &q.narrow(0, start, l)?,
+                    &ks,
+                    &vs,
+                    past,
+                    kernels,
+                )?));
+            }
             start += l;
         }
+        if !decoding.is_empty() {
+            if let Some(all) = self.attend_decoding(&q, decoding, &mut outs)? {
+                return self.o_proj.forward(&all);
+            }
+        }
+        let mut outs: Vec<Tensor> = outs.into_iter().flatten().collect();
         let out = match outs.len() {
             1 => outs.pop().expect("one output"),
             _ => Tensor::cat(&outs, 0)?,
         };
         self.o_proj.forward(&out)
+    }
+
+    /// The decode rows of a step, `(slot in outs, row in q, keys, values)`, attended in one
+    /// pass over their caches ([`decode::attend`]) into their slots of `outs`, or returned
+    /// whole when every row of the step decodes; rows of another dtype or device take the
+    /// candle ops one by one.
+    fn attend_decoding(
+        &self,
+        q: &Tensor,
+        decoding: Vec<(usize, usize, Tensor, Tensor)>,
+        outs: &mut [Option<Tensor>],
+    ) -> candle_core::Result<Option<Tensor>> {
+        let rows: Vec<u32> = decoding.iter().map(|d| d.1 as u32).collect();
+        let every = rows.len() == q.dim(0)?;
+        let q = match every {
+            true => q.contiguous()?,
+            false => q.index_select(&Tensor::new(rows.as_slice(), q.device())?, 0)?,
+        };
+        let heads = decode::Heads {
+            heads: self.heads,
+            kv_heads: self.kv_heads,
+            head_dim: self.head_dim,
+        };
+        let kv: Vec<(Tensor, Tensor)> = decoding
+            .iter()
+            .map(|d| (d.2.clone(), d.3.clone()))
+            .collect();
+        let width = self.heads * self.head_dim;
+        match decode::attend(&q, &kv, heads)? {
+            Some(all) => {
+                let all = Tensor::from_vec(all, (rows.len(), width), q.device())?;
+                if every {
+                    return Ok(Some(all));
+                }
+                for (i, d) in decoding.iter().enumerate() {
+                    outs[d.0] = Some(all.narrow(0, i, 1)?);
+                }
+            }
+            None => {
+                for (i, (slot, _, k, v)) in decoding.iter().enumerate() {
+                    let past = k.dim(0)? - 1;
+                    outs[*slot] =
+                        Some(self.attend(&q.narrow(0, i, 1)?, k, v, past, Kernels::Fused)?);
+                }
+            }
+        }
+        Ok(None)
     }
 
     /// One sequence's attention: `q` (new, heads, hd) against its cached `k` and `v`, (past +
@@ -537,7 +605,8 @@ impl TextModel {
             )
         } else {
             Proj::new(cfg.hidden_size, cfg.vocab_size, false, head)?
-        };
+        }
+        .serve_with_kernel();
         let layers = (0..cfg.num_hidden_layers)
             .map(|i| DecoderLayer::new(cfg, vb.pp(format!("layers.{i}"))))
             .collect::<candle_core::Result<_>>()?;

@@ -285,9 +285,12 @@ fn lora_zero_b_is_a_no_op_a_step_moves_only_the_adapter_and_files_round_trip() {
     assert_eq!(loaded.config, adapters.config);
     fresh.model.attach_lora(&loaded).unwrap();
     let reloaded = prompt_logits(&fresh.model, &ck);
+    // The loaded model serves its LM head with the few-rows kernel, the trainable one with
+    // candle's matmul: the same sums in another order.
     assert!(
-        max_abs_diff(&reloaded, &trained) < 1e-6,
-        "reloaded adapter differs"
+        max_abs_diff(&reloaded, &trained) < 1e-5,
+        "reloaded adapter differs by {}",
+        max_abs_diff(&reloaded, &trained)
     );
 
     // Merged for inference: same output without the adapter path.
