@@ -6,7 +6,8 @@
 //! tokens, so every schedule generates exactly the same tokens). Dynamic batching runs each
 //! batch until its longest member ends; continuous batching refills free slots between steps.
 //! Printed: generated tokens/s and the ratio to batch 1, the load average before and after (the
-//! machine is shared); criterion times one small batch.
+//! machine is shared); then the decode steps alone at batch 1, 8 and 16 (each batch's prefill
+//! untimed), which is what the roofline bounds; criterion times one small batch.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -17,7 +18,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sega_actors::emulator::sim::tasks;
 use sega_actors::inference::model::chat::{self, Message};
-use sega_actors::inference::model::generate::GenerationRequest;
+use sega_actors::inference::model::generate::{Batch, GenerationRequest};
 use sega_actors::inference::model::sampling::SamplingParams;
 use sega_actors::inference::model::server::{run_offline, Scheduling, ServeConfig};
 use sega_actors::inference::model::tiny::{create, TinySpec};
@@ -68,6 +69,41 @@ fn schedule(max_batch: usize, scheduling: Scheduling) -> ServeConfig {
     }
 }
 
+/// The decode steps alone: the requests in batches of `b` (a batch ends when its longest
+/// member does), each batch's first step (every prompt's prefill and first token) untimed.
+/// Returns the tokens the timed steps generated, their seconds, and their count; panics if a
+/// sequence generates other tokens than `reference`.
+fn decode_alone(
+    ck: &Checkpoint,
+    n: usize,
+    b: usize,
+    reference: &[Vec<u32>],
+) -> (usize, f64, usize) {
+    let (mut tokens, mut secs, mut steps) = (0, 0.0, 0);
+    let mut reqs = requests(ck, n).into_iter().enumerate().peekable();
+    while reqs.peek().is_some() {
+        let mut batch = Batch::new();
+        for (i, r) in reqs.by_ref().take(b) {
+            batch.add(&ck.model, i, r);
+        }
+        let mut done = batch.step(&ck.model, None).expect("prefill");
+        while !batch.is_empty() {
+            let t = Instant::now();
+            done.extend(batch.step(&ck.model, None).expect("decode"));
+            secs += t.elapsed().as_secs_f64();
+            steps += 1;
+        }
+        for (i, g) in done {
+            assert_eq!(
+                g.tokens, reference[i],
+                "decode alone at batch {b}: request {i}"
+            );
+            tokens += g.tokens.len() - 1;
+        }
+    }
+    (tokens, secs, steps)
+}
+
 /// The 1, 5 and 15 minute load averages: the machine is shared, so every run reports them.
 fn load_average() -> String {
     std::fs::read_to_string("/proc/loadavg")
@@ -95,6 +131,7 @@ fn bench(c: &mut Criterion) {
     );
     let mut baseline = None;
     let mut reference: Option<Vec<Vec<u32>>> = None;
+    // Each schedule's tokens against batch 1's.
     for (b, s) in [
         (1, Scheduling::Continuous),
         (8, Scheduling::Dynamic),
@@ -135,6 +172,14 @@ fn bench(c: &mut Criterion) {
         }
     }
 
+    let reference = reference.expect("batch 1 ran");
+    for b in [1, 8, 16] {
+        let (tokens, secs, steps) = decode_alone(&ck, n, b, &reference);
+        println!(
+            "decode steps alone, batch {b:>2}: {tokens} tokens in {steps} steps, {secs:.2} s = {:.1} tokens/s",
+            tokens as f64 / secs
+        );
+    }
     println!("load average after: {}", load_average());
 
     let mut g = c.benchmark_group("sega_tiny");
