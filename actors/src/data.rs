@@ -605,7 +605,7 @@ mod tests {
         task: &crate::task::TaskInstance,
         rec: &EpisodeRecord,
     ) -> Vec<crate::trajectory::SubgoalReached> {
-        let actions: Vec<Action> = rec.steps.iter().map(|s| s.action.clone()).collect();
+        let actions = rec.actions();
         let (start, states) = hindsight::replay(&sim(), task, &actions).unwrap();
         hindsight::shift(
             &Hindsight::Replay(sim()),

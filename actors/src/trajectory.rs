@@ -207,6 +207,11 @@ pub struct SubgoalReached {
 }
 
 impl EpisodeRecord {
+    /// The actions of its steps, in order (what a replay plays again).
+    pub fn actions(&self) -> Vec<Action> {
+        self.steps.iter().map(|s| s.action.clone()).collect()
+    }
+
     /// An episode's record before it is judged: its steps, an `Error` outcome and no score
     /// (the Verifier, or the synchronous loop, fills the outcome in).
     pub fn draft(

@@ -90,7 +90,7 @@ impl Actor for VerifierActor {
                 let how = state.hindsight.clone();
                 let episode = record.episode_id.clone();
                 let task = record.task.clone();
-                let actions: Vec<_> = record.steps.iter().map(|s| s.action.clone()).collect();
+                let actions = record.actions();
                 let result = tokio::task::spawn_blocking(move || {
                     let last = actions.last();
                     let answer = match last {

@@ -136,7 +136,7 @@ impl StepHook for Verified {
         before: &StateProbe,
         after: &StateProbe,
     ) -> Result<(), EmulatorError> {
-        let actions: Vec<_> = record.steps.iter().map(|s| s.action.clone()).collect();
+        let actions = record.actions();
         let live = Live {
             start: before,
             end: after,
