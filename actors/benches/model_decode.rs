@@ -131,7 +131,6 @@ fn bench(c: &mut Criterion) {
     );
     let mut baseline = None;
     let mut reference: Option<Vec<Vec<u32>>> = None;
-    // Each schedule's tokens against batch 1's.
     for (b, s) in [
         (1, Scheduling::Continuous),
         (8, Scheduling::Dynamic),

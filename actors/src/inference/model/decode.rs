@@ -7,7 +7,7 @@
 //! few microseconds of dispatch each, which at batch 16 cost more than the batch's
 //! projections. Here every row and query head is a dot product over its cached keys, a
 //! softmax and a weighted sum of its cached values, in plain loops the compiler vectorises
-//! (eight partial sums, like [`super::rows`]), rows spread over rayon's threads.
+//! (eight partial sums: the memory index's `dot`), rows spread over rayon's threads.
 //!
 //! Every decode row of every schedule takes this path (prompt rows take the candle ops, with
 //! their causal mask), and a row's result depends only on its own query and cache, so a
@@ -16,8 +16,8 @@
 use candle_core::{CpuStorage, Layout, Storage, Tensor};
 use rayon::prelude::*;
 
-/// Lanes of partial sums in a dot product.
-const LANES: usize = 8;
+use crate::memory::index::dot;
+
 /// Rows below which the batch runs on the calling thread.
 const PARALLEL_ROWS: usize = 4;
 
@@ -121,24 +121,6 @@ fn attend_row(q: &[f32], k: &[f32], v: &[f32], h: Heads, out: &mut [f32]) {
         let inv = 1.0 / sum;
         o.iter_mut().for_each(|a| *a *= inv);
     }
-}
-
-/// A dot product in [`LANES`] partial sums (vectorisable), then the tail in order.
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut acc = [0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let tail: f32 = ca
-        .remainder()
-        .iter()
-        .zip(cb.remainder())
-        .map(|(x, y)| x * y)
-        .sum();
-    for (x, y) in ca.zip(cb) {
-        for l in 0..LANES {
-            acc[l] += x[l] * y[l];
-        }
-    }
-    acc.iter().sum::<f32>() + tail
 }
 
 #[cfg(test)]

@@ -404,7 +404,8 @@ impl Attention {
         // Serving's decode rows (one new token after a cached past) wait to be attended
         // together, straight from their caches (`decode`); prompt rows take the candle ops.
         let mut outs = Vec::with_capacity(lens.len());
-        let mut decoding = Vec::new();
+        // (slot in outs, row in q) of each decode row, and its keys and values.
+        let (mut decoding, mut kv) = (Vec::new(), Vec::new());
         let mut start = 0;
         for (&l, cache) in lens.iter().zip(caches.iter_mut()) {
             let past = cache.tokens;
@@ -415,7 +416,8 @@ impl Attention {
                 kernels,
             )?;
             if kernels == Kernels::Fused && l == 1 && past > 0 {
-                decoding.push((outs.len(), start, ks, vs));
+                decoding.push((outs.len(), start));
+                kv.push((ks, vs));
                 outs.push(None);
             } else {
                 outs.push(Some(self.attend(
@@ -429,7 +431,7 @@ impl Attention {
             start += l;
         }
         if !decoding.is_empty() {
-            if let Some(all) = self.attend_decoding(&q, decoding, &mut outs)? {
+            if let Some(all) = self.attend_decoding(&q, &decoding, &kv, &mut outs)? {
                 return self.o_proj.forward(&all);
             }
         }
@@ -441,17 +443,18 @@ impl Attention {
         self.o_proj.forward(&out)
     }
 
-    /// The decode rows of a step, `(slot in outs, row in q, keys, values)`, attended in one
+    /// The decode rows of a step, `(slot in outs, row in q)` with their keys and values, attended in one
     /// pass over their caches ([`decode::attend`]) into their slots of `outs`, or returned
     /// whole when every row of the step decodes; rows of another dtype or device take the
     /// candle ops one by one.
     fn attend_decoding(
         &self,
         q: &Tensor,
-        decoding: Vec<(usize, usize, Tensor, Tensor)>,
+        decoding: &[(usize, usize)],
+        kv: &[(Tensor, Tensor)],
         outs: &mut [Option<Tensor>],
     ) -> candle_core::Result<Option<Tensor>> {
-        let rows: Vec<u32> = decoding.iter().map(|d| d.1 as u32).collect();
+        let rows: Vec<u32> = decoding.iter().map(|&(_, row)| row as u32).collect();
         let every = rows.len() == q.dim(0)?;
         let q = match every {
             true => q.contiguous()?,
@@ -462,25 +465,21 @@ impl Attention {
             kv_heads: self.kv_heads,
             head_dim: self.head_dim,
         };
-        let kv: Vec<(Tensor, Tensor)> = decoding
-            .iter()
-            .map(|d| (d.2.clone(), d.3.clone()))
-            .collect();
         let width = self.heads * self.head_dim;
-        match decode::attend(&q, &kv, heads)? {
+        match decode::attend(&q, kv, heads)? {
             Some(all) => {
                 let all = Tensor::from_vec(all, (rows.len(), width), q.device())?;
                 if every {
                     return Ok(Some(all));
                 }
-                for (i, d) in decoding.iter().enumerate() {
-                    outs[d.0] = Some(all.narrow(0, i, 1)?);
+                for (i, &(slot, _)) in decoding.iter().enumerate() {
+                    outs[slot] = Some(all.narrow(0, i, 1)?);
                 }
             }
             None => {
-                for (i, (slot, _, k, v)) in decoding.iter().enumerate() {
+                for (i, (&(slot, _), (k, v))) in decoding.iter().zip(kv).enumerate() {
                     let past = k.dim(0)? - 1;
-                    outs[*slot] =
+                    outs[slot] =
                         Some(self.attend(&q.narrow(0, i, 1)?, k, v, past, Kernels::Fused)?);
                 }
             }
