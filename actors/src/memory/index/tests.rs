@@ -197,11 +197,24 @@ fn inserts_racing_searches_lose_nothing() {
     let index = Arc::new(TieredIndex::new(cfg).expect("index"));
     // acked[w]: how many of writer w's inserts (ids w, w + 2, ...) have returned.
     let acked: Arc<[AtomicU64; 2]> = Arc::new([AtomicU64::new(0), AtomicU64::new(0)]);
+    // Checks the readers made. Halfway through, each writer waits for one, so the readers run
+    // while inserts are going on however the two cores are shared (on a loaded machine the
+    // writers used to finish before a reader was scheduled at all).
+    let checks = Arc::new(AtomicU64::new(0));
     let writers: Vec<_> = (0..2)
         .map(|w| {
             let (index, data, acked) = (Arc::clone(&index), Arc::clone(&data), Arc::clone(&acked));
+            let checks = Arc::clone(&checks);
             std::thread::spawn(move || {
                 for i in (w..N).step_by(2) {
+                    if i / 2 == N / 4 {
+                        let waited = std::time::Instant::now();
+                        while checks.load(AtomicOrdering::Acquire) == 0
+                            && waited.elapsed() < std::time::Duration::from_secs(60)
+                        {
+                            std::thread::yield_now();
+                        }
+                    }
                     index.insert(i as u64, &data[i]).expect("insert");
                     acked[w].fetch_add(1, AtomicOrdering::Release);
                 }
@@ -211,6 +224,7 @@ fn inserts_racing_searches_lose_nothing() {
     let readers: Vec<_> = (0..2u64)
         .map(|r| {
             let (index, data, acked) = (Arc::clone(&index), Arc::clone(&data), Arc::clone(&acked));
+            let checks = Arc::clone(&checks);
             std::thread::spawn(move || {
                 let mut rng = ChaCha8Rng::seed_from_u64(100 + r);
                 let mut checked = 0;
@@ -243,6 +257,7 @@ fn inserts_racing_searches_lose_nothing() {
                     assert_eq!(ids.len(), ann.len(), "duplicate hits: {ann:?}");
                     assert!(ann.windows(2).all(|p| p[0].score >= p[1].score));
                     checked += 1;
+                    checks.fetch_add(1, AtomicOrdering::Release);
                 }
                 checked
             })
