@@ -234,6 +234,19 @@ impl Proj {
 
 impl Module for Proj {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        // A lone row takes another path through gemm (a matrix-vector product) whose sums can
+        // differ in the last bit from the same row's among several (seen on AVX2 for k = 768,
+        // not on AVX-512), which would make a sequence's tokens depend on whether it decoded
+        // alone. Serving pads it to two rows, the path every batch takes.
+        if self.inference_wt.is_some() && !self.kernel && x.rank() == 2 && x.dim(0)? == 1 {
+            return self.project(&Tensor::cat(&[x, x], 0)?)?.narrow(0, 0, 1);
+        }
+        self.project(x)
+    }
+}
+
+impl Proj {
+    fn project(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let y = match (&self.inference_wt, x.rank()) {
             (Some(wt), 2) => {
                 let y = if self.kernel && rows::suits(x, wt) {
@@ -667,4 +680,44 @@ pub fn merge_checkpoint(base: &Path, adapter: &Path, out: &Path) -> Result<usize
         .map_err(ModelError::candle(MERGE))?;
     std::fs::rename(&tmp, out).map_err(io(out))?;
     Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Module, Tensor};
+    use candle_nn::Linear;
+
+    use super::Proj;
+    use crate::inference::model::rows::tests::data;
+
+    /// What serving relies on for the decoder's layers: a served projection gives a row the
+    /// same bits whatever rows are around it, from one row to many, on this machine's kernels.
+    #[test]
+    fn a_served_projection_gives_a_row_the_same_bits_whatever_rows_are_around_it() {
+        let d = Device::Cpu;
+        for (n, k) in [(768, 256), (256, 768), (256, 256)] {
+            let w = Tensor::new(data(n * k, 9), &d)
+                .and_then(|w| w.reshape((n, k)))
+                .unwrap();
+            let mut proj = Proj::from_linear(Linear::new(w, None), "p".into());
+            proj.prepare_inference().unwrap();
+            let x = Tensor::new(data(80 * k, 10), &d)
+                .and_then(|x| x.reshape((80, k)))
+                .unwrap();
+            let all: Vec<Vec<f32>> = proj.forward(&x).unwrap().to_vec2().unwrap();
+            for (start, m) in [
+                (0, 1),
+                (79, 1),
+                (3, 2),
+                (5, 16),
+                (17, 17),
+                (0, 64),
+                (40, 40),
+            ] {
+                let part = x.narrow(0, start, m).unwrap().contiguous().unwrap();
+                let got: Vec<Vec<f32>> = proj.forward(&part).unwrap().to_vec2().unwrap();
+                assert_eq!(got, all[start..start + m], "({n}, {k}): rows {start}..+{m}");
+            }
+        }
+    }
 }

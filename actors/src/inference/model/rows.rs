@@ -292,35 +292,6 @@ pub(crate) mod tests {
         assert_eq!(pool.install(|| product(&x, &w, 9, k, n)), all);
     }
 
-    /// What serving relies on for the decoder's layers: a row of candle's matmul gives the
-    /// same bits whatever rows are around it, from one row to many, on this machine's kernels.
-    #[test]
-    fn candles_matmul_gives_a_row_the_same_bits_whatever_rows_are_around_it() {
-        let d = Device::Cpu;
-        for (n, k) in [(768, 256), (256, 768), (256, 256)] {
-            let wt = Tensor::new(data(n * k, 9), &d)
-                .and_then(|w| w.reshape((k, n)))
-                .unwrap();
-            let x = Tensor::new(data(80 * k, 10), &d)
-                .and_then(|x| x.reshape((80, k)))
-                .unwrap();
-            let all: Vec<Vec<f32>> = x.matmul(&wt).unwrap().to_vec2().unwrap();
-            for (start, m) in [
-                (0, 1),
-                (79, 1),
-                (3, 2),
-                (5, 16),
-                (17, 17),
-                (0, 64),
-                (40, 40),
-            ] {
-                let part = x.narrow(0, start, m).unwrap().contiguous().unwrap();
-                let got: Vec<Vec<f32>> = part.matmul(&wt).unwrap().to_vec2().unwrap();
-                assert_eq!(got, all[start..start + m], "({n}, {k}): rows {start}..+{m}");
-            }
-        }
-    }
-
     #[test]
     fn the_portable_tile_adds_in_the_same_order() {
         let k = 77;
