@@ -6,6 +6,7 @@
 //! made with a prefix cache ([`Batch::with_prefix_cache`]) loads the cached blocks a joining
 //! prompt starts with into its KV cache and prefills only the rest.
 
+use rayon::prelude::*;
 use tokenizers::Tokenizer;
 
 use super::prefix::{block_keys, BlockKey, PrefixCache, PrefixStats};
@@ -391,8 +392,8 @@ impl<K> Batch<K> {
         done: &mut Vec<(K, Generation)>,
     ) -> Result<(), ModelError> {
         let mut finished = vec![None; self.running.len()];
-        for ((r, &i), slot) in self.running.iter_mut().zip(row).zip(&mut finished) {
-            let (token, lp) = r.sampler.sample(&logits[i]);
+        let picks = sample_rows(&mut self.running, logits, row);
+        for ((r, (token, lp)), slot) in self.running.iter_mut().zip(picks).zip(&mut finished) {
             r.tokens.push(token);
             r.logprobs.push(lp);
             *slot = end_of(r, token, tokenizer)?;
@@ -407,6 +408,28 @@ impl<K> Batch<K> {
         self.running = kept;
         Ok(())
     }
+}
+
+/// Rows a step samples before they are spread over rayon's threads.
+const PARALLEL_SAMPLES: usize = 4;
+
+/// Each running sequence's next token and log-probability from its row of `logits`; rows are
+/// sampled side by side when there are several (each sampler is seeded on its own, so the
+/// draws do not depend on the threads).
+fn sample_rows<K>(
+    running: &mut [Running<K>],
+    logits: &[Vec<f32>],
+    row: &[usize],
+) -> Vec<(u32, f32)> {
+    let mut samplers: Vec<(&mut Sampler, &[f32])> = running
+        .iter_mut()
+        .zip(row)
+        .map(|(r, &i)| (&mut r.sampler, logits[i].as_slice()))
+        .collect();
+    if samplers.len() < PARALLEL_SAMPLES || rayon::current_num_threads() == 1 {
+        return samplers.iter_mut().map(|(s, l)| s.sample(l)).collect();
+    }
+    samplers.par_iter_mut().map(|(s, l)| s.sample(l)).collect()
 }
 
 /// What one step of a running batch feeds the model.

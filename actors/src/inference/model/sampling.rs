@@ -34,32 +34,47 @@ impl SamplingParams {
 pub struct Sampler {
     params: SamplingParams,
     rng: ChaCha8Rng,
+    /// (token, weight) of the row being sampled, kept between tokens so that a draw does not
+    /// allocate a vocabulary's worth of pairs each time.
+    scratch: Vec<(usize, f32)>,
 }
 
 impl Sampler {
     pub fn new(params: SamplingParams) -> Sampler {
         let rng = ChaCha8Rng::seed_from_u64(params.seed);
-        Sampler { params, rng }
+        Sampler {
+            params,
+            rng,
+            scratch: Vec::new(),
+        }
     }
 
     /// The next token and its log-probability under the model.
     pub fn sample(&mut self, logits: &[f32]) -> (u32, f32) {
-        let token = if self.params.temperature <= 0.0 {
-            argmax(logits)
+        let max = row_max(logits);
+        let (token, sum) = if self.params.temperature <= 0.0 {
+            (argmax(logits), None)
         } else {
-            self.draw(logits)
+            self.draw(logits, max)
         };
-        (token as u32, log_prob(logits, token))
+        // At temperature 1 the draw's weights are the softmax's own terms: their sum is reused.
+        let sum = sum.unwrap_or_else(|| exp_sum(logits, max));
+        (token as u32, logits[token] - max - sum.ln())
     }
 
-    fn draw(&mut self, logits: &[f32]) -> usize {
+    /// The drawn token, and the sum of exp(logit - max) over the whole row when the draw
+    /// computed it on the way (temperature 1).
+    fn draw(&mut self, logits: &[f32], max: f32) -> (usize, Option<f32>) {
         let t = self.params.temperature;
-        let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut probs: Vec<(usize, f32)> = logits
-            .iter()
-            .enumerate()
-            .map(|(i, &l)| (i, ((l - max) / t).exp()))
-            .collect();
+        let probs = &mut self.scratch;
+        probs.clear();
+        probs.extend(
+            logits
+                .iter()
+                .enumerate()
+                .map(|(i, &l)| (i, ((l - max) / t).exp())),
+        );
+        let full = (t == 1.0).then(|| probs.iter().map(|p| p.1).sum::<f32>());
         // Most likely first; ties broken by token id so the order is total.
         let order = |a: &(usize, f32), b: &(usize, f32)| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0));
         let k = self.params.top_k;
@@ -84,14 +99,23 @@ impl Sampler {
         }
         let total: f32 = probs.iter().map(|p| p.1).sum();
         let mut u = self.rng.random::<f32>() * total;
-        for &(i, p) in &probs {
+        for &(i, p) in probs.iter() {
             if u < p {
-                return i;
+                return (i, full);
             }
             u -= p;
         }
-        probs.last().map(|p| p.0).unwrap_or(0)
+        (probs.last().map(|p| p.0).unwrap_or(0), full)
     }
+}
+
+fn row_max(logits: &[f32]) -> f32 {
+    logits.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+}
+
+/// The sum of exp(logit - max) over the row, in the row's order.
+fn exp_sum(logits: &[f32], max: f32) -> f32 {
+    logits.iter().map(|&l| (l - max).exp()).sum()
 }
 
 fn argmax(logits: &[f32]) -> usize {
@@ -106,9 +130,8 @@ fn argmax(logits: &[f32]) -> usize {
 
 /// log softmax(logits)[token], computed stably.
 pub fn log_prob(logits: &[f32], token: usize) -> f32 {
-    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let sum: f32 = logits.iter().map(|&l| (l - max).exp()).sum();
-    logits[token] - max - sum.ln()
+    let max = row_max(logits);
+    logits[token] - max - exp_sum(logits, max).ln()
 }
 
 #[cfg(test)]
@@ -122,6 +145,32 @@ mod tests {
         assert_eq!(t, 1);
         let want = 2.0 - (1f32 + 2f32.exp() + 1f32.exp()).ln();
         assert!((lp - want).abs() < 1e-6);
+    }
+
+    #[test]
+    fn every_draw_reports_the_models_log_softmax_whatever_the_truncation() {
+        let logits: Vec<f32> = (0..300)
+            .map(|i| (i * 37 % 101) as f32 / 17.0 - 3.0)
+            .collect();
+        for (temperature, top_k, top_p) in
+            [(1.0, 0, 1.0), (1.0, 50, 0.95), (0.7, 0, 0.9), (0.0, 0, 1.0)]
+        {
+            let mut s = Sampler::new(SamplingParams {
+                temperature,
+                top_p,
+                top_k,
+                seed: 11,
+            });
+            for _ in 0..20 {
+                let (token, lp) = s.sample(&logits);
+                // Bit-equal: at temperature 1 the draw's own sum is reused.
+                assert_eq!(
+                    lp,
+                    log_prob(&logits, token as usize),
+                    "t {temperature} k {top_k}"
+                );
+            }
+        }
     }
 
     #[test]
