@@ -9,7 +9,7 @@
 
 use std::collections::HashMap;
 use std::f32::consts::{FRAC_PI_2, PI};
-use std::sync::OnceLock;
+use std::sync::{Arc, Mutex, OnceLock};
 
 mod icons;
 
@@ -203,8 +203,8 @@ const SIZE_STEPS: f32 = 4.0;
 const MAX_FONT_PX: f32 = 512.0;
 /// The glyph cache is dropped wholesale when it grows past this many entries.
 const GLYPH_CACHE_LIMIT: usize = 8192;
-/// Upper bound on the bytes of line coverage masks a painter keeps (both generations).
-const LINE_CACHE_BYTES: usize = 16 << 20;
+/// Upper bound on the bytes of line coverage masks the process keeps (both generations).
+const LINE_CACHE_BYTES: usize = 32 << 20;
 /// The character appended to truncated text.
 const ELLIPSIS: char = '…';
 
@@ -403,48 +403,83 @@ fn build_line(glyphs: &mut HashMap<GlyphKey, Option<Glyph>>, key: &LineKey) -> O
 /// A two-generation cache: entries not used since the last rollover are dropped at the next
 /// one, so a working set that fits stays cached and memory stays bounded.
 struct LineCache {
-    current: HashMap<LineKey, Option<LineInk>>,
-    previous: HashMap<LineKey, Option<LineInk>>,
+    current: HashMap<LineKey, Option<Arc<LineInk>>>,
+    previous: HashMap<LineKey, Option<Arc<LineInk>>>,
     current_bytes: usize,
+    /// Both generations together stay within this many bytes of coverage.
+    limit: usize,
 }
 
 impl LineCache {
-    fn new() -> LineCache {
+    fn new(limit: usize) -> LineCache {
         LineCache {
             current: HashMap::new(),
             previous: HashMap::new(),
             current_bytes: 0,
+            limit,
         }
     }
 
-    fn get_or_build(
-        &mut self,
-        key: LineKey,
-        build: impl FnOnce(&LineKey) -> Option<LineInk>,
-    ) -> Option<&LineInk> {
-        if !self.current.contains_key(&key) {
-            let ink = match self.previous.remove(&key) {
-                Some(ink) => ink,
-                None => build(&key),
-            };
-            let bytes = ink.as_ref().map_or(0, LineInk::bytes);
-            if self.current_bytes + bytes > LINE_CACHE_BYTES / 2 {
-                self.previous = std::mem::take(&mut self.current);
-                self.current_bytes = 0;
-            }
-            self.current_bytes += bytes;
-            self.current.insert(key.clone(), ink);
+    /// The cached ink of `key` (`Some(None)`: a line known to have none), moved into the
+    /// current generation.
+    fn get(&mut self, key: &LineKey) -> Option<Option<Arc<LineInk>>> {
+        if let Some(ink) = self.current.get(key) {
+            return Some(ink.clone());
         }
-        self.current.get(&key).and_then(Option::as_ref)
+        let ink = self.previous.remove(key)?;
+        self.insert(key.clone(), ink.clone());
+        Some(ink)
+    }
+
+    fn insert(&mut self, key: LineKey, ink: Option<Arc<LineInk>>) {
+        let bytes = ink.as_ref().map_or(0, |i| i.bytes());
+        if self.current_bytes + bytes > self.limit / 2 {
+            self.previous = std::mem::take(&mut self.current);
+            self.current_bytes = 0;
+        }
+        self.current_bytes += bytes;
+        self.current.insert(key, ink);
+    }
+
+    /// Bytes of coverage held, both generations.
+    #[cfg(test)]
+    fn bytes(&self) -> usize {
+        let held = |m: &HashMap<LineKey, Option<Arc<LineInk>>>| -> usize {
+            m.values().flatten().map(|i| i.bytes()).sum()
+        };
+        held(&self.current) + held(&self.previous)
     }
 }
 
-/// Rasterises display lists. Holds the glyph and line caches (colour-independent coverage,
-/// at most a few tens of MiB), so keep one per worker and reuse it; the caches only change
-/// speed, never pixels.
+/// The process's line cache, shared by every painter: the workers of a rollout draw the same
+/// apps, so a line is rasterised once for all of them, and the bound holds for the process
+/// (one cache a painter, 16 MiB each, kept filling for thousands of episodes: most of a long
+/// run's growth, issue 22).
+fn lines() -> &'static Mutex<LineCache> {
+    static LINES: OnceLock<Mutex<LineCache>> = OnceLock::new();
+    LINES.get_or_init(|| Mutex::new(LineCache::new(LINE_CACHE_BYTES)))
+}
+
+/// The ink of `key` from the shared cache, built (outside its lock) on a miss.
+fn line_ink(key: LineKey, build: impl FnOnce(&LineKey) -> Option<LineInk>) -> Option<Arc<LineInk>> {
+    let lock = || {
+        lines()
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    };
+    if let Some(ink) = lock().get(&key) {
+        return ink;
+    }
+    let ink = build(&key).map(Arc::new);
+    lock().insert(key, ink.clone());
+    ink
+}
+
+/// Rasterises display lists. Holds a glyph cache (lines are cached once for the process:
+/// colour-independent coverage, at most [`LINE_CACHE_BYTES`]), so keep one per worker and
+/// reuse it; the caches only change speed, never pixels.
 pub struct Painter {
     glyphs: HashMap<GlyphKey, Option<Glyph>>,
-    lines: LineCache,
 }
 
 impl Default for Painter {
@@ -459,7 +494,6 @@ impl Painter {
         fonts();
         Painter {
             glyphs: HashMap::new(),
-            lines: LineCache::new(),
         }
     }
 
@@ -648,7 +682,7 @@ impl Painter {
         let line_height = self.line_height(size.px());
         let key = LineKey { text, size, bold };
         let glyphs = &mut self.glyphs;
-        let Some(ink) = self.lines.get_or_build(key, |k| build_line(glyphs, k)) else {
+        let Some(ink) = line_ink(key, |k| build_line(glyphs, k)) else {
             return;
         };
         let (canvas_w, canvas_h) = (pixmap.width() as i32, pixmap.height() as i32);
@@ -875,6 +909,71 @@ mod tests {
             width: 2.0,
         });
         cmds
+    }
+
+    fn ink(bytes: usize) -> Option<Arc<LineInk>> {
+        let mask = Mask::new(bytes as u32, 1).expect("a non-empty mask");
+        Some(Arc::new(LineInk {
+            mask,
+            left: 0,
+            top: 0,
+            advance: 1.0,
+        }))
+    }
+
+    fn key(text: String) -> LineKey {
+        LineKey {
+            text,
+            size: SizeQ::new(16.0),
+            bold: false,
+        }
+    }
+
+    #[test]
+    fn the_line_cache_stays_within_its_bound_and_keeps_its_working_set() {
+        let mut cache = LineCache::new(10_000);
+        cache.insert(key("title".into()), ink(300));
+        for i in 0..500 {
+            cache.insert(key(format!("line {i}")), ink(300));
+            // The line every screen draws is never dropped.
+            assert!(
+                cache.get(&key("title".into())).is_some(),
+                "title dropped at {i}"
+            );
+            assert!(
+                cache.bytes() <= 10_000,
+                "{} bytes after {i} lines",
+                cache.bytes()
+            );
+        }
+        assert!(cache.get(&key("line 0".into())).is_none());
+    }
+
+    #[test]
+    fn painters_share_one_line_cache() {
+        // Text no other test draws, so no other test's lines can roll it out meanwhile.
+        let text = "painters_share_one_line_cache 7f3a";
+        let draw = |p: &mut Painter| {
+            p.draw_text(
+                &mut Pixmap::new(400, 40).unwrap(),
+                2.0,
+                2.0,
+                18.0,
+                Color(0, 0, 0),
+                false,
+                text.into(),
+            )
+        };
+        draw(&mut Painter::new());
+        // A second painter (another worker's) finds the line built: it never rasterises it.
+        let k = LineKey {
+            text: text.into(),
+            size: SizeQ::new(18.0),
+            bold: false,
+        };
+        let found = line_ink(k, |_| panic!("the second painter rebuilt a shared line"));
+        assert!(found.is_some());
+        draw(&mut Painter::new());
     }
 
     #[test]
