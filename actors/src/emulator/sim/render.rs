@@ -453,8 +453,8 @@ impl LineCache {
 
 /// The process's line cache, shared by every painter: the workers of a rollout draw the same
 /// apps, so a line is rasterised once for all of them, and the bound holds for the process
-/// (one cache a painter, 16 MiB each, kept filling for thousands of episodes: most of a long
-/// run's growth, issue 22).
+/// (with one cache a painter, 16 MiB each, a heap profile of a long run found eight caches
+/// still filling after 1,900 episodes, and a restarted worker starting an empty one).
 fn lines() -> &'static Mutex<LineCache> {
     static LINES: OnceLock<Mutex<LineCache>> = OnceLock::new();
     LINES.get_or_init(|| Mutex::new(LineCache::new(LINE_CACHE_BYTES)))
