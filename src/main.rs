@@ -11,7 +11,8 @@ fn main() {
     // candle's CPU thread count, fixed while no other thread can read the environment.
     sega_actors::inference::model::device::fix_cpu_threads();
     let cli = cli::Cli::parse();
-    if matches!(cli.command, cli::Command::Train { .. }) {
+    let training = matches!(cli.command, cli::Command::Train { .. });
+    if training {
         keep_freed_heap();
     }
     tracing_subscriber::fmt()
@@ -27,6 +28,7 @@ fn main() {
         let thread = std::thread::current();
         tracing::error!("panic in {}: {info}", thread.name().unwrap_or("a thread"));
     }));
+    let _trimmer = (!training).then(heap_trimmer).flatten();
     if let Err(err) = commands::dispatch(cli) {
         if broken_pipe(&err) {
             // The reader of our output went away (`| head`): what it wanted it got. Exit
@@ -77,6 +79,34 @@ fn keep_freed_heap() {
             libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
             libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
             libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+        }
+    }
+}
+
+/// The thread that gives the heaps' free pages back every few seconds (`sega_actors::heap`):
+/// without it a 10,000-episode rollout's RSS grew 3-18% past what its live data accounts for,
+/// in five runs (README, "Long runs"). `SEGACTL_HEAP_TRIM_SECS` sets the interval, 0 turns it off. Training
+/// keeps its freed heap on purpose ([`keep_freed_heap`]) and runs without it.
+fn heap_trimmer() -> Option<sega_actors::heap::Trimmer> {
+    let secs = match std::env::var("SEGACTL_HEAP_TRIM_SECS") {
+        Ok(v) => match v.parse::<f64>() {
+            Ok(s) if s >= 0.0 && s.is_finite() => s,
+            _ => {
+                eprintln!("error: SEGACTL_HEAP_TRIM_SECS={v:?} is not a number of seconds >= 0");
+                std::process::exit(2);
+            }
+        },
+        Err(_) => 5.0,
+    };
+    if secs == 0.0 {
+        return None;
+    }
+    let every = std::time::Duration::from_secs_f64(secs);
+    match sega_actors::heap::Trimmer::spawn(every, Default::default()) {
+        Ok(t) => Some(t),
+        Err(err) => {
+            tracing::warn!("heap trimmer not started: {err}");
+            None
         }
     }
 }

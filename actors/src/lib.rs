@@ -28,6 +28,7 @@ pub mod dispatcher;
 pub mod emulator;
 pub mod error;
 pub mod eval;
+pub mod heap;
 pub mod inference;
 pub mod learner;
 pub mod memory;

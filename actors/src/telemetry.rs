@@ -46,7 +46,6 @@ pub const BATCH_WAIT: &str = "sega_inference_queue_wait_seconds";
 pub const POLICY_VERSION: &str = "sega_inference_policy_version";
 /// Policy versions between the data a step was produced with and the newest policy.
 pub const STALENESS: &str = "sega_rollout_policy_staleness";
-/// Episodes persisted by the recorder.
 /// Model outputs that did not parse into an action, by reason.
 pub const FORMAT_FAILURES: &str = "sega_inference_format_failures_total";
 /// Generation tokens the policy model produced.
@@ -81,6 +80,7 @@ pub const ENGINE_PROMPT_CHECKS: &str = "sega_inference_engine_prompt_checks_tota
 pub const SERVE_ERRORS: &str = "sega_serve_errors_total";
 /// Time `segactl serve` took to answer a chat completion.
 pub const SERVE_LATENCY: &str = "sega_serve_request_seconds";
+/// Episodes persisted by the recorder.
 pub const RECORDED: &str = "sega_recorder_episodes_total";
 /// Duplicate episode reports the recorder refused (exactly-once at work).
 pub const DUPLICATES: &str = "sega_recorder_duplicates_total";
@@ -96,6 +96,17 @@ pub const REPLAY_DIVERGED: &str = "sega_verifier_replay_diverged_total";
 pub const VERIFIER_SECONDS: &str = "sega_verifier_seconds";
 /// Faults injected by `--chaos`, by `kind` (panic, hang, slow, error).
 pub const CHAOS: &str = "sega_chaos_faults_total";
+
+/// Bytes glibc's malloc arenas hold from the kernel (`mallinfo2`'s `arena`).
+pub const HEAP_ARENA: &str = "sega_process_heap_bytes";
+/// Of those, bytes in free chunks (`fordblks`): resident until a trim gives their pages back.
+pub const HEAP_FREE: &str = "sega_process_heap_free_bytes";
+/// Heap trims (`malloc_trim`) the heap trimmer ran (`crate::heap`).
+pub const HEAP_TRIMS: &str = "sega_process_heap_trims_total";
+/// Resident bytes the trims gave back to the kernel.
+pub const HEAP_RELEASED: &str = "sega_process_heap_released_bytes_total";
+/// Time of one heap trim.
+pub const HEAP_TRIM_LATENCY: &str = "sega_process_heap_trim_seconds";
 
 /// Memory entries held, by `tier` (semantic, experiential_success, experiential_failure).
 pub const MEMORY_ENTRIES: &str = "sega_memory_entries";
@@ -152,11 +163,32 @@ pub const CAMPAIGN_PHASE_SECONDS: &str = "sega_campaign_phase_seconds";
 /// Held-out SimWorld success of each round's model, by `variant` and `round`.
 pub const CAMPAIGN_SUCCESS: &str = "sega_campaign_success_ratio";
 
+fn describe_heap() {
+    describe_gauge!(
+        HEAP_ARENA,
+        Unit::Bytes,
+        "Bytes the malloc arenas hold from the kernel."
+    );
+    describe_gauge!(
+        HEAP_FREE,
+        Unit::Bytes,
+        "Of the arenas' bytes, those in free chunks."
+    );
+    describe_counter!(HEAP_TRIMS, Unit::Count, "Heap trims (malloc_trim) run.");
+    describe_counter!(
+        HEAP_RELEASED,
+        Unit::Bytes,
+        "Resident bytes heap trims gave back to the kernel."
+    );
+    describe_histogram!(HEAP_TRIM_LATENCY, Unit::Seconds, "Time of one heap trim.");
+}
+
 /// The step phases of [`STEP_LATENCY`].
 pub const PHASES: [&str; 5] = ["env", "retrieval", "inference", "verify", "record"];
 
 /// Registers every metric's unit and help text with the installed recorder.
 pub fn describe() {
+    describe_heap();
     describe_counter!(EPISODES, Unit::Count, "Episodes finished, by outcome.");
     describe_counter!(STEPS, Unit::Count, "Environment steps taken.");
     describe_gauge!(

@@ -32,7 +32,7 @@ const DATA_DEADLINE: Duration = Duration::from_secs(180);
 /// Metrics the test's processes may well never emit; the dashboard wraps them in
 /// `or vector(0)`. Everything else, the Learner actor's staleness, dropped data, weight sync
 /// and published version included, must return data by name.
-const RARE: [&str; 9] = [
+const RARE: [&str; 12] = [
     telemetry::DUPLICATES,
     // The test's rollout plays the oracle, whose recorded episodes succeed: nothing to relabel
     // (a random-policy rollout writes them; tests/it/hindsight.rs in sega-actors checks those).
@@ -50,6 +50,11 @@ const RARE: [&str; 9] = [
     telemetry::PREFIX_HITS,
     telemetry::PREFIX_REUSED_TOKENS,
     telemetry::PREFIX_EVICTIONS,
+    // A trim runs only once the heaps hold 32 MiB free and an eighth of their bytes, which
+    // the test's short runs may never reach (the arena gauges are always there).
+    telemetry::HEAP_TRIMS,
+    telemetry::HEAP_RELEASED,
+    telemetry::HEAP_TRIM_LATENCY,
 ];
 
 /// Whether the test's processes may never emit `name` (a series name or a metric).
@@ -172,7 +177,7 @@ fn base_metric(series: &str) -> &str {
         .unwrap_or(series)
 }
 
-const DECLARED: [&str; 59] = [
+const DECLARED: [&str; 64] = [
     telemetry::EPISODES,
     telemetry::CLUSTER_BYTES,
     telemetry::CLUSTER_HOSTS,
@@ -232,6 +237,11 @@ const DECLARED: [&str; 59] = [
     telemetry::CAMPAIGN_PHASES,
     telemetry::CAMPAIGN_PHASE_SECONDS,
     telemetry::CAMPAIGN_SUCCESS,
+    telemetry::HEAP_ARENA,
+    telemetry::HEAP_FREE,
+    telemetry::HEAP_TRIMS,
+    telemetry::HEAP_RELEASED,
+    telemetry::HEAP_TRIM_LATENCY,
 ];
 
 #[test]

@@ -143,13 +143,10 @@ pub struct MemoryBank {
 /// Memory actor died loads every entry again while the old bank's freed pages stay resident
 /// in the dead thread's malloc arena: the 10,000-episode soak's RSS stepped up by the
 /// memory's whole size at each Memory restart. The lock is held here, so the predecessor's
-/// bank (whose last field is its lock) is already gone.
+/// bank (whose last field is its lock) is already gone. (The process's heap trimmer,
+/// [`crate::heap::Trimmer`], does this every few seconds too; here it happens at once.)
 fn release_freed_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only returns free heap pages to the system; it takes no pointers.
-    unsafe {
-        libc::malloc_trim(0);
-    }
+    crate::heap::trim();
 }
 
 /// How long `open` waits for a previous owner (a Memory actor being replaced) to let go.
