@@ -85,8 +85,8 @@ fn keep_freed_heap() {
 
 /// The thread that gives the heaps' free pages back every few seconds (`sega_actors::heap`):
 /// without it a 10,000-episode rollout's RSS grew 3-18% past what its live data accounts for,
-/// in five runs (README, "Long runs"). `SEGACTL_HEAP_TRIM_SECS` sets the interval, 0 turns it off. Training
-/// keeps its freed heap on purpose ([`keep_freed_heap`]) and runs without it.
+/// in six runs (README, "Long runs"). `SEGACTL_HEAP_TRIM_SECS` sets the interval, 0 turns it
+/// off. Training keeps its freed heap on purpose ([`keep_freed_heap`]) and runs without it.
 fn heap_trimmer() -> Option<sega_actors::heap::Trimmer> {
     let secs = match std::env::var("SEGACTL_HEAP_TRIM_SECS") {
         Ok(v) => match v.parse::<f64>() {

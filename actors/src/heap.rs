@@ -11,7 +11,9 @@
 //! are faulted in again (zeroed) only if they are used.
 //!
 //! The decision is plain logic ([`TrimPolicy::should_trim`]); the glibc calls are behind
-//! [`Heap::read`] and [`trim`], which do nothing on other allocators.
+//! [`Heap::read`] and [`trim`], which do nothing on other allocators. [`ProcSample`] reads a
+//! process's resident set, threads and open files from `/proc` (the trimmer's own, and the
+//! soak bench's child).
 
 use std::sync::mpsc::{self, RecvTimeoutError};
 use std::thread::JoinHandle;
@@ -26,8 +28,6 @@ pub struct Heap {
     pub arena: u64,
     /// Of those, bytes in free chunks (`fordblks`).
     pub free: u64,
-    /// Bytes in chunks mmapped on their own (`hblkhd`), returned to the kernel when freed.
-    pub mmapped: u64,
 }
 
 impl Heap {
@@ -40,7 +40,6 @@ impl Heap {
             Some(Heap {
                 arena: m.arena as u64,
                 free: m.fordblks as u64,
-                mmapped: m.hblkhd as u64,
             })
         }
         #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
@@ -86,13 +85,32 @@ pub fn trim() -> bool {
     false
 }
 
-/// This process's resident set in bytes, from `/proc/self/statm` (`None` where there is none).
-pub fn resident_bytes() -> Option<u64> {
-    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
-    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
-    // SAFETY: sysconf only reads a system constant.
-    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
-    Some(pages * u64::try_from(page).ok()?)
+/// What /proc says of a process.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ProcSample {
+    pub rss_kb: u64,
+    pub threads: u64,
+    pub fds: u64,
+}
+
+impl ProcSample {
+    /// `None` once the process is gone.
+    pub fn read(pid: u32) -> Option<ProcSample> {
+        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        let field = |name: &str| {
+            status
+                .lines()
+                .find_map(|l| l.strip_prefix(name))
+                .and_then(|v| v.split_whitespace().next())
+                .and_then(|v| v.parse::<u64>().ok())
+        };
+        let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count() as u64;
+        Some(ProcSample {
+            rss_kb: field("VmRSS:")?,
+            threads: field("Threads:")?,
+            fds,
+        })
+    }
 }
 
 /// One look at the heaps: the gauges, and a trim when `policy` says so. Returns the resident
@@ -104,10 +122,11 @@ pub fn tend(policy: TrimPolicy) -> Option<u64> {
     if !policy.should_trim(heap) {
         return None;
     }
-    let (before, t) = (resident_bytes(), Instant::now());
+    let resident = || ProcSample::read(std::process::id()).map(|s| s.rss_kb * 1024);
+    let (before, t) = (resident(), Instant::now());
     trim();
     let released = before
-        .zip(resident_bytes())
+        .zip(resident())
         .map_or(0, |(b, a)| b.saturating_sub(a));
     metrics::counter!(telemetry::HEAP_TRIMS).increment(1);
     metrics::counter!(telemetry::HEAP_RELEASED).increment(released);
@@ -168,11 +187,7 @@ mod tests {
             min_free: 100,
             min_share: 0.25,
         };
-        let heap = |arena, free| Heap {
-            arena,
-            free,
-            mmapped: 0,
-        };
+        let heap = |arena, free| Heap { arena, free };
         assert!(p.should_trim(heap(400, 100)));
         assert!(p.should_trim(heap(1000, 900)));
         assert!(!p.should_trim(heap(1000, 99)), "too few bytes");

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
+use sega_actors::heap::ProcSample;
 use sega_actors::memory::bank::{self, MemoryBank, MemoryConfig};
 use sega_actors::rollout::RolloutOutcome;
 use sega_actors::trajectory::{read_episodes, Outcome, RunDir};
@@ -64,34 +65,6 @@ pub struct BenchSoakArgs {
     /// `segactl rollout` flags, after `--` [default: the README's 9,900-episode soak].
     #[arg(last = true)]
     pub rollout: Vec<String>,
-}
-
-/// What /proc says of a process.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct ProcSample {
-    pub rss_kb: u64,
-    pub threads: u64,
-    pub fds: u64,
-}
-
-impl ProcSample {
-    /// `None` once the process is gone.
-    pub fn read(pid: u32) -> Option<ProcSample> {
-        let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-        let field = |name: &str| {
-            status
-                .lines()
-                .find_map(|l| l.strip_prefix(name))
-                .and_then(|v| v.split_whitespace().next())
-                .and_then(|v| v.parse::<u64>().ok())
-        };
-        let fds = std::fs::read_dir(format!("/proc/{pid}/fd")).ok()?.count() as u64;
-        Some(ProcSample {
-            rss_kb: field("VmRSS:")?,
-            threads: field("Threads:")?,
-            fds,
-        })
-    }
 }
 
 /// Counts the lines of a growing file without reading it again from the start.
