@@ -57,6 +57,7 @@ pub fn run<F: WorkerFactory + 'static>(
         thread::Builder::new()
             .name(format!("env-worker-{w}"))
             .spawn(move || {
+                let _cpu = crate::emulator::env_thread::EnvCpu::start();
                 let mut env = factory.env(w);
                 let mut policy = factory.policy(w);
                 let mut hook = factory.hook(w);

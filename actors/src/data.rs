@@ -546,7 +546,7 @@ mod tests {
         fn begin(&mut self, episode_id: &str) {
             self.episode = episode_id.to_string();
         }
-        fn on_step(&mut self, step: &mut Step, obs: &Observation, _after: &StateProbe) {
+        fn on_step(&mut self, step: &mut Step, obs: &Observation, _after: Option<&StateProbe>) {
             let rel = RunDir::shot_relative(&self.episode, step.index);
             crate::recorder::write_png(&self.run.root.join(&rel), &obs.screenshot).unwrap();
             step.screenshot = Some(rel);

@@ -1,5 +1,5 @@
-//! A thread an actor owns and feeds through a channel (the Memory bank's, the Learner's, a
-//! scripted Inference's): work that blocks or computes for long never runs on the async
+//! A thread an actor owns and feeds through a channel (the Memory bank's, the Learner's, an
+//! EnvWorker's env): work that blocks or computes for long never runs on the async
 //! executor. Stopping the shell closes the channel, so the thread ends once it has served what
 //! it holds, and joins it on the blocking pool.
 

@@ -97,27 +97,25 @@ impl Actor for VerifierActor {
                         Some(crate::action::Action::Complete { answer }) => answer.clone(),
                         _ => None,
                     };
-                    let j = judge
-                        .lock()
-                        .unwrap_or_else(std::sync::PoisonError::into_inner);
-                    let c = j
-                        .judge(&task, &before, &after, answer.as_deref())
-                        .map(|v| conclude(last, v))
-                        .map_err(Failure::Judge)?;
-                    drop(j);
-                    let s = hindsight::shift(
-                        &how,
-                        &task,
-                        &actions,
-                        Live {
-                            start: &before,
-                            end: &after,
-                            steps: &states,
-                        },
-                    )
-                    .map_err(Failure::Hindsight)?;
+                    let live = Live {
+                        start: &before,
+                        end: &after,
+                        steps: &states,
+                    };
+                    // A replay judges the episode on its own world; otherwise the judge does.
+                    let (s, verdict) =
+                        hindsight::shift_and_judge(&how, &task, &actions, live, answer.as_deref())
+                            .map_err(Failure::Hindsight)?;
+                    let verdict = match verdict {
+                        Some(v) => v,
+                        None => judge
+                            .lock()
+                            .unwrap_or_else(std::sync::PoisonError::into_inner)
+                            .judge(&task, &before, &after, answer.as_deref())
+                            .map_err(Failure::Judge)?,
+                    };
                     record_shift(&task, &s);
-                    Ok((c, s))
+                    Ok((conclude(last, verdict), s))
                 })
                 .await;
                 let result = match result {

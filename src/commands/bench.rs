@@ -22,6 +22,7 @@ use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
 use sega_actors::baseline::{self, Assignment, Factories, Judged, Report, WorkerFactory};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::env::EmulatorError;
+use sega_actors::emulator::env_thread;
 use sega_actors::emulator::episode::StepHook;
 use sega_actors::emulator::sim::{tasks, SimConfig};
 use sega_actors::inference::policy::Policy;
@@ -51,6 +52,13 @@ struct Measured {
     secs: f64,
     /// The process's CPU time (user + system) over the run, s.
     cpu: f64,
+    /// Of `cpu`, the kernel's share, s.
+    sys: f64,
+    /// Minor page faults and context switches (voluntary + involuntary) over the run.
+    faults: u64,
+    switches: u64,
+    /// Of `cpu`, what the env threads took (rendering, stepping, probing), s.
+    env_cpu: f64,
 }
 
 impl Measured {
@@ -59,6 +67,10 @@ impl Measured {
         self.steps += other.steps;
         self.secs += other.secs;
         self.cpu += other.cpu;
+        self.sys += other.sys;
+        self.faults += other.faults;
+        self.switches += other.switches;
+        self.env_cpu += other.env_cpu;
     }
 
     fn rate(&self) -> f64 {
@@ -69,15 +81,73 @@ impl Measured {
     fn cpu_ms_per_step(&self) -> f64 {
         1e3 * self.cpu / self.steps.max(1) as f64
     }
+
+    /// The kernel's CPU, page faults and context switches a step, for the round's line.
+    fn per_step(&self) -> String {
+        let n = self.steps.max(1) as f64;
+        format!(
+            "env threads {:.2} ms, the rest {:.2} ms, sys {:.2} ms, {:.0} faults, {:.1} switches a step",
+            1e3 * self.env_cpu / n,
+            1e3 * (self.cpu - self.env_cpu) / n,
+            1e3 * self.sys / n,
+            self.faults as f64 / n,
+            self.switches as f64 / n
+        )
+    }
+
+    /// What the process used between `since` and now, over `steps` steps in `secs`.
+    fn since(since: &Usage, now: Usage, steps: u64, secs: f64) -> Measured {
+        Measured {
+            steps,
+            secs,
+            cpu: now.cpu - since.cpu,
+            sys: now.sys - since.sys,
+            faults: now.faults - since.faults,
+            switches: now.switches - since.switches,
+            env_cpu: now.env_cpu - since.env_cpu,
+        }
+    }
+}
+
+/// The process's resource use so far (every thread), from `getrusage`.
+struct Usage {
+    cpu: f64,
+    sys: f64,
+    faults: u64,
+    switches: u64,
+    /// The CPU of the env threads that have ended, s.
+    env_cpu: f64,
+}
+
+impl Usage {
+    fn now() -> Usage {
+        // SAFETY: getrusage writes one plain struct it is handed.
+        let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+        unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+        let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+        Usage {
+            cpu: t(u.ru_utime) + t(u.ru_stime),
+            sys: t(u.ru_stime),
+            faults: u.ru_minflt as u64,
+            switches: (u.ru_nvcsw + u.ru_nivcsw) as u64,
+            env_cpu: env_thread::env_cpu().0.as_secs_f64(),
+        }
+    }
+
+    /// Once every env thread running now has ended (a rollout's end stops its workers, whose
+    /// env threads close their envs and exit just after): what the process used then.
+    fn after_env_threads(running_before: u64) -> Usage {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while env_thread::env_cpu().1 > running_before && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        Usage::now()
+    }
 }
 
 /// The process's CPU time so far (user + system, every thread), s.
 fn cpu_secs() -> f64 {
-    // SAFETY: getrusage writes one plain struct it is handed.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
-    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
-    t(u.ru_utime) + t(u.ru_stime)
+    Usage::now().cpu
 }
 
 fn env(sim: &SimConfig, delay_ms: u64) -> Arc<dyn EnvFactory> {
@@ -126,7 +196,12 @@ impl WorkerFactory for SameWork {
 struct Verified(Hindsight);
 
 impl StepHook for Verified {
-    fn on_step(&mut self, step: &mut Step, obs: &Observation, _after: &StateProbe) {
+    /// The Verifier's replay is checked against the episode's start and end alone.
+    fn probes_every_step(&self) -> bool {
+        false
+    }
+
+    fn on_step(&mut self, step: &mut Step, obs: &Observation, _after: Option<&StateProbe>) {
         step.screen_text = accessibility_text(obs);
     }
 
@@ -165,7 +240,7 @@ fn threads(
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let how = env.hindsight();
     let plain = Factories { env, policy };
-    let (started, cpu) = (Instant::now(), cpu_secs());
+    let (started, usage) = (Instant::now(), Usage::now());
     let rx = match baseline {
         Baseline::PlayOnly => baseline::run(Arc::new(plain), assignments, workers),
         Baseline::SameWork => {
@@ -186,11 +261,7 @@ fn threads(
             }
         }
     }
-    let measured = Measured {
-        steps,
-        secs: started.elapsed().as_secs_f64(),
-        cpu: cpu_secs() - cpu,
-    };
+    let measured = Measured::since(&usage, Usage::now(), steps, started.elapsed().as_secs_f64());
     let _ = std::fs::remove_dir_all(&dir);
     Ok(measured)
 }
@@ -229,16 +300,18 @@ fn actors(
         batch: BatchConfig::default(),
         learner: None,
     };
-    let (started, cpu) = (Instant::now(), cpu_secs());
+    let running = env_thread::env_cpu().1;
+    let (started, usage) = (Instant::now(), Usage::now());
     rt.block_on(async {
         let handle = rollout::start(cfg).await?;
         handle.wait().await
     })?;
-    let (secs, cpu) = (started.elapsed().as_secs_f64(), cpu_secs() - cpu);
+    let secs = started.elapsed().as_secs_f64();
+    let mut measured = Measured::since(&usage, Usage::after_env_threads(running), 0, secs);
     let log = read_episodes(&dir.join("episodes.jsonl"))?;
-    let steps = log.records.iter().map(|r| r.steps.len() as u64).sum();
+    measured.steps = log.records.iter().map(|r| r.steps.len() as u64).sum();
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(Measured { steps, secs, cpu })
+    Ok(measured)
 }
 
 /// Every histogram's values since the last snapshot (a snapshot drains them, so take one and
@@ -503,10 +576,22 @@ fn scripted(
     let (mut same, mut play, mut act) = Default::default();
     let mut shipped = Histograms(BTreeMap::new());
     for round in 1..=args.rounds {
-        let b = threads(env(&sim, 0), policy.clone(), &suite, w, Baseline::SameWork)?;
-        let a = actors(rt, env(&sim, 0), policy.clone(), &suite, w, None)?;
+        // Odd rounds run the same-work side first, even rounds the runtime first (the play-only
+        // side between them): this machine's speed drifts over seconds, and over an even
+        // number of rounds a steady drift then falls on both sides alike.
+        let same_work = || threads(env(&sim, 0), policy.clone(), &suite, w, Baseline::SameWork);
+        let runtime = || actors(rt, env(&sim, 0), policy.clone(), &suite, w, None);
+        let play_only = || threads(env(&sim, 0), policy.clone(), &suite, w, Baseline::PlayOnly);
+        let (b, a, p) = if round % 2 == 1 {
+            let b = same_work()?;
+            let p = play_only()?;
+            (b, runtime()?, p)
+        } else {
+            let a = runtime()?;
+            let p = play_only()?;
+            (same_work()?, a, p)
+        };
         shipped.merge(Histograms::take(snap));
-        let p = threads(env(&sim, 0), policy.clone(), &suite, w, Baseline::PlayOnly)?;
         outln!(
             "    round {round}: {w} plain threads, same work {:>6.1} steps/s (CPU {:.2} ms/step), actor runtime {:>6.1} (CPU {:.2}): {:.3}; plain threads playing only {:>6.1} (CPU {:.2}): {:.3}",
             b.rate(),
@@ -517,6 +602,11 @@ fn scripted(
             p.rate(),
             p.cpu_ms_per_step(),
             a.rate() / p.rate()
+        )?;
+        outln!(
+            "             same work {}; actor runtime {}",
+            b.per_step(),
+            a.per_step()
         )?;
         Measured::add(&mut same, &b);
         Measured::add(&mut act, &a);
@@ -535,6 +625,11 @@ fn scripted(
     side(&format!("{w} plain threads, same work"), &same)?;
     side("actor runtime", &act)?;
     side(&format!("{w} plain threads, play only"), &play)?;
+    outln!(
+        "    per step                 : same work {}; actor runtime {}",
+        same.per_step(),
+        act.per_step()
+    )?;
     outln!(
         "    ratio                    : {:.3} over {} rounds (target >= 0.95); against threads that only play {:.3}",
         act.rate() / same.rate(),

@@ -122,7 +122,11 @@ async fn generate(
 ) -> InferenceReply {
     let asked = inference
         .call(
-            |reply| InferenceMessage::Generate { request: s, reply },
+            |reply| InferenceMessage::Generate {
+                request: s,
+                asked: std::time::Instant::now(),
+                reply,
+            },
             Some(args.timeout),
         )
         .await;

@@ -10,6 +10,7 @@
 
 use std::any::Any;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use crossbeam_channel::Receiver;
@@ -19,6 +20,41 @@ use crate::emulator::env::{EmulatorError, Env};
 use crate::thread_shell::ThreadShell;
 
 type Job = Box<dyn FnOnce(&mut dyn Env) + Send>;
+
+/// CPU time of every env thread that has ended (an EnvWorker's or a plain-threads baseline's),
+/// ns, and how many are running now.
+static ENDED_CPU_NS: AtomicU64 = AtomicU64::new(0);
+static RUNNING: AtomicU64 = AtomicU64::new(0);
+
+/// Counts the calling thread as an env thread until the guard drops, when its CPU time is
+/// added to [`env_cpu`]: which share of a run's CPU its envs took, and so what the rest cost.
+pub struct EnvCpu(());
+
+impl EnvCpu {
+    pub fn start() -> EnvCpu {
+        RUNNING.fetch_add(1, Ordering::SeqCst);
+        EnvCpu(())
+    }
+}
+
+impl Drop for EnvCpu {
+    fn drop(&mut self) {
+        // SAFETY: clock_gettime writes one plain struct it is handed.
+        let mut t: libc::timespec = unsafe { std::mem::zeroed() };
+        unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) };
+        let ns = t.tv_sec as u64 * 1_000_000_000 + t.tv_nsec as u64;
+        ENDED_CPU_NS.fetch_add(ns, Ordering::SeqCst);
+        RUNNING.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+/// The CPU time of the env threads that have ended so far, and how many are still running.
+pub fn env_cpu() -> (Duration, u64) {
+    (
+        Duration::from_nanos(ENDED_CPU_NS.load(Ordering::SeqCst)),
+        RUNNING.load(Ordering::SeqCst),
+    )
+}
 
 /// How a call on the env's thread ended.
 pub enum Ran<T> {
@@ -47,6 +83,7 @@ impl EnvThread {
     ) -> Result<EnvThread, EmulatorError> {
         let (ready, opened) = oneshot::channel();
         let shell = ThreadShell::spawn(name, move |jobs: Receiver<Job>| {
+            let _cpu = EnvCpu::start();
             let mut env = match open() {
                 Ok(env) => env,
                 Err(e) => {

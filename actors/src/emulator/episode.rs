@@ -27,9 +27,17 @@ pub trait StepHook {
     /// A new episode starts.
     fn begin(&mut self, _episode_id: &str) {}
 
+    /// Whether the hook reads the probe after every step. When it does not, only the last step
+    /// is probed (the success check needs that one): a probe is the phone's whole state, whose
+    /// composing and copying cost a good part of a SimWorld step.
+    fn probes_every_step(&self) -> bool {
+        true
+    }
+
     /// After every step, with the step (the hook may fill `screenshot`), the observation it was
-    /// chosen on, and the probe after it.
-    fn on_step(&mut self, step: &mut Step, obs: &Observation, after: &StateProbe);
+    /// chosen on, and the probe after it (`None` for a step not probed: see
+    /// [`StepHook::probes_every_step`]).
+    fn on_step(&mut self, step: &mut Step, obs: &Observation, after: Option<&StateProbe>);
 
     /// The episode is judged: its record (the hook may fill in what a verifier would, such as
     /// its sub-goals), and the probes at its start and after its last step.
@@ -44,7 +52,11 @@ pub trait StepHook {
 }
 
 impl StepHook for () {
-    fn on_step(&mut self, _: &mut Step, _: &Observation, _: &StateProbe) {}
+    fn probes_every_step(&self) -> bool {
+        false
+    }
+
+    fn on_step(&mut self, _: &mut Step, _: &Observation, _: Option<&StateProbe>) {}
 }
 
 /// Plays one episode of `task` with `policy` on `env`.
@@ -64,6 +76,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
     let mut steps = Vec::new();
     let mut last = None;
     let mut after = before.clone();
+    let every = hook.probes_every_step();
     for index in 0..task.step_budget {
         let action = policy.act(&obs)?;
         let outcome = env.step(&action)?;
@@ -84,8 +97,11 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
             memory: None,
             logprobs: None,
         };
-        after = env.probe()?;
-        hook.on_step(&mut step, &obs, &after);
+        let probed = every || outcome.done || index + 1 == task.step_budget;
+        if probed {
+            after = env.probe()?;
+        }
+        hook.on_step(&mut step, &obs, probed.then_some(&after));
         steps.push(step);
         last = Some(action);
         if outcome.done {

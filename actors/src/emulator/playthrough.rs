@@ -94,6 +94,13 @@ impl Playthrough {
         self
     }
 
+    /// Whether step `index` is probed whatever its outcome: every step where the Verifier keeps
+    /// them all, else the budget's last (a step that ends the episode is probed too). The
+    /// other steps' probes would be dropped unread: a probe is the phone's whole state.
+    pub fn probes_step(&self, index: u32) -> bool {
+        self.states.is_some() || index + 1 >= self.task.step_budget
+    }
+
     /// Whether the episode reads TTME's memory (each step then retrieves first).
     pub fn has_memory(&self) -> bool {
         self.memory
@@ -163,7 +170,8 @@ impl Playthrough {
         self.history = decision.summary.clone();
     }
 
-    /// Records the step the env took; returns the next observation when the episode goes on.
+    /// Records the step the env took, with the probe after it where it was probed
+    /// ([`Playthrough::probes_step`]); returns the next observation when the episode goes on.
     #[allow(clippy::too_many_arguments)]
     pub fn stepped(
         &mut self,
@@ -171,7 +179,7 @@ impl Playthrough {
         obs: Observation,
         decision: Decision,
         outcome: &StepOutcome,
-        probe: StateProbe,
+        probe: Option<StateProbe>,
         next: Option<Observation>,
         screenshot: Option<String>,
         memory: Option<StepMemory>,
@@ -193,9 +201,10 @@ impl Playthrough {
             format_error: decision.format_error,
             action: decision.action,
         });
-        match &mut self.states {
-            Some(all) => all.push(probe),
-            None => self.after = Some(probe),
+        match (&mut self.states, probe) {
+            (Some(all), Some(p)) => all.push(p),
+            (None, Some(p)) => self.after = Some(p),
+            (_, None) => {}
         }
         let n = next.filter(|_| !outcome.done)?;
         let action: &Action = &self.steps[self.steps.len() - 1].action;
@@ -360,7 +369,37 @@ mod tests {
         let outcome = sim.step(&d.action).unwrap();
         let probe = sim.probe().unwrap();
         let next = (!outcome.done).then(|| sim.observe().unwrap());
-        play.stepped(index, obs, d, &outcome, probe, next, None, memory)
+        play.stepped(index, obs, d, &outcome, Some(probe), next, None, memory)
+    }
+
+    /// A SimWorld worker probes the step that may end the episode and no other: the replay is
+    /// checked against the start and the end alone, and a probe is the phone's whole state.
+    #[test]
+    fn only_the_step_that_may_end_a_simworld_episode_is_probed() {
+        let (mut sim, mut play, obs) = start(None, false);
+        let budget = play.task.step_budget;
+        assert!(budget >= 2, "a budget of {budget}");
+        assert!(
+            !play.probes_step(0),
+            "a mid-episode step's probe is dropped unread"
+        );
+        assert!(
+            play.probes_step(budget - 1),
+            "the budget's last step ends it"
+        );
+        let d = decision(Action::Wait, None, 0);
+        play.decided(0, &obs, None, &d);
+        let outcome = sim.step(&d.action).unwrap();
+        let next = sim.observe().ok();
+        play.stepped(0, obs, d, &outcome, None, next, None, None);
+        assert_eq!(
+            play.after(),
+            &play.before,
+            "a step without a probe moves no end"
+        );
+        let (_, every, _) = start(None, false);
+        let every = every.keeping_every_probe(true);
+        assert!(every.probes_step(0), "adb's Verifier reads every step's");
     }
 
     #[test]

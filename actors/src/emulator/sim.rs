@@ -302,6 +302,11 @@ impl SimWorld {
 
 impl SimWorld {
     /// Resets to a task without rendering the first screen (for tree-only drivers).
+    /// The sub-goals of the episode's task (`None` before a reset).
+    pub fn subgoals(&self) -> Option<&[tasks::SubGoal]> {
+        self.episode.as_ref().map(|ep| ep.sim.subgoals.as_slice())
+    }
+
     pub fn reset_without_render(&mut self, task: &TaskInstance) -> Result<(), EmulatorError> {
         let (world, sim) = SimWorld::build_world(&self.cfg, task)?;
         self.episode = Some(Episode {

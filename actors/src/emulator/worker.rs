@@ -175,7 +175,7 @@ fn phase(name: &'static str, since: Instant, node: &Option<Arc<str>>) {
         .record(since.elapsed().as_secs_f64());
 }
 
-type StepResult = (StepOutcome, StateProbe, Option<Observation>);
+type StepResult = (StepOutcome, Option<StateProbe>, Option<Observation>);
 
 impl EnvWorkerActor {
     /// Plays an assignment: reset, then retrieve -> decide -> step until the episode ends, then
@@ -257,6 +257,7 @@ impl EnvWorkerActor {
             t.inference,
             |p| p.inference,
             |reply| InferenceMessage::Generate {
+                asked: Instant::now(),
                 request: StepRequest {
                     episode: session.to_string(),
                     task: play.task.clone(),
@@ -275,10 +276,15 @@ impl EnvWorkerActor {
         let screenshot = self.send_shot(state, &play.episode_id, index, &obs);
         let t0 = Instant::now();
         let act = decision.action.clone();
+        let probe_anyway = play.probes_step(index);
         let (outcome, probe, next): StepResult =
             blocking(&mut state.env, t.step, "step", move |e| {
                 let o = e.step(&act)?;
-                let p = e.probe()?;
+                let p = if probe_anyway || o.done {
+                    Some(e.probe()?)
+                } else {
+                    None
+                };
                 let n = if o.done { None } else { Some(e.observe()?) };
                 Ok((o, p, n))
             })

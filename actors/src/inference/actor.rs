@@ -1,11 +1,12 @@
-//! The Inference actor: owns the policy on a thread of its own and batches requests from all
-//! workers. Every answer carries the policy version that produced it.
+//! The Inference actor: hosts the policy and answers every worker's steps. Every answer
+//! carries the policy version that produced it.
 //!
-//! Two backends:
-//! - scripted policies (oracle, random) keep per-episode state, so the thread holds one policy
-//!   session per episode and answers whatever is queued (up to `max_batch` requests) without
-//!   waiting for more: a scripted policy acts request by request, so a batching wait would only
-//!   hold every worker back (`max_wait` is the model's);
+//! The backends:
+//! - scripted policies (oracle, random) keep per-episode state ([`ScriptedSessions`]) and act
+//!   request by request in microseconds, so the actor answers each step as it handles it: a
+//!   batch of one, with nothing to batch. A thread of their own cost every step two more
+//!   cross-thread wake-ups, and on a busy machine the step waited for that thread to be
+//!   scheduled (28% of a worker's time in `bench rollout`);
 //! - a remote policy (`--policy remote`) sends each step to a cluster node's inference host
 //!   ([`RemoteInference`]), each request a task on the executor;
 //! - a model policy ([`ModelPolicy`]) runs on its model thread ([`ModelServer`]), which admits
@@ -20,7 +21,6 @@ use std::time::Instant;
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
 use crate::config::BatchConfig;
-use crate::inference::batcher::next_batch;
 use crate::inference::engine::policy::EnginePolicy;
 use crate::inference::factory::PolicyFactory;
 use crate::inference::model::generate::GenerationRequest;
@@ -29,30 +29,14 @@ use crate::inference::model::ModelError;
 use crate::inference::model_policy::{self, Published, Served, StepInput};
 use crate::inference::remote::RemoteInference;
 use crate::inference::sessions::ScriptedSessions;
-use crate::observation::Observation;
-use crate::task::TaskInstance;
 use crate::telemetry;
-use crate::thread_shell::ThreadShell;
 
 pub use crate::protocol::inference::{Decision, InferenceError, InferenceMessage};
 use crate::protocol::learner::SamplingServer;
 
-enum Request {
-    Generate {
-        episode: String,
-        task: Arc<TaskInstance>,
-        obs: Observation,
-        step: u32,
-        reply: RpcReplyPort<Result<Decision, InferenceError>>,
-        queued: Instant,
-    },
-    End {
-        episode: String,
-    },
-}
-
 pub struct InferenceArgs {
     pub policy: Arc<dyn PolicyFactory>,
+    /// The model's batching (a scripted policy answers each step as it comes).
     pub batch: BatchConfig,
     pub version: u64,
 }
@@ -65,7 +49,7 @@ pub struct InferenceState {
 
 enum Backend {
     Scripted {
-        shell: ThreadShell<Request>,
+        sessions: ScriptedSessions,
     },
     /// An OpenAI-compatible engine: each request is a task on the executor, awaiting HTTP.
     Engine {
@@ -80,45 +64,6 @@ enum Backend {
         policy: Arc<dyn PolicyFactory>,
         served: Option<Served>,
     },
-}
-
-fn serve(
-    rx: crossbeam_channel::Receiver<Request>,
-    factory: Arc<dyn PolicyFactory>,
-    batch: BatchConfig,
-    version: u64,
-) {
-    let mut sessions = ScriptedSessions::new(factory, version);
-    metrics::gauge!(telemetry::POLICY_VERSION).set(version as f64);
-    // No wait: with fewer workers than `max_batch`, every batch would wait out `max_wait`,
-    // and the workers, all held at once, would leave the cores idle.
-    while let Some(reqs) = next_batch(&rx, batch.max_batch, std::time::Duration::ZERO) {
-        let size = reqs
-            .iter()
-            .filter(|r| matches!(r, Request::Generate { .. }))
-            .count();
-        if size > 0 {
-            metrics::histogram!(telemetry::BATCH_SIZE).record(size as f64);
-        }
-        let started = Instant::now();
-        for req in reqs {
-            match req {
-                Request::End { episode } => sessions.end(&episode),
-                Request::Generate {
-                    episode,
-                    task,
-                    obs,
-                    step,
-                    reply,
-                    queued,
-                } => {
-                    metrics::histogram!(telemetry::BATCH_WAIT)
-                        .record(started.duration_since(queued).as_secs_f64());
-                    let _ = reply.send(sessions.act(&episode, &task, &obs, step));
-                }
-            }
-        }
-    }
 }
 
 impl Actor for InferenceActor {
@@ -162,11 +107,11 @@ impl Actor for InferenceActor {
                 },
             });
         }
-        let shell = ThreadShell::spawn("inference", move |rx| {
-            serve(rx, args.policy, args.batch, args.version)
-        })?;
+        metrics::gauge!(telemetry::POLICY_VERSION).set(args.version as f64);
         Ok(InferenceState {
-            backend: Backend::Scripted { shell },
+            backend: Backend::Scripted {
+                sessions: ScriptedSessions::new(args.policy, args.version),
+            },
         })
     }
 
@@ -176,9 +121,7 @@ impl Actor for InferenceActor {
         state: &mut InferenceState,
     ) -> Result<(), ActorProcessingErr> {
         match &mut state.backend {
-            // The thread ends once it has answered what it holds.
-            Backend::Scripted { shell } => shell.stop().await,
-            Backend::Engine { .. } | Backend::Remote { .. } => {}
+            Backend::Scripted { .. } | Backend::Engine { .. } | Backend::Remote { .. } => {}
             Backend::Model { served, policy } => {
                 // The model thread ends when the last handle goes: answers in flight still
                 // arrive (their tasks hold a handle), then it exits. Not joined: a stopping
@@ -200,34 +143,7 @@ impl Actor for InferenceActor {
         state: &mut InferenceState,
     ) -> Result<(), ActorProcessingErr> {
         match &mut state.backend {
-            Backend::Scripted { shell } => {
-                let req = match message {
-                    InferenceMessage::Generate { request, reply } => Request::Generate {
-                        episode: request.episode,
-                        task: request.task,
-                        obs: request.obs,
-                        step: request.step,
-                        reply,
-                        queued: Instant::now(),
-                    },
-                    InferenceMessage::End { episode } => Request::End { episode },
-                    InferenceMessage::UpdateWeights { reply, .. } => {
-                        let _ = reply.send(Err(InferenceError::NoWeights("scripted")));
-                        return Ok(());
-                    }
-                    InferenceMessage::Server { reply } => {
-                        let _ = reply.send(None);
-                        return Ok(());
-                    }
-                    InferenceMessage::Reflect { reply, .. } => {
-                        let _ = reply.send(Ok(None));
-                        return Ok(());
-                    }
-                };
-                if shell.send(req).is_err() {
-                    return Err("the inference thread is gone".into());
-                }
-            }
+            Backend::Scripted { sessions } => handle_scripted(sessions, message),
             Backend::Engine { policy } => {
                 if let Some(engine) = policy.engine() {
                     handle_engine(engine.clone(), message);
@@ -242,6 +158,32 @@ impl Actor for InferenceActor {
             }
         }
         Ok(())
+    }
+}
+
+/// Answers a message for a scripted policy, there and then.
+fn handle_scripted(sessions: &mut ScriptedSessions, message: InferenceMessage) {
+    match message {
+        InferenceMessage::Generate {
+            request,
+            asked,
+            reply,
+        } => {
+            metrics::histogram!(telemetry::BATCH_WAIT).record(asked.elapsed().as_secs_f64());
+            metrics::histogram!(telemetry::BATCH_SIZE).record(1.0);
+            let r = &request;
+            let _ = reply.send(sessions.act(&r.episode, &r.task, &r.obs, r.step));
+        }
+        InferenceMessage::End { episode } => sessions.end(&episode),
+        InferenceMessage::UpdateWeights { reply, .. } => {
+            let _ = reply.send(Err(InferenceError::NoWeights("scripted")));
+        }
+        InferenceMessage::Server { reply } => {
+            let _ = reply.send(None);
+        }
+        InferenceMessage::Reflect { reply, .. } => {
+            let _ = reply.send(Ok(None));
+        }
     }
 }
 
@@ -275,7 +217,7 @@ fn answered(
 /// Sends a message's work to the engine, each request a task of its own.
 fn handle_engine(engine: EnginePolicy, message: InferenceMessage) {
     match message {
-        InferenceMessage::Generate { request, reply } => {
+        InferenceMessage::Generate { request, reply, .. } => {
             tokio::spawn(async move {
                 let started = Instant::now();
                 let answer = engine.act(request).await.map_err(InferenceError::Engine);
@@ -335,7 +277,7 @@ fn remote_of(policy: &Arc<dyn PolicyFactory>) -> &RemoteInference {
 /// policy holds the weights: they are not updated, sampled or reflected with from here.
 fn handle_remote(policy: Arc<dyn PolicyFactory>, message: InferenceMessage) {
     match message {
-        InferenceMessage::Generate { request, reply } => {
+        InferenceMessage::Generate { request, reply, .. } => {
             tokio::spawn(async move {
                 let started = Instant::now();
                 let answer = remote_of(&policy).act(request).await;
@@ -358,7 +300,7 @@ fn handle_remote(policy: Arc<dyn PolicyFactory>, message: InferenceMessage) {
 /// Routes a message to the model thread; the waiting happens on the blocking pool.
 fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: InferenceMessage) {
     match message {
-        InferenceMessage::Generate { request, reply } => {
+        InferenceMessage::Generate { request, reply, .. } => {
             let (server, prompter) = (served.server.clone(), served.prompter.clone());
             let seed = policy.model().map_or(0, |m| m.spec.seed);
             tokio::task::spawn_blocking(move || {

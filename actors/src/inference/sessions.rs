@@ -1,7 +1,6 @@
 //! The scripted policies' sessions, as plain logic: one policy per episode (an oracle keeps its
 //! plan, a random policy its stream), created at the episode's first step and dropped at its
-//! end or at its first error. The Inference actor's scripted thread only batches requests and
-//! calls these.
+//! end or at its first error. The Inference actor calls these as each step's request comes.
 
 use std::collections::hash_map::Entry;
 use std::collections::HashMap;

@@ -14,6 +14,8 @@ pub enum InferenceMessage {
     /// The next action for an episode's current observation.
     Generate {
         request: StepRequest,
+        /// When the caller asked: the request's wait in the actor's queue is timed from it.
+        asked: std::time::Instant,
         reply: RpcReplyPort<Result<Decision, InferenceError>>,
     },
     /// The episode is over: drop its session.

@@ -28,10 +28,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::action::Action;
 use crate::emulator::adb::probe;
-use crate::emulator::env::{EmulatorError, Env};
+use crate::emulator::env::{EmulatorError, Env, TaskJudge};
 use crate::emulator::sim::tasks::{self, SubGoal};
 use crate::emulator::sim::{SimConfig, SimWorld};
-use crate::task::{StateProbe, TaskInstance};
+use crate::task::{StateProbe, TaskInstance, Verdict};
 use crate::trajectory::{EpisodeRecord, Outcome, SubgoalReached, Trajectory};
 
 /// How the Verifier establishes which sub-goals an episode reached.
@@ -125,6 +125,15 @@ pub fn replay(
     task: &TaskInstance,
     actions: &[Action],
 ) -> Result<(StateProbe, Vec<StateProbe>), EmulatorError> {
+    replay_world(cfg, task, actions).map(|(start, states, _)| (start, states))
+}
+
+/// [`replay`], and the world it ran on, which holds the instance's check and sub-goals.
+fn replay_world(
+    cfg: &SimConfig,
+    task: &TaskInstance,
+    actions: &[Action],
+) -> Result<(StateProbe, Vec<StateProbe>, SimWorld), EmulatorError> {
     let mut sim = SimWorld::new(cfg.clone());
     sim.reset_without_render(task)?;
     let start = sim.probe()?;
@@ -133,7 +142,7 @@ pub fn replay(
         sim.step(a)?;
         states.push(sim.probe()?);
     }
-    Ok((start, states))
+    Ok((start, states, sim))
 }
 
 /// Verify(τ_{0:k}, g'): replays the prefix from the instance's initial state and checks the
@@ -189,39 +198,64 @@ pub fn shift(
     actions: &[Action],
     live: Live<'_>,
 ) -> Result<Shift, EmulatorError> {
+    shift_with_world(how, task, actions, live).map(|(s, _)| s)
+}
+
+/// [`shift`], and the episode's success check run on `live`'s start and end with `answer`
+/// where the shift replayed it: the replay's world holds the instance's check, so the
+/// Verifier need not build the world once more to judge (`None` without a replay).
+pub fn shift_and_judge(
+    how: &Hindsight,
+    task: &TaskInstance,
+    actions: &[Action],
+    live: Live<'_>,
+    answer: Option<&str>,
+) -> Result<(Shift, Option<Verdict>), EmulatorError> {
+    let (shift, world) = shift_with_world(how, task, actions, live)?;
+    let verdict = match world {
+        Some(w) => Some(w.judge(task, live.start, live.end, answer)?),
+        None => None,
+    };
+    Ok((shift, verdict))
+}
+
+fn shift_with_world(
+    how: &Hindsight,
+    task: &TaskInstance,
+    actions: &[Action],
+    live: Live<'_>,
+) -> Result<(Shift, Option<SimWorld>), EmulatorError> {
     match how {
-        Hindsight::Off => Ok(Shift::none()),
+        Hindsight::Off => Ok((Shift::none(), None)),
         Hindsight::Replay(cfg) => {
-            let goals = subgoals(cfg, task)?;
             let t0 = Instant::now();
-            let (start, states) = replay(cfg, task, actions)?;
+            let (start, states, world) = replay_world(cfg, task, actions)?;
             let replay = Some(t0.elapsed());
-            if !agrees(&start, &states, live) {
-                return Ok(Shift {
-                    reached: Vec::new(),
-                    method: Method::Replay,
-                    replay,
-                    diverged: true,
-                });
-            }
-            Ok(Shift {
-                reached: earliest(&goals, &start, &states),
+            let diverged = !agrees(&start, &states, live);
+            let reached = match world.subgoals() {
+                Some(goals) if !diverged => earliest(goals, &start, &states),
+                _ => Vec::new(),
+            };
+            let shift = Shift {
+                reached,
                 method: Method::Replay,
                 replay,
-                diverged: false,
-            })
+                diverged,
+            };
+            Ok((shift, Some(world)))
         }
         Hindsight::Probes(cfg) => {
             if !probe::is_supported(&task.template) || live.steps.len() != actions.len() {
-                return Ok(Shift::none());
+                return Ok((Shift::none(), None));
             }
             let goals = subgoals(cfg, task)?;
-            Ok(Shift {
+            let shift = Shift {
                 reached: earliest(&goals, live.start, live.steps),
                 method: Method::Probes,
                 replay: None,
                 diverged: false,
-            })
+            };
+            Ok((shift, None))
         }
     }
 }

@@ -34,7 +34,8 @@ struct SubgoalHook<'a> {
 }
 
 impl StepHook for SubgoalHook<'_> {
-    fn on_step(&mut self, step: &mut Step, _obs: &Observation, after: &StateProbe) {
+    fn on_step(&mut self, step: &mut Step, _obs: &Observation, after: Option<&StateProbe>) {
+        let after = after.expect("a hook that reads probes gets one after every step");
         let Some(before) = &self.before else { return };
         for g in self.goals {
             if !self.reached.contains_key(&g.name) && (g.check)(before, after) {

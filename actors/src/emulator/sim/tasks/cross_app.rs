@@ -2032,8 +2032,10 @@ mod tests {
     struct Last(Option<StateProbe>);
 
     impl StepHook for Last {
-        fn on_step(&mut self, _: &mut Step, _: &Observation, after: &StateProbe) {
-            self.0 = Some(after.clone());
+        fn on_step(&mut self, _: &mut Step, _: &Observation, after: Option<&StateProbe>) {
+            if let Some(after) = after {
+                self.0 = Some(after.clone());
+            }
         }
     }
 
