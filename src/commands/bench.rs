@@ -347,12 +347,14 @@ impl Histograms {
             .map(|((_, labels), v)| (labels.as_slice(), v.as_slice()))
     }
 
-    fn batch_sizes(&self) -> BTreeMap<u64, u64> {
-        let mut out = BTreeMap::new();
-        for v in self.named(telemetry::BATCH_SIZE).flat_map(|(_, v)| v) {
-            *out.entry(*v as u64).or_default() += 1;
-        }
-        out
+    /// The Inference actor's queue waits (request to handling), s, sorted.
+    fn queue_waits(&self) -> Vec<f64> {
+        let mut v: Vec<f64> = self
+            .named(telemetry::BATCH_WAIT)
+            .flat_map(|(_, v)| v.iter().copied())
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v
     }
 
     /// Where the workers' time went in a run of `secs` with `workers` workers: each step
@@ -637,7 +639,7 @@ fn scripted(
         act.rate() / play.rate()
     )?;
     let histograms = shipped;
-    let sizes = histograms.batch_sizes();
+    let waits = histograms.queue_waits();
     let shares = histograms.phase_shares(w, act.secs);
     let listed: Vec<String> = shares
         .iter()
@@ -689,16 +691,20 @@ fn scripted(
     )?;
     outln!("    speed-up         : {speedup:.2}x (target >= 7x with 8 workers)")?;
 
-    outln!("\n(c) inference batch sizes with {w} workers (run (a)):")?;
-    let total: u64 = sizes.values().sum();
-    let mean = sizes.iter().map(|(s, c)| s * c).sum::<u64>() as f64 / total.max(1) as f64;
-    for (size, count) in &sizes {
+    // A scripted policy acts request by request, on the Inference actor, as each arrives: it
+    // has nothing to batch (the model's batching is part (e) and `model_decode`).
+    outln!(
+        "\n(c) the Inference actor's queue with {w} workers (run (a), scripted: a batch of one)"
+    )?;
+    if !waits.is_empty() {
+        let q = |p: f64| waits[((waits.len() - 1) as f64 * p).round() as usize] * 1e6;
         outln!(
-            "    batch {size:>2}: {count:>6} batches ({:>5.1}%)",
-            100.0 * *count as f64 / total.max(1) as f64
+            "    wait from the worker's request to its handling: p50 {:.0} µs, p99 {:.0} µs over {} requests",
+            q(0.5),
+            q(0.99),
+            waits.len()
         )?;
     }
-    outln!("    mean batch size {mean:.2} over {total} batches")?;
 
     let memdir = std::env::temp_dir().join(format!("segactl-bench-memory-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&memdir);
