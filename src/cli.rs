@@ -210,11 +210,11 @@ pub struct RolloutArgs {
     /// Extra simulated device latency per step, like a slow emulator [default: 0].
     #[arg(long)]
     pub step_delay_ms: Option<u64>,
-    /// Largest inference batch [default: 16].
+    /// Largest batch of the model's steps [default: 16].
     #[arg(long)]
     pub max_batch: Option<usize>,
-    /// Longest wait for a model batch to fill, ms; scripted policies answer what is queued
-    /// without waiting [default: 2].
+    /// Longest wait for a model batch to fill, ms; scripted policies answer each step as it
+    /// comes [default: 2].
     #[arg(long)]
     pub max_wait_ms: Option<u64>,
     /// Screen width in pixels [default: 1080].

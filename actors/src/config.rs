@@ -66,7 +66,8 @@ impl Default for RestartPolicy {
     }
 }
 
-/// Inference batching.
+/// A model's dynamic batching (its server's largest batch and longest wait to fill one); a
+/// scripted policy answers each step as it comes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BatchConfig {
     pub max_batch: usize,
@@ -93,7 +94,6 @@ pub struct RolloutConfig {
     pub policy: Arc<dyn PolicyFactory>,
     pub timeouts: Timeouts,
     pub restart: RestartPolicy,
-    pub batch: BatchConfig,
     /// TTME's long-term memory; `None` runs without memory contexts.
     pub memory: Option<MemorySetup>,
     /// Online GRPO beside the rollout (a model policy only): the Learner trains on every

@@ -191,7 +191,6 @@ async fn spawn_service(
         Child::Inference => {
             let args = InferenceArgs {
                 policy: cfg.policy.clone(),
-                batch: cfg.batch.clone(),
                 version: 0,
             };
             let r = spawn_child(sup, peers, InferenceActor, args, |p, r| {

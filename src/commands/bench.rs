@@ -30,8 +30,8 @@ use sega_actors::memory::bank::MemoryConfig;
 use sega_actors::observation::Observation;
 use sega_actors::prompt::render::accessibility_text;
 use sega_actors::rollout::{
-    self, BatchConfig, EnvFactory, MemorySetup, PolicyFactory, RestartPolicy, RolloutConfig,
-    ScriptedPolicy, SimFactory, Timeouts,
+    self, EnvFactory, MemorySetup, PolicyFactory, RestartPolicy, RolloutConfig, ScriptedPolicy,
+    SimFactory, Timeouts,
 };
 use sega_actors::task::StateProbe;
 use sega_actors::task::TaskInstance;
@@ -297,7 +297,6 @@ fn actors(
         policy,
         timeouts: Timeouts::default(),
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: None,
     };
     let running = env_thread::env_cpu().1;

@@ -176,7 +176,7 @@ pub fn run(args: NodeArgs) -> anyhow::Result<()> {
         let serving = match policy {
             Some(policy) => {
                 let what = format!(" and inference ({})", policy.name());
-                cfg.inference = Some(ServedInference::new(policy, BatchConfig::default()));
+                cfg.inference = Some(ServedInference::new(policy));
                 what
             }
             None => String::new(),

@@ -17,7 +17,7 @@ use sega_actors::emulator::sim::{tasks, SimConfig};
 use sega_actors::inference::engine::EngineFlavor;
 use sega_actors::inference::remote::RemoteInference;
 use sega_actors::rollout::{
-    self, BatchConfig, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
+    self, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
 };
 use sega_actors::telemetry;
 use sega_actors::trajectory::{read_episodes, Outcome, RunDir};
@@ -534,10 +534,6 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             ..Timeouts::default()
         },
         restart: RestartPolicy::default(),
-        batch: BatchConfig {
-            max_batch: settings.max_batch,
-            max_wait: Duration::from_millis(settings.max_wait_ms),
-        },
         memory,
         learner,
     };

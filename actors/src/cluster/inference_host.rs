@@ -307,7 +307,6 @@ impl InferenceHostActor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::BatchConfig;
     use crate::inference::factory::{PolicyFactory, ScriptedPolicy};
     use crate::observation::Observation;
     use crate::protocol::cluster::inference::{decode_inference_reply, encode_inference_request};
@@ -362,11 +361,7 @@ mod tests {
                     return Err(SpawnErr::StartupFailed("the model is gone".into()));
                 }
                 let policy: Arc<dyn PolicyFactory> = Arc::new(ScriptedPolicy::Random { seed: 3 });
-                let args = crate::inference::actor::InferenceArgs {
-                    policy,
-                    batch: BatchConfig::default(),
-                    version: 0,
-                };
+                let args = crate::inference::actor::InferenceArgs { policy, version: 0 };
                 let actor = crate::inference::actor::InferenceActor;
                 Actor::spawn_linked(None, actor, args, sup)
                     .await

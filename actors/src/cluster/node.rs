@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use crate::cluster::host::{EnvHostActor, EnvHostArgs};
 use crate::cluster::inference_host::{InferenceHostActor, InferenceHostArgs, SpawnInference};
 use crate::cluster::{node_server, ClusterError};
-use crate::config::{BatchConfig, RestartPolicy};
+use crate::config::RestartPolicy;
 use crate::emulator::factory::EnvFactory;
 use crate::inference::actor::{InferenceActor, InferenceArgs};
 use crate::inference::factory::PolicyFactory;
@@ -66,13 +66,12 @@ impl std::fmt::Debug for ServedInference {
 }
 
 impl ServedInference {
-    /// An Inference actor serving `policy`, batching as the head's would.
-    pub fn new(policy: Arc<dyn PolicyFactory>, batch: BatchConfig) -> ServedInference {
+    /// An Inference actor serving `policy`, as the head's would.
+    pub fn new(policy: Arc<dyn PolicyFactory>) -> ServedInference {
         let name = policy.name();
         let spawn: SpawnInference = Arc::new(move |supervisor| {
             let args = InferenceArgs {
                 policy: policy.clone(),
-                batch: batch.clone(),
                 version: 0,
             };
             Box::pin(async move {

@@ -20,7 +20,6 @@ use std::time::Instant;
 
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
-use crate::config::BatchConfig;
 use crate::inference::engine::policy::EnginePolicy;
 use crate::inference::factory::PolicyFactory;
 use crate::inference::model::generate::GenerationRequest;
@@ -36,8 +35,6 @@ use crate::protocol::learner::SamplingServer;
 
 pub struct InferenceArgs {
     pub policy: Arc<dyn PolicyFactory>,
-    /// The model's batching (a scripted policy answers each step as it comes).
-    pub batch: BatchConfig,
     pub version: u64,
 }
 

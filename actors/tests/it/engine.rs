@@ -37,9 +37,7 @@ use sega_actors::learner::actor::SamplingServer;
 use sega_actors::learner::groups::{sample_groups, Answer, GroupRequest, GroupSettings};
 use sega_actors::prompt::PromptTemplate;
 use sega_actors::protocol::step::StepRequest;
-use sega_actors::rollout::{
-    self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts,
-};
+use sega_actors::rollout::{self, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts};
 use sega_actors::trajectory::{read_episodes, EpisodeRecord};
 
 fn scratch(name: &str) -> PathBuf {
@@ -182,7 +180,6 @@ fn rollout_cfg(dir: &Path, policy: Arc<dyn PolicyFactory>) -> RolloutConfig {
             ..Timeouts::default()
         },
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: None,
     }
 }

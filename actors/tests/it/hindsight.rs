@@ -10,7 +10,7 @@ use std::time::Duration;
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::{tasks, SimConfig};
 use sega_actors::rollout::{
-    self, BatchConfig, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
+    self, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
 };
 use sega_actors::trajectory::{read_episodes, read_jsonl, Outcome};
 use sega_actors::verifier::hindsight::{self, Relabel};
@@ -44,7 +44,6 @@ fn config(dir: &std::path::Path, suite: Vec<sega_actors::task::TaskInstance>) ->
             ..Timeouts::default()
         },
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: None,
     }
 }

@@ -22,7 +22,7 @@ use sega_actors::memory::experiential::{ExperienceDraft, Strategy};
 use sega_actors::memory::MemoryContext;
 use sega_actors::observation::Observation;
 use sega_actors::rollout::{
-    self, BatchConfig, MemorySetup, RestartPolicy, RolloutConfig, ScriptedPolicy, Timeouts,
+    self, MemorySetup, RestartPolicy, RolloutConfig, ScriptedPolicy, Timeouts,
 };
 use sega_actors::trajectory::read_episodes;
 
@@ -538,7 +538,6 @@ async fn a_rollout_survives_its_memory_being_killed() {
         policy: Arc::new(ScriptedPolicy::Oracle),
         timeouts: Timeouts::default(),
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();

@@ -9,7 +9,7 @@ use metrics_util::debugging::{DebugValue, DebuggingRecorder, Snapshotter};
 use sega_actors::emulator::chaos::ChaosConfig;
 use sega_actors::emulator::sim::{tasks, SimConfig};
 use sega_actors::rollout::{
-    self, BatchConfig, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
+    self, RestartPolicy, RolloutConfig, ScriptedPolicy, SimFactory, Timeouts,
 };
 use sega_actors::telemetry;
 use sega_actors::trajectory::{read_episodes, Outcome};
@@ -70,7 +70,6 @@ async fn faults_are_restarts_not_lost_episodes() {
             retire_after: 12,
             ..RestartPolicy::default()
         },
-        batch: BatchConfig::default(),
         learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();
@@ -159,7 +158,6 @@ async fn singleton_actors_are_restarted() {
             ..Timeouts::default()
         },
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();
@@ -288,7 +286,6 @@ async fn a_stopped_rollout_keeps_what_it_recorded_and_restarts_nothing() {
         policy: Arc::new(ScriptedPolicy::Oracle),
         timeouts: Timeouts::default(),
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: None,
     };
     let handle = rollout::start(cfg(suite.clone())).await.unwrap();

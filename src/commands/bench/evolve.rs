@@ -41,7 +41,7 @@ use sega_actors::prompt::PromptTemplate;
 use sega_actors::protocol::learner::{
     LearnerMessage, LearnerStatus, SamplingServer, TrainingContext,
 };
-use sega_actors::rollout::{self, BatchConfig, RestartPolicy, RolloutConfig, Timeouts};
+use sega_actors::rollout::{self, RestartPolicy, RolloutConfig, Timeouts};
 use sega_actors::task::TaskInstance;
 use sega_actors::telemetry;
 use sega_actors::trajectory::read_episodes;
@@ -254,7 +254,6 @@ fn rollout_config(
             ..Timeouts::default()
         },
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner,
     })
 }

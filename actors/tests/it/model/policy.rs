@@ -21,9 +21,7 @@ use sega_actors::inference::model_policy::{
     step_seed, Decoding, ModelPolicy, ModelSpec, Prompter, StepInput,
 };
 use sega_actors::prompt::{render_output, PromptTemplate, Reasoning};
-use sega_actors::rollout::{
-    self, BatchConfig, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts,
-};
+use sega_actors::rollout::{self, PolicyFactory, RestartPolicy, RolloutConfig, Timeouts};
 use sega_actors::trajectory::{read_episodes, Outcome};
 
 /// One sega-tiny (2k vocabulary) for the tests of this file.
@@ -231,7 +229,6 @@ async fn a_model_rollout_records_every_step_through_updates_and_restarts() {
             ..Timeouts::default()
         },
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: None,
     };
     let handle = rollout::start(cfg).await.unwrap();
@@ -438,7 +435,6 @@ async fn the_learner_trains_beside_a_model_rollout_and_its_versions_reach_the_wo
             ..Timeouts::default()
         },
         restart: RestartPolicy::default(),
-        batch: BatchConfig::default(),
         learner: Some(learner),
     };
     let handle = rollout::start(cfg).await.unwrap();
