@@ -375,7 +375,6 @@ pub async fn run(cfg: OnlineConfig) -> Result<OnlineReport, EvalError> {
         policy: cfg.policy,
         timeouts: Default::default(),
         restart: Default::default(),
-        batch: Default::default(),
         learner: None,
     })
     .await
