@@ -32,7 +32,7 @@ pub use learner::{
 pub use memory::{MemoryMessage, Remembered, Retrieval};
 pub use recorder::{Appended, RecorderError, RecorderMessage};
 pub use supervisor::{Child, NodeEnv, RolloutOutcome, SupervisorMessage};
-pub use verifier::{VerifierError, VerifierMessage};
+pub use verifier::{Evidence, Judgement, VerifierError, VerifierMessage};
 pub use worker::{EnvWorkerMessage, WorkerFailure};
 
 /// Live references to the singleton actors, updated by the supervisor on restart.

@@ -2,8 +2,15 @@
 //! EnvWorker's env): work that blocks or computes for long never runs on the async
 //! executor. Stopping the shell closes the channel, so the thread ends once it has served what
 //! it holds, and joins it on the blocking pool.
+//!
+//! The channel is std's: a thread waiting on it parks at once. crossbeam-channel's `recv`
+//! spins and calls `sched_yield` up to four times first, and an env thread waits between
+//! every two steps: on two cores oversubscribed by eight env threads those yields were 2.5
+//! syscalls and as many extra context switches a step (`perf record -e
+//! syscalls:sys_enter_sched_yield`), which is why the plain-threads baseline, which never waits,
+//! used less CPU a step than the same env on an EnvWorker's thread.
 
-use crossbeam_channel::{Receiver, Sender};
+use std::sync::mpsc::{self, Receiver, Sender};
 
 /// The sending half of a channel and the thread that receives from it.
 pub struct ThreadShell<T> {
@@ -17,7 +24,7 @@ impl<T: Send + 'static> ThreadShell<T> {
         name: &str,
         serve: impl FnOnce(Receiver<T>) + Send + 'static,
     ) -> std::io::Result<ThreadShell<T>> {
-        let (tx, rx) = crossbeam_channel::unbounded();
+        let (tx, rx) = mpsc::channel();
         let thread = std::thread::Builder::new()
             .name(name.into())
             .spawn(move || serve(rx))?;
@@ -34,7 +41,7 @@ impl<T: Send + 'static> ThreadShell<T> {
 
     /// Closes the channel and waits for the thread to finish what it holds.
     pub async fn stop(&mut self) {
-        let (dead, _) = crossbeam_channel::bounded(0);
+        let (dead, _) = mpsc::channel();
         self.tx = dead;
         if let Some(t) = self.thread.take() {
             let _ = tokio::task::spawn_blocking(move || t.join()).await;
@@ -48,7 +55,7 @@ mod tests {
 
     #[tokio::test]
     async fn stopping_serves_what_was_sent_then_refuses_more() {
-        let (seen_tx, seen) = crossbeam_channel::unbounded();
+        let (seen_tx, seen) = mpsc::channel();
         let mut shell = ThreadShell::spawn("test-shell", move |rx: Receiver<u32>| {
             for n in rx {
                 std::thread::yield_now();

@@ -12,7 +12,7 @@ use crate::emulator::env::{EmulatorError, TaskJudge};
 use crate::emulator::episode::conclude;
 use crate::telemetry;
 
-pub use crate::protocol::verifier::{VerifierError, VerifierMessage};
+pub use crate::protocol::verifier::{Evidence, Judgement, VerifierError, VerifierMessage};
 
 pub mod hindsight;
 pub mod summary;
@@ -55,6 +55,40 @@ fn record_shift(task: &crate::task::TaskInstance, s: &Shift) {
     .increment(s.reached.len() as u64);
 }
 
+/// The episode's sub-goals and its outcome: on the replay's world where the backend replays
+/// (SimWorld), else by the judge on the episode's own probes.
+fn judge_episode(
+    judge: &Mutex<Box<dyn TaskJudge + Send>>,
+    how: &Hindsight,
+    e: &Evidence,
+) -> Result<Judgement, Failure> {
+    let last = e.actions.last();
+    let answer = match last {
+        Some(crate::action::Action::Complete { answer }) => answer.as_deref(),
+        _ => None,
+    };
+    let live = Live {
+        start: &e.before,
+        end: &e.after,
+        steps: &e.states,
+    };
+    let (s, verdict) = hindsight::shift_and_judge(how, &e.task, &e.actions, live, answer)
+        .map_err(Failure::Hindsight)?;
+    let verdict = match verdict {
+        Some(v) => v,
+        None => judge
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .judge(&e.task, &e.before, &e.after, answer)
+            .map_err(Failure::Judge)?,
+    };
+    record_shift(&e.task, &s);
+    Ok(Judgement {
+        conclusion: conclude(last, verdict),
+        subgoals: s.reached,
+    })
+}
+
 impl Actor for VerifierActor {
     type Msg = VerifierMessage;
     type State = VerifierState;
@@ -78,57 +112,15 @@ impl Actor for VerifierActor {
         state: &mut VerifierState,
     ) -> Result<(), ActorProcessingErr> {
         match message {
-            VerifierMessage::Verify {
-                mut record,
-                before,
-                after,
-                states,
-                reply,
-            } => {
+            VerifierMessage::Verify { evidence, reply } => {
                 let started = std::time::Instant::now();
-                let judge = state.judge.clone();
-                let how = state.hindsight.clone();
-                let episode = record.episode_id.clone();
-                let task = record.task.clone();
-                let actions = record.actions();
-                let result = tokio::task::spawn_blocking(move || {
-                    let last = actions.last();
-                    let answer = match last {
-                        Some(crate::action::Action::Complete { answer }) => answer.clone(),
-                        _ => None,
-                    };
-                    let live = Live {
-                        start: &before,
-                        end: &after,
-                        steps: &states,
-                    };
-                    // A replay judges the episode on its own world; otherwise the judge does.
-                    let (s, verdict) =
-                        hindsight::shift_and_judge(&how, &task, &actions, live, answer.as_deref())
-                            .map_err(Failure::Hindsight)?;
-                    let verdict = match verdict {
-                        Some(v) => v,
-                        None => judge
-                            .lock()
-                            .unwrap_or_else(std::sync::PoisonError::into_inner)
-                            .judge(&task, &before, &after, answer.as_deref())
-                            .map_err(Failure::Judge)?,
-                    };
-                    record_shift(&task, &s);
-                    Ok((conclude(last, verdict), s))
-                })
-                .await;
+                let episode = evidence.episode_id.clone();
+                let (judge, how) = (state.judge.clone(), state.hindsight.clone());
+                let result =
+                    tokio::task::spawn_blocking(move || judge_episode(&judge, &how, &evidence))
+                        .await;
                 let result = match result {
-                    Ok(Ok((c, s))) => {
-                        record.subgoals = s.reached;
-                        record.outcome = c.outcome;
-                        record.score = c.score;
-                        record.reward = c.reward;
-                        record.completed = c.completed;
-                        record.answer = c.answer;
-                        record.parts = c.parts;
-                        Ok(record)
-                    }
+                    Ok(Ok(judgement)) => Ok(judgement),
                     Ok(Err(Failure::Judge(source))) => {
                         Err(VerifierError::Judge { episode, source })
                     }

@@ -13,7 +13,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-use crossbeam_channel::Receiver;
+use std::sync::mpsc::Receiver;
 use tokio::sync::oneshot;
 
 use crate::emulator::env::{EmulatorError, Env};

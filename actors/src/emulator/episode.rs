@@ -122,12 +122,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
         policy.name().to_string(),
         steps,
     );
-    record.outcome = c.outcome;
-    record.score = c.score;
-    record.reward = c.reward;
-    record.answer = c.answer;
-    record.completed = c.completed;
-    record.parts = c.parts;
+    c.apply_to(&mut record);
     hook.end(&mut record, &before, &after)?;
     record.wall_ms = started.elapsed().as_millis() as u64;
     Ok(record)
@@ -142,6 +137,18 @@ pub struct Conclusion {
     pub completed: bool,
     pub answer: Option<String>,
     pub parts: Vec<(String, bool)>,
+}
+
+impl Conclusion {
+    /// Fills in the record's outcome, score, reward, answer and the check's parts.
+    pub fn apply_to(self, record: &mut EpisodeRecord) {
+        record.outcome = self.outcome;
+        record.score = self.score;
+        record.reward = self.reward;
+        record.completed = self.completed;
+        record.answer = self.answer;
+        record.parts = self.parts;
+    }
 }
 
 /// Success counts only when the agent itself declared the episode finished (`complete`) and

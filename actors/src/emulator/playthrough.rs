@@ -18,7 +18,7 @@ use crate::memory::semantic::{RuleDraft, RuleSource};
 use crate::memory::StepContext;
 use crate::observation::Observation;
 use crate::prompt::PromptContext;
-use crate::protocol::{Decision, Retrieval, TrainingContext};
+use crate::protocol::{Decision, Evidence, Retrieval, TrainingContext};
 use crate::task::{StateProbe, TaskInstance};
 use crate::trajectory::{EpisodeRecord, Step, StepMemory};
 use crate::verifier::summary;
@@ -237,10 +237,23 @@ impl Playthrough {
         )
     }
 
-    /// The probes after every step, for the Verifier (moved out: the episode is over); empty
-    /// where they were not kept.
-    pub fn take_states(&mut self) -> Arc<Vec<StateProbe>> {
-        Arc::new(self.states.take().unwrap_or_default())
+    /// What the Verifier judges the episode on; its probes are moved out (the episode is
+    /// over), and [`Playthrough::after`] is the start's from then on.
+    pub fn take_evidence(&mut self) -> Evidence {
+        let states = self.states.take().unwrap_or_default();
+        let after = match (states.last(), self.after.take()) {
+            (Some(last), _) => last.clone(),
+            (None, Some(after)) => after,
+            (None, None) => self.before.clone(),
+        };
+        Evidence {
+            episode_id: self.episode_id.clone(),
+            task: self.task.clone(),
+            actions: self.steps.iter().map(|s| s.action.clone()).collect(),
+            before: std::mem::take(&mut self.before),
+            after,
+            states,
+        }
     }
 
     /// The training contexts for the learner (none without one).
@@ -414,11 +427,13 @@ mod tests {
         assert_eq!(s.format_error.as_deref(), Some("no <Answer> tag"));
         assert_eq!((s.index, s.policy_version), (0, 3));
         assert_eq!(play.history.as_deref(), Some("summary after v3"));
-        assert!(
-            play.take_states().is_empty(),
-            "SimWorld keeps no per-step probe"
-        );
-        assert_eq!(play.after(), &sim.probe().unwrap(), "but the last one");
+        let end = sim.probe().unwrap();
+        assert_eq!(play.after(), &end, "the last step's probe is kept");
+        let e = play.take_evidence();
+        assert!(e.states.is_empty(), "SimWorld keeps no per-step probe");
+        assert_eq!(e.after, end, "but the last one");
+        assert_eq!(e.actions, vec![Action::Wait]);
+        assert_eq!(e.episode_id, play.episode_id);
         assert!(play.take_training().is_none(), "no learner, no contexts");
     }
 
@@ -476,7 +491,9 @@ mod tests {
             seen.push(sim.probe().unwrap());
         }
         assert_eq!(play.after(), seen.last().unwrap());
-        assert_eq!(*play.take_states(), seen);
+        let e = play.take_evidence();
+        assert_eq!(&e.after, seen.last().unwrap());
+        assert_eq!(e.states, seen);
     }
 
     #[test]

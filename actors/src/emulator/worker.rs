@@ -316,30 +316,28 @@ impl EnvWorkerActor {
         Some(RunDir::shot_relative(episode_id, index))
     }
 
-    /// The Verifier's judgement of the episode.
+    /// The episode's record, judged by the Verifier.
     async fn verify(
         &self,
         state: &mut EnvWorkerState,
         play: &mut Playthrough,
     ) -> Result<Box<EpisodeRecord>, WorkerFailure> {
-        let (before, after) = (play.before.clone(), play.after().clone());
-        let states = play.take_states();
-        let draft = play.take_draft(state.policy);
-        call_again(
+        let evidence = Arc::new(play.take_evidence());
+        let mut record = Box::new(play.take_draft(state.policy));
+        let judgement = call_again(
             &state.peers,
             "verifier",
             state.timeouts.verify,
             |p| p.verifier,
             |reply| VerifierMessage::Verify {
-                record: Box::new(draft.clone()),
-                before: Box::new(before.clone()),
-                after: Box::new(after.clone()),
-                states: states.clone(),
+                evidence: evidence.clone(),
                 reply,
             },
         )
         .await?
-        .map_err(|e| WorkerFailure::peer("verifier", e))
+        .map_err(|e| WorkerFailure::peer("verifier", e))?;
+        judgement.apply_to(&mut record);
+        Ok(record)
     }
 
     /// Records the judged episode exactly once, then feeds the learner and the memory, and

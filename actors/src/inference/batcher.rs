@@ -3,7 +3,7 @@
 
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, RecvTimeoutError};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
 
 /// Blocks for the first item, then collects a batch. `None` when the channel is closed and
 /// empty.
@@ -13,7 +13,8 @@ pub fn next_batch<T>(rx: &Receiver<T>, max_batch: usize, max_wait: Duration) -> 
     batch.push(first);
     let deadline = Instant::now() + max_wait;
     while batch.len() < max_batch.max(1) {
-        match rx.recv_deadline(deadline) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match rx.recv_timeout(left) {
             Ok(item) => batch.push(item),
             Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
         }
@@ -27,7 +28,7 @@ mod tests {
 
     #[test]
     fn batches_are_bounded_by_size_and_wait() {
-        let (tx, rx) = crossbeam_channel::unbounded();
+        let (tx, rx) = std::sync::mpsc::channel();
         for i in 0..10 {
             tx.send(i).unwrap();
         }

@@ -26,10 +26,10 @@
 use std::collections::VecDeque;
 use std::io::Write;
 use std::path::Path;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, RecvTimeoutError};
 use ractor::{Actor, ActorProcessingErr, ActorRef};
 
 use super::checkpoint::{self, TrainerState};

@@ -6,10 +6,10 @@
 //! A restart reopens the directory: the old thread finishes the batch it holds and releases the
 //! directory lock, the new one takes it and reads the logs back (see [`crate::memory::store`]).
 
+use std::sync::mpsc::Receiver;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::Receiver;
 use ractor::{Actor, ActorProcessingErr, ActorRef, RpcReplyPort};
 
 use crate::emulator::chaos::MemoryFaults;

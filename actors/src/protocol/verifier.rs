@@ -5,9 +5,11 @@ use std::sync::Arc;
 use ractor::RpcReplyPort;
 use thiserror::Error;
 
+use crate::action::Action;
 use crate::emulator::env::EmulatorError;
-use crate::task::StateProbe;
-use crate::trajectory::EpisodeRecord;
+use crate::emulator::episode::Conclusion;
+use crate::task::{StateProbe, TaskInstance};
+use crate::trajectory::{EpisodeRecord, SubgoalReached};
 
 #[derive(Debug, Error)]
 pub enum VerifierError {
@@ -27,18 +29,42 @@ pub enum VerifierError {
     Task { episode: String, detail: String },
 }
 
+/// What an episode is judged on. It is shared: a message asked again of a restarted Verifier
+/// sends the same evidence, and the worker keeps the episode's record (its steps, screen texts
+/// and outputs) to itself.
+pub struct Evidence {
+    pub episode_id: String,
+    pub task: Arc<TaskInstance>,
+    pub actions: Vec<Action>,
+    /// The probe at the start, and the one after the last step.
+    pub before: StateProbe,
+    pub after: StateProbe,
+    /// The probe after every step where the sub-goals are judged on them (adb devices; empty
+    /// for SimWorld, whose replay is checked against `before` and `after`).
+    pub states: Vec<StateProbe>,
+}
+
+/// The Verifier's answer: how the episode ended, and the sub-goals it reached.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Judgement {
+    pub conclusion: Conclusion,
+    pub subgoals: Vec<SubgoalReached>,
+}
+
+impl Judgement {
+    /// Fills in the record's outcome fields and its sub-goals.
+    pub fn apply_to(self, record: &mut EpisodeRecord) {
+        self.conclusion.apply_to(record);
+        record.subgoals = self.subgoals;
+    }
+}
+
 /// The Verifier's only input.
 pub enum VerifierMessage {
-    /// Judge an episode: `record` holds its steps; its outcome fields and `subgoals` are
-    /// filled in. `before` is the probe at the start, `after` the one after the last step,
-    /// `states` the probe after every step where the sub-goals are judged on them (adb
-    /// devices; empty for SimWorld, whose replay is checked against `before` and `after`).
+    /// Judge an episode on its evidence.
     Verify {
-        record: Box<EpisodeRecord>,
-        before: Box<StateProbe>,
-        after: Box<StateProbe>,
-        states: Arc<Vec<StateProbe>>,
-        reply: RpcReplyPort<Result<Box<EpisodeRecord>, VerifierError>>,
+        evidence: Arc<Evidence>,
+        reply: RpcReplyPort<Result<Judgement, VerifierError>>,
     },
 }
 
