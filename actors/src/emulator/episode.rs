@@ -97,7 +97,7 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
             memory: None,
             logprobs: None,
         };
-        let probed = every || outcome.done || index + 1 == task.step_budget;
+        let probed = probed_after(every, index, task.step_budget, outcome.done);
         if probed {
             after = env.probe()?;
         }
@@ -137,6 +137,15 @@ pub struct Conclusion {
     pub completed: bool,
     pub answer: Option<String>,
     pub parts: Vec<(String, bool)>,
+}
+
+/// Whether the state is probed after step `index` of a `budget`: after every step where the
+/// sub-goals are judged on the probes (`every`: adb devices), else only after the step that
+/// ends the episode (`done`, or the budget's last). A probe is the phone's whole state, and
+/// SimWorld's replay is checked against the start and the end alone. The actor runtime's
+/// workers and the plain-threads loop both decide by this.
+pub fn probed_after(every: bool, index: u32, budget: u32, done: bool) -> bool {
+    every || done || index + 1 >= budget
 }
 
 impl Conclusion {

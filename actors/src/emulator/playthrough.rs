@@ -94,11 +94,9 @@ impl Playthrough {
         self
     }
 
-    /// Whether step `index` is probed whatever its outcome: every step where the Verifier keeps
-    /// them all, else the budget's last (a step that ends the episode is probed too). The
-    /// other steps' probes would be dropped unread: a probe is the phone's whole state.
-    pub fn probes_step(&self, index: u32) -> bool {
-        self.states.is_some() || index + 1 >= self.task.step_budget
+    /// Whether the probe after every step is kept ([`probed_after`]'s `every`).
+    pub fn keeps_every_probe(&self) -> bool {
+        self.states.is_some()
     }
 
     /// Whether the episode reads TTME's memory (each step then retrieves first).
@@ -171,7 +169,7 @@ impl Playthrough {
     }
 
     /// Records the step the env took, with the probe after it where it was probed
-    /// ([`Playthrough::probes_step`]); returns the next observation when the episode goes on.
+    /// ([`probed_after`]); returns the next observation when the episode goes on.
     #[allow(clippy::too_many_arguments)]
     pub fn stepped(
         &mut self,
@@ -318,6 +316,7 @@ pub struct Lesson {
 mod tests {
     use super::*;
     use crate::emulator::env::Env;
+    use crate::emulator::episode::probed_after;
     use crate::emulator::sim::{tasks, SimConfig, SimWorld};
     use crate::memory::episodic::DEFAULT_HORIZON;
     use crate::memory::{MemoryContext, Retrieved};
@@ -392,12 +391,18 @@ mod tests {
         let (mut sim, mut play, obs) = start(None, false);
         let budget = play.task.step_budget;
         assert!(budget >= 2, "a budget of {budget}");
+        let probes =
+            |p: &Playthrough, i, done| probed_after(p.keeps_every_probe(), i, budget, done);
         assert!(
-            !play.probes_step(0),
+            !probes(&play, 0, false),
             "a mid-episode step's probe is dropped unread"
         );
         assert!(
-            play.probes_step(budget - 1),
+            probes(&play, 0, true),
+            "a step that ends the episode is probed"
+        );
+        assert!(
+            probes(&play, budget - 1, false),
             "the budget's last step ends it"
         );
         let d = decision(Action::Wait, None, 0);
@@ -412,7 +417,10 @@ mod tests {
         );
         let (_, every, _) = start(None, false);
         let every = every.keeping_every_probe(true);
-        assert!(every.probes_step(0), "adb's Verifier reads every step's");
+        assert!(
+            probes(&every, 0, false),
+            "adb's Verifier reads every step's"
+        );
     }
 
     #[test]

@@ -17,6 +17,7 @@ use crate::config::Timeouts;
 use crate::dispatcher::ledger::Assignment;
 use crate::emulator::env::{EmulatorError, Env, StepOutcome};
 use crate::emulator::env_thread::{EnvThread, Ran};
+use crate::emulator::episode::probed_after;
 use crate::emulator::factory::EnvFactory;
 use crate::emulator::playthrough::{Lesson, Playthrough, REFLECTION_TOKENS};
 use crate::memory::encoders::MemoryError;
@@ -276,11 +277,11 @@ impl EnvWorkerActor {
         let screenshot = self.send_shot(state, &play.episode_id, index, &obs);
         let t0 = Instant::now();
         let act = decision.action.clone();
-        let probe_anyway = play.probes_step(index);
+        let (every, budget) = (play.keeps_every_probe(), play.task.step_budget);
         let (outcome, probe, next): StepResult =
             blocking(&mut state.env, t.step, "step", move |e| {
                 let o = e.step(&act)?;
-                let p = if probe_anyway || o.done {
+                let p = if probed_after(every, index, budget, o.done) {
                     Some(e.probe()?)
                 } else {
                     None
