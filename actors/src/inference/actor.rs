@@ -160,27 +160,40 @@ impl Actor for InferenceActor {
 
 /// Answers a message for a scripted policy, there and then.
 fn handle_scripted(sessions: &mut ScriptedSessions, message: InferenceMessage) {
-    match message {
-        InferenceMessage::Generate {
+    match without_weights("scripted", message) {
+        Some(InferenceMessage::Generate {
             request,
             asked,
             reply,
-        } => {
+        }) => {
             metrics::histogram!(telemetry::BATCH_WAIT).record(asked.elapsed().as_secs_f64());
             metrics::histogram!(telemetry::BATCH_SIZE).record(1.0);
             let r = &request;
             let _ = reply.send(sessions.act(&r.episode, &r.task, &r.obs, r.step));
         }
-        InferenceMessage::End { episode } => sessions.end(&episode),
+        Some(InferenceMessage::End { episode }) => sessions.end(&episode),
+        _ => {}
+    }
+}
+
+/// Answers what a backend without weights here (`what`: scripted, remote) is asked for besides
+/// steps: no weight update, no sampling server for the learner, no reflection (the episode's
+/// g(τ) is then the rule-based one). Gives back a `Generate` or `End` for the backend.
+fn without_weights(what: &'static str, message: InferenceMessage) -> Option<InferenceMessage> {
+    match message {
         InferenceMessage::UpdateWeights { reply, .. } => {
-            let _ = reply.send(Err(InferenceError::NoWeights("scripted")));
+            let _ = reply.send(Err(InferenceError::NoWeights(what)));
+            None
         }
         InferenceMessage::Server { reply } => {
             let _ = reply.send(None);
+            None
         }
         InferenceMessage::Reflect { reply, .. } => {
             let _ = reply.send(Ok(None));
+            None
         }
+        m => Some(m),
     }
 }
 
@@ -273,24 +286,16 @@ fn remote_of(policy: &Arc<dyn PolicyFactory>) -> &RemoteInference {
 /// Sends a step to a node serving inference, each request a task of its own. The node's
 /// policy holds the weights: they are not updated, sampled or reflected with from here.
 fn handle_remote(policy: Arc<dyn PolicyFactory>, message: InferenceMessage) {
-    match message {
-        InferenceMessage::Generate { request, reply, .. } => {
+    match without_weights("remote", message) {
+        Some(InferenceMessage::Generate { request, reply, .. }) => {
             tokio::spawn(async move {
                 let started = Instant::now();
                 let answer = remote_of(&policy).act(request).await;
                 answered(started, reply, answer);
             });
         }
-        InferenceMessage::End { episode } => remote_of(&policy).end(&episode),
-        InferenceMessage::UpdateWeights { reply, .. } => {
-            let _ = reply.send(Err(InferenceError::NoWeights("remote")));
-        }
-        InferenceMessage::Server { reply } => {
-            let _ = reply.send(None);
-        }
-        InferenceMessage::Reflect { reply, .. } => {
-            let _ = reply.send(Ok(None));
-        }
+        Some(InferenceMessage::End { episode }) => remote_of(&policy).end(&episode),
+        _ => {}
     }
 }
 
@@ -358,5 +363,57 @@ fn handle_model(policy: &Arc<dyn PolicyFactory>, served: &Served, message: Infer
                 let _ = reply.send(answer);
             });
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::inference::factory::ScriptedPolicy;
+
+    /// A scripted policy has no weights: an update is refused with a reason, the learner gets
+    /// no sampling server, and a reflection is left to the rule-based one.
+    #[tokio::test]
+    async fn a_scripted_backend_refuses_what_needs_weights() {
+        let args = InferenceArgs {
+            policy: Arc::new(ScriptedPolicy::Oracle),
+            version: 0,
+        };
+        let (actor, handle) = Actor::spawn(None, InferenceActor, args).await.unwrap();
+        let update = actor
+            .call(
+                |reply| InferenceMessage::UpdateWeights {
+                    version: 1,
+                    adapter: None,
+                    reply,
+                },
+                None,
+            )
+            .await
+            .unwrap()
+            .unwrap();
+        assert!(matches!(update, Err(InferenceError::NoWeights("scripted"))));
+        let server = actor
+            .call(|reply| InferenceMessage::Server { reply }, None)
+            .await
+            .unwrap()
+            .unwrap();
+        assert!(server.is_none(), "no sampling server");
+        let reflection = actor
+            .call(
+                |reply| InferenceMessage::Reflect {
+                    system: "Advise.".into(),
+                    user: "Task: Turn Wi-Fi off.".into(),
+                    max_new_tokens: 8,
+                    reply,
+                },
+                None,
+            )
+            .await
+            .unwrap()
+            .unwrap();
+        assert!(matches!(reflection, Ok(None)), "no model to write g(τ)");
+        actor.stop(None);
+        handle.await.unwrap();
     }
 }
