@@ -235,8 +235,8 @@ impl Playthrough {
         )
     }
 
-    /// What the Verifier judges the episode on; its probes are moved out (the episode is
-    /// over), and [`Playthrough::after`] is the start's from then on.
+    /// What the Verifier judges the episode on. Its probes are moved out, not copied (the
+    /// episode is over): `before` and [`Playthrough::after`] are empty probes from then on.
     pub fn take_evidence(&mut self) -> Evidence {
         let states = self.states.take().unwrap_or_default();
         let after = match (states.last(), self.after.take()) {
