@@ -354,6 +354,14 @@ impl Action {
         }
     }
 
+    /// The answer a `complete` declares (an information-retrieval task's), if any.
+    pub fn declared_answer(&self) -> Option<&str> {
+        match self {
+            Action::Complete { answer } => answer.as_deref(),
+            _ => None,
+        }
+    }
+
     /// Whether the action ends the episode.
     pub fn is_terminal(&self) -> bool {
         matches!(self, Action::Complete { .. } | Action::Impossible)

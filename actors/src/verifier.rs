@@ -63,10 +63,7 @@ fn judge_episode(
     e: &Evidence,
 ) -> Result<Judgement, Failure> {
     let last = e.actions.last();
-    let answer = match last {
-        Some(crate::action::Action::Complete { answer }) => answer.as_deref(),
-        _ => None,
-    };
+    let answer = last.and_then(crate::action::Action::declared_answer);
     let live = Live {
         start: &e.before,
         end: &e.after,

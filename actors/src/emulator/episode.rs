@@ -109,11 +109,8 @@ pub fn run_episode<E: Env + TaskJudge + ?Sized>(
         }
         obs = env.observe()?;
     }
-    let answer = match &last {
-        Some(Action::Complete { answer }) => answer.clone(),
-        _ => None,
-    };
-    let verdict = env.judge(task, &before, &after, answer.as_deref())?;
+    let answer = last.as_ref().and_then(Action::declared_answer);
+    let verdict = env.judge(task, &before, &after, answer)?;
     let c = conclude(last.as_ref(), verdict);
     let mut record = EpisodeRecord::draft(
         episode_id,

@@ -65,13 +65,10 @@ fn lockstep(adb: &mut AdbEnv, task: &TaskInstance) -> bool {
         a = adb.observe().unwrap();
         s = sim.observe().unwrap();
     }
-    let answer = match &last {
-        Some(Action::Complete { answer }) => answer.clone(),
-        _ => None,
-    };
+    let answer = last.as_ref().and_then(Action::declared_answer);
     let judge = SimWorld::new(SimConfig::default());
-    let va = judge.judge(task, &a0, &after.0, answer.as_deref()).unwrap();
-    let vs = judge.judge(task, &s0, &after.1, answer.as_deref()).unwrap();
+    let va = judge.judge(task, &a0, &after.0, answer).unwrap();
+    let vs = judge.judge(task, &s0, &after.1, answer).unwrap();
     assert_eq!(va, vs, "{}: verdicts differ", task.template);
     va.passed()
 }
